@@ -1,0 +1,17 @@
+"""rigsim: simulator of a flight-control actuator test rig, two EMAs on one aileron in active/active mode.
+
+Library entry points (the CLI, the tests and the sweeps call these):
+
+- :func:`load_scenario` / :func:`scenario_from_dict`: a validated :class:`Scenario`;
+- :func:`run`: simulate it, returns a :class:`RunResult` (signals, metrics);
+- :func:`load_rig`: the default rig parameter set with overrides.
+"""
+
+from .errors import DivergenceError, RigsimError, ScenarioError
+from .params import RigParameters, load_rig
+from .scenario import Scenario, load_scenario, scenario_from_dict
+from .sim import RunResult, Simulator, run
+
+__version__ = "0.1.0"
+__all__ = ["DivergenceError", "RigsimError", "ScenarioError", "RigParameters", "load_rig", "Scenario",
+           "load_scenario", "scenario_from_dict", "RunResult", "Simulator", "run", "__version__"]

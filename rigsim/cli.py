@@ -1,0 +1,147 @@
+"""The ``rigsim`` command: a thin layer over the library (rigsim.run, rigsim.load_scenario, ...).
+
+Exit codes: 0 success, 2 bad input, 3 simulation diverged, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from . import errors
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="rigsim: simulator of a two-EMA aileron force-fight test rig.")
+console = Console(stderr=True)
+out_console = Console()
+
+
+def _fail(exc: errors.RigsimError) -> None:
+    typer.echo(f"error: {exc}", err=True)  # not wrapped: messages carry file names and fields
+    raise typer.Exit(exc.exit_code)
+
+
+@app.command("run")
+def run_cmd(
+    scenario: Annotated[str, typer.Argument(help="scenario file, or the name of a shipped scenario")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="run folder (default runs/NAME-TIMESTAMP)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field: key=value (dotted keys)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing run folder")] = False,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write PNG figures")] = True,
+) -> None:
+    """Run a scenario and write one run folder (scenario, parameters, MJCF, signals, metrics, figures)."""
+    from . import runfolder
+    from .scenario import load_scenario
+    from .sim import Simulator
+
+    tmp = None
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        if out is None:
+            out = Path("runs") / f"{sc.name}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        sim = Simulator(sc)
+        tmp = runfolder.prepare(out, force)
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                      TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
+                      TimeElapsedColumn(), console=console, transient=False) as bar:
+            task = bar.add_task(sc.name, total=sc.duration_s)
+            result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)))
+        runfolder.write(result, tmp, figures=figures)
+        runfolder.commit(tmp, out)
+        tmp = None
+    except errors.RigsimError as exc:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
+    except KeyboardInterrupt:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        console.print("[yellow]interrupted[/]")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    m = result.metrics
+    typer.echo(f"{sc.name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
+                      f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s "
+                      f"({m['real_time_factor']:.1f}x real time) -> {out}")
+
+
+@app.command("list")
+def list_cmd() -> None:
+    """List the shipped scenarios."""
+    from .scenario import load_scenario, shipped_scenarios
+
+    table = Table("scenario", "duration [s]", "description")
+    for name in shipped_scenarios():
+        try:
+            sc = load_scenario(name)
+            table.add_row(name, f"{sc.duration_s:g}", sc.description)
+        except errors.RigsimError as exc:
+            table.add_row(name, "-", f"[red]invalid: {exc}[/]")
+    out_console.print(table)
+
+
+@app.command("params")
+def params_cmd(
+    scenario: Annotated[Optional[str], typer.Argument(help="resolve the rig of this scenario (default rig if omitted)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+) -> None:
+    """Print the resolved rig parameter set with units and derived quantities."""
+    from . import beam
+    from .cascade import design_gains
+    from .params import load_rig
+    from .scenario import load_scenario
+
+    try:
+        rig = load_scenario(scenario, set_ or []).rig_parameters() if scenario else load_rig()
+    except errors.RigsimError as exc:
+        _fail(exc)
+    table = Table("parameter", "value")
+    for section, values in rig.model_dump().items():
+        _rows(table, section, values)
+    out_console.print(table)
+    d = Table("derived quantity", "value")
+    g = design_gains(rig)
+    ema = rig.ema
+    d.add_row("series attachment stiffness k_s*k_h/(k_s+k_h) (Eq. 10)", f"{rig.series_stiffness_N_per_m:.4g} N/m")
+    for side in ("structure_attachment", "surface_attachment"):
+        k = getattr(rig, side).stiffness
+        depth = beam.beam_depth_for_stiffness_m(k, beam.STEEL_YOUNGS_MODULUS_PA, 0.3, 0.1)
+        d.add_row(f"{side}: steel beam 300 x 100 mm depth for k (Eq. 16)", f"{depth * 1e3:.2f} mm")
+    d.add_row("torque constant k_t = P*psi_PM", f"{ema.motor.torque_constant_V_s_per_rad:.4g} V*s/rad")
+    d.add_row("peak torque 1.5*k_t*I_max", f"{ema.motor.torque_per_amp_N_m_per_A * ema.motor.current_max_A:.4g} N*m")
+    d.add_row("rod travel per motor rad r", f"{ema.drivetrain.ratio_m_per_rad:.4g} m/rad")
+    d.add_row("ideal stall force", f"{ema.stall_force_N:.4g} N")
+    d.add_row("motor speed limit", f"{ema.motor_speed_max_rad_s:.4g} rad/s")
+    d.add_row("voltage limit V_dc/sqrt(3)", f"{ema.motor.voltage_max_V:.4g} V")
+    d.add_row("electrical time constant L/R", f"{ema.motor.electrical_time_constant_s:.4g} s")
+    d.add_row("K_PC, K_IC", f"{g.current_p_V_per_A:.4g} V/A, {g.current_i_V_per_A_s:.4g} V/(A*s)")
+    d.add_row("K_PS, K_IS", f"{g.speed_p_A_s_per_rad:.4g} A*s/rad, {g.speed_i_A_per_rad:.4g} A/rad")
+    d.add_row("K_PP", f"{g.position_p_rad_per_m_s:.4g} (rad/s)/m")
+    out_console.print(d)
+
+
+def _rows(table: Table, prefix: str, values) -> None:
+    if isinstance(values, dict):
+        for k, v in values.items():
+            if v is not None:
+                _rows(table, f"{prefix}.{k}", v)
+    else:
+        table.add_row(prefix, f"{values:.6g}" if isinstance(values, float) else str(values))
+
+
+def main() -> None:  # console-script entry point
+    try:
+        app()
+    except errors.RigsimError as exc:  # pragma: no cover - commands catch their own
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Errors with a meaning for the user, each mapped to a CLI exit code.
+
+- :class:`ScenarioError` (exit 2): bad input. The message names the file and the field.
+- :class:`DivergenceError` (exit 3): the simulation left physical bounds or produced NaN.
+  The message names the simulated time and the offending state.
+"""
+
+from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_DIVERGED = 3
+EXIT_INTERRUPTED = 130
+
+
+class RigsimError(Exception):
+    """Base class of the errors rigsim reports to the user."""
+
+    exit_code = 1
+
+
+class ScenarioError(RigsimError, ValueError):
+    """A scenario, sweep or parameter file (or override) is malformed or non-physical."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class DivergenceError(RigsimError, RuntimeError):
+    """The simulation diverged: NaN, or a state beyond its physical bound.
+
+    Attributes
+    ----------
+    time_s: simulated time at which the divergence was detected.
+    state: name of the offending state (joint, signal).
+    value: its value.
+    """
+
+    exit_code = EXIT_DIVERGED
+
+    def __init__(self, time_s: float, state: str, value: float, bound: float | None = None):
+        self.time_s = time_s
+        self.state = state
+        self.value = value
+        self.bound = bound
+        what = f"{state} = {value:.6g}"
+        if bound is not None:
+            what += f" beyond its bound {bound:.6g}"
+        super().__init__(f"simulation diverged at t = {time_s:.6f} s: {what}")

@@ -1,0 +1,98 @@
+"""PNG figures of a run (matplotlib, headless Agg backend). Labels are the signal names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .sim import RunResult  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def force_fight(result: RunResult, path: Path) -> Path:
+    s, t = result.signals, result.time_s
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    a1.plot(t, s["ema1/force_N"] / 1e3, label="ema1/force_N")
+    a1.plot(t, s["ema2/force_N"] / 1e3, label="ema2/force_N")
+    a1.set_ylabel("actuator force [kN] (compression +)")
+    a1.legend(loc="best")
+    a1.grid(True, alpha=0.3)
+    a2.plot(t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N (load cells)")
+    a2.plot(t, s["force_fight/true_N"], label="force_fight/true_N")
+    a2.plot(t, s["truth/static_force_fight_N"], "k--", label="truth/static_force_fight_N (Eq. 10 x true mismatch)")
+    a2.set_ylabel("ΔF = F1 - F2 [N]")
+    a2.set_xlabel("time [s]")
+    a2.legend(loc="best")
+    a2.grid(True, alpha=0.3)
+    m = result.metrics
+    a1.set_title(f"{result.scenario.name}: force fight RMS {m['force_fight_rms_N']:.1f} N, "
+                 f"peak {m['force_fight_max_abs_N']:.1f} N")
+    return _save(fig, path)
+
+
+def positions(result: RunResult, path: Path) -> Path:
+    s, t = result.signals, result.time_s
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    a1.plot(t, s["ema1/position_ref_m"] * 1e3, "k--", label="ema1/position_ref_m")
+    a1.plot(t, s["ema1/rod/position_m"] * 1e3, label="ema1/rod/position_m")
+    a1.plot(t, s["ema2/rod/position_m"] * 1e3, label="ema2/rod/position_m")
+    a1.set_ylabel("rod position [mm]")
+    a1.legend(loc="best")
+    a2.plot(t, (s["ema1/rod/position_m"] - s["ema2/rod/position_m"]) * 1e6, label="rod position difference (true)")
+    a2.plot(t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (injected)")
+    a2.set_ylabel("[µm]")
+    a2.legend(loc="best")
+    a3.plot(t, np.degrees(s["surface/deflection_rad"]), label="surface/deflection_rad")
+    a3.set_ylabel("deflection [deg]")
+    a3.set_xlabel("time [s]")
+    for a in (a1, a2, a3):
+        a.grid(True, alpha=0.3)
+    return _save(fig, path)
+
+
+def hinge_moment(result: RunResult, path: Path) -> Path:
+    s, t = result.signals, result.time_s
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t, s["surface/hinge_moment_ref_N_m"] / 1e3, "k--", label="surface/hinge_moment_ref_N_m")
+    ax.plot(t, s["surface/hinge_moment_N_m"] / 1e3, label="surface/hinge_moment_N_m (load actuators)")
+    ax.set_ylabel("hinge moment [kN·m]")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="best")
+    ax.grid(True, alpha=0.3)
+    return _save(fig, path)
+
+
+def motors(result: RunResult, path: Path) -> Path:
+    s, t = result.signals, result.time_s
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for e in ("ema1", "ema2"):
+        a1.plot(t, s[f"{e}/motor/current_q_A"], label=f"{e}/motor/current_q_A")
+        a2.plot(t, s[f"{e}/motor/speed_rad_s"], label=f"{e}/motor/speed_rad_s")
+        a3.plot(t, s[f"{e}/motor/voltage_q_V"], label=f"{e}/motor/voltage_q_V")
+    a1.set_ylabel("I_q [A]")
+    a2.set_ylabel("speed [rad/s]")
+    a3.set_ylabel("V_q [V]")
+    a3.set_xlabel("time [s]")
+    for a in (a1, a2, a3):
+        a.legend(loc="best")
+        a.grid(True, alpha=0.3)
+    return _save(fig, path)
+
+
+ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment.png": hinge_moment,
+       "motors.png": motors}
+
+
+def write_all(result: RunResult, folder: Path) -> list[Path]:
+    return [fn(result, folder / name) for name, fn in ALL.items()]

@@ -1,0 +1,238 @@
+"""The rig parameter set: validated, frozen data with SI units in the field names.
+
+The default set lives in ``rigsim/data/default_rig.toml`` with a source or reason for each value.
+A scenario's ``[rig]`` table overrides any field (nested tables, same names). Every number used by
+the MJCF model (:mod:`rigsim.model`), the controllers (:mod:`rigsim.cascade`) and the linear models
+(:mod:`rigsim.linear`) comes from one :class:`RigParameters` instance.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, NonNegativeFloat, PositiveInt, model_validator
+
+from . import beam
+
+DEFAULT_RIG_FILE = Path(__file__).parent / "data" / "default_rig.toml"
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, ignored_types=(cached_property,))
+
+
+class BeamSpring(_Frozen):
+    """Steel beam spring element clamped at both ends, loaded at the centre (Eq. 16)."""
+
+    youngs_modulus_Pa: PositiveFloat = beam.STEEL_YOUNGS_MODULUS_PA
+    length_m: PositiveFloat
+    width_m: PositiveFloat
+    depth_m: PositiveFloat
+
+    @model_validator(mode="after")
+    def _slender(self) -> "BeamSpring":
+        if not beam.slenderness_ok(self.length_m, self.depth_m):
+            raise ValueError(f"depth_m / length_m = {self.depth_m / self.length_m:.3f} exceeds "
+                             f"{beam.MAX_DEPTH_TO_LENGTH}: Eq. 16 (slender beam) does not hold")
+        return self
+
+    @property
+    def stiffness_N_per_m(self) -> float:
+        return beam.beam_stiffness_N_per_m(self.youngs_modulus_Pa, self.length_m, self.width_m, self.depth_m)
+
+
+class Attachment(_Frozen):
+    """A compliant attachment (k_h to the structure or k_s to the surface).
+
+    Give either ``stiffness_N_per_m`` or ``beam`` (the spring element's dimensions, Eq. 16).
+    """
+
+    stiffness_N_per_m: PositiveFloat | None = None
+    beam: BeamSpring | None = None
+    damping_N_s_per_m: NonNegativeFloat = 0.0
+
+    @model_validator(mode="after")
+    def _one_source(self) -> "Attachment":
+        if (self.stiffness_N_per_m is None) == (self.beam is None):
+            raise ValueError("give exactly one of stiffness_N_per_m or beam")
+        return self
+
+    @property
+    def stiffness(self) -> float:
+        """Stiffness [N/m], from the value or from the beam (Eq. 16)."""
+        return self.stiffness_N_per_m if self.beam is None else self.beam.stiffness_N_per_m
+
+
+class Surface(_Frozen):
+    inertia_kg_m2: PositiveFloat = Field(description="J_s, aileron + disk inertia about the hinge")
+    lever_arm_m: PositiveFloat = Field(description="l, hinge lever arm of the EMA horns")
+    hinge_damping_N_m_s_per_rad: NonNegativeFloat
+    link_length_m: PositiveFloat
+    mass_kg: PositiveFloat
+
+
+class Motor(_Frozen):
+    """PMSM in the d,q frame with I_d = 0 (Eq. 2-3)."""
+
+    pole_pairs: PositiveInt
+    pm_flux_Wb: PositiveFloat
+    resistance_ohm: PositiveFloat
+    inductance_q_H: PositiveFloat
+    rotor_inertia_kg_m2: PositiveFloat
+    current_max_A: PositiveFloat
+    bus_voltage_V: PositiveFloat
+    viscous_friction_N_m_s_per_rad: NonNegativeFloat
+
+    @property
+    def torque_constant_V_s_per_rad(self) -> float:
+        """k_t = P * psi_PM (Eq. 3); the torque is 1.5 * k_t * I_q."""
+        return self.pole_pairs * self.pm_flux_Wb
+
+    @property
+    def torque_per_amp_N_m_per_A(self) -> float:
+        return 1.5 * self.torque_constant_V_s_per_rad
+
+    @property
+    def voltage_max_V(self) -> float:
+        """|V_q| limit: linear range of space-vector PWM, V_dc / sqrt(3)."""
+        return self.bus_voltage_V / math.sqrt(3.0)
+
+    @property
+    def electrical_time_constant_s(self) -> float:
+        return self.inductance_q_H / self.resistance_ohm
+
+
+class Drivetrain(_Frozen):
+    """Reduction gear and ball screw lumped into one gearbox (Eq. 4)."""
+
+    gear_ratio: PositiveFloat
+    screw_lead_m: PositiveFloat
+    stiffness_N_per_m: PositiveFloat = Field(description="k_GB seen at the rod")
+    damping_N_s_per_m: NonNegativeFloat = Field(description="d_GB seen at the rod")
+    rod_speed_max_m_s: PositiveFloat
+
+    @property
+    def ratio_m_per_rad(self) -> float:
+        """Rod travel per motor radian: lead / (2 pi i)."""
+        return self.screw_lead_m / (2.0 * math.pi * self.gear_ratio)
+
+
+class Ema(_Frozen):
+    housing_mass_kg: PositiveFloat
+    rod_mass_kg: PositiveFloat
+    rotor_mass_kg: PositiveFloat
+    stroke_limit_m: PositiveFloat
+    motor: Motor
+    drivetrain: Drivetrain
+
+    @model_validator(mode="after")
+    def _masses(self) -> "Ema":
+        if self.rotor_mass_kg >= self.housing_mass_kg:
+            raise ValueError("rotor_mass_kg must be smaller than housing_mass_kg (it is part of it)")
+        return self
+
+    @property
+    def motor_speed_max_rad_s(self) -> float:
+        return self.drivetrain.rod_speed_max_m_s / self.drivetrain.ratio_m_per_rad
+
+    @property
+    def stall_force_N(self) -> float:
+        """Ideal (loss-free) rod force at the current limit."""
+        return self.motor.torque_per_amp_N_m_per_A * self.motor.current_max_A / self.drivetrain.ratio_m_per_rad
+
+
+class Cascade(_Frozen):
+    """Bandwidths from which the cascade gains are computed (see rigsim.cascade)."""
+
+    current_bandwidth_Hz: PositiveFloat
+    speed_bandwidth_Hz: PositiveFloat
+    speed_integral_ratio: PositiveFloat = Field(description="speed crossover / PI zero frequency")
+    position_bandwidth_Hz: PositiveFloat
+
+
+class Rates(_Frozen):
+    physics_step_s: PositiveFloat
+    ecu_rate_Hz: PositiveFloat
+    rig_rate_Hz: PositiveFloat
+    bus_latency_s: NonNegativeFloat
+
+
+class Load(_Frozen):
+    """Hydraulic load actuators on the aileron shaft (slider-crank)."""
+
+    lever_arm_m: PositiveFloat
+    connecting_rod_m: PositiveFloat
+    force_bandwidth_Hz: PositiveFloat
+    force_max_N: PositiveFloat
+
+
+class Sensors(_Frozen):
+    lvdt_noise_m: NonNegativeFloat
+    lvdt_resolution_m: NonNegativeFloat
+    load_cell_noise_N: NonNegativeFloat
+    load_cell_bandwidth_Hz: PositiveFloat
+    resolver_speed_noise_rad_s: NonNegativeFloat
+    current_noise_A: NonNegativeFloat
+
+
+class RigParameters(_Frozen):
+    """The complete nominal rig. Per-EMA deviations are imperfections of the scenario."""
+
+    surface: Surface
+    structure_attachment: Attachment
+    surface_attachment: Attachment
+    ema: Ema
+    cascade: Cascade
+    rates: Rates
+    load: Load
+    sensors: Sensors
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "RigParameters":
+        stroke_for_25deg = self.surface.lever_arm_m * math.sin(math.radians(25.0))
+        if self.ema.stroke_limit_m >= self.surface.link_length_m:
+            raise ValueError("ema.stroke_limit_m must be smaller than surface.link_length_m")
+        del stroke_for_25deg
+        back_emf_V = self.ema.motor.torque_constant_V_s_per_rad * self.ema.motor_speed_max_rad_s
+        if back_emf_V >= self.ema.motor.voltage_max_V:
+            raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V, beyond "
+                             f"the voltage limit {self.ema.motor.voltage_max_V:.1f} V of ema.motor.bus_voltage_V")
+        return self
+
+    @property
+    def series_stiffness_N_per_m(self) -> float:
+        """k_s*k_h/(k_s+k_h): the static force-fight gain of Eq. 10 [N per m of mismatch]."""
+        ks, kh = self.surface_attachment.stiffness, self.structure_attachment.stiffness
+        return ks * kh / (ks + kh)
+
+
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Nested dict merge: values of ``override`` replace those of ``base``."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def default_rig_dict() -> dict[str, Any]:
+    with open(DEFAULT_RIG_FILE, "rb") as f:
+        return tomllib.load(f)
+
+
+def load_rig(overrides: dict[str, Any] | None = None) -> RigParameters:
+    """The default rig with ``overrides`` (nested, same field names) applied and validated."""
+    data = default_rig_dict()
+    if overrides:
+        # An attachment given as a beam replaces the stiffness value, not merges with it.
+        for side in ("structure_attachment", "surface_attachment"):
+            if "beam" in overrides.get(side, {}):
+                data[side] = {k: v for k, v in data[side].items() if k != "stiffness_N_per_m"}
+        data = deep_merge(data, overrides)
+    return RigParameters.model_validate(data)

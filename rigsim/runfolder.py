@@ -1,0 +1,65 @@
+"""One folder per run: resolved scenario and parameters, MJCF used, signals, metrics, figures.
+
+The folder is written under a temporary name beside the target and renamed when complete, so a
+failed or interrupted run never leaves a folder that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from .errors import ScenarioError
+from .sim import RunResult
+
+
+def _clean(obj):
+    """Drop None values (TOML has no null)."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def prepare(out: Path, force: bool) -> Path:
+    """Check the target and return the temporary folder to write into."""
+    out = Path(out)
+    if out.exists() and not force:
+        raise ScenarioError(f"--out {out}: exists already (use --force to overwrite)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    return tmp
+
+
+def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
+    (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(result.scenario.to_dict())))
+    (tmp / "rig.toml").write_text(tomli_w.dumps(_clean(result.rig.model_dump(mode="json"))))
+    (tmp / "model.xml").write_text(result.mjcf_xml)
+    np.savez_compressed(tmp / "signals.npz", **{k.replace("/", "."): v for k, v in result.signals.items()})
+    if figures:
+        from . import figures as fig
+
+        fig.write_all(result, tmp)
+    # metrics last: its presence marks a complete folder content
+    (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2, sort_keys=True) + "\n")
+
+
+def commit(tmp: Path, out: Path) -> Path:
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out
+
+
+def discard(tmp: Path) -> None:
+    shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,108 @@
+"""Scenario files and the CLI: every shipped scenario runs, bad input is refused clearly, determinism."""
+
+import json
+import math
+
+import pytest
+
+from rigsim import load_scenario, run
+from rigsim.errors import ScenarioError
+from rigsim.scenario import SCENARIO_DIR, shipped_scenarios
+
+
+@pytest.mark.parametrize("name", shipped_scenarios())
+def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
+    out = tmp_path / name
+    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
+    assert res.returncode == 0, res.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "completed"
+    assert metrics["duration_s"] == pytest.approx(0.05, abs=2e-3)
+    for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
+              "hinge_moment.png"):
+        assert (out / f).exists(), f
+    # the resolved scenario written to the folder runs again and is itself valid
+    assert load_scenario(out / "scenario.toml").duration_s == pytest.approx(0.05)
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+BAD = {
+    "unknown_key.toml": ('name = "x"\nduration_s = 1.0\nbogus_field = 3\n', "bogus_field"),
+    "negative_duration.toml": ('name = "x"\nduration_s = -1.0\n', "duration_s"),
+    "bad_trajectory.toml": ('name = "x"\nduration_s = 1.0\n[position]\nkind = "sine"\namplitude = 0.01\n',
+                            "position.frequency_Hz"),
+    "bad_rig.toml": ('name = "x"\nduration_s = 1.0\n[rig.surface]\ninertia_kg_m2 = 0.0\n',
+                     "rig.surface.inertia_kg_m2"),
+    "bad_imperfection.toml": ('name = "x"\nduration_s = 1.0\n[imperfections.ema2]\nsurface_clearance_m = -1e-4\n',
+                              "imperfections.ema2.surface_clearance_m"),
+    "not_toml.toml": ('name = "x\nduration_s = \n', "not valid TOML"),
+}
+
+
+@pytest.mark.parametrize("fname", sorted(BAD))
+def test_bad_scenario_files_exit_2_naming_the_field(fname, cli, tmp_path):
+    text, expected = BAD[fname]
+    path = tmp_path / fname
+    path.write_text(text)
+    out = tmp_path / "out"
+    res = cli("run", str(path), "--out", str(out))
+    assert res.returncode == 2
+    assert expected in " ".join(res.stderr.split())  # rich may wrap the message
+    assert fname in " ".join(res.stderr.split())
+    assert not out.exists() and not list(tmp_path.glob(".*partial*"))
+
+
+def test_rates_not_multiple_of_the_physics_step_are_refused():
+    sc = load_scenario("uncompensated", ["duration_s=0.01", "rig.rates.rig_rate_Hz=3000.0"])
+    with pytest.raises(ScenarioError, match="rig_rate_Hz"):
+        run(sc)
+
+
+def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
+    # a physics step 5x too long for the 1.4 kHz gearbox mode: the explicit spring integration explodes
+    out = tmp_path / "div"
+    res = cli("run", "uncompensated", "--out", str(out), "--set", "rig.rates.physics_step_s=5e-4",
+              "--set", "rig.rates.ecu_rate_Hz=2000.0", "--set", "duration_s=0.5")
+    assert res.returncode == 3, res.stderr
+    msg = " ".join(res.stderr.split())
+    assert "diverged at t =" in msg and " s: " in msg
+    assert not out.exists() and not list(tmp_path.glob(".*partial*"))
+
+
+def test_refuses_to_overwrite_without_force(cli, tmp_path):
+    out = tmp_path / "r"
+    assert cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures").returncode == 0
+    res = cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures")
+    assert res.returncode == 2 and "--force" in res.stderr
+    assert cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures",
+               "--force").returncode == 0
+
+
+def test_determinism_same_seed_same_metrics():
+    sc = load_scenario("uncompensated", ["duration_s=0.3"])
+    a, b = run(sc), run(sc)
+    for key, value in a.metrics.items():
+        if key not in ("wall_time_s", "real_time_factor"):
+            assert value == b.metrics[key], key
+    c = run(load_scenario("uncompensated", ["duration_s=0.3", "seed=2"]))
+    assert c.metrics["force_fight_rms_N"] != a.metrics["force_fight_rms_N"]  # the seed drives the noise
+
+
+def test_list_and_params_commands(cli):
+    res = cli("list")
+    assert res.returncode == 0 and "uncompensated" in res.stdout
+    res = cli("params")
+    assert res.returncode == 0
+    assert "surface.inertia_kg_m2" in res.stdout and "K_PP" in res.stdout
+
+
+def test_uncompensated_static_force_fight_is_eq10_times_offset():
+    """The shipped problem: a 20 µm LVDT offset gives k_s*k_h/(k_s+k_h)*20 µm = 1 kN of static fight."""
+    sc = load_scenario("uncompensated", ["duration_s=1.5", "sensors.noise=false"])
+    res = run(sc)
+    t = res.time_s
+    late = t > 1.0
+    ff = res.signals["force_fight/true_N"][late].mean()
+    offset = sc.imperfections.ema1.lvdt_offset_m
+    assert ff == pytest.approx(-res.rig.series_stiffness_N_per_m * offset, rel=0.02)
+    assert math.isfinite(res.metrics["force_fight_rms_N"])
