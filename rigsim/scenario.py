@@ -71,6 +71,9 @@ class Scenario(_Strict):
     rig: dict[str, Any] = Field(default_factory=dict, description="overrides of the default rig parameters")
     position: Trajectory = Field(default_factory=Constant, description="common rod position reference x*_rod [m]")
     hinge_moment: Trajectory = Field(default_factory=Constant, description="hinge moment T_h [N*m], + drives delta +")
+    position_difference: Trajectory = Field(
+        default_factory=Constant,
+        description="Δx*_rod [m] added as +Δ/2 to EMA 1's and -Δ/2 to EMA 2's position reference (open-loop test input)")
     imperfections: Imperfections = Imperfections()
     sensors: SensorOptions = SensorOptions()
 

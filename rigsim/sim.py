@@ -120,6 +120,7 @@ class Simulator:
         t_grid = np.arange(self.n_rig) * t_rig
         pos_ref = sc.position.evaluate(t_grid).tolist()
         moment_ref = sc.hinge_moment.evaluate(t_grid).tolist()
+        half_diff = (0.5 * sc.position_difference.evaluate(t_grid)).tolist()
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)
@@ -232,9 +233,10 @@ class Simulator:
             lat_idx = (lat_idx + 1) % (lat + 1)
             lc1_seen = lat_buf1[lat_idx]
             lc2_seen = lat_buf2[lat_idx]
-            xref = pos_ref[rk]
-            c1.position_tick(xref, lvdt1)
-            c2.position_tick(xref, lvdt2)
+            xref1 = pos_ref[rk] + half_diff[rk]
+            xref2 = pos_ref[rk] - half_diff[rk]
+            c1.position_tick(xref1, lvdt1)
+            c2.position_tick(xref2, lvdt2)
             # load control: demanded moment split over the two cylinders, divided by each moment arm
             t_h = moment_ref[rk]
             cmd1 = 0.5 * t_h / act_moment[ma1]
@@ -278,9 +280,9 @@ class Simulator:
                         buf[row] = (
                             step * dt, delta, t_h,
                             load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2],
-                            xref, x1, lvdt1, qpos[h1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
+                            xref1, x1, lvdt1, qpos[h1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
                             c1.voltage_q_V, torque1, f1, lc1_seen,
-                            xref, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
+                            xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
                             c2.voltage_q_V, torque2, f2, lc2_seen,
                             f1 - f2, lc1_seen - lc2_seen,
                         )

@@ -1,0 +1,99 @@
+"""EMA powertrain: PMSM against closed forms, power balance, limits and anti-windup."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from rigsim import load_scenario, run
+from rigsim.motor import PmsmElectrical
+from rigsim.params import load_rig
+from rigsim.trajectory import Constant, Step
+
+MOTOR = load_rig().ema.motor
+
+
+def test_locked_rotor_current_rises_with_time_constant_L_over_R():
+    dt = 1e-4
+    m = PmsmElectrical(MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad, dt)
+    V = 10.0
+    tau = MOTOR.inductance_q_H / MOTOR.resistance_ohm
+    n = int(round(tau / dt))
+    currents = [m.current_q_A for _ in range(n) if m.step(V, 0.0) is not None]
+    assert m.current_q_A == pytest.approx(V / MOTOR.resistance_ohm * (1 - math.exp(-n * dt / tau)), rel=1e-9)
+    for _ in range(20 * n):
+        torque = m.step(V, 0.0)
+    assert m.current_q_A == pytest.approx(V / MOTOR.resistance_ohm, rel=1e-6)
+    assert torque == pytest.approx(1.5 * MOTOR.torque_constant_V_s_per_rad * V / MOTOR.resistance_ohm, rel=1e-6)
+    assert len(currents) == n
+
+
+def test_free_rotor_at_constant_voltage_reaches_no_load_speed():
+    """Rotor alone in MuJoCo, driven by the PMSM at constant V_q: speed -> V_q / k_t (Eq. 2 at rest)."""
+    J = MOTOR.rotor_inertia_kg_m2
+    xml = f"""<mujoco><option timestep="1e-4" gravity="0 0 0"/><worldbody><body name="rotor">
+      <joint name="motor" type="hinge" axis="1 0 0"/><inertial pos="0 0 0" mass="1" diaginertia="{J} {J/2} {J/2}"/>
+      </body></worldbody><actuator><motor name="torque" joint="motor"/></actuator></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    motor = PmsmElectrical(MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad, 1e-4)
+    V = 50.0
+    for _ in range(20000):  # 2 s; mechanical time constant J*R/(1.5*k_t^2) = 2 ms
+        d.ctrl[0] = motor.step(V, d.qvel[0])
+        mujoco.mj_step(m, d)
+    assert d.qvel[0] == pytest.approx(V / MOTOR.torque_constant_V_s_per_rad, rel=1e-4)
+
+
+def _motion_scenario(*sets):
+    sc = load_scenario("uncompensated", ["sensors.noise=false", "sensors.quantization=false", *sets])
+    return sc
+
+
+def test_power_balance_electrical_equals_mechanical_plus_copper_plus_stored():
+    """Over a run: ∫1.5*V*I dt = ∫T*ω dt + ∫1.5*R*I² dt + ΔE_L within 1 % (logged at the physics rate)."""
+    sc = _motion_scenario("duration_s=1.0", "log_rate_Hz=10000.0")
+    # the hinge moment opposes the motion, so the motors deliver work against it
+    sc = sc.model_copy(update={"position": Step(kind="step", time_s=0.05, after=0.01),
+                               "hinge_moment": Constant(value=-2400.0)})
+    res = run(sc)
+    s, dt = res.signals, res.rig.rates.physics_step_s
+    kt, R, L = MOTOR.torque_constant_V_s_per_rad, MOTOR.resistance_ohm, MOTOR.inductance_q_H
+    for e in ("ema1", "ema2"):
+        torque, v, w, i_end = (s[f"{e}/motor/{k}"] for k in ("torque_N_m", "voltage_q_V", "speed_rad_s", "current_q_A"))
+        i_mean = torque / (1.5 * kt)  # the torque is the step mean of the current times 1.5*k_t
+        e_el = np.sum(1.5 * v * i_mean) * dt
+        e_mech = np.sum(torque * w) * dt
+        e_cu = np.sum(1.5 * R * i_mean**2) * dt
+        e_l = 0.75 * L * (i_end[-1] ** 2 - 0.0)
+        assert e_mech > 0.05 * e_el  # a run with real mechanical work, not only losses
+        print(f"{e}: E_el {e_el:.3f} J, E_mech {e_mech:.3f} J, E_cu {e_cu:.3f} J, E_L {e_l:.4f} J, "
+              f"balance error {100 * (e_el - e_mech - e_cu - e_l) / e_el:.4f} %")
+        assert e_el == pytest.approx(e_mech + e_cu + e_l, rel=0.01), e
+
+
+def test_large_step_saturates_without_windup():
+    """30 mm step: current and speed limits reached, voltage limited, overshoot < 1 % of the step.
+
+    Without anti-windup the speed integrator would charge during the ~0.3 s speed-limited travel
+    (> 100 rad of error) and the position would overshoot by several millimetres.
+    """
+    step = 0.03
+    sc = _motion_scenario("duration_s=1.5", "rig.ema.motor.bus_voltage_V=190.0", "log_rate_Hz=10000.0")
+    sc = sc.model_copy(update={"position": Step(kind="step", time_s=0.05, after=step), "hinge_moment": Constant(value=0.0)})
+    res = run(sc)
+    rig, s = res.rig, res.signals
+    for e in ("ema1", "ema2"):
+        i = s[f"{e}/motor/current_q_A"]
+        v = s[f"{e}/motor/voltage_q_V"]
+        x = s[f"{e}/rod/position_m"]
+        w = s[f"{e}/motor/speed_rad_s"]
+        assert np.max(np.abs(s[f"{e}/motor/current_demand_A"])) == pytest.approx(rig.ema.motor.current_max_A)
+        assert np.max(np.abs(i)) < 1.1 * rig.ema.motor.current_max_A
+        assert np.max(np.abs(v)) == pytest.approx(rig.ema.motor.voltage_max_V)  # the voltage limit was hit
+        assert np.max(np.abs(w)) < 1.05 * rig.ema.motor_speed_max_rad_s
+        assert np.max(np.abs(w)) > 0.95 * rig.ema.motor_speed_max_rad_s
+        overshoot = (np.max(x) - step) / step
+        print(f"{e}: overshoot {100 * overshoot:.3f} %")
+        assert overshoot < 0.01
+        assert x[-1] == pytest.approx(step, rel=1e-3)
