@@ -74,7 +74,7 @@
         <geom name="ema1_rotor_marker" type="box" pos="0 0 0.03" size="0.01 0.005 0.01" rgba="1 1 1 1"/>
       </body>
       <body name="ema1_rod" pos="0.35 0 0">
-        <joint name="ema1_rod_slide" type="slide" axis="1 0 0" range="-0.052 0.052"/>
+        <joint name="ema1_rod_slide" type="slide" axis="1 0 0" range="-0.052 0.052" solreflimit="0.002 1"/>
         <inertial pos="0 0 0" mass="4" diaginertia="0.01 0.01 0.01"/>
         <geom name="ema1_rod_body" type="cylinder" fromto="-0.3 0 0 0 0 0" size="0.015" rgba="0.8 0.8 0.85 1"/>
         <site name="ema1_rod_end" pos="0 0 0"/>
@@ -92,7 +92,7 @@
         <geom name="ema2_rotor_marker" type="box" pos="0 0 0.03" size="0.01 0.005 0.01" rgba="1 1 1 1"/>
       </body>
       <body name="ema2_rod" pos="0.35 0 0">
-        <joint name="ema2_rod_slide" type="slide" axis="1 0 0" range="-0.052 0.052"/>
+        <joint name="ema2_rod_slide" type="slide" axis="1 0 0" range="-0.052 0.052" solreflimit="0.002 1"/>
         <inertial pos="0 0 0" mass="4" diaginertia="0.01 0.01 0.01"/>
         <geom name="ema2_rod_body" type="cylinder" fromto="-0.3 0 0 0 0 0" size="0.015" rgba="0.8 0.8 0.85 1"/>
         <site name="ema2_rod_end" pos="0 0 0"/>

@@ -49,9 +49,12 @@ def positions(result: RunResult, path: Path) -> Path:
     a1.plot(t, s["ema2/rod/position_m"] * 1e3, label="ema2/rod/position_m")
     a1.set_ylabel("rod position [mm]")
     a1.legend(loc="best")
-    a2.plot(t, (s["ema1/rod/position_m"] - s["ema2/rod/position_m"]) * 1e6, label="rod position difference (true)")
-    a2.plot(t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (injected)")
-    a2.set_ylabel("[µm]")
+    # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
+    # where they differ, the force fight is dynamic (tracking-lag differences from parameter mismatch)
+    k = result.rig.series_stiffness_N_per_m
+    a2.plot(t, s["force_fight/true_N"] / k * 1e6, label="force_fight/true_N / (k_s k_h/(k_s+k_h))")
+    a2.plot(t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (static, injected)")
+    a2.set_ylabel("output mismatch [µm]")
     a2.legend(loc="best")
     a3.plot(t, np.degrees(s["surface/deflection_rad"]), label="surface/deflection_rad")
     a3.set_ylabel("deflection [deg]")

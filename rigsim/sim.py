@@ -121,6 +121,12 @@ class Simulator:
         pos_ref = sc.position.evaluate(t_grid).tolist()
         moment_ref = sc.hinge_moment.evaluate(t_grid).tolist()
         half_diff = (0.5 * sc.position_difference.evaluate(t_grid)).tolist()
+        for sign, name in ((1.0, "ema1"), (-1.0, "ema2")):
+            ref = np.asarray(pos_ref) + sign * np.asarray(half_diff)
+            k = int(np.argmax(np.abs(ref))) if len(ref) else 0
+            if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
+                raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
+                                    f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)

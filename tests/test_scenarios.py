@@ -106,3 +106,22 @@ def test_uncompensated_static_force_fight_is_eq10_times_offset():
     offset = sc.imperfections.ema1.lvdt_offset_m
     assert ff == pytest.approx(-res.rig.series_stiffness_N_per_m * offset, rel=0.02)
     assert math.isfinite(res.metrics["force_fight_rms_N"])
+
+
+def test_ground_truth_mismatch_predicts_the_static_force_fight():
+    """LVDT offset and gain error, stiffness mismatch and clearance at a held position under load:
+    the measured static force fight equals the one the recorded ground truth predicts, within 2 %."""
+    sets = ["duration_s=1.5", "sensors.noise=false", "sensors.quantization=false",
+            "imperfections.ema1.lvdt_offset_m=1e-5", "imperfections.ema1.lvdt_gain_error=1e-3",
+            "imperfections.ema2.surface_stiffness_scale=0.8", "imperfections.ema1.surface_clearance_m=4e-5"]
+    sc = load_scenario("uncompensated", sets)
+    from rigsim.trajectory import Constant
+
+    sc = sc.model_copy(update={"position": Constant(value=0.02)})
+    res = run(sc)
+    late = res.time_s > 1.0
+    measured = res.signals["force_fight/true_N"][late].mean()
+    predicted = res.signals["truth/static_force_fight_N"][late].mean()
+    # at F = -5 kN: LVDT -30 µm, clearance +20 µm, compliance difference -12.5 µm -> Δx = -22.5 µm, ≈ -1.06 kN
+    assert predicted == pytest.approx(-1064.0, rel=0.01)
+    assert measured == pytest.approx(predicted, rel=0.02)
