@@ -8,8 +8,7 @@ design models read the same values. :class:`RigIds` resolves every id the hot lo
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -150,8 +149,7 @@ class RigIds:
     hinge_dof: int
     emas: dict[str, EmaIds]
     load_ctrl: tuple[int, ...]
-    load_moment_adr: tuple[int, ...]
-    load_actuators: tuple[int, ...] = field(default=())
+    load_actuators: tuple[int, ...]
 
     @classmethod
     def resolve(cls, model: mujoco.MjModel) -> "RigIds":
@@ -174,12 +172,7 @@ class RigIds:
         load_acts = tuple(model.actuator(names.load_actuator(load)).id for load in names.LOADS)
         return cls(hq, hd, emas,
                    load_ctrl=tuple(int(model.actuator_ctrladr[a]) for a in load_acts),
-                   load_moment_adr=(), load_actuators=load_acts)
-
-
-def mjcf_xml(model_spec: mujoco.MjSpec) -> str:
-    """The resolved MJCF actually simulated (attached to logs and run folders)."""
-    return model_spec.to_xml()
+                   load_actuators=load_acts)
 
 
 def tendon_spring_force_N(length_m: float, velocity_m_s: float, stiffness_N_per_m: float,
@@ -196,11 +189,6 @@ def tendon_spring_force_N(length_m: float, velocity_m_s: float, stiffness_N_per_
     else:
         spring = 0.0
     return spring - damping_N_s_per_m * velocity_m_s
-
-
-def hinge_angle_limit_rad(rig: RigParameters) -> float:
-    """Deflection reached at the stroke end stops (for bounds checks)."""
-    return math.asin(min(1.0, rig.ema.stroke_limit_m / rig.surface.lever_arm_m))
 
 
 def moment_arms(model: mujoco.MjModel, data: mujoco.MjData, actuators: tuple[int, ...], dof: int) -> np.ndarray:

@@ -193,10 +193,8 @@ class RigParameters(_Frozen):
 
     @model_validator(mode="after")
     def _consistent(self) -> "RigParameters":
-        stroke_for_25deg = self.surface.lever_arm_m * math.sin(math.radians(25.0))
         if self.ema.stroke_limit_m >= self.surface.link_length_m:
             raise ValueError("ema.stroke_limit_m must be smaller than surface.link_length_m")
-        del stroke_for_25deg
         back_emf_V = self.ema.motor.torque_constant_V_s_per_rad * self.ema.motor_speed_max_rad_s
         if back_emf_V >= self.ema.motor.voltage_max_V:
             raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V, beyond "

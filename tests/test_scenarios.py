@@ -7,7 +7,7 @@ import pytest
 
 from rigsim import load_scenario, run
 from rigsim.errors import ScenarioError
-from rigsim.scenario import SCENARIO_DIR, shipped_scenarios
+from rigsim.scenario import shipped_scenarios
 
 
 @pytest.mark.parametrize("name", shipped_scenarios())
