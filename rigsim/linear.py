@@ -30,10 +30,11 @@ from .params import RigParameters
 
 EMA_STATES = ("int_speed_error_rad", "int_current_error_A_s", "current_q_A", "motor_angle_rad",
               "motor_speed_rad_s", "rod_position_m", "rod_speed_m_s", "housing_position_m", "housing_speed_m_s")
+ROD_POSITION = EMA_STATES.index("rod_position_m")
 
 
 def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
-    """A (9x9), B for [x*_rod, δ, δ'], C/D for F, and the row selecting x_rod."""
+    """A (9x9), B for the inputs [x*_rod, δ, δ'], and C, D of the force F."""
     mot, dr, e = rig.ema.motor, rig.ema.drivetrain, rig.ema
     R, L, kt = mot.resistance_ohm, mot.inductance_q_H, mot.torque_constant_V_s_per_rad
     J, b = build.rotor_inertia_kg_m2, mot.viscous_friction_N_m_s_per_rad
@@ -84,7 +85,7 @@ def ema_model(rig: RigParameters, build: EmaBuild | None = None, gains: CascadeG
     """Single EMA with its cascade: inputs (x*_rod [m], δ [rad]), outputs (F [N], x_rod [m])."""
     build = build or EmaBuild.nominal(rig)
     A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), build)
-    Cx = np.zeros((1, 9)); Cx[0, 5] = 1.0
+    Cx = np.zeros((1, 9)); Cx[0, ROD_POSITION] = 1.0
     return control.ss(A, B[:, :2], np.vstack([C, Cx]), np.vstack([D[:, :2], np.zeros((1, 2))]),
                       inputs=["position_ref_m", "deflection_rad"], outputs=["force_N", "rod_position_m"],
                       states=list(EMA_STATES), name="ema")
@@ -121,7 +122,7 @@ def rig_model(rig: RigParameters, builds: dict[str, EmaBuild] | None = None,
     A[iDV] = l * (Cf[0] + Cf[1]) / Js
     A[iDV, iDV] -= bs / Js
     B[iDV, 2] = 1.0 / Js
-    Cx = np.zeros((2, n)); Cx[0, 5] = 1.0; Cx[1, 14] = 1.0
+    Cx = np.zeros((2, n)); Cx[0, ROD_POSITION] = 1.0; Cx[1, 9 + ROD_POSITION] = 1.0
     Cd = np.zeros((1, n)); Cd[0, iD] = 1.0
     C = np.vstack([Cf, Cx, Cd])
     D = np.vstack([Df, np.zeros((3, 3))])

@@ -118,15 +118,16 @@ class Simulator:
 
         # --- references on the rig-computer grid
         t_grid = np.arange(self.n_rig) * t_rig
-        pos_ref = sc.position.evaluate(t_grid).tolist()
+        pos_ref = sc.position.evaluate(t_grid)
+        half_diff = 0.5 * sc.position_difference.evaluate(t_grid)
         moment_ref = sc.hinge_moment.evaluate(t_grid).tolist()
-        half_diff = (0.5 * sc.position_difference.evaluate(t_grid)).tolist()
-        for sign, name in ((1.0, "ema1"), (-1.0, "ema2")):
-            ref = np.asarray(pos_ref) + sign * np.asarray(half_diff)
+        refs = {"ema1": pos_ref + half_diff, "ema2": pos_ref - half_diff}
+        for name, ref in refs.items():
             k = int(np.argmax(np.abs(ref))) if len(ref) else 0
             if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
                 raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
                                     f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
+        ref1_list, ref2_list = refs["ema1"].tolist(), refs["ema2"].tolist()
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)
@@ -239,8 +240,8 @@ class Simulator:
             lat_idx = (lat_idx + 1) % (lat + 1)
             lc1_seen = lat_buf1[lat_idx]
             lc2_seen = lat_buf2[lat_idx]
-            xref1 = pos_ref[rk] + half_diff[rk]
-            xref2 = pos_ref[rk] - half_diff[rk]
+            xref1 = ref1_list[rk]
+            xref2 = ref2_list[rk]
             c1.position_tick(xref1, lvdt1)
             c2.position_tick(xref2, lvdt2)
             # load control: demanded moment split over the two cylinders, divided by each moment arm

@@ -20,13 +20,13 @@ def test_locked_rotor_current_rises_with_time_constant_L_over_R():
     V = 10.0
     tau = MOTOR.inductance_q_H / MOTOR.resistance_ohm
     n = int(round(tau / dt))
-    currents = [m.current_q_A for _ in range(n) if m.step(V, 0.0) is not None]
+    for _ in range(n):
+        m.step(V, 0.0)
     assert m.current_q_A == pytest.approx(V / MOTOR.resistance_ohm * (1 - math.exp(-n * dt / tau)), rel=1e-9)
     for _ in range(20 * n):
         torque = m.step(V, 0.0)
     assert m.current_q_A == pytest.approx(V / MOTOR.resistance_ohm, rel=1e-6)
     assert torque == pytest.approx(1.5 * MOTOR.torque_constant_V_s_per_rad * V / MOTOR.resistance_ohm, rel=1e-6)
-    assert len(currents) == n
 
 
 def test_free_rotor_at_constant_voltage_reaches_no_load_speed():
