@@ -71,6 +71,51 @@ def run_cmd(
                       f"({m['real_time_factor']:.1f}x real time) -> {out}")
 
 
+@app.command("design")
+def design_cmd(
+    scenario: Annotated[Optional[str], typer.Argument(help="take rig and feedback weights from this scenario (default rig and weights if omitted)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="folder for design.txt, design.json and the figures")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
+) -> None:
+    """Design the force-fight PI (LQ output regulator, Eq. 11-14); print gains, poles, bandwidth, margins."""
+    import json
+
+    from . import runfolder
+    from .params import load_rig
+    from .scenario import FeedbackSettings, load_scenario
+
+    tmp = None
+    try:
+        if scenario:
+            sc = load_scenario(scenario, set_ or [])
+            rig, settings = sc.rig_parameters(), sc.controllers.feedback
+        else:
+            if set_:
+                raise errors.ScenarioError("--set needs a scenario to override")
+            rig, settings = load_rig(), FeedbackSettings(enabled=True)
+        from controllers.report import build_report, write_figures
+
+        report = build_report(rig, settings)
+        typer.echo(report.text())
+        if out is not None:
+            tmp = runfolder.prepare(out, force)
+            (tmp / "design.txt").write_text(report.text() + "\n")
+            write_figures(report, tmp)
+            data = {"metrics": report.metrics(), "margins": report.margins, "delay_table": report.delay_table,
+                    "variation_table": report.variation_table,
+                    "closed_loop_poles": [[p.real, p.imag] for p in report.design.closed_loop_poles],
+                    "weights": list(report.design.weights)}
+            (tmp / "design.json").write_text(json.dumps(data, indent=2) + "\n")
+            runfolder.commit(tmp, out)
+            tmp = None
+            typer.echo(f"-> {out}")
+    except errors.RigsimError as exc:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
+
+
 @app.command("list")
 def list_cmd() -> None:
     """List the shipped scenarios."""

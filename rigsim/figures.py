@@ -93,9 +93,37 @@ def motors(result: RunResult, path: Path) -> Path:
     return _save(fig, path)
 
 
+def feedback(result: RunResult, path: Path) -> Path:
+    """What the feedback found against what was injected: Δx* against the true mismatch (and its sensor floor)."""
+    s, t = result.signals, result.time_s
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    a1.plot(t, s["feedback/correction_m"] * 1e6, label="feedback/correction_m (Δx* applied)")
+    a1.plot(t, -s["truth/mismatch_m"] * 1e6, "k--", label="-truth/mismatch_m (what nulls the true ΔF)")
+    a1.set_ylabel("position [µm]")
+    a1.legend(loc="best")
+    a2.plot(t, s["force_fight/reference_N"], "k--", label="force_fight/reference_N (ΔF*)")
+    a2.plot(t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N")
+    a2.plot(t, s["force_fight/true_N"], label="force_fight/true_N")
+    a2.set_ylabel("ΔF [N]")
+    a2.set_xlabel("time [s]")
+    a2.legend(loc="best")
+    for a in (a1, a2):
+        a.grid(True, alpha=0.3)
+    a1.set_title("force-fight feedback: the correction differs from the true mismatch by what the "
+                 "load-cell errors make it see", fontsize=9)
+    return _save(fig, path)
+
+
 ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment.png": hinge_moment,
        "motors.png": motors}
 
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
-    return [fn(result, folder / name) for name, fn in ALL.items()]
+    paths = [fn(result, folder / name) for name, fn in ALL.items()]
+    if result.scenario.controllers.feedback.enabled:
+        paths.append(feedback(result, folder / "feedback.png"))
+    if "H" in result.analysis:
+        from controllers.validation import frequency_response_figure
+
+        paths.append(frequency_response_figure(result, result.analysis, folder / "frequency_response.png"))
+    return paths

@@ -60,6 +60,37 @@ class SensorOptions(_Strict):
     quantization: bool = True
 
 
+class FeedbackSettings(_Strict):
+    """The force-fight PI feedback (Chapter 3.1): LQ output-regulator weights of Eq. 13 or explicit gains.
+
+    Weights (SI): ρ1 on ΔF² [1/N²] (dynamic force fight), ρ2 on (∫ΔF)² [1/(N*s)²] (static force fight),
+    ρ3 on Δx*² [1/m²] (robustness, control effort). Explicit gains, when both are given, replace the
+    design. The correction Δx* goes +split_ema1*Δx* to EMA 1's and -(1-split_ema1)*Δx* to EMA 2's
+    position reference (0.5: the mean position, hence the surface, is left alone).
+    """
+
+    enabled: bool = False
+    rho_dynamic_per_N2: PositiveFloat = 1.0e-6
+    rho_static_per_N2_s2: PositiveFloat = 1.0e-4
+    rho_effort_per_m2: PositiveFloat = 1.0e7
+    proportional_gain_m_per_N: PositiveFloat | None = None
+    integral_gain_m_per_N_s: PositiveFloat | None = None
+    correction_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="|Δx*| limit [m]; integrator clamps there")
+    split_ema1: float = Field(0.5, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _gains_paired(self) -> "FeedbackSettings":
+        if (self.proportional_gain_m_per_N is None) != (self.integral_gain_m_per_N_s is None):
+            raise ValueError("give both proportional_gain_m_per_N and integral_gain_m_per_N_s, or neither")
+        return self
+
+
+class ControllerSettings(_Strict):
+    feedback: FeedbackSettings = FeedbackSettings()
+    force_fight_reference: Trajectory = Field(default_factory=Constant,
+                                              description="ΔF* = F_1 - F_2 demanded of the feedback [N]")
+
+
 class Scenario(_Strict):
     """One simulated experiment on the rig."""
 
@@ -76,6 +107,7 @@ class Scenario(_Strict):
         description="Δx*_rod [m] added as +Δ/2 to EMA 1's and -Δ/2 to EMA 2's position reference (open-loop test input)")
     imperfections: Imperfections = Imperfections()
     sensors: SensorOptions = SensorOptions()
+    controllers: ControllerSettings = ControllerSettings()
 
     @model_validator(mode="after")
     def _rig_valid(self) -> "Scenario":

@@ -66,6 +66,7 @@ class RunResult:
     wall_time_s: float
     mjcf_xml: str
     builds: dict[str, EmaBuild] = field(default_factory=dict)
+    analysis: dict = field(default_factory=dict)  # controller analysis data for figures (e.g. the H1 estimate)
 
     @property
     def time_s(self) -> np.ndarray:
@@ -80,7 +81,8 @@ SIGNALS_PER_EMA = (
 SIGNALS = (
     ("time_s", "surface/deflection_rad", "surface/hinge_moment_ref_N_m", "surface/hinge_moment_N_m")
     + tuple(f"{e}/{s}" for e in names.EMAS for s in SIGNALS_PER_EMA)
-    + ("force_fight/true_N", "force_fight/measured_N")
+    + ("force_fight/true_N", "force_fight/measured_N", "force_fight/reference_N",
+       "feedback/correction_m", "feedback/integral_N_s")
 )
 
 
@@ -107,6 +109,11 @@ class Simulator:
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
+        self.feedback_design = None
+        if scenario.controllers.feedback.enabled:
+            from controllers.feedback import design
+
+            self.feedback_design = design(rig, scenario.controllers.feedback)
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> RunResult:
         """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times."""
@@ -128,6 +135,18 @@ class Simulator:
                 raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
                                     f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
         ref1_list, ref2_list = refs["ema1"].tolist(), refs["ema2"].tolist()
+        ff_ref_list = sc.controllers.force_fight_reference.evaluate(t_grid).tolist()
+
+        # --- force-fight feedback (rig computer): Δx* split over the two position references
+        fb_set = sc.controllers.feedback
+        fb = None
+        split1, split2 = fb_set.split_ema1, 1.0 - fb_set.split_ema1
+        if fb_set.enabled:
+            from controllers.feedback import ForceFightPI
+
+            d_fb = self.feedback_design
+            fb = ForceFightPI(d_fb.kp_m_per_N, d_fb.ki_m_per_N_s, t_rig, fb_set.correction_limit_m)
+        fb_u = fb_int = 0.0
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)
@@ -240,8 +259,15 @@ class Simulator:
             lat_idx = (lat_idx + 1) % (lat + 1)
             lc1_seen = lat_buf1[lat_idx]
             lc2_seen = lat_buf2[lat_idx]
-            xref1 = ref1_list[rk]
-            xref2 = ref2_list[rk]
+            ff_ref = ff_ref_list[rk]
+            if fb is not None:
+                fb_u = fb.tick(ff_ref, lc1_seen - lc2_seen)
+                fb_int = fb.integral_N_s
+                xref1 = ref1_list[rk] + split1 * fb_u
+                xref2 = ref2_list[rk] - split2 * fb_u
+            else:
+                xref1 = ref1_list[rk]
+                xref2 = ref2_list[rk]
             c1.position_tick(xref1, lvdt1)
             c2.position_tick(xref2, lvdt2)
             # load control: demanded moment split over the two cylinders, divided by each moment arm
@@ -291,7 +317,7 @@ class Simulator:
                             c1.voltage_q_V, torque1, f1, lc1_seen,
                             xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
                             c2.voltage_q_V, torque2, f2, lc2_seen,
-                            f1 - f2, lc1_seen - lc2_seen,
+                            f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int,
                         )
                         row += 1
                         if not (abs(x1) < stroke_bound and abs(x2) < stroke_bound):
@@ -319,7 +345,13 @@ class Simulator:
         from .metrics import compute_metrics
 
         metrics = compute_metrics(signals, sc, wall, status)
-        return RunResult(sc, rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds)
+        result = RunResult(sc, rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds)
+        if sc.controllers.feedback.enabled:
+            from controllers.validation import feedback_analysis
+
+            extra, result.analysis = feedback_analysis(result)
+            metrics.update(extra)
+        return result
 
     @staticmethod
     def _diverged(t: float, state: str, value: float, bound: float | None = None) -> None:

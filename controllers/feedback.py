@@ -1,0 +1,141 @@
+"""Force-fight PI feedback (Chapter 3.1): designed as an LQ output regulator on Eq. 11, run in the rig computer.
+
+Design (:func:`design`):
+
+- plant: the 9-state difference model Δx*_rod -> ΔF (Eq. 9, :func:`rigsim.linear.difference_model`),
+  extended with the integral of the force fight (Eq. 11): outputs y = [ΔF, ∫ΔF];
+- weights of Eq. 13: Q = Cᵀ·diag(ρ1, ρ2)·C, R = ρ3 (scenario ``controllers.feedback``);
+- static output feedback u = -K·y, K = [K_P, K_I], from the conditions of Eq. 14
+  (:mod:`controllers.lq_output`);
+- initial-state covariance X (the paper's I): the squares of the states' characteristic magnitudes,
+  i.e. X = I in scaled coordinates. Each state's magnitude is its peak in the response to a 10 µm step
+  of Δx*_rod (a typical correction), ∫ΔF's is the resulting ΔF times the position-loop time
+  constant. This makes J independent of the units the states happen to be written in.
+
+Runtime (:class:`ForceFightPI`), every rig-computer tick: e = ΔF* - ΔF_measured (load cells through the
+bus latency), Δx* = K_P·e + K_I·∫e, limited to ±``correction_limit_m`` with clamping anti-windup
+(the integrator holds while the output is saturated and e drives it further out).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import control
+import numpy as np
+
+from rigsim.linear import difference_model
+from rigsim.params import RigParameters
+from rigsim.scenario import FeedbackSettings
+
+from . import lq_output
+from .robustness import Loop
+
+CHARACTERISTIC_CORRECTION_M = 1.0e-5
+
+
+def extended_plant(G: control.StateSpace) -> control.StateSpace:
+    """Eq. 11: the difference model with ∫ΔF appended as a state; outputs [ΔF, ∫ΔF]."""
+    A, B, C = (np.asarray(M, float) for M in (G.A, G.B, G.C))
+    n = A.shape[0]
+    Ae = np.block([[A, np.zeros((n, 1))], [C, np.zeros((1, 1))]])
+    Be = np.vstack([B, np.zeros((1, 1))])
+    Ce = np.block([[C, np.zeros((1, 1))], [np.zeros((1, n)), np.ones((1, 1))]])
+    return control.ss(Ae, Be, Ce, np.zeros((2, 1)), inputs=["position_difference_m"],
+                      outputs=["force_fight_N", "force_fight_integral_N_s"],
+                      states=list(G.state_labels) + ["force_fight_integral_N_s"], name="extended")
+
+
+def characteristic_scales(G: control.StateSpace, position_time_constant_s: float,
+                          u0_m: float = CHARACTERISTIC_CORRECTION_M) -> tuple[np.ndarray, float, np.ndarray]:
+    """(state scales of the extended plant, input scale [m], output scales [N, N*s]); see the module docstring."""
+    n = G.nstates
+    poles = np.linalg.eigvals(np.asarray(G.A))
+    t_end = 10.0 / min(abs(p.real) for p in poles if p.real < 0)
+    t = np.linspace(0.0, t_end, 20001)
+    resp = control.step_response(G * u0_m, t, return_x=True)
+    xs = np.abs(np.asarray(resp.states).reshape(n, -1)).max(axis=1)
+    f0 = abs(float(np.squeeze(G.dcgain()))) * u0_m
+    xs = np.where(xs > 0, xs, 1.0)
+    s_int = f0 * position_time_constant_s
+    return np.concatenate([xs, [s_int]]), u0_m, np.array([f0, s_int])
+
+
+@dataclass(frozen=True)
+class FeedbackDesign:
+    kp_m_per_N: float
+    ki_m_per_N_s: float
+    designed: bool                      # False: explicit gains from the scenario
+    weights: tuple[float, float, float]  # ρ1, ρ2, ρ3
+    closed_loop_poles: np.ndarray       # of the extended plant under u = -K y (no delay)
+    cost: float
+    residuals: tuple[float, float, float]
+    iterations: int
+    plant: control.StateSpace           # the 9-state difference model designed on
+
+    def loop(self, rig: RigParameters, plant: control.StateSpace | None = None,
+             bus_latency_s: float | None = None) -> Loop:
+        """The loop as run in the rig: bus latency + half a rig period (ZOH), load-cell filter."""
+        lat = rig.rates.bus_latency_s if bus_latency_s is None else bus_latency_s
+        return Loop(plant if plant is not None else self.plant, self.kp_m_per_N, self.ki_m_per_N_s,
+                    lat + 0.5 / rig.rates.rig_rate_Hz, rig.sensors.load_cell_bandwidth_Hz)
+
+
+def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:
+    """The PI gains for ``rig`` from the weights in ``settings`` (cached: sweeps design once per rig)."""
+    return _design_cached(rig.model_dump_json(), settings.model_dump_json())
+
+
+@lru_cache(maxsize=64)
+def _design_cached(rig_json: str, settings_json: str) -> FeedbackDesign:
+    rig = RigParameters.model_validate(json.loads(rig_json))
+    st = FeedbackSettings.model_validate(json.loads(settings_json))
+    G = difference_model(rig)
+    Ge = extended_plant(G)
+    A, B, C = (np.asarray(M, float) for M in (Ge.A, Ge.B, Ge.C))
+    weights = (st.rho_dynamic_per_N2, st.rho_static_per_N2_s2, st.rho_effort_per_m2)
+    if st.proportional_gain_m_per_N is not None:
+        K = np.array([[st.proportional_gain_m_per_N, st.integral_gain_m_per_N_s]])
+        poles = np.linalg.eigvals(A - B @ K @ C)
+        return FeedbackDesign(float(K[0, 0]), float(K[0, 1]), False, weights, poles[np.argsort(poles.real)],
+                              math.nan, (math.nan,) * 3, 0, G)
+    Q = C.T @ np.diag(weights[:2]) @ C
+    R = np.array([[weights[2]]])
+    xs, us, ys = characteristic_scales(G, 1.0 / (2 * math.pi * rig.cascade.position_bandwidth_Hz))
+    res = lq_output.solve(A, B, C, Q, R, X=np.diag(xs ** 2), state_scale=xs, input_scale=[us], output_scale=ys)
+    return FeedbackDesign(float(res.K[0, 0]), float(res.K[0, 1]), True, weights, res.closed_loop_poles, res.cost,
+                          res.residuals, res.iterations, G)
+
+
+class ForceFightPI:
+    """The runtime PI at the rig-computer rate. :meth:`tick` takes ΔF* and the measured ΔF [N], returns Δx* [m]."""
+
+    __slots__ = ("kp", "ki", "period_s", "limit_m", "integral_N_s", "correction_m")
+
+    def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float):
+        self.kp = kp_m_per_N
+        self.ki = ki_m_per_N_s
+        self.period_s = period_s
+        self.limit_m = limit_m
+        self.integral_N_s = 0.0
+        self.correction_m = 0.0
+
+    def tick(self, reference_N: float, measured_N: float) -> float:
+        e = reference_N - measured_N
+        u = self.kp * e + self.ki * self.integral_N_s
+        lim = self.limit_m
+        if u > lim:
+            u = lim
+            if e < 0.0:
+                self.integral_N_s += e * self.period_s
+        elif u < -lim:
+            u = -lim
+            if e > 0.0:
+                self.integral_N_s += e * self.period_s
+        else:
+            self.integral_N_s += e * self.period_s
+        self.correction_m = u
+        return u

@@ -1,0 +1,207 @@
+"""The design report of the force-fight feedback: gains, poles, bandwidth, margins, robustness table, figures.
+
+Used by ``rigsim design`` and by the run folders of scenarios with the feedback on. Parameter
+variations keep the cascade and force-fight gains at their nominal design and change the plant only,
+as a manufacturing spread or a wrong parameter estimate would.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import control
+import numpy as np
+
+from rigsim.cascade import design_gains
+from rigsim.linear import difference_model, rig_model
+from rigsim.params import RigParameters, load_rig
+from rigsim.scenario import FeedbackSettings
+
+from .feedback import FeedbackDesign, design
+from .robustness import DEFAULT_GRID_HZ, Loop, bandwidth_3db_Hz, margins
+
+NYQUIST_DELAYS_S = (0.0, 1.0e-3, 2.0e-3, 4.0e-3, 6.0e-3)
+TABLE_DELAYS_S = (0.0, 0.5e-3, 1.0e-3, 2.0e-3, 3.0e-3, 4.0e-3)
+# (label, rig parameter paths scaled together, model): "diff" = Eq. 9, "rig" = differential channel of
+# the coupled two-EMA + surface model (the only one that sees the load side: J_s, l)
+VARIATIONS = (
+    ("attachment stiffness k_s, k_h", ("surface_attachment.stiffness_N_per_m", "structure_attachment.stiffness_N_per_m"), "diff"),
+    ("gearbox stiffness k_GB", ("ema.drivetrain.stiffness_N_per_m",), "diff"),
+    ("motor resistance R", ("ema.motor.resistance_ohm",), "diff"),
+    ("motor inductance L", ("ema.motor.inductance_q_H",), "diff"),
+    ("motor torque constant k_t", ("ema.motor.pm_flux_Wb",), "diff"),
+    ("rotor inertia J", ("ema.motor.rotor_inertia_kg_m2",), "diff"),
+    ("surface inertia J_s", ("surface.inertia_kg_m2",), "rig"),
+    ("hinge lever arm l", ("surface.lever_arm_m",), "rig"),
+)
+VARIATION_FACTORS = (0.8, 1.2)
+
+
+def _get(rig: RigParameters, path: str) -> float:
+    node = rig
+    for part in path.split("."):
+        node = getattr(node, part)
+    return float(node)
+
+
+def _override(rig: RigParameters, paths: tuple[str, ...], factor: float) -> RigParameters:
+    data = rig.model_dump()
+    for path in paths:
+        node = data
+        *head, last = path.split(".")
+        for part in head:
+            node = node[part]
+        node[last] = _get(rig, path) * factor
+    if "surface_attachment.stiffness_N_per_m" in paths:
+        data["surface_attachment"].pop("beam", None)
+        data["structure_attachment"].pop("beam", None)
+    return RigParameters.model_validate(data)
+
+
+def differential_channel(rig: RigParameters, gains=None) -> control.StateSpace:
+    """ΔF/Δx* of the coupled rig model with Δx* split ±1/2: surface free, not held as in Eq. 9."""
+    sys = rig_model(rig, gains=gains)
+    A, B, C, D = (np.asarray(M, float) for M in (sys.A, sys.B, sys.C, sys.D))
+    b = B @ np.array([[0.5], [-0.5], [0.0]])
+    c = np.array([[1.0, -1.0, 0.0, 0.0, 0.0]]) @ C
+    return control.ss(A, b, c, np.zeros((1, 1)))
+
+
+@dataclass
+class DesignReport:
+    rig: RigParameters
+    design: FeedbackDesign
+    loop: Loop
+    bandwidth_3db_Hz: float
+    margins: dict
+    critical_bus_latency_s: float   # bus latency at which the loop reaches the stability limit
+    delay_table: list[dict]
+    variation_table: list[dict]
+
+    def metrics(self) -> dict[str, float]:
+        m = self.margins
+        return {
+            "feedback_kp_m_per_N": self.design.kp_m_per_N,
+            "feedback_ki_m_per_N_s": self.design.ki_m_per_N_s,
+            "bandwidth_3db_hz_predicted": self.bandwidth_3db_Hz,
+            "gain_margin_dB": m["gain_margin_dB"],
+            "phase_margin_deg": m["phase_margin_deg"],
+            "delay_margin_s": m["delay_margin_s"],
+            "critical_bus_latency_s": self.critical_bus_latency_s,
+        }
+
+    def text(self) -> str:
+        d, m = self.design, self.margins
+        lines = [
+            f"force-fight PI ({'LQ output regulator' if d.designed else 'explicit gains'}; "
+            f"rho1={d.weights[0]:.3g} 1/N^2, rho2={d.weights[1]:.3g} 1/(N s)^2, rho3={d.weights[2]:.3g} 1/m^2)",
+            f"  K_P = {d.kp_m_per_N:.6g} m/N    K_I = {d.ki_m_per_N_s:.6g} m/(N s)   "
+            f"(loop gain K_P*k_stat = {d.kp_m_per_N * abs(float(np.squeeze(d.plant.dcgain()))):.3g})",
+        ]
+        if d.designed:
+            lines.append(f"  cost J = {d.cost:.6g}, {d.iterations} iterations, residuals of Eq. 14: "
+                         + ", ".join(f"{r:.1e}" for r in d.residuals))
+        poles = d.closed_loop_poles
+        lines.append("  closed-loop poles (no delay) [1/s]: "
+                     + ", ".join(f"{p.real:.4g}{p.imag:+.4g}j" if abs(p.imag) > 0 else f"{p.real:.4g}"
+                                 for p in poles if p.imag >= 0))
+        lines.append(f"  loop delay {self.loop.delay_s * 1e3:.3g} ms (bus {self.rig.rates.bus_latency_s * 1e3:.3g} ms + "
+                     f"half a rig period), load cells {self.rig.sensors.load_cell_bandwidth_Hz:g} Hz")
+        lines.append(f"  -3 dB bandwidth of dF/dF*: {self.bandwidth_3db_Hz:.2f} Hz")
+        lines.append(f"  gain margin {m['gain_margin_dB']:.2f} dB at {m['phase_crossover_Hz']:.2f} Hz, "
+                     f"phase margin {m['phase_margin_deg']:.1f} deg at {m['gain_crossover_Hz']:.2f} Hz, "
+                     f"delay margin {m['delay_margin_s'] * 1e3:.3f} ms")
+        lines.append(f"  unstable beyond a bus latency of {self.critical_bus_latency_s * 1e3:.3f} ms")
+        lines.append("")
+        lines.append(f"  {'bus latency [ms]':>18} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} {'BW [Hz]':>8} stable")
+        for r in self.delay_table:
+            lines.append(f"  {r['bus_latency_s'] * 1e3:18.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
+                         f"{r['delay_margin_s'] * 1e3:8.3f} {r['bandwidth_3db_Hz']:8.2f} {r['stable']}")
+        lines.append("")
+        lines.append(f"  {'plant parameter (gains nominal)':>34} {'x':>4} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} "
+                     f"{'BW [Hz]':>8} stable")
+        for r in self.variation_table:
+            lines.append(f"  {r['parameter']:>34} {r['factor']:4.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
+                         f"{r['delay_margin_s'] * 1e3:8.3f} {r['bandwidth_3db_Hz']:8.2f} {r['stable']}")
+        return "\n".join(lines)
+
+
+def _row(loop: Loop) -> dict:
+    m = margins(loop)
+    return {"gain_margin_dB": m.gain_margin_dB, "phase_margin_deg": m.phase_margin_deg,
+            "delay_margin_s": m.delay_margin_s, "bandwidth_3db_Hz": bandwidth_3db_Hz(loop), "stable": m.stable}
+
+
+def build_report(rig: RigParameters | None = None, settings: FeedbackSettings | None = None) -> DesignReport:
+    rig = rig or load_rig()
+    settings = settings or FeedbackSettings(enabled=True)
+    d = design(rig, settings)
+    loop = d.loop(rig)
+    m = margins(loop)
+    delays = [_row(d.loop(rig, bus_latency_s=t)) | {"bus_latency_s": t} for t in TABLE_DELAYS_S]
+    gains = design_gains(rig)
+    variations = []
+    for label, paths, kind in VARIATIONS:
+        for f in VARIATION_FACTORS:
+            rp = _override(rig, paths, f)
+            plant = difference_model(rp, gains=gains) if kind == "diff" else differential_channel(rp, gains=gains)
+            variations.append({"parameter": label, "factor": f} | _row(d.loop(rig, plant=plant)))
+    return DesignReport(rig, d, loop, bandwidth_3db_Hz(loop), m.as_dict(),
+                        rig.rates.bus_latency_s + m.delay_margin_s, delays, variations)
+
+
+def write_figures(report: DesignReport, out: Path) -> list[Path]:
+    """nyquist.png (Fig. 4), closed_loop_bode.png; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    paths = []
+    d, rig = report.design, report.rig
+    f = DEFAULT_GRID_HZ[(DEFAULT_GRID_HZ > 0.05) & (DEFAULT_GRID_HZ < 3000)]
+    w = 2 * math.pi * f
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for tau in NYQUIST_DELAYS_S:
+        Lw = d.loop(rig, bus_latency_s=tau).open_loop(w)
+        keep = np.abs(Lw) < 20
+        ax.plot(Lw.real[keep], Lw.imag[keep], lw=1.2, label=f"bus latency {tau * 1e3:g} ms")
+    crit = report.critical_bus_latency_s
+    Lw = d.loop(rig, bus_latency_s=crit).open_loop(w)
+    keep = np.abs(Lw) < 20
+    ax.plot(Lw.real[keep], Lw.imag[keep], "k--", lw=1.0, label=f"critical {crit * 1e3:.2f} ms")
+    ax.plot([-1], [0], "r+", ms=14, mew=2, label="stability limit (-1, 0)")
+    th = np.linspace(0, 2 * np.pi, 200)
+    ax.plot(np.cos(th), np.sin(th), color="0.8", lw=0.8)
+    ax.set_xlim(-3, 2)
+    ax.set_ylim(-3, 2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("Re L(jω)")
+    ax.set_ylabel("Im L(jω)")
+    ax.set_title(r"Force-fight loop: Nyquist with bus delays (exact $e^{-j\omega\tau}$)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    p = out / "nyquist.png"
+    fig.savefig(p, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    T = report.loop.closed_loop(w)
+    ax.semilogx(f, 20 * np.log10(np.abs(T)), label="closed-loop model ΔF/ΔF*")
+    ax.axhline(-3, color="0.5", ls=":", lw=0.8)
+    ax.axvline(report.bandwidth_3db_Hz, color="0.5", ls=":", lw=0.8)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("|ΔF/ΔF*| [dB]")
+    ax.set_title(f"-3 dB bandwidth {report.bandwidth_3db_Hz:.1f} Hz")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_ylim(-30, 10)
+    ax.legend()
+    p = out / "closed_loop_bode.png"
+    fig.savefig(p, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    paths.append(p)
+    return paths

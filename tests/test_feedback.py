@@ -1,0 +1,221 @@
+"""Force-fight feedback: the LQ output-regulator solver, the design's margins and their check in the
+nonlinear simulation, the chirp bandwidth, the static force-fight reduction."""
+
+import json
+import math
+
+import control
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.signal import butter, sosfiltfilt
+
+from controllers import lq_output
+from controllers.feedback import ForceFightPI, characteristic_scales, design, extended_plant
+from controllers.report import differential_channel
+from controllers.robustness import Loop, frequency_response, margins
+from rigsim import load_rig, load_scenario, run
+from rigsim.cascade import design_gains
+from rigsim.errors import ScenarioError
+from rigsim.linear import difference_model
+from rigsim.scenario import FeedbackSettings
+
+RIG = load_rig()
+SETTINGS = FeedbackSettings(enabled=True)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """The rig's extended plant (Eq. 11) with the default weights (Eq. 13) and the design's scaling."""
+    G = difference_model(RIG)
+    Ge = extended_plant(G)
+    A, B, C = (np.asarray(M, float) for M in (Ge.A, Ge.B, Ge.C))
+    xs, us, ys = characteristic_scales(G, 1.0 / (2 * math.pi * RIG.cascade.position_bandwidth_Hz))
+    Q = C.T @ np.diag([SETTINGS.rho_dynamic_per_N2, SETTINGS.rho_static_per_N2_s2]) @ C
+    R = np.array([[SETTINGS.rho_effort_per_m2]])
+    return dict(A=A, B=B, C=C, Q=Q, R=R, X=np.diag(xs ** 2), xs=xs, us=us, ys=ys)
+
+
+def test_extended_plant_needs_a_search_for_a_stabilising_gain(problem):
+    A, B, C = problem["A"], problem["B"], problem["C"]
+    eig = np.linalg.eigvals(A)
+    assert np.min(np.abs(eig)) < 1e-9  # the integrator of ∫ΔF: K = 0 does not stabilise
+    K0 = lq_output.stabilising_gain(A, B, C)
+    assert np.max(np.linalg.eigvals(A - B @ K0 @ C).real) < 0
+
+
+def test_with_full_state_output_the_regulator_is_the_lqr(problem):
+    A, B, Q, R, xs = problem["A"], problem["B"], problem["Q"], problem["R"], problem["xs"]
+    n = A.shape[0]
+    Q = Q + np.diag(1e-3 / xs ** 2)  # detectable through every state
+    K_lqr, _, _ = control.lqr(A, B, Q, R)
+    res = lq_output.solve(A, B, np.eye(n), Q, R, X=problem["X"], state_scale=xs, input_scale=[problem["us"]],
+                          output_scale=xs)
+    # compare in scaled coordinates, where every entry matters alike
+    rel = np.linalg.norm((res.K - K_lqr) * xs) / np.linalg.norm(K_lqr * xs)
+    assert rel < 1e-6
+
+
+def test_output_regulator_satisfies_eq14_and_is_a_local_minimum(problem):
+    p = problem
+    res = lq_output.solve(p["A"], p["B"], p["C"], p["Q"], p["R"], X=p["X"], state_scale=p["xs"],
+                          input_scale=[p["us"]], output_scale=p["ys"])
+    assert max(res.residuals) < 1e-8
+    # the residuals recomputed in physical coordinates, independently of the solver's scaling
+    r = lq_output.residuals(p["A"], p["B"], p["C"], p["Q"], p["R"], p["X"], res.K, res.P, res.L)
+    assert max(r) < 1e-6
+    assert res.cost == pytest.approx(np.trace(res.P @ p["X"]), rel=1e-12)
+    for i in range(2):
+        for f in (1 - 1e-3, 1 + 1e-3, 1 - 1e-2, 1 + 1e-2):
+            K = res.K.copy()
+            K[0, i] *= f
+            assert lq_output.cost(p["A"], p["B"], p["C"], p["Q"], p["R"], p["X"], K) > res.cost
+
+
+def test_cost_equals_the_integrated_quadratic_cost_of_the_initial_responses(problem):
+    """J = trace(P X) against a direct time integration of ∫ xᵀ(Q + CᵀKᵀRKC)x dt over x0 = X^½ e_i."""
+    p = problem
+    res = lq_output.solve(p["A"], p["B"], p["C"], p["Q"], p["R"], X=p["X"], state_scale=p["xs"],
+                          input_scale=[p["us"]], output_scale=p["ys"])
+    Ac = p["A"] - p["B"] @ res.K @ p["C"]
+    W = p["Q"] + p["C"].T @ res.K.T @ p["R"] @ res.K @ p["C"]
+    dt, T = 1e-5, 2.0
+    chunk = 1000
+    Phi = expm(Ac * dt)
+    powers = np.empty((chunk,) + Ac.shape)  # Φ^0 .. Φ^(chunk-1), to propagate a chunk at once
+    powers[0] = np.eye(len(Ac))
+    for j in range(1, chunk):
+        powers[j] = Phi @ powers[j - 1]
+    Phi_chunk = Phi @ powers[-1]
+    Xs = np.diag(p["xs"])  # columns: the initial states
+    n_steps = int(T / dt)
+    vals = []
+    for _ in range(n_steps // chunk + 1):
+        states = powers @ Xs
+        vals.append(np.einsum("tij,ik,tkj->t", states, W, states))
+        Xs = Phi_chunk @ Xs
+    vals = np.concatenate(vals)[: n_steps + 1]
+    # Simpson's rule
+    J = dt / 3 * (vals[0] + vals[-1] + 4 * vals[1:-1:2].sum() + 2 * vals[2:-1:2].sum())
+    assert J == pytest.approx(res.cost, rel=1e-4)
+
+
+def test_no_stabilising_gain_is_a_clear_error():
+    A = np.diag([1.0, -1.0])  # the unstable mode is not reachable from u
+    B = np.array([[0.0], [1.0]])
+    C = np.array([[0.0, 1.0]])
+    with pytest.raises(lq_output.DesignError, match="no stabilising"):
+        lq_output.solve(A, B, C, np.eye(2), [[1.0]])
+
+
+def test_margins_agree_with_python_control_without_delay():
+    d = design(RIG, SETTINGS)
+    loop = Loop(d.plant, d.kp_m_per_N, d.ki_m_per_N_s, 0.0)
+    m = margins(loop)
+    L = control.tf([d.kp_m_per_N, d.ki_m_per_N_s], [1, 0]) * control.tf(d.plant)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(L)
+    assert m.gain_margin_dB == pytest.approx(20 * math.log10(gm), abs=0.01)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.01)
+    assert m.gain_crossover_Hz == pytest.approx(wgc / (2 * math.pi), rel=1e-4)
+    assert m.delay_margin_s == pytest.approx(math.radians(pm) / wgc, rel=1e-4)
+
+
+def test_default_design_meets_the_margins_at_the_nominal_latency():
+    d = design(RIG, SETTINGS)
+    assert d.designed and d.kp_m_per_N > 0 and d.ki_m_per_N_s > 0
+    assert np.max(d.closed_loop_poles.real) < 0  # stabilises the 9-state model + integrator
+    m = margins(d.loop(RIG))
+    assert m.stable
+    assert m.gain_margin_dB >= 6.0
+    assert m.phase_margin_deg >= 45.0
+    # more delay, less margin (Fig. 4)
+    m2 = margins(d.loop(RIG, bus_latency_s=3e-3))
+    assert m2.phase_margin_deg < m.phase_margin_deg and m2.gain_margin_dB < m.gain_margin_dB
+
+
+def test_force_fight_dynamics_do_not_depend_on_the_surface():
+    """Eq. 9 holds without the surface held: the differential channel of the coupled rig is the same model."""
+    w = 2 * np.pi * np.logspace(-1, 3, 200)
+    g9 = frequency_response(difference_model(RIG), w)
+    gains = design_gains(RIG)  # held: the cascade design itself uses J_s (reflected inertia)
+    for rig in (RIG, load_rig({"surface": {"inertia_kg_m2": 16.0, "lever_arm_m": 0.09}})):
+        g20 = frequency_response(differential_channel(rig, gains=gains), w)
+        assert np.max(np.abs(g20 / g9 - 1)) < 1e-6
+
+
+def _oscillation_ptp(result, t0, t1):
+    t, ff = result.signals["time_s"], result.signals["force_fight/true_N"]
+    w = (t >= t0) & (t < t1)
+    return float(np.ptp(ff[w]))
+
+
+def test_predicted_critical_delay_holds_in_the_nonlinear_rig():
+    """Bus latencies on the rig's 0.5 ms grid either side of the predicted limit: decays below, grows above."""
+    d = design(RIG, SETTINGS)
+    crit = RIG.rates.bus_latency_s + margins(d.loop(RIG)).delay_margin_s
+    grid = 1.0 / RIG.rates.rig_rate_Hz
+    below = math.floor(crit / grid) * grid
+    above = below + grid
+    assert below < crit < above
+    ptp = {}
+    for lat in (below, above):
+        sc = load_scenario("chirp", ["duration_s=1.6", f"rig.rates.bus_latency_s={lat}", "sensors.noise=false",
+                                     'controllers.force_fight_reference={kind="step", time_s=0.1, after=1000.0}'])
+        r = run(sc)
+        ptp[lat] = (_oscillation_ptp(r, 0.35, 0.6), _oscillation_ptp(r, 1.35, 1.6))
+    assert ptp[below][1] < 0.3 * ptp[below][0]  # decaying
+    assert ptp[above][1] > 1.5 * ptp[above][0]  # growing
+
+
+def test_chirp_bandwidth_matches_the_linear_model():
+    r = run(load_scenario("chirp"))
+    m = r.metrics
+    assert m["bandwidth_3db_hz_measured"] == pytest.approx(m["bandwidth_3db_hz_predicted"], rel=0.05)
+    assert m["frequency_response_max_deviation_dB"] < 1.0
+
+
+def _static(result):
+    """The quasi-static force fight: true ΔF low-passed at 1 Hz (zero phase), after the first second."""
+    t, ff = result.signals["time_s"], result.signals["force_fight/true_N"]
+    sos = butter(2, 1.0, fs=result.scenario.log_rate_Hz, output="sos")
+    lp = sosfiltfilt(sos, ff)
+    return float(np.sqrt(np.mean(lp[t > 1.0] ** 2)))
+
+
+def test_feedback_removes_the_static_force_fight_of_the_imperfections_scenario():
+    off = run(load_scenario("imperfections", ["duration_s=6"]))
+    on = run(load_scenario("imperfections", ["duration_s=6", "controllers.feedback.enabled=true"]))
+    assert _static(on) < 0.1 * _static(off)
+    assert on.metrics["force_fight_rms_N"] < 0.1 * off.metrics["force_fight_rms_N"]
+    # the correction stays inside its limit and the design metrics are reported
+    assert np.max(np.abs(on.signals["feedback/correction_m"])) < on.scenario.controllers.feedback.correction_limit_m
+    assert on.metrics["phase_margin_deg"] >= 45.0
+
+
+def test_runtime_pi_clamps_without_windup():
+    pi = ForceFightPI(1e-7, 1e-6, 5e-4, limit_m=1e-5)
+    for _ in range(2000):  # 1 s of a 10 kN error: saturates
+        u = pi.tick(10_000.0, 0.0)
+    assert u == pytest.approx(1e-5)
+    held = pi.integral_N_s
+    assert held * 1e-6 <= 1e-5 + 1e-12  # the integrator stopped at the limit
+    u = pi.tick(0.0, 0.0)  # error gone: output leaves the limit at once (no wound-up integral to unwind)
+    assert u < 1e-5 + 1e-12 and u == pytest.approx(1e-6 * held)
+
+
+def test_explicit_gains_replace_the_design_and_must_come_in_pairs():
+    d = design(RIG, FeedbackSettings(enabled=True, proportional_gain_m_per_N=1e-7, integral_gain_m_per_N_s=1e-6))
+    assert not d.designed and d.kp_m_per_N == 1e-7
+    with pytest.raises(ScenarioError, match="controllers.feedback"):
+        load_scenario("chirp", ["controllers.feedback.proportional_gain_m_per_N=1e-7"])
+
+
+def test_design_command_writes_its_report(cli, tmp_path):
+    res = cli("design", "--out", str(tmp_path / "d"))
+    assert res.returncode == 0, res.stderr
+    assert "phase margin" in res.stdout and "K_P" in res.stdout
+    data = json.loads((tmp_path / "d" / "design.json").read_text())
+    assert data["metrics"]["phase_margin_deg"] >= 45.0
+    assert len(data["variation_table"]) == 16
+    for f in ("nyquist.png", "closed_loop_bode.png", "design.txt"):
+        assert (tmp_path / "d" / f).exists()
