@@ -46,16 +46,18 @@ def run_cmd(
         sc = load_scenario(scenario, set_ or [])
         if out is None:
             out = Path("runs") / f"{sc.name}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
-        sim = Simulator(sc)
-        tmp = runfolder.prepare(out, force)
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                      TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
-                      TimeElapsedColumn(), console=console, transient=False) as bar:
-            task = bar.add_task(sc.name, total=sc.duration_s)
-            result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)))
-        runfolder.write(result, tmp, figures=figures)
-        runfolder.commit(tmp, out)
-        tmp = None
+        if sc.stages:
+            lines = _run_stages(sc, out, force, figures)
+        else:
+            sim = Simulator(sc)
+            tmp = runfolder.prepare(out, force)
+            with _progress() as bar:
+                task = bar.add_task(sc.name, total=sc.duration_s)
+                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)))
+            runfolder.write(result, tmp, figures=figures)
+            runfolder.commit(tmp, out)
+            tmp = None
+            lines = [_summary(sc.name, result.metrics)]
     except errors.RigsimError as exc:
         if tmp is not None:
             runfolder.discard(tmp)
@@ -65,10 +67,43 @@ def run_cmd(
             runfolder.discard(tmp)
         console.print("[yellow]interrupted[/]")
         raise typer.Exit(errors.EXIT_INTERRUPTED)
-    m = result.metrics
-    typer.echo(f"{sc.name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
-                      f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s "
-                      f"({m['real_time_factor']:.1f}x real time) -> {out}")
+    for line in lines:
+        typer.echo(line)
+    typer.echo(f"-> {out}")
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                    TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+def _summary(name: str, m: dict) -> str:
+    line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
+            f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
+    if "identification_error_relative" in m:
+        line += (f"; GRNN identification error {m['identification_error_rms_m'] * 1e6:.2f} µm "
+                 f"({m['identification_error_relative'] * 100:.1f} %)")
+    return line
+
+
+def _run_stages(sc, out: Path, force: bool, figures: bool) -> list[str]:
+    """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end)."""
+    from . import runfolder
+    from .stages import run_stages
+
+    tmp = runfolder.prepare(out, force)
+    try:
+        with _progress() as bar:
+            tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
+                     for i, st in enumerate(sc.stages)]
+            results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t))
+        runfolder.write_stages(sc, results, tmp, figures=figures)
+        runfolder.commit(tmp, out)
+    except BaseException:
+        runfolder.discard(tmp)
+        raise
+    return [_summary(r.scenario.name, r.metrics) for _, r in results]
 
 
 @app.command("design")

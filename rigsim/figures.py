@@ -122,6 +122,10 @@ def write_all(result: RunResult, folder: Path) -> list[Path]:
     paths = [fn(result, folder / name) for name, fn in ALL.items()]
     if result.scenario.controllers.feedback.enabled:
         paths.append(feedback(result, folder / "feedback.png"))
+    if result.grnn is not None:
+        from controllers.learning import write_figures as grnn_figures
+
+        paths += grnn_figures(result, folder)
     if "H" in result.analysis:
         from controllers.validation import frequency_response_figure
 

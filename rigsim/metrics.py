@@ -10,6 +10,11 @@ import numpy as np
 
 from .scenario import Scenario
 
+# Force-sign transitions: samples whose mean actuator force is within this band around zero, where
+# clearance is taken up and the backlash part of the force fight shows (about the first force centre
+# of the default GRNN, 1.33 kN).
+TRANSITION_FORCE_N = 1500.0
+
 
 def rms(x: np.ndarray) -> float:
     x = np.asarray(x, dtype=float)
@@ -30,6 +35,9 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         "force_fight_max_abs_N": float(np.max(np.abs(ff))) if ff.size else float("nan"),
         "force_fight_mean_N": float(np.mean(ff)) if ff.size else float("nan"),
         "force_fight_measured_rms_N": rms(ffm),
+        "force_fight_rms_last10pct_N": rms(ff[signals["time_s"] >= 0.9 * duration]),
+        "force_fight_rms_transitions_N": rms(ff[np.abs(0.5 * (signals["ema1/force_N"] + signals["ema2/force_N"]))
+                                                < TRANSITION_FORCE_N]),
         "true_mismatch_rms_m": rms(dx),
         "true_mismatch_max_abs_m": float(np.max(np.abs(dx))) if dx.size else float("nan"),
         "ema1_force_max_abs_N": float(np.max(np.abs(signals["ema1/force_N"]))) if ff.size else float("nan"),

@@ -44,7 +44,10 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(result.scenario.to_dict())))
     (tmp / "rig.toml").write_text(tomli_w.dumps(_clean(result.rig.model_dump(mode="json"))))
     (tmp / "model.xml").write_text(result.mjcf_xml)
-    np.savez_compressed(tmp / "signals.npz", **{k.replace("/", "."): v for k, v in result.signals.items()})
+    arrays = {k.replace("/", "."): v for k, v in {**result.signals, **result.arrays}.items()}
+    np.savez_compressed(tmp / "signals.npz", **arrays)
+    if result.grnn is not None:
+        result.grnn.save(tmp / "grnn_weights.json")
     if figures:
         from . import figures as fig
 
@@ -63,3 +66,21 @@ def commit(tmp: Path, out: Path) -> Path:
 
 def discard(tmp: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
+    """A staged run: one complete run folder per stage, then the top-level scenario, figures, metrics."""
+    from .stages import stage_metrics
+
+    for name, r in results:
+        sub = tmp / name
+        sub.mkdir()
+        write(r, sub, figures=figures)
+    (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(scenario.to_dict())))
+    if figures:
+        from controllers.learning import stages_figure
+
+        stages_figure(results, tmp / "stages_identified.png")
+    metrics = stage_metrics(results)
+    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return metrics

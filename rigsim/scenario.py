@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, ValidationError, model_validator
 
@@ -85,10 +85,63 @@ class FeedbackSettings(_Strict):
         return self
 
 
+class GrnnInputSettings(_Strict):
+    """One network input: ``force`` = mean load-cell force [N] (compression +), ``stroke`` = mean LVDT rod
+    position [m], ``speed`` = mean rod speed from the resolvers [m/s]. ``range``: |q| mapped to [-1, 1];
+    ``centre_exponent`` p > 1 concentrates the centres around 0 (at range*sign(s)|s|^p, s even in [-1, 1])."""
+
+    name: Literal["force", "stroke", "speed"]
+    range: PositiveFloat
+    centre_exponent: float = Field(1.0, ge=1.0, le=4.0)
+
+
+def _default_grnn_inputs() -> list[GrnnInputSettings]:
+    # force range: 12 kN covers the default load (T_h up to 2.4 kN*m is 10 kN per EMA at l = 0.12 m);
+    # exponent 2 puts the centres at 0, +-1.33, +-5.33, +-12 kN: steep backlash around F = 0.
+    return [GrnnInputSettings(name="force", range=12000.0, centre_exponent=2.0),
+            GrnnInputSettings(name="stroke", range=0.05)]
+
+
+class GrnnSettings(_Strict):
+    """The GRNN feedforward (Chapter 3.2) and its online learning (Fig. 7, Eq. 15)."""
+
+    enabled: bool = False
+    learning: bool = Field(True, description="online learning on; off plays back the initial weights frozen")
+    learning_rate_per_s: PositiveFloat = Field(4.0, le=1000.0, description="η [1/s]")
+    inputs: list[GrnnInputSettings] = Field(default_factory=_default_grnn_inputs, min_length=1, max_length=3)
+    centres_per_input: int = Field(7, ge=2, le=15)
+    width: PositiveFloat = Field(0.6, le=5.0, description="Gaussian σ as a fraction of the centre spacing")
+    weight_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="projection bound |Θ_i| [m]")
+    leakage_per_s: NonNegativeFloat = Field(0.0, description="pull toward the initial weights [1/s]")
+    initial_weights: str | None = Field(None, description="JSON weights file (rigsim-grnn-1), relative to the working directory")
+    observer_disturbance_m: PositiveFloat = Field(1.0e-6, description="Kalman design of L_ff: input disturbance per rig tick [m]")
+    weights_log_rate_Hz: PositiveFloat = Field(20.0, description="rate of the logged weight trajectories [Hz]")
+
+    @model_validator(mode="after")
+    def _distinct_inputs(self) -> "GrnnSettings":
+        names = [i.name for i in self.inputs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"inputs: each input at most once (got {names})")
+        return self
+
+
 class ControllerSettings(_Strict):
     feedback: FeedbackSettings = FeedbackSettings()
+    grnn: GrnnSettings = GrnnSettings()
     force_fight_reference: Trajectory = Field(default_factory=Constant,
                                               description="ΔF* = F_1 - F_2 demanded of the feedback [N]")
+
+
+class Stage(_Strict):
+    """One stage of a staged scenario: the base scenario with ``set`` overrides (dotted keys, as --set).
+
+    Stages run in order; with ``weights = "previous"`` a stage's GRNN starts from the weights the
+    previous stage ended with (the network re-adapts), with ``"scenario"`` from the scenario's own.
+    """
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    set: dict[str, Any] = Field(default_factory=dict)
+    weights: Literal["previous", "scenario"] = "previous"
 
 
 class Scenario(_Strict):
@@ -108,6 +161,7 @@ class Scenario(_Strict):
     imperfections: Imperfections = Imperfections()
     sensors: SensorOptions = SensorOptions()
     controllers: ControllerSettings = ControllerSettings()
+    stages: list[Stage] = Field(default_factory=list, description="run the scenario as a sequence of stages")
 
     @model_validator(mode="after")
     def _rig_valid(self) -> "Scenario":
@@ -116,6 +170,29 @@ class Scenario(_Strict):
         except ValidationError as exc:
             raise ValueError("rig: " + _format_errors(exc, prefix="rig")) from None
         return self
+
+    @model_validator(mode="after")
+    def _stages_valid(self) -> "Scenario":
+        names = [st.name for st in self.stages]
+        if len(set(names)) != len(names):
+            raise ValueError(f"stages: names must be unique (got {names})")
+        for i, st in enumerate(self.stages):
+            if any(k == "stages" or k.startswith("stages.") for k in st.set):
+                raise ValueError(f"stages[{i}] ({st.name}): a stage cannot set stages")
+            try:
+                self.stage_scenario(i)
+            except ScenarioError as exc:
+                raise ValueError(f"stages[{i}] ({st.name}): {exc}") from None
+        return self
+
+    def stage_scenario(self, index: int) -> "Scenario":
+        """The scenario of stage ``index``: this one without stages, with the stage's overrides."""
+        st = self.stages[index]
+        base = self.model_dump(mode="json", exclude_none=True)
+        base.pop("stages", None)
+        data = apply_overrides(base, [(k.split("."), v) for k, v in st.set.items()])
+        data["name"] = f"{self.name}/{st.name}"
+        return scenario_from_dict(data, source="set")
 
     def rig_parameters(self) -> RigParameters:
         return load_rig(self.rig)
@@ -130,10 +207,10 @@ def _format_errors(exc: ValidationError, prefix: str = "") -> str:
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
         if prefix:
             loc = f"{prefix}.{loc}" if loc else prefix
-        msg = err["msg"]
+        msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown field"
-        parts.append(f"field '{loc}': {msg}")
+        parts.append(f"field '{loc}': {msg}" if loc else msg)
     return "; ".join(parts)
 
 
@@ -155,17 +232,19 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
+    """Overrides: ``key=value`` strings (the CLI's --set) or (key path, value) pairs."""
     import copy
 
     data = copy.deepcopy(data)
     for item in overrides:
-        path, value = parse_override(item)
+        path, value = parse_override(item) if isinstance(item, str) else item
         node = data
         for part in path[:-1]:
             nxt = node.setdefault(part, {})
             if not isinstance(nxt, dict):
-                raise ScenarioError(f"--set {item!r}: '{part}' is not a table")
+                what = item if isinstance(item, str) else ".".join(path)
+                raise ScenarioError(f"override {what!r}: '{part}' is not a table")
             node = nxt
         node[path[-1]] = value
     return data
@@ -195,6 +274,14 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     """Read, override and validate a scenario file."""
     path = resolve_scenario_path(path)
     data = apply_overrides(read_scenario_dict(path), overrides or [])
+    # the command line wins over a stage's own overrides: --set duration_s=1 shortens every stage
+    stage_wide = [o for o in (overrides or []) if not o.strip().startswith("stages")]
+    for st in data.get("stages", []) if isinstance(data.get("stages"), list) else []:
+        if isinstance(st, dict) and stage_wide:
+            st["set"] = dict(st.get("set", {}))
+            for item in stage_wide:
+                keys, value = parse_override(item)
+                st["set"][".".join(keys)] = value
     return scenario_from_dict(data, source=str(path))
 
 

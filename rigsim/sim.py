@@ -67,6 +67,8 @@ class RunResult:
     mjcf_xml: str
     builds: dict[str, EmaBuild] = field(default_factory=dict)
     analysis: dict = field(default_factory=dict)  # controller analysis data for figures (e.g. the H1 estimate)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
+    grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
 
     @property
     def time_s(self) -> np.ndarray:
@@ -82,14 +84,16 @@ SIGNALS = (
     ("time_s", "surface/deflection_rad", "surface/hinge_moment_ref_N_m", "surface/hinge_moment_N_m")
     + tuple(f"{e}/{s}" for e in names.EMAS for s in SIGNALS_PER_EMA)
     + ("force_fight/true_N", "force_fight/measured_N", "force_fight/reference_N",
-       "feedback/correction_m", "feedback/integral_N_s")
+       "feedback/correction_m", "feedback/integral_N_s",
+       "feedforward/correction_m", "feedforward/identified_mismatch_m", "feedforward/observer_error_N")
 )
 
 
 class Simulator:
     """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run`."""
 
-    def __init__(self, scenario: Scenario, physics_step_s: float | None = None):
+    def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
+                 initial_weights_m: np.ndarray | None = None):
         self.scenario = scenario
         self.rig = rig = scenario.rig_parameters()
         self.dt = dt = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
@@ -114,6 +118,12 @@ class Simulator:
             from controllers.feedback import design
 
             self.feedback_design = design(rig, scenario.controllers.feedback)
+        self.grnn = None
+        if scenario.controllers.grnn.enabled:
+            from controllers.feedforward import build_network, cached_error_model
+
+            self.grnn = build_network(scenario.controllers.grnn, initial_weights_m)
+            self.grnn_error_model = cached_error_model(rig, scenario.controllers.grnn.observer_disturbance_m)
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> RunResult:
         """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times."""
@@ -147,6 +157,22 @@ class Simulator:
             d_fb = self.feedback_design
             fb = ForceFightPI(d_fb.kp_m_per_N, d_fb.ki_m_per_N_s, t_rig, fb_set.correction_limit_m)
         fb_u = fb_int = 0.0
+
+        # --- GRNN feedforward (rig computer): Δx*_GRNN joins the feedback's Δx* on the same split
+        ff = None
+        ff_u = ff_est = ff_err = 0.0
+        gset = sc.controllers.grnn
+        w_arrays_t, w_arrays = [], []
+        w_div = 0
+        if self.grnn is not None:
+            from controllers.feedforward import GrnnFeedforward
+
+            ff = GrnnFeedforward(self.grnn, self.grnn_error_model,
+                                 gset.learning_rate_per_s, gset.weight_limit_m, self.latency_ticks,
+                                 learning=gset.learning, leakage_per_s=gset.leakage_per_s)
+            ff_inputs = [("force", "stroke", "speed").index(i.name) for i in gset.inputs]
+            w_div = max(1, int(round(rig.rates.rig_rate_Hz / gset.weights_log_rate_Hz)))
+            r_drive = rig.ema.drivetrain.ratio_m_per_rad
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)
@@ -260,11 +286,24 @@ class Simulator:
             lc1_seen = lat_buf1[lat_idx]
             lc2_seen = lat_buf2[lat_idx]
             ff_ref = ff_ref_list[rk]
+            dF_seen = lc1_seen - lc2_seen
             if fb is not None:
-                fb_u = fb.tick(ff_ref, lc1_seen - lc2_seen)
+                fb_u = fb.tick(ff_ref, dF_seen)
                 fb_int = fb.integral_N_s
-                xref1 = ref1_list[rk] + split1 * fb_u
-                xref2 = ref2_list[rk] - split2 * fb_u
+            if ff is not None:
+                ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (lvdt1 + lvdt2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
+                ff_u = ff.correction([ops[k] for k in ff_inputs])
+                ff_est = ff.estimate_m
+            if fb is not None or ff is not None:
+                u_corr = fb_u + ff_u
+                xref1 = ref1_list[rk] + split1 * u_corr
+                xref2 = ref2_list[rk] - split2 * u_corr
+                if ff is not None:
+                    ff.learn(dF_seen, u_corr)
+                    ff_err = ff.error_N
+                    if rk % w_div == 0:
+                        w_arrays_t.append(rk * t_rig)
+                        w_arrays.append(self.grnn.theta.copy())
             else:
                 xref1 = ref1_list[rk]
                 xref2 = ref2_list[rk]
@@ -317,7 +356,7 @@ class Simulator:
                             c1.voltage_q_V, torque1, f1, lc1_seen,
                             xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
                             c2.voltage_q_V, torque2, f2, lc2_seen,
-                            f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int,
+                            f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int, ff_u, ff_est, ff_err,
                         )
                         row += 1
                         if not (abs(x1) < stroke_bound and abs(x2) < stroke_bound):
@@ -346,11 +385,19 @@ class Simulator:
 
         metrics = compute_metrics(signals, sc, wall, status)
         result = RunResult(sc, rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds)
+        if self.grnn is not None:
+            result.grnn = self.grnn
+            result.arrays = {"grnn/weights_time_s": np.asarray(w_arrays_t),
+                             "grnn/weights_m": np.asarray(w_arrays).reshape(len(w_arrays), self.grnn.n_neurons)}
         if sc.controllers.feedback.enabled:
             from controllers.validation import feedback_analysis
 
             extra, result.analysis = feedback_analysis(result)
             metrics.update(extra)
+        if self.grnn is not None:
+            from controllers.learning import learning_metrics
+
+            metrics.update(learning_metrics(result))
         return result
 
     @staticmethod
@@ -359,6 +406,9 @@ class Simulator:
 
 
 def run(scenario: Scenario, progress: Callable[[float, float], None] | None = None,
-        physics_step_s: float | None = None) -> RunResult:
-    """Run ``scenario`` on its rig; the library entry point used by the CLI, the tests and the sweeps."""
-    return Simulator(scenario, physics_step_s=physics_step_s).run(progress)
+        physics_step_s: float | None = None, initial_weights_m: np.ndarray | None = None) -> RunResult:
+    """Run ``scenario`` on its rig; the library entry point used by the CLI, the tests and the sweeps.
+
+    ``initial_weights_m``: GRNN weights to start from (a previous stage's), instead of the scenario's.
+    """
+    return Simulator(scenario, physics_step_s=physics_step_s, initial_weights_m=initial_weights_m).run(progress)

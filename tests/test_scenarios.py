@@ -17,12 +17,16 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed"
-    assert metrics["duration_s"] == pytest.approx(0.05, abs=2e-3)
-    for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
-              "hinge_moment.png"):
-        assert (out / f).exists(), f
-    # the resolved scenario written to the folder runs again and is itself valid
-    assert load_scenario(out / "scenario.toml").duration_s == pytest.approx(0.05)
+    stages = load_scenario(name).stages
+    folders = [out / st.name for st in stages] if stages else [out]
+    for folder in folders:
+        m = json.loads((folder / "metrics.json").read_text())
+        assert m["duration_s"] == pytest.approx(0.05, abs=2e-3)
+        for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
+                  "hinge_moment.png"):
+            assert (folder / f).exists(), f
+        # the resolved scenario written to the folder runs again and is itself valid
+        assert load_scenario(folder / "scenario.toml").duration_s == pytest.approx(0.05)
     assert not list(tmp_path.glob(".*partial*"))
 
 

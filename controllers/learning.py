@@ -1,0 +1,254 @@
+"""What a run with the GRNN feedforward adds: identification against the injected truth, hand-over,
+convergence, and the figures of Fig. 12-14.
+
+The network estimates the mismatch m(F, x_rod) (``feedforward/identified_mismatch_m``); the simulator
+knows the true one (``truth/mismatch_m``, :mod:`rigsim.truth`). Identification error: the final
+network evaluated at every operating point the run visited (the excited region, as the rig computer
+saw it: mean load-cell force, mean LVDT stroke), against the truth at those points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rigsim import truth
+
+EVAL_STEP_S = 0.01  # operating points sampled every 10 ms for the identification error
+LAST_FRACTION = 0.1  # "end of learning": the last 10 % of the run
+
+
+def _rms(x) -> float:
+    x = np.asarray(x, float)
+    return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
+
+
+def network_inputs(result) -> np.ndarray:
+    """(n, d) operating points as the network saw them, from the logged signals."""
+    s = result.signals
+    cols = []
+    for inp in result.grnn.inputs:
+        if inp.name == "force":
+            cols.append(0.5 * (s["ema1/load_cell/force_N"] + s["ema2/load_cell/force_N"]))
+        elif inp.name == "stroke":
+            cols.append(0.5 * (s["ema1/lvdt/position_m"] + s["ema2/lvdt/position_m"]))
+        else:
+            r = result.rig.ema.drivetrain.ratio_m_per_rad
+            cols.append(0.5 * r * (s["ema1/motor/speed_rad_s"] + s["ema2/motor/speed_rad_s"]))
+    return np.stack(cols, axis=1)
+
+
+def true_mismatch(result, stroke_m, force_N) -> np.ndarray:
+    imps = {"ema1": result.scenario.imperfections.ema1, "ema2": result.scenario.imperfections.ema2}
+    return truth.mismatch_m(stroke_m, force_N, imps, result.builds)
+
+
+def _input_index(result, name: str) -> int | None:
+    names = [i.name for i in result.grnn.inputs]
+    return names.index(name) if name in names else None
+
+
+def backlash_step(result) -> tuple[float, float, float]:
+    """(identified, true step height of the mismatch across F = 0 [m], at force F_s [N]).
+
+    Heights are m(x, +F_s) - m(x, -F_s) at F_s = the first non-zero force centre, averaged over the
+    strokes the run visited (other inputs, e.g. speed, at 0)."""
+    kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
+    if kf is None:
+        return math.nan, math.nan, math.nan
+    net = result.grnn
+    centres = net.centres_physical()[kf]
+    f_s = float(np.min(centres[centres > 0]))
+    q = network_inputs(result)
+    strokes = np.quantile(q[:, kx], np.linspace(0.05, 0.95, 19)) if kx is not None else np.zeros(1)
+    pts = np.zeros((len(strokes), 2, len(net.inputs)))
+    if kx is not None:
+        pts[:, :, kx] = strokes[:, None]
+    pts[:, 0, kf], pts[:, 1, kf] = f_s, -f_s
+    nn = net.output(pts)
+    ident = float(np.mean(nn[:, 0] - nn[:, 1]))
+    tr = true_mismatch(result, strokes, np.full_like(strokes, f_s)) - true_mismatch(result, strokes, np.full_like(strokes, -f_s))
+    return ident, float(np.mean(tr)), f_s
+
+
+def learning_metrics(result) -> dict:
+    s, t = result.signals, result.time_s
+    if not len(t):
+        return {}
+    every = max(1, int(round(EVAL_STEP_S * result.scenario.log_rate_Hz)))
+    q = network_inputs(result)[::every]
+    m_true = s["truth/mismatch_m"][::every]
+    m_id = result.grnn.output(q)
+    err = m_id - m_true
+    last = t >= t[-1] * (1 - LAST_FRACTION)
+    fb_rms = _rms(s["feedback/correction_m"][last])
+    ff_rms = _rms(s["feedforward/correction_m"][last])
+    W, wt = result.arrays["grnn/weights_m"], result.arrays["grnn/weights_time_s"]
+    span = float(np.max(np.abs(W))) if W.size else 0.0
+    if len(wt) > 1 and span > 0:
+        k0 = int(np.searchsorted(wt, wt[-1] * (1 - LAST_FRACTION)))
+        settle = float(np.max(np.abs(W[-1] - W[k0])) / span)
+    else:
+        settle = math.nan
+    # convergence: how much the identified surface still moved over the visited points in the last 10 %
+    if len(wt) > 1:
+        k0 = int(np.searchsorted(wt, wt[-1] * (1 - LAST_FRACTION)))
+        moved = result.grnn.output(q, W[k0]) - m_id
+        surface_change = _rms(moved) / _rms(m_true) if _rms(m_true) > 0 else math.nan
+    else:
+        surface_change = math.nan
+    ident_step, true_step, f_s = backlash_step(result)
+    return {
+        "identification_error_rms_m": _rms(err),
+        "identification_error_relative": _rms(err) / _rms(m_true) if _rms(m_true) > 0 else math.nan,
+        "true_mismatch_rms_visited_m": _rms(m_true),
+        "handover_ratio_last10pct": fb_rms / ff_rms if ff_rms > 0 else math.nan,
+        "feedback_correction_rms_last10pct_m": fb_rms,
+        "feedforward_correction_rms_last10pct_m": ff_rms,
+        "weights_change_last10pct_relative": settle,
+        "weights_max_abs_m": span,
+        "identified_surface_change_last10pct_relative": surface_change,
+        "identified_backlash_step_m": ident_step,
+        "true_backlash_step_m": true_step,
+        "backlash_step_force_N": f_s,
+        "observer_error_rms_last10pct_N": _rms(s["feedforward/observer_error_N"][last]),
+    }
+
+
+# ---------------------------------------------------------------- figures
+
+def weights_figure(result, path):
+    """Fig. 12: the trajectories of all weights."""
+    import matplotlib.pyplot as plt
+
+    W, wt = result.arrays["grnn/weights_m"], result.arrays["grnn/weights_time_s"]
+    fig, ax = plt.subplots(figsize=(9, 5))
+    ax.plot(wt, W * 1e6, lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("weights Θ_i [µm]")
+    ax.set_title(f"GRNN weights, {W.shape[1]} neurons (change over the last 10 %: "
+                 f"{result.metrics.get('weights_change_last10pct_relative', math.nan) * 100:.1f} % of the largest)")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def surface_figure(result, path):
+    """Fig. 13: identified mismatch over stroke and force next to the true one, and their difference."""
+    import matplotlib.pyplot as plt
+
+    net = result.grnn
+    kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
+    if kf is None or kx is None:
+        return None
+    q = network_inputs(result)
+    F = np.linspace(q[:, kf].min(), q[:, kf].max(), 121)
+    X = np.linspace(q[:, kx].min(), q[:, kx].max(), 81)
+    FF, XX = np.meshgrid(F, X)
+    pts = np.zeros(FF.shape + (len(net.inputs),))
+    pts[..., kf], pts[..., kx] = FF, XX
+    ident = net.output(pts)
+    tru = true_mismatch(result, XX, FF)
+    lim = np.nanmax(np.abs(tru)) * 1e6 * 1.1
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5), sharey=True)
+    for ax, Z, title in ((axes[0], ident, "identified (GRNN)"), (axes[1], tru, "true (injected)")):
+        cs = ax.contourf(FF / 1e3, XX * 1e3, Z * 1e6, levels=np.linspace(-lim, lim, 25), cmap="RdBu_r")
+        ax.set_title(f"{title} mismatch [µm]")
+        ax.set_xlabel("force F [kN]")
+    fig.colorbar(cs, ax=axes[:2], shrink=0.9)
+    d = axes[2].contourf(FF / 1e3, XX * 1e3, (ident - tru) * 1e6, levels=21, cmap="PuOr")
+    fig.colorbar(d, ax=axes[2], shrink=0.9)
+    axes[2].plot(q[::50, kf] / 1e3, q[::50, kx] * 1e3, "k.", ms=1, alpha=0.4)
+    axes[2].set_title("identified − true [µm], visited points")
+    axes[2].set_xlabel("force F [kN]")
+    axes[0].set_ylabel("stroke x_rod [mm]")
+    m = result.metrics
+    fig.suptitle(f"identification error {m.get('identification_error_rms_m', math.nan) * 1e6:.2f} µm RMS "
+                 f"({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def transitions_figure(result, path):
+    """Fig. 14: feedback and feedforward corrections and the force fight around the force-sign changes
+    in the last 10 % of the run (or the last sign change before it)."""
+    import matplotlib.pyplot as plt
+
+    s, t = result.signals, result.time_s
+    f = 0.5 * (s["ema1/force_N"] + s["ema2/force_N"])
+    cross = np.nonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)[0]
+    if len(cross):
+        tc = t[cross[-1]]
+        win = (t > tc - 1.0) & (t < tc + 1.0)
+    else:
+        win = t >= t[-1] * (1 - LAST_FRACTION)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    a1.plot(t[win], s["feedback/correction_m"][win] * 1e6, label="feedback/correction_m (PI)")
+    a1.plot(t[win], s["feedforward/correction_m"][win] * 1e6, label="feedforward/correction_m (GRNN)")
+    a1.plot(t[win], -s["truth/mismatch_m"][win] * 1e6, "k--", lw=0.8, label="-truth/mismatch_m")
+    a1.set_ylabel("Δx* [µm]")
+    a1.legend(loc="best", fontsize=8)
+    a2.plot(t[win], s["force_fight/true_N"][win], label="force_fight/true_N")
+    ax2 = a2.twinx()
+    ax2.plot(t[win], f[win] / 1e3, color="0.6", lw=0.8)
+    ax2.set_ylabel("mean actuator force [kN]", color="0.4")
+    a2.set_ylabel("ΔF [N]")
+    a2.set_xlabel("time [s]")
+    a2.legend(loc="upper left", fontsize=8)
+    for a in (a1, a2):
+        a.grid(True, alpha=0.3)
+    a1.set_title("corrections around the tensile/compressive transition at the end of learning")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_figures(result, folder) -> list:
+    paths = [weights_figure(result, folder / "grnn_weights.png"),
+             surface_figure(result, folder / "grnn_surface.png"),
+             transitions_figure(result, folder / "grnn_transitions.png")]
+    return [p for p in paths if p is not None]
+
+
+def stages_figure(results, path):
+    """Fig. 15: the identified mismatch against force (at the median visited stroke) of every stage
+    with a GRNN, with the true curves dashed in the same colour."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    drawn = False
+    for k, (name, r) in enumerate(results):
+        if r.grnn is None or _input_index(r, "force") is None:
+            continue
+        kf, kx = _input_index(r, "force"), _input_index(r, "stroke")
+        q = network_inputs(r)
+        F = np.linspace(q[:, kf].min(), q[:, kf].max(), 400)
+        x = float(np.median(q[:, kx])) if kx is not None else 0.0
+        pts = np.zeros((len(F), len(r.grnn.inputs)))
+        pts[:, kf] = F
+        if kx is not None:
+            pts[:, kx] = x
+        color = f"C{k % 10}"
+        c1 = r.scenario.imperfections.ema1.surface_clearance_m + r.scenario.imperfections.ema1.structure_clearance_m
+        c2 = r.scenario.imperfections.ema2.surface_clearance_m + r.scenario.imperfections.ema2.structure_clearance_m
+        ax.plot(F / 1e3, r.grnn.output(pts) * 1e6, color=color,
+                label=f"{name}: identified (clearance {c1 * 1e6:.0f}/{c2 * 1e6:.0f} µm)")
+        ax.plot(F / 1e3, true_mismatch(r, np.full_like(F, x), F) * 1e6, "--", color=color, lw=0.9)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("force F [kN] (compression +)")
+    ax.set_ylabel("mismatch at the median stroke [µm]")
+    ax.set_title("identified (solid) and true (dashed) mismatch, stage by stage")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

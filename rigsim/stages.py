@@ -1,0 +1,37 @@
+"""Staged scenarios: one scenario run as a sequence of stages, each the base with its own overrides.
+
+Used for learning campaigns: learn, then play the trained network back frozen, then compare with the
+feedback alone (``learning_trajectory``); or re-adapt the network over a series of clearances
+(``artificial_backlash``). A stage's GRNN starts from the previous stage's final weights unless the
+stage says ``weights = "scenario"``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from .scenario import Scenario
+from .sim import RunResult, run
+
+
+def run_stages(scenario: Scenario,
+               progress: Callable[[int, str, float, float], None] | None = None) -> list[tuple[str, RunResult]]:
+    """Run every stage in order; ``progress(stage_index, name, sim_time_s, wall_time_s)``."""
+    results: list[tuple[str, RunResult]] = []
+    weights: np.ndarray | None = None
+    for i, st in enumerate(scenario.stages):
+        sc = scenario.stage_scenario(i)
+        init = weights if (st.weights == "previous" and sc.controllers.grnn.enabled) else None
+        cb = (lambda t, w, i=i, n=st.name: progress(i, n, t, w)) if progress is not None else None
+        r = run(sc, progress=cb, initial_weights_m=init)
+        if r.grnn is not None:
+            weights = r.grnn.theta.copy()
+        results.append((st.name, r))
+    return results
+
+
+def stage_metrics(results: list[tuple[str, RunResult]]) -> dict:
+    return {"stages": {name: r.metrics for name, r in results},
+            "status": "completed" if all(r.status == "completed" for _, r in results) else "failed"}

@@ -1,0 +1,173 @@
+"""GRNN feedforward: the network against its formula, persistence, the observer and error transfer
+function, online learning with the feedback on, bounded weights, staged re-adaptation; the paper's
+learning results as slow tests."""
+
+import json
+import math
+
+import control
+import numpy as np
+import pytest
+
+from controllers.feedforward import build_network, error_model
+from controllers.grnn import Grnn, GrnnInput
+from rigsim import load_rig, load_scenario, run
+from rigsim.errors import ScenarioError
+from rigsim.stages import run_stages
+
+RIG = load_rig()
+INPUTS = [GrnnInput("force", 12000.0, 2.0), GrnnInput("stroke", 0.05)]
+
+
+def _formula(net: Grnn, q):
+    """Σ Θ_i A_i / Σ A_i with A_i = exp(-ξ_i / 2σ²), ξ_i the squared Euclidean distance (Fig. 6), written out."""
+    u = []
+    for inp, v in zip(net.inputs, q):
+        x = max(-1.0, min(1.0, v / inp.range))
+        u.append(math.copysign(abs(x) ** (1 / inp.exponent), x))
+    num = den = 0.0
+    for c, th in zip(net.centres, net.theta):
+        xi = sum((a - b) ** 2 for a, b in zip(u, c))
+        A = math.exp(-xi / (2 * net.sigma ** 2))
+        num += th * A
+        den += A
+    return num / den
+
+
+@pytest.mark.parametrize("inputs", [INPUTS, INPUTS + [GrnnInput("speed", 0.1)]])
+def test_network_output_is_the_normalised_gaussian_sum(inputs):
+    rng = np.random.default_rng(0)
+    net = Grnn(inputs, 7, 0.6, theta=rng.normal(0, 1e-5, 7 ** len(inputs)))
+    assert net.n_neurons == 7 ** len(inputs)
+    for _ in range(20):
+        q = [rng.uniform(-1.2, 1.2) * i.range for i in inputs]
+        a = net.activations_one(q)
+        assert a.sum() == pytest.approx(1.0, abs=1e-12)
+        assert float(net.theta @ a) == pytest.approx(_formula(net, q), rel=1e-10, abs=1e-18)
+        assert float(net.output(np.array(q))) == pytest.approx(_formula(net, q), rel=1e-10, abs=1e-18)
+
+
+def test_force_centres_are_concentrated_around_zero_force():
+    net = Grnn(INPUTS)
+    f = net.centres_physical()[0]
+    assert f == pytest.approx(12000.0 * np.sign(np.linspace(-1, 1, 7)) * np.linspace(-1, 1, 7) ** 2)
+    gaps = np.diff(f)
+    assert gaps[3] < gaps[4] < gaps[5]  # narrow around F = 0, wide at the ends
+
+
+def test_weights_round_trip_in_plain_json(tmp_path):
+    net = Grnn(INPUTS, theta=np.arange(49) * 1e-6)
+    net.save(tmp_path / "w.json")
+    data = json.loads((tmp_path / "w.json").read_text())
+    assert data["format"] == "rigsim-grnn-1" and len(data["weights_m"]) == 49
+    back = Grnn.load(tmp_path / "w.json")
+    assert back.compatible(net) and np.array_equal(back.theta, net.theta)
+
+
+def test_incompatible_or_missing_weights_are_refused_naming_the_field(tmp_path):
+    Grnn([GrnnInput("force", 5000.0, 2.0), GrnnInput("stroke", 0.05)]).save(tmp_path / "other.json")
+    sc = load_scenario("learning_trajectory", [f"controllers.grnn.initial_weights='{tmp_path / 'other.json'}'"])
+    with pytest.raises(ScenarioError, match="controllers.grnn.initial_weights"):
+        build_network(sc.controllers.grnn)
+    sc = load_scenario("learning_trajectory", [f"controllers.grnn.initial_weights='{tmp_path / 'none.json'}'"])
+    with pytest.raises(ScenarioError, match="controllers.grnn.initial_weights"):
+        build_network(sc.controllers.grnn)
+
+
+def test_error_transfer_function_matches_python_control_and_is_not_spr():
+    em = error_model(RIG, 1e-6)
+    assert np.max(np.abs(em.observer_poles)) < 1.0  # asymptotically stable estimation error
+    T = em.period_s
+    H = control.ss(em.Phi, em.Gamma[:, None], em.C[None, :], 0, T)
+    assert float(np.real(H.dcgain())) == pytest.approx(em.static_gain_N_per_m, rel=1e-9)
+    w = np.linspace(0.01, math.pi / T * 0.99, 500)
+    resp = np.array([complex(np.squeeze(H(np.exp(1j * x * T)))) for x in w])
+    # relative degree > 1 (position loop, motor, gearbox between Δx* and ΔF): Re H < 0 somewhere
+    assert resp.real.min() < 0 and not em.spr
+    assert resp.real.min() / em.static_gain_N_per_m == pytest.approx(em.min_real_part, abs=0.02)
+
+
+def test_observer_follows_the_simulated_plant():
+    """Learning off, zero weights, no mismatch: the observer's output error is noise-sized while ΔF* steps."""
+    sc = load_scenario("learning_trajectory", [
+        "duration_s=1.5", "sensors.noise=false", "controllers.grnn.learning=false",
+        "imperfections.ema1={}", "imperfections.ema2={}", "position.amplitude=0.01",
+        'controllers.force_fight_reference={kind="sine", amplitude=1500.0, frequency_Hz=3.0}'])
+    r = run(sc.stage_scenario(0))
+    s, t = r.signals, r.time_s
+    w = t > 0.3
+    e = s["feedforward/observer_error_N"][w]
+    y = s["force_fight/measured_N"][w]
+    assert np.sqrt(np.mean(e ** 2)) < 0.03 * np.sqrt(np.mean(y ** 2))
+
+
+def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
+    """An LVDT offset is representable exactly (all weights equal): learned within seconds, with the PI on."""
+    sc = load_scenario("learning_trajectory", [
+        "duration_s=8", "imperfections.ema1={lvdt_offset_m=2e-5}", "imperfections.ema2={}"])
+    r = run(sc.stage_scenario(0))
+    m = r.metrics
+    truth = r.signals["truth/mismatch_m"]
+    assert np.allclose(truth, -2e-5)  # p_1 = x* - o_1: EMA 1's output sits 20 µm short
+    ident = r.signals["feedforward/identified_mismatch_m"]
+    assert np.mean(ident[:1000]) > -1.5e-5  # the first second: still learning
+    assert abs(np.mean(ident[-1000:]) - (-2e-5)) < 2e-6  # the last second: found within 10 %
+    assert m["handover_ratio_last10pct"] < 0.2
+
+
+def test_weights_stay_bounded_with_ten_times_the_learning_rate():
+    sc = load_scenario("learning_trajectory", ["duration_s=15", "controllers.grnn.learning_rate_per_s=20"])
+    r = run(sc.stage_scenario(0))
+    W = r.arrays["grnn/weights_m"]
+    assert np.all(np.isfinite(W))
+    assert np.max(np.abs(W)) < 0.5 * sc.controllers.grnn.weight_limit_m  # bounded well inside the projection
+    assert r.metrics["force_fight_rms_N"] < 200.0
+
+
+def test_stages_chain_the_weights_and_playback_freezes_them():
+    sc = load_scenario("learning_trajectory", ["duration_s=1.5"])
+    results = dict(run_stages(sc))
+    learned = results["learn"].grnn.theta
+    W = results["playback"].arrays["grnn/weights_m"]
+    assert np.max(np.abs(learned)) > 0
+    assert np.array_equal(W[0], learned) and np.array_equal(W[-1], learned)
+    assert results["feedback_only"].grnn is None
+
+
+def test_staged_run_through_the_cli(cli, tmp_path):
+    res = cli("run", "artificial_backlash", "--set", "duration_s=0.3", "--out", str(tmp_path / "ab"))
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "ab" / "metrics.json").read_text())
+    assert set(m["stages"]) == {"c000um", "c050um", "c100um", "c200um"}
+    assert all(abs(s["duration_s"] - 0.3) < 2e-3 for s in m["stages"].values())  # --set wins over the stages
+    assert (tmp_path / "ab" / "stages_identified.png").exists()
+    assert (tmp_path / "ab" / "c050um" / "grnn_weights.json").exists()
+    bad = cli("run", "artificial_backlash", "--set", "stages=3", "--out", str(tmp_path / "bad"))
+    assert bad.returncode == 2 and "stages" in bad.stderr
+
+
+# ------------------------------------------------------------------ the paper's results (full length)
+
+@pytest.mark.slow
+def test_learning_trajectory_identifies_hands_over_and_helps():
+    results = dict(run_stages(load_scenario("learning_trajectory")))
+    m = results["learn"].metrics
+    assert m["identification_error_relative"] < 0.15
+    assert m["handover_ratio_last10pct"] < 0.2
+    assert m["identified_surface_change_last10pct_relative"] < 0.05
+    assert m["identified_backlash_step_m"] == pytest.approx(m["true_backlash_step_m"], rel=0.2)
+    play, fb = results["playback"].metrics, results["feedback_only"].metrics
+    assert play["force_fight_rms_N"] < fb["force_fight_rms_N"]
+    assert play["force_fight_rms_transitions_N"] < fb["force_fight_rms_transitions_N"]
+
+
+@pytest.mark.slow
+def test_artificial_backlash_steps_grow_with_the_clearance_and_match_the_truth():
+    results = run_stages(load_scenario("artificial_backlash"))
+    steps = []
+    for name, r in results:
+        m = r.metrics
+        steps.append(abs(m["identified_backlash_step_m"]))
+        if abs(m["true_backlash_step_m"]) > 20e-6:
+            assert m["identified_backlash_step_m"] == pytest.approx(m["true_backlash_step_m"], rel=0.2), name
+    assert all(b > a for a, b in zip(steps, steps[1:]))
