@@ -171,3 +171,13 @@ def test_artificial_backlash_steps_grow_with_the_clearance_and_match_the_truth()
         if abs(m["true_backlash_step_m"]) > 20e-6:
             assert m["identified_backlash_step_m"] == pytest.approx(m["true_backlash_step_m"], rel=0.2), name
     assert all(b > a for a, b in zip(steps, steps[1:]))
+
+
+@pytest.mark.slow
+def test_a_speed_input_learns_the_dynamic_force_fight():
+    """Beyond the paper: with a speed-proportional force fight (ECU gain spread), a (force, stroke, speed)
+    network removes most of what the (force, stroke) network and the feedback alone leave."""
+    m = {name: r.metrics for name, r in run_stages(load_scenario("grnn_speed_input"))}
+    with_speed = m["force_stroke_speed"]["force_fight_rms_last10pct_N"]
+    assert with_speed < 0.5 * m["force_stroke"]["force_fight_rms_last10pct_N"]
+    assert with_speed < 0.5 * m["feedback_only"]["force_fight_rms_last10pct_N"]
