@@ -35,8 +35,11 @@ def run_cmd(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field: key=value (dotted keys)")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing run folder")] = False,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write PNG figures")] = True,
+    rerun: Annotated[bool, typer.Option("--rerun", help="stream live into a spawned Rerun viewer")] = False,
+    rerun_addr: Annotated[Optional[str], typer.Option("--rerun-addr", help="stream live into a running viewer (rerun+http://HOST:9876/proxy)")] = None,
+    rerun_save: Annotated[Optional[Path], typer.Option("--rerun-save", help="stream into a Rerun recording file (.rrd), headless")] = None,
 ) -> None:
-    """Run a scenario and write one run folder (scenario, parameters, MJCF, signals, metrics, figures)."""
+    """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
     from . import runfolder
     from .scenario import load_scenario
     from .sim import Simulator
@@ -47,17 +50,24 @@ def run_cmd(
         if out is None:
             out = Path("runs") / f"{sc.name}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
         if sc.stages:
-            lines = _run_stages(sc, out, force, figures)
+            lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save)
         else:
             sim = Simulator(sc)
             tmp = runfolder.prepare(out, force)
+            sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name)
             with _progress() as bar:
                 task = bar.add_task(sc.name, total=sc.duration_s)
-                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)))
+                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
             runfolder.write(result, tmp, figures=figures)
             runfolder.commit(tmp, out)
             tmp = None
             lines = [_summary(sc.name, result.metrics)]
+            if result.status == "interrupted":
+                for line in lines:
+                    typer.echo(line)
+                console.print(f"[yellow]interrupted at t = {result.metrics['duration_s']:.3f} s[/]: run folder "
+                              f"{out} kept, status 'interrupted' in metrics.json and log.mcap")
+                raise typer.Exit(errors.EXIT_INTERRUPTED)
     except errors.RigsimError as exc:
         if tmp is not None:
             runfolder.discard(tmp)
@@ -87,23 +97,88 @@ def _summary(name: str, m: dict) -> str:
     return line
 
 
-def _run_stages(sc, out: Path, force: bool, figures: bool) -> list[str]:
-    """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end)."""
+def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str) -> list:
+    from .mcaplog import open_run_log
+
+    sinks = [open_run_log(log_path, sim)]
+    if rerun or rerun_addr or rerun_save:
+        from .viewer import open_recording, sink_for_simulator
+
+        rec = open_recording(rec_name, save=str(rerun_save) if rerun_save else None, addr=rerun_addr, spawn=rerun)
+        sinks.append(sink_for_simulator(sim, rec))
+    return sinks
+
+
+def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_addr=None, rerun_save=None) -> list[str]:
+    """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end).
+    Each stage has its own log.mcap and, when asked, its own Rerun recording (FILE-STAGE.rrd)."""
     from . import runfolder
     from .stages import run_stages
 
     tmp = runfolder.prepare(out, force)
+
+    def sinks_for(i, name, sim):
+        (tmp / name).mkdir(exist_ok=True)
+        save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
+        return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}")
+
     try:
         with _progress() as bar:
             tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
                      for i, st in enumerate(sc.stages)]
-            results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t))
+            results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
+                                 sinks_for=sinks_for)
         runfolder.write_stages(sc, results, tmp, figures=figures)
         runfolder.commit(tmp, out)
     except BaseException:
         runfolder.discard(tmp)
         raise
     return [_summary(r.scenario.name, r.metrics) for _, r in results]
+
+
+@app.command("replay")
+def replay_cmd(
+    log: Annotated[Path, typer.Argument(help="a run's log.mcap (finished, or recovered from a killed run)")],
+    save: Annotated[Optional[Path], typer.Option("--save", help="write a Rerun recording (.rrd) instead of opening a viewer")] = None,
+    addr: Annotated[Optional[str], typer.Option("--addr", help="send to a running viewer (rerun+http://HOST:9876/proxy)")] = None,
+    exaggeration: Annotated[float, typer.Option("--exaggeration", help="factor on the housings' micrometre motions in 3D")] = 1000.0,
+) -> None:
+    """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
+    from .viewer import replay
+
+    if not log.exists():
+        _fail(errors.ScenarioError(f"{log}: no such file"))
+    try:
+        counts = replay(log, save=str(save) if save else None, addr=addr, spawn=not save and not addr,
+                        exaggeration=exaggeration)
+    except ValueError as exc:
+        _fail(errors.ScenarioError(str(exc)))
+    n = max(counts.values()) if counts else 0
+    typer.echo(f"replayed {len(counts)} series, {n} samples each" + (f" -> {save}" if save else ""))
+
+
+@app.command("inspect")
+def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished or cut short (killed run)")]) -> None:
+    """Read a log.mcap (recovering a killed run's up to its last flush): status, channels, sample counts."""
+    from .mcaplog import read_log
+
+    if not log.exists():
+        _fail(errors.ScenarioError(f"{log}: no such file"))
+    d = read_log(log)
+    status = d["metadata"].get("run_status", {}).get("status", "no status record: the run did not finish")
+    typer.echo(f"{log}: {'complete' if d['complete'] else 'INCOMPLETE (read up to the last flushed chunk)'}; "
+               f"status: {status}")
+    meta = d["metadata"].get("rigsim", {})
+    if meta:
+        typer.echo(f"  rigsim {meta.get('version')} (git {meta.get('git_revision', '?')[:12]}), seed {meta.get('seed')}")
+    table = Table("channel", "messages", "first [s]", "last [s]", "fields")
+    for topic, cols in d["topics"].items():
+        t = cols["log_time_ns"] * 1e-9
+        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if len(t) else "-", f"{t[-1]:.4f}" if len(t) else "-",
+                      str(len(cols) - 1))
+    out_console.print(table)
+    if d["attachments"]:
+        typer.echo("  attachments: " + ", ".join(d["attachments"]))
 
 
 @app.command("design")

@@ -74,7 +74,7 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
 
     for name, r in results:
         sub = tmp / name
-        sub.mkdir()
+        sub.mkdir(exist_ok=True)  # may hold the stage's log.mcap already
         write(r, sub, figures=figures)
     (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(scenario.to_dict())))
     if figures:

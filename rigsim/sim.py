@@ -89,6 +89,11 @@ SIGNALS = (
 )
 
 
+TRUTH_SIGNALS = ("truth/mismatch_m", "truth/static_force_fight_N")
+LOG_SIGNALS = SIGNALS + TRUTH_SIGNALS  # the columns the sinks receive
+FLUSH_EVERY_S = 0.25  # simulated time between blocks sent to the sinks (and MCAP flushes)
+
+
 class Simulator:
     """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run`."""
 
@@ -125,8 +130,12 @@ class Simulator:
             self.grnn = build_network(scenario.controllers.grnn, initial_weights_m)
             self.grnn_error_model = cached_error_model(rig, scenario.controllers.grnn.observer_disturbance_m)
 
-    def run(self, progress: Callable[[float, float], None] | None = None) -> RunResult:
-        """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times."""
+    def run(self, progress: Callable[[float, float], None] | None = None, sinks: list | None = None) -> RunResult:
+        """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times.
+
+        ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
+        of simulated time while the run goes on (``write_block``, ``write_weights``) and ``close(status)``
+        when it ends. Ctrl-C ends the run early with status "interrupted"."""
         t_wall0 = time.perf_counter()
         sc, rig, m, d, ids = self.scenario, self.rig, self.model, self.data, self.ids
         dt, ecu_div, rig_div = self.dt, self.ecu_div, self.rig_div
@@ -260,120 +269,135 @@ class Simulator:
         rig_noise = ecu_noise = None
         mj_step = mujoco.mj_step
         status = "completed"
-        for rk in range(self.n_rig):
-            b = rk % NOISE_BLOCK_RIG_TICKS
-            if b == 0:
-                nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk)
-                if noise_on:
-                    rig_noise = (rng_rig.standard_normal((nb, 4)) * rig_sigma).tolist()
-                    ecu_noise = (rng_ecu.standard_normal((nb * ecu_per_rig, 4)) * ecu_sigma).tolist()
-                else:
-                    rig_noise = [[0.0] * 4] * nb
-                    ecu_noise = [[0.0] * 4] * (nb * ecu_per_rig)
-            n_lvdt1, n_lvdt2, n_lc1, n_lc2 = rig_noise[b]
+        sinks = list(sinks or [])
+        flush_rows = max(1, int(round(FLUSH_EVERY_S * sc.log_rate_Hz)))
+        flushed_rows = flushed_w = 0
+        try:
+            for rk in range(self.n_rig):
+                b = rk % NOISE_BLOCK_RIG_TICKS
+                if b == 0:
+                    nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk)
+                    if noise_on:
+                        rig_noise = (rng_rig.standard_normal((nb, 4)) * rig_sigma).tolist()
+                        ecu_noise = (rng_ecu.standard_normal((nb * ecu_per_rig, 4)) * ecu_sigma).tolist()
+                    else:
+                        rig_noise = [[0.0] * 4] * nb
+                        ecu_noise = [[0.0] * 4] * (nb * ecu_per_rig)
+                n_lvdt1, n_lvdt2, n_lc1, n_lc2 = rig_noise[b]
 
-            # ---- rig computer tick: sensors in, position loops, load control
-            x1 = qpos[r1q]
-            x2 = qpos[r2q]
-            lvdt1 = lvdt_g1 * x1 + lvdt_o1 + n_lvdt1
-            lvdt2 = lvdt_g2 * x2 + lvdt_o2 + n_lvdt2
-            if lvdt_res:
-                lvdt1 = round(lvdt1 / lvdt_res) * lvdt_res
-                lvdt2 = round(lvdt2 / lvdt_res) * lvdt_res
-            lat_buf1[lat_idx] = lc_g1 * f1_filt + lc_o1 + n_lc1
-            lat_buf2[lat_idx] = lc_g2 * f2_filt + lc_o2 + n_lc2
-            lat_idx = (lat_idx + 1) % (lat + 1)
-            lc1_seen = lat_buf1[lat_idx]
-            lc2_seen = lat_buf2[lat_idx]
-            ff_ref = ff_ref_list[rk]
-            dF_seen = lc1_seen - lc2_seen
-            if fb is not None:
-                fb_u = fb.tick(ff_ref, dF_seen)
-                fb_int = fb.integral_N_s
-            if ff is not None:
-                ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (lvdt1 + lvdt2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
-                ff_u = ff.correction([ops[k] for k in ff_inputs])
-                ff_est = ff.estimate_m
-            if fb is not None or ff is not None:
-                u_corr = fb_u + ff_u
-                xref1 = ref1_list[rk] + split1 * u_corr
-                xref2 = ref2_list[rk] - split2 * u_corr
+                # ---- rig computer tick: sensors in, position loops, load control
+                x1 = qpos[r1q]
+                x2 = qpos[r2q]
+                lvdt1 = lvdt_g1 * x1 + lvdt_o1 + n_lvdt1
+                lvdt2 = lvdt_g2 * x2 + lvdt_o2 + n_lvdt2
+                if lvdt_res:
+                    lvdt1 = round(lvdt1 / lvdt_res) * lvdt_res
+                    lvdt2 = round(lvdt2 / lvdt_res) * lvdt_res
+                lat_buf1[lat_idx] = lc_g1 * f1_filt + lc_o1 + n_lc1
+                lat_buf2[lat_idx] = lc_g2 * f2_filt + lc_o2 + n_lc2
+                lat_idx = (lat_idx + 1) % (lat + 1)
+                lc1_seen = lat_buf1[lat_idx]
+                lc2_seen = lat_buf2[lat_idx]
+                ff_ref = ff_ref_list[rk]
+                dF_seen = lc1_seen - lc2_seen
+                if fb is not None:
+                    fb_u = fb.tick(ff_ref, dF_seen)
+                    fb_int = fb.integral_N_s
                 if ff is not None:
-                    ff.learn(dF_seen, u_corr)
-                    ff_err = ff.error_N
-                    if rk % w_div == 0:
-                        w_arrays_t.append(rk * t_rig)
-                        w_arrays.append(self.grnn.theta.copy())
-            else:
-                xref1 = ref1_list[rk]
-                xref2 = ref2_list[rk]
-            c1.position_tick(xref1, lvdt1)
-            c2.position_tick(xref2, lvdt2)
-            # load control: demanded moment split over the two cylinders, divided by each moment arm
-            t_h = moment_ref[rk]
-            cmd1 = 0.5 * t_h / act_moment[ma1]
-            cmd2 = 0.5 * t_h / act_moment[ma2]
-            load_f1 += load_alpha * (cmd1 - load_f1)
-            load_f2 += load_alpha * (cmd2 - load_f2)
-            load_f1 = fmax_load if load_f1 > fmax_load else (-fmax_load if load_f1 < -fmax_load else load_f1)
-            load_f2 = fmax_load if load_f2 > fmax_load else (-fmax_load if load_f2 < -fmax_load else load_f2)
-            ctrl[la1] = load_f1
-            ctrl[la2] = load_f2
+                    ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (lvdt1 + lvdt2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
+                    ff_u = ff.correction([ops[k] for k in ff_inputs])
+                    ff_est = ff.estimate_m
+                if fb is not None or ff is not None:
+                    u_corr = fb_u + ff_u
+                    xref1 = ref1_list[rk] + split1 * u_corr
+                    xref2 = ref2_list[rk] - split2 * u_corr
+                    if ff is not None:
+                        ff.learn(dF_seen, u_corr)
+                        ff_err = ff.error_N
+                        if rk % w_div == 0:
+                            w_arrays_t.append(rk * t_rig)
+                            w_arrays.append(self.grnn.theta.copy())
+                else:
+                    xref1 = ref1_list[rk]
+                    xref2 = ref2_list[rk]
+                c1.position_tick(xref1, lvdt1)
+                c2.position_tick(xref2, lvdt2)
+                # load control: demanded moment split over the two cylinders, divided by each moment arm
+                t_h = moment_ref[rk]
+                cmd1 = 0.5 * t_h / act_moment[ma1]
+                cmd2 = 0.5 * t_h / act_moment[ma2]
+                load_f1 += load_alpha * (cmd1 - load_f1)
+                load_f2 += load_alpha * (cmd2 - load_f2)
+                load_f1 = fmax_load if load_f1 > fmax_load else (-fmax_load if load_f1 < -fmax_load else load_f1)
+                load_f2 = fmax_load if load_f2 > fmax_load else (-fmax_load if load_f2 < -fmax_load else load_f2)
+                ctrl[la1] = load_f1
+                ctrl[la2] = load_f2
 
-            for j in range(rig_div):
-                w1 = qvel[m1v]
-                w2 = qvel[m2v]
-                if j % ecu_div == 0:
-                    ns1, ns2, ni1, ni2 = ecu_noise[b * ecu_per_rig + j // ecu_div]
-                    c1.ecu_tick(w1 + ns1, mot1.current_q_A + ni1)
-                    c2.ecu_tick(w2 + ns2, mot2.current_q_A + ni2)
-                torque1 = mot1.step(c1.voltage_q_V, w1)
-                torque2 = mot2.step(c2.voltage_q_V, w2)
-                ctrl[u1] = torque1
-                ctrl[u2] = torque2
-                mj_step(m, d)
-                step += 1
-                # load path forces (compression +), from the compliant links themselves
-                L1 = ten_len[l1t]
-                L2 = ten_len[l2t]
-                f1 = (k1 * (hi1 - L1) if L1 > hi1 else (k1 * (lo1 - L1) if L1 < lo1 else 0.0)) - dmp1 * ten_vel[l1t]
-                f2 = (k2 * (hi2 - L2) if L2 > hi2 else (k2 * (lo2 - L2) if L2 < lo2 else 0.0)) - dmp2 * ten_vel[l2t]
-                f1_filt += lc_alpha * (f1 - f1_filt)
-                f2_filt += lc_alpha * (f2 - f2_filt)
+                for j in range(rig_div):
+                    w1 = qvel[m1v]
+                    w2 = qvel[m2v]
+                    if j % ecu_div == 0:
+                        ns1, ns2, ni1, ni2 = ecu_noise[b * ecu_per_rig + j // ecu_div]
+                        c1.ecu_tick(w1 + ns1, mot1.current_q_A + ni1)
+                        c2.ecu_tick(w2 + ns2, mot2.current_q_A + ni2)
+                    torque1 = mot1.step(c1.voltage_q_V, w1)
+                    torque2 = mot2.step(c2.voltage_q_V, w2)
+                    ctrl[u1] = torque1
+                    ctrl[u2] = torque2
+                    mj_step(m, d)
+                    step += 1
+                    # load path forces (compression +), from the compliant links themselves
+                    L1 = ten_len[l1t]
+                    L2 = ten_len[l2t]
+                    f1 = (k1 * (hi1 - L1) if L1 > hi1 else (k1 * (lo1 - L1) if L1 < lo1 else 0.0)) - dmp1 * ten_vel[l1t]
+                    f2 = (k2 * (hi2 - L2) if L2 > hi2 else (k2 * (lo2 - L2) if L2 < lo2 else 0.0)) - dmp2 * ten_vel[l2t]
+                    f1_filt += lc_alpha * (f1 - f1_filt)
+                    f2_filt += lc_alpha * (f2 - f2_filt)
 
-                if log_countdown == 0:
-                    log_countdown = self.log_div
-                    if row < n_log:
-                        delta = qpos[hq]
-                        x1 = qpos[r1q]
-                        x2 = qpos[r2q]
-                        i1 = mot1.current_q_A
-                        i2 = mot2.current_q_A
-                        buf[row] = (
-                            step * dt, delta, t_h,
-                            load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2],
-                            xref1, x1, lvdt1, qpos[h1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
-                            c1.voltage_q_V, torque1, f1, lc1_seen,
-                            xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
-                            c2.voltage_q_V, torque2, f2, lc2_seen,
-                            f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int, ff_u, ff_est, ff_err,
-                        )
-                        row += 1
-                        if not (abs(x1) < stroke_bound and abs(x2) < stroke_bound):
-                            self._diverged(step * dt, "ema rod position_m", x1 if not abs(x1) < stroke_bound else x2, stroke_bound)
-                        if not (abs(qpos[h1q]) < housing_bound and abs(qpos[h2q]) < housing_bound):
-                            self._diverged(step * dt, "ema housing position_m", max(qpos[h1q], qpos[h2q], key=abs), housing_bound)
-                        if not (abs(i1) < current_bound and abs(i2) < current_bound):
-                            self._diverged(step * dt, "ema motor current_q_A", max(i1, i2, key=abs), current_bound)
-                        if not (abs(f1) < force_bound and abs(f2) < force_bound):
-                            self._diverged(step * dt, "ema force_N", max(f1, f2, key=abs), force_bound)
-                        if not math.isfinite(delta + w1 + w2):
-                            self._diverged(step * dt, "surface/deflection_rad or motor speed", delta + w1 + w2)
-                log_countdown -= 1
-                if step >= self.n_steps:
-                    break
-            if progress is not None and rk % progress_every == 0:
-                progress(step * dt, time.perf_counter() - t_wall0)
+                    if log_countdown == 0:
+                        log_countdown = self.log_div
+                        if row < n_log:
+                            delta = qpos[hq]
+                            x1 = qpos[r1q]
+                            x2 = qpos[r2q]
+                            i1 = mot1.current_q_A
+                            i2 = mot2.current_q_A
+                            buf[row] = (
+                                step * dt, delta, t_h,
+                                load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2],
+                                xref1, x1, lvdt1, qpos[h1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
+                                c1.voltage_q_V, torque1, f1, lc1_seen,
+                                xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
+                                c2.voltage_q_V, torque2, f2, lc2_seen,
+                                f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int, ff_u, ff_est, ff_err,
+                            )
+                            row += 1
+                            if not (abs(x1) < stroke_bound and abs(x2) < stroke_bound):
+                                self._diverged(step * dt, "ema rod position_m", x1 if not abs(x1) < stroke_bound else x2, stroke_bound)
+                            if not (abs(qpos[h1q]) < housing_bound and abs(qpos[h2q]) < housing_bound):
+                                self._diverged(step * dt, "ema housing position_m", max(qpos[h1q], qpos[h2q], key=abs), housing_bound)
+                            if not (abs(i1) < current_bound and abs(i2) < current_bound):
+                                self._diverged(step * dt, "ema motor current_q_A", max(i1, i2, key=abs), current_bound)
+                            if not (abs(f1) < force_bound and abs(f2) < force_bound):
+                                self._diverged(step * dt, "ema force_N", max(f1, f2, key=abs), force_bound)
+                            if not math.isfinite(delta + w1 + w2):
+                                self._diverged(step * dt, "surface/deflection_rad or motor speed", delta + w1 + w2)
+                    log_countdown -= 1
+                    if step >= self.n_steps:
+                        break
+                if progress is not None and rk % progress_every == 0:
+                    progress(step * dt, time.perf_counter() - t_wall0)
+                if sinks and row - flushed_rows >= flush_rows:
+                    flushed_rows, flushed_w = self._emit(sinks, buf, flushed_rows, row, w_arrays_t, w_arrays, flushed_w)
+        except KeyboardInterrupt:
+            status = "interrupted"  # finish the record cleanly; the caller reports the interruption
+        except DivergenceError as exc:
+            for s in sinks:
+                self._emit([s], buf, flushed_rows, row, w_arrays_t, w_arrays, flushed_w)
+                s.close("diverged", {"error": str(exc)})
+            raise
+        if sinks:
+            self._emit(sinks, buf, flushed_rows, row, w_arrays_t, w_arrays, flushed_w)
 
         buf = buf[:row]
         signals = {name: buf[:, k].copy() for k, name in enumerate(SIGNALS)}
@@ -398,7 +422,23 @@ class Simulator:
             from controllers.learning import learning_metrics
 
             metrics.update(learning_metrics(result))
+        for s in sinks:
+            s.close(status, metrics)
         return result
+
+    def _emit(self, sinks, buf, r0, r1, w_t, w, w0):
+        """Send rows r0:r1 (with their ground truth) and the weights logged since w0 to every sink."""
+        if r1 > r0:
+            rows = buf[r0:r1]
+            block = {name: rows[:, k] for k, name in enumerate(SIGNALS)}
+            tr = truth.mismatch_signals(block, self.imperfections, self.builds)
+            full = np.column_stack([rows] + [tr[n] for n in TRUTH_SIGNALS])
+            for s in sinks:
+                s.write_block(rows[:, 0], full)
+        if len(w) > w0:
+            for s in sinks:
+                s.write_weights(np.asarray(w_t[w0:]), np.asarray(w[w0:]))
+        return r1, len(w)
 
     @staticmethod
     def _diverged(t: float, state: str, value: float, bound: float | None = None) -> None:

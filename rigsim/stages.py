@@ -13,19 +13,22 @@ from typing import Callable
 import numpy as np
 
 from .scenario import Scenario
-from .sim import RunResult, run
+from .sim import RunResult, Simulator
 
 
 def run_stages(scenario: Scenario,
-               progress: Callable[[int, str, float, float], None] | None = None) -> list[tuple[str, RunResult]]:
-    """Run every stage in order; ``progress(stage_index, name, sim_time_s, wall_time_s)``."""
+               progress: Callable[[int, str, float, float], None] | None = None,
+               sinks_for: Callable[[int, str, Simulator], list] | None = None) -> list[tuple[str, RunResult]]:
+    """Run every stage in order; ``progress(stage_index, name, sim_time_s, wall_time_s)``;
+    ``sinks_for(stage_index, name, simulator)`` gives each stage's sinks (its MCAP log, a Rerun stream)."""
     results: list[tuple[str, RunResult]] = []
     weights: np.ndarray | None = None
     for i, st in enumerate(scenario.stages):
         sc = scenario.stage_scenario(i)
         init = weights if (st.weights == "previous" and sc.controllers.grnn.enabled) else None
         cb = (lambda t, w, i=i, n=st.name: progress(i, n, t, w)) if progress is not None else None
-        r = run(sc, progress=cb, initial_weights_m=init)
+        sim = Simulator(sc, initial_weights_m=init)
+        r = sim.run(cb, sinks=sinks_for(i, st.name, sim) if sinks_for is not None else None)
         if r.grnn is not None:
             weights = r.grnn.theta.copy()
         results.append((st.name, r))

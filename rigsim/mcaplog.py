@@ -1,0 +1,246 @@
+"""The MCAP record of a run (``log.mcap``): every signal, the GRNN weights, metadata, the MJCF.
+
+Encoding: **protobuf**. Rerun's MCAP importer and Foxglove both decode protobuf into structured
+fields (Rerun has no JSON decoder: JSON channels arrive there as opaque blobs), the files are smaller,
+and it is faster to write. The schemas are built at run time (no protoc step) and stored in the file
+as a FileDescriptorSet, so any reader decodes them without rigsim.
+
+Channels: one per signal group, named by the first part of the signal name (``/ema1``, ``/ema2``,
+``/surface``, ``/force_fight``, ``/feedback``, ``/feedforward``, ``/truth``; a controller that is
+off has no channel), one message per log sample, fields named by the rest of the signal name with ``/`` -> ``_`` (``ema1/rod/position_m`` ->
+``/ema1`` field ``rod_position_m``); ``/grnn/weights`` at the weights' log rate. Log time: simulated
+time in ns. The hot path writes the protobuf wire format of all-double messages directly (a tag
+byte and 8 little-endian bytes per field, packed for a whole block with numpy); a test decodes it
+with the protobuf library from the file's own schema.
+
+Metadata records ``rigsim`` (version, git revision, seed, resolved scenario and parameters as TOML),
+``ground_truth`` (the injected imperfections) and, last, ``run_status`` (completed / interrupted /
+diverged, the metrics). Attachment ``model.xml``: the MJCF simulated.
+
+Crash safety: the writer flushes (closes a chunk and flushes the stream) after every block of
+samples the simulator sends, ``rigsim.sim.FLUSH_EVERY_S`` (0.25 s) of simulated time; a run killed with SIGKILL loses at most the last
+block. :func:`read_log` reads finished and unfinished files alike (``rigsim inspect``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.writer import CompressionType, Writer
+
+PACKAGE = "rigsim"
+_F = descriptor_pb2.FieldDescriptorProto
+
+
+def channel_of(signal: str) -> tuple[str, str]:
+    """('/ema1', 'rod_position_m') for 'ema1/rod/position_m'."""
+    head, _, rest = signal.partition("/")
+    return "/" + head, rest.replace("/", "_")
+
+
+def _message_name(topic: str) -> str:
+    base = topic.strip("/").rstrip("0123456789")  # ema1, ema2 share the Ema schema
+    return "".join(p.capitalize() for p in base.replace("/", "_").split("_"))
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class McapLog:
+    """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_weights`,
+    :meth:`close` (status)."""
+
+    def __init__(self, path: Path, signal_names: list[str], metadata: dict[str, dict[str, str]],
+                 attachments: dict[str, str] | None = None, n_weights: int = 0, skip_topics: tuple = ()):
+        self.path = Path(path)
+        self._f = open(self.path, "wb")
+        self.writer = Writer(self._f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        from . import __version__
+
+        self.writer.start(profile="", library=f"rigsim {__version__}")
+        groups: dict[str, list[tuple[int, str]]] = {}
+        for k, name in enumerate(signal_names):
+            if name == "time_s":
+                continue
+            topic, field = channel_of(name)
+            if topic not in skip_topics:
+                groups.setdefault(topic, []).append((k, field))
+        fdp = descriptor_pb2.FileDescriptorProto(name="rigsim_log.proto", package=PACKAGE, syntax="proto3")
+        seen: dict[str, list[str]] = {}
+        for topic, cols in groups.items():
+            mname = _message_name(topic)
+            fields = [f for _, f in cols]
+            if mname in seen:
+                if seen[mname] != fields:
+                    raise RuntimeError(f"channels sharing schema {mname} differ in fields")
+                continue
+            seen[mname] = fields
+            msg = fdp.message_type.add(name=mname)
+            for i, f in enumerate(fields):
+                msg.field.add(name=f, number=i + 1, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
+        if n_weights:
+            msg = fdp.message_type.add(name="GrnnWeights")
+            msg.field.add(name="weights_m", number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
+        fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
+        schema_ids = {m: self.writer.register_schema(f"{PACKAGE}.{m}", "protobuf", fds) for m in seen}
+        self._channels = []
+        for topic, cols in groups.items():
+            cid = self.writer.register_channel(topic, "protobuf", schema_ids[_message_name(topic)])
+            idx = np.array([k for k, _ in cols])
+            # wire format of each field: tag byte (field number << 3 | 1 = 64-bit), 8 bytes LE double
+            dt = np.dtype([(f"{x}{i}", "u1" if x == "t" else "<f8") for i in range(len(cols)) for x in "tv"])
+            tags = [((i + 1) << 3) | 1 for i in range(len(cols))]
+            self._channels.append((cid, idx, dt, tags))
+        self._weights_channel = None
+        if n_weights:
+            wsid = self.writer.register_schema(f"{PACKAGE}.GrnnWeights", "protobuf", fds)
+            self._weights_channel = self.writer.register_channel("/grnn/weights", "protobuf", wsid)
+            pool = descriptor_pool.DescriptorPool()
+            pool.Add(fdp)
+            self._Weights = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.GrnnWeights"))
+        for name, data in metadata.items():
+            self.writer.add_metadata(name, data)
+        for name, text in (attachments or {}).items():
+            self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
+                                       text.encode())
+        self.messages = 0
+        self.writer.flush()
+
+    def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
+        """Rows of the signal table (n x n_signals, the order given at construction), then flush."""
+        if not len(rows):
+            return
+        t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64).tolist()
+        add = self.writer.add_message
+        for cid, idx, dt, tags in self._channels:
+            a = np.empty(len(rows), dtype=dt)
+            for i, k in enumerate(idx):
+                a[f"t{i}"] = tags[i]
+                a[f"v{i}"] = rows[:, k]
+            blob, sz = a.tobytes(), dt.itemsize
+            for j, t in enumerate(t_ns):
+                add(cid, t, blob[j * sz:(j + 1) * sz], t)
+        self.messages += len(rows) * len(self._channels)
+        self.writer.flush()
+
+    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
+        if self._weights_channel is None or not len(weights):
+            return
+        for t, w in zip(np.asarray(time_s), np.asarray(weights)):
+            tn = int(round(float(t) * 1e9))
+            self.writer.add_message(self._weights_channel, tn, self._Weights(weights_m=w.tolist()).SerializeToString(), tn)
+        self.messages += len(weights)
+
+    def close(self, status: str, extra: dict | None = None) -> None:
+        data = {"status": status}
+        if extra:
+            data["metrics"] = json.dumps(extra, sort_keys=True, default=str)
+        self.writer.add_metadata("run_status", data)
+        self.writer.finish()
+        self._f.close()
+
+    def abort(self) -> None:
+        """Close the file without a summary (it stays readable up to the last flush)."""
+        try:
+            self._f.close()
+        except OSError:
+            pass
+
+
+def _truncation_errors() -> tuple:
+    import struct
+
+    from mcap.exceptions import McapError
+    errs = [McapError, EOFError, struct.error]
+    try:
+        import zstandard
+
+        errs.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errs)
+
+
+_TRUNCATION_ERRORS = _truncation_errors()
+
+
+def read_log(path: str | Path) -> dict:
+    """Everything in a log, decoded with the file's own protobuf schemas; works on unfinished files.
+
+    Returns {"topics": {topic: {"log_time_ns": array, field: array, ...}}, "metadata": {...},
+    "attachments": {name: bytes}, "complete": bool}.
+    """
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, channels, classes = {}, {}, {}
+    data: dict[str, dict[str, list]] = {}
+    metadata, attachments = {}, {}
+    complete = False
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for record in reader.records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    ch = channels[record.channel_id]
+                    if ch.id not in classes:
+                        sch = schemas[ch.schema_id]
+                        fds = descriptor_pb2.FileDescriptorSet.FromString(sch.data)
+                        pool = descriptor_pool.DescriptorPool()
+                        for fd in fds.file:
+                            pool.Add(fd)
+                        classes[ch.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(sch.name))
+                    msg = classes[ch.id].FromString(record.data)
+                    cols = data.setdefault(ch.topic, {"log_time_ns": []})
+                    cols["log_time_ns"].append(record.log_time)
+                    for fd in msg.DESCRIPTOR.fields:
+                        v = getattr(msg, fd.name)
+                        cols.setdefault(fd.name, []).append(list(v) if fd.is_repeated else v)
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    attachments[record.name] = bytes(record.data)
+            complete = True
+        except _TRUNCATION_ERRORS:  # a killed writer: keep every complete record before the cut
+            pass
+    topics = {t: {k: np.asarray(v) for k, v in cols.items()} for t, cols in data.items()}
+    return {"topics": topics, "metadata": metadata, "attachments": attachments,
+            "complete": complete and "run_status" in metadata}
+
+
+def open_run_log(path: Path, sim) -> McapLog:
+    """The log of a :class:`rigsim.sim.Simulator`'s run, with its metadata and MJCF attached."""
+    import tomli_w
+
+    from . import __version__
+    from .runfolder import _clean
+    from .sim import LOG_SIGNALS
+
+    sc = sim.scenario
+    meta = {
+        "rigsim": {"version": __version__, "git_revision": git_revision(), "seed": str(sc.seed),
+                   "scenario_toml": tomli_w.dumps(_clean(sc.to_dict())),
+                   "rig_toml": tomli_w.dumps(_clean(sim.rig.model_dump(mode="json"))),
+                   "log_rate_Hz": repr(sc.log_rate_Hz)},
+        "ground_truth": {e: json.dumps(sim.imperfections[e].model_dump(mode="json"), sort_keys=True)
+                         for e in sim.imperfections},
+    }
+    n_w = sim.grnn.n_neurons if sim.grnn is not None else 0
+    # a controller that is off would only log zeros
+    skip = tuple(t for t, on in (("/feedback", sc.controllers.feedback.enabled),
+                                 ("/feedforward", sc.controllers.grnn.enabled)) if not on)
+    return McapLog(path, list(LOG_SIGNALS), meta, {"model.xml": sim.spec.to_xml()}, n_weights=n_w, skip_topics=skip)

@@ -1,0 +1,306 @@
+"""Rerun: live streaming of a run, and replay of a logged one (``rigsim replay RUN/log.mcap``).
+
+What is sent (timeline ``sim_time``, simulated seconds; everything in blocks with ``send_columns``):
+
+- ``/rig``: a 3D view built from the MJCF geometry (boxes, cylinders, capsules of every geom), each
+  body posed by MuJoCo's own kinematics from the logged joint positions at ``FRAME_RATE_HZ``. The
+  housings move micrometres on their attachment springs: their displacement is drawn multiplied by
+  ``exaggeration`` (default ``HOUSING_EXAGGERATION``); rods and surface move as simulated. The load in
+  each surface link is an arrow at the rod end along the actuator axis, ``ARROW_M_PER_N`` long per
+  newton, red in compression, blue in tension.
+- ``/series/<signal>``: every logged signal as a time series (positions, speeds, currents, voltages,
+  load-cell and true forces, force fight, references, corrections, true mismatch).
+- ``/grnn/weights/<i>``: the GRNN weights; ``/grnn/surface``: the identified mismatch surface over
+  (force, stroke) as a line grid, at each weights sample, beside the true one (static).
+- A default blueprint arranging them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+HOUSING_EXAGGERATION = 1000.0
+FRAME_RATE_HZ = 30.0
+ARROW_M_PER_N = 1.0e-5  # 0.1 m per 10 kN
+SURFACE_BOX_M = (0.4, 0.3, 0.2)  # the (force, stroke, mismatch) surface drawn in a box of this size
+SURFACE_GRID = (25, 17)
+
+
+def _quat_xyzw(q_wxyz) -> np.ndarray:
+    q = np.asarray(q_wxyz, float)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+class RerunSink:
+    """A sink of :meth:`rigsim.sim.Simulator.run` (and of :func:`replay`) writing into a Rerun recording."""
+
+    def __init__(self, rec, model_xml: str, signal_names: list[str], exaggeration: float = HOUSING_EXAGGERATION,
+                 grnn=None, truth_fn=None, force_range_N: float = 12000.0, stroke_range_m: float = 0.05):
+        import rerun as rr
+
+        self.rr, self.rec = rr, rec
+        self.names = list(signal_names)
+        self.col = {n: k for k, n in enumerate(self.names)}
+        self.exaggeration = exaggeration
+        self.model = mujoco.MjModel.from_xml_string(model_xml)
+        self.data = mujoco.MjData(self.model)
+        self.grnn = grnn
+        self._last_frame_t = -math.inf
+        m = self.model
+        rec.log("/rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody)]
+        for g in range(m.ngeom):
+            self._log_geom(g)
+        jq = lambda name: int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])  # noqa: E731
+        self.q = {"hinge": jq("surface_hinge")}
+        for e in ("ema1", "ema2"):
+            self.q[e] = (jq(f"{e}_housing_slide"), jq(f"{e}_motor"), jq(f"{e}_rod_slide"))
+        self.rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{e}_rod_end") for e in ("ema1", "ema2")}
+        self.rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{e}_rod") for e in ("ema1", "ema2")}
+        # the drivetrain coefficient of the gearbox tendon (rod metres per motor radian), to turn the rotors
+        self.ratio = 1.0
+        t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, "ema1_gearbox")
+        if t >= 0:
+            adr = int(m.tendon_adr[t])
+            self.ratio = abs(float(m.wrap_prm[adr]))
+        if grnn is not None and truth_fn is not None:
+            self._surface_scale = (force_range_N, stroke_range_m)
+            self._log_surface("/grnn/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)
+
+    # ------------------------------------------------------------ geometry
+    def _log_geom(self, g: int) -> None:
+        rr, m = self.rr, self.model
+        body = self.bodies[int(m.geom_bodyid[g])]
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+        size, rgba = m.geom_size[g], (np.asarray(m.geom_rgba[g]) * 255).astype(np.uint8)
+        kind = m.geom_type[g]
+        path = f"/rig/{body}/{name}"
+        pose = rr.Transform3D(translation=m.geom_pos[g], quaternion=_quat_xyzw(m.geom_quat[g]))
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            shape = rr.Boxes3D(half_sizes=[size], colors=[rgba])
+        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
+        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            shape = rr.Capsules3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
+        elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+            shape = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[rgba])
+        else:
+            return
+        self.rec.log(path, pose, static=True)
+        self.rec.log(path, shape, static=True)
+
+    # ------------------------------------------------------------ sink interface
+    def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
+        rr, rec = self.rr, self.rec
+        t = np.asarray(time_s, float)
+        if not len(t):
+            return
+        idx = [rr.TimeColumn("sim_time", duration=t)]
+        for k, name in enumerate(self.names):
+            if name == "time_s":
+                continue
+            rec.send_columns(f"/series/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=rows[:, k]))
+        # 3D frames at the frame rate
+        frames = []
+        for j, tj in enumerate(t):
+            if tj - self._last_frame_t >= 1.0 / FRAME_RATE_HZ - 1e-9:
+                frames.append(j)
+                self._last_frame_t = tj
+        if frames:
+            self._send_frames(t[frames], rows[frames])
+
+    def _send_frames(self, t: np.ndarray, rows: np.ndarray) -> None:
+        rr, rec, m, d, c = self.rr, self.rec, self.model, self.data, self.col
+        nb = m.nbody
+        pos = np.zeros((len(t), nb, 3))
+        quat = np.zeros((len(t), nb, 4))
+        arrows = {e: (np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.zeros((len(t), 3), np.uint8)) for e in ("ema1", "ema2")}
+        for j in range(len(t)):
+            d.qpos[:] = 0.0
+            d.qpos[self.q["hinge"]] = rows[j, c["surface/deflection_rad"]]
+            for e in ("ema1", "ema2"):
+                qh, qm, qr = self.q[e]
+                x_rod = rows[j, c[f"{e}/rod/position_m"]]
+                d.qpos[qh] = self.exaggeration * rows[j, c[f"{e}/housing/position_m"]]
+                d.qpos[qr] = x_rod
+                d.qpos[qm] = x_rod / self.ratio
+            mujoco.mj_kinematics(m, d)
+            pos[j], quat[j] = d.xpos, d.xquat
+            for e in ("ema1", "ema2"):
+                f = rows[j, c[f"{e}/force_N"]]
+                axis = d.xmat[self.rod_body[e]].reshape(3, 3)[:, 0]
+                o, v, col = arrows[e]
+                o[j] = d.site_xpos[self.rod_end[e]]
+                v[j] = -axis * f * ARROW_M_PER_N  # compression pushes the rod back into its housing
+                col[j] = (220, 50, 40) if f > 0 else (40, 90, 220)
+        idx = [rr.TimeColumn("sim_time", duration=t)]
+        for b in range(1, nb):
+            rec.send_columns(f"/rig/{self.bodies[b]}", indexes=idx,
+                             columns=rr.Transform3D.columns(translation=pos[:, b], quaternion=_quat_xyzw(quat[:, b])))
+        for e, (o, v, col) in arrows.items():
+            rec.send_columns(f"/rig/forces/{e}", indexes=idx,
+                             columns=rr.Arrows3D.columns(origins=o, vectors=v, colors=col))
+
+    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
+        rr, rec = self.rr, self.rec
+        t = np.asarray(time_s, float)
+        W = np.asarray(weights, float)
+        if not len(t):
+            return
+        idx = [rr.TimeColumn("sim_time", duration=t)]
+        for i in range(W.shape[1]):
+            rec.send_columns(f"/grnn/weights/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
+        if self.grnn is not None and hasattr(self, "_surface_scale") and W.shape[1] == self.grnn.n_neurons:
+            rec.set_time("sim_time", duration=float(t[-1]))
+            self._log_surface("/grnn/surface/identified", lambda x, f: self._net_output(W[-1], x, f), [40, 160, 90])
+
+    def _net_output(self, theta, stroke, force):
+        net = self.grnn
+        pts = np.zeros(stroke.shape + (len(net.inputs),))
+        for k, inp in enumerate(net.inputs):
+            if inp.name == "force":
+                pts[..., k] = force
+            elif inp.name == "stroke":
+                pts[..., k] = stroke
+        return net.output(pts, theta)
+
+    def _log_surface(self, path, fn, color, static=False):
+        """A (force, stroke) -> mismatch surface as a line grid in a box of SURFACE_BOX_M, 100 µm full scale."""
+        F_r, x_r = self._surface_scale
+        F = np.linspace(-F_r, F_r, SURFACE_GRID[0])
+        X = np.linspace(-0.8 * x_r, 0.8 * x_r, SURFACE_GRID[1])
+        FF, XX = np.meshgrid(F, X)
+        Z = fn(XX, FF)
+        bx, by, bz = SURFACE_BOX_M
+        P = np.stack([FF / F_r * bx / 2, XX / x_r * by / 2, Z / 100e-6 * bz / 2], axis=-1)
+        strips = [P[i] for i in range(P.shape[0])] + [P[:, j] for j in range(P.shape[1])]
+        self.rec.log(path, self.rr.LineStrips3D(strips, colors=[color]), static=static)
+
+    def close(self, status: str, metrics: dict | None = None) -> None:
+        import json
+
+        text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
+        self.rec.log("/run/status", self.rr.TextDocument(text), static=True)
+        self.rec.flush()
+
+
+def blueprint(with_grnn: bool):
+    import rerun.blueprint as rrb
+
+    series = [
+        rrb.TimeSeriesView(name="force fight", contents=["/series/force_fight/**"]),
+        rrb.TimeSeriesView(name="actuator forces", contents=["/series/ema1/force_N", "/series/ema2/force_N",
+                                                             "/series/ema1/load_cell/force_N", "/series/ema2/load_cell/force_N"]),
+        rrb.TimeSeriesView(name="rod positions", contents=["/series/ema1/rod/position_m", "/series/ema2/rod/position_m",
+                                                           "/series/ema1/position_ref_m", "/series/ema2/position_ref_m"]),
+        rrb.TimeSeriesView(name="motor currents", contents=["/series/ema1/motor/current_q_A", "/series/ema2/motor/current_q_A"]),
+        rrb.TimeSeriesView(name="corrections vs true mismatch",
+                           contents=["/series/feedback/correction_m", "/series/feedforward/correction_m",
+                                     "/series/feedforward/identified_mismatch_m", "/series/truth/mismatch_m"]),
+    ]
+    left = [rrb.Spatial3DView(name=f"rig (housing motion x{HOUSING_EXAGGERATION:g})", origin="/rig")]
+    if with_grnn:
+        series.append(rrb.TimeSeriesView(name="GRNN weights", origin="/grnn/weights"))
+        left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)", origin="/grnn/surface"))
+    left.append(rrb.TextDocumentView(origin="/run/status", name="run"))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*series), column_shares=[2, 3]),
+                         collapse_panels=False)
+
+
+def open_recording(name: str, save: str | None = None, addr: str | None = None, spawn: bool = False):
+    """A Rerun recording stream to a file (headless), a running viewer at ``addr``, or a spawned viewer."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("rigsim-" + "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in name))
+    if save:
+        rec.save(save)
+    elif addr:
+        rec.connect_grpc(addr)
+    elif spawn:
+        rec.spawn()
+    return rec
+
+
+def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> RerunSink:
+    from . import truth
+    from .sim import LOG_SIGNALS
+
+    truth_fn = None
+    if sim.grnn is not None:
+        imps = sim.imperfections
+        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds)  # noqa: E731
+    rng = _ranges(sim.grnn)
+    sink = RerunSink(rec, sim.spec.to_xml(), list(LOG_SIGNALS), exaggeration, grnn=sim.grnn, truth_fn=truth_fn, **rng)
+    rec.send_blueprint(blueprint(sim.grnn is not None))
+    return sink
+
+
+def _ranges(net) -> dict:
+    out = {}
+    if net is not None:
+        for inp in net.inputs:
+            if inp.name == "force":
+                out["force_range_N"] = inp.range
+            elif inp.name == "stroke":
+                out["stroke_range_m"] = inp.range
+    return out
+
+
+def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bool = True,
+           exaggeration: float = HOUSING_EXAGGERATION, block_s: float = 5.0) -> dict:
+    """Send a logged run (``log.mcap``) to Rerun; returns {entity path: samples sent} of the series."""
+    import tomllib
+
+    from .errors import RigsimError
+    from .mcaplog import channel_of, read_log
+    from .scenario import scenario_from_dict
+    from .sim import LOG_SIGNALS, Simulator
+
+    log = read_log(log_path)
+    if "model.xml" not in log["attachments"] or "/ema1" not in log["topics"]:
+        raise ValueError(f"{log_path}: not a rigsim log (no model.xml attachment or /ema1 channel)")
+    topics = log["topics"]
+    n = min(len(topics[t]["log_time_ns"]) for t in topics if t != "/grnn/weights")
+    t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
+    names = [nm for nm in LOG_SIGNALS if nm == "time_s" or (channel_of(nm)[0] in topics
+                                                            and channel_of(nm)[1] in topics[channel_of(nm)[0]])]
+    rows = np.column_stack([t if nm == "time_s" else topics[channel_of(nm)[0]][channel_of(nm)[1]][:n] for nm in names])
+    # the GRNN and the truth, from the resolved scenario stored in the log
+    grnn, truth_fn, imps_builds = None, None, None
+    meta = log["metadata"].get("rigsim", {})
+    if "scenario_toml" in meta:
+        try:
+            sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
+            if sc.controllers.grnn.enabled and "/grnn/weights" in topics:
+                sim = Simulator(sc)
+                grnn = sim.grnn
+                imps_builds = (sim.imperfections, sim.builds)
+        except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
+            grnn = None
+    if imps_builds is not None:
+        from . import truth
+
+        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1])  # noqa: E731
+    name = str(log_path)
+    rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr)
+    rec.send_blueprint(blueprint(grnn is not None))
+    sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, grnn=grnn,
+                     truth_fn=truth_fn, **_ranges(grnn))
+    step = max(1, int(block_s / max(t[1] - t[0], 1e-9))) if n > 1 else 1
+    for a in range(0, n, step):
+        sink.write_block(t[a:a + step], rows[a:a + step])
+    if "/grnn/weights" in topics:
+        wt = topics["/grnn/weights"]["log_time_ns"] * 1e-9
+        W = np.asarray(topics["/grnn/weights"]["weights_m"], float)
+        for a in range(0, len(wt), 50):
+            sink.write_weights(wt[a:a + 50], W[a:a + 50])
+    status = log["metadata"].get("run_status", {}).get("status", "incomplete (recovered)")
+    sink.close(status)
+    counts = {f"/series/{nm}": n for nm in names if nm != "time_s"}
+    if "/grnn/weights" in topics:
+        counts.update({f"/grnn/weights/{i:02d}": len(topics["/grnn/weights"]["log_time_ns"])
+                       for i in range(np.asarray(topics["/grnn/weights"]["weights_m"]).shape[1])})
+    return counts

@@ -1,0 +1,171 @@
+"""MCAP logging and Rerun: what a run writes reads back exactly, survives SIGKILL and Ctrl-C, and replays."""
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from rigsim import load_scenario, run
+from rigsim.mcaplog import channel_of, read_log
+from rigsim.sim import FLUSH_EVERY_S, LOG_SIGNALS
+
+REPO = Path(__file__).resolve().parent.parent
+RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+
+
+@pytest.fixture(scope="module")
+def logged_run(tmp_path_factory):
+    """A short run with feedback and GRNN on, through the CLI, with its log and an in-memory twin."""
+    from conftest import run_cli
+
+    out = tmp_path_factory.mktemp("log") / "run"
+    sets = ["duration_s=0.6", "stages=[]"]
+    res = run_cli("run", "learning_trajectory", "--out", str(out), "--no-figures",
+                  *[a for s in sets for a in ("--set", s)])
+    assert res.returncode == 0, res.stderr
+    twin = run(load_scenario("learning_trajectory", sets))  # deterministic: the same numbers
+    return out, twin
+
+
+def test_mcap_reads_back_with_the_official_reader(logged_run):
+    out, twin = logged_run
+    sc = twin.scenario
+    counts, first = {}, {}
+    with open(out / "log.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            first.setdefault(channel.topic, decoded)
+        summary = reader.get_summary()
+    expected_topics = {channel_of(n)[0] for n in LOG_SIGNALS if n != "time_s"} | {"/grnn/weights"}
+    assert set(counts) == expected_topics
+    n = round(sc.duration_s * sc.log_rate_Hz)
+    for topic, c in counts.items():
+        if topic == "/grnn/weights":
+            assert c == pytest.approx(sc.duration_s * sc.controllers.grnn.weights_log_rate_Hz, abs=1)
+        else:
+            assert c == n, topic
+    assert first["/ema1"].rod_position_m == twin.signals["ema1/rod/position_m"][0]
+    assert summary.statistics.message_count == sum(counts.values())
+
+
+def test_mcap_values_equal_the_in_memory_signals(logged_run):
+    out, twin = logged_run
+    d = read_log(out / "log.mcap")
+    assert d["complete"] and d["metadata"]["run_status"]["status"] == "completed"
+    for name in LOG_SIGNALS:
+        if name == "time_s":
+            got = d["topics"]["/ema1"]["log_time_ns"] * 1e-9
+            assert np.allclose(got, twin.signals["time_s"], atol=1e-9)
+            continue
+        topic, field = channel_of(name)
+        assert np.array_equal(d["topics"][topic][field], twin.signals[name]), name
+    W = np.asarray(d["topics"]["/grnn/weights"]["weights_m"])
+    assert np.array_equal(W, twin.arrays["grnn/weights_m"])
+
+
+def test_mcap_metadata_and_attachment(logged_run):
+    out, twin = logged_run
+    d = read_log(out / "log.mcap")
+    meta = d["metadata"]["rigsim"]
+    assert meta["version"] and meta["seed"] == str(twin.scenario.seed)
+    assert tomllib.loads(meta["scenario_toml"])["name"] == "learning_trajectory"
+    assert tomllib.loads(meta["rig_toml"])["surface"]["lever_arm_m"] == twin.rig.surface.lever_arm_m
+    assert '"surface_clearance_m": 5e-05' in d["metadata"]["ground_truth"]["ema1"]
+    assert d["attachments"]["model.xml"].decode() == (out / "model.xml").read_text()
+
+
+def _start_run(out: Path, duration: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--out", str(out),
+                             "--no-figures", "--set", f"duration_s={duration}"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_log(parent: Path, min_bytes: int = 200_000, timeout: float = 120.0) -> Path:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        logs = list(parent.glob(".*partial*/log.mcap"))
+        if logs and logs[0].stat().st_size > min_bytes:
+            return logs[0]
+        time.sleep(0.2)
+    raise AssertionError("no log grew")
+
+
+def test_a_killed_run_keeps_its_log_up_to_the_last_flush(tmp_path, cli):
+    proc = _start_run(tmp_path / "k", 60.0)
+    log = _wait_for_log(tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    d = read_log(log)
+    assert not d["complete"]
+    n = len(d["topics"]["/ema1"]["log_time_ns"])
+    block = round(FLUSH_EVERY_S * 1000.0)
+    assert n >= block and n % block == 0  # whole flushed blocks, nothing torn
+    # the data is the run's own: a fresh run of the same scenario gives the same first rows
+    twin = run(load_scenario("uncompensated", [f"duration_s={n / 1000.0 + 0.01}"]))
+    assert np.array_equal(d["topics"]["/ema1"]["force_N"], twin.signals["ema1/force_N"][:n])
+    res = cli("inspect", str(log))
+    assert res.returncode == 0 and "INCOMPLETE" in res.stdout
+
+
+@pytest.mark.skipif(os.name != "posix", reason="SIGINT to a child process")
+def test_ctrl_c_finishes_the_log_and_marks_the_run_interrupted(tmp_path):
+    out = tmp_path / "i"
+    proc = _start_run(out, 60.0)
+    _wait_for_log(tmp_path)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    d = read_log(out / "log.mcap")
+    assert d["complete"] and d["metadata"]["run_status"]["status"] == "interrupted"
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "interrupted" and 0 < m["duration_s"] < 60.0
+
+
+def _rrd_rows(path: Path) -> dict[str, int]:
+    """Rows per entity path of the Scalars columns, from `rerun rrd print`."""
+    out = subprocess.run([RERUN, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120).stdout
+    rows: dict[str, int] = {}
+    for m in re.finditer(r"with (\d+) rows .*? - (\S+) - data columns: \[([^\]]*)\]", out):
+        if "Scalars:scalars" in m.group(3):
+            rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
+    return rows
+
+
+def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
+    out, twin = logged_run
+    rrd = tmp_path / "replay.rrd"
+    res = cli("replay", str(out / "log.mcap"), "--save", str(rrd))
+    assert res.returncode == 0, res.stderr
+    assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
+    rows = _rrd_rows(rrd)
+    d = read_log(out / "log.mcap")
+    for name in LOG_SIGNALS:
+        if name == "time_s":
+            continue
+        topic, field = channel_of(name)
+        assert rows.get(f"/series/{name}") == len(d["topics"][topic][field]), name
+    n_w = np.asarray(d["topics"]["/grnn/weights"]["weights_m"]).shape
+    assert rows.get("/grnn/weights/00") == n_w[0] and f"/grnn/weights/{n_w[1] - 1:02d}" in rows
+
+
+def test_live_stream_to_a_recording_file(cli, tmp_path):
+    rrd = tmp_path / "live.rrd"
+    res = cli("run", "chirp", "--set", "duration_s=0.3", "--out", str(tmp_path / "c"), "--no-figures",
+              "--rerun-save", str(rrd))
+    assert res.returncode == 0, res.stderr
+    assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
+    rows = _rrd_rows(rrd)
+    assert rows["/series/force_fight/true_N"] == 300
