@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import sys
+import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -134,6 +135,51 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
         runfolder.discard(tmp)
         raise
     return [_summary(r.scenario.name, r.metrics) for _, r in results]
+
+
+@app.command("sweep")
+def sweep_cmd(
+    sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)")],
+    out: Annotated[Path, typer.Option("--out", help="sweep folder; re-running into it resumes")],
+    workers: Annotated[Optional[int], typer.Option("--workers", help="parallel points (default: one per core)")] = None,
+    engine: Annotated[str, typer.Option("--engine", help="local (worker processes) or ray")] = "local",
+    address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="summary figures of the table")] = True,
+) -> None:
+    """Run every point of a sweep headless and write one table (results.csv, results.parquet)."""
+    from .sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
+
+    if engine not in ("local", "ray"):
+        _fail(errors.ScenarioError(f"--engine {engine!r}: expected local or ray"))
+    try:
+        sw = load_sweep(sweep, set_ or [])
+        runner = SweepRunner(sw, out)
+        executor = LocalExecutor(workers) if engine == "local" else RayExecutor(address, workers)
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                      TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task(sw.spec.name, total=len(sw), info="")
+
+            def progress(st):
+                elapsed = time.perf_counter() - st["t0"]
+                ran = st["done"] - st["skipped"]
+                eta = elapsed / ran * st["remaining"] if ran else float("nan")
+                bar.update(task, completed=st["done"], info=f"done {st['done']}, failed {st['failed']}, "
+                           f"remaining {st['remaining']}, ~{eta:.0f} s left")
+
+            bar.update(task, completed=0)
+            rows = runner.run(executor, progress=progress)
+        if figures:
+            runner.write_figures(rows)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        console.print(f"[yellow]interrupted[/]: finished points are kept in {out}; run the same command to resume")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    failed = [r for r in rows if r["status"] != "completed"]
+    typer.echo(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed -> {out / 'results.csv'}")
+    for r in failed:
+        typer.echo(f"  point {r['point']}: {r['status']}: {r['error']}")
 
 
 @app.command("replay")

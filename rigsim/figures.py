@@ -131,3 +131,44 @@ def write_all(result: RunResult, folder: Path) -> list[Path]:
 
         paths.append(frequency_response_figure(result, result.analysis, folder / "frequency_response.png"))
     return paths
+
+
+def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path) -> list[Path]:
+    """Each metric against each varied parameter (failed points marked), and a heat map per metric
+    when the sweep is a two-parameter grid."""
+    paths = []
+    ok = [r for r in rows if r["status"] == "completed"]
+    bad = [r for r in rows if r["status"] != "completed"]
+    for m in metrics:
+        fig, axes = plt.subplots(1, len(varied), figsize=(4.5 * len(varied), 3.8), squeeze=False)
+        for ax, k in zip(axes[0], varied):
+            xs = [r[k] for r in ok if isinstance(r[k], (int, float))]
+            ys = [r[m] for r in ok if isinstance(r[k], (int, float))]
+            ax.plot(xs, ys, "o", ms=4)
+            for r in bad:
+                if isinstance(r[k], (int, float)):
+                    ax.axvline(r[k], color="r", alpha=0.3, lw=0.8)
+            ax.set_xlabel(k)
+            ax.set_ylabel(m)
+            ax.grid(True, alpha=0.3)
+        if bad:
+            axes[0][0].set_title(f"{len(bad)} failed point(s): red lines", fontsize=8, color="r")
+        paths.append(_save(fig, folder / f"summary_{m}.png"))
+    if len(grid) == 2:
+        (k1, v1), (k2, v2) = grid.items()
+        for m in metrics:
+            Z = np.full((len(v2), len(v1)), np.nan)
+            for r in ok:
+                if r[k1] in v1 and r[k2] in v2:
+                    Z[v2.index(r[k2]), v1.index(r[k1])] = r[m]
+            fig, ax = plt.subplots(figsize=(6.5, 5))
+            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(v1)), [f"{v:.3g}" for v in v1])
+            ax.set_yticks(range(len(v2)), [f"{v:.3g}" for v in v2])
+            ax.set_xlabel(k1)
+            ax.set_ylabel(k2)
+            for (a, b), z in np.ndenumerate(Z):
+                ax.text(b, a, "failed" if np.isnan(z) else f"{z:.3g}", ha="center", va="center", fontsize=7, color="w")
+            fig.colorbar(im, ax=ax, label=m)
+            paths.append(_save(fig, folder / f"heatmap_{m}.png"))
+    return paths

@@ -1,0 +1,477 @@
+"""Headless batch sweeps: a sweep file names a base scenario and the parameters to vary.
+
+Sweep file (TOML, validated; unknown keys are errors naming the field)::
+
+    name = "backlash_delay"
+    base = "uncompensated"            # shipped scenario name, or a path relative to the sweep file
+    set = { duration_s = 4.0 }        # overrides of the base for every point (dotted keys)
+    metrics = ["force_fight_rms_N", "force_fight_max_abs_N"]
+    seeds = "base"                    # "base": every point uses the base's seed (common random
+                                      # numbers: differences between points are the parameters');
+                                      # "derived": point i gets SeedSequence(seed).spawn(n)[i]
+    seed = 0                          # master seed of "derived" seeds and of the random samples
+
+    [grid]                            # Cartesian product of the value lists
+    "imperfections.ema1.surface_clearance_m" = [0.0, 50e-6, 100e-6]
+    "rig.rates.bus_latency_s" = [0.5e-3, 1e-3, 2e-3]
+
+    [random]                          # seeded random samples
+    samples = 50
+    method = "latin_hypercube"        # or "independent"
+    [random.parameters]
+    "imperfections.ema1.lvdt_offset_m" = { normal = [0.0, 10e-6] }
+    "imperfections.ema2.lvdt_gain_error" = { uniform = [-5e-4, 5e-4] }
+
+    [[points]]                        # explicit points
+    "rig.rates.bus_latency_s" = 4e-3
+
+Points are the explicit ones, then the grid's, then the random ones (a sweep has at least one).
+Each point is the base scenario with the sweep's ``set`` and the point's values; it is resolved and
+validated before anything runs, so a bad value is reported at once with its point and field.
+
+One runner, two executors: :class:`LocalExecutor` (worker processes, one per core by default) and
+:class:`RayExecutor` (a Ray cluster, or a local Ray runtime). Both run :func:`run_point` on the
+resolved scenario of a point; the runner records results, retries a point whose worker died once,
+writes each point's result when it finishes (so an interrupted sweep resumes where it stopped) and
+assembles the table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+import tomllib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
+
+from .errors import ScenarioError
+from .scenario import _format_errors, apply_overrides, read_scenario_dict, scenario_from_dict
+
+DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Distribution(_Strict):
+    uniform: tuple[float, float] | None = None
+    normal: tuple[float, float] | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> "Distribution":
+        if (self.uniform is None) == (self.normal is None):
+            raise ValueError("give exactly one of uniform = [low, high] or normal = [mean, sd]")
+        if self.uniform is not None and not self.uniform[0] < self.uniform[1]:
+            raise ValueError("uniform: low must be below high")
+        if self.normal is not None and not self.normal[1] > 0:
+            raise ValueError("normal: the standard deviation must be positive")
+        return self
+
+    def ppf(self, u: np.ndarray) -> np.ndarray:
+        """Quantile function: maps uniform [0, 1) samples to this distribution."""
+        from scipy.stats import norm
+
+        if self.uniform is not None:
+            lo, hi = self.uniform
+            return lo + (hi - lo) * u
+        mean, sd = self.normal
+        return norm.ppf(np.clip(u, 1e-12, 1 - 1e-12), loc=mean, scale=sd)
+
+
+class RandomSection(_Strict):
+    samples: PositiveInt
+    method: Literal["latin_hypercube", "independent"] = "latin_hypercube"
+    parameters: dict[str, Distribution] = Field(min_length=1)
+
+
+class SweepFile(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    description: str = ""
+    base: str
+    set: dict[str, Any] = Field(default_factory=dict)
+    metrics: list[str] = Field(default_factory=lambda: list(DEFAULT_METRICS), min_length=1)
+    seeds: Literal["base", "derived"] = "base"
+    seed: int = Field(0, ge=0)
+    grid: dict[str, list[Any]] = Field(default_factory=dict)
+    random: RandomSection | None = None
+    points: list[dict[str, Any]] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _has_points(self) -> "SweepFile":
+        if not self.grid and self.random is None and not self.points:
+            raise ValueError("a sweep needs at least one of [grid], [random] or [[points]]")
+        for k, v in self.grid.items():
+            if not v:
+                raise ValueError(f"grid.{k}: empty list of values")
+        return self
+
+
+class Sweep:
+    """A loaded sweep: its file, the resolved base, and every point's varied values and scenario."""
+
+    def __init__(self, spec: SweepFile, base_data: dict, source: str):
+        self.spec = spec
+        self.source = source
+        self.base_data = apply_overrides(base_data, [(k.split("."), v) for k, v in spec.set.items()])
+        self.base_data.pop("stages", None)  # a sweep point is one run
+        self.points: list[dict[str, Any]] = list(spec.points)
+        if spec.grid:
+            keys = list(spec.grid)
+            self.points += [dict(zip(keys, combo)) for combo in itertools.product(*spec.grid.values())]
+        if spec.random is not None:
+            self.points += _random_points(spec.random, spec.seed)
+        self.varied = list(dict.fromkeys(k for p in self.points for k in p))
+        n = len(self.points)
+        derived = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(spec.seed).spawn(n)]
+        self.scenarios: list[dict] = []
+        for i, p in enumerate(self.points):
+            data = apply_overrides(self.base_data, [(k.split("."), v) for k, v in p.items()])
+            data["name"] = f"{spec.name}-{i:04d}"
+            if spec.seeds == "derived":
+                data["seed"] = derived[i]
+            try:
+                sc = scenario_from_dict(data, source=f"{source}: point {i} {_short(p)}")
+            except ScenarioError as exc:
+                raise ScenarioError(str(exc)) from None
+            self.scenarios.append(sc.to_dict())
+
+    def resolved_value(self, i: int, key: str):
+        """The value of a dotted field at point i, defaults included (rig parameters from the parameter set)."""
+        if key.startswith("rig."):
+            rig = scenario_from_dict(self.scenarios[i]).rig_parameters().model_dump(mode="json")
+            return _get(rig, key[4:])
+        return _get(self.scenarios[i], key)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def point_key(self, i: int) -> str:
+        """A hash of the resolved scenario: a finished point is reused only if it is the same run."""
+        return hashlib.sha256(json.dumps(self.scenarios[i], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _short(p: dict) -> str:
+    return "(" + ", ".join(f"{k}={v}" for k, v in p.items()) + ")"
+
+
+def _random_points(r: RandomSection, seed: int) -> list[dict[str, Any]]:
+    names = list(r.parameters)
+    if r.method == "latin_hypercube":
+        from scipy.stats import qmc
+
+        u = qmc.LatinHypercube(d=len(names), seed=np.random.default_rng(seed)).random(r.samples)
+    else:
+        u = np.random.default_rng(seed).random((r.samples, len(names)))
+    cols = {n: r.parameters[n].ppf(u[:, k]) for k, n in enumerate(names)}
+    return [{n: float(cols[n][i]) for n in names} for i in range(r.samples)]
+
+
+def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
+    path = Path(path)
+    if not path.exists():
+        cand = Path(__file__).resolve().parent.parent / "scenarios" / "sweeps" / (path.name if path.suffix else f"{path.name}.toml")
+        if not cand.exists():
+            raise ScenarioError(f"{path}: no such sweep file")
+        path = cand
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    data = apply_overrides(data, overrides or [])
+    try:
+        spec = SweepFile.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(f"{path}: {_format_errors(exc)}") from None
+    base = Path(spec.base)
+    base_path = path.parent / base if (path.parent / base).exists() else base
+    return Sweep(spec, read_scenario_dict(base_path), str(path))
+
+
+# ---------------------------------------------------------------- one point (runs in a worker)
+
+def run_point(scenario: dict) -> dict:
+    """Run one resolved scenario headless; never raises for a simulation failure (it is a result)."""
+    from .errors import DivergenceError, RigsimError
+    from .sim import run
+
+    t0 = time.perf_counter()
+    _test_kill_hook(scenario.get("name", ""))
+    try:
+        result = run(scenario_from_dict(scenario, source=scenario.get("name", "point")))
+        return {"status": result.status, "error": "", "metrics": _jsonable(result.metrics),
+                "wall_time_s": time.perf_counter() - t0}
+    except DivergenceError as exc:
+        return {"status": "diverged", "error": str(exc), "metrics": {}, "wall_time_s": time.perf_counter() - t0}
+    except RigsimError as exc:
+        return {"status": "failed", "error": str(exc), "metrics": {}, "wall_time_s": time.perf_counter() - t0}
+    except Exception as exc:  # a bug in a point is recorded, the sweep goes on
+        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "metrics": {},
+                "wall_time_s": time.perf_counter() - t0}
+
+
+def _test_kill_hook(name: str) -> None:
+    """For the tests of worker death only: ``RIGSIM_TEST_KILL_POINT=NAME[:MARKER]`` makes the worker
+    running point NAME die (os._exit), every time, or only while the file MARKER does not exist."""
+    spec = os.environ.get("RIGSIM_TEST_KILL_POINT")
+    if not spec:
+        return
+    target, _, marker = spec.partition(":")
+    if name != target:
+        return
+    if marker:
+        if Path(marker).exists():
+            return
+        Path(marker).write_text("killed once\n")
+    os._exit(9)
+
+
+def _jsonable(m: dict) -> dict:
+    out = {}
+    for k, v in m.items():
+        if isinstance(v, (np.floating, np.integer)):
+            v = v.item()
+        out[k] = v
+    return out
+
+
+# ---------------------------------------------------------------- executors
+
+class LocalExecutor:
+    """Worker processes on this machine (default: one per core). A dead worker breaks the pool; the
+    pool is rebuilt and the points it was running are handed back to the runner for a retry."""
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers or os.cpu_count() or 1
+        self._pool = None
+
+    def __enter__(self):
+        self._pool = self._new_pool()
+        return self
+
+    def __exit__(self, *exc):
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _new_pool(self):
+        import multiprocessing as mp
+
+        # forkserver: workers fork from a clean server process that has imported the simulator once
+        # (fast start, no threads inherited from the CLI's progress bar); spawn where there is no fork
+        if "forkserver" in mp.get_all_start_methods():
+            ctx = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(["rigsim.sim", "rigsim.sweep"])
+        else:  # pragma: no cover - Windows, macOS default
+            ctx = mp.get_context("spawn")
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+
+    def map_unordered(self, items: list[tuple[int, dict]], on_result: Callable, on_crash: Callable) -> None:
+        """Run the points; ``on_result(i, result)``, or ``on_crash(i, error)`` for a point whose worker died
+        twice. When a worker dies, every point it may have been running is retried alone (one at a
+        time in a fresh pool), so the retry tells the guilty point from the innocent ones."""
+        pending = list(items)
+        running: dict = {}
+        suspects: list[tuple[int, dict]] = []
+        while pending or running:
+            while pending and len(running) < 2 * self.workers:
+                i, sc = pending.pop(0)
+                running[self._pool.submit(run_point, sc)] = (i, sc)
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            broken = False
+            for fut in done:
+                item = running.pop(fut)
+                try:
+                    on_result(item[0], fut.result())
+                except BrokenProcessPool:
+                    broken = True
+                    suspects.append(item)
+            if broken:
+                suspects += list(running.values())
+                running.clear()
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+        for i, sc in sorted(suspects):
+            try:
+                on_result(i, self._pool.submit(run_point, sc).result())
+            except BrokenProcessPool:
+                on_crash(i, "worker process died (after a retry)")
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+
+
+class RayExecutor:
+    """The same points on a Ray cluster (``address``), or on a local Ray runtime when none is given."""
+
+    def __init__(self, address: str | None = None, workers: int | None = None):
+        self.address = address
+        self.workers = workers
+
+    def __enter__(self):
+        try:
+            import ray
+        except ImportError:
+            raise ScenarioError("--engine ray needs the cluster extra: pip install -e '.[cluster]'") from None
+        self.ray = ray
+        kw = {"address": self.address} if self.address else {"num_cpus": self.workers or os.cpu_count()}
+        repo = str(Path(__file__).resolve().parent.parent)
+        ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"PYTHONPATH": repo}} if not self.address else None, **kw)
+        # a worker that dies is retried once by Ray itself (max_retries=1)
+        self._remote = ray.remote(num_cpus=1, max_retries=1)(run_point)
+        return self
+
+    def __exit__(self, *exc):
+        if not self.address:
+            self.ray.shutdown()
+
+    def map_unordered(self, items: list[tuple[int, dict]], on_result: Callable, on_crash: Callable) -> None:
+        ray = self.ray
+        refs = {self._remote.remote(sc): i for i, sc in items}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                i = refs.pop(ref)
+                try:
+                    on_result(i, ray.get(ref))
+                except (ray.exceptions.WorkerCrashedError, ray.exceptions.RayTaskError,
+                        ray.exceptions.NodeDiedError) as exc:
+                    on_crash(i, f"worker process died (after a retry): {type(exc).__name__}")
+
+
+# ---------------------------------------------------------------- the runner
+
+class SweepRunner:
+    """Runs a sweep into a folder: ``points/NNNN/{scenario.toml, result.json}``, ``results.csv``,
+    ``results.parquet`` (pyarrow, present with rerun-sdk), ``summary_*.png``, ``sweep.toml``."""
+
+    def __init__(self, sweep: Sweep, out: Path):
+        self.sweep = sweep
+        self.out = Path(out)
+        self.attempts: dict[int, int] = {}
+
+    def _point_dir(self, i: int) -> Path:
+        return self.out / "points" / f"{i:04d}"
+
+    def finished(self, i: int) -> bool:
+        f = self._point_dir(i) / "result.json"
+        if not f.exists():
+            return False
+        try:
+            return json.loads(f.read_text()).get("key") == self.sweep.point_key(i)
+        except (OSError, json.JSONDecodeError):
+            return False
+
+    def prepare(self) -> list[int]:
+        """Create the folder (or check that it holds this same sweep); returns the points still to run."""
+        import tomli_w
+
+        from .runfolder import _clean
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        marker = self.out / "sweep.json"
+        ident = {"name": self.sweep.spec.name, "points": len(self.sweep)}
+        if marker.exists():
+            old = json.loads(marker.read_text())
+            if old != ident:
+                raise ScenarioError(f"--out {self.out}: holds another sweep ({old['name']}, {old['points']} points); "
+                                    "use a new folder")
+        marker.write_text(json.dumps(ident) + "\n")
+        (self.out / "sweep.toml").write_text(tomli_w.dumps(_clean(self.sweep.spec.model_dump(mode="json"))))
+        todo = []
+        for i, sc in enumerate(self.sweep.scenarios):
+            d = self._point_dir(i)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "scenario.toml").write_text(tomli_w.dumps(_clean(sc)))
+            if not self.finished(i):
+                todo.append(i)
+        return todo
+
+    def _record(self, i: int, res: dict) -> None:
+        res = dict(res, key=self.sweep.point_key(i), attempts=self.attempts.get(i, 0) + 1)
+        d = self._point_dir(i)
+        tmp = d / "result.json.partial"
+        tmp.write_text(json.dumps(res, indent=1, sort_keys=True, default=str) + "\n")
+        tmp.replace(d / "result.json")  # atomic: a result is either complete or absent
+
+    def run(self, executor, progress: Callable[[dict], None] | None = None) -> list[dict]:
+        todo = self.prepare()
+        stats = {"total": len(self.sweep), "done": len(self.sweep) - len(todo), "failed": 0, "skipped": len(self.sweep) - len(todo),
+                 "remaining": len(todo), "t0": time.perf_counter()}
+
+        def on_result(i, res):
+            self._record(i, res)
+            stats["done"] += 1
+            stats["remaining"] -= 1
+            stats["failed"] += res["status"] != "completed"
+            if progress:
+                progress(stats)
+
+        def on_crash(i, error):
+            self.attempts[i] = 2
+            on_result(i, {"status": "failed", "error": error, "metrics": {}, "wall_time_s": math.nan})
+
+        if todo:
+            with executor as ex:
+                ex.map_unordered([(i, self.sweep.scenarios[i]) for i in todo], on_result, on_crash)
+        return self.write_table()
+
+    def rows(self) -> list[dict]:
+        rows = []
+        for i, p in enumerate(self.sweep.points):
+            f = self._point_dir(i) / "result.json"
+            res = json.loads(f.read_text()) if f.exists() else {"status": "not run", "error": "", "metrics": {}}
+            row = {"point": i}
+            for k in self.sweep.varied:
+                row[k] = p[k] if k in p else self.sweep.resolved_value(i, k)
+            row["seed"] = self.sweep.scenarios[i]["seed"]
+            row["status"] = res["status"]
+            for m in self.sweep.spec.metrics:
+                row[m] = res.get("metrics", {}).get(m, math.nan)
+            row["wall_time_s"] = res.get("wall_time_s", math.nan)
+            row["error"] = res.get("error", "")
+            rows.append(row)
+        return rows
+
+    def write_table(self) -> list[dict]:
+        import csv
+
+        rows = self.rows()
+        cols = list(rows[0]) if rows else []
+        tmp = self.out / "results.csv.partial"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(self.out / "results.csv")
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            pq.write_table(pa.Table.from_pylist(rows), self.out / "results.parquet")
+        except ImportError:  # pragma: no cover - pyarrow comes with rerun-sdk
+            pass
+        return rows
+
+    def write_figures(self, rows: list[dict]) -> list[Path]:
+        from .figures import sweep_figures
+
+        return sweep_figures(rows, self.sweep.varied, self.sweep.spec.metrics, self.sweep.spec.grid, self.out)
+
+
+def _get(data: dict, dotted: str):
+    node = data
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+

@@ -1,0 +1,137 @@
+"""Sweeps: grid, random and explicit points; local and Ray executors give the same table; failures are
+results; dead workers are retried once; resumable; a point re-runs bit for bit."""
+
+import csv
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rigsim.sweep import LocalExecutor, SweepRunner, load_sweep
+
+SWEEP = '''
+name = "small"
+base = "uncompensated"
+set = { duration_s = 0.1 }
+metrics = ["force_fight_rms_N", "force_fight_max_abs_N"]
+[grid]
+"imperfections.ema1.lvdt_offset_m" = [0.0, 4e-5]
+"imperfections.ema1.surface_clearance_m" = [0.0, 5e-5]
+[[points]]
+"rig.rates.physics_step_s" = 5e-4
+"rig.rates.ecu_rate_Hz" = 2000.0
+'''
+
+
+def _write(tmp_path, text=SWEEP, name="small.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _table(folder: Path) -> list[dict]:
+    with open(folder / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r.pop("wall_time_s")
+    return rows
+
+
+def test_local_sweep_records_failures_and_reproduces_points(cli, tmp_path):
+    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    rows = _table(tmp_path / "s")
+    assert len(rows) == 5
+    assert rows[0]["status"] == "diverged" and "diverged at t =" in rows[0]["error"]
+    assert all(r["status"] == "completed" for r in rows[1:])
+    # a larger LVDT offset, a larger force fight (the grid varied what it says)
+    by = {(float(r["imperfections.ema1.lvdt_offset_m"]), float(r["imperfections.ema1.surface_clearance_m"])): r
+          for r in rows[1:]}
+    assert float(by[(4e-5, 0.0)]["force_fight_rms_N"]) > 2 * float(by[(0.0, 0.0)]["force_fight_rms_N"])
+    for f in ("results.parquet", "summary_force_fight_rms_N.png", "heatmap_force_fight_rms_N.png", "sweep.toml"):
+        assert (tmp_path / "s" / f).exists(), f
+    # any point re-runs bit for bit from its resolved scenario
+    out = tmp_path / "p3"
+    assert cli("run", str(tmp_path / "s" / "points" / "0003" / "scenario.toml"), "--out", str(out),
+               "--no-figures").returncode == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert repr(m["force_fight_rms_N"]) == rows[3]["force_fight_rms_N"]
+
+
+def test_interrupted_sweep_resumes_without_rerunning_finished_points(tmp_path):
+    sw = load_sweep(_write(tmp_path))
+    runner = SweepRunner(sw, tmp_path / "s")
+    runner.run(LocalExecutor(2))
+    results = {i: tmp_path / "s" / "points" / f"{i:04d}" / "result.json" for i in range(len(sw))}
+    stamps = {i: p.stat().st_mtime_ns for i, p in results.items()}
+    results[2].unlink()  # as if the sweep had stopped before point 2 finished
+    results[4].unlink()
+    assert SweepRunner(sw, tmp_path / "s").prepare() == [2, 4]
+    SweepRunner(sw, tmp_path / "s").run(LocalExecutor(2))
+    assert all(results[i].stat().st_mtime_ns == stamps[i] for i in (0, 1, 3))
+    assert results[2].exists() and results[4].exists()
+    # another sweep into the same folder is refused
+    other = load_sweep(_write(tmp_path, SWEEP.replace('name = "small"', 'name = "other"'), "o.toml"))
+    with pytest.raises(Exception, match="holds another sweep"):
+        SweepRunner(other, tmp_path / "s").prepare()
+
+
+def test_a_dead_worker_is_retried_once(tmp_path, monkeypatch):
+    sw = load_sweep(_write(tmp_path))
+    marker = tmp_path / "killed-once"
+    monkeypatch.setenv("RIGSIM_TEST_KILL_POINT", f"small-0002:{marker}")
+    rows = SweepRunner(sw, tmp_path / "a").run(LocalExecutor(2))
+    assert marker.exists() and rows[2]["status"] == "completed"  # died once, retried, completed
+    monkeypatch.setenv("RIGSIM_TEST_KILL_POINT", "small-0003")
+    rows = SweepRunner(sw, tmp_path / "b").run(LocalExecutor(2))
+    assert rows[3]["status"] == "failed" and "worker process died (after a retry)" in rows[3]["error"]
+    assert [r["status"] for r in rows[1:3]] == ["completed", "completed"] and rows[4]["status"] == "completed"
+
+
+def test_random_samples_are_seeded_and_latin_hypercube_stratified(tmp_path):
+    text = '''
+name = "mc"
+base = "uncompensated"
+seeds = "derived"
+seed = 5
+[random]
+samples = 10
+method = "latin_hypercube"
+[random.parameters]
+"imperfections.ema1.lvdt_offset_m" = { uniform = [-2e-5, 2e-5] }
+"imperfections.ema2.lvdt_gain_error" = { normal = [0.0, 3e-4] }
+'''
+    a, b = load_sweep(_write(tmp_path, text, "mc.toml")), load_sweep(_write(tmp_path, text, "mc2.toml"))
+    assert a.points == b.points and len(a) == 10
+    u = (np.array([p["imperfections.ema1.lvdt_offset_m"] for p in a.points]) + 2e-5) / 4e-5
+    assert sorted(np.floor(u * 10).astype(int)) == list(range(10))  # one sample per stratum
+    seeds = [sc["seed"] for sc in a.scenarios]
+    assert len(set(seeds)) == 10  # derived: a seed of its own per point
+
+
+def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
+    res = cli("sweep", str(_write(tmp_path, SWEEP + "bogus = 1\n", "b1.toml")), "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "bogus" in res.stderr
+    bad_point = SWEEP.replace('[[points]]', '[[points]]\n"imperfections.ema2.surface_clearance_m" = -1.0')
+    res = cli("sweep", str(_write(tmp_path, bad_point, "b2.toml")), "--out", str(tmp_path / "y"))
+    assert res.returncode == 2 and "point 0" in res.stderr and "surface_clearance_m" in res.stderr
+    assert not (tmp_path / "y").exists()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
+def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
+    path = _write(tmp_path)
+    assert cli("sweep", str(path), "--out", str(tmp_path / "local"), "--no-figures").returncode == 0
+    res = cli("sweep", str(path), "--out", str(tmp_path / "ray"), "--engine", "ray", "--workers", "2",
+              "--no-figures", timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert _table(tmp_path / "local") == _table(tmp_path / "ray")
+
+
+@pytest.mark.parametrize("name", ["backlash_delay", "tolerances"])
+def test_shipped_sweeps_load(name):
+    sw = load_sweep(name)
+    assert len(sw) >= 10 and os.path.basename(sw.source) == f"{name}.toml"
