@@ -199,13 +199,13 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
 
 # ---------------------------------------------------------------- one point (runs in a worker)
 
-def run_point(scenario: dict) -> dict:
+def run_point(scenario: dict, _test_kill: str | None = None) -> dict:
     """Run one resolved scenario headless; never raises for a simulation failure (it is a result)."""
     from .errors import DivergenceError, RigsimError
     from .sim import run
 
     t0 = time.perf_counter()
-    _test_kill_hook(scenario.get("name", ""))
+    _test_kill_hook(scenario.get("name", ""), _test_kill)
     try:
         result = run(scenario_from_dict(scenario, source=scenario.get("name", "point")))
         return {"status": result.status, "error": "", "metrics": _jsonable(result.metrics),
@@ -219,10 +219,11 @@ def run_point(scenario: dict) -> dict:
                 "wall_time_s": time.perf_counter() - t0}
 
 
-def _test_kill_hook(name: str) -> None:
-    """For the tests of worker death only: ``RIGSIM_TEST_KILL_POINT=NAME[:MARKER]`` makes the worker
-    running point NAME die (os._exit), every time, or only while the file MARKER does not exist."""
-    spec = os.environ.get("RIGSIM_TEST_KILL_POINT")
+def _test_kill_hook(name: str, spec: str | None) -> None:
+    """For the tests of worker death only: ``RIGSIM_TEST_KILL_POINT=NAME[:MARKER]`` in the runner's
+    environment makes the worker running point NAME die (os._exit), every time, or only while the file
+    MARKER does not exist. (Read by the runner and passed along: forkserver workers keep the
+    environment the server started with.)"""
     if not spec:
         return
     target, _, marker = spec.partition(":")
@@ -284,7 +285,7 @@ class LocalExecutor:
         while pending or running:
             while pending and len(running) < 2 * self.workers:
                 i, sc = pending.pop(0)
-                running[self._pool.submit(run_point, sc)] = (i, sc)
+                running[self._pool.submit(run_point, sc, os.environ.get("RIGSIM_TEST_KILL_POINT"))] = (i, sc)
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             broken = False
             for fut in done:
@@ -301,7 +302,7 @@ class LocalExecutor:
                 self._pool = self._new_pool()
         for i, sc in sorted(suspects):
             try:
-                on_result(i, self._pool.submit(run_point, sc).result())
+                on_result(i, self._pool.submit(run_point, sc, os.environ.get("RIGSIM_TEST_KILL_POINT")).result())
             except BrokenProcessPool:
                 on_crash(i, "worker process died (after a retry)")
                 self._pool.shutdown(wait=False, cancel_futures=True)
