@@ -41,7 +41,7 @@ def network_inputs(result) -> np.ndarray:
 
 def true_mismatch(result, stroke_m, force_N) -> np.ndarray:
     imps = {"ema1": result.scenario.imperfections.ema1, "ema2": result.scenario.imperfections.ema2}
-    return truth.mismatch_m(stroke_m, force_N, imps, result.builds)
+    return truth.mismatch_m(stroke_m, force_N, imps, result.builds, result.rig)
 
 
 def _input_index(result, name: str) -> int | None:

@@ -4,7 +4,8 @@ Per EMA, 9 states (Eq. 2-5, 7 with the lumped gearbox of Eq. 4 and the rod inert
 
     x = [∫e_s, ∫e_c, I_q, φ, φ', x_rod, x_rod', x_h, x_h']
 
-- cascade (Eq. 5): e_s = K_PP*(x*_rod - x_rod) - φ', I* = K_PS*e_s + K_IS*∫e_s, e_c = I* - I_q,
+- cascade (Eq. 5): e_s = K_PP*(x*_rod - x_rod) - φ' (x_rod -> r*φ with the resolver as position
+  feedback), I* = K_PS*e_s + K_IS*∫e_s, e_c = I* - I_q,
   V_q = K_PC*e_c + K_IC*∫e_c (continuous time, limits inactive);
 - PMSM (Eq. 2): L*I_q' = V_q - R*I_q - k_t*φ';  rotor: J*φ'' = 1.5*k_t*I_q - b*φ' - r*F_GB;
 - gearbox (Eq. 4, lumped, rod side): F_GB = k_GB*(r*φ - x_rod) + d_GB*(r*φ' - x_rod');
@@ -51,7 +52,11 @@ def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
     def z():
         return np.zeros(n), np.zeros(nu)
 
-    e_s = z(); e_s[0][iX] = -kpp; e_s[0][iW] = -1.0; e_s[1][0] = kpp
+    e_s = z(); e_s[0][iW] = -1.0; e_s[1][0] = kpp
+    if rig.sensors.position_feedback == "resolver":
+        e_s[0][iP] = -kpp * r  # the loop sees the nut travel r*phi, not the rod
+    else:
+        e_s[0][iX] = -kpp
     i_ref = (kps * e_s[0] + kis * np.eye(n)[iS], kps * e_s[1])
     e_c = (i_ref[0] - np.eye(n)[iI], i_ref[1])
     v = (kpc * e_c[0] + kic * np.eye(n)[iC], kpc * e_c[1])

@@ -12,7 +12,7 @@ import math
 import tomllib
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, NonNegativeFloat, PositiveInt, model_validator
 
@@ -176,7 +176,10 @@ class Sensors(_Frozen):
     load_cell_noise_N: NonNegativeFloat
     load_cell_bandwidth_Hz: PositiveFloat
     resolver_speed_noise_rad_s: NonNegativeFloat
+    resolver_resolution_rad: NonNegativeFloat = 1.0e-4
     current_noise_A: NonNegativeFloat
+    position_feedback: Literal["lvdt", "resolver"] = Field(
+        "lvdt", description="position loop on the LVDT (rod vs housing) or on the motor resolver (r * angle)")
 
 
 class RigParameters(_Frozen):

@@ -30,7 +30,10 @@ class EmaImperfections(_Strict):
     """Deviations of one EMA from the nominal rig (the red disturbances of Fig. 1).
 
     Sensor errors: the LVDT reads (1 + lvdt_gain_error) * x_rod + lvdt_offset_m; the load cell reads
-    (1 + load_cell_gain_error) * F + load_cell_offset_N. Clearances are the full play of the
+    (1 + load_cell_gain_error) * F + load_cell_offset_N. Ball-screw lead error: the rod sits at
+    s + e(s) for a nut travel s = r * motor angle, e(s) = lead_error_per_m * s
+    + lead_error_periodic_m * sin(2 pi s / lead); it reaches the output when the position loop runs
+    on the resolver (``rig.sensors.position_feedback = "resolver"``), not on the LVDT. Clearances are the full play of the
     attachment (a dead band of that width). ``*_scale`` factors multiply this EMA's nominal value.
     """
 
@@ -38,6 +41,10 @@ class EmaImperfections(_Strict):
     lvdt_gain_error: float = Field(0.0, gt=-0.5, lt=0.5)
     load_cell_offset_N: float = 0.0
     load_cell_gain_error: float = Field(0.0, gt=-0.5, lt=0.5)
+    lead_error_per_m: float = Field(0.0, gt=-0.01, lt=0.01, description=(
+        "cumulative ball-screw lead deviation: the nut travels (1 + this) x the nominal lead per turn"))
+    lead_error_periodic_m: NonNegativeFloat = Field(0.0, le=1e-4, description=(
+        "amplitude of the once-per-screw-turn lead error (period = screw lead) [m]"))
     surface_clearance_m: NonNegativeFloat = Field(0.0, le=0.005)
     structure_clearance_m: NonNegativeFloat = Field(0.0, le=0.005)
     resistance_scale: PositiveFloat = 1.0

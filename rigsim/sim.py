@@ -15,6 +15,8 @@ pre-drawn in blocks, signals buffered in a preallocated array.
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -76,7 +78,7 @@ class RunResult:
 
 
 SIGNALS_PER_EMA = (
-    "position_ref_m", "rod/position_m", "lvdt/position_m", "housing/position_m", "motor/speed_rad_s",
+    "position_ref_m", "rod/position_m", "lvdt/position_m", "housing/position_m", "motor/angle_rad", "motor/speed_rad_s",
     "motor/speed_demand_rad_s", "motor/current_q_A", "motor/current_demand_A", "motor/voltage_q_V",
     "motor/torque_N_m", "force_N", "load_cell/force_N",
 )
@@ -181,7 +183,6 @@ class Simulator:
                                  learning=gset.learning, leakage_per_s=gset.leakage_per_s)
             ff_inputs = [("force", "stroke", "speed").index(i.name) for i in gset.inputs]
             w_div = max(1, int(round(rig.rates.rig_rate_Hz / gset.weights_log_rate_Hz)))
-            r_drive = rig.ema.drivetrain.ratio_m_per_rad
 
         # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
         gains = design_gains(rig)
@@ -214,6 +215,21 @@ class Simulator:
         rig_sigma = np.array([sens.lvdt_noise_m, sens.lvdt_noise_m, sens.load_cell_noise_N, sens.load_cell_noise_N])
         ecu_sigma = np.array([sens.resolver_speed_noise_rad_s, sens.resolver_speed_noise_rad_s,
                               sens.current_noise_A, sens.current_noise_A])
+
+        # --- position feedback (LVDT or resolver) and the ball screw's lead error
+        r_drive = rig.ema.drivetrain.ratio_m_per_rad
+        pf_resolver = sens.position_feedback == "resolver"
+        res_q = sens.resolver_resolution_rad if sc.sensors.quantization else 0.0
+        m1q, m2q = e1.motor_qpos, e2.motor_qpos
+        r1v, r2v = e1.rod_dof, e2.rod_dof
+        qfrc = d.qfrc_applied
+        kgb1 = float(m.tendon_stiffness[e1.gearbox_tendon])
+        kgb2 = float(m.tendon_stiffness[e2.gearbox_tendon])
+        eps1, lpa1 = imp1.lead_error_per_m, imp1.lead_error_periodic_m
+        eps2, lpa2 = imp2.lead_error_per_m, imp2.lead_error_periodic_m
+        lead_on = bool(eps1 or lpa1 or eps2 or lpa2)
+        kw = 2.0 * math.pi / rig.ema.drivetrain.screw_lead_m
+        pos1 = pos2 = 0.0
 
         # --- mechanics: array views and compliant-element constants, resolved once
         qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
@@ -272,8 +288,21 @@ class Simulator:
         sinks = list(sinks or [])
         flush_rows = max(1, int(round(FLUSH_EVERY_S * sc.log_rate_Hz)))
         flushed_rows = flushed_w = 0
+        # Ctrl-C sets a flag the loop checks at each rig tick, so that it never lands inside a block
+        # being written to the sinks (a second Ctrl-C interrupts at once)
+        stop = [False]
+
+        def on_sigint(signum, frame):
+            if stop[0]:
+                raise KeyboardInterrupt
+            stop[0] = True
+
+        old_handler = (signal.signal(signal.SIGINT, on_sigint)
+                       if threading.current_thread() is threading.main_thread() else None)
         try:
             for rk in range(self.n_rig):
+                if stop[0]:
+                    raise KeyboardInterrupt
                 b = rk % NOISE_BLOCK_RIG_TICKS
                 if b == 0:
                     nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk)
@@ -293,6 +322,17 @@ class Simulator:
                 if lvdt_res:
                     lvdt1 = round(lvdt1 / lvdt_res) * lvdt_res
                     lvdt2 = round(lvdt2 / lvdt_res) * lvdt_res
+                if pf_resolver:  # nut travel from the resolver angle: r * phi
+                    a1 = qpos[m1q]
+                    a2 = qpos[m2q]
+                    if res_q:
+                        a1 = round(a1 / res_q) * res_q
+                        a2 = round(a2 / res_q) * res_q
+                    pos1 = r_drive * a1
+                    pos2 = r_drive * a2
+                else:
+                    pos1 = lvdt1
+                    pos2 = lvdt2
                 lat_buf1[lat_idx] = lc_g1 * f1_filt + lc_o1 + n_lc1
                 lat_buf2[lat_idx] = lc_g2 * f2_filt + lc_o2 + n_lc2
                 lat_idx = (lat_idx + 1) % (lat + 1)
@@ -304,7 +344,7 @@ class Simulator:
                     fb_u = fb.tick(ff_ref, dF_seen)
                     fb_int = fb.integral_N_s
                 if ff is not None:
-                    ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (lvdt1 + lvdt2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
+                    ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (pos1 + pos2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
                     ff_u = ff.correction([ops[k] for k in ff_inputs])
                     ff_est = ff.estimate_m
                 if fb is not None or ff is not None:
@@ -320,8 +360,8 @@ class Simulator:
                 else:
                     xref1 = ref1_list[rk]
                     xref2 = ref2_list[rk]
-                c1.position_tick(xref1, lvdt1)
-                c2.position_tick(xref2, lvdt2)
+                c1.position_tick(xref1, pos1)
+                c2.position_tick(xref2, pos2)
                 # load control: demanded moment split over the two cylinders, divided by each moment arm
                 t_h = moment_ref[rk]
                 cmd1 = 0.5 * t_h / act_moment[ma1]
@@ -344,6 +384,15 @@ class Simulator:
                     torque2 = mot2.step(c2.voltage_q_V, w2)
                     ctrl[u1] = torque1
                     ctrl[u2] = torque2
+                    if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
+                        s1 = r_drive * qpos[m1q]
+                        s2 = r_drive * qpos[m2q]
+                        g1 = kgb1 * (eps1 * s1 + lpa1 * math.sin(kw * s1))
+                        g2 = kgb2 * (eps2 * s2 + lpa2 * math.sin(kw * s2))
+                        qfrc[r1v] = g1
+                        qfrc[m1v] = -r_drive * g1
+                        qfrc[r2v] = g2
+                        qfrc[m2v] = -r_drive * g2
                     mj_step(m, d)
                     step += 1
                     # load path forces (compression +), from the compliant links themselves
@@ -365,9 +414,9 @@ class Simulator:
                             buf[row] = (
                                 step * dt, delta, t_h,
                                 load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2],
-                                xref1, x1, lvdt1, qpos[h1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
+                                xref1, x1, lvdt1, qpos[h1q], qpos[m1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
                                 c1.voltage_q_V, torque1, f1, lc1_seen,
-                                xref2, x2, lvdt2, qpos[h2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
+                                xref2, x2, lvdt2, qpos[h2q], qpos[m2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
                                 c2.voltage_q_V, torque2, f2, lc2_seen,
                                 f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int, ff_u, ff_est, ff_err,
                             )
@@ -396,12 +445,15 @@ class Simulator:
                 self._emit([s], buf, flushed_rows, row, w_arrays_t, w_arrays, flushed_w)
                 s.close("diverged", {"error": str(exc)})
             raise
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
         if sinks:
             self._emit(sinks, buf, flushed_rows, row, w_arrays_t, w_arrays, flushed_w)
 
         buf = buf[:row]
         signals = {name: buf[:, k].copy() for k, name in enumerate(SIGNALS)}
-        signals.update(truth.mismatch_signals(signals, self.imperfections, self.builds))
+        signals.update(truth.mismatch_signals(signals, self.imperfections, self.builds, rig))
         wall = time.perf_counter() - t_wall0
         if progress is not None:
             progress(self.n_steps * dt, wall)
@@ -431,7 +483,7 @@ class Simulator:
         if r1 > r0:
             rows = buf[r0:r1]
             block = {name: rows[:, k] for k, name in enumerate(SIGNALS)}
-            tr = truth.mismatch_signals(block, self.imperfections, self.builds)
+            tr = truth.mismatch_signals(block, self.imperfections, self.builds, self.rig)
             full = np.column_stack([rows] + [tr[n] for n in TRUTH_SIGNALS])
             for s in sinks:
                 s.write_block(rows[:, 0], full)

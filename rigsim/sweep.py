@@ -367,9 +367,11 @@ class SweepRunner:
         if not f.exists():
             return False
         try:
-            return json.loads(f.read_text()).get("key") == self.sweep.point_key(i)
+            res = json.loads(f.read_text())
         except (OSError, json.JSONDecodeError):
             return False
+        # a point cut short by Ctrl-C is run again on resume
+        return res.get("key") == self.sweep.point_key(i) and res.get("status") != "interrupted"
 
     def prepare(self) -> list[int]:
         """Create the folder (or check that it holds this same sweep); returns the points still to run."""

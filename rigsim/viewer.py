@@ -231,7 +231,7 @@ def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> 
     truth_fn = None
     if sim.grnn is not None:
         imps = sim.imperfections
-        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds)  # noqa: E731
+        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds, sim.rig)  # noqa: E731
     rng = _ranges(sim.grnn)
     sink = RerunSink(rec, sim.spec.to_xml(), list(LOG_SIGNALS), exaggeration, grnn=sim.grnn, truth_fn=truth_fn, **rng)
     rec.send_blueprint(blueprint(sim.grnn is not None))
@@ -277,13 +277,13 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
             if sc.controllers.grnn.enabled and "/grnn/weights" in topics:
                 sim = Simulator(sc)
                 grnn = sim.grnn
-                imps_builds = (sim.imperfections, sim.builds)
+                imps_builds = (sim.imperfections, sim.builds, sim.rig)
         except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
             grnn = None
     if imps_builds is not None:
         from . import truth
 
-        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1])  # noqa: E731
+        truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1], imps_builds[2])  # noqa: E731
     name = str(log_path)
     rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr)
     rec.send_blueprint(blueprint(grnn is not None))
