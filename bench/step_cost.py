@@ -1,42 +1,74 @@
-"""Closed-loop cost per physics step of the full rig against a bare mj_step of the same model.
+"""Closed-loop cost per physics step of the rig against a bare mj_step of the same model.
 
-Prints: bare mj_step cost, closed-loop cost (two EMAs, sensors, cascade, load control, logging at
-the scenario's rate), their ratio and the real-time factor. Measured in one process, one run each.
-Usage: python bench/step_cost.py [SCENARIO] [--duration S]
+Two configurations, each measured in this process next to a bare mj_step loop of its own model:
+- ``plant``: the uncompensated scenario (two EMAs, sensors, cascades, load control, signal buffer);
+- ``full``: the learning trajectory's learning stage (plant + PI feedback + GRNN learning online)
+  with the MCAP log at the default 1 kHz, as a run through the CLI does.
+Prints the cost per step, the ratio to bare mj_step and the real-time factor.
+Usage: python bench/step_cost.py [--duration S] [--profile]
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from pathlib import Path
 
 import mujoco
 
 import rigsim
+from rigsim.mcaplog import open_run_log
+
+CONFIGS = {
+    "plant": ("uncompensated", []),
+    "full": ("learning_trajectory", ["stages=[]"]),
+}
+
+
+def bare_step_s(model, n: int) -> float:
+    d = mujoco.MjData(model)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        mujoco.mj_step(model, d)
+    return (time.perf_counter() - t0) / n
+
+
+def measure(name: str, duration: float, profile: bool = False) -> None:
+    scenario, sets = CONFIGS[name]
+    sc = rigsim.load_scenario(scenario, sets + [f"duration_s={duration}"])
+    sim = rigsim.Simulator(sc)
+    n = sim.n_steps
+    bare = bare_step_s(sim.model, n)
+    with tempfile.TemporaryDirectory() as tmp:
+        sinks = [open_run_log(Path(tmp) / "log.mcap", sim)] if name == "full" else []
+        if profile:
+            import cProfile
+            import pstats
+
+            prof = cProfile.Profile()
+            result = prof.runcall(sim.run, sinks=sinks)
+            pstats.Stats(prof).sort_stats("tottime").print_stats(12)
+        else:
+            result = sim.run(sinks=sinks)
+    closed = result.wall_time_s / n
+    print(f"[{name}] scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us"
+          + (" (with the MCAP log)" if name == "full" else ""))
+    print(f"  bare mj_step (Python loop):  {bare * 1e6:7.2f} us/step")
+    print(f"  closed loop:                 {closed * 1e6:7.2f} us/step")
+    print(f"  ratio closed / bare:         {closed / bare:7.2f}")
+    print(f"  real-time factor:            {result.metrics['real_time_factor']:7.2f}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("scenario", nargs="?", default="uncompensated")
     ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--profile", action="store_true", help="cProfile the full configuration (slows it down)")
     args = ap.parse_args()
-    sc = rigsim.load_scenario(args.scenario, [f"duration_s={args.duration}"])
-    sim = rigsim.Simulator(sc)
-    n = sim.n_steps
-
-    m, d = sim.model, mujoco.MjData(sim.model)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        mujoco.mj_step(m, d)
-    bare = (time.perf_counter() - t0) / n
-
-    result = sim.run()
-    closed = result.wall_time_s / n
-    print(f"scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us")
-    print(f"bare mj_step (Python loop):  {bare * 1e6:7.2f} us/step")
-    print(f"closed loop (full rig):      {closed * 1e6:7.2f} us/step")
-    print(f"ratio closed / bare:         {closed / bare:7.2f}")
-    print(f"real-time factor:            {result.metrics['real_time_factor']:7.2f}")
+    for name in CONFIGS:
+        measure(name, args.duration)
+    if args.profile:
+        measure("full", args.duration, profile=True)
 
 
 if __name__ == "__main__":

@@ -134,12 +134,12 @@ def test_ctrl_c_finishes_the_log_and_marks_the_run_interrupted(tmp_path):
     assert m["status"] == "interrupted" and 0 < m["duration_s"] < 60.0
 
 
-def _rrd_rows(path: Path) -> dict[str, int]:
-    """Rows per entity path of the Scalars columns, from `rerun rrd print`."""
+def _rrd_rows(path: Path, component: str = "Scalars:scalars") -> dict[str, int]:
+    """Rows per entity path of a component's columns, from `rerun rrd print`."""
     out = subprocess.run([RERUN, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120).stdout
     rows: dict[str, int] = {}
     for m in re.finditer(r"with (\d+) rows .*? - (\S+) - data columns: \[([^\]]*)\]", out):
-        if "Scalars:scalars" in m.group(3):
+        if component in m.group(3):
             rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
     return rows
 
@@ -159,6 +159,14 @@ def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
         assert rows.get(f"/series/{name}") == len(d["topics"][topic][field]), name
     n_w = np.asarray(d["topics"]["/grnn/weights"]["weights_m"]).shape
     assert rows.get("/grnn/weights/00") == n_w[0] and f"/grnn/weights/{n_w[1] - 1:02d}" in rows
+    # the 3D rig: every moving body posed at 30 frames/s, the link loads as arrows, the geometry static
+    frames = round(twin.scenario.duration_s * 30)
+    poses = _rrd_rows(rrd, "Transform3D:translation")
+    for body in ("surface", "ema1_housing", "ema1_rod", "ema2_rotor"):
+        assert abs(poses.get(f"/rig/{body}", 0) - frames) <= 1, body
+    assert abs(_rrd_rows(rrd, "Arrows3D:vectors").get("/rig/forces/ema1", 0) - frames) <= 1
+    assert "/rig/ema1_housing/ema1_housing_body" in _rrd_rows(rrd, "Cylinders3D:")
+    assert "/grnn/surface/true" in _rrd_rows(rrd, "LineStrips3D:")
 
 
 def test_live_stream_to_a_recording_file(cli, tmp_path):
@@ -169,3 +177,24 @@ def test_live_stream_to_a_recording_file(cli, tmp_path):
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
     rows = _rrd_rows(rrd)
     assert rows["/series/force_fight/true_N"] == 300
+
+
+def test_live_stream_into_a_running_viewer_server(tmp_path):
+    """`--rerun-addr` connects to a running gRPC server (here a headless `rerun --serve-grpc`)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = subprocess.Popen([RERUN, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "chirp", "--set", "duration_s=0.2",
+                              "--out", str(tmp_path / "c"), "--no-figures",
+                              "--rerun-addr", f"rerun+http://127.0.0.1:{port}/proxy"],
+                             cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
