@@ -281,7 +281,9 @@ def list_cmd() -> None:
     for name in shipped_scenarios():
         try:
             sc = load_scenario(name)
-            table.add_row(name, f"{sc.duration_s:g}", sc.description)
+            dur = ("+".join(f"{sc.stage_scenario(i).duration_s:g}" for i in range(len(sc.stages)))
+                   + f" ({len(sc.stages)} stages)") if sc.stages else f"{sc.duration_s:g}"
+            table.add_row(name, dur, sc.description)
         except errors.RigsimError as exc:
             table.add_row(name, "-", f"[red]invalid: {exc}[/]")
     out_console.print(table)
