@@ -266,15 +266,35 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>") -> Scen
         raise ScenarioError(f"{source}: {exc}") from None
 
 
-def read_scenario_dict(path: str | Path) -> dict[str, Any]:
+def read_scenario_dict(path: str | Path, _seen: tuple = ()) -> dict[str, Any]:
+    """The raw table of a scenario file. ``extends = "other"`` (a shipped name, or a path relative to
+    this file) starts from that scenario: tables merge key by key, other values (and lists, such as
+    stages) replace the base's."""
     path = resolve_scenario_path(path)
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ScenarioError(f"{path}: field 'extends': expected a scenario name or path")
+    if path.resolve() in _seen:
+        raise ScenarioError(f"{path}: field 'extends': circular ({' -> '.join(str(p) for p in _seen)})")
+    rel = path.parent / base
+    base_path = rel if rel.exists() else base
+    return _merge(read_scenario_dict(base_path, _seen + (path.resolve(),)), data)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:

@@ -129,3 +129,17 @@ def test_ground_truth_mismatch_predicts_the_static_force_fight():
     # at F = -5 kN: LVDT -30 µm, clearance +20 µm, compliance difference -12.5 µm -> Δx = -22.5 µm, ≈ -1.06 kN
     assert predicted == pytest.approx(-1064.0, rel=0.01)
     assert measured == pytest.approx(predicted, rel=0.02)
+
+
+def test_extends_merges_tables_and_refuses_cycles(tmp_path):
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "imperfections"\nname = "child"\n[imperfections.ema1]\nlvdt_offset_m = 0.0\n')
+    sc, base = load_scenario(child), load_scenario("imperfections")
+    assert sc.name == "child" and sc.position == base.position
+    assert sc.imperfections.ema1.lvdt_offset_m == 0.0  # overridden
+    assert sc.imperfections.ema1.surface_clearance_m == base.imperfections.ema1.surface_clearance_m  # kept
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text('extends = "b.toml"\nname = "a"\n')
+    b.write_text('extends = "a.toml"\nname = "b"\nduration_s = 1.0\n')
+    with pytest.raises(ScenarioError, match="circular"):
+        load_scenario(a)
