@@ -32,7 +32,7 @@ from rigsim.params import RigParameters
 from rigsim.scenario import FeedbackSettings
 
 from . import lq_output
-from .robustness import Loop
+from .robustness import Loop, Margins
 
 CHARACTERISTIC_CORRECTION_M = 1.0e-5
 
@@ -82,6 +82,19 @@ class FeedbackDesign:
         lat = rig.rates.bus_latency_s if bus_latency_s is None else bus_latency_s
         return Loop(plant if plant is not None else self.plant, self.kp_m_per_N, self.ki_m_per_N_s,
                     lat + 0.5 / rig.rates.rig_rate_Hz, rig.sensors.load_cell_bandwidth_Hz)
+
+
+def design_metrics(d: FeedbackDesign, rig: RigParameters, m: Margins, bandwidth_Hz: float) -> dict[str, float]:
+    """The design figures a run's metrics.json and `rigsim design` report, with the same names."""
+    return {
+        "feedback_kp_m_per_N": d.kp_m_per_N,
+        "feedback_ki_m_per_N_s": d.ki_m_per_N_s,
+        "bandwidth_3db_hz_predicted": bandwidth_Hz,
+        "gain_margin_dB": m.gain_margin_dB,
+        "phase_margin_deg": m.phase_margin_deg,
+        "delay_margin_s": m.delay_margin_s,
+        "critical_bus_latency_s": rig.rates.bus_latency_s + m.delay_margin_s,
+    }
 
 
 def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:

@@ -141,10 +141,6 @@ class GrnnFeedforward:
         self.estimate_m = 0.0          # NN at the current operating point (the identified mismatch)
         self.error_N = 0.0             # observer output error e
 
-    @property
-    def x_hat(self) -> np.ndarray:
-        return self.M[:, 0]
-
     def correction(self, q) -> float:
         """Δx*_GRNN [m] = -NN(q); q are the physical inputs (force [N], stroke [m], ...)."""
         self.a_now = a = self.net.activations_one(q)

@@ -31,9 +31,6 @@ from scipy.optimize import minimize
 from rigsim.errors import RigsimError
 
 
-_DEBUG = False
-
-
 class DesignError(RigsimError):
     """The output-feedback design failed (no stabilising gain, or the iteration stalled)."""
 
@@ -160,7 +157,6 @@ def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None,
             rho = 1.0 / sy
             V = np.eye(len(s_)) - rho * np.outer(s_, y_)
             H = V @ H @ V.T + rho * np.outer(s_, s_)
-        if _DEBUG: print(it, alpha, Jt, np.linalg.norm(Kbart - Kt) / np.linalg.norm(Kt), Kt)
         Kz, P, L, J, Kbar, g = Kt, Pt, Lt, Jt, Kbart, gt
     else:
         res = residuals(Az, Bz, Cz, Qz, Rz, Xz, Kz, P, L)

@@ -19,8 +19,8 @@ from rigsim.linear import difference_model, rig_model
 from rigsim.params import RigParameters, load_rig
 from rigsim.scenario import FeedbackSettings
 
-from .feedback import FeedbackDesign, design
-from .robustness import DEFAULT_GRID_HZ, Loop, bandwidth_3db_Hz, margins
+from .feedback import FeedbackDesign, design, design_metrics
+from .robustness import DEFAULT_GRID_HZ, Loop, Margins, bandwidth_3db_Hz, margins
 
 NYQUIST_DELAYS_S = (0.0, 1.0e-3, 2.0e-3, 4.0e-3, 6.0e-3)
 TABLE_DELAYS_S = (0.0, 0.5e-3, 1.0e-3, 2.0e-3, 3.0e-3, 4.0e-3)
@@ -75,22 +75,17 @@ class DesignReport:
     design: FeedbackDesign
     loop: Loop
     bandwidth_3db_Hz: float
-    margins: dict
-    critical_bus_latency_s: float   # bus latency at which the loop reaches the stability limit
+    margins: Margins
     delay_table: list[dict]
     variation_table: list[dict]
 
+    @property
+    def critical_bus_latency_s(self) -> float:
+        """Bus latency at which the loop reaches the stability limit."""
+        return self.rig.rates.bus_latency_s + self.margins.delay_margin_s
+
     def metrics(self) -> dict[str, float]:
-        m = self.margins
-        return {
-            "feedback_kp_m_per_N": self.design.kp_m_per_N,
-            "feedback_ki_m_per_N_s": self.design.ki_m_per_N_s,
-            "bandwidth_3db_hz_predicted": self.bandwidth_3db_Hz,
-            "gain_margin_dB": m["gain_margin_dB"],
-            "phase_margin_deg": m["phase_margin_deg"],
-            "delay_margin_s": m["delay_margin_s"],
-            "critical_bus_latency_s": self.critical_bus_latency_s,
-        }
+        return design_metrics(self.design, self.rig, self.margins, self.bandwidth_3db_Hz)
 
     def text(self) -> str:
         d, m = self.design, self.margins
@@ -110,9 +105,9 @@ class DesignReport:
         lines.append(f"  loop delay {self.loop.delay_s * 1e3:.3g} ms (bus {self.rig.rates.bus_latency_s * 1e3:.3g} ms + "
                      f"half a rig period), load cells {self.rig.sensors.load_cell_bandwidth_Hz:g} Hz")
         lines.append(f"  -3 dB bandwidth of dF/dF*: {self.bandwidth_3db_Hz:.2f} Hz")
-        lines.append(f"  gain margin {m['gain_margin_dB']:.2f} dB at {m['phase_crossover_Hz']:.2f} Hz, "
-                     f"phase margin {m['phase_margin_deg']:.1f} deg at {m['gain_crossover_Hz']:.2f} Hz, "
-                     f"delay margin {m['delay_margin_s'] * 1e3:.3f} ms")
+        lines.append(f"  gain margin {m.gain_margin_dB:.2f} dB at {m.phase_crossover_Hz:.2f} Hz, "
+                     f"phase margin {m.phase_margin_deg:.1f} deg at {m.gain_crossover_Hz:.2f} Hz, "
+                     f"delay margin {m.delay_margin_s * 1e3:.3f} ms")
         lines.append(f"  unstable beyond a bus latency of {self.critical_bus_latency_s * 1e3:.3f} ms")
         lines.append("")
         lines.append(f"  {'bus latency [ms]':>18} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} {'BW [Hz]':>8} stable")
@@ -148,8 +143,7 @@ def build_report(rig: RigParameters | None = None, settings: FeedbackSettings | 
             rp = _override(rig, paths, f)
             plant = difference_model(rp, gains=gains) if kind == "diff" else differential_channel(rp, gains=gains)
             variations.append({"parameter": label, "factor": f} | _row(d.loop(rig, plant=plant)))
-    return DesignReport(rig, d, loop, bandwidth_3db_Hz(loop), m.as_dict(),
-                        rig.rates.bus_latency_s + m.delay_margin_s, delays, variations)
+    return DesignReport(rig, d, loop, bandwidth_3db_Hz(loop), m, delays, variations)
 
 
 def write_figures(report: DesignReport, out: Path) -> list[Path]:

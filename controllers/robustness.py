@@ -51,23 +51,21 @@ class Loop:
             return np.ones_like(w, dtype=complex)
         return 1.0 / (1.0 + 1j * w / (2 * math.pi * self.load_cell_bandwidth_Hz))
 
-    def open_loop(self, w, extra_delay_s: float = 0.0):
+    def open_loop(self, w):
         w = np.atleast_1d(np.asarray(w, float))
         return (self.controller(w) * frequency_response(self.plant, w) * self.sensor(w)
-                * np.exp(-1j * w * (self.delay_s + extra_delay_s)))
+                * np.exp(-1j * w * self.delay_s))
 
     def closed_loop(self, w):
         w = np.atleast_1d(np.asarray(w, float))
         return self.controller(w) * frequency_response(self.plant, w) / (1.0 + self.open_loop(w))
 
-    def with_delay(self, delay_s: float) -> "Loop":
-        return Loop(self.plant, self.kp_m_per_N, self.ki_m_per_N_s, delay_s, self.load_cell_bandwidth_Hz)
-
 
 DEFAULT_GRID_HZ = np.logspace(-2, 4, 6001)
 
 
-def _crossings(f_Hz, values):
+def _crossings(values):
+    """Indices i where values changes sign between i and i + 1."""
     s = np.sign(values)
     return np.nonzero(s[:-1] * s[1:] < 0)[0]
 
@@ -92,7 +90,7 @@ def margins(loop: Loop, f_Hz: np.ndarray = DEFAULT_GRID_HZ) -> Margins:
     mag = np.log(np.abs(Lw))
     gm, f_pc = math.inf, math.nan
     # phase crossovers: Im L changes sign with Re L < 0
-    for i in _crossings(f_Hz, Lw.imag):
+    for i in _crossings(Lw.imag):
         if Lw[i].real >= 0 and Lw[i + 1].real >= 0:
             continue
         wc = brentq(lambda x: loop.open_loop(x)[0].imag, w[i], w[i + 1], xtol=1e-12)
@@ -102,7 +100,7 @@ def margins(loop: Loop, f_Hz: np.ndarray = DEFAULT_GRID_HZ) -> Margins:
             if g < gm:
                 gm, f_pc = g, wc / (2 * math.pi)
     pm, f_gc, dm = math.inf, math.nan, math.inf
-    for i in _crossings(f_Hz, mag):
+    for i in _crossings(mag):
         wc = brentq(lambda x: math.log(abs(loop.open_loop(x)[0])), w[i], w[i + 1], xtol=1e-12)
         ph = math.degrees(np.angle(loop.open_loop(wc)[0]))  # (-180, 180]
         p = 180.0 + ph if ph <= 0 else ph - 180.0

@@ -17,7 +17,7 @@ from scipy import signal
 
 from rigsim.trajectory import Chirp
 
-from .feedback import design
+from .feedback import design, design_metrics
 from .robustness import bandwidth_3db_Hz, margins
 
 H1_SEGMENT_S = 4.0
@@ -56,16 +56,7 @@ def feedback_analysis(result) -> tuple[dict, dict]:
         return {}, {}
     d = design(rig, sc.controllers.feedback)
     loop = d.loop(rig)
-    m = margins(loop)
-    metrics = {
-        "feedback_kp_m_per_N": d.kp_m_per_N,
-        "feedback_ki_m_per_N_s": d.ki_m_per_N_s,
-        "bandwidth_3db_hz_predicted": bandwidth_3db_Hz(loop),
-        "gain_margin_dB": m.gain_margin_dB,
-        "phase_margin_deg": m.phase_margin_deg,
-        "delay_margin_s": m.delay_margin_s,
-        "critical_bus_latency_s": rig.rates.bus_latency_s + m.delay_margin_s,
-    }
+    metrics = design_metrics(d, rig, margins(loop), bandwidth_3db_Hz(loop))
     data = {"loop": loop}
     ref = sc.controllers.force_fight_reference
     s = result.signals

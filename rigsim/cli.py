@@ -258,7 +258,7 @@ def design_cmd(
             tmp = runfolder.prepare(out, force)
             (tmp / "design.txt").write_text(report.text() + "\n")
             write_figures(report, tmp)
-            data = {"metrics": report.metrics(), "margins": report.margins, "delay_table": report.delay_table,
+            data = {"metrics": report.metrics(), "margins": report.margins.as_dict(), "delay_table": report.delay_table,
                     "variation_table": report.variation_table,
                     "closed_loop_poles": [[p.real, p.imag] for p in report.design.closed_loop_poles],
                     "weights": list(report.design.weights)}

@@ -347,19 +347,15 @@ class Simulator:
                     ops = (0.5 * (lc1_seen + lc2_seen), 0.5 * (pos1 + pos2), 0.5 * r_drive * (qvel[m1v] + qvel[m2v]))
                     ff_u = ff.correction([ops[k] for k in ff_inputs])
                     ff_est = ff.estimate_m
-                if fb is not None or ff is not None:
-                    u_corr = fb_u + ff_u
-                    xref1 = ref1_list[rk] + split1 * u_corr
-                    xref2 = ref2_list[rk] - split2 * u_corr
-                    if ff is not None:
-                        ff.learn(dF_seen, u_corr)
-                        ff_err = ff.error_N
-                        if rk % w_div == 0:
-                            w_arrays_t.append(rk * t_rig)
-                            w_arrays.append(self.grnn.theta.copy())
-                else:
-                    xref1 = ref1_list[rk]
-                    xref2 = ref2_list[rk]
+                u_corr = fb_u + ff_u  # 0.0 with both controllers off: the references pass unchanged
+                xref1 = ref1_list[rk] + split1 * u_corr
+                xref2 = ref2_list[rk] - split2 * u_corr
+                if ff is not None:
+                    ff.learn(dF_seen, u_corr)
+                    ff_err = ff.error_N
+                    if rk % w_div == 0:
+                        w_arrays_t.append(rk * t_rig)
+                        w_arrays.append(self.grnn.theta.copy())
                 c1.position_tick(xref1, pos1)
                 c2.position_tick(xref2, pos2)
                 # load control: demanded moment split over the two cylinders, divided by each moment arm

@@ -139,10 +139,7 @@ class Sweep:
             data["name"] = f"{spec.name}-{i:04d}"
             if spec.seeds == "derived":
                 data["seed"] = derived[i]
-            try:
-                sc = scenario_from_dict(data, source=f"{source}: point {i} {_short(p)}")
-            except ScenarioError as exc:
-                raise ScenarioError(str(exc)) from None
+            sc = scenario_from_dict(data, source=f"{source}: point {i} {_short(p)}")
             self.scenarios.append(sc.to_dict())
 
     def resolved_value(self, i: int, key: str):
@@ -357,7 +354,6 @@ class SweepRunner:
     def __init__(self, sweep: Sweep, out: Path):
         self.sweep = sweep
         self.out = Path(out)
-        self.attempts: dict[int, int] = {}
 
     def _point_dir(self, i: int) -> Path:
         return self.out / "points" / f"{i:04d}"
@@ -399,7 +395,7 @@ class SweepRunner:
         return todo
 
     def _record(self, i: int, res: dict) -> None:
-        res = dict(res, key=self.sweep.point_key(i), attempts=self.attempts.get(i, 0) + 1)
+        res = dict(res, key=self.sweep.point_key(i))
         d = self._point_dir(i)
         tmp = d / "result.json.partial"
         tmp.write_text(json.dumps(res, indent=1, sort_keys=True, default=str) + "\n")
@@ -418,8 +414,7 @@ class SweepRunner:
             if progress:
                 progress(stats)
 
-        def on_crash(i, error):
-            self.attempts[i] = 2
+        def on_crash(i, error):  # the executor already retried the point once
             on_result(i, {"status": "failed", "error": error, "metrics": {}, "wall_time_s": math.nan})
 
         if todo:
