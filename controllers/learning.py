@@ -4,7 +4,7 @@ convergence, and the figures of Fig. 12-14.
 The network estimates the mismatch m(F, x_rod) (``feedforward/identified_mismatch_m``); the simulator
 knows the true one (``truth/mismatch_m``, :mod:`rigsim.truth`). Identification error: the final
 network evaluated at every operating point the run visited (the excited region, as the rig computer
-saw it: mean load-cell force, mean LVDT stroke), against the truth at those points.
+saw it: mean load-cell force, mean measured stroke), against the truth at those points.
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ def network_inputs(result) -> np.ndarray:
     for inp in result.grnn.inputs:
         if inp.name == "force":
             cols.append(0.5 * (s["ema1/load_cell/force_N"] + s["ema2/load_cell/force_N"]))
-        elif inp.name == "stroke":
-            cols.append(0.5 * (s["ema1/lvdt/position_m"] + s["ema2/lvdt/position_m"]))
+        elif inp.name == "stroke":  # the position the loops use: LVDT or resolver (rig.sensors.position_feedback)
+            cols.append(0.5 * (s["ema1/position_meas_m"] + s["ema2/position_meas_m"]))
         else:
             r = result.rig.ema.drivetrain.ratio_m_per_rad
             cols.append(0.5 * r * (s["ema1/motor/speed_rad_s"] + s["ema2/motor/speed_rad_s"]))

@@ -93,8 +93,8 @@ class FeedbackSettings(_Strict):
 
 
 class GrnnInputSettings(_Strict):
-    """One network input: ``force`` = mean load-cell force [N] (compression +), ``stroke`` = mean LVDT rod
-    position [m], ``speed`` = mean rod speed from the resolvers [m/s]. ``range``: |q| mapped to [-1, 1];
+    """One network input: ``force`` = mean load-cell force [N] (compression +), ``stroke`` = mean of the
+    rod positions the position loops measure (LVDT, or r * resolver angle) [m], ``speed`` = mean rod speed from the resolvers [m/s]. ``range``: |q| mapped to [-1, 1];
     ``centre_exponent`` p > 1 concentrates the centres around 0 (at range*sign(s)|s|^p, s even in [-1, 1])."""
 
     name: Literal["force", "stroke", "speed"]

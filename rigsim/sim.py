@@ -78,7 +78,8 @@ class RunResult:
 
 
 SIGNALS_PER_EMA = (
-    "position_ref_m", "rod/position_m", "lvdt/position_m", "housing/position_m", "motor/angle_rad", "motor/speed_rad_s",
+    "position_ref_m", "rod/position_m", "lvdt/position_m", "position_meas_m", "housing/position_m", "motor/angle_rad",
+    "motor/speed_rad_s",
     "motor/speed_demand_rad_s", "motor/current_q_A", "motor/current_demand_A", "motor/voltage_q_V",
     "motor/torque_N_m", "force_N", "load_cell/force_N",
 )
@@ -410,9 +411,9 @@ class Simulator:
                             buf[row] = (
                                 step * dt, delta, t_h,
                                 load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2],
-                                xref1, x1, lvdt1, qpos[h1q], qpos[m1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
+                                xref1, x1, lvdt1, pos1, qpos[h1q], qpos[m1q], w1, c1.speed_demand_rad_s, i1, c1.current_demand_A,
                                 c1.voltage_q_V, torque1, f1, lc1_seen,
-                                xref2, x2, lvdt2, qpos[h2q], qpos[m2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
+                                xref2, x2, lvdt2, pos2, qpos[h2q], qpos[m2q], w2, c2.speed_demand_rad_s, i2, c2.current_demand_A,
                                 c2.voltage_q_V, torque2, f2, lc2_seen,
                                 f1 - f2, lc1_seen - lc2_seen, ff_ref, fb_u, fb_int, ff_u, ff_est, ff_err,
                             )

@@ -115,6 +115,22 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert m["handover_ratio_last10pct"] < 0.2
 
 
+def test_the_stroke_input_is_the_position_the_loops_measure():
+    """With the resolver as position feedback the network sees r * angle, not the LVDT (whose offsets differ)."""
+    from controllers.learning import network_inputs
+
+    sc = load_scenario("learning_trajectory", ["duration_s=1.0", 'rig.sensors.position_feedback="resolver"',
+                                               "sensors.noise=false", 'position={kind="constant", value=0.02}'])
+    r = run(sc.stage_scenario(0))
+    s, ratio = r.signals, r.rig.ema.drivetrain.ratio_m_per_rad
+    still = r.time_s > 0.8  # held at 20 mm: the sample-and-hold of the rig tick does not show
+    stroke = network_inputs(r)[still, 1]
+    resolver = 0.5 * ratio * (s["ema1/motor/angle_rad"] + s["ema2/motor/angle_rad"])[still]
+    lvdt = 0.5 * (s["ema1/lvdt/position_m"] + s["ema2/lvdt/position_m"])[still]
+    assert np.max(np.abs(stroke - resolver)) < ratio * r.rig.sensors.resolver_resolution_rad
+    assert np.mean(np.abs(lvdt - stroke)) > 2e-6  # the LVDTs' 15/-10 µm offsets: another reading
+
+
 def test_weights_stay_bounded_with_ten_times_the_learning_rate():
     sc = load_scenario("learning_trajectory", ["duration_s=15", "controllers.grnn.learning_rate_per_s=20"])
     r = run(sc.stage_scenario(0))
