@@ -54,7 +54,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
 
 from .errors import ScenarioError
-from .scenario import _format_errors, apply_overrides, read_scenario_dict, scenario_from_dict
+from .scenario import (REPO_ROOT, SCENARIO_DIR, _format_errors, apply_overrides, read_scenario_dict,
+                       scenario_from_dict)
 
 DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
 
@@ -176,7 +177,7 @@ def _random_points(r: RandomSection, seed: int) -> list[dict[str, Any]]:
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
     path = Path(path)
     if not path.exists():
-        cand = Path(__file__).resolve().parent.parent / "scenarios" / "sweeps" / (path.name if path.suffix else f"{path.name}.toml")
+        cand = SCENARIO_DIR / "sweeps" / (path.name if path.suffix else f"{path.name}.toml")
         if not cand.exists():
             raise ScenarioError(f"{path}: no such sweep file")
         path = cand
@@ -320,7 +321,7 @@ class RayExecutor:
             raise ScenarioError("--engine ray needs the cluster extra: pip install -e '.[cluster]'") from None
         self.ray = ray
         kw = {"address": self.address} if self.address else {"num_cpus": self.workers or os.cpu_count()}
-        repo = str(Path(__file__).resolve().parent.parent)
+        repo = str(REPO_ROOT)
         ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": {"PYTHONPATH": repo}} if not self.address else None, **kw)
         # a worker that dies is retried once by Ray itself (max_retries=1)
