@@ -29,6 +29,7 @@ import numpy as np
 
 from rigsim.linear import difference_model
 from rigsim.params import RigParameters
+from rigsim.pi import clamped_pi_step
 from rigsim.scenario import FeedbackSettings
 
 from . import lq_output
@@ -123,32 +124,26 @@ def _design_cached(rig_json: str, settings_json: str) -> FeedbackDesign:
                           res.residuals, res.iterations, G)
 
 
-class ForceFightPI:
-    """The runtime PI at the rig-computer rate. :meth:`tick` takes ΔF* and the measured ΔF [N], returns Δx* [m]."""
+# state and parameters of the runtime PI (float arrays, so the compiled rig loop carries them)
+INTEGRAL, CORRECTION = range(2)
+KP, KI, PERIOD, LIMIT = range(4)
 
-    __slots__ = ("kp", "ki", "period_s", "limit_m", "integral_N_s", "correction_m")
+
+class ForceFightPI:
+    """The runtime PI at the rig-computer rate. :meth:`tick` takes ΔF* and the measured ΔF [N], returns Δx* [m].
+
+    The compiled rig loop runs the same step (:func:`rigsim.pi.clamped_pi_step`) on ``state`` and ``params``.
+    """
 
     def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float):
-        self.kp = kp_m_per_N
-        self.ki = ki_m_per_N_s
-        self.period_s = period_s
-        self.limit_m = limit_m
-        self.integral_N_s = 0.0
-        self.correction_m = 0.0
+        self.params = np.array([kp_m_per_N, ki_m_per_N_s, period_s, limit_m])
+        self.state = np.zeros(2)
 
     def tick(self, reference_N: float, measured_N: float) -> float:
-        e = reference_N - measured_N
-        u = self.kp * e + self.ki * self.integral_N_s
-        lim = self.limit_m
-        if u > lim:
-            u = lim
-            if e < 0.0:
-                self.integral_N_s += e * self.period_s
-        elif u < -lim:
-            u = -lim
-            if e > 0.0:
-                self.integral_N_s += e * self.period_s
-        else:
-            self.integral_N_s += e * self.period_s
-        self.correction_m = u
+        p = self.params
+        u = clamped_pi_step(self.state, INTEGRAL, p[KP], p[KI], reference_N - measured_N, p[PERIOD], p[LIMIT])
+        self.state[CORRECTION] = u
         return u
+
+    integral_N_s = property(lambda self: float(self.state[INTEGRAL]))
+    correction_m = property(lambda self: float(self.state[CORRECTION]))

@@ -39,6 +39,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are
 
+from rigsim.jit import kernel
 from rigsim.linear import difference_model
 from rigsim.params import RigParameters
 
@@ -46,7 +47,7 @@ from rigsim.errors import ScenarioError
 from rigsim.scenario import GrnnSettings
 
 from .feedback import characteristic_scales
-from .grnn import Grnn, GrnnInput
+from .grnn import Grnn, GrnnInput, activations_into
 
 
 @dataclass(frozen=True)
@@ -110,75 +111,118 @@ def error_model(rig: RigParameters, disturbance_m: float, n_freq: int = 4000) ->
     return ErrorModel(Phi, Bd[:, 0].copy(), L[:, 0].copy(), Ca[0].copy(), T, h1, bool(min_re > 0), min_re)
 
 
+# scalar state and parameters of the feedforward (float arrays, so the compiled rig loop carries them)
+HIST_INDEX, ESTIMATE, ERROR = range(3)
+ETA_T, LIMIT, LEAK_T, EPS, STATIC_GAIN, SPR, LEARNING = range(7)
+
+
+@kernel
+def ff_correction(theta, q, ranges, exponents, grid, inv2s2, scratch, a_now, sc):
+    """Δx*_GRNN [m] = -NN(q) for the physical inputs q; keeps Â in ``a_now`` and NN in ``sc[ESTIMATE]``."""
+    activations_into(q, ranges, exponents, grid, inv2s2, scratch, a_now)
+    est = 0.0
+    for i in range(theta.shape[0]):
+        est += theta[i] * a_now[i]
+    sc[ESTIMATE] = est
+    return -est
+
+
+@kernel
+def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_u, hist_a, a_now, sc, fp):
+    """One tick: record the applied input, take the gradient step on the observer error, advance
+    the observer and the filtered activations (see the module docstring)."""
+    nx, ncol = M.shape
+    N = theta.shape[0]
+    # the inputs that produced what the load cells show now: d ticks ago
+    idx = int(sc[HIST_INDEX])
+    hist_u[idx] = u_applied_m
+    hist_a[idx, :] = a_now
+    idx = (idx + 1) % hist_u.shape[0]
+    sc[HIST_INDEX] = idx
+    u_d = hist_u[idx]
+    e = y_meas_N - M[nx - 1, 0]  # C selects the load-cell filter state
+    sc[ERROR] = e
+    if fp[LEARNING] != 0.0:
+        if fp[SPR] != 0.0:
+            g = fp[ETA_T] * e / fp[STATIC_GAIN]
+            for i in range(N):
+                theta[i] += g * hist_a[idx, i]
+        else:  # filtered activations ζ = H·Â: the observer-matrix row of the load-cell state
+            zz = 0.0
+            for i in range(N):
+                zz += M[nx - 1, 1 + i] * M[nx - 1, 1 + i]
+            g = fp[ETA_T] * e / (fp[EPS] + zz)
+            for i in range(N):
+                theta[i] += M[nx - 1, 1 + i] * g
+        lim, leak = fp[LIMIT], fp[LEAK_T]
+        for i in range(N):
+            if leak != 0.0:
+                theta[i] -= leak * (theta[i] - theta0[i])
+            theta[i] = min(max(theta[i], -lim), lim)  # projection onto the bounds
+    # M <- Φ M + Γ [u_d + Θᵀâ_d, â_dᵀ] + L y e_0ᵀ
+    nn = u_d
+    for i in range(N):
+        nn += theta[i] * hist_a[idx, i]
+    for r in range(nx):
+        for j in range(ncol):
+            acc = 0.0
+            for c in range(nx):
+                acc += Phi[r, c] * M[c, j]
+            work[r, j] = acc + Gamma[r] * (nn if j == 0 else hist_a[idx, j - 1])
+        work[r, 0] += L[r] * y_meas_N
+    M[:, :] = work
+
+
 class GrnnFeedforward:
     """Runtime feedforward: :meth:`correction` (Δx*_GRNN for the current operating point) and
-    :meth:`learn` (one observer + gradient step with the tick's measurement and applied input)."""
+    :meth:`learn` (one observer + gradient step with the tick's measurement and applied input).
+
+    A Python face on :func:`ff_correction` and :func:`ff_learn`; the compiled rig loop calls them on
+    the same arrays (:meth:`arrays`). The network's weights ``net.theta`` are learnt in place."""
 
     def __init__(self, net: Grnn, em: ErrorModel, learning_rate_per_s: float, weight_limit_m: float,
                  latency_ticks: int, learning: bool = True, leakage_per_s: float = 0.0):
         self.net = net
         self.em = em
-        self.eta_T = learning_rate_per_s * em.period_s
-        self.limit = weight_limit_m
-        self.learning = learning
-        self.leak_T = leakage_per_s * em.period_s
+        n, N = len(em.Gamma), net.n_neurons
         self.theta0 = net.theta.copy()
-        n = len(em.Gamma)
         # observer state x̂ (column 0) and the filtered activations' states (columns 1..N) advance
-        # with the same Φ: one matrix product per tick
-        self.M = np.zeros((n, 1 + net.n_neurons))
-        self._drive = np.zeros(1 + net.n_neurons)
-        self._M_alt = np.zeros_like(self.M)
-        self._outer = np.zeros_like(self.M)
-        self._Phi, self._Gamma, self._L = em.Phi, em.Gamma, em.L
-        self._Gamma_col = em.Gamma[:, None]
-        self.lat = latency_ticks
-        self.hist_u = [0.0] * (latency_ticks + 1)
-        self.hist_a = [np.zeros(net.n_neurons)] * (latency_ticks + 1)
-        self.idx = 0
-        self.eps = (1e-3 * em.static_gain_N_per_m) ** 2
-        self.a_now = np.zeros(net.n_neurons)
-        self.estimate_m = 0.0          # NN at the current operating point (the identified mismatch)
-        self.error_N = 0.0             # observer output error e
+        # with the same Φ
+        self.M = np.zeros((n, 1 + N))
+        self._work = np.zeros_like(self.M)
+        self.hist_u = np.zeros(latency_ticks + 1)
+        self.hist_a = np.zeros((latency_ticks + 1, N))
+        self.a_now = np.zeros(N)
+        self.sc = np.zeros(3)
+        self.fp = np.array([learning_rate_per_s * em.period_s, weight_limit_m, leakage_per_s * em.period_s,
+                            (1e-3 * em.static_gain_N_per_m) ** 2, em.static_gain_N_per_m, float(em.spr),
+                            float(learning)])
+        self._q = np.zeros(len(net.inputs))
+
+    estimate_m = property(lambda self: float(self.sc[ESTIMATE]))  # NN at the current operating point
+    error_N = property(lambda self: float(self.sc[ERROR]))  # observer output error e
 
     def correction(self, q) -> float:
         """Δx*_GRNN [m] = -NN(q); q are the physical inputs (force [N], stroke [m], ...)."""
-        self.a_now = a = self.net.activations_one(q)
-        self.estimate_m = float(self.net.theta @ a)
-        return -self.estimate_m
+        self._q[:] = q
+        net = self.net
+        return ff_correction(net.theta, self._q, net.ranges, net.exponents, net.grid, net.inv_2sigma2,
+                             net._scratch, self.a_now, self.sc)
 
     def learn(self, y_meas_N: float, u_applied_m: float) -> None:
         """Advance the observer with this tick's measurement and record this tick's applied input."""
-        em, th, M = self.em, self.net.theta, self.M
-        # the inputs that produced what the load cells show now: d ticks ago
-        self.hist_u[self.idx] = u_applied_m
-        self.hist_a[self.idx] = self.a_now
-        self.idx = (self.idx + 1) % (self.lat + 1)
-        u_d = self.hist_u[self.idx]
-        a_d = self.hist_a[self.idx]
-        e = y_meas_N - float(M[-1, 0])  # C selects the load-cell filter state
-        self.error_N = e
-        if self.learning:
-            if em.spr:
-                th += (self.eta_T * e / em.static_gain_N_per_m) * a_d
-            else:
-                zeta = M[-1, 1:]
-                th += zeta * (self.eta_T * e / (self.eps + zeta @ zeta))
-            if self.leak_T:
-                th -= self.leak_T * (th - self.theta0)
-            np.minimum(th, self.limit, out=th)  # projection onto the bounds
-            np.maximum(th, -self.limit, out=th)
-        # M <- Φ M + Γ [u_d + Θᵀâ_d, â_dᵀ] + L y e_0ᵀ, in preallocated buffers (double-buffered)
-        drive = self._drive
-        drive[0] = u_d + th @ a_d
-        drive[1:] = a_d
-        nxt = self._M_alt
-        np.dot(self._Phi, M, out=nxt)
-        np.multiply(self._Gamma_col, drive, out=self._outer)
-        nxt += self._outer
-        nxt[:, 0] += self._L * y_meas_N
-        self._M_alt = M
-        self.M = nxt
+        ff_learn(y_meas_N, u_applied_m, *self.learn_arrays())
+
+    def learn_arrays(self) -> tuple:
+        """The arrays :func:`ff_learn` takes after (y, u), in order."""
+        em = self.em
+        return (self.net.theta, self.theta0, self.M, self._work, em.Phi, em.Gamma, em.L, self.hist_u,
+                self.hist_a, self.a_now, self.sc, self.fp)
+
+    def correction_arrays(self) -> tuple:
+        """The network arrays :func:`ff_correction` takes after theta and q, in order."""
+        net = self.net
+        return (net.ranges, net.exponents, net.grid, net.inv_2sigma2, net._scratch, self.a_now, self.sc)
 
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rigsim.jit import kernel
+
 FORMAT = "rigsim-grnn-1"
 
 
@@ -42,6 +44,39 @@ class GrnnInput:
         return self.range * np.sign(s) * np.abs(s) ** self.exponent
 
 
+@kernel
+def activations_into(q, ranges, exponents, grid, inv2s2, scratch, out):
+    """Â for one operating point q (physical inputs) into ``out``.
+
+    The Gaussian of a squared Euclidean distance factorises over the inputs, and so does its
+    normalisation, so Â is the Kronecker product of per-input normalised vectors: d exponentials
+    of n_centres each, not n^d. ``scratch`` is a (d, n_centres) work array.
+    """
+    d, n = scratch.shape
+    for k in range(d):
+        v = q[k] / ranges[k]
+        v = 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
+        if exponents[k] != 1.0:
+            v = math.copysign(abs(v) ** (1.0 / exponents[k]), v)
+        s = 0.0
+        for i in range(n):
+            x = grid[i] - v
+            a = math.exp(x * x * -inv2s2)
+            scratch[k, i] = a
+            s += a
+        for i in range(n):
+            scratch[k, i] /= s
+    size = n
+    for i in range(n):
+        out[i] = scratch[0, i]
+    for k in range(1, d):  # out <- kron(out, A_k), in place from the back
+        for idx in range(size - 1, -1, -1):
+            base = out[idx]
+            for j in range(n - 1, -1, -1):
+                out[idx * n + j] = base * scratch[k, j]
+        size *= n
+
+
 class Grnn:
     """The network: :meth:`activations` (normalised Â), :meth:`output`, weights ``theta`` [m]."""
 
@@ -55,10 +90,12 @@ class Grnn:
         grid = np.linspace(-1.0, 1.0, centres_per_input)
         mesh = np.meshgrid(*([grid] * len(self.inputs)), indexing="ij")
         self.centres = np.stack([m.ravel() for m in mesh], axis=1)  # (N, d), normalised coordinates
-        self._grids = np.tile(grid, (len(self.inputs), 1))
-        self._u_col = np.zeros((len(self.inputs), 1))
+        self.grid = grid
+        self.ranges = np.array([i.range for i in self.inputs], float)
+        self.exponents = np.array([i.exponent for i in self.inputs], float)
+        self._scratch = np.zeros((len(self.inputs), centres_per_input))
         self.sigma = width * (grid[1] - grid[0])
-        self._inv2s2 = 1.0 / (2.0 * self.sigma ** 2)
+        self.inv_2sigma2 = 1.0 / (2.0 * self.sigma ** 2)
         n = len(self.centres)
         self.theta = np.zeros(n) if theta is None else np.asarray(theta, float).copy()
         if self.theta.shape != (n,):
@@ -77,26 +114,14 @@ class Grnn:
         """Normalised activations Â (..., N) for physical inputs q (..., d)."""
         u = self.normalise(q)
         xi = np.sum((u[..., None, :] - self.centres) ** 2, axis=-1)
-        a = np.exp(-(xi - xi.min(axis=-1, keepdims=True)) * self._inv2s2)  # shifted: no underflow of Σ A
+        a = np.exp(-(xi - xi.min(axis=-1, keepdims=True)) * self.inv_2sigma2)  # shifted: no underflow of Σ A
         return a / a.sum(axis=-1, keepdims=True)
 
     def activations_one(self, q) -> np.ndarray:
-        """Â for one operating point, fast (the hot path at the rig rate): the Gaussian of a squared
-        Euclidean distance factorises over the inputs, and so does its normalisation, so Â is the
-        Kronecker product of per-input normalised vectors (d exponentials of n_centres, not n^d)."""
-        u = self._u_col
-        for k, inp in enumerate(self.inputs):
-            v = q[k] / inp.range
-            v = 1.0 if v > 1.0 else (-1.0 if v < -1.0 else v)
-            if inp.exponent != 1.0:
-                v = math.copysign(abs(v) ** (1.0 / inp.exponent), v)
-            u[k, 0] = v
-        D = self._grids - u
-        A = np.exp(D * D * -self._inv2s2)
-        A /= A.sum(axis=1, keepdims=True)
-        out = A[0]
-        for k in range(1, len(self.inputs)):
-            out = np.multiply.outer(out, A[k]).ravel()
+        """Â for one operating point, fast (the hot path at the rig rate; see :func:`activations_into`)."""
+        out = np.empty(self.n_neurons)
+        activations_into(np.asarray(q, float), self.ranges, self.exponents, self.grid, self.inv_2sigma2,
+                         self._scratch, out)
         return out
 
     def output(self, q: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:

@@ -28,7 +28,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from .jit import kernel
 from .params import RigParameters
+from .pi import clamped_pi_step
 
 
 @dataclass(frozen=True)
@@ -72,68 +76,61 @@ def design_gains(rig: RigParameters) -> CascadeGains:
     )
 
 
+# state of one EMA's cascade (a row of a float array, so the compiled rig loop carries it)
+SPEED_DEMAND, CURRENT_DEMAND, VOLTAGE, SPEED_INTEGRAL, CURRENT_INTEGRAL = range(5)
+N_STATE = 5
+# parameters of one EMA's cascade
+K_PC, K_IC, K_PS, K_IS, K_PP, ECU_PERIOD, SPEED_MAX, CURRENT_MAX, VOLTAGE_MAX = range(9)
+
+
+def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
+                       voltage_max_V: float) -> np.ndarray:
+    """The parameter row the kernels read (index names above)."""
+    return np.array([gains.current_p_V_per_A, gains.current_i_V_per_A_s, gains.speed_p_A_s_per_rad,
+                     gains.speed_i_A_per_rad, gains.position_p_rad_per_m_s, ecu_period_s, speed_max_rad_s,
+                     current_max_A, voltage_max_V])
+
+
+@kernel
+def position_tick(st, p, position_ref_m, position_meas_m):
+    """P position loop (rig rate): the speed demand, limited to the rod speed limit."""
+    w = p[K_PP] * (position_ref_m - position_meas_m)
+    lim = p[SPEED_MAX]
+    st[SPEED_DEMAND] = lim if w > lim else (-lim if w < -lim else w)
+
+
+@kernel
+def ecu_tick(st, p, speed_meas_rad_s, current_meas_A):
+    """PI speed then PI current loop (ECU rate): the q-axis voltage, held until the next tick."""
+    i_ref = clamped_pi_step(st, SPEED_INTEGRAL, p[K_PS], p[K_IS], st[SPEED_DEMAND] - speed_meas_rad_s,
+                            p[ECU_PERIOD], p[CURRENT_MAX])
+    st[CURRENT_DEMAND] = i_ref
+    st[VOLTAGE] = clamped_pi_step(st, CURRENT_INTEGRAL, p[K_PC], p[K_IC], i_ref - current_meas_A,
+                                  p[ECU_PERIOD], p[VOLTAGE_MAX])
+
+
 class CascadeController:
     """Discrete cascade of one EMA. Position loop at the rig rate, speed and current at the ECU rate.
 
     Inputs: position reference and LVDT reading [m] (:meth:`position_tick`), measured speed
     [rad/s] and current [A] (:meth:`ecu_tick`). Output: ``voltage_q_V``, held until the next
-    ECU tick. State: the two integrators, exposed for logging.
+    ECU tick. State: the two integrators, exposed for logging. A Python face on the kernels above,
+    which the compiled rig loop calls directly on ``state`` and ``params``.
     """
-
-    __slots__ = ("k_pc", "k_ic", "k_ps", "k_is", "k_pp", "ecu_period_s", "speed_max_rad_s", "current_max_A",
-                 "voltage_max_V", "speed_demand_rad_s", "current_demand_A", "voltage_q_V",
-                 "speed_integral", "current_integral")
 
     def __init__(self, gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float,
                  current_max_A: float, voltage_max_V: float):
-        self.k_pc = gains.current_p_V_per_A
-        self.k_ic = gains.current_i_V_per_A_s
-        self.k_ps = gains.speed_p_A_s_per_rad
-        self.k_is = gains.speed_i_A_per_rad
-        self.k_pp = gains.position_p_rad_per_m_s
-        self.ecu_period_s = ecu_period_s
-        self.speed_max_rad_s = speed_max_rad_s
-        self.current_max_A = current_max_A
-        self.voltage_max_V = voltage_max_V
-        self.speed_demand_rad_s = 0.0
-        self.current_demand_A = 0.0
-        self.voltage_q_V = 0.0
-        self.speed_integral = 0.0  # int(e_s) [rad]
-        self.current_integral = 0.0  # int(e_c) [A*s]
+        self.params = cascade_parameters(gains, ecu_period_s, speed_max_rad_s, current_max_A, voltage_max_V)
+        self.state = np.zeros(N_STATE)
 
     def position_tick(self, position_ref_m: float, position_meas_m: float) -> None:
-        w = self.k_pp * (position_ref_m - position_meas_m)
-        lim = self.speed_max_rad_s
-        self.speed_demand_rad_s = lim if w > lim else (-lim if w < -lim else w)
+        position_tick(self.state, self.params, position_ref_m, position_meas_m)
 
     def ecu_tick(self, speed_meas_rad_s: float, current_meas_A: float) -> None:
-        dt = self.ecu_period_s
-        e_s = self.speed_demand_rad_s - speed_meas_rad_s
-        i_ref = self.k_ps * e_s + self.k_is * self.speed_integral
-        lim = self.current_max_A
-        if i_ref > lim:
-            i_ref = lim
-            if e_s < 0.0:
-                self.speed_integral += e_s * dt
-        elif i_ref < -lim:
-            i_ref = -lim
-            if e_s > 0.0:
-                self.speed_integral += e_s * dt
-        else:
-            self.speed_integral += e_s * dt
-        self.current_demand_A = i_ref
+        ecu_tick(self.state, self.params, speed_meas_rad_s, current_meas_A)
 
-        e_c = i_ref - current_meas_A
-        v = self.k_pc * e_c + self.k_ic * self.current_integral
-        lim = self.voltage_max_V
-        if v > lim:
-            v = lim
-            if e_c < 0.0:
-                self.current_integral += e_c * dt
-        elif v < -lim:
-            v = -lim
-            if e_c > 0.0:
-                self.current_integral += e_c * dt
-        else:
-            self.current_integral += e_c * dt
-        self.voltage_q_V = v
+    speed_demand_rad_s = property(lambda self: float(self.state[SPEED_DEMAND]))
+    current_demand_A = property(lambda self: float(self.state[CURRENT_DEMAND]))
+    voltage_q_V = property(lambda self: float(self.state[VOLTAGE]))
+    speed_integral = property(lambda self: float(self.state[SPEED_INTEGRAL]))  # int(e_s) [rad]
+    current_integral = property(lambda self: float(self.state[CURRENT_INTEGRAL]))  # int(e_c) [A*s]
