@@ -207,7 +207,7 @@ class GrnnFeedforward:
         self._q[:] = q
         net = self.net
         return ff_correction(net.theta, self._q, net.ranges, net.exponents, net.grid, net.inv_2sigma2,
-                             net._scratch, self.a_now, self.sc)
+                             net.scratch, self.a_now, self.sc)
 
     def learn(self, y_meas_N: float, u_applied_m: float) -> None:
         """Advance the observer with this tick's measurement and record this tick's applied input."""
@@ -222,7 +222,14 @@ class GrnnFeedforward:
     def correction_arrays(self) -> tuple:
         """The network arrays :func:`ff_correction` takes after theta and q, in order."""
         net = self.net
-        return (net.ranges, net.exponents, net.grid, net.inv_2sigma2, net._scratch, self.a_now, self.sc)
+        return (net.ranges, net.exponents, net.grid, net.inv_2sigma2, net.scratch, self.a_now, self.sc)
+
+    @staticmethod
+    def placeholder_arrays() -> tuple[tuple, tuple]:
+        """Arrays of the same kinds as (:meth:`correction_arrays`, :meth:`learn_arrays`), for a rig
+        loop without the feedforward (one compiled loop serves both)."""
+        v, m = np.zeros(1), np.zeros((1, 1))
+        return (v, v, v, 0.0, m, v, np.zeros(3)), (v, v, m, m, m, v, v, v, m, v, np.zeros(3), np.zeros(7))
 
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:

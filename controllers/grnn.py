@@ -93,7 +93,7 @@ class Grnn:
         self.grid = grid
         self.ranges = np.array([i.range for i in self.inputs], float)
         self.exponents = np.array([i.exponent for i in self.inputs], float)
-        self._scratch = np.zeros((len(self.inputs), centres_per_input))
+        self.scratch = np.zeros((len(self.inputs), centres_per_input))  # work array of activations_into
         self.sigma = width * (grid[1] - grid[0])
         self.inv_2sigma2 = 1.0 / (2.0 * self.sigma ** 2)
         n = len(self.centres)
@@ -121,7 +121,7 @@ class Grnn:
         """Â for one operating point, fast (the hot path at the rig rate; see :func:`activations_into`)."""
         out = np.empty(self.n_neurons)
         activations_into(np.asarray(q, float), self.ranges, self.exponents, self.grid, self.inv_2sigma2,
-                         self._scratch, out)
+                         self.scratch, out)
         return out
 
     def output(self, q: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
