@@ -4,7 +4,9 @@ Two configurations, each measured in this process next to a bare mj_step loop of
 - ``plant``: the uncompensated scenario (two EMAs, sensors, cascades, load control, signal buffer);
 - ``full``: the learning trajectory's learning stage (plant + PI feedback + GRNN learning online)
   with the MCAP log at the default 1 kHz, as a run through the CLI does.
-Prints the cost per step, the ratio to bare mj_step and the real-time factor.
+Prints the cost per step, the ratios to bare mj_step (a Python loop of mj_step, and mj_step's own C
+loop ``nstep``) and the real-time factor. The compiled kernels are loaded (or compiled) by a short
+warm-up run first: that is a once-per-process cost, not a per-step one.
 Usage: python bench/step_cost.py [--duration S] [--profile]
 """
 
@@ -26,12 +28,15 @@ CONFIGS = {
 }
 
 
-def bare_step_s(model, n: int) -> float:
+def bare_step_s(model, n: int) -> tuple[float, float]:
+    """(Python loop, C loop) cost of one mj_step [s]."""
     d = mujoco.MjData(model)
     t0 = time.perf_counter()
     for _ in range(n):
         mujoco.mj_step(model, d)
-    return (time.perf_counter() - t0) / n
+    t1 = time.perf_counter()
+    mujoco.mj_step(model, mujoco.MjData(model), nstep=n)
+    return (t1 - t0) / n, (time.perf_counter() - t1) / n
 
 
 def measure(name: str, duration: float, profile: bool = False) -> None:
@@ -39,7 +44,7 @@ def measure(name: str, duration: float, profile: bool = False) -> None:
     sc = rigsim.load_scenario(scenario, sets + [f"duration_s={duration}"])
     sim = rigsim.Simulator(sc)
     n = sim.n_steps
-    bare = bare_step_s(sim.model, n)
+    bare, bare_c = bare_step_s(sim.model, n)
     with tempfile.TemporaryDirectory() as tmp:
         sinks = [open_run_log(Path(tmp) / "log.mcap", sim)] if name == "full" else []
         if profile:
@@ -55,8 +60,9 @@ def measure(name: str, duration: float, profile: bool = False) -> None:
     print(f"[{name}] scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us"
           + (" (with the MCAP log)" if name == "full" else ""))
     print(f"  bare mj_step (Python loop):  {bare * 1e6:7.2f} us/step")
+    print(f"  bare mj_step (nstep, C):     {bare_c * 1e6:7.2f} us/step")
     print(f"  closed loop:                 {closed * 1e6:7.2f} us/step")
-    print(f"  ratio closed / bare:         {closed / bare:7.2f}")
+    print(f"  ratio closed / bare:         {closed / bare:7.2f}   (to the C loop: {closed / bare_c:.2f})")
     print(f"  real-time factor:            {result.metrics['real_time_factor']:7.2f}")
 
 
@@ -65,6 +71,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--profile", action="store_true", help="cProfile the full configuration (slows it down)")
     args = ap.parse_args()
+    rigsim.run(rigsim.load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.01"]))  # load the kernels
     for name in CONFIGS:
         measure(name, args.duration)
     if args.profile:

@@ -56,6 +56,60 @@ def git_revision() -> str:
         return "unknown"
 
 
+class BulkMessages:
+    """Message records of one channel for a block of samples, appended to the writer's open chunk at once.
+
+    Uses the ``mcap`` (1.x) writer's chunk builder and statistics (private attributes): the record
+    layout is the MCAP specification's (opcode 0x05, u64 length, u16 channel, u32 sequence, u64 log
+    time, u64 publish time, data), the message index and statistics are updated as ``add_message``
+    updates them. :meth:`attach` returns None when those attributes are not there.
+    """
+
+    HEADER = [("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
+              ("log_time", "<u8"), ("publish_time", "<u8")]
+
+    def __init__(self, chunk_builder, statistics):
+        self.cb, self.stats = chunk_builder, statistics
+
+    @classmethod
+    def attach(cls, writer) -> "BulkMessages | None":
+        cb = getattr(writer, "_Writer__chunk_builder", None)
+        stats = getattr(writer, "_Writer__statistics", None)
+        needed = (hasattr(cb, "record_writer") and hasattr(cb, "message_indices") and hasattr(cb, "num_messages")
+                  and hasattr(stats, "channel_message_counts") and hasattr(stats, "message_count"))
+        return cls(cb, stats) if needed else None
+
+    def add(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
+        from mcap.records import MessageIndex
+        from mcap.opcode import Opcode
+
+        n = len(t_ns)
+        rec = np.empty(n, dtype=np.dtype(self.HEADER + [("data", payload.dtype)]))
+        rec["opcode"] = int(Opcode.MESSAGE)
+        rec["length"] = rec.dtype.itemsize - 9  # the record after opcode and length
+        rec["channel_id"] = channel_id
+        rec["sequence"] = 0
+        rec["log_time"] = t_ns
+        rec["publish_time"] = t_ns
+        rec["data"] = payload
+        cb, stats = self.cb, self.stats
+        t0, t1 = int(t_ns.min()), int(t_ns.max())
+        base = cb.record_writer.count
+        times = t_ns.tolist()
+        offsets = range(base, base + n * rec.dtype.itemsize, rec.dtype.itemsize)
+        if not cb.message_indices.get(channel_id):
+            cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        cb.message_indices[channel_id].records.extend(zip(times, offsets))
+        cb.message_start_time = t0 if cb.num_messages == 0 else min(cb.message_start_time, t0)
+        cb.message_end_time = max(cb.message_end_time, t1)
+        cb.num_messages += n
+        cb.record_writer.write(rec.tobytes())
+        stats.message_start_time = t0 if stats.message_count == 0 else min(stats.message_start_time, t0)
+        stats.message_end_time = max(stats.message_end_time, t1)
+        stats.channel_message_counts[channel_id] += n
+        stats.message_count += n
+
+
 class McapLog:
     """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_weights`,
     :meth:`close` (status)."""
@@ -114,24 +168,38 @@ class McapLog:
             self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
                                        text.encode())
         self.messages = 0
+        self._bulk = BulkMessages.attach(self.writer)
         self.writer.flush()
 
     def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
         """Rows of the signal table (n x n_signals, the order given at construction), then flush."""
         if not len(rows):
             return
-        t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64).tolist()
-        add = self.writer.add_message
+        t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64)
         for cid, idx, dt, tags in self._channels:
-            a = np.empty(len(rows), dtype=dt)
+            payload = np.empty(len(rows), dtype=dt)
             for i, k in enumerate(idx):
-                a[f"t{i}"] = tags[i]
-                a[f"v{i}"] = rows[:, k]
-            blob, sz = a.tobytes(), dt.itemsize
-            for j, t in enumerate(t_ns):
-                add(cid, t, blob[j * sz:(j + 1) * sz], t)
+                payload[f"t{i}"] = tags[i]
+                payload[f"v{i}"] = rows[:, k]
+            self._add_messages(cid, t_ns, payload)
         self.messages += len(rows) * len(self._channels)
         self.writer.flush()
+
+    def _add_messages(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
+        """Messages of one channel, log time = publish time = t_ns, sequence 0, data = the payload rows.
+
+        The ``mcap`` writer costs ~10 µs a message in Python (a record object and five struct packs
+        each), as much as the compiled simulation of a physics step. :class:`BulkMessages` writes
+        the same records for a whole block at once; the file is byte for byte what ``add_message``
+        writes (tested), and when the writer's internals are not the ones it knows, this falls back to
+        ``add_message``."""
+        if self._bulk is not None:
+            self._bulk.add(channel_id, t_ns, payload)
+            return
+        blob, sz = payload.tobytes(), payload.dtype.itemsize
+        add = self.writer.add_message
+        for j, t in enumerate(t_ns.tolist()):
+            add(channel_id, t, blob[j * sz:(j + 1) * sz], t)
 
     def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
         if self._weights_channel is None or not len(weights):

@@ -135,7 +135,8 @@ class Simulator:
             self.grnn_error_model = cached_error_model(rig, scenario.controllers.grnn.observer_disturbance_m)
 
     def run(self, progress: Callable[[float, float], None] | None = None, sinks: list | None = None) -> RunResult:
-        """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times.
+        """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times (at most once per
+        ``core.CHUNK_RIG_TICKS`` rig ticks).
 
         ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
         of simulated time while the run goes on (``write_block``, ``write_weights``) and ``close(status)``

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from rigsim import load_scenario, run
-from rigsim.mcaplog import channel_of, read_log
+from rigsim.mcaplog import McapLog, channel_of, read_log
 from rigsim.sim import FLUSH_EVERY_S, LOG_SIGNALS
 
 REPO = Path(__file__).resolve().parent.parent
@@ -72,6 +72,26 @@ def test_mcap_values_equal_the_in_memory_signals(logged_run):
         assert np.array_equal(d["topics"][topic][field], twin.signals[name]), name
     W = np.asarray(d["topics"]["/grnn/weights"]["weights_m"])
     assert np.array_equal(W, twin.arrays["grnn/weights_m"])
+
+
+def test_bulk_message_records_are_byte_for_byte_what_the_mcap_writer_writes(tmp_path):
+    """The bulk path (BulkMessages) against the writer's own add_message, on two blocks of two channels."""
+    names = ["time_s", "ema1/rod/position_m", "ema1/force_N", "surface/deflection_rad"]
+    rng = np.random.default_rng(3)
+    blocks = [(np.arange(k, k + 50) * 1e-3, rng.normal(size=(50, 4))) for k in (0, 50)]
+    files = []
+    for bulk in (True, False):
+        log = McapLog(tmp_path / f"{bulk}.mcap", names, {"m": {"k": "v"}})
+        assert log._bulk is not None  # the installed mcap writer is one the bulk path knows
+        if not bulk:
+            log._bulk = None
+        for t, rows in blocks:
+            log.write_block(t, rows)
+        log.close("completed")
+        files.append((tmp_path / f"{bulk}.mcap").read_bytes())
+    assert files[0] == files[1]
+    topics = read_log(tmp_path / "True.mcap")["topics"]
+    np.testing.assert_array_equal(topics["/ema1"]["force_N"], np.concatenate([b[1][:, 2] for b in blocks]))
 
 
 def test_mcap_metadata_and_attachment(logged_run):

@@ -1,0 +1,84 @@
+"""The compiled rig loop (rigsim/core.py) against its own Python execution, and its failure reporting."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rigsim import Simulator, load_scenario, run
+from rigsim.errors import DivergenceError
+
+from conftest import REPO
+
+# every branch of the loop: feedback, GRNN with three inputs, resolver feedback with quantisation,
+# lead error, load-cell and LVDT imperfections, noise, a hinge moment and a force-fight reference
+EVERY_BRANCH = ["duration_s=0.06", "log_rate_Hz=10000.0", "rig.sensors.position_feedback=\"resolver\"",
+                "imperfections.ema1.lead_error_per_m=5e-4", "imperfections.ema2.lead_error_periodic_m=2e-6",
+                "controllers.force_fight_reference={kind=\"step\", time_s=0.02, after=200.0}", "stages=[]"]
+
+_PYTHON_RUN = """
+import json, sys
+import numpy as np
+from rigsim import load_scenario, run
+r = run(load_scenario("imperfections_compensated", json.loads(sys.argv[1])))
+np.savez(sys.argv[2], **{k.replace("/", "|"): v for k, v in r.signals.items()},
+         theta=r.grnn.theta, weights=r.arrays["grnn/weights_m"])
+"""
+
+
+def test_compiled_loop_equals_its_python_execution(tmp_path):
+    """The same kernels run as Python (NUMBA_DISABLE_JIT=1) give the same samples to the last bit:
+    what the compiler does (loads across the mj_step call, rounding, the kernels' arithmetic) changes
+    nothing."""
+    out = tmp_path / "python.npz"
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    proc = subprocess.run([sys.executable, "-c", _PYTHON_RUN, json.dumps(EVERY_BRANCH), str(out)], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    ref = np.load(out)
+    res = run(load_scenario("imperfections_compensated", EVERY_BRANCH))
+    assert len(res.signals["time_s"]) == 600
+    assert np.abs(res.grnn.theta).max() > 0  # the network learnt
+    for name, v in res.signals.items():
+        np.testing.assert_array_equal(v, ref[name.replace("/", "|")], err_msg=name)
+    np.testing.assert_array_equal(res.grnn.theta, ref["theta"])
+    np.testing.assert_array_equal(res.arrays["grnn/weights_m"], ref["weights"])
+
+
+def test_a_run_in_spans_equals_the_same_run_with_sinks_and_progress():
+    """Spans of rig ticks resume exactly where they stopped: a run with progress reports and a sink
+    (which change nothing in the physics) gives the same samples as one without."""
+    sets = ["duration_s=0.3", "stages=[]"]
+    a = run(load_scenario("learning_trajectory", sets))
+
+    class Sink:
+        rows = 0
+
+        def write_block(self, t, rows):
+            Sink.rows += len(rows)
+
+        def write_weights(self, t, w):
+            pass
+
+        def close(self, status, metrics=None):
+            pass
+
+    calls = []
+    b = Simulator(load_scenario("learning_trajectory", sets)).run(progress=lambda t, w: calls.append(t),
+                                                                   sinks=[Sink()])
+    assert len(calls) >= 6 and Sink.rows == len(b.time_s)  # progress once per 50 ms span at most
+    for name in a.signals:
+        np.testing.assert_array_equal(a.signals[name], b.signals[name], err_msg=name)
+
+
+def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence():
+    """MuJoCo resets the state when an acceleration is not finite and only records a warning; the
+    run must not go on from the reset state as if nothing happened."""
+    sim = Simulator(load_scenario("uncompensated", ["duration_s=0.2"]))
+    sim.data.qfrc_applied[sim.ids.hinge_dof] = math.nan  # nothing else writes it without lead error
+    with pytest.raises(DivergenceError, match=r"qacc of degree of freedom .*MuJoCo reset"):
+        sim.run()
