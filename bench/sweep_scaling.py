@@ -47,6 +47,13 @@ def main() -> None:
         path.write_text(f'name = "scaling"\nbase = "imperfections"\nset = {{ duration_s = {args.duration} }}\n'
                         f'[grid]\n"imperfections.ema1.lvdt_offset_m" = [{offsets}]\n')
         sw = load_sweep(path)
+        # start-up out of the figures: the forkserver (imports, compiled loop) starts once per process
+        warm = Path(tmp) / "warm.toml"
+        warm.write_text('name = "warm"\nbase = "imperfections"\nset = { duration_s = 0.01 }\n'
+                        '[grid]\n"imperfections.ema1.lvdt_offset_m" = [0.0, 1e-6]\n')
+        t0 = time.perf_counter()
+        SweepRunner(load_sweep(warm), Path(tmp) / "warm").run(LocalExecutor(2))
+        print(f"start-up (forkserver, imports, compiled loop; once per process): {time.perf_counter() - t0:.2f} s")
         times = {}
         engines = [("local, 1 worker", lambda: LocalExecutor(1)), ("local, 2 workers", lambda: LocalExecutor(2))]
         if args.ray:

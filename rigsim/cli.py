@@ -84,6 +84,10 @@ def run_cmd(
 
 
 def _progress() -> Progress:
+    from . import core
+
+    if not core.cache_present():
+        console.print("compiling the rig loop (numba; once after an install or a change of its code, ~20 s)")
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                     TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
                     TimeElapsedColumn(), console=console, transient=False)

@@ -72,6 +72,26 @@ def mj_step_c():
     return ctypes.CFUNCTYPE(None, ctypes.c_uint64, ctypes.c_uint64)(("mj_step", lib))
 
 
+def load_kernels() -> None:
+    """Load (after a change: compile) the rig loop now, by a 1 ms run of a shipped scenario: the
+    loop has one signature for every configuration, so this serves every later run of the process."""
+    from .scenario import load_scenario
+    from .sim import Simulator
+
+    Simulator(load_scenario("uncompensated", ["duration_s=0.001"])).run()
+
+
+def cache_present() -> bool:
+    """Whether the compiled rig loop is on disk (False: the next run compiles it first, ~20 s).
+
+    Reads numba's cache index path (not a public API): any surprise counts as present, so a
+    changed numba only costs the notice."""
+    try:
+        return Path(rig_ticks._cache._cache_file._index_path).exists()
+    except AttributeError:
+        return True
+
+
 @kernel
 def _clip(x, lim):
     return lim if x > lim else (-lim if x < -lim else x)

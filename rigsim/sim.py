@@ -140,7 +140,8 @@ class Simulator:
 
         ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
         of simulated time while the run goes on (``write_block``, ``write_weights``) and ``close(status)``
-        when it ends. Ctrl-C ends the run early with status "interrupted"."""
+        when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
+        factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
         t_wall0 = time.perf_counter()
         sc, rig, m, d, ids = self.scenario, self.rig, self.model, self.data, self.ids
         dt, ecu_div, rig_div = self.dt, self.ecu_div, self.rig_div
@@ -289,6 +290,13 @@ class Simulator:
         rig_noise = ecu_noise = None
         noise_rk0 = 0
         next_progress = 0
+        # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
+        # wall time and real-time factor leave out
+        t_load = time.perf_counter()
+        rig_ticks(step_fn, m_ptr, d_ptr, 0, 0, *views, ip, fp, ref_table, np.zeros((1, 4)), np.zeros((1, 4)), 0,
+                  casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf, fb_st, fb_p,
+                  theta, ff_q, ff_inputs, ff_corr, ff_learn, buf, w_t, w_buf)
+        t_wall0 += time.perf_counter() - t_load
         try:
             rk = 0
             while rk < self.n_rig:

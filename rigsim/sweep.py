@@ -264,11 +264,12 @@ class LocalExecutor:
     def _new_pool(self):
         import multiprocessing as mp
 
-        # forkserver: workers fork from a clean server process that has imported the simulator once
-        # (fast start, no threads inherited from the CLI's progress bar); spawn where there is no fork
+        # forkserver: workers fork from a clean server process that has imported the simulator and
+        # loaded its compiled loop once (fast start, no threads inherited from the CLI's progress
+        # bar); spawn where there is no fork
         if "forkserver" in mp.get_all_start_methods():
             ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["rigsim.sim", "rigsim.sweep"])
+            ctx.set_forkserver_preload(["rigsim.sim", "rigsim.sweep", "rigsim.preload"])
         else:  # pragma: no cover - Windows, macOS default
             ctx = mp.get_context("spawn")
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
