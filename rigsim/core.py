@@ -98,6 +98,25 @@ def _clip(x, lim):
 
 
 @kernel
+def _ema_row(r, k, xref, x, lvdt, pos, housing, angle, w, casc, current, torque, force, load_cell):
+    """One EMA's columns of a log row from column k (the order of ``sim.SIGNALS_PER_EMA``)."""
+    r[k] = xref
+    r[k + 1] = x
+    r[k + 2] = lvdt
+    r[k + 3] = pos
+    r[k + 4] = housing
+    r[k + 5] = angle
+    r[k + 6] = w
+    r[k + 7] = casc[SPEED_DEMAND]
+    r[k + 8] = current
+    r[k + 9] = casc[CURRENT_DEMAND]
+    r[k + 10] = casc[VOLTAGE]
+    r[k + 11] = torque
+    r[k + 12] = force
+    r[k + 13] = load_cell
+
+
+@kernel
 def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, ten_vel, act_moment,
               ip, fp, refs, rig_noise, ecu_noise, noise_rk0,
               casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf,
@@ -241,34 +260,8 @@ def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, 
                     r[1] = delta
                     r[2] = t_h
                     r[3] = load_f1 * act_moment[ma1] + load_f2 * act_moment[ma2]
-                    r[4] = xref1
-                    r[5] = x1
-                    r[6] = lvdt1
-                    r[7] = pos1
-                    r[8] = qpos[h1q]
-                    r[9] = qpos[m1q]
-                    r[10] = w1
-                    r[11] = c1[SPEED_DEMAND]
-                    r[12] = i1
-                    r[13] = c1[CURRENT_DEMAND]
-                    r[14] = c1[VOLTAGE]
-                    r[15] = torque1
-                    r[16] = f1
-                    r[17] = lc1_seen
-                    r[18] = xref2
-                    r[19] = x2
-                    r[20] = lvdt2
-                    r[21] = pos2
-                    r[22] = qpos[h2q]
-                    r[23] = qpos[m2q]
-                    r[24] = w2
-                    r[25] = c2[SPEED_DEMAND]
-                    r[26] = i2
-                    r[27] = c2[CURRENT_DEMAND]
-                    r[28] = c2[VOLTAGE]
-                    r[29] = torque2
-                    r[30] = f2
-                    r[31] = lc2_seen
+                    _ema_row(r, 4, xref1, x1, lvdt1, pos1, qpos[h1q], qpos[m1q], w1, c1, i1, torque1, f1, lc1_seen)
+                    _ema_row(r, 18, xref2, x2, lvdt2, pos2, qpos[h2q], qpos[m2q], w2, c2, i2, torque2, f2, lc2_seen)
                     r[32] = f1 - f2
                     r[33] = lc1_seen - lc2_seen
                     r[34] = ff_ref
