@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 PACKAGE = "rigsim"
@@ -56,6 +57,20 @@ def git_revision() -> str:
         return "unknown"
 
 
+class _PackedMessageIndex(MessageIndex):
+    """A chunk's message index whose (time, offset) pairs are written at once (the writer's own
+    ``write`` packs them one integer at a time, two per message)."""
+
+    def write(self, stream) -> None:
+        from mcap.opcode import Opcode
+
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(self.records) * 16)
+        stream.write(np.asarray(self.records, dtype="<u8").tobytes())
+        stream.finish_record()
+
+
 class BulkMessages:
     """Message records of one channel for a block of samples, appended to the writer's open chunk at once.
 
@@ -80,7 +95,6 @@ class BulkMessages:
         return cls(cb, stats) if needed else None
 
     def add(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
-        from mcap.records import MessageIndex
         from mcap.opcode import Opcode
 
         n = len(t_ns)
@@ -98,7 +112,7 @@ class BulkMessages:
         times = t_ns.tolist()
         offsets = range(base, base + n * rec.dtype.itemsize, rec.dtype.itemsize)
         if not cb.message_indices.get(channel_id):
-            cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            cb.message_indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
         cb.message_indices[channel_id].records.extend(zip(times, offsets))
         cb.message_start_time = t0 if cb.num_messages == 0 else min(cb.message_start_time, t0)
         cb.message_end_time = max(cb.message_end_time, t1)
