@@ -306,17 +306,16 @@ def read_log(path: str | Path) -> dict:
 
 def open_run_log(path: Path, sim) -> McapLog:
     """The log of a :class:`rigsim.sim.Simulator`'s run, with its metadata and MJCF attached."""
-    import tomli_w
 
     from . import __version__
-    from .runfolder import _clean
+    from .runfolder import to_toml
     from .sim import LOG_SIGNALS
 
     sc = sim.scenario
     meta = {
         "rigsim": {"version": __version__, "git_revision": git_revision(), "seed": str(sc.seed),
-                   "scenario_toml": tomli_w.dumps(_clean(sc.to_dict())),
-                   "rig_toml": tomli_w.dumps(_clean(sim.rig.model_dump(mode="json"))),
+                   "scenario_toml": to_toml(sc.to_dict()),
+                   "rig_toml": to_toml(sim.rig.model_dump(mode="json")),
                    "log_rate_Hz": repr(sc.log_rate_Hz)},
         "ground_truth": {e: json.dumps(sim.imperfections[e].model_dump(mode="json"), sort_keys=True)
                          for e in sim.imperfections},

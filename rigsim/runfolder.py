@@ -27,6 +27,11 @@ def _clean(obj):
     return obj
 
 
+def to_toml(obj: dict) -> str:
+    """TOML text of a plain dict (a scenario, a parameter set, a sweep), None values left out."""
+    return tomli_w.dumps(_clean(obj))
+
+
 def prepare(out: Path, force: bool) -> Path:
     """Check the target and return the temporary folder to write into."""
     out = Path(out)
@@ -41,8 +46,8 @@ def prepare(out: Path, force: bool) -> Path:
 
 
 def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
-    (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(result.scenario.to_dict())))
-    (tmp / "rig.toml").write_text(tomli_w.dumps(_clean(result.rig.model_dump(mode="json"))))
+    (tmp / "scenario.toml").write_text(to_toml(result.scenario.to_dict()))
+    (tmp / "rig.toml").write_text(to_toml(result.rig.model_dump(mode="json")))
     (tmp / "model.xml").write_text(result.mjcf_xml)
     arrays = {k.replace("/", "."): v for k, v in {**result.signals, **result.arrays}.items()}
     np.savez_compressed(tmp / "signals.npz", **arrays)
@@ -76,7 +81,7 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
         sub = tmp / name
         sub.mkdir(exist_ok=True)  # may hold the stage's log.mcap already
         write(r, sub, figures=figures)
-    (tmp / "scenario.toml").write_text(tomli_w.dumps(_clean(scenario.to_dict())))
+    (tmp / "scenario.toml").write_text(to_toml(scenario.to_dict()))
     if figures:
         from controllers.learning import stages_figure
 

@@ -373,9 +373,8 @@ class SweepRunner:
 
     def prepare(self) -> list[int]:
         """Create the folder (or check that it holds this same sweep); returns the points still to run."""
-        import tomli_w
 
-        from .runfolder import _clean
+        from .runfolder import to_toml
 
         self.out.mkdir(parents=True, exist_ok=True)
         marker = self.out / "sweep.json"
@@ -386,12 +385,12 @@ class SweepRunner:
                 raise ScenarioError(f"--out {self.out}: holds another sweep ({old['name']}, {old['points']} points); "
                                     "use a new folder")
         marker.write_text(json.dumps(ident) + "\n")
-        (self.out / "sweep.toml").write_text(tomli_w.dumps(_clean(self.sweep.spec.model_dump(mode="json"))))
+        (self.out / "sweep.toml").write_text(to_toml(self.sweep.spec.model_dump(mode="json")))
         todo = []
         for i, sc in enumerate(self.sweep.scenarios):
             d = self._point_dir(i)
             d.mkdir(parents=True, exist_ok=True)
-            (d / "scenario.toml").write_text(tomli_w.dumps(_clean(sc)))
+            (d / "scenario.toml").write_text(to_toml(sc))
             if not self.finished(i):
                 todo.append(i)
         return todo
