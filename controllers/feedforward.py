@@ -37,16 +37,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
-
-from rigsim.jit import kernel
-from rigsim.linear import difference_model
-from rigsim.params import RigParameters
 
 from rigsim.errors import ScenarioError
+from rigsim.jit import kernel
+from rigsim.params import RigParameters
 from rigsim.scenario import GrnnSettings
 
-from .feedback import characteristic_scales
 from .grnn import Grnn, GrnnInput, activations_into
 
 
@@ -69,6 +65,13 @@ class ErrorModel:
 
 
 def error_model(rig: RigParameters, disturbance_m: float, n_freq: int = 4000) -> ErrorModel:
+    # the design tools (python-control, scipy.linalg) load here, not with the runtime kernels
+    from scipy.linalg import expm, solve_discrete_are
+
+    from rigsim.linear import difference_model
+
+    from .feedback import characteristic_scales
+
     G = difference_model(rig)
     A, B, C = (np.asarray(M, float) for M in (G.A, G.B, G.C))
     n = A.shape[0]
