@@ -10,8 +10,18 @@ Library entry points (the CLI, the tests and the sweeps call these):
 from .errors import DivergenceError, RigsimError, ScenarioError
 from .params import RigParameters, load_rig
 from .scenario import Scenario, load_scenario, scenario_from_dict
-from .sim import RunResult, Simulator, run
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # the simulator (and with it the compiled loop and the controllers' kernels) loads on first use,
+    # so that controllers can import rigsim's parameter and scenario modules without a cycle
+    if name in ("RunResult", "Simulator", "run"):
+        from . import sim
+
+        return getattr(sim, name)
+    raise AttributeError(f"module 'rigsim' has no attribute {name!r}")
+
 __all__ = ["DivergenceError", "RigsimError", "ScenarioError", "RigParameters", "load_rig", "Scenario",
            "load_scenario", "scenario_from_dict", "RunResult", "Simulator", "run", "__version__"]
