@@ -57,6 +57,9 @@ DIVERGED_STATES = {1: "ema rod position_m", 2: "ema housing position_m", 3: "ema
                    4: "ema force_N", 5: "surface/deflection_rad or motor speed"}
 # rows of the per-tick reference table
 REF_EMA1, REF_EMA2, REF_HINGE_MOMENT, REF_FORCE_FIGHT = range(4)
+# the GRNN's possible inputs (controllers.grnn.inputs names), as the loop computes them
+GRNN_INPUTS = ("force", "stroke", "speed")
+GRNN_FORCE, GRNN_STROKE, GRNN_SPEED = range(3)
 
 
 @lru_cache(maxsize=1)
@@ -188,10 +191,10 @@ def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, 
             fb_st[1] = fb_u
         if ff_on:
             for k in range(ff_inputs.shape[0]):
-                i = ff_inputs[k]
-                if i == 0:
+                i = ff_inputs[k]  # mean of the two EMAs: load-cell force, measured position, rod speed
+                if i == GRNN_FORCE:
                     ff_q[k] = 0.5 * (lc1_seen + lc2_seen)
-                elif i == 1:
+                elif i == GRNN_STROKE:
                     ff_q[k] = 0.5 * (pos1 + pos2)
                 else:
                     ff_q[k] = 0.5 * r_drive * (qvel[m1v] + qvel[m2v])

@@ -184,7 +184,7 @@ class Simulator:
             ff = GrnnFeedforward(self.grnn, self.grnn_error_model,
                                  gset.learning_rate_per_s, gset.weight_limit_m, self.latency_ticks,
                                  learning=gset.learning, leakage_per_s=gset.leakage_per_s)
-            ff_inputs = np.array([("force", "stroke", "speed").index(i.name) for i in gset.inputs], np.int64)
+            ff_inputs = np.array([core.GRNN_INPUTS.index(i.name) for i in gset.inputs], np.int64)
             ff_q = np.zeros(len(ff_inputs))
             theta = self.grnn.theta  # learnt in place
             ff_corr, ff_learn = ff.correction_arrays(), ff.learn_arrays()
