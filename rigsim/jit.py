@@ -4,10 +4,47 @@ Kernels are plain Python functions over floats and numpy arrays, compiled by num
 and cached on disk next to their modules (the first run after a change compiles them once, a few
 seconds; later runs and sweep workers load the cache). ``NUMBA_DISABLE_JIT=1`` runs them as Python,
 identical in results, for a debugger or a traceback that goes inside a kernel.
+
+numba invalidates a cached kernel when its own file changes, not when a kernel it calls from another
+file does (the rig loop in ``core.py`` compiles the PMSM, cascade, PI and GRNN kernels into itself):
+an edit of ``motor.py`` alone would leave the loop running the old PMSM. So the kernel modules are
+listed here, and when any of their sources differs from the last seen, every kernel cache of these
+modules is dropped before anything loads (:func:`drop_stale_caches`).
 """
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numba
 
+_PKG = Path(__file__).resolve().parent
+KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "motor.py", "cascade.py", "core.py")) + tuple(
+    _PKG.parent / "controllers" / f for f in ("grnn.py", "feedforward.py"))
+STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
+
+
+def drop_stale_caches(files=KERNEL_FILES, stamp: Path = STAMP) -> bool:
+    """Delete the numba caches (``__pycache__/<module>.*.nbi|nbc``) of ``files`` when their sources
+    changed since the digest in ``stamp``; returns whether it did. An unwritable tree is left as it is."""
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f.name.encode())
+        digest.update(f.read_bytes() if f.exists() else b"")
+    digest = digest.hexdigest()
+    try:
+        if stamp.exists() and stamp.read_text().strip() == digest:
+            return False
+        for f in files:
+            for cached in list((f.parent / "__pycache__").glob(f"{f.stem}.*.nb[ic]")):
+                cached.unlink(missing_ok=True)
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(digest + "\n")
+    except OSError:
+        return False
+    return True
+
+
+drop_stale_caches()
 kernel = numba.njit(cache=True, error_model="numpy")

@@ -82,3 +82,64 @@ def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence():
     sim.data.qfrc_applied[sim.ids.hinge_dof] = math.nan  # nothing else writes it without lead error
     with pytest.raises(DivergenceError, match=r"qacc of degree of freedom .*MuJoCo reset"):
         sim.run()
+
+
+def test_a_changed_kernel_source_drops_the_caches_of_every_kernel_module(tmp_path):
+    """numba would keep a caller's cache when only a callee's file changed: the stamp catches it."""
+    from rigsim.jit import drop_stale_caches
+
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text("x = 1\n")
+    b.write_text("y = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    stamp = cache / "stamp"
+
+    def cached():
+        for name in ("a.f-3.py311.nbi", "a.f-3.py311.1.nbc", "b.g-1.py311.nbi"):
+            (cache / name).write_text("")
+
+    cached()
+    assert drop_stale_caches((a, b), stamp) and not list(cache.glob("*.nb?"))  # no stamp yet
+    cached()
+    assert not drop_stale_caches((a, b), stamp) and len(list(cache.glob("*.nb?"))) == 3
+    b.write_text("y = 2\n")  # only the callee's file changes
+    assert drop_stale_caches((a, b), stamp) and not list(cache.glob("*.nb?"))
+    (cache / "other.pyc").write_text("")
+    cached()
+    b.write_text("y = 3\n")
+    drop_stale_caches((a, b), stamp)
+    assert (cache / "other.pyc").exists()  # only numba's files go
+
+
+_TORQUE_RUN = """
+import sys
+from rigsim import load_scenario, run
+r = run(load_scenario("uncompensated", ["duration_s=0.05", "sensors.noise=false"]))
+print(repr(float(abs(r.signals["ema1/motor/torque_N_m"]).max())))
+"""
+
+
+@pytest.mark.slow
+def test_editing_a_callee_kernel_changes_what_the_compiled_loop_runs(tmp_path):
+    """End to end in a copy of the tree: double the PMSM's torque in motor.py only, and the loop in
+    core.py (which compiles pmsm_step into itself) must run the new code."""
+    import shutil
+
+    for d in ("rigsim", "controllers", "models", "scenarios"):
+        shutil.copytree(REPO / d, tmp_path / d, ignore=shutil.ignore_patterns("__pycache__"))
+
+    def peak_torque():
+        env = dict(os.environ, PYTHONPATH=str(tmp_path))
+        p = subprocess.run([sys.executable, "-c", _TORQUE_RUN], cwd=tmp_path, env=env, capture_output=True,
+                           text=True, timeout=600)
+        assert p.returncode == 0, p.stderr
+        return float(p.stdout.strip().splitlines()[-1])
+
+    before = peak_torque()
+    motor = tmp_path / "rigsim" / "motor.py"
+    src = motor.read_text()
+    assert "    return p[TORQUE_PER_AMP] * mean\n" in src
+    motor.write_text(src.replace("    return p[TORQUE_PER_AMP] * mean\n", "    return 2.0 * p[TORQUE_PER_AMP] * mean\n"))
+    after = peak_torque()
+    assert after != pytest.approx(before, rel=0.05)  # the doubled torque changes the run
