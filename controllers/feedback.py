@@ -50,15 +50,43 @@ def extended_plant(G: control.StateSpace) -> control.StateSpace:
                       states=list(G.state_labels) + ["force_fight_integral_N_s"], name="extended")
 
 
+def step_state_peaks(A: np.ndarray, b: np.ndarray, t_end_s: float, n_steps: int) -> np.ndarray:
+    """max over k of |x_i(k·T)|, T = t_end_s/n_steps, k = 0..n_steps, for the unit-step response of
+    dx/dt = A x + b u from rest: what ``control.step_response`` on that grid gives (tested), in ~3 ms
+    instead of ~0.2 s, which every run with a controller paid twice.
+
+    Exact sampling (ZOH of a constant input): x[k+1] = Φ x[k] + γ. With B samples per block,
+    x[k+B] = Φ^B x[k] + x[B], so the response advances a whole block per matrix product."""
+    from scipy.linalg import expm
+
+    n = len(b)
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A * (t_end_s / n_steps)
+    M[:n, n] = b * (t_end_s / n_steps)
+    E = expm(M)
+    Phi, gamma = E[:n, :n], E[:n, n]
+    B = max(1, int(math.isqrt(n_steps)))
+    X = np.zeros((n, B))  # x[0 .. B-1]
+    for k in range(1, B):
+        X[:, k] = Phi @ X[:, k - 1] + gamma
+    x_B = Phi @ X[:, B - 1] + gamma
+    Phi_B = np.linalg.matrix_power(Phi, B)
+    peak = np.abs(X).max(axis=1)
+    done = B  # samples 0 .. done-1 are in peak
+    while done <= n_steps:
+        X = Phi_B @ X + x_B[:, None]  # x[done .. done+B-1]
+        take = min(B, n_steps + 1 - done)
+        peak = np.maximum(peak, np.abs(X[:, :take]).max(axis=1))
+        done += B
+    return peak
+
+
 def characteristic_scales(G: control.StateSpace, position_time_constant_s: float,
                           u0_m: float = CHARACTERISTIC_CORRECTION_M) -> tuple[np.ndarray, float, np.ndarray]:
     """(state scales of the extended plant, input scale [m], output scales [N, N*s]); see the module docstring."""
-    n = G.nstates
     poles = np.linalg.eigvals(np.asarray(G.A))
     t_end = 10.0 / min(abs(p.real) for p in poles if p.real < 0)
-    t = np.linspace(0.0, t_end, 20001)
-    resp = control.step_response(G * u0_m, t, return_x=True)
-    xs = np.abs(np.asarray(resp.states).reshape(n, -1)).max(axis=1)
+    xs = step_state_peaks(np.asarray(G.A, float), np.asarray(G.B, float)[:, 0] * u0_m, t_end, 20000)
     f0 = abs(float(np.squeeze(G.dcgain()))) * u0_m
     xs = np.where(xs > 0, xs, 1.0)
     s_int = f0 * position_time_constant_s

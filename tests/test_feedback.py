@@ -219,3 +219,16 @@ def test_design_command_writes_its_report(cli, tmp_path):
     assert len(data["variation_table"]) == 16
     for f in ("nyquist.png", "closed_loop_bode.png", "design.txt"):
         assert (tmp_path / "d" / f).exists()
+
+
+@pytest.mark.parametrize("n_steps", [20000, 1001, 7])
+def test_step_state_peaks_equal_python_controls_step_response(n_steps):
+    """The blockwise exact step response behind the design's state scales against control.step_response."""
+    from controllers.feedback import step_state_peaks
+
+    G = difference_model(load_rig())
+    t_end = 0.2
+    resp = control.step_response(G * 1e-5, np.linspace(0.0, t_end, n_steps + 1), return_x=True)
+    ref = np.abs(np.asarray(resp.states).reshape(G.nstates, -1)).max(axis=1)
+    got = step_state_peaks(np.asarray(G.A), np.asarray(G.B)[:, 0] * 1e-5, t_end, n_steps)
+    np.testing.assert_allclose(got, ref, rtol=1e-10)
