@@ -24,6 +24,9 @@ import numpy as np
 
 HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0
+# simulated time buffered before a send: Rerun's Python cost is per send_columns call (~0.1 ms, one
+# per signal), and the simulator runs 5-10x faster than real time, so 1 s is ~0.1-0.2 s of wall time
+SEND_EVERY_S = 1.0
 ARROW_M_PER_N = 1.0e-5  # 0.1 m per 10 kN
 SURFACE_BOX_M = (0.4, 0.3, 0.2)  # the (force, stroke, mismatch) surface drawn in a box of this size
 SURFACE_GRID = (25, 17)
@@ -49,6 +52,8 @@ class RerunSink:
         self.data = mujoco.MjData(self.model)
         self.grnn = grnn
         self._last_frame_t = -math.inf
+        self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_weights: list[tuple[np.ndarray, np.ndarray]] = []
         m = self.model
         rec.log("/rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody)]
@@ -94,10 +99,30 @@ class RerunSink:
 
     # ------------------------------------------------------------ sink interface
     def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
-        rr, rec = self.rr, self.rec
+        """Buffer rows; send them every ``SEND_EVERY_S`` of simulated time (and at :meth:`close`)."""
         t = np.asarray(time_s, float)
         if not len(t):
             return
+        self._pending_rows.append((t.copy(), np.array(rows)))  # the caller's buffers may be views
+        if t[-1] - self._pending_rows[0][0][0] >= SEND_EVERY_S - 1e-9:
+            self._send_pending()
+
+    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
+        if len(time_s):
+            self._pending_weights.append((np.array(time_s, float), np.array(weights, float)))
+
+    def _send_pending(self) -> None:
+        if self._pending_rows:
+            self._send_rows(np.concatenate([t for t, _ in self._pending_rows]),
+                            np.concatenate([r for _, r in self._pending_rows]))
+            self._pending_rows = []
+        if self._pending_weights:
+            self._send_weights(np.concatenate([t for t, _ in self._pending_weights]),
+                               np.concatenate([w for _, w in self._pending_weights]))
+            self._pending_weights = []
+
+    def _send_rows(self, t: np.ndarray, rows: np.ndarray) -> None:
+        rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("sim_time", duration=t)]
         for k, name in enumerate(self.names):
             if name == "time_s":
@@ -144,12 +169,8 @@ class RerunSink:
             rec.send_columns(f"/rig/forces/{e}", indexes=idx,
                              columns=rr.Arrows3D.columns(origins=o, vectors=v, colors=col))
 
-    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
+    def _send_weights(self, t: np.ndarray, W: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
-        t = np.asarray(time_s, float)
-        W = np.asarray(weights, float)
-        if not len(t):
-            return
         idx = [rr.TimeColumn("sim_time", duration=t)]
         for i in range(W.shape[1]):
             rec.send_columns(f"/grnn/weights/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
@@ -182,6 +203,7 @@ class RerunSink:
     def close(self, status: str, metrics: dict | None = None) -> None:
         import json
 
+        self._send_pending()
         text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
         self.rec.log("/run/status", self.rr.TextDocument(text), static=True)
         self.rec.flush()
