@@ -13,6 +13,30 @@ import numpy as np  # noqa: E402
 from .sim import RunResult  # noqa: E402
 
 
+ENVELOPE_BINS = 2000  # a 9-inch axis at 110 dpi is ~1000 pixels wide: 2 extremes a pixel or more
+
+
+def envelope(t: np.ndarray, y: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """The samples a line plot of (t, y) needs: each of ``bins`` equal runs keeps its minimum and its
+    maximum, in time order, so peaks and the band of a noisy signal look as with every sample. A
+    90 s run at 1 kHz draws 4000 points instead of 90000 (its figures took 7 s; now ~1 s)."""
+    n = len(y)
+    m = n // bins
+    if m < 4:
+        return t, y
+    cut = bins * m
+    Y = y[:cut].reshape(bins, m)
+    a, b = Y.argmin(axis=1), Y.argmax(axis=1)
+    base = np.arange(bins) * m
+    idx = np.concatenate([np.column_stack([base + np.minimum(a, b), base + np.maximum(a, b)]).ravel(),
+                          np.arange(cut, n)])
+    return t[idx], y[idx]
+
+
+def _plot(ax, t, y, *args, **kwargs):
+    return ax.plot(*envelope(np.asarray(t), np.asarray(y)), *args, **kwargs)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -23,14 +47,14 @@ def _save(fig, path: Path) -> Path:
 def force_fight(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    a1.plot(t, s["ema1/force_N"] / 1e3, label="ema1/force_N")
-    a1.plot(t, s["ema2/force_N"] / 1e3, label="ema2/force_N")
+    _plot(a1, t, s["ema1/force_N"] / 1e3, label="ema1/force_N")
+    _plot(a1, t, s["ema2/force_N"] / 1e3, label="ema2/force_N")
     a1.set_ylabel("actuator force [kN] (compression +)")
     a1.legend(loc="best")
     a1.grid(True, alpha=0.3)
-    a2.plot(t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N (load cells)")
-    a2.plot(t, s["force_fight/true_N"], label="force_fight/true_N")
-    a2.plot(t, s["truth/static_force_fight_N"], "k--", label="truth/static_force_fight_N (Eq. 10 x true mismatch)")
+    _plot(a2, t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N (load cells)")
+    _plot(a2, t, s["force_fight/true_N"], label="force_fight/true_N")
+    _plot(a2, t, s["truth/static_force_fight_N"], "k--", label="truth/static_force_fight_N (Eq. 10 x true mismatch)")
     a2.set_ylabel("ΔF = F1 - F2 [N]")
     a2.set_xlabel("time [s]")
     a2.legend(loc="best")
@@ -44,19 +68,19 @@ def force_fight(result: RunResult, path: Path) -> Path:
 def positions(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    a1.plot(t, s["ema1/position_ref_m"] * 1e3, "k--", label="ema1/position_ref_m")
-    a1.plot(t, s["ema1/rod/position_m"] * 1e3, label="ema1/rod/position_m")
-    a1.plot(t, s["ema2/rod/position_m"] * 1e3, label="ema2/rod/position_m")
+    _plot(a1, t, s["ema1/position_ref_m"] * 1e3, "k--", label="ema1/position_ref_m")
+    _plot(a1, t, s["ema1/rod/position_m"] * 1e3, label="ema1/rod/position_m")
+    _plot(a1, t, s["ema2/rod/position_m"] * 1e3, label="ema2/rod/position_m")
     a1.set_ylabel("rod position [mm]")
     a1.legend(loc="best")
     # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
     # where they differ, the force fight is dynamic (tracking-lag differences from parameter mismatch)
     k = result.rig.series_stiffness_N_per_m
-    a2.plot(t, s["force_fight/true_N"] / k * 1e6, label="force_fight/true_N / (k_s k_h/(k_s+k_h))")
-    a2.plot(t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (static, injected)")
+    _plot(a2, t, s["force_fight/true_N"] / k * 1e6, label="force_fight/true_N / (k_s k_h/(k_s+k_h))")
+    _plot(a2, t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (static, injected)")
     a2.set_ylabel("output mismatch [µm]")
     a2.legend(loc="best")
-    a3.plot(t, np.degrees(s["surface/deflection_rad"]), label="surface/deflection_rad")
+    _plot(a3, t, np.degrees(s["surface/deflection_rad"]), label="surface/deflection_rad")
     a3.set_ylabel("deflection [deg]")
     a3.set_xlabel("time [s]")
     for a in (a1, a2, a3):
@@ -67,8 +91,8 @@ def positions(result: RunResult, path: Path) -> Path:
 def hinge_moment(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(t, s["surface/hinge_moment_ref_N_m"] / 1e3, "k--", label="surface/hinge_moment_ref_N_m")
-    ax.plot(t, s["surface/hinge_moment_N_m"] / 1e3, label="surface/hinge_moment_N_m (load actuators)")
+    _plot(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, "k--", label="surface/hinge_moment_ref_N_m")
+    _plot(ax, t, s["surface/hinge_moment_N_m"] / 1e3, label="surface/hinge_moment_N_m (load actuators)")
     ax.set_ylabel("hinge moment [kN·m]")
     ax.set_xlabel("time [s]")
     ax.legend(loc="best")
@@ -80,9 +104,9 @@ def motors(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for e in ("ema1", "ema2"):
-        a1.plot(t, s[f"{e}/motor/current_q_A"], label=f"{e}/motor/current_q_A")
-        a2.plot(t, s[f"{e}/motor/speed_rad_s"], label=f"{e}/motor/speed_rad_s")
-        a3.plot(t, s[f"{e}/motor/voltage_q_V"], label=f"{e}/motor/voltage_q_V")
+        _plot(a1, t, s[f"{e}/motor/current_q_A"], label=f"{e}/motor/current_q_A")
+        _plot(a2, t, s[f"{e}/motor/speed_rad_s"], label=f"{e}/motor/speed_rad_s")
+        _plot(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{e}/motor/voltage_q_V")
     a1.set_ylabel("I_q [A]")
     a2.set_ylabel("speed [rad/s]")
     a3.set_ylabel("V_q [V]")
@@ -97,13 +121,13 @@ def feedback(result: RunResult, path: Path) -> Path:
     """What the feedback found against what was injected: Δx* against the true mismatch (and its sensor floor)."""
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    a1.plot(t, s["feedback/correction_m"] * 1e6, label="feedback/correction_m (Δx* applied)")
-    a1.plot(t, -s["truth/mismatch_m"] * 1e6, "k--", label="-truth/mismatch_m (what nulls the true ΔF)")
+    _plot(a1, t, s["feedback/correction_m"] * 1e6, label="feedback/correction_m (Δx* applied)")
+    _plot(a1, t, -s["truth/mismatch_m"] * 1e6, "k--", label="-truth/mismatch_m (what nulls the true ΔF)")
     a1.set_ylabel("position [µm]")
     a1.legend(loc="best")
-    a2.plot(t, s["force_fight/reference_N"], "k--", label="force_fight/reference_N (ΔF*)")
-    a2.plot(t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N")
-    a2.plot(t, s["force_fight/true_N"], label="force_fight/true_N")
+    _plot(a2, t, s["force_fight/reference_N"], "k--", label="force_fight/reference_N (ΔF*)")
+    _plot(a2, t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N")
+    _plot(a2, t, s["force_fight/true_N"], label="force_fight/true_N")
     a2.set_ylabel("ΔF [N]")
     a2.set_xlabel("time [s]")
     a2.legend(loc="best")
