@@ -75,9 +75,10 @@ def test_a_run_in_spans_equals_the_same_run_with_sinks_and_progress():
         np.testing.assert_array_equal(a.signals[name], b.signals[name], err_msg=name)
 
 
-def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence():
+def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence(tmp_path, monkeypatch):
     """MuJoCo resets the state when an acceleration is not finite and only records a warning; the
     run must not go on from the reset state as if nothing happened."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working folder
     sim = Simulator(load_scenario("uncompensated", ["duration_s=0.2"]))
     sim.data.qfrc_applied[sim.ids.hinge_dof] = math.nan  # nothing else writes it without lead error
     with pytest.raises(DivergenceError, match=r"qacc of degree of freedom .*MuJoCo reset"):
