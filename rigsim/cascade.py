@@ -32,7 +32,7 @@ import numpy as np
 
 from .jit import kernel
 from .params import RigParameters
-from .pi import clamped_pi_step
+from .pi import clamped_pi_step, clip
 
 
 @dataclass(frozen=True)
@@ -94,9 +94,7 @@ def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s
 @kernel
 def position_tick(st, p, position_ref_m, position_meas_m):
     """P position loop (rig rate): the speed demand, limited to the rod speed limit."""
-    w = p[K_PP] * (position_ref_m - position_meas_m)
-    lim = p[SPEED_MAX]
-    st[SPEED_DEMAND] = lim if w > lim else (-lim if w < -lim else w)
+    st[SPEED_DEMAND] = clip(p[K_PP] * (position_ref_m - position_meas_m), p[SPEED_MAX])
 
 
 @kernel

@@ -29,7 +29,7 @@ from controllers.feedforward import ff_correction, ff_learn
 from .cascade import CURRENT_DEMAND, SPEED_DEMAND, VOLTAGE, ecu_tick, position_tick
 from .jit import kernel
 from .motor import CURRENT_Q, pmsm_step
-from .pi import clamped_pi_step
+from .pi import clamped_pi_step, clip
 
 CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides the noise blocks
 
@@ -45,10 +45,9 @@ N_INT = 30
  F_K2, F_DMP1, F_DMP2, F_LO1, F_HI1, F_LO2, F_HI2, F_LOAD_ALPHA, F_LOAD_FMAX, F_STROKE_BOUND,
  F_HOUSING_BOUND, F_CURRENT_BOUND, F_FORCE_BOUND) = range(37)
 N_FLOAT = 37
-# --- float state carried between calls
-(S_F1_FILT, S_F2_FILT, S_LOAD_F1, S_LOAD_F2, S_LVDT1, S_LVDT2, S_POS1, S_POS2, S_LC1_SEEN, S_LC2_SEEN,
- S_FB_U, S_FF_U, S_TORQUE1, S_TORQUE2, S_DIV_VALUE, S_DIV_BOUND) = range(16)
-N_STATE = 16
+# --- float state carried between calls (the filters), and the value and bound that diverged
+S_F1_FILT, S_F2_FILT, S_LOAD_F1, S_LOAD_F2, S_DIV_VALUE, S_DIV_BOUND = range(6)
+N_STATE = 6
 # --- integer state: counters, the latency ring index, and the divergence code (0: none)
 J_STEP, J_ROW, J_LOG_COUNTDOWN, J_LAT_INDEX, J_N_WEIGHTS, J_DIVERGED = range(6)
 N_ISTATE = 6
@@ -93,11 +92,6 @@ def cache_present() -> bool:
         return Path(rig_ticks._cache._cache_file._index_path).exists()
     except AttributeError:
         return True
-
-
-@kernel
-def _clip(x, lim):
-    return lim if x > lim else (-lim if x < -lim else x)
 
 
 @kernel
@@ -152,9 +146,8 @@ def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, 
     nlat = lat_buf.shape[1]
     step, row, log_countdown, lat_idx = ist[J_STEP], ist[J_ROW], ist[J_LOG_COUNTDOWN], ist[J_LAT_INDEX]
     f1_filt, f2_filt, load_f1, load_f2 = st[S_F1_FILT], st[S_F2_FILT], st[S_LOAD_F1], st[S_LOAD_F2]
-    fb_u, ff_u, torque1, torque2 = st[S_FB_U], st[S_FF_U], st[S_TORQUE1], st[S_TORQUE2]
-    lvdt1, lvdt2, pos1, pos2 = st[S_LVDT1], st[S_LVDT2], st[S_POS1], st[S_POS2]
-    lc1_seen, lc2_seen = st[S_LC1_SEEN], st[S_LC2_SEEN]
+    # set every tick (or physics step) before use; 0.0 for a controller that is off
+    fb_u = ff_u = torque1 = torque2 = 0.0
     diverged = 0
     div_value = div_bound = 0.0
     f1 = f2 = 0.0
@@ -215,8 +208,8 @@ def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, 
         t_h = refs[REF_HINGE_MOMENT, rk]
         load_f1 += fp[F_LOAD_ALPHA] * (0.5 * t_h / act_moment[ma1] - load_f1)
         load_f2 += fp[F_LOAD_ALPHA] * (0.5 * t_h / act_moment[ma2] - load_f2)
-        load_f1 = _clip(load_f1, fp[F_LOAD_FMAX])
-        load_f2 = _clip(load_f2, fp[F_LOAD_FMAX])
+        load_f1 = clip(load_f1, fp[F_LOAD_FMAX])
+        load_f2 = clip(load_f2, fp[F_LOAD_FMAX])
         ctrl[la1] = load_f1
         ctrl[la2] = load_f2
 
@@ -294,7 +287,4 @@ def rig_ticks(mj_step, m_ptr, d_ptr, rk0, rk1, qpos, qvel, ctrl, qfrc, ten_len, 
     ist[J_STEP], ist[J_ROW], ist[J_LOG_COUNTDOWN], ist[J_LAT_INDEX] = step, row, log_countdown, lat_idx
     ist[J_DIVERGED] = diverged
     st[S_F1_FILT], st[S_F2_FILT], st[S_LOAD_F1], st[S_LOAD_F2] = f1_filt, f2_filt, load_f1, load_f2
-    st[S_FB_U], st[S_FF_U], st[S_TORQUE1], st[S_TORQUE2] = fb_u, ff_u, torque1, torque2
-    st[S_LVDT1], st[S_LVDT2], st[S_POS1], st[S_POS2] = lvdt1, lvdt2, pos1, pos2
-    st[S_LC1_SEEN], st[S_LC2_SEEN] = lc1_seen, lc2_seen
     st[S_DIV_VALUE], st[S_DIV_BOUND] = div_value, div_bound

@@ -1,4 +1,5 @@
-"""The clamped PI step shared by the ECU's speed and current loops and the rig computer's force-fight PI."""
+"""The clamped PI step shared by the ECU's speed and current loops and the rig computer's force-fight PI,
+and the symmetric limit they and the other loops use."""
 
 from __future__ import annotations
 
@@ -24,3 +25,9 @@ def clamped_pi_step(state, k, kp, ki, error, period_s, limit):
     else:
         state[k] += error * period_s
     return u
+
+
+@kernel
+def clip(x, limit):
+    """x limited to +-limit."""
+    return limit if x > limit else (-limit if x < -limit else x)
