@@ -272,9 +272,19 @@ class Simulator:
         status = "completed"
         sinks = list(sinks or [])
         flush_rows = max(1, int(round(FLUSH_EVERY_S * sc.log_rate_Hz)))
-        flushed_rows = flushed_w = 0
-        rig_ticks, step_fn, m_ptr, d_ptr = core.rig_ticks, core.mj_step_c(), m._address, d._address
+        head = (core.mj_step_c(), m._address, d._address)
         views = (d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.ten_length, d.ten_velocity, d.actuator_moment)
+        tail = (casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf, fb_st, fb_p, theta, ff_q, ff_inputs, ff_corr,
+                ff_learn, buf, w_t, w_buf)
+
+        def span(rk0, rk1, rig_noise, ecu_noise, noise_rk0):
+            core.rig_ticks(*head, rk0, rk1, *views, ip, fp, ref_table, rig_noise, ecu_noise, noise_rk0, *tail)
+
+        flushed = [0, 0]  # rows and weight rows already sent
+
+        def emit(targets):
+            flushed[:] = self._emit(targets, buf, flushed[0], int(ist[core.J_ROW]), w_t, w_buf, flushed[1],
+                                    int(ist[core.J_N_WEIGHTS]))
         bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         # Ctrl-C sets a flag the loop checks between calls of the compiled loop, so that it never
         # lands inside a block being written to the sinks (a second Ctrl-C interrupts at once)
@@ -293,9 +303,7 @@ class Simulator:
         # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
         # wall time and real-time factor leave out
         t_load = time.perf_counter()
-        rig_ticks(step_fn, m_ptr, d_ptr, 0, 0, *views, ip, fp, ref_table, np.zeros((1, 4)), np.zeros((1, 4)), 0,
-                  casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf, fb_st, fb_p,
-                  theta, ff_q, ff_inputs, ff_corr, ff_learn, buf, w_t, w_buf)
+        span(0, 0, np.zeros((1, 4)), np.zeros((1, 4)), 0)
         t_wall0 += time.perf_counter() - t_load
         try:
             rk = 0
@@ -311,11 +319,8 @@ class Simulator:
                     else:
                         rig_noise, ecu_noise = np.zeros((nb, 4)), np.zeros((nb * ecu_per_rig, 4))
                 rk1 = min(rk + core.CHUNK_RIG_TICKS, noise_rk0 + NOISE_BLOCK_RIG_TICKS, self.n_rig)
-                rig_ticks(step_fn, m_ptr, d_ptr, rk, rk1, *views, ip, fp, ref_table, rig_noise, ecu_noise, noise_rk0,
-                          casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf, fb_st, fb_p,
-                          theta, ff_q, ff_inputs, ff_corr, ff_learn, buf, w_t, w_buf)
+                span(rk, rk1, rig_noise, ecu_noise, noise_rk0)
                 rk = rk1
-                row = int(ist[core.J_ROW])
                 if ist[core.J_DIVERGED]:
                     self._diverged(ist[core.J_STEP] * dt, core.DIVERGED_STATES[int(ist[core.J_DIVERGED])],
                                    st[core.S_DIV_VALUE], None if math.isnan(st[core.S_DIV_BOUND]) else st[core.S_DIV_BOUND])
@@ -325,23 +330,21 @@ class Simulator:
                 if progress is not None and rk >= next_progress:
                     progress(ist[core.J_STEP] * dt, time.perf_counter() - t_wall0)
                     next_progress = rk + progress_every
-                if sinks and row - flushed_rows >= flush_rows:
-                    flushed_rows, flushed_w = self._emit(sinks, buf, flushed_rows, row, w_t, w_buf, flushed_w,
-                                                         int(ist[core.J_N_WEIGHTS]))
+                if sinks and ist[core.J_ROW] - flushed[0] >= flush_rows:
+                    emit(sinks)
         except KeyboardInterrupt:
             status = "interrupted"  # finish the record cleanly; the caller reports the interruption
         except DivergenceError as exc:
+            emit(sinks)
             for s in sinks:
-                self._emit([s], buf, flushed_rows, int(ist[core.J_ROW]), w_t, w_buf, flushed_w,
-                           int(ist[core.J_N_WEIGHTS]))
                 s.close("diverged", {"error": str(exc)})
             raise
         finally:
             if old_handler is not None:
                 signal.signal(signal.SIGINT, old_handler)
-        row, n_w = int(ist[core.J_ROW]), int(ist[core.J_N_WEIGHTS])
         if sinks:
-            self._emit(sinks, buf, flushed_rows, row, w_t, w_buf, flushed_w, n_w)
+            emit(sinks)
+        row, n_w = int(ist[core.J_ROW]), int(ist[core.J_N_WEIGHTS])
 
         buf = buf[:row]
         signals = {name: buf[:, k].copy() for k, name in enumerate(SIGNALS)}
