@@ -40,6 +40,7 @@ import numpy as np
 
 from rigsim.errors import ScenarioError
 from rigsim.jit import kernel
+from rigsim.pi import clip
 from rigsim.params import RigParameters
 from rigsim.scenario import GrnnSettings
 
@@ -161,7 +162,7 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
         for i in range(N):
             if leak != 0.0:
                 theta[i] -= leak * (theta[i] - theta0[i])
-            theta[i] = min(max(theta[i], -lim), lim)  # projection onto the bounds
+            theta[i] = clip(theta[i], lim)  # projection onto the bounds
     # M <- Φ M + Γ [u_d + Θᵀâ_d, â_dᵀ] + L y e_0ᵀ
     nn = u_d
     for i in range(N):
@@ -181,7 +182,7 @@ class GrnnFeedforward:
     :meth:`learn` (one observer + gradient step with the tick's measurement and applied input).
 
     A Python face on :func:`ff_correction` and :func:`ff_learn`; the compiled rig loop calls them on
-    the same arrays (:meth:`arrays`). The network's weights ``net.theta`` are learnt in place."""
+    the same arrays (:meth:`correction_arrays`, :meth:`learn_arrays`). The network's weights ``net.theta`` are learnt in place."""
 
     def __init__(self, net: Grnn, em: ErrorModel, learning_rate_per_s: float, weight_limit_m: float,
                  latency_ticks: int, learning: bool = True, leakage_per_s: float = 0.0):
@@ -208,9 +209,7 @@ class GrnnFeedforward:
     def correction(self, q) -> float:
         """Δx*_GRNN [m] = -NN(q); q are the physical inputs (force [N], stroke [m], ...)."""
         self._q[:] = q
-        net = self.net
-        return ff_correction(net.theta, self._q, net.ranges, net.exponents, net.grid, net.inv_2sigma2,
-                             net.scratch, self.a_now, self.sc)
+        return ff_correction(self.net.theta, self._q, *self.correction_arrays())
 
     def learn(self, y_meas_N: float, u_applied_m: float) -> None:
         """Advance the observer with this tick's measurement and record this tick's applied input."""
