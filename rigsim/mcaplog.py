@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
@@ -62,8 +63,6 @@ class _PackedMessageIndex(MessageIndex):
     ``write`` packs them one integer at a time, two per message)."""
 
     def write(self, stream) -> None:
-        from mcap.opcode import Opcode
-
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
         stream.write4(len(self.records) * 16)
@@ -95,8 +94,6 @@ class BulkMessages:
         return cls(cb, stats) if needed else None
 
     def add(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
-        from mcap.opcode import Opcode
-
         n = len(t_ns)
         rec = np.empty(n, dtype=np.dtype(self.HEADER + [("data", payload.dtype)]))
         rec["opcode"] = int(Opcode.MESSAGE)
