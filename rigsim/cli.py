@@ -83,11 +83,15 @@ def run_cmd(
     typer.echo(f"-> {out}")
 
 
-def _progress() -> Progress:
+def _compile_notice() -> None:
     from . import core
 
     if not core.cache_present():
         console.print("compiling the rig loop (numba; once after an install or a change of its code, ~20 s)")
+
+
+def _progress() -> Progress:
+    _compile_notice()
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                     TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
                     TimeElapsedColumn(), console=console, transient=False)
@@ -160,6 +164,7 @@ def sweep_cmd(
         sw = load_sweep(sweep, set_ or [])
         runner = SweepRunner(sw, out)
         executor = LocalExecutor(workers) if engine == "local" else RayExecutor(address, workers)
+        _compile_notice()  # the workers' server (or each Ray worker) compiles before the first point
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task(sw.spec.name, total=len(sw), info="")
