@@ -12,7 +12,7 @@ Design (:func:`design`):
   of Δx*_rod (a typical correction), ∫ΔF's is the resulting ΔF times the position-loop time
   constant. This makes J independent of the units the states happen to be written in.
 
-Runtime (:class:`ForceFightPI`), every rig-computer tick: e = ΔF* - ΔF_measured (load cells through the
+Runtime (:class:`controllers.force_fight_pi.ForceFightPI`), every rig-computer tick: e = ΔF* - ΔF_measured (load cells through the
 bus latency), Δx* = K_P·e + K_I·∫e, limited to ±``correction_limit_m`` with clamping anti-windup
 (the integrator holds while the output is saturated and e drives it further out).
 """
@@ -29,7 +29,6 @@ import numpy as np
 
 from rigsim.linear import difference_model
 from rigsim.params import RigParameters
-from rigsim.pi import clamped_pi_step
 from rigsim.scenario import FeedbackSettings
 
 from . import lq_output
@@ -150,28 +149,3 @@ def _design_cached(rig_json: str, settings_json: str) -> FeedbackDesign:
     res = lq_output.solve(A, B, C, Q, R, X=np.diag(xs ** 2), state_scale=xs, input_scale=[us], output_scale=ys)
     return FeedbackDesign(float(res.K[0, 0]), float(res.K[0, 1]), True, weights, res.closed_loop_poles, res.cost,
                           res.residuals, res.iterations, G)
-
-
-# state and parameters of the runtime PI (float arrays, so the compiled rig loop carries them)
-INTEGRAL, CORRECTION = range(2)
-KP, KI, PERIOD, LIMIT = range(4)
-
-
-class ForceFightPI:
-    """The runtime PI at the rig-computer rate. :meth:`tick` takes ΔF* and the measured ΔF [N], returns Δx* [m].
-
-    The compiled rig loop runs the same step (:func:`rigsim.pi.clamped_pi_step`) on ``state`` and ``params``.
-    """
-
-    def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float):
-        self.params = np.array([kp_m_per_N, ki_m_per_N_s, period_s, limit_m])
-        self.state = np.zeros(2)
-
-    def tick(self, reference_N: float, measured_N: float) -> float:
-        p = self.params
-        u = clamped_pi_step(self.state, INTEGRAL, p[KP], p[KI], reference_N - measured_N, p[PERIOD], p[LIMIT])
-        self.state[CORRECTION] = u
-        return u
-
-    integral_N_s = property(lambda self: float(self.state[INTEGRAL]))
-    correction_m = property(lambda self: float(self.state[CORRECTION]))

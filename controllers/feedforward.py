@@ -40,11 +40,14 @@ import numpy as np
 
 from rigsim.errors import ScenarioError
 from rigsim.jit import kernel
-from rigsim.pi import clip
 from rigsim.params import RigParameters
+from rigsim.pi import clip
+from rigsim.records import Record
 from rigsim.scenario import GrnnSettings
+from rigsim.signals import Signal
 
 from .grnn import Grnn, GrnnInput, activations_into
+from .interface import CompiledController
 
 
 @dataclass(frozen=True)
@@ -115,50 +118,68 @@ def error_model(rig: RigParameters, disturbance_m: float, n_freq: int = 4000) ->
     return ErrorModel(Phi, Bd[:, 0].copy(), L[:, 0].copy(), Ca[0].copy(), T, h1, bool(min_re > 0), min_re)
 
 
-# scalar state and parameters of the feedforward (float arrays, so the compiled rig loop carries them)
-HIST_INDEX, ESTIMATE, ERROR = range(3)
-ETA_T, LIMIT, LEAK_T, EPS, STATIC_GAIN, SPR, LEARNING = range(7)
+FF_PARAMETERS = Record("GRNN feedforward parameters", {
+    "eta_T": "η·T: the learning rate per rig tick",
+    "limit_m": "projection bound |Θ_i|",
+    "leak_T": "leakage rate per rig tick (pull toward the initial weights)",
+    "eps": "ε of the normalised gradient [N²]",
+    "static_gain_N_per_m": "H(1)",
+    "spr": "1: H is strictly positive real (the law of Fig. 7 as drawn)",
+    "learning": "1: learning on; 0: the weights are played back frozen",
+    "inv_n_ema": "1/N: the inputs are the means over the EMAs",
+    "ratio_m_per_rad": "r: rod speed per motor speed (the speed input)",
+    "weights_div": "rig ticks per logged weights sample",
+}, integers=("spr", "learning", "weights_div"))
+FF_STATE = Record("GRNN feedforward state (per force-fight coordinate)", {
+    "hist_index": "the input history's ring position",
+    "estimate_m": "NN: the network's mismatch estimate at the current operating point",
+    "error_N": "e = y - C x̂: the observer's output error",
+    "correction_m": "Δx*_GRNN = -NN",
+}, integers=("hist_index",))
+WEIGHTS_LOG = Record("GRNN weights log state", {"n": "weight samples written"}, integers=("n",))
+# the network's possible inputs, as the loop computes them from the rig computer's inputs
+GRNN_INPUTS = ("force", "stroke", "speed")
+GRNN_FORCE, GRNN_STROKE, GRNN_SPEED = range(3)
 
 
 @kernel
-def ff_correction(theta, q, ranges, exponents, grid, inv2s2, scratch, a_now, sc):
-    """Δx*_GRNN [m] = -NN(q) for the physical inputs q; keeps Â in ``a_now`` and NN in ``sc[ESTIMATE]``."""
-    activations_into(q, ranges, exponents, grid, inv2s2, scratch, a_now)
+def ff_estimate(theta, a_now):
+    """NN = Θᵀ·Â [m]."""
     est = 0.0
     for i in range(theta.shape[0]):
         est += theta[i] * a_now[i]
-    sc[ESTIMATE] = est
-    return -est
+    return est
 
 
 @kernel
-def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_u, hist_a, a_now, sc, fp):
+def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_u, hist_a, a_now, st, p):
     """One tick: record the applied input, take the gradient step on the observer error, advance
-    the observer and the filtered activations (see the module docstring)."""
+    the observer and the filtered activations (see the module docstring). ``st``, ``p``: rows of
+    :data:`FF_STATE`, :data:`FF_PARAMETERS`."""
     nx, ncol = M.shape
     N = theta.shape[0]
     # the inputs that produced what the load cells show now: d ticks ago
-    idx = int(sc[HIST_INDEX])
+    idx = st.hist_index
     hist_u[idx] = u_applied_m
     hist_a[idx, :] = a_now
     idx = (idx + 1) % hist_u.shape[0]
-    sc[HIST_INDEX] = idx
+    st.hist_index = idx
     u_d = hist_u[idx]
     e = y_meas_N - M[nx - 1, 0]  # C selects the load-cell filter state
-    sc[ERROR] = e
-    if fp[LEARNING] != 0.0:
-        if fp[SPR] != 0.0:
-            g = fp[ETA_T] * e / fp[STATIC_GAIN]
+    st.error_N = e
+    if p.learning != 0:
+        if p.spr != 0:
+            g = p.eta_T * e / p.static_gain_N_per_m
             for i in range(N):
                 theta[i] += g * hist_a[idx, i]
         else:  # filtered activations ζ = H·Â: the observer-matrix row of the load-cell state
             zz = 0.0
             for i in range(N):
                 zz += M[nx - 1, 1 + i] * M[nx - 1, 1 + i]
-            g = fp[ETA_T] * e / (fp[EPS] + zz)
+            g = p.eta_T * e / (p.eps + zz)
             for i in range(N):
                 theta[i] += M[nx - 1, 1 + i] * g
-        lim, leak = fp[LIMIT], fp[LEAK_T]
+        lim, leak = p.limit_m, p.leak_T
         for i in range(N):
             if leak != 0.0:
                 theta[i] -= leak * (theta[i] - theta0[i])
@@ -177,61 +198,139 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     M[:, :] = work
 
 
-class GrnnFeedforward:
-    """Runtime feedforward: :meth:`correction` (Δx*_GRNN for the current operating point) and
-    :meth:`learn` (one observer + gradient step with the tick's measurement and applied input).
+@kernel
+def network_inputs_into(q, inputs_code, p, ema_inputs):
+    """The network's inputs (means over the EMAs: load-cell force, measured position, rod speed) into q."""
+    n = ema_inputs.shape[0]
+    for k in range(inputs_code.shape[0]):
+        code = inputs_code[k]
+        s = 0.0
+        for i in range(n):
+            if code == GRNN_FORCE:
+                s += ema_inputs[i].load_cell_force_N
+            elif code == GRNN_STROKE:
+                s += ema_inputs[i].position_meas_m
+            else:
+                s += ema_inputs[i].motor_speed_rad_s
+        q[k] = p.inv_n_ema * s if code != GRNN_SPEED else p.inv_n_ema * p.ratio_m_per_rad * s
 
-    A Python face on :func:`ff_correction` and :func:`ff_learn`; the compiled rig loop calls them on
-    the same arrays (:meth:`correction_arrays`, :meth:`learn_arrays`). The network's weights ``net.theta`` are learnt in place."""
 
-    def __init__(self, net: Grnn, em: ErrorModel, learning_rate_per_s: float, weight_limit_m: float,
-                 latency_ticks: int, learning: bool = True, leakage_per_s: float = 0.0):
-        self.net = net
-        self.em = em
-        n, N = len(em.Gamma), net.n_neurons
-        self.theta0 = net.theta.copy()
-        # observer state x̂ (column 0) and the filtered activations' states (columns 1..N) advance
-        # with the same Φ
-        self.M = np.zeros((n, 1 + N))
-        self._work = np.zeros_like(self.M)
-        self.hist_u = np.zeros(latency_ticks + 1)
-        self.hist_a = np.zeros((latency_ticks + 1, N))
-        self.a_now = np.zeros(N)
-        self.sc = np.zeros(3)
-        self.fp = np.array([learning_rate_per_s * em.period_s, weight_limit_m, leakage_per_s * em.period_s,
-                            (1e-3 * em.static_gain_N_per_m) ** 2, em.static_gain_N_per_m, float(em.spr),
-                            float(learning)])
-        self._q = np.zeros(len(net.inputs))
+@kernel
+def grnn_correct(data, inputs, ema_inputs, u, c):
+    """u_j += -NN_j(F, x, ...) in every force-fight coordinate j."""
+    p, st, net, obs, theta = data[0][0], data[1], data[2], data[3], data[4]
+    inputs_code, ranges, exponents, grid, inv2s2, scratch, q = net
+    a_now = obs[6]
+    network_inputs_into(q, inputs_code, p, ema_inputs)
+    activations_into(q, ranges, exponents, grid, inv2s2[0], scratch, a_now)
+    for j in range(theta.shape[0]):
+        est = ff_estimate(theta[j], a_now)
+        st[j].estimate_m = est
+        st[j].correction_m = -est
+        u[j] += -est
 
-    estimate_m = property(lambda self: float(self.sc[ESTIMATE]))  # NN at the current operating point
-    error_N = property(lambda self: float(self.sc[ERROR]))  # observer output error e
 
-    def correction(self, q) -> float:
-        """Δx*_GRNN [m] = -NN(q); q are the physical inputs (force [N], stroke [m], ...)."""
-        self._q[:] = q
-        return ff_correction(self.net.theta, self._q, *self.correction_arrays())
+@kernel
+def grnn_update(data, inputs, ema_inputs, u, c):
+    """Observer and gradient step of every coordinate with the applied totals; the weights log."""
+    p, st, obs, theta, theta0, S = data[0][0], data[1], data[3], data[4], data[5], data[6]
+    w_t, w_buf, w_st = data[7], data[8], data[9][0]
+    Phi, Gamma, L, M, work, hist_u, a_now, hist_a = obs
+    for j in range(theta.shape[0]):
+        y = 0.0
+        applied = 0.0
+        for i in range(S.shape[1]):
+            y += S[j, i] * ema_inputs[i].load_cell_force_N
+            applied += S[j, i] * c[i]
+        ff_learn(y, u[j] + applied, theta[j], theta0[j], M[j], work, Phi, Gamma, L, hist_u[j], hist_a, a_now,
+                 st[j], p)
+    if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
+        w_t[w_st.n] = inputs.time_s
+        w_buf[w_st.n] = theta
+        w_st.n += 1
 
-    def learn(self, y_meas_N: float, u_applied_m: float) -> None:
-        """Advance the observer with this tick's measurement and record this tick's applied input."""
-        ff_learn(y_meas_N, u_applied_m, *self.learn_arrays())
 
-    def learn_arrays(self) -> tuple:
-        """The arrays :func:`ff_learn` takes after (y, u), in order."""
-        em = self.em
-        return (self.net.theta, self.theta0, self.M, self._work, em.Phi, em.Gamma, em.L, self.hist_u,
-                self.hist_a, self.a_now, self.sc, self.fp)
+@kernel
+def grnn_log(data, row):
+    st = data[1][0]
+    row.correction_m = st.correction_m
+    row.identified_mismatch_m = st.estimate_m
+    row.observer_error_N = st.error_N
 
-    def correction_arrays(self) -> tuple:
-        """The network arrays :func:`ff_correction` takes after theta and q, in order."""
-        net = self.net
-        return (net.ranges, net.exponents, net.grid, net.inv_2sigma2, net.scratch, self.a_now, self.sc)
 
-    @staticmethod
-    def placeholder_arrays() -> tuple[tuple, tuple]:
-        """Arrays of the same kinds as (:meth:`correction_arrays`, :meth:`learn_arrays`), for a rig
-        loop without the feedforward (one compiled loop serves both)."""
-        v, m = np.zeros(1), np.zeros((1, 1))
-        return (v, v, v, 0.0, m, v, np.zeros(3)), (v, v, m, m, m, v, v, v, m, v, np.zeros(3), np.zeros(7))
+class GrnnFeedforward(CompiledController):
+    """The GRNN feedforward on the compiled-controller protocol: one network and observer per
+    force-fight coordinate (one for two EMAs); ``net`` is coordinate 1's network (its weights are
+    the learnt ones, in place)."""
+
+    name = "feedforward"
+    signals = (Signal("correction_m", "m", "Δx*_GRNN = -NN of the feedforward (coordinate 1)", "feedforward"),
+               Signal("identified_mismatch_m", "m", "NN: the network's mismatch estimate (coordinate 1)",
+                      "feedforward"),
+               Signal("observer_error_N", "N", "e = y - C x̂ of the learning observer (coordinate 1)",
+                      "feedforward"))
+    kernels = (grnn_correct, grnn_update, grnn_log)
+
+    def __init__(self, net: Grnn, em: ErrorModel, settings: GrnnSettings, latency_ticks: int, S: np.ndarray,
+                 ratio_m_per_rad: float, rig_rate_Hz: float, n_rig_ticks: int, initial_weights_m=None):
+        n_c, n_ema = S.shape
+        N, nx = net.n_neurons, len(em.Gamma)
+        theta = np.zeros((n_c, N))
+        if initial_weights_m is None:
+            theta[:] = net.theta
+        else:
+            init = np.asarray(initial_weights_m, float)
+            if init.size != theta.size:
+                raise ScenarioError(f"controllers.grnn: initial weights have {init.size} values, the network "
+                                    f"{n_c} x {N} (force-fight coordinates x neurons)")
+            theta[:] = init.reshape(n_c, N)
+        net.theta = theta[0]  # coordinate 1's network learns in place
+        self.net, self.em, self.settings, self.theta = net, em, settings, theta
+        w_div = max(1, int(round(rig_rate_Hz / settings.weights_log_rate_Hz)))
+        n_w = n_rig_ticks // w_div + 1
+        self.params = FF_PARAMETERS.pack(
+            eta_T=settings.learning_rate_per_s * em.period_s, limit_m=settings.weight_limit_m,
+            leak_T=settings.leakage_per_s * em.period_s, eps=(1e-3 * em.static_gain_N_per_m) ** 2,
+            static_gain_N_per_m=em.static_gain_N_per_m, spr=int(em.spr), learning=int(settings.learning),
+            inv_n_ema=1.0 / n_ema, ratio_m_per_rad=ratio_m_per_rad, weights_div=w_div)
+        self.state = FF_STATE.zeros(n_c)
+        codes = np.array([GRNN_INPUTS.index(i.name) for i in settings.inputs], np.int64)
+        net_arrays = (codes, net.ranges, net.exponents, net.grid, np.array([net.inv_2sigma2]), net.scratch,
+                      np.zeros(len(codes)))
+        # observer state x̂ (column 0) and the filtered activations' states (columns 1..N) advance with Φ
+        observer = (em.Phi, em.Gamma, em.L, np.zeros((n_c, nx, 1 + N)), np.zeros((nx, 1 + N)),
+                    np.zeros((n_c, latency_ticks + 1)), np.zeros(N), np.zeros((latency_ticks + 1, N)))
+        self.weights_time_s, self.weights_m = np.zeros(n_w), np.zeros((n_w, n_c, N))
+        self.weights_log = WEIGHTS_LOG.zeros()
+        self.data = (self.params, self.state, net_arrays, observer, theta, theta.copy(),
+                     np.ascontiguousarray(S, float), self.weights_time_s, self.weights_m, self.weights_log)
+
+    @classmethod
+    def from_settings(cls, ctx, settings: GrnnSettings) -> "GrnnFeedforward":
+        net = build_network(settings)
+        em = cached_error_model(ctx.rig, settings.observer_disturbance_m)
+        return cls(net, em, settings, ctx.latency_ticks, ctx.S, ctx.rig.ema.drivetrain.ratio_m_per_rad,
+                   ctx.rig.rates.rig_rate_Hz, ctx.n_rig_ticks, ctx.initial_weights_m)
+
+    estimate_m = property(lambda self: float(self.state[0].estimate_m))  # NN at the current operating point
+    error_N = property(lambda self: float(self.state[0].error_N))  # observer output error e
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = int(self.weights_log[0].n)
+        w = self.weights_m[:n]
+        return {"grnn/weights_time_s": self.weights_time_s[:n].copy(),
+                "grnn/weights_m": (w[:, 0] if w.shape[1] == 1 else w.reshape(n, -1)).copy(),
+                "grnn/final_weights_m": self.theta.copy()}
+
+    def analyse(self, result) -> tuple[dict, dict]:
+        from .learning import learning_metrics
+
+        return learning_metrics(result), {}
+
+    def figures(self, result, data, folder):
+        from .learning import write_figures
+
+        return write_figures(result, folder)
 
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:

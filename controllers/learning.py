@@ -40,7 +40,7 @@ def network_inputs(result) -> np.ndarray:
 
 
 def true_mismatch(result, stroke_m, force_N) -> np.ndarray:
-    imps = {"ema1": result.scenario.imperfections.ema1, "ema2": result.scenario.imperfections.ema2}
+    imps = {e: getattr(result.scenario.imperfections, e) for e in result.builds}
     return truth.mismatch_m(stroke_m, force_N, imps, result.builds, result.rig)
 
 
@@ -82,7 +82,7 @@ def learning_metrics(result) -> dict:
     m_id = result.grnn.output(q)
     err = m_id - m_true
     last = t >= t[-1] * (1 - LAST_FRACTION)
-    fb_rms = _rms(s["feedback/correction_m"][last])
+    fb_rms = _rms(s["feedback/correction_m"][last]) if "feedback/correction_m" in s else 0.0
     ff_rms = _rms(s["feedforward/correction_m"][last])
     W, wt = result.arrays["grnn/weights_m"], result.arrays["grnn/weights_time_s"]
     span = float(np.max(np.abs(W))) if W.size else 0.0

@@ -49,12 +49,11 @@ def measured_bandwidth_Hz(f, H, coh, f_min: float, f_max: float) -> float:
     return float(np.exp(np.log(fk[i]) + a * (np.log(fk[i + 1]) - np.log(fk[i]))))
 
 
-def feedback_analysis(result) -> tuple[dict, dict]:
-    """(metrics, data for figures) of a run with the feedback on; ({}, {}) when it is off."""
+def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
+    """(metrics, data for figures) of a run with the feedback on (``settings``: its
+    ``controllers.feedback``, default the scenario's)."""
     sc, rig = result.scenario, result.rig
-    if not sc.controllers.feedback.enabled:
-        return {}, {}
-    d = design(rig, sc.controllers.feedback)
+    d = design(rig, settings if settings is not None else sc.controllers.feedback)
     loop = d.loop(rig)
     metrics = design_metrics(d, rig, margins(loop), bandwidth_3db_Hz(loop))
     data = {"loop": loop}

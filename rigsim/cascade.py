@@ -25,14 +25,14 @@ error would drive it further into the limit.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-
-import numpy as np
 
 from .jit import kernel
 from .params import RigParameters
 from .pi import clamped_pi_step, clip
+from .records import Record
 
 
 @dataclass(frozen=True)
@@ -47,9 +47,7 @@ class CascadeGains:
 
     def scaled(self, factor: float) -> "CascadeGains":
         """All gains multiplied by ``factor`` (an ECU tuning mismatch between the EMAs)."""
-        return CascadeGains(*(factor * v for v in (self.current_p_V_per_A, self.current_i_V_per_A_s,
-                                                   self.speed_p_A_s_per_rad, self.speed_i_A_per_rad,
-                                                   self.position_p_rad_per_m_s)))
+        return CascadeGains(**{k: factor * v for k, v in dataclasses.asdict(self).items()})
 
 
 def reflected_inertia_kg_m2(rig: RigParameters) -> float:
@@ -76,59 +74,43 @@ def design_gains(rig: RigParameters) -> CascadeGains:
     )
 
 
-# state of one EMA's cascade (a row of a float array, so the compiled rig loop carries it)
-SPEED_DEMAND, CURRENT_DEMAND, VOLTAGE, SPEED_INTEGRAL, CURRENT_INTEGRAL = range(5)
-N_STATE = 5
-# parameters of one EMA's cascade
-K_PC, K_IC, K_PS, K_IS, K_PP, ECU_PERIOD, SPEED_MAX, CURRENT_MAX, VOLTAGE_MAX = range(9)
+CASCADE_PARAMETERS = Record("cascade parameters", {
+    "current_p_V_per_A": "K_PC", "current_i_V_per_A_s": "K_IC", "speed_p_A_s_per_rad": "K_PS",
+    "speed_i_A_per_rad": "K_IS", "position_p_rad_per_m_s": "K_PP: motor speed demand per metre of position error",
+    "ecu_period_s": "period of the speed and current loops",
+    "speed_max_rad_s": "|omega*| limit (rod speed limit / r)", "current_max_A": "|I*_q| limit",
+    "voltage_max_V": "|V_q| limit (V_dc/sqrt(3))",
+})
+CASCADE_STATE = Record("cascade state", {
+    "speed_demand_rad_s": "omega*, from the position loop", "current_demand_A": "I*_q, from the speed loop",
+    "voltage_q_V": "V_q, from the current loop, held until the next ECU tick",
+    "speed_integral_rad": "int(e_s)", "current_integral_A_s": "int(e_c)",
+})
 
 
 def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
-                       voltage_max_V: float) -> np.ndarray:
-    """The parameter row the kernels read (index names above)."""
-    return np.array([gains.current_p_V_per_A, gains.current_i_V_per_A_s, gains.speed_p_A_s_per_rad,
-                     gains.speed_i_A_per_rad, gains.position_p_rad_per_m_s, ecu_period_s, speed_max_rad_s,
-                     current_max_A, voltage_max_V])
+                       voltage_max_V: float) -> dict:
+    """The fields of :data:`CASCADE_PARAMETERS`."""
+    return dict(current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
+                speed_p_A_s_per_rad=gains.speed_p_A_s_per_rad, speed_i_A_per_rad=gains.speed_i_A_per_rad,
+                position_p_rad_per_m_s=gains.position_p_rad_per_m_s, ecu_period_s=ecu_period_s,
+                speed_max_rad_s=speed_max_rad_s, current_max_A=current_max_A, voltage_max_V=voltage_max_V)
 
 
 @kernel
 def position_tick(st, p, position_ref_m, position_meas_m):
-    """P position loop (rig rate): the speed demand, limited to the rod speed limit."""
-    st[SPEED_DEMAND] = clip(p[K_PP] * (position_ref_m - position_meas_m), p[SPEED_MAX])
+    """P position loop (rig rate): the speed demand, limited to the rod speed limit.
+    ``st``, ``p``: one row of :data:`CASCADE_STATE`, :data:`CASCADE_PARAMETERS`."""
+    st.speed_demand_rad_s = clip(p.position_p_rad_per_m_s * (position_ref_m - position_meas_m), p.speed_max_rad_s)
 
 
 @kernel
 def ecu_tick(st, p, speed_meas_rad_s, current_meas_A):
     """PI speed then PI current loop (ECU rate): the q-axis voltage, held until the next tick."""
-    i_ref = clamped_pi_step(st, SPEED_INTEGRAL, p[K_PS], p[K_IS], st[SPEED_DEMAND] - speed_meas_rad_s,
-                            p[ECU_PERIOD], p[CURRENT_MAX])
-    st[CURRENT_DEMAND] = i_ref
-    st[VOLTAGE] = clamped_pi_step(st, CURRENT_INTEGRAL, p[K_PC], p[K_IC], i_ref - current_meas_A,
-                                  p[ECU_PERIOD], p[VOLTAGE_MAX])
-
-
-class CascadeController:
-    """Discrete cascade of one EMA. Position loop at the rig rate, speed and current at the ECU rate.
-
-    Inputs: position reference and LVDT reading [m] (:meth:`position_tick`), measured speed
-    [rad/s] and current [A] (:meth:`ecu_tick`). Output: ``voltage_q_V``, held until the next
-    ECU tick. State: the two integrators, exposed for logging. A Python face on the kernels above,
-    which the compiled rig loop calls directly on ``state`` and ``params``.
-    """
-
-    def __init__(self, gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float,
-                 current_max_A: float, voltage_max_V: float):
-        self.params = cascade_parameters(gains, ecu_period_s, speed_max_rad_s, current_max_A, voltage_max_V)
-        self.state = np.zeros(N_STATE)
-
-    def position_tick(self, position_ref_m: float, position_meas_m: float) -> None:
-        position_tick(self.state, self.params, position_ref_m, position_meas_m)
-
-    def ecu_tick(self, speed_meas_rad_s: float, current_meas_A: float) -> None:
-        ecu_tick(self.state, self.params, speed_meas_rad_s, current_meas_A)
-
-    speed_demand_rad_s = property(lambda self: float(self.state[SPEED_DEMAND]))
-    current_demand_A = property(lambda self: float(self.state[CURRENT_DEMAND]))
-    voltage_q_V = property(lambda self: float(self.state[VOLTAGE]))
-    speed_integral = property(lambda self: float(self.state[SPEED_INTEGRAL]))  # int(e_s) [rad]
-    current_integral = property(lambda self: float(self.state[CURRENT_INTEGRAL]))  # int(e_c) [A*s]
+    i_ref, st.speed_integral_rad = clamped_pi_step(st.speed_integral_rad, p.speed_p_A_s_per_rad, p.speed_i_A_per_rad,
+                                                   st.speed_demand_rad_s - speed_meas_rad_s, p.ecu_period_s,
+                                                   p.current_max_A)
+    st.current_demand_A = i_ref
+    st.voltage_q_V, st.current_integral_A_s = clamped_pi_step(st.current_integral_A_s, p.current_p_V_per_A,
+                                                              p.current_i_V_per_A_s, i_ref - current_meas_A,
+                                                              p.ecu_period_s, p.voltage_max_V)

@@ -56,7 +56,7 @@ def run_cmd(
             sim = Simulator(sc)
             tmp = runfolder.prepare(out, force)
             sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name)
-            with _progress() as bar:
+            with _progress(sc) as bar:
                 task = bar.add_task(sc.name, total=sc.duration_s)
                 result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
             runfolder.write(result, tmp, figures=figures)
@@ -83,15 +83,15 @@ def run_cmd(
     typer.echo(f"-> {out}")
 
 
-def _compile_notice() -> None:
-    from . import core
+def _compile_notice(scenario) -> None:
+    from .sim import loop_cached
 
-    if not core.cache_present():
+    if not loop_cached(scenario):
         console.print("compiling the rig loop (numba; once after an install or a change of its code, ~20 s)")
 
 
-def _progress() -> Progress:
-    _compile_notice()
+def _progress(scenario) -> Progress:
+    _compile_notice(scenario)
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                     TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
                     TimeElapsedColumn(), console=console, transient=False)
@@ -132,7 +132,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
         return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}")
 
     try:
-        with _progress() as bar:
+        with _progress(sc.stage_scenario(0)) as bar:
             tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
                      for i, st in enumerate(sc.stages)]
             results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
@@ -164,7 +164,10 @@ def sweep_cmd(
         sw = load_sweep(sweep, set_ or [])
         runner = SweepRunner(sw, out)
         executor = LocalExecutor(workers) if engine == "local" else RayExecutor(address, workers)
-        _compile_notice()  # the workers' server (or each Ray worker) compiles before the first point
+        if len(sw):  # the workers' server (or each Ray worker) compiles before the first point
+            from .scenario import scenario_from_dict
+
+            _compile_notice(scenario_from_dict(sw.scenarios[0]))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task(sw.spec.name, total=len(sw), info="")

@@ -143,17 +143,10 @@ ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment
 
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
+    """The rig's figures, then each controller's own (:meth:`controllers.interface.Controller.figures`)."""
     paths = [fn(result, folder / name) for name, fn in ALL.items()]
-    if result.scenario.controllers.feedback.enabled:
-        paths.append(feedback(result, folder / "feedback.png"))
-    if result.grnn is not None:
-        from controllers.learning import write_figures as grnn_figures
-
-        paths += grnn_figures(result, folder)
-    if "H" in result.analysis:
-        from controllers.validation import frequency_response_figure
-
-        paths.append(frequency_response_figure(result, result.analysis, folder / "frequency_response.png"))
+    for ctl in result.controllers:
+        paths += [p for p in ctl.figures(result, result.analysis.get(ctl.name, {}), folder) if p is not None]
     return paths
 
 

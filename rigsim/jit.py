@@ -6,10 +6,11 @@ seconds; later runs and sweep workers load the cache). ``NUMBA_DISABLE_JIT=1`` r
 identical in results, for a debugger or a traceback that goes inside a kernel.
 
 numba invalidates a cached kernel when its own file changes, not when a kernel it calls from another
-file does (the rig loop in ``core.py`` compiles the PMSM, cascade, PI and GRNN kernels into itself):
-an edit of ``motor.py`` alone would leave the loop running the old PMSM. So the kernel modules are
-listed here, and when any of their sources differs from the last seen, every kernel cache of these
-modules is dropped before anything loads (:func:`drop_stale_caches`).
+file does (the rig loop's kernels in ``core.py`` compile the PMSM, cascade, sensor and drivetrain
+kernels into themselves): an edit of ``motor.py`` alone would leave the loop running the old PMSM. So
+the kernel modules are listed here, and when any of their sources differs from the last seen, every
+kernel cache of these modules is dropped (:func:`drop_stale_caches`, called by :mod:`rigsim.loopgen`
+before it loads the loop; the generated span modules carry a digest of these sources in their names).
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from pathlib import Path
 import numba
 
 _PKG = Path(__file__).resolve().parent
-KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "motor.py", "cascade.py", "core.py")) + tuple(
-    _PKG.parent / "controllers" / f for f in ("grnn.py", "feedforward.py"))
+KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "records.py", "motor.py", "cascade.py", "sensors.py",
+                                         "drivetrain.py", "load_control.py", "core.py")) + tuple(
+    _PKG.parent / "controllers" / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py"))
 STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
 
 
@@ -46,5 +48,21 @@ def drop_stale_caches(files=KERNEL_FILES, stamp: Path = STAMP) -> bool:
     return True
 
 
-drop_stale_caches()
+_checked = False
+
+
+def ensure_fresh_caches() -> None:
+    """:func:`drop_stale_caches` once per process, before the first kernel compiles or loads (the
+    simulator and the loop generator call it; importing rigsim deletes nothing)."""
+    global _checked
+    if not _checked:
+        _checked = True
+        if drop_stale_caches():
+            loops = _PKG / "__pycache__" / "loops"
+            for old in loops.glob("rigsim_loop_*"):
+                old.unlink(missing_ok=True)
+            for old in (loops / "__pycache__").glob("rigsim_loop_*"):
+                old.unlink(missing_ok=True)
+
+
 kernel = numba.njit(cache=True, error_model="numpy")

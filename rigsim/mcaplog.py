@@ -126,7 +126,7 @@ class McapLog:
     :meth:`close` (status)."""
 
     def __init__(self, path: Path, signal_names: list[str], metadata: dict[str, dict[str, str]],
-                 attachments: dict[str, str] | None = None, n_weights: int = 0, skip_topics: tuple = ()):
+                 attachments: dict[str, str] | None = None, n_weights: int = 0):
         self.path = Path(path)
         self._f = open(self.path, "wb")
         self.writer = Writer(self._f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
@@ -138,8 +138,7 @@ class McapLog:
             if name == "time_s":
                 continue
             topic, field = channel_of(name)
-            if topic not in skip_topics:
-                groups.setdefault(topic, []).append((k, field))
+            groups.setdefault(topic, []).append((k, field))
         fdp = descriptor_pb2.FileDescriptorProto(name="rigsim_log.proto", package=PACKAGE, syntax="proto3")
         seen: dict[str, list[str]] = {}
         for topic, cols in groups.items():
@@ -306,7 +305,6 @@ def open_run_log(path: Path, sim) -> McapLog:
 
     from . import __version__
     from .runfolder import to_toml
-    from .sim import LOG_SIGNALS
 
     sc = sim.scenario
     meta = {
@@ -317,8 +315,5 @@ def open_run_log(path: Path, sim) -> McapLog:
         "ground_truth": {e: json.dumps(sim.imperfections[e].model_dump(mode="json"), sort_keys=True)
                          for e in sim.imperfections},
     }
-    n_w = sim.grnn.n_neurons if sim.grnn is not None else 0
-    # a controller that is off would only log zeros
-    skip = tuple(t for t, on in (("/feedback", sc.controllers.feedback.enabled),
-                                 ("/feedforward", sc.controllers.grnn.enabled)) if not on)
-    return McapLog(path, list(LOG_SIGNALS), meta, {"model.xml": sim.spec.to_xml()}, n_weights=n_w, skip_topics=skip)
+    n_w = sim.grnn.n_neurons * sim.context.n_coordinates if sim.grnn is not None else 0
+    return McapLog(path, list(sim.log_signals), meta, {"model.xml": sim.spec.to_xml()}, n_weights=n_w)

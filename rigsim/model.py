@@ -175,22 +175,6 @@ class RigIds:
                    load_actuators=load_acts)
 
 
-def tendon_spring_force_N(length_m: float, velocity_m_s: float, stiffness_N_per_m: float,
-                          damping_N_s_per_m: float, low_m: float, high_m: float) -> float:
-    """Force carried by a (dead-band) tendon spring, positive when it pushes (compression).
-
-    Same law as MuJoCo's passive tendon force: -k*(L - high) above the band, -k*(L - low) below,
-    zero inside; plus -d*V.
-    """
-    if length_m > high_m:
-        spring = stiffness_N_per_m * (high_m - length_m)
-    elif length_m < low_m:
-        spring = stiffness_N_per_m * (low_m - length_m)
-    else:
-        spring = 0.0
-    return spring - damping_N_s_per_m * velocity_m_s
-
-
 def moment_arms(model: mujoco.MjModel, data: mujoco.MjData, actuators: tuple[int, ...], dof: int) -> np.ndarray:
     """Current moment arm [m] of each actuator about ``dof`` (sparse actuator_moment)."""
     out = np.zeros(len(actuators))

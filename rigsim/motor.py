@@ -14,38 +14,46 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .jit import kernel
+from .records import Record
 
 
-# state of one PMSM (a row of a float array, so the compiled rig loop carries it)
-CURRENT_Q, MEAN_CURRENT_Q, MEAN_CURRENT_SQ = range(3)
-N_STATE = 3
-# parameters: R, k_t, exp(-step/tau), the two exact-mean factors, 3/2 k_t
-RESISTANCE, TORQUE_CONSTANT, DECAY, MEAN_FACTOR, SQ_FACTOR, TORQUE_PER_AMP = range(6)
+PMSM_PARAMETERS = Record("pmsm parameters", {
+    "resistance_ohm": "R, stator winding resistance",
+    "torque_constant_V_s_per_rad": "k_t = P * psi_PM (Eq. 3)",
+    "decay": "exp(-step/tau), tau = L_q/R: the current's decay over one step",
+    "mean_factor": "mean of exp(-t/tau) over a step (exact mean current)",
+    "sq_factor": "mean of exp(-2t/tau) over a step (exact mean of I_q^2)",
+    "torque_per_amp_N_m_per_A": "3/2 k_t",
+})
+PMSM_STATE = Record("pmsm state", {
+    "current_q_A": "I_q at the end of the step",
+    "mean_current_q_A": "mean of I_q over the step",
+    "mean_current_sq_A2": "mean of I_q^2 over the step (copper loss)",
+})
 
 
 def pmsm_parameters(resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
-                    step_s: float) -> np.ndarray:
-    """The parameter row :func:`pmsm_step` reads (index names above)."""
+                    step_s: float) -> dict:
+    """The fields of :data:`PMSM_PARAMETERS` for one motor and a physics step."""
     tau = inductance_q_H / resistance_ohm
     decay = math.exp(-step_s / tau)
-    # mean of exp(-t/tau) over [0, step] and of exp(-2t/tau), for the exact means
-    return np.array([resistance_ohm, torque_constant_V_s_per_rad, decay, tau / step_s * (1.0 - decay),
-                     tau / (2.0 * step_s) * (1.0 - decay ** 2), 1.5 * torque_constant_V_s_per_rad])
+    return dict(resistance_ohm=resistance_ohm, torque_constant_V_s_per_rad=torque_constant_V_s_per_rad, decay=decay,
+                mean_factor=tau / step_s * (1.0 - decay), sq_factor=tau / (2.0 * step_s) * (1.0 - decay ** 2),
+                torque_per_amp_N_m_per_A=1.5 * torque_constant_V_s_per_rad)
 
 
 @kernel
 def pmsm_step(st, p, voltage_q_V, speed_rad_s):
-    """Advance one step with V_q and omega held; returns the mean torque [N*m] over it."""
-    steady = (voltage_q_V - p[TORQUE_CONSTANT] * speed_rad_s) / p[RESISTANCE]
-    c = st[CURRENT_Q] - steady
-    mean = steady + c * p[MEAN_FACTOR]
-    st[MEAN_CURRENT_Q] = mean
-    st[MEAN_CURRENT_SQ] = steady * steady + 2.0 * steady * c * p[MEAN_FACTOR] + c * c * p[SQ_FACTOR]
-    st[CURRENT_Q] = steady + c * p[DECAY]
-    return p[TORQUE_PER_AMP] * mean
+    """Advance one step with V_q and omega held; returns the mean torque [N*m] over it.
+    ``st``, ``p``: one row of :data:`PMSM_STATE`, :data:`PMSM_PARAMETERS`."""
+    steady = (voltage_q_V - p.torque_constant_V_s_per_rad * speed_rad_s) / p.resistance_ohm
+    c = st.current_q_A - steady
+    mean = steady + c * p.mean_factor
+    st.mean_current_q_A = mean
+    st.mean_current_sq_A2 = steady * steady + 2.0 * steady * c * p.mean_factor + c * c * p.sq_factor
+    st.current_q_A = steady + c * p.decay
+    return p.torque_per_amp_N_m_per_A * mean
 
 
 class PmsmElectrical:
@@ -54,18 +62,19 @@ class PmsmElectrical:
     Parameters: resistance_ohm (R), inductance_q_H (L_q), torque_constant_V_s_per_rad (k_t),
     step_s. Attributes after :meth:`step`: ``current_q_A`` (end of step), ``mean_current_q_A``
     (mean over the step), ``mean_current_sq_A2`` (mean of I_q^2 over the step, for the copper loss).
-    A Python face on :func:`pmsm_step`, which the compiled rig loop calls on ``state`` and ``params``.
+    A Python face on :func:`pmsm_step`, which the compiled rig loop calls on the same records.
     """
 
     def __init__(self, resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
                  step_s: float):
-        self.params = pmsm_parameters(resistance_ohm, inductance_q_H, torque_constant_V_s_per_rad, step_s)
-        self.state = np.zeros(N_STATE)
+        self.params = PMSM_PARAMETERS.pack(**pmsm_parameters(resistance_ohm, inductance_q_H,
+                                                             torque_constant_V_s_per_rad, step_s))
+        self.state = PMSM_STATE.zeros()
 
     def step(self, voltage_q_V: float, speed_rad_s: float) -> float:
         """Advance one step; returns the mean torque [N*m] over it."""
-        return pmsm_step(self.state, self.params, voltage_q_V, speed_rad_s)
+        return pmsm_step(self.state[0], self.params[0], voltage_q_V, speed_rad_s)
 
-    current_q_A = property(lambda self: float(self.state[CURRENT_Q]))
-    mean_current_q_A = property(lambda self: float(self.state[MEAN_CURRENT_Q]))
-    mean_current_sq_A2 = property(lambda self: float(self.state[MEAN_CURRENT_SQ]))
+    current_q_A = property(lambda self: float(self.state[0]["current_q_A"]))
+    mean_current_q_A = property(lambda self: float(self.state[0]["mean_current_q_A"]))
+    mean_current_sq_A2 = property(lambda self: float(self.state[0]["mean_current_sq_A2"]))

@@ -7,24 +7,24 @@ from .jit import kernel
 
 
 @kernel
-def clamped_pi_step(state, k, kp, ki, error, period_s, limit):
-    """One PI step with clamping (conditional integration) anti-windup; returns the output.
+def clamped_pi_step(integral, kp, ki, error, period_s, limit):
+    """One PI step with clamping (conditional integration) anti-windup; returns (output, new integral).
 
-    u = kp*e + ki*state[k], limited to +-limit; the integral ``state[k]`` takes in e*period unless the
-    output is saturated and e would drive it further into the limit.
+    u = kp*e + ki*integral, limited to +-limit; the integral takes in e*period unless the output is
+    saturated and e would drive it further into the limit.
     """
-    u = kp * error + ki * state[k]
+    u = kp * error + ki * integral
     if u > limit:
         u = limit
         if error < 0.0:
-            state[k] += error * period_s
+            integral += error * period_s
     elif u < -limit:
         u = -limit
         if error > 0.0:
-            state[k] += error * period_s
+            integral += error * period_s
     else:
-        state[k] += error * period_s
-    return u
+        integral += error * period_s
+    return u, integral
 
 
 @kernel

@@ -132,9 +132,18 @@ class GrnnSettings(_Strict):
         return self
 
 
+class CustomController(_Strict):
+    """A user's force-fight controller (``controllers.interface``): ``object`` names an importable
+    ``module:object`` factory, called with the rig context and ``settings``."""
+
+    object: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_.]*$")
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
 class ControllerSettings(_Strict):
     feedback: FeedbackSettings = FeedbackSettings()
     grnn: GrnnSettings = GrnnSettings()
+    custom: list[CustomController] = Field(default_factory=list, description="user controllers after the built-in ones")
     force_fight_reference: Trajectory = Field(default_factory=Constant,
                                               description="ΔF* = F_1 - F_2 demanded of the feedback [N]")
 

@@ -8,9 +8,12 @@ Rates (all periods integer multiples of the physics step, refused otherwise):
   actuators, load-cell sampling through the bus latency;
 - log rate (scenario ``log_rate_Hz``).
 
-The hot loop is compiled (:mod:`rigsim.core`, numba): ids and array views resolved once, noise
-pre-drawn in blocks, signals buffered in a preallocated array; Python runs between spans of
-``core.CHUNK_RIG_TICKS`` rig ticks (sinks, progress, Ctrl-C).
+The hot loop is compiled (:mod:`rigsim.core`, :mod:`rigsim.loopgen`, numba): ids and array views
+resolved once, noise pre-drawn in blocks, signals buffered in preallocated log records; Python runs
+between spans of ``core.CHUNK_RIG_TICKS`` rig ticks (sinks, progress, Ctrl-C). With a plain Python
+controller (:class:`controllers.interface.PythonController`) the loop hands over to Python every rig
+tick. :meth:`Simulator.reset` / :meth:`Simulator.advance` / :meth:`Simulator.finish` are the stepping
+API for external drivers (an FMU, a gymnasium environment): the same loop, n rig ticks at a time.
 """
 
 from __future__ import annotations
@@ -25,13 +28,18 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from . import cascade, core, motor, names, truth
-from .cascade import cascade_parameters, design_gains
+from . import core, jit, loopgen, names, truth
+from .cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, design_gains
+from .drivetrain import DRIVETRAIN_PARAMETERS
 from .errors import DivergenceError, ScenarioError
+from .load_control import LOAD_PARAMETERS, LOAD_STATE
 from .model import EmaBuild, RigIds, build_spec
-from .motor import pmsm_parameters
+from .motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters
 from .params import RigParameters
+from .rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
 from .scenario import EmaImperfections, Scenario
+from .sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
+from .signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names, loop_signals
 
 NOISE_BLOCK_RIG_TICKS = 1000
 
@@ -69,40 +77,52 @@ class RunResult:
     wall_time_s: float
     mjcf_xml: str
     builds: dict[str, EmaBuild] = field(default_factory=dict)
-    analysis: dict = field(default_factory=dict)  # controller analysis data for figures (e.g. the H1 estimate)
+    analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
     grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
+    controllers: list = field(default_factory=list)  # the controllers that ran (controllers.interface)
 
     @property
     def time_s(self) -> np.ndarray:
         return self.signals["time_s"]
 
 
-SIGNALS_PER_EMA = (
-    "position_ref_m", "rod/position_m", "lvdt/position_m", "position_meas_m", "housing/position_m", "motor/angle_rad",
-    "motor/speed_rad_s",
-    "motor/speed_demand_rad_s", "motor/current_q_A", "motor/current_demand_A", "motor/voltage_q_V",
-    "motor/torque_N_m", "force_N", "load_cell/force_N",
-)
-SIGNALS = (
-    ("time_s", "surface/deflection_rad", "surface/hinge_moment_ref_N_m", "surface/hinge_moment_N_m")
-    + tuple(f"{e}/{s}" for e in names.EMAS for s in SIGNALS_PER_EMA)
-    + ("force_fight/true_N", "force_fight/measured_N", "force_fight/reference_N",
-       "feedback/correction_m", "feedback/integral_N_s",
-       "feedforward/correction_m", "feedforward/identified_mismatch_m", "feedforward/observer_error_N")
-)
-
-
-TRUTH_SIGNALS = ("truth/mismatch_m", "truth/static_force_fight_N")
-LOG_SIGNALS = SIGNALS + TRUTH_SIGNALS  # the columns the sinks receive
+TRUTH_NAMES = tuple(s.name for s in TRUTH_SIGNALS)
 FLUSH_EVERY_S = 0.25  # simulated time between blocks sent to the sinks (and MCAP flushes)
 
 
+@dataclass
+class _Loop:
+    """The compiled loop's arguments for one run (built by :meth:`Simulator._build_loop`)."""
+
+    mj: tuple
+    views: tuple
+    rig: tuple
+    emas: tuple
+    loads: tuple
+    log: tuple
+    io: tuple
+    controllers: tuple
+    controller_logs: tuple
+    rig_sigma: np.ndarray
+    ecu_sigma: np.ndarray
+    rngs: tuple
+    noise: tuple = ()
+    span: object = None
+
+    @property
+    def state(self):
+        return self.rig[1][0]
+
+
 class Simulator:
-    """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run`."""
+    """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run` — or drive it from
+    outside: :meth:`reset`, then :meth:`advance` n rig ticks at a time, then :meth:`finish`."""
 
     def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
-                 initial_weights_m: np.ndarray | None = None):
+                 initial_weights_m: np.ndarray | None = None, controllers: list | None = None):
+        """``controllers``: extra controllers (:mod:`controllers.interface`) after the scenario's own."""
+        jit.ensure_fresh_caches()
         self.scenario = scenario
         self.rig = rig = scenario.rig_parameters()
         self.dt = dt = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
@@ -115,25 +135,247 @@ class Simulator:
                               if rig.rates.bus_latency_s > 0 else 0)
         self.n_steps = int(round(scenario.duration_s / dt))
         self.n_rig = -(-self.n_steps // self.rig_div)
-        imps = {"ema1": scenario.imperfections.ema1, "ema2": scenario.imperfections.ema2}
-        self.imperfections = imps
-        self.builds = {e: ema_build(rig, imps[e]) for e in names.EMAS}
+        self.ema_names = names.EMAS
+        self.n_ema = len(self.ema_names)
+        self.imperfections = {e: getattr(scenario.imperfections, e) for e in self.ema_names}
+        self.builds = {e: ema_build(rig, self.imperfections[e]) for e in self.ema_names}
         self.spec = build_spec(rig, self.builds, physics_step_s=dt)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
-        self.feedback_design = None
-        if scenario.controllers.feedback.enabled:
-            from controllers.feedback import design
+        from controllers.builtin import scenario_controllers
+        from controllers.interface import RigContext
 
-            self.feedback_design = design(rig, scenario.controllers.feedback)
-        self.grnn = None
-        if scenario.controllers.grnn.enabled:
-            from controllers.feedforward import build_network, cached_error_model
+        S, D = force_fight_coordinates(self.n_ema, scenario.controllers.feedback.split_ema1)
+        self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
+                                  latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
+                                  initial_weights_m=initial_weights_m)
+        self.controllers = scenario_controllers(self.context) + list(controllers or [])
+        ff = [c for c in self.controllers if c.name == "feedforward" and hasattr(c, "net")]
+        self.grnn = ff[0].net if ff else None
+        names_ = [c.name for c in self.controllers]
+        if len(set(names_)) != len(names_):
+            raise ScenarioError(f"controllers: two controllers share a name ({names_}): their signals would clash")
+        self.signal_names = (loop_signal_names(self.n_ema)
+                             + tuple(n for c in self.controllers for n in c.signal_names()))
+        self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
+        self._loop: _Loop | None = None
 
-            self.grnn = build_network(scenario.controllers.grnn, initial_weights_m)
-            self.grnn_error_model = cached_error_model(rig, scenario.controllers.grnn.observer_disturbance_m)
+    # ------------------------------------------------------------------ building the loop
+    def _references(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sc, rig = self.scenario, self.rig
+        pos_ref = sc.position.evaluate(t_grid)
+        half_diff = 0.5 * sc.position_difference.evaluate(t_grid)
+        pos_refs = np.zeros((self.n_ema, len(t_grid)))
+        for i, name in enumerate(self.ema_names):
+            # the open-loop difference input goes +1/2 to EMA 1 and -1/2 to EMA 2 (the others: none)
+            ref = pos_ref + half_diff if i == 0 else (pos_ref - half_diff if i == 1 else pos_ref.copy())
+            k = int(np.argmax(np.abs(ref))) if len(ref) else 0
+            if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
+                raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
+                                    f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
+            pos_refs[i] = ref
+        refs = core.RIG_REFERENCES.zeros(len(t_grid))
+        refs.hinge_moment_N_m = sc.hinge_moment.evaluate(t_grid) * np.ones(len(t_grid))
+        refs.force_fight_N = sc.controllers.force_fight_reference.evaluate(t_grid) * np.ones(len(t_grid))
+        return pos_refs, refs
 
+    def _ema_records(self) -> tuple:
+        """Each block's records of every EMA (one row per EMA), built by keyword from the rig and the imperfections."""
+        rig, m, dt, sc = self.rig, self.model, self.dt, self.scenario
+        mot, sens, dr = rig.ema.motor, rig.sensors, rig.ema.drivetrain
+        gains = design_gains(rig)
+        sens_rows, drive_rows, mot_rows, casc_rows, id_rows = [], [], [], [], []
+        for e in self.ema_names:
+            imp, ids = self.imperfections[e], self.ids.emas[e]
+            low, high = m.tendon_lengthspring[ids.link_tendon]
+            sens_rows.append(dict(
+                lvdt_gain=1.0 + imp.lvdt_gain_error, lvdt_offset_m=imp.lvdt_offset_m,
+                lvdt_resolution_m=sens.lvdt_resolution_m if sc.sensors.quantization else 0.0,
+                position_from_resolver=int(sens.position_feedback == "resolver"),
+                resolver_resolution_rad=sens.resolver_resolution_rad if sc.sensors.quantization else 0.0,
+                ratio_m_per_rad=dr.ratio_m_per_rad, load_cell_gain=1.0 + imp.load_cell_gain_error,
+                load_cell_offset_N=imp.load_cell_offset_N,
+                load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * dt)))
+            drive_rows.append(dict(
+                ratio_m_per_rad=dr.ratio_m_per_rad, gearbox_stiffness_N_per_m=m.tendon_stiffness[ids.gearbox_tendon],
+                lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
+                lead_wavenumber_rad_per_m=2.0 * math.pi / dr.screw_lead_m,
+                link_stiffness_N_per_m=m.tendon_stiffness[ids.link_tendon],
+                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high))
+            mot_rows.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
+                                            mot.inductance_q_H * imp.inductance_scale,
+                                            mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt))
+            casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
+                                                rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V))
+            id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
+                                motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
+                                link_tendon=ids.link_tendon))
+        n = self.n_ema
+        return (core.EMA_IDS.pack_rows(id_rows), SENSOR_PARAMETERS.pack_rows(sens_rows), SENSOR_STATE.zeros(n),
+                np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
+                DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), PMSM_PARAMETERS.pack_rows(mot_rows), PMSM_STATE.zeros(n),
+                CASCADE_PARAMETERS.pack_rows(casc_rows), CASCADE_STATE.zeros(n), core.EMA_PLANT.zeros(n))
+
+    def _load_records(self) -> tuple:
+        rig, d, t_rig = self.rig, self.data, self.rig_div * self.dt
+        rows = []
+        for a, ctrl in zip(self.ids.load_actuators, self.ids.load_ctrl):
+            adr, nnz = int(d.moment_rowadr[a]), int(d.moment_rownnz[a])
+            if nnz != 1 or int(d.moment_colind[adr]) != self.ids.hinge_dof:
+                raise RuntimeError("load actuator transmission must act on the surface hinge only")
+            rows.append(dict(ctrl=ctrl, moment_address=adr, share=1.0 / len(self.ids.load_actuators),
+                             alpha=1.0 - math.exp(-2.0 * math.pi * rig.load.force_bandwidth_Hz * t_rig),
+                             force_max_N=rig.load.force_max_N))
+        return LOAD_PARAMETERS.pack_rows(rows), LOAD_STATE.zeros(len(rows))
+
+    def _build_loop(self) -> _Loop:
+        sc, rig, m, d = self.scenario, self.rig, self.model, self.data
+        t_rig = self.rig_div * self.dt
+        mujoco.mj_forward(m, d)
+        pos_refs, refs = self._references(np.arange(self.n_rig) * t_rig)
+        emas = self._ema_records()
+        imps = self.imperfections.values()
+        lead_on = any(imp.lead_error_per_m or imp.lead_error_periodic_m for imp in imps)
+        n_log = self.n_steps // self.log_div + 1
+        rig_p = core.RIG_PARAMETERS.pack(
+            physics_step_s=self.dt, rig_period_s=t_rig, ecu_div=self.ecu_div, rig_div=self.rig_div,
+            log_div=self.log_div, ecu_per_rig=self.rig_div // self.ecu_div, n_steps=self.n_steps, n_log=n_log,
+            hinge_qpos=self.ids.hinge_qpos, lead_error_on=int(lead_on),
+            # divergence bounds: 10 mm in a 1e8 N/m attachment is 1 MN, not a physical state
+            stroke_bound_m=1.5 * rig.ema.stroke_limit_m, housing_bound_m=0.01,
+            current_bound_A=10.0 * rig.ema.motor.current_max_A, force_bound_N=20.0 * rig.ema.stall_force_N)
+        rig_st = core.RIG_STATE.zeros()
+        rig_st[0].measured_tick = -1
+        ctx = self.context
+        sens = rig.sensors
+        ctl = self.controllers
+        loop = _Loop(
+            mj=(core.mj_step_c(), m._address, d._address),
+            views=(d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.ten_length, d.ten_velocity, d.actuator_moment),
+            rig=(rig_p, rig_st, np.ascontiguousarray(ctx.S), np.ascontiguousarray(ctx.D), pos_refs, refs),
+            emas=emas, loads=self._load_records(),
+            log=(RIG_LOG.zeros(n_log), EMA_LOG.zeros(n_log, self.n_ema)),
+            io=(RIG_INPUTS.zeros(), EMA_INPUTS.zeros(self.n_ema), np.zeros(ctx.n_coordinates), np.zeros(self.n_ema),
+                np.zeros(self.n_ema)),
+            controllers=tuple(c.data for c in ctl) if all(c.compiled for c in ctl) else (),
+            controller_logs=tuple(c.log_record.zeros(n_log) for c in ctl),
+            # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
+            rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
+            ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A]),
+            rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
+        if all(c.compiled for c in ctl):
+            loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
+        return loop
+
+    def _noise_for(self, loop: _Loop, rk: int) -> None:
+        """Noise of the block holding rig tick ``rk`` (pre-drawn in blocks, in a seed-fixed order)."""
+        if loop.noise and loop.noise[2] <= rk < loop.noise[2] + NOISE_BLOCK_RIG_TICKS:
+            return
+        rk0 = rk - rk % NOISE_BLOCK_RIG_TICKS
+        nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk0)
+        epr, n = self.rig_div // self.ecu_div, self.n_ema
+        if self.scenario.sensors.noise:
+            rng_rig, rng_ecu = loop.rngs
+            rig_noise = (rng_rig.standard_normal((nb, len(RIG_NOISE) * n)) * np.repeat(loop.rig_sigma, n)
+                         ).reshape(nb, len(RIG_NOISE), n)
+            ecu_noise = (rng_ecu.standard_normal((nb * epr, len(ECU_NOISE) * n)) * np.repeat(loop.ecu_sigma, n)
+                         ).reshape(nb * epr, len(ECU_NOISE), n)
+        else:
+            rig_noise, ecu_noise = np.zeros((nb, len(RIG_NOISE), n)), np.zeros((nb * epr, len(ECU_NOISE), n))
+        loop.noise = (rig_noise, ecu_noise, rk0)
+
+    def _span(self, loop: _Loop, rk0: int, rk1: int) -> int:
+        """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick."""
+        if loop.span is not None:
+            return loop.span(rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
+                             loop.io, loop.controllers, loop.controller_logs)
+        return self._python_span(loop, rk0, rk1)
+
+    def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
+        """The same ticks with the controllers called from Python (a plain Python controller in the set)."""
+        args = (loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log, loop.io)
+        rig_in, ema_in, u, c, ext = loop.io
+        st = loop.state
+        for rk in range(rk0, rk1):
+            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
+            u[:] = 0.0
+            c[:] = ext
+            for ctl in self.controllers:
+                ctl.correct(rig_in[0], ema_in, u, c)
+            for ctl in self.controllers:
+                ctl.update(rig_in[0], ema_in, u, c)
+            row0 = int(st.row)
+            done = core.advance_tick(rk, *args)
+            for row in range(row0, int(st.row)):
+                for ctl, buf in zip(self.controllers, loop.controller_logs):
+                    ctl.log(buf[row])
+            if done:
+                return rk + 1
+        return rk1
+
+    # ------------------------------------------------------------------ the stepping API
+    def reset(self) -> dict:
+        """Start the run (t = 0) and return the rig computer's inputs of the first tick (:meth:`inputs`)."""
+        if self._loop is not None:
+            raise RuntimeError("Simulator.reset: this simulator has run; build a new one for another run")
+        self._loop = self._build_loop()
+        self._tick = 0
+        self._t_wall0 = time.perf_counter()
+        self._measure(0)
+        return self.inputs()
+
+    def _measure(self, rk: int) -> None:
+        loop = self._loop
+        if rk < self.n_rig:
+            self._noise_for(loop, rk)
+            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
+
+    def inputs(self) -> dict:
+        """What the rig computer sees at the current tick: time, ΔF*, T_h* and per EMA its inputs
+        (:data:`rigsim.rig_computer.EMA_INPUTS`), as arrays over the EMAs."""
+        rig_in, ema_in = self._loop.io[0][0], self._loop.io[1]
+        out = {"time_s": float(rig_in.time_s), "tick": int(rig_in.tick),
+               "force_fight_ref_N": float(rig_in.force_fight_ref_N),
+               "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m)}
+        out.update({f: ema_in[f].copy() for f in EMA_INPUTS.fields})
+        return out
+
+    @property
+    def done(self) -> bool:
+        return self._loop is not None and (self._tick >= self.n_rig or bool(self._loop.state.diverged))
+
+    def advance(self, n_ticks: int = 1, correction_m=None) -> dict:
+        """Run ``n_ticks`` rig ticks with the external per-EMA position-reference correction
+        ``correction_m`` [m] (held; added to the controllers' own) and return the inputs of the next tick.
+        Raises DivergenceError when the run diverges."""
+        loop = self._loop
+        if loop is None:
+            raise RuntimeError("Simulator.advance: call reset() first")
+        loop.io[4][:] = 0.0 if correction_m is None else np.broadcast_to(np.asarray(correction_m, float), (self.n_ema,))
+        end = min(self.n_rig, self._tick + int(n_ticks))
+        while self._tick < end and not loop.state.diverged:
+            self._noise_for(loop, self._tick)
+            rk1 = min(end, loop.noise[2] + NOISE_BLOCK_RIG_TICKS)
+            self._tick = self._span(loop, self._tick, rk1)
+            self._check(loop)
+        self._measure(self._tick)
+        return self.inputs()
+
+    def _check(self, loop: _Loop) -> None:
+        st = loop.state
+        if st.diverged:
+            code, e = int(st.diverged), int(st.diverged_ema)
+            state = core.DIVERGED_STATES[code]
+            state = f"{self.ema_names[e]}/{state}" if e >= 0 else state
+            bound = None if math.isnan(st.divergence_bound) else float(st.divergence_bound)
+            raise DivergenceError(int(st.step) * self.dt, state, float(st.divergence_value), bound)
+        bad = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        if bad.number:  # MuJoCo reset the state after a non-finite or huge acceleration
+            raise DivergenceError(int(st.step) * self.dt, f"qacc of degree of freedom {bad.lastinfo} "
+                                  "(MuJoCo reset the simulation)", math.inf)
+
+    # ------------------------------------------------------------------ a whole run
     def run(self, progress: Callable[[float, float], None] | None = None, sinks: list | None = None) -> RunResult:
         """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times (at most once per
         ``core.CHUNK_RIG_TICKS`` rig ticks).
@@ -142,152 +384,22 @@ class Simulator:
         of simulated time while the run goes on (``write_block``, ``write_weights``) and ``close(status)``
         when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
         factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
-        t_wall0 = time.perf_counter()
-        sc, rig, m, d, ids = self.scenario, self.rig, self.model, self.data, self.ids
-        dt, ecu_div, rig_div = self.dt, self.ecu_div, self.rig_div
-        t_rig = rig_div * dt
-        mujoco.mj_forward(m, d)
-
-        # --- references on the rig-computer grid
-        t_grid = np.arange(self.n_rig) * t_rig
-        pos_ref = sc.position.evaluate(t_grid)
-        half_diff = 0.5 * sc.position_difference.evaluate(t_grid)
-        refs = {"ema1": pos_ref + half_diff, "ema2": pos_ref - half_diff}
-        for name, ref in refs.items():
-            k = int(np.argmax(np.abs(ref))) if len(ref) else 0
-            if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
-                raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
-                                    f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
-        ref_table = np.ascontiguousarray(np.stack([  # rows: core.REF_*
-            refs["ema1"], refs["ema2"], sc.hinge_moment.evaluate(t_grid) * np.ones(self.n_rig),
-            sc.controllers.force_fight_reference.evaluate(t_grid) * np.ones(self.n_rig)]), dtype=float)
-
-        # --- force-fight feedback (rig computer): Δx* split over the two position references
-        fb_set = sc.controllers.feedback
-        fb_st, fb_p = np.zeros(2), np.zeros(4)
-        if fb_set.enabled:
-            from controllers.feedback import ForceFightPI
-
-            d_fb = self.feedback_design
-            fb = ForceFightPI(d_fb.kp_m_per_N, d_fb.ki_m_per_N_s, t_rig, fb_set.correction_limit_m)
-            fb_st, fb_p = fb.state, fb.params
-
-        # --- GRNN feedforward (rig computer): Δx*_GRNN joins the feedback's Δx* on the same split
-        from controllers.feedforward import GrnnFeedforward
-
-        gset = sc.controllers.grnn
-        w_div = 1
-        theta, ff_q, ff_inputs = np.zeros(1), np.zeros(1), np.zeros(1, np.int64)
-        (ff_corr, ff_learn), n_w = GrnnFeedforward.placeholder_arrays(), 1
-        w_width = 1
-        if self.grnn is not None:
-            ff = GrnnFeedforward(self.grnn, self.grnn_error_model,
-                                 gset.learning_rate_per_s, gset.weight_limit_m, self.latency_ticks,
-                                 learning=gset.learning, leakage_per_s=gset.leakage_per_s)
-            ff_inputs = np.array([core.GRNN_INPUTS.index(i.name) for i in gset.inputs], np.int64)
-            ff_q = np.zeros(len(ff_inputs))
-            theta = self.grnn.theta  # learnt in place
-            ff_corr, ff_learn = ff.correction_arrays(), ff.learn_arrays()
-            w_div = max(1, int(round(rig.rates.rig_rate_Hz / gset.weights_log_rate_Hz)))
-            n_w, w_width = self.n_rig // w_div + 1, self.grnn.n_neurons
-        w_t, w_buf = np.zeros(n_w), np.zeros((n_w, w_width))
-
-        # --- EMAs: plant (with mismatch) and controllers (nominal gains x tuning mismatch)
-        gains = design_gains(rig)
-        mot = rig.ema.motor
-        mot_p, casc_p = [], []
-        for e in names.EMAS:
-            imp = self.imperfections[e]
-            mot_p.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
-                                         mot.inductance_q_H * imp.inductance_scale,
-                                         mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt))
-            casc_p.append(cascade_parameters(gains.scaled(imp.control_gain_scale), ecu_div * dt,
-                                             rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V))
-        mot_p, casc_p = np.array(mot_p), np.array(casc_p)
-        mot_st, casc_st = np.zeros((2, motor.N_STATE)), np.zeros((2, cascade.N_STATE))
-        e1, e2 = ids.emas["ema1"], ids.emas["ema2"]
-        imp1, imp2 = self.imperfections["ema1"], self.imperfections["ema2"]
-
-        # --- sensors, drivetrain, links, load actuators: the compiled loop's parameters
-        sens = rig.sensors
-        noise_on = sc.sensors.noise
-        seeds = np.random.SeedSequence(sc.seed).spawn(2)
-        rng_rig, rng_ecu = (np.random.default_rng(s) for s in seeds)
-        ecu_per_rig = rig_div // ecu_div
-        rig_sigma = np.array([sens.lvdt_noise_m, sens.lvdt_noise_m, sens.load_cell_noise_N, sens.load_cell_noise_N])
-        ecu_sigma = np.array([sens.resolver_speed_noise_rad_s, sens.resolver_speed_noise_rad_s,
-                              sens.current_noise_A, sens.current_noise_A])
-        l1t, l2t = e1.link_tendon, e2.link_tendon
-        moment_adr = []
-        for a in ids.load_actuators:
-            adr, nnz = int(d.moment_rowadr[a]), int(d.moment_rownnz[a])
-            if nnz != 1 or int(d.moment_colind[adr]) != ids.hinge_dof:
-                raise RuntimeError("load actuator transmission must act on the surface hinge only")
-            moment_adr.append(adr)
-        lead_on = bool(imp1.lead_error_per_m or imp1.lead_error_periodic_m
-                       or imp2.lead_error_per_m or imp2.lead_error_periodic_m)
-        n_log = self.n_steps // self.log_div + 1
-        ip = np.zeros(core.N_INT, np.int64)
-        ip[[core.I_HINGE_Q, core.I_ROD1_Q, core.I_ROD2_Q, core.I_HOUSING1_Q, core.I_HOUSING2_Q, core.I_MOTOR1_Q,
-            core.I_MOTOR2_Q, core.I_MOTOR1_V, core.I_MOTOR2_V, core.I_ROD1_V, core.I_ROD2_V, core.I_TORQUE1_U,
-            core.I_TORQUE2_U, core.I_LINK1_T, core.I_LINK2_T, core.I_LOAD1_U, core.I_LOAD2_U, core.I_MOMENT1,
-            core.I_MOMENT2]] = [
-            ids.hinge_qpos, e1.rod_qpos, e2.rod_qpos, e1.housing_qpos, e2.housing_qpos, e1.motor_qpos, e2.motor_qpos,
-            e1.motor_dof, e2.motor_dof, e1.rod_dof, e2.rod_dof, e1.motor_ctrl, e2.motor_ctrl, l1t, l2t,
-            ids.load_ctrl[0], ids.load_ctrl[1], moment_adr[0], moment_adr[1]]
-        ip[[core.I_ECU_DIV, core.I_RIG_DIV, core.I_LOG_DIV, core.I_N_STEPS, core.I_RESOLVER, core.I_LEAD_ON,
-            core.I_FEEDBACK_ON, core.I_GRNN_ON, core.I_WEIGHTS_DIV, core.I_N_LOG, core.I_ECU_PER_RIG]] = [
-            ecu_div, rig_div, self.log_div, self.n_steps, sens.position_feedback == "resolver", lead_on,
-            fb_set.enabled, self.grnn is not None, w_div, n_log, ecu_per_rig]
-        fp = np.zeros(core.N_FLOAT)
-        lo1, hi1 = m.tendon_lengthspring[l1t]
-        lo2, hi2 = m.tendon_lengthspring[l2t]
-        fp[[core.F_DT, core.F_T_RIG, core.F_SPLIT1, core.F_SPLIT2, core.F_LVDT_RES, core.F_LVDT_G1, core.F_LVDT_O1,
-            core.F_LVDT_G2, core.F_LVDT_O2, core.F_LC_G1, core.F_LC_O1, core.F_LC_G2, core.F_LC_O2, core.F_LC_ALPHA,
-            core.F_R_DRIVE, core.F_RES_Q, core.F_KGB1, core.F_KGB2, core.F_EPS1, core.F_LPA1, core.F_EPS2,
-            core.F_LPA2, core.F_KW, core.F_K1, core.F_K2, core.F_DMP1, core.F_DMP2, core.F_LO1, core.F_HI1,
-            core.F_LO2, core.F_HI2, core.F_LOAD_ALPHA, core.F_LOAD_FMAX]] = [
-            dt, t_rig, fb_set.split_ema1, 1.0 - fb_set.split_ema1,
-            sens.lvdt_resolution_m if sc.sensors.quantization else 0.0,
-            1.0 + imp1.lvdt_gain_error, imp1.lvdt_offset_m, 1.0 + imp2.lvdt_gain_error, imp2.lvdt_offset_m,
-            1.0 + imp1.load_cell_gain_error, imp1.load_cell_offset_N, 1.0 + imp2.load_cell_gain_error,
-            imp2.load_cell_offset_N, 1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * dt),
-            rig.ema.drivetrain.ratio_m_per_rad, sens.resolver_resolution_rad if sc.sensors.quantization else 0.0,
-            m.tendon_stiffness[e1.gearbox_tendon], m.tendon_stiffness[e2.gearbox_tendon],
-            imp1.lead_error_per_m, imp1.lead_error_periodic_m, imp2.lead_error_per_m, imp2.lead_error_periodic_m,
-            2.0 * math.pi / rig.ema.drivetrain.screw_lead_m,
-            m.tendon_stiffness[l1t], m.tendon_stiffness[l2t], m.tendon_damping[l1t], m.tendon_damping[l2t],
-            lo1, hi1, lo2, hi2, 1.0 - math.exp(-2.0 * math.pi * rig.load.force_bandwidth_Hz * t_rig),
-            rig.load.force_max_N]
-        # bounds for divergence detection
-        fp[[core.F_STROKE_BOUND, core.F_HOUSING_BOUND, core.F_CURRENT_BOUND, core.F_FORCE_BOUND]] = [
-            1.5 * rig.ema.stroke_limit_m,
-            0.01,  # 10 mm in a 1e8 N/m attachment is 1 MN: not a physical state
-            10.0 * mot.current_max_A, 20.0 * rig.ema.stall_force_N]
-        st, ist = np.zeros(core.N_STATE), np.zeros(core.N_ISTATE, np.int64)
-        lat_buf = np.zeros((2, self.latency_ticks + 1))  # load cells through the bus latency (rig ticks)
-        buf = np.full((n_log, len(SIGNALS)), np.nan)
-
-        progress_every = max(1, self.n_rig // 100)
-        status = "completed"
+        t_start = time.perf_counter()
+        self.reset()
+        loop = self._loop
+        # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
+        # wall time and real-time factor leave out
+        t_load = time.perf_counter()
+        self._span(loop, 0, 0)
+        self._t_wall0 = t_start + (time.perf_counter() - t_load)
         sinks = list(sinks or [])
-        flush_rows = max(1, int(round(FLUSH_EVERY_S * sc.log_rate_Hz)))
-        head = (core.mj_step_c(), m._address, d._address)
-        views = (d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.ten_length, d.ten_velocity, d.actuator_moment)
-        tail = (casc_st, casc_p, mot_st, mot_p, st, ist, lat_buf, fb_st, fb_p, theta, ff_q, ff_inputs, ff_corr,
-                ff_learn, buf, w_t, w_buf)
-
-        def span(rk0, rk1, rig_noise, ecu_noise, noise_rk0):
-            core.rig_ticks(*head, rk0, rk1, *views, ip, fp, ref_table, rig_noise, ecu_noise, noise_rk0, *tail)
-
-        flushed = [0, 0]  # rows and weight rows already sent
-
-        def emit(targets):
-            flushed[:] = self._emit(targets, buf, flushed[0], int(ist[core.J_ROW]), w_t, w_buf, flushed[1],
-                                    int(ist[core.J_N_WEIGHTS]))
-        bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-        # Ctrl-C sets a flag the loop checks between calls of the compiled loop, so that it never
-        # lands inside a block being written to the sinks (a second Ctrl-C interrupts at once)
+        flush_rows = max(1, int(round(FLUSH_EVERY_S * self.scenario.log_rate_Hz)))
+        self._flushed = [0, 0]
+        progress_every = max(1, self.n_rig // 100)
+        next_progress = 0
+        status = "completed"
+        # Ctrl-C sets a flag the loop checks between spans, so that it never lands inside a block being
+        # written to the sinks (a second Ctrl-C interrupts at once)
         stop = [False]
 
         def on_sigint(signum, frame):
@@ -297,98 +409,120 @@ class Simulator:
 
         old_handler = (signal.signal(signal.SIGINT, on_sigint)
                        if threading.current_thread() is threading.main_thread() else None)
-        rig_noise = ecu_noise = None
-        noise_rk0 = 0
-        next_progress = 0
-        # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
-        # wall time and real-time factor leave out
-        t_load = time.perf_counter()
-        span(0, 0, np.zeros((1, 4)), np.zeros((1, 4)), 0)
-        t_wall0 += time.perf_counter() - t_load
         try:
-            rk = 0
-            while rk < self.n_rig:
+            while not self.done:
                 if stop[0]:
                     raise KeyboardInterrupt
-                if rk % NOISE_BLOCK_RIG_TICKS == 0:  # noise pre-drawn in blocks, in a seed-fixed order
-                    nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk)
-                    noise_rk0 = rk
-                    if noise_on:
-                        rig_noise = rng_rig.standard_normal((nb, 4)) * rig_sigma
-                        ecu_noise = rng_ecu.standard_normal((nb * ecu_per_rig, 4)) * ecu_sigma
-                    else:
-                        rig_noise, ecu_noise = np.zeros((nb, 4)), np.zeros((nb * ecu_per_rig, 4))
-                rk1 = min(rk + core.CHUNK_RIG_TICKS, noise_rk0 + NOISE_BLOCK_RIG_TICKS, self.n_rig)
-                span(rk, rk1, rig_noise, ecu_noise, noise_rk0)
-                rk = rk1
-                if ist[core.J_DIVERGED]:
-                    self._diverged(ist[core.J_STEP] * dt, core.DIVERGED_STATES[int(ist[core.J_DIVERGED])],
-                                   st[core.S_DIV_VALUE], None if math.isnan(st[core.S_DIV_BOUND]) else st[core.S_DIV_BOUND])
-                if bad_qacc.number:  # MuJoCo reset the state after a non-finite or huge acceleration
-                    self._diverged(ist[core.J_STEP] * dt, f"qacc of degree of freedom {bad_qacc.lastinfo} "
-                                   "(MuJoCo reset the simulation)", math.inf)
-                if progress is not None and rk >= next_progress:
-                    progress(ist[core.J_STEP] * dt, time.perf_counter() - t_wall0)
-                    next_progress = rk + progress_every
-                if sinks and ist[core.J_ROW] - flushed[0] >= flush_rows:
-                    emit(sinks)
+                self.advance(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
+                if progress is not None and self._tick >= next_progress:
+                    progress(int(loop.state.step) * self.dt, time.perf_counter() - self._t_wall0)
+                    next_progress = self._tick + progress_every
+                if sinks and int(loop.state.row) - self._flushed[0] >= flush_rows:
+                    self._emit(sinks)
         except KeyboardInterrupt:
             status = "interrupted"  # finish the record cleanly; the caller reports the interruption
         except DivergenceError as exc:
-            emit(sinks)
+            self._emit(sinks)
             for s in sinks:
                 s.close("diverged", {"error": str(exc)})
             raise
         finally:
             if old_handler is not None:
                 signal.signal(signal.SIGINT, old_handler)
-        if sinks:
-            emit(sinks)
-        row, n_w = int(ist[core.J_ROW]), int(ist[core.J_N_WEIGHTS])
-
-        buf = buf[:row]
-        signals = {name: buf[:, k].copy() for k, name in enumerate(SIGNALS)}
-        signals.update(truth.mismatch_signals(signals, self.imperfections, self.builds, rig))
-        wall = time.perf_counter() - t_wall0
-        if progress is not None:
-            progress(self.n_steps * dt, wall)
-        from .metrics import compute_metrics
-
-        metrics = compute_metrics(signals, sc, wall, status)
-        result = RunResult(sc, rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds)
-        if self.grnn is not None:
-            result.grnn = self.grnn
-            result.arrays = {"grnn/weights_time_s": w_t[:n_w].copy(), "grnn/weights_m": w_buf[:n_w].copy()}
-        if sc.controllers.feedback.enabled:
-            from controllers.validation import feedback_analysis
-
-            extra, result.analysis = feedback_analysis(result)
-            metrics.update(extra)
-        if self.grnn is not None:
-            from controllers.learning import learning_metrics
-
-            metrics.update(learning_metrics(result))
+        self._emit(sinks)
+        result = self.finish(status, progress)
         for s in sinks:
-            s.close(status, metrics)
+            s.close(status, result.metrics)
         return result
 
-    def _emit(self, sinks, buf, r0, r1, w_t, w, w0, w1):
-        """Send rows r0:r1 (with their ground truth) and weight rows w0:w1 to every sink."""
-        if r1 > r0:
-            rows = buf[r0:r1]
-            block = {name: rows[:, k] for k, name in enumerate(SIGNALS)}
-            tr = truth.mismatch_signals(block, self.imperfections, self.builds, self.rig)
-            full = np.column_stack([rows] + [tr[n] for n in TRUTH_SIGNALS])
-            for s in sinks:
-                s.write_block(rows[:, 0], full)
-        if w1 > w0:
-            for s in sinks:
-                s.write_weights(w_t[w0:w1], w[w0:w1])
-        return r1, w1
+    def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
+        """Signal name -> samples of log rows r0:r1 (the loop's and the controllers')."""
+        loop = self._loop
+        out = loop_signals(loop.log[0][r0:r1], loop.log[1][r0:r1])
+        for ctl, buf in zip(self.controllers, loop.controller_logs):
+            for s in ctl.signals:
+                out[f"{ctl.name}/{s.name}"] = buf[s.field][r0:r1]
+        return out
 
-    @staticmethod
-    def _diverged(t: float, state: str, value: float, bound: float | None = None) -> None:
-        raise DivergenceError(t, state, float(value), bound)
+    def _emit(self, sinks) -> None:
+        """Send the rows (with their ground truth) and the weight rows not sent yet to every sink."""
+        if not sinks:
+            return
+        loop = self._loop
+        r0, r1 = self._flushed[0], int(loop.state.row)
+        if r1 > r0:
+            block = self._rows(r0, r1)
+            block.update(truth.mismatch_signals(block, self.imperfections, self.builds, self.rig))
+            full = np.column_stack([block[n] for n in self.log_signals])
+            for s in sinks:
+                s.write_block(full[:, 0], full)
+        arrays = self._arrays()
+        if "grnn/weights_m" in arrays:
+            w_t, w = arrays["grnn/weights_time_s"], arrays["grnn/weights_m"]
+            w0, w1 = self._flushed[1], len(w_t)
+            if w1 > w0:
+                for s in sinks:
+                    s.write_weights(w_t[w0:w1], w[w0:w1])
+            self._flushed[1] = w1
+        self._flushed[0] = r1
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for ctl in self.controllers:
+            out.update(ctl.arrays())
+        return out
+
+    def finish(self, status: str = "completed", progress: Callable | None = None) -> RunResult:
+        """The result of what has run so far (signals, metrics, the controllers' analysis)."""
+        loop = self._loop
+        row = int(loop.state.row)
+        signals = {k: v.copy() for k, v in self._rows(0, row).items()}
+        signals.update(truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig))
+        wall = time.perf_counter() - self._t_wall0
+        if progress is not None:
+            progress(self.n_steps * self.dt, wall)
+        from .metrics import compute_metrics
+
+        metrics = compute_metrics(signals, self.scenario, wall, status)
+        result = RunResult(self.scenario, self.rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds,
+                           arrays=self._arrays(), grnn=self.grnn, controllers=list(self.controllers))
+        for ctl in self.controllers:
+            extra, data = ctl.analyse(result)
+            metrics.update(extra)
+            result.analysis[ctl.name] = data
+        return result
+
+
+def builtin_kernels(scenario: Scenario) -> tuple | None:
+    """The controllers' kernels a scenario's loop compiles (None: it has user controllers, unknown here)."""
+    if scenario.controllers.custom:
+        return None
+    out = []
+    if scenario.controllers.feedback.enabled:
+        from controllers.force_fight_pi import ForceFightPI
+
+        out.append(ForceFightPI.kernels)
+    if scenario.controllers.grnn.enabled:
+        from controllers.feedforward import GrnnFeedforward
+
+        out.append(GrnnFeedforward.kernels)
+    return tuple(tuple(k) for k in out)
+
+
+def loop_cached(scenario: Scenario) -> bool:
+    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, ~20 s)."""
+    kernels = builtin_kernels(scenario)
+    return True if kernels is None else loopgen.cache_present(kernels)
+
+
+def load_kernels() -> None:
+    """Load (after a change: compile) the compiled loops of the shipped controller sets now, by 1 ms
+    runs: the sweep workers' forkserver calls it, so that every worker starts with them in memory."""
+    from .scenario import load_scenario
+
+    for sets in ([], ["controllers.feedback.enabled=true"],
+                 ["controllers.feedback.enabled=true", "controllers.grnn.enabled=true"]):
+        Simulator(load_scenario("uncompensated", ["duration_s=0.001", *sets])).run()
 
 
 def run(scenario: Scenario, progress: Callable[[float, float], None] | None = None,

@@ -29,8 +29,8 @@ def run_stages(scenario: Scenario,
         cb = (lambda t, w, i=i, n=st.name: progress(i, n, t, w)) if progress is not None else None
         sim = Simulator(sc, initial_weights_m=init)
         r = sim.run(cb, sinks=sinks_for(i, st.name, sim) if sinks_for is not None else None)
-        if r.grnn is not None:
-            weights = r.grnn.theta.copy()
+        if "grnn/final_weights_m" in r.arrays:
+            weights = r.arrays["grnn/final_weights_m"].copy()
         results.append((st.name, r))
     return results
 

@@ -26,15 +26,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import drivetrain
 from .model import EmaBuild
 from .params import RigParameters
 from .scenario import EmaImperfections
 
 
 def lead_error_m(s_m, imp: EmaImperfections, screw_lead_m: float):
-    """e(s): the rod's deviation from the nominal screw for a nut travel s [m]."""
-    s_m = np.asarray(s_m, dtype=float)
-    return imp.lead_error_per_m * s_m + imp.lead_error_periodic_m * np.sin(2 * np.pi * s_m / screw_lead_m)
+    """e(s): the rod's deviation from the nominal screw for a nut travel s [m] (the loop's own law,
+    :func:`rigsim.drivetrain.lead_error_m`)."""
+    return drivetrain.lead_error_m(np.asarray(s_m, dtype=float), imp.lead_error_per_m, imp.lead_error_periodic_m,
+                                   2.0 * np.pi / screw_lead_m)
 
 
 def output_position_m(x_ref_m, force_N, imp: EmaImperfections, build: EmaBuild, rig: RigParameters | None = None):

@@ -248,14 +248,14 @@ def open_recording(name: str, save: str | None = None, addr: str | None = None, 
 
 def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> RerunSink:
     from . import truth
-    from .sim import LOG_SIGNALS
 
     truth_fn = None
     if sim.grnn is not None:
         imps = sim.imperfections
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds, sim.rig)  # noqa: E731
     rng = _ranges(sim.grnn)
-    sink = RerunSink(rec, sim.spec.to_xml(), list(LOG_SIGNALS), exaggeration, grnn=sim.grnn, truth_fn=truth_fn, **rng)
+    sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, grnn=sim.grnn, truth_fn=truth_fn,
+                     **rng)
     rec.send_blueprint(blueprint(sim.grnn is not None))
     return sink
 
@@ -279,7 +279,7 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     from .errors import RigsimError
     from .mcaplog import channel_of, read_log
     from .scenario import scenario_from_dict
-    from .sim import LOG_SIGNALS, Simulator
+    from .sim import Simulator
 
     log = read_log(log_path)
     if "model.xml" not in log["attachments"] or "/ema1" not in log["topics"]:
@@ -287,21 +287,24 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     topics = log["topics"]
     n = min(len(topics[t]["log_time_ns"]) for t in topics if t != "/grnn/weights")
     t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
-    names = [nm for nm in LOG_SIGNALS if nm == "time_s" or (channel_of(nm)[0] in topics
-                                                            and channel_of(nm)[1] in topics[channel_of(nm)[0]])]
-    rows = np.column_stack([t if nm == "time_s" else topics[channel_of(nm)[0]][channel_of(nm)[1]][:n] for nm in names])
-    # the GRNN and the truth, from the resolved scenario stored in the log
-    grnn, truth_fn, imps_builds = None, None, None
+    # the signal names, the GRNN and the truth, from the resolved scenario stored in the log
+    grnn, truth_fn, imps_builds, known = None, None, None, ()
     meta = log["metadata"].get("rigsim", {})
     if "scenario_toml" in meta:
         try:
             sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
+            sim = Simulator(sc)
+            known = sim.log_signals
             if sc.controllers.grnn.enabled and "/grnn/weights" in topics:
-                sim = Simulator(sc)
                 grnn = sim.grnn
                 imps_builds = (sim.imperfections, sim.builds, sim.rig)
         except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
             grnn = None
+    # a field the scenario does not name (a foreign log): topic/field
+    by_channel = {channel_of(nm): nm for nm in known}
+    names = ["time_s"] + [by_channel.get((tp, f), f"{tp.strip('/')}/{f}") for tp in topics if tp != "/grnn/weights"
+                          for f in topics[tp] if f != "log_time_ns"]
+    rows = np.column_stack([t if nm == "time_s" else topics[channel_of(nm)[0]][channel_of(nm)[1]][:n] for nm in names])
     if imps_builds is not None:
         from . import truth
 

@@ -11,7 +11,8 @@ from scipy.linalg import expm
 from scipy.signal import butter, sosfiltfilt
 
 from controllers import lq_output
-from controllers.feedback import ForceFightPI, characteristic_scales, design, extended_plant
+from controllers.feedback import characteristic_scales, design, extended_plant
+from controllers.force_fight_pi import ForceFightPI
 from controllers.report import differential_channel
 from controllers.robustness import Loop, frequency_response, margins
 from rigsim import load_rig, load_scenario, run

@@ -17,7 +17,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from rigsim import load_scenario, run
 from rigsim.mcaplog import McapLog, channel_of, read_log
-from rigsim.sim import FLUSH_EVERY_S, LOG_SIGNALS
+from rigsim.sim import FLUSH_EVERY_S
 
 REPO = Path(__file__).resolve().parent.parent
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -47,7 +47,7 @@ def test_mcap_reads_back_with_the_official_reader(logged_run):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             first.setdefault(channel.topic, decoded)
         summary = reader.get_summary()
-    expected_topics = {channel_of(n)[0] for n in LOG_SIGNALS if n != "time_s"} | {"/grnn/weights"}
+    expected_topics = {channel_of(n)[0] for n in twin.signals if n != "time_s"} | {"/grnn/weights"}
     assert set(counts) == expected_topics
     n = round(sc.duration_s * sc.log_rate_Hz)
     for topic, c in counts.items():
@@ -63,7 +63,7 @@ def test_mcap_values_equal_the_in_memory_signals(logged_run):
     out, twin = logged_run
     d = read_log(out / "log.mcap")
     assert d["complete"] and d["metadata"]["run_status"]["status"] == "completed"
-    for name in LOG_SIGNALS:
+    for name in twin.signals:
         if name == "time_s":
             got = d["topics"]["/ema1"]["log_time_ns"] * 1e-9
             assert np.allclose(got, twin.signals["time_s"], atol=1e-9)
@@ -172,7 +172,7 @@ def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
     rows = _rrd_rows(rrd)
     d = read_log(out / "log.mcap")
-    for name in LOG_SIGNALS:
+    for name in twin.signals:
         if name == "time_s":
             continue
         topic, field = channel_of(name)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from rigsim import names
-from rigsim.model import MJCF_TEMPLATE, EmaBuild, RigIds, build_model, tendon_spring_force_N
+from rigsim.drivetrain import link_force_N
+from rigsim.model import MJCF_TEMPLATE, EmaBuild, RigIds, build_model
 from rigsim.params import load_rig
 
 
@@ -59,7 +60,7 @@ def test_template_numbers_equal_default_parameter_set():
 def _link_force(m, d, ema):
     t = m.tendon(names.surface_link(ema)).id
     lo, hi = m.tendon_lengthspring[t]
-    return tendon_spring_force_N(d.ten_length[t], d.ten_velocity[t], m.tendon_stiffness[t], m.tendon_damping[t], lo, hi)
+    return link_force_N(d.ten_length[t], d.ten_velocity[t], m.tendon_stiffness[t], m.tendon_damping[t], lo, hi)
 
 
 def test_static_force_fight_equals_series_stiffness_eq10():

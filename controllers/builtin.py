@@ -1,0 +1,38 @@
+"""The controllers a scenario asks for: the built-in PI feedback and GRNN feedforward, then the user's own.
+
+Loop order: ``controllers.feedback`` (when enabled), ``controllers.grnn`` (when enabled), then every
+``[[controllers.custom]]`` entry in the order given. A custom entry names a factory by an importable
+``module:object``; it is called as ``factory(context, settings)`` with the
+:class:`~controllers.interface.RigContext` and the entry's ``settings`` table, and must return a
+:class:`~controllers.interface.Controller`.
+"""
+
+from __future__ import annotations
+
+from .interface import Controller, RigContext, check_controller, load_object
+
+
+def scenario_controllers(ctx: RigContext) -> list[Controller]:
+    sc = ctx.scenario.controllers
+    out: list[Controller] = []
+    if sc.feedback.enabled:
+        from .force_fight_pi import ForceFightPI
+
+        out.append(ForceFightPI.from_settings(ctx, sc.feedback))
+    if sc.grnn.enabled:
+        from .feedforward import GrnnFeedforward
+
+        out.append(GrnnFeedforward.from_settings(ctx, sc.grnn))
+    for k, entry in enumerate(sc.custom):
+        where = f"controllers.custom[{k}].object"
+        factory = load_object(entry.object, where)
+        if not callable(factory):
+            raise_field(where, f"{entry.object} is not callable")
+        out.append(check_controller(factory(ctx, dict(entry.settings)), where))
+    return out
+
+
+def raise_field(field_name: str, message: str):
+    from rigsim.errors import ScenarioError
+
+    raise ScenarioError(f"{field_name}: {message}")

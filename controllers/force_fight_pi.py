@@ -1,0 +1,116 @@
+"""The force-fight PI feedback of Chapter 3.1 at run time: a compiled controller of the rig computer.
+
+In each force-fight coordinate j (z = S·F: EMA j's load cell against the mean of the others'; for two
+EMAs ΔF = F_1 − F_2, :mod:`rigsim.rig_computer`), every rig tick:
+
+    e_j = z*_j − z_j (load cells through the bus latency),   u_j = K_P·e_j + K_I·∫e_j,   |u_j| ≤ limit
+
+with clamping anti-windup (the integrator holds while u_j is saturated and e_j drives it further out);
+z*_1 = ΔF* (the scenario's force-fight reference), the other z*_j = 0. u goes to the rig computer in the
+force-fight coordinates, which puts +½u on EMA 1's and −½u on EMA 2's reference for two EMAs
+(``split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`controllers.feedback`):
+the coordinates decouple with the same plant G for any number of EMAs, so one design serves all.
+
+Signals: ``feedback/correction_m`` (u_1), ``feedback/integral_N_s`` (∫e_1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigsim.jit import kernel
+from rigsim.pi import clamped_pi_step
+from rigsim.records import Record
+from rigsim.signals import Signal
+
+from .interface import CompiledController, RigContext
+
+PI_PARAMETERS = Record("force-fight PI parameters", {
+    "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit (the integrator clamps there)",
+})
+PI_STATE = Record("force-fight PI state", {
+    "integral_N_s": "∫e: the integral of the force-fight error", "correction_m": "u: the last correction",
+})
+
+
+@kernel
+def pi_correct(data, inputs, ema_inputs, u, c):
+    """u_j += PI(z*_j − z_j) in every force-fight coordinate."""
+    p, st, S = data[0][0], data[1], data[2]
+    for j in range(S.shape[0]):
+        z = 0.0
+        for i in range(S.shape[1]):
+            z += S[j, i] * ema_inputs[i].load_cell_force_N
+        ref = inputs.force_fight_ref_N if j == 0 else 0.0
+        out, st[j].integral_N_s = clamped_pi_step(st[j].integral_N_s, p.kp_m_per_N, p.ki_m_per_N_s, ref - z,
+                                                  p.period_s, p.limit_m)
+        st[j].correction_m = out
+        u[j] += out
+
+
+@kernel
+def pi_update(data, inputs, ema_inputs, u, c):
+    """Nothing to learn."""
+
+
+@kernel
+def pi_log(data, row):
+    st = data[1]
+    row.correction_m = st[0].correction_m
+    row.integral_N_s = st[0].integral_N_s
+
+
+class ForceFightPI(CompiledController):
+    """The runtime PI on the compiled-controller protocol; ``data`` = (parameters, state per coordinate, S)."""
+
+    name = "feedback"
+    signals = (Signal("correction_m", "m", "Δx* of the PI feedback (coordinate 1)", "feedback"),
+               Signal("integral_N_s", "N·s", "∫(ΔF* − ΔF) of the PI feedback (coordinate 1)", "feedback"))
+    kernels = (pi_correct, pi_update, pi_log)
+
+    def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float,
+                 S: np.ndarray | None = None, settings=None):
+        S = np.array([[1.0, -1.0]]) if S is None else np.ascontiguousarray(S, float)
+        self.params = PI_PARAMETERS.pack(kp_m_per_N=kp_m_per_N, ki_m_per_N_s=ki_m_per_N_s, period_s=period_s,
+                                         limit_m=limit_m)
+        self.state = PI_STATE.zeros(S.shape[0])
+        self.data = (self.params, self.state, S)
+        self.settings = settings
+
+    @classmethod
+    def from_settings(cls, ctx: RigContext, settings) -> "ForceFightPI":
+        """The PI of the scenario's ``controllers.feedback`` on the rig (LQ design, or explicit gains)."""
+        from .feedback import design
+
+        d = design(ctx.rig, settings)
+        return cls(d.kp_m_per_N, d.ki_m_per_N_s, ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
+
+    def tick(self, reference_N: float, measured_N: float) -> float:
+        """One step for two EMAs outside the loop: ΔF* and the measured ΔF [N] in, Δx* [m] out."""
+        from rigsim.rig_computer import EMA_INPUTS, RIG_INPUTS
+
+        inputs = RIG_INPUTS.zeros()
+        inputs[0].force_fight_ref_N = reference_N
+        ema = EMA_INPUTS.zeros(2)
+        ema[0].load_cell_force_N = measured_N
+        u = np.zeros(1)
+        pi_correct(self.data, inputs[0], ema, u, np.zeros(2))
+        return float(u[0])
+
+    integral_N_s = property(lambda self: float(self.state[0].integral_N_s))
+    correction_m = property(lambda self: float(self.state[0].correction_m))
+
+    def analyse(self, result) -> tuple[dict, dict]:
+        from .validation import feedback_analysis
+
+        return feedback_analysis(result, self.settings)
+
+    def figures(self, result, data, folder):
+        from rigsim.figures import feedback as feedback_figure
+
+        from .validation import frequency_response_figure
+
+        out = [feedback_figure(result, folder / "feedback.png")]
+        if "H" in data:
+            out.append(frequency_response_figure(result, data, folder / "frequency_response.png"))
+        return out
