@@ -3,7 +3,10 @@
 Two configurations, each measured in this process next to a bare mj_step loop of its own model:
 - ``plant``: the uncompensated scenario (two EMAs, sensors, cascades, load control, signal buffer);
 - ``full``: the learning trajectory's learning stage (plant + PI feedback + GRNN learning online)
-  with the MCAP log at the default 1 kHz, as a run through the CLI does.
+  with the MCAP log at the default 1 kHz, as a run through the CLI does;
+- ``pi_compiled`` / ``pi_python``: the plant with the force-fight PI, built in (compiled into the loop)
+  and as a user's plain Python class (``examples/python_pi.py``; the loop hands over to Python every
+  rig tick): what the hand-over costs.
 Prints the cost per step, the ratios to bare mj_step (a Python loop of mj_step, and mj_step's own C
 loop ``nstep``) and the real-time factor. The compiled kernels are loaded (or compiled) by a short
 warm-up run first: that is a once-per-process cost, not a per-step one.
@@ -17,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import sys
+
 import mujoco
 
 import rigsim
@@ -25,6 +30,9 @@ from rigsim.mcaplog import open_run_log
 CONFIGS = {
     "plant": ("uncompensated", []),
     "full": ("learning_trajectory", ["stages=[]"]),
+    # the same PI, built in (compiled into the loop) and as a user's plain Python class (examples/python_pi.py)
+    "pi_compiled": ("uncompensated", ["controllers.feedback.enabled=true"]),
+    "pi_python": ("uncompensated", ['controllers.custom=[{object="examples.python_pi:factory"}]']),
 }
 
 
@@ -67,6 +75,7 @@ def measure(name: str, duration: float, profile: bool = False) -> None:
 
 
 def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # examples/
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--profile", action="store_true", help="cProfile the full configuration (slows it down)")

@@ -24,6 +24,22 @@ console = Console(stderr=True)
 out_console = Console()
 
 
+ControllerPath = Annotated[Optional[list[Path]], typer.Option(
+    "--controller-path", help="a folder to import user controllers ([[controllers.custom]] object = 'module:object') from")]
+
+
+def _add_controller_path(paths) -> None:
+    """Folders a scenario's user controllers import from: first on sys.path, and on PYTHONPATH for the
+    sweep workers started after this."""
+    import os
+
+    for p in reversed([str(Path(p).resolve()) for p in paths or []]):
+        if not Path(p).is_dir():
+            _fail(errors.ScenarioError(f"--controller-path {p}: not a folder"))
+        sys.path.insert(0, p)
+        os.environ["PYTHONPATH"] = os.pathsep.join([p] + [x for x in [os.environ.get("PYTHONPATH")] if x])
+
+
 def _fail(exc: errors.RigsimError) -> None:
     typer.echo(f"error: {exc}", err=True)  # not wrapped: messages carry file names and fields
     raise typer.Exit(exc.exit_code)
@@ -39,6 +55,7 @@ def run_cmd(
     rerun: Annotated[bool, typer.Option("--rerun", help="stream live into a spawned Rerun viewer")] = False,
     rerun_addr: Annotated[Optional[str], typer.Option("--rerun-addr", help="stream live into a running viewer (rerun+http://HOST:9876/proxy)")] = None,
     rerun_save: Annotated[Optional[Path], typer.Option("--rerun-save", help="stream into a Rerun recording file (.rrd), headless")] = None,
+    controller_path: ControllerPath = None,
 ) -> None:
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
     from . import runfolder
@@ -46,6 +63,7 @@ def run_cmd(
     from .sim import Simulator
 
     tmp = None
+    _add_controller_path(controller_path)
     try:
         sc = load_scenario(scenario, set_ or [])
         if out is None:
@@ -154,10 +172,12 @@ def sweep_cmd(
     address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="summary figures of the table")] = True,
+    controller_path: ControllerPath = None,
 ) -> None:
     """Run every point of a sweep headless and write one table (results.csv, results.parquet)."""
     from .sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
 
+    _add_controller_path(controller_path)
     if engine not in ("local", "ray"):
         _fail(errors.ScenarioError(f"--engine {engine!r}: expected local or ray"))
     try:

@@ -42,7 +42,7 @@ import numpy as np
 
 from .cascade import ecu_tick, position_tick
 from .drivetrain import lead_error_m, link_force_N
-from .jit import kernel
+from .jit import inline_kernel, kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
 from .motor import pmsm_step
 from .records import Record
@@ -97,7 +97,7 @@ def mj_step_c():
     return ctypes.CFUNCTYPE(None, ctypes.c_uint64, ctypes.c_uint64)(("mj_step", lib))
 
 
-@kernel
+@inline_kernel
 def measure_tick(rk, views, rig, emas, noise, io):
     """Sensors in at rig tick ``rk``: fills the rig computer's inputs ``io`` (once per tick)."""
     qpos, qvel = views[0], views[1]
@@ -127,7 +127,7 @@ def measure_tick(rk, views, rig, emas, noise, io):
     st.measured_tick = rk
 
 
-@kernel
+@inline_kernel
 def command_positions(rig, emas, io):
     """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop."""
     D = rig[3]
@@ -142,7 +142,7 @@ def command_positions(rig, emas, io):
         position_tick(casc_st[i], casc_p[i], x, ema_in[i].position_meas_m)
 
 
-@kernel
+@inline_kernel
 def physics_step(rk, j, mj, views, rig, emas, noise):
     """One physics step of rig tick ``rk`` (sub-step ``j``): ECU tick when due, PMSM, lead error, mj_step,
     link forces and load-cell filters."""
@@ -151,28 +151,27 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
     ids, sens_p, sens_st, drive_p, mot_p, mot_st, casc_p, casc_st, plant = (
         emas[0], emas[1], emas[2], emas[4], emas[5], emas[6], emas[7], emas[8], emas[9])
     ecu_noise = noise[1]
-    n = ids.shape[0]
-    for i in range(n):
-        plant[i].speed_rad_s = qvel[ids[i].motor_dof]
-    if j % rig_p.ecu_div == 0:
-        e = (rk - noise[2]) * rig_p.ecu_per_rig + j // rig_p.ecu_div
-        for i in range(n):
-            ecu_tick(casc_st[i], casc_p[i], plant[i].speed_rad_s + ecu_noise[e, NOISE_SPEED, i],
-                     mot_st[i].current_q_A + ecu_noise[e, NOISE_CURRENT, i])
-    for i in range(n):
-        torque = pmsm_step(mot_st[i], mot_p[i], casc_st[i].voltage_q_V, plant[i].speed_rad_s)
-        plant[i].torque_N_m = torque
-        ctrl[ids[i].motor_ctrl] = torque
-    if rig_p.lead_error_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
-        for i in range(n):
+    ecu_due = j % rig_p.ecu_div == 0
+    e = (rk - noise[2]) * rig_p.ecu_per_rig + j // rig_p.ecu_div
+    lead_on = rig_p.lead_error_on
+    for i in range(ids.shape[0]):
+        ema, pl, cs, ms = ids[i], plant[i], casc_st[i], mot_st[i]
+        w = qvel[ema.motor_dof]
+        pl.speed_rad_s = w
+        if ecu_due:
+            ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i])
+        torque = pmsm_step(ms, mot_p[i], cs.voltage_q_V, w)
+        pl.torque_N_m = torque
+        ctrl[ema.motor_ctrl] = torque
+        if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
             d = drive_p[i]
-            g = d.gearbox_stiffness_N_per_m * lead_error_m(d.ratio_m_per_rad * qpos[ids[i].motor_qpos],
+            g = d.gearbox_stiffness_N_per_m * lead_error_m(d.ratio_m_per_rad * qpos[ema.motor_qpos],
                                                            d.lead_error_per_m, d.lead_error_periodic_m,
                                                            d.lead_wavenumber_rad_per_m)
-            qfrc[ids[i].rod_dof] = g
-            qfrc[ids[i].motor_dof] = -d.ratio_m_per_rad * g
+            qfrc[ema.rod_dof] = g
+            qfrc[ema.motor_dof] = -d.ratio_m_per_rad * g
     mj[0](mj[1], mj[2])
-    for i in range(n):
+    for i in range(ids.shape[0]):
         d, t = drive_p[i], ids[i].link_tendon
         f = link_force_N(ten_len[t], ten_vel[t], d.link_stiffness_N_per_m, d.link_damping_N_s_per_m,
                          d.link_low_m, d.link_high_m)
@@ -180,7 +179,7 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         load_cell_filter_step(sens_st[i], sens_p[i], f)
 
 
-@kernel
+@inline_kernel
 def log_row(views, rig, emas, loads, log, io):
     """One row of the log records, from the state after the physics step."""
     qpos, act_moment = views[0], views[6]
@@ -218,7 +217,7 @@ def log_row(views, rig, emas, loads, log, io):
     st.row += 1
 
 
-@kernel
+@inline_kernel
 def check_divergence(views, rig, emas):
     """Sets the rig state's divergence code, EMA, value and bound when a state left its bound."""
     qpos, qvel = views[0], views[1]
@@ -245,7 +244,7 @@ def check_divergence(views, rig, emas):
         st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 5, -1, total, np.nan
 
 
-@kernel
+@inline_kernel
 def advance_tick(rk, mj, views, rig, emas, loads, noise, log, io):
     """Rig tick ``rk`` after the controllers: commanded positions, load control, then its physics steps
     with log rows. Returns True when the run ends (its last step, or a divergence)."""

@@ -66,3 +66,6 @@ def ensure_fresh_caches() -> None:
 
 
 kernel = numba.njit(cache=True, error_model="numpy")
+# for the loop's per-step pieces: inlined by numba into their caller, so the tuples of arrays they take
+# are not passed (with a reference-count update per array) at every physics step
+inline_kernel = numba.njit(cache=True, error_model="numpy", inline="always")

@@ -72,12 +72,3 @@ def loop_signal_names(n_ema: int) -> tuple[str, ...]:
     """The names of the loop's signals, in log order: rig-wide, then each EMA's."""
     return (tuple(s.name for s in RIG_SIGNALS)
             + tuple(f"{e}/{s.name}" for e in ema_names(n_ema) for s in EMA_SIGNALS))
-
-
-def loop_signals(log_rig, log_ema) -> dict:
-    """Signal name -> samples, from the loop's two log records (rows 0..n)."""
-    out = {s.name: log_rig[s.field] for s in RIG_SIGNALS}
-    for i, e in enumerate(ema_names(log_ema.shape[1])):
-        for s in EMA_SIGNALS:
-            out[f"{e}/{s.name}"] = log_ema[s.field][:, i]
-    return out

@@ -39,7 +39,7 @@ from .params import RigParameters
 from .rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
 from .scenario import EmaImperfections, Scenario
 from .sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
-from .signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names, loop_signals
+from .signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
 
 NOISE_BLOCK_RIG_TICKS = 1000
 
@@ -347,20 +347,25 @@ class Simulator:
 
     def advance(self, n_ticks: int = 1, correction_m=None) -> dict:
         """Run ``n_ticks`` rig ticks with the external per-EMA position-reference correction
-        ``correction_m`` [m] (held; added to the controllers' own) and return the inputs of the next tick.
-        Raises DivergenceError when the run diverges."""
-        loop = self._loop
-        if loop is None:
+        ``correction_m`` [m] (held; added to the controllers' own) and return the inputs of the next tick
+        (after the run's last tick: that tick's). Raises DivergenceError when the run diverges."""
+        if self._loop is None:
             raise RuntimeError("Simulator.advance: call reset() first")
-        loop.io[4][:] = 0.0 if correction_m is None else np.broadcast_to(np.asarray(correction_m, float), (self.n_ema,))
+        self._loop.io[4][:] = (0.0 if correction_m is None
+                               else np.broadcast_to(np.asarray(correction_m, float), (self.n_ema,)))
+        self._run_ticks(n_ticks)
+        self._measure(self._tick)
+        return self.inputs()
+
+    def _run_ticks(self, n_ticks: int) -> None:
+        """``n_ticks`` rig ticks (fewer at the end of the run); each span measures its ticks itself."""
+        loop = self._loop
         end = min(self.n_rig, self._tick + int(n_ticks))
         while self._tick < end and not loop.state.diverged:
             self._noise_for(loop, self._tick)
             rk1 = min(end, loop.noise[2] + NOISE_BLOCK_RIG_TICKS)
             self._tick = self._span(loop, self._tick, rk1)
             self._check(loop)
-        self._measure(self._tick)
-        return self.inputs()
 
     def _check(self, loop: _Loop) -> None:
         st = loop.state
@@ -413,7 +418,7 @@ class Simulator:
             while not self.done:
                 if stop[0]:
                     raise KeyboardInterrupt
-                self.advance(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
+                self._run_ticks(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
                 if progress is not None and self._tick >= next_progress:
                     progress(int(loop.state.step) * self.dt, time.perf_counter() - self._t_wall0)
                     next_progress = self._tick + progress_every
@@ -435,13 +440,21 @@ class Simulator:
             s.close(status, result.metrics)
         return result
 
-    def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
-        """Signal name -> samples of log rows r0:r1 (the loop's and the controllers')."""
+    def _matrix(self, r0: int, r1: int) -> np.ndarray:
+        """Log rows r0:r1 as one (rows, signals) matrix in :attr:`signal_names` order: every log record is
+        all float64, so each is a 2D view of its rows (the EMAs' rows side by side, EMA by EMA)."""
         loop = self._loop
-        out = loop_signals(loop.log[0][r0:r1], loop.log[1][r0:r1])
-        for ctl, buf in zip(self.controllers, loop.controller_logs):
-            for s in ctl.signals:
-                out[f"{ctl.name}/{s.name}"] = buf[s.field][r0:r1]
+        n = r1 - r0
+        parts = [loop.log[0][r0:r1].view(np.float64).reshape(n, -1),
+                 loop.log[1][r0:r1].view(np.float64).reshape(n, -1)]
+        parts += [buf[r0:r1].view(np.float64).reshape(n, -1) for buf in loop.controller_logs if buf.dtype.names]
+        return np.concatenate(parts, axis=1)
+
+    def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
+        """Signal name -> samples of log rows r0:r1 (the loop's and the controllers'), with the ground truth."""
+        M = self._matrix(r0, r1)
+        out = {name: M[:, k] for k, name in enumerate(self.signal_names)}
+        out.update(truth.mismatch_signals(out, self.imperfections, self.builds, self.rig))
         return out
 
     def _emit(self, sinks) -> None:
@@ -451,19 +464,20 @@ class Simulator:
         loop = self._loop
         r0, r1 = self._flushed[0], int(loop.state.row)
         if r1 > r0:
-            block = self._rows(r0, r1)
-            block.update(truth.mismatch_signals(block, self.imperfections, self.builds, self.rig))
-            full = np.column_stack([block[n] for n in self.log_signals])
+            M = self._matrix(r0, r1)
+            block = {name: M[:, k] for k, name in enumerate(self.signal_names)}
+            tr = truth.mismatch_signals(block, self.imperfections, self.builds, self.rig)
+            full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
             for s in sinks:
                 s.write_block(full[:, 0], full)
-        arrays = self._arrays()
-        if "grnn/weights_m" in arrays:
-            w_t, w = arrays["grnn/weights_time_s"], arrays["grnn/weights_m"]
-            w0, w1 = self._flushed[1], len(w_t)
-            if w1 > w0:
-                for s in sinks:
-                    s.write_weights(w_t[w0:w1], w[w0:w1])
-            self._flushed[1] = w1
+        for ctl in self.controllers:
+            w_t, w = getattr(ctl, "weights_time_s", None), getattr(ctl, "weights_m", None)
+            if w_t is not None:
+                w0, w1 = self._flushed[1], int(ctl.weights_log[0].n)
+                if w1 > w0:
+                    for s in sinks:
+                        s.write_weights(w_t[w0:w1], w[w0:w1].reshape(w1 - w0, -1))
+                self._flushed[1] = w1
         self._flushed[0] = r1
 
     def _arrays(self) -> dict[str, np.ndarray]:
@@ -475,9 +489,7 @@ class Simulator:
     def finish(self, status: str = "completed", progress: Callable | None = None) -> RunResult:
         """The result of what has run so far (signals, metrics, the controllers' analysis)."""
         loop = self._loop
-        row = int(loop.state.row)
-        signals = {k: v.copy() for k, v in self._rows(0, row).items()}
-        signals.update(truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig))
+        signals = {k: np.ascontiguousarray(v) for k, v in self._rows(0, int(loop.state.row)).items()}
         wall = time.perf_counter() - self._t_wall0
         if progress is not None:
             progress(self.n_steps * self.dt, wall)

@@ -140,7 +140,8 @@ def test_editing_a_callee_kernel_changes_what_the_compiled_loop_runs(tmp_path):
     before = peak_torque()
     motor = tmp_path / "rigsim" / "motor.py"
     src = motor.read_text()
-    assert "    return p[TORQUE_PER_AMP] * mean\n" in src
-    motor.write_text(src.replace("    return p[TORQUE_PER_AMP] * mean\n", "    return 2.0 * p[TORQUE_PER_AMP] * mean\n"))
+    assert "    return p.torque_per_amp_N_m_per_A * mean\n" in src
+    motor.write_text(src.replace("    return p.torque_per_amp_N_m_per_A * mean\n",
+                                 "    return 2.0 * p.torque_per_amp_N_m_per_A * mean\n"))
     after = peak_torque()
     assert after != pytest.approx(before, rel=0.05)  # the doubled torque changes the run

@@ -1,0 +1,1 @@
+"""Example user controllers for rigsim's force-fight controller interface (``controllers.interface``)."""

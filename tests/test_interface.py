@@ -1,0 +1,135 @@
+"""The open rig: named records, the controller interface (compiled and plain Python), the stepping API."""
+
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO, run_cli
+from controllers.force_fight_pi import ForceFightPI
+from rigsim import Simulator, load_scenario, run
+from rigsim.records import Record
+
+sys.path.insert(0, str(REPO))  # examples/ (a user's controllers) import from the repository root
+
+# a short run where the feedback works: imperfections (2.8 kN of force fight) and a ΔF* step
+BASE = ["duration_s=0.4", "controllers.force_fight_reference={kind=\"step\", time_s=0.1, after=500.0}"]
+
+
+def _custom(obj: str, **settings) -> str:
+    items = ", ".join(f"{k}={v!r}".replace("'", '"') for k, v in settings.items())
+    return f"controllers.custom=[{{object=\"{obj}\", settings={{{items}}}}}]"
+
+
+def _same_rig_signals(a, b, renamed=()):
+    """Every signal of ``a`` equals ``b``'s bit for bit (controller signals under their other name)."""
+    for name, v in a.signals.items():
+        other = name
+        for old, new in renamed:
+            if name.startswith(old + "/"):
+                other = new + name[len(old):]
+        np.testing.assert_array_equal(v, b.signals[other], err_msg=name)
+
+
+def _tracking_error_N(r) -> float:
+    s, late = r.signals, r.signals["time_s"] > 0.2
+    return float(np.sqrt(np.mean((s["force_fight/true_N"][late] - s["force_fight/reference_N"][late]) ** 2)))
+
+
+def test_a_record_is_built_by_keyword_only():
+    r = Record("demo", {"stiffness_N_per_m": "k", "ids": "an index"}, integers=("ids",))
+    row = r.pack(stiffness_N_per_m=2.0, ids=3)
+    assert row[0].stiffness_N_per_m == 2.0 and row[0].ids == 3 and row.dtype["ids"] == np.int64
+    with pytest.raises(TypeError, match="missing \\['ids'\\]"):
+        r.pack(stiffness_N_per_m=2.0)
+    with pytest.raises(TypeError, match="unknown \\['damping'\\]"):
+        r.pack(stiffness_N_per_m=2.0, ids=1, damping=3.0)
+
+
+def test_the_shipped_pi_written_as_a_python_controller_equals_the_built_in_one():
+    """The hand-over to Python every rig tick changes no sample: the plain-Python PI of examples/
+    gives the compiled built-in PI's run bit for bit."""
+    built_in = run(load_scenario("imperfections", BASE + ["controllers.feedback.enabled=true"]))
+    python = run(load_scenario("imperfections", BASE + [_custom("examples.python_pi:factory")]))
+    # the feedback acts (so that the comparison means something): it tracks ΔF* after 0.2 s far better
+    # than the open loop's 0.9 kN error (measured 72 N)
+    off = run(load_scenario("imperfections", BASE))
+    assert _tracking_error_N(built_in) < 0.2 * _tracking_error_N(off)
+    _same_rig_signals(built_in, python, renamed=[("feedback", "python_pi")])
+
+
+def test_a_user_controller_written_both_ways_gives_the_same_samples():
+    """The notch-filtered PI of examples/: compiled into the loop, and as a Python class, bit for bit."""
+    compiled = run(load_scenario("imperfections", BASE + [_custom("examples.notch_pi:factory", way="compiled")]))
+    python = run(load_scenario("imperfections", BASE + [_custom("examples.notch_pi:factory", way="python")]))
+    assert [c.compiled for c in compiled.controllers] == [True] and [c.compiled for c in python.controllers] == [False]
+    _same_rig_signals(compiled, python)
+    # the notch acts: the force fight it feeds back differs from the raw measured one
+    f, m = compiled.signals["notch_pi/filtered_force_fight_N"], compiled.signals["force_fight/measured_N"]
+    assert 0 < np.sqrt(np.mean((f - m) ** 2)) < 0.5 * np.sqrt(np.mean(m ** 2))
+
+
+def test_the_stepping_api_gives_the_loop_samples():
+    """reset / advance(n) in uneven chunks (1, 7, 100 and 333 ticks, across noise blocks) gives the
+    samples of one run() bit for bit."""
+    sets = ["duration_s=0.7", "controllers.feedback.enabled=true"]
+    whole = run(load_scenario("imperfections", sets))
+    sim = Simulator(load_scenario("imperfections", sets))
+    first = sim.reset()
+    assert first["time_s"] == 0.0 and first["load_cell_force_N"].shape == (2,)
+    chunks = iter([1, 7, 100, 333] * 100)
+    while not sim.done:
+        got = sim.advance(next(chunks))
+    assert got["tick"] == sim.n_rig - 1  # the run's last tick: there is no tick after it
+    stepped = sim.finish()
+    _same_rig_signals(whole, stepped)
+
+
+def test_an_external_controller_through_the_stepping_api_equals_the_built_in_one():
+    """An external driver (an FMU master, a gymnasium agent) that reads the load cells every tick and
+    applies a PI's correction per EMA reproduces the built-in feedback run."""
+    sets = ["duration_s=0.3", "controllers.force_fight_reference={kind=\"step\", time_s=0.05, after=500.0}"]
+    built_in = run(load_scenario("imperfections", sets + ["controllers.feedback.enabled=true"]))
+    d = built_in.controllers[0].data[0][0]
+    pi = ForceFightPI(d.kp_m_per_N, d.ki_m_per_N_s, d.period_s, d.limit_m)
+    sim = Simulator(load_scenario("imperfections", sets))
+    inputs = sim.reset()
+    while not sim.done:
+        lc = inputs["load_cell_force_N"]
+        u = pi.tick(inputs["force_fight_ref_N"], lc[0] - lc[1])
+        inputs = sim.advance(1, correction_m=[0.5 * u, -0.5 * u])
+    external = sim.finish()
+    for name, v in external.signals.items():
+        np.testing.assert_array_equal(v, built_in.signals[name], err_msg=name)
+
+
+@pytest.mark.parametrize("obj, message", [
+    ("no_such_module_xyz:factory", "cannot import 'no_such_module_xyz'"),
+    ("examples.notch_pi:no_such_factory", "has no 'no_such_factory'"),
+    ("examples.notch_pi:SIGNALS", "is not callable"),
+    ("examples.records_only:factory", "cannot import"),
+    ("examples/notch_pi.py", "String should match pattern"),
+])
+def test_a_controller_that_does_not_import_or_fit_is_refused_naming_the_field(obj, message):
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--set", f"controllers.custom=[{{object=\"{obj}\"}}]",
+                  "--controller-path", str(REPO), "--no-figures", "--out", "/nonexistent-never-written/x")
+    assert res.returncode == 2, res.stderr
+    assert "controllers.custom" in res.stderr and message in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_a_factory_that_returns_no_controller_is_refused(tmp_path):
+    (tmp_path / "bad_ctl.py").write_text("def factory(ctx, settings):\n    return object()\n")
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01",
+                  "--set", "controllers.custom=[{object=\"bad_ctl:factory\"}]", "--controller-path", str(tmp_path),
+                  "--no-figures", "--out", str(tmp_path / "run"))
+    assert res.returncode == 2 and "controllers.custom[0].object" in res.stderr and "not a" in res.stderr, res.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_user_controller_runs_from_the_cli_on_a_controller_path(tmp_path):
+    res = run_cli("run", "imperfections", "--set", "duration_s=0.2", "--set", _custom("notch_pi:factory"),
+                  "--controller-path", str(REPO / "examples"), "--no-figures", "--out", str(tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    data = np.load(tmp_path / "run" / "signals.npz")
+    assert "notch_pi.correction_m" in data.files and np.abs(data["notch_pi.correction_m"]).max() > 0
