@@ -24,18 +24,20 @@ def _rms(x) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
 
 
+def _mean_over_emas(result, signal: str) -> np.ndarray:
+    return sum(result.signals[f"{e}/{signal}"] for e in result.builds) / len(result.builds)
+
+
 def network_inputs(result) -> np.ndarray:
-    """(n, d) operating points as the network saw them, from the logged signals."""
-    s = result.signals
+    """(n, d) operating points as the network saw them (means over the EMAs), from the logged signals."""
     cols = []
     for inp in result.grnn.inputs:
         if inp.name == "force":
-            cols.append(0.5 * (s["ema1/load_cell/force_N"] + s["ema2/load_cell/force_N"]))
+            cols.append(_mean_over_emas(result, "load_cell/force_N"))
         elif inp.name == "stroke":  # the position the loops use: LVDT or resolver (rig.sensors.position_feedback)
-            cols.append(0.5 * (s["ema1/position_meas_m"] + s["ema2/position_meas_m"]))
+            cols.append(_mean_over_emas(result, "position_meas_m"))
         else:
-            r = result.rig.ema.drivetrain.ratio_m_per_rad
-            cols.append(0.5 * r * (s["ema1/motor/speed_rad_s"] + s["ema2/motor/speed_rad_s"]))
+            cols.append(result.rig.ema.drivetrain.ratio_m_per_rad * _mean_over_emas(result, "motor/speed_rad_s"))
     return np.stack(cols, axis=1)
 
 
@@ -179,7 +181,7 @@ def transitions_figure(result, path):
     import matplotlib.pyplot as plt
 
     s, t = result.signals, result.time_s
-    f = 0.5 * (s["ema1/force_N"] + s["ema2/force_N"])
+    f = _mean_over_emas(result, "force_N")
     cross = np.nonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)[0]
     if len(cross):
         tc = t[cross[-1]]
@@ -187,7 +189,8 @@ def transitions_figure(result, path):
     else:
         win = t >= t[-1] * (1 - LAST_FRACTION)
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    a1.plot(t[win], s["feedback/correction_m"][win] * 1e6, label="feedback/correction_m (PI)")
+    if "feedback/correction_m" in s:
+        a1.plot(t[win], s["feedback/correction_m"][win] * 1e6, label="feedback/correction_m (PI)")
     a1.plot(t[win], s["feedforward/correction_m"][win] * 1e6, label="feedforward/correction_m (GRNN)")
     a1.plot(t[win], -s["truth/mismatch_m"][win] * 1e6, "k--", lw=0.8, label="-truth/mismatch_m")
     a1.set_ylabel("Δx* [µm]")
@@ -234,10 +237,8 @@ def stages_figure(results, path):
         if kx is not None:
             pts[:, kx] = x
         color = f"C{k % 10}"
-        c1 = r.scenario.imperfections.ema1.surface_clearance_m + r.scenario.imperfections.ema1.structure_clearance_m
-        c2 = r.scenario.imperfections.ema2.surface_clearance_m + r.scenario.imperfections.ema2.structure_clearance_m
-        ax.plot(F / 1e3, r.grnn.output(pts) * 1e6, color=color,
-                label=f"{name}: identified (clearance {c1 * 1e6:.0f}/{c2 * 1e6:.0f} µm)")
+        clearances = "/".join(f"{(b.surface_clearance_m + b.structure_clearance_m) * 1e6:.0f}" for b in r.builds.values())
+        ax.plot(F / 1e3, r.grnn.output(pts) * 1e6, color=color, label=f"{name}: identified (clearance {clearances} µm)")
         ax.plot(F / 1e3, true_mismatch(r, np.full_like(F, x), F) * 1e6, "--", color=color, lw=0.9)
         drawn = True
     if not drawn:

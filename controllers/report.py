@@ -61,11 +61,16 @@ def _override(rig: RigParameters, paths: tuple[str, ...], factor: float) -> RigP
 
 
 def differential_channel(rig: RigParameters, gains=None) -> control.StateSpace:
-    """ΔF/Δx* of the coupled rig model with Δx* split ±1/2: surface free, not held as in Eq. 9."""
+    """z_1/u_1 of the coupled rig model (force-fight coordinate 1, ΔF/Δx* split ±1/2 for two EMAs):
+    the surface free, not held as in Eq. 9."""
+    from rigsim.rig_computer import force_fight_coordinates
+
     sys = rig_model(rig, gains=gains)
-    A, B, C, D = (np.asarray(M, float) for M in (sys.A, sys.B, sys.C, sys.D))
-    b = B @ np.array([[0.5], [-0.5], [0.0]])
-    c = np.array([[1.0, -1.0, 0.0, 0.0, 0.0]]) @ C
+    A, B, C = (np.asarray(M, float) for M in (sys.A, sys.B, sys.C))
+    n = rig.ema_count
+    S, Dist = force_fight_coordinates(n)
+    b = B[:, :n] @ Dist[:, :1]
+    c = S[:1] @ C[:n]
     return control.ss(A, b, c, np.zeros((1, 1)))
 
 

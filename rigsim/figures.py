@@ -47,15 +47,15 @@ def _save(fig, path: Path) -> Path:
 def force_fight(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    _plot(a1, t, s["ema1/force_N"] / 1e3, label="ema1/force_N")
-    _plot(a1, t, s["ema2/force_N"] / 1e3, label="ema2/force_N")
+    for e in result.builds:
+        _plot(a1, t, s[f"{e}/force_N"] / 1e3, label=f"{e}/force_N")
     a1.set_ylabel("actuator force [kN] (compression +)")
     a1.legend(loc="best")
     a1.grid(True, alpha=0.3)
     _plot(a2, t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N (load cells)")
     _plot(a2, t, s["force_fight/true_N"], label="force_fight/true_N")
     _plot(a2, t, s["truth/static_force_fight_N"], "k--", label="truth/static_force_fight_N (Eq. 10 x true mismatch)")
-    a2.set_ylabel("ΔF = F1 - F2 [N]")
+    a2.set_ylabel("ΔF = F1 - F2 [N]" if len(result.builds) == 2 else "ΔF = F1 - mean of the others [N]")
     a2.set_xlabel("time [s]")
     a2.legend(loc="best")
     a2.grid(True, alpha=0.3)
@@ -69,8 +69,8 @@ def positions(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     _plot(a1, t, s["ema1/position_ref_m"] * 1e3, "k--", label="ema1/position_ref_m")
-    _plot(a1, t, s["ema1/rod/position_m"] * 1e3, label="ema1/rod/position_m")
-    _plot(a1, t, s["ema2/rod/position_m"] * 1e3, label="ema2/rod/position_m")
+    for e in result.builds:
+        _plot(a1, t, s[f"{e}/rod/position_m"] * 1e3, label=f"{e}/rod/position_m")
     a1.set_ylabel("rod position [mm]")
     a1.legend(loc="best")
     # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
@@ -103,7 +103,7 @@ def hinge_moment(result: RunResult, path: Path) -> Path:
 def motors(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    for e in ("ema1", "ema2"):
+    for e in result.builds:
         _plot(a1, t, s[f"{e}/motor/current_q_A"], label=f"{e}/motor/current_q_A")
         _plot(a2, t, s[f"{e}/motor/speed_rad_s"], label=f"{e}/motor/speed_rad_s")
         _plot(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{e}/motor/voltage_q_V")

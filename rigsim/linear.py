@@ -16,7 +16,7 @@ Per EMA, 9 states (Eq. 2-5, 7 with the lumped gearbox of Eq. 4 and the rod inert
 :func:`ema_model` has inputs (x*_rod, δ) and output F (δ' enters only through the link damping, taken
 as zero: the surface moves slowly against the actuator modes). :func:`difference_model` is the 9-state
 model of Eq. 9 with Δδ = 0: by linearity and identical EMAs, ΔF/Δx*_rod is the single-EMA model with the
-surface held. :func:`rig_model` couples two EMAs and the surface (J_s*δ'' = l*(F_1 + F_2) - b_s*δ' + T_h)
+surface held. :func:`rig_model` couples the N EMAs and the surface (J_s*δ'' = l*Σ F_i - b_s*δ' + T_h)
 for the common-mode responses.
 """
 
@@ -25,6 +25,7 @@ from __future__ import annotations
 import control
 import numpy as np
 
+from . import names
 from .cascade import CascadeGains, design_gains
 from .model import EmaBuild
 from .params import RigParameters
@@ -105,15 +106,18 @@ def difference_model(rig: RigParameters, gains: CascadeGains | None = None) -> c
 
 def rig_model(rig: RigParameters, builds: dict[str, EmaBuild] | None = None,
               gains: CascadeGains | None = None) -> control.StateSpace:
-    """Two EMAs on the surface: inputs (x*_1, x*_2 [m], T_h [N*m]); outputs F_1, F_2 [N], x_rod1, x_rod2 [m], δ [rad]."""
+    """N EMAs on the surface (``rig.ema_count``): inputs (x*_1 .. x*_N [m], T_h [N*m]); outputs F_1 .. F_N [N],
+    x_rod1 .. x_rodN [m], δ [rad]. J_s*δ'' = l*Σ F_i - b_s*δ' + T_h."""
     gains = gains or design_gains(rig)
-    builds = builds or {"ema1": EmaBuild.nominal(rig), "ema2": EmaBuild.nominal(rig)}
+    emas = names.emas(rig.ema_count)
+    builds = builds or {e: EmaBuild.nominal(rig) for e in emas}
     l, Js, bs = rig.surface.lever_arm_m, rig.surface.inertia_kg_m2, rig.surface.hinge_damping_N_m_s_per_rad
-    mats = [_ema_matrices(rig, gains, builds[e]) for e in ("ema1", "ema2")]
-    n = 9 * 2 + 2
-    A, B = np.zeros((n, n)), np.zeros((n, 3))
-    iD, iDV = 18, 19
-    Cf = np.zeros((2, n)); Df = np.zeros((2, 3))
+    mats = [_ema_matrices(rig, gains, builds[e]) for e in emas]
+    N = len(emas)
+    n = 9 * N + 2
+    A, B = np.zeros((n, n)), np.zeros((n, N + 1))
+    iD, iDV = 9 * N, 9 * N + 1
+    Cf = np.zeros((N, n)); Df = np.zeros((N, N + 1))
     for k, (Ae, Be, Ce, De) in enumerate(mats):
         s = slice(9 * k, 9 * k + 9)
         A[s, s] = Ae
@@ -124,16 +128,18 @@ def rig_model(rig: RigParameters, builds: dict[str, EmaBuild] | None = None,
         Cf[k, iD] = De[0, 1]
         Cf[k, iDV] = De[0, 2]
     A[iD, iDV] = 1.0
-    A[iDV] = l * (Cf[0] + Cf[1]) / Js
+    A[iDV] = l * Cf.sum(axis=0) / Js
     A[iDV, iDV] -= bs / Js
-    B[iDV, 2] = 1.0 / Js
-    Cx = np.zeros((2, n)); Cx[0, ROD_POSITION] = 1.0; Cx[1, 9 + ROD_POSITION] = 1.0
+    B[iDV, N] = 1.0 / Js
+    Cx = np.zeros((N, n))
+    for k in range(N):
+        Cx[k, 9 * k + ROD_POSITION] = 1.0
     Cd = np.zeros((1, n)); Cd[0, iD] = 1.0
     C = np.vstack([Cf, Cx, Cd])
-    D = np.vstack([Df, np.zeros((3, 3))])
-    return control.ss(A, B, C, D, inputs=["ema1_position_ref_m", "ema2_position_ref_m", "hinge_moment_N_m"],
-                      outputs=["ema1_force_N", "ema2_force_N", "ema1_rod_position_m", "ema2_rod_position_m",
-                               "deflection_rad"], name="rig")
+    D = np.vstack([Df, np.zeros((N + 1, N + 1))])
+    return control.ss(A, B, C, D, inputs=[f"{e}_position_ref_m" for e in emas] + ["hinge_moment_N_m"],
+                      outputs=[f"{e}_force_N" for e in emas] + [f"{e}_rod_position_m" for e in emas]
+                      + ["deflection_rad"], name="rig")
 
 
 def _pbh_min_singular(A: np.ndarray, M: np.ndarray, right: bool) -> float:

@@ -2,6 +2,10 @@
 
 Force-fight figures use the true force fight ΔF = F_1 - F_2 in the load paths (the simulator's
 truth), over the whole run; ``*_measured_*`` use what the rig computer sees through its load cells.
+With N EMAs, EMA k's force fight is its force against the mean of the others', z_k = F_k - mean_{j≠k} F_j
+(``emaK_force_fight_rms_N``; for two EMAs z_1 = -z_2 = ΔF), ``force_fight/true_N`` is z_1, and
+``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of ΔF, as
+before).
 """
 
 from __future__ import annotations
@@ -21,26 +25,42 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
+def ema_names(signals: dict) -> list[str]:
+    return sorted({k.split("/")[0] for k in signals if k.startswith("ema") and k.endswith("/force_N")
+                   and k.count("/") == 1}, key=lambda e: int(e[3:]))
+
+
 def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_time_s: float, status: str) -> dict:
+    emas = ema_names(signals)
+    n = len(emas)
     ff = signals["force_fight/true_N"]
     ffm = signals["force_fight/measured_N"]
     dx = signals["truth/mismatch_m"]
+    forces = [signals[f"{e}/force_N"] for e in emas]
+    total = sum(forces)
+    # EMA k against the mean of the others
+    per_ema = {e: f - (total - f) / (n - 1) for e, f in zip(emas, forces)} if n > 1 else {}
+    if n > 2:  # the worst EMA; two EMAs keep ΔF = F_1 - F_2 itself
+        ff = max(per_ema.values(), key=rms)
     duration = float(signals["time_s"][-1]) if len(signals["time_s"]) else 0.0
-    return {
+    out = {
         "status": status,
         "duration_s": duration,
         "wall_time_s": float(wall_time_s),
         "real_time_factor": duration / wall_time_s if wall_time_s > 0 else float("nan"),
+        "ema_count": n,
         "force_fight_rms_N": rms(ff),
         "force_fight_max_abs_N": float(np.max(np.abs(ff))) if ff.size else float("nan"),
         "force_fight_mean_N": float(np.mean(ff)) if ff.size else float("nan"),
         "force_fight_measured_rms_N": rms(ffm),
         "force_fight_rms_last10pct_N": rms(ff[signals["time_s"] >= 0.9 * duration]),
-        "force_fight_rms_transitions_N": rms(ff[np.abs(0.5 * (signals["ema1/force_N"] + signals["ema2/force_N"]))
-                                                < TRANSITION_FORCE_N]),
+        "force_fight_rms_transitions_N": rms(ff[np.abs(total / n) < TRANSITION_FORCE_N]),
         "true_mismatch_rms_m": rms(dx),
         "true_mismatch_max_abs_m": float(np.max(np.abs(dx))) if dx.size else float("nan"),
-        "ema1_force_max_abs_N": float(np.max(np.abs(signals["ema1/force_N"]))) if ff.size else float("nan"),
-        "ema2_force_max_abs_N": float(np.max(np.abs(signals["ema2/force_N"]))) if ff.size else float("nan"),
         "seed": scenario.seed,
     }
+    for e, f in zip(emas, forces):
+        out[f"{e}_force_max_abs_N"] = float(np.max(np.abs(f))) if f.size else float("nan")
+        if e in per_ema:
+            out[f"{e}_force_fight_rms_N"] = rms(per_ema[e])
+    return out

@@ -20,8 +20,80 @@ from .params import RigParameters
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MJCF_TEMPLATE = REPO_ROOT / "models" / "aileron_rig.xml"
 
-# y positions of the horns and the load levers on the shaft [m] (geometry only: the shaft is rigid)
-_EMA_Y_M = {"ema1": -0.3, "ema2": 0.3}
+# y positions of the horns on the shaft [m], spread evenly over +-0.3 m (the template's two EMAs); geometry
+# only: the shaft is rigid, so where a horn sits changes nothing in the dynamics
+EMA_SPAN_M = 0.3
+
+
+def ema_y_positions_m(n_ema: int) -> dict[str, float]:
+    ys = [0.0] if n_ema == 1 else [-EMA_SPAN_M + 2.0 * EMA_SPAN_M * i / (n_ema - 1) for i in range(n_ema)]
+    return dict(zip(names.emas(n_ema), ys))
+
+
+# the attributes that make a copy of an element (the template's EMA 1 is the prototype of EMA 3 and 4)
+_BODY = ("pos", "quat", "mass", "inertia", "ipos", "iquat", "explicitinertial")
+_JOINT = ("type", "axis", "pos", "range", "limited", "damping", "stiffness", "solref_limit", "solimp_limit",
+          "armature", "frictionloss")
+_GEOM = ("type", "fromto", "size", "pos", "quat", "rgba", "contype", "conaffinity")
+_SITE = ("pos", "quat", "size")
+_ACTUATOR = ("trntype", "gear", "dyntype", "dynprm", "gaintype", "gainprm", "biastype", "biasprm", "ctrllimited",
+             "ctrlrange", "forcelimited", "forcerange")
+
+
+def _copy(src, dst, attrs) -> None:
+    for a in attrs:
+        setattr(dst, a, getattr(src, a))
+
+
+def _copy_body(spec, src, parent, old: str, new: str) -> None:
+    """A copy of body ``src`` (its joints, geoms, sites and child bodies) under ``parent``, names old -> new."""
+    body = parent.add_body(name=src.name.replace(old, new))
+    _copy(src, body, _BODY)
+    for j in src.joints:
+        _copy(j, body.add_joint(name=j.name.replace(old, new)), _JOINT)
+    for g in src.geoms:
+        _copy(g, body.add_geom(name=g.name.replace(old, new)), _GEOM)
+    for s in src.sites:
+        _copy(s, body.add_site(name=s.name.replace(old, new)), _SITE)
+    for child in src.bodies:
+        _copy_body(spec, child, body, old, new)
+
+
+def _add_ema(spec: mujoco.MjSpec, new: str, proto: str = "ema1") -> None:
+    """EMA ``new``: a copy of the template's ``proto`` (bodies, horn, tendons, motor, sensors)."""
+    surface = spec.body(names.SURFACE_BODY)
+    _copy(spec.geom(f"{proto}_horn"), surface.add_geom(name=f"{new}_horn"), _GEOM)
+    _copy(spec.site(names.horn_pin(proto)), surface.add_site(name=names.horn_pin(new)), _SITE)
+    _copy_body(spec, spec.body(names.housing_body(proto)), spec.worldbody, proto, new)
+    t = spec.add_tendon(name=names.structure_spring(new))
+    t.wrap_joint(names.housing_slide(new), 1.0)
+    t = spec.add_tendon(name=names.gearbox(new))  # coefficients written by build_spec
+    t.wrap_joint(names.motor_joint(new), 1.0)
+    t.wrap_joint(names.rod_slide(new), -1.0)
+    old_link = spec.tendon(names.surface_link(proto))
+    t = spec.add_tendon(name=names.surface_link(new))
+    t.wrap_site(names.rod_end(new))
+    t.wrap_site(names.horn_pin(new))
+    t.rgba, t.width = list(old_link.rgba), old_link.width
+    a = spec.add_actuator(name=names.motor_actuator(new), target=names.motor_joint(new))
+    _copy(spec.actuator(names.motor_actuator(proto)), a, _ACTUATOR)
+    for kind, suffix, target in ((mujoco.mjtSensor.mjSENS_JOINTPOS, "rod_position", names.rod_slide(new)),
+                                 (mujoco.mjtSensor.mjSENS_JOINTPOS, "housing_position", names.housing_slide(new)),
+                                 (mujoco.mjtSensor.mjSENS_JOINTVEL, "motor_speed", names.motor_joint(new))):
+        spec.add_sensor(name=f"{new}_{suffix}", type=kind, objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=target)
+    spec.add_sensor(name=f"{new}_surface_link_length", type=mujoco.mjtSensor.mjSENS_TENDONPOS,
+                    objtype=mujoco.mjtObj.mjOBJ_TENDON, objname=names.surface_link(new))
+
+
+def _remove_ema(spec: mujoco.MjSpec, ema: str) -> None:
+    for s in [s for s in spec.sensors if s.name.startswith(f"{ema}_")]:
+        spec.delete(s)
+    spec.delete(spec.actuator(names.motor_actuator(ema)))
+    for t in (names.structure_spring(ema), names.gearbox(ema), names.surface_link(ema)):
+        spec.delete(spec.tendon(t))
+    spec.delete(spec.body(names.housing_body(ema)))
+    spec.delete(spec.geom(f"{ema}_horn"))
+    spec.delete(spec.site(names.horn_pin(ema)))
 
 
 @dataclass(frozen=True)
@@ -59,9 +131,19 @@ def load_template() -> mujoco.MjSpec:
 
 def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
                physics_step_s: float | None = None) -> mujoco.MjSpec:
-    """The MjSpec of the rig with all physical values written from ``rig`` and ``emas``."""
-    emas = emas or {e: EmaBuild.nominal(rig) for e in names.EMAS}
+    """The MjSpec of the rig with ``rig.ema_count`` EMAs and all physical values written from ``rig``
+    and ``emas``. The template holds two EMAs; EMA 3 and 4 are copies of its EMA 1, a single EMA
+    drops its EMA 2."""
+    ema_names = names.emas(rig.ema_count)
+    emas = emas or {e: EmaBuild.nominal(rig) for e in ema_names}
+    if tuple(emas) != ema_names:
+        raise ValueError(f"build_spec: EMA builds for {tuple(emas)}, the rig has {ema_names}")
     spec = load_template()
+    for e in names.EMAS[len(ema_names):]:
+        _remove_ema(spec, e)
+    for e in ema_names[len(names.EMAS):]:
+        _add_ema(spec, e)
+    y_of = ema_y_positions_m(len(ema_names))
     spec.option.timestep = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
     l = rig.surface.lever_arm_m
     link = rig.surface.link_length_m
@@ -73,9 +155,9 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
     surface.inertia = [js / 2.0, js, js / 2.0]  # thin disk about y: I_y = J_s, I_x = I_z = J_s/2
     spec.joint(names.SURFACE_HINGE).damping[0] = rig.surface.hinge_damping_N_m_s_per_rad
 
-    for ema in names.EMAS:
+    for ema in ema_names:
         b = emas[ema]
-        y = _EMA_Y_M[ema]
+        y = y_of[ema]
         spec.site(names.horn_pin(ema)).pos = [0.0, y, l]
         spec.geom(f"{ema}_horn").fromto = [0.0, y, 0.0, 0.0, y, l]
         housing = spec.body(names.housing_body(ema))
@@ -159,7 +241,8 @@ class RigIds:
 
         hq, hd = jnt(names.SURFACE_HINGE)
         emas = {}
-        for ema in names.EMAS:
+        n = sum(1 for j in range(model.njnt) if (model.joint(j).name or "").endswith("_rod_slide"))
+        for ema in names.emas(n):
             xq, xd = jnt(names.housing_slide(ema))
             mq, md = jnt(names.motor_joint(ema))
             rq, rd = jnt(names.rod_slide(ema))

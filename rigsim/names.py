@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
-EMAS = ("ema1", "ema2")
+EMAS = ("ema1", "ema2")  # the MJCF template's EMAs (the default rig)
 LOADS = ("load1", "load2")
+
+
+def emas(n: int) -> tuple[str, ...]:
+    """The names of ``n`` EMAs: ema1 .. emaN."""
+    return tuple(f"ema{i + 1}" for i in range(n))
 
 SURFACE_BODY = "surface"
 SURFACE_HINGE = "surface_hinge"

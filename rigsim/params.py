@@ -182,9 +182,14 @@ class Sensors(_Frozen):
         "lvdt", description="position loop on the LVDT (rod vs housing) or on the motor resolver (r * angle)")
 
 
+MAX_EMAS = 4
+
+
 class RigParameters(_Frozen):
     """The complete nominal rig. Per-EMA deviations are imperfections of the scenario."""
 
+    ema_count: int = Field(2, ge=1, le=MAX_EMAS, description=(
+        "EMAs driving the surface in active/active mode (2: the paper's aileron; 3: a rudder-like triplex)"))
     surface: Surface
     structure_attachment: Attachment
     surface_attachment: Attachment

@@ -58,8 +58,15 @@ class EmaImperfections(_Strict):
 
 
 class Imperfections(_Strict):
+    """Per-EMA imperfections, ``ema1`` .. ``ema4`` (only those of EMAs the rig has: ``rig.ema_count``)."""
+
     ema1: EmaImperfections = EmaImperfections()
     ema2: EmaImperfections = EmaImperfections()
+    ema3: EmaImperfections = EmaImperfections()
+    ema4: EmaImperfections = EmaImperfections()
+
+    def of(self, ema: str) -> EmaImperfections:
+        return getattr(self, ema)
 
 
 class SensorOptions(_Strict):
@@ -182,9 +189,17 @@ class Scenario(_Strict):
     @model_validator(mode="after")
     def _rig_valid(self) -> "Scenario":
         try:
-            load_rig(self.rig)
+            rig = load_rig(self.rig)
         except ValidationError as exc:
             raise ValueError("rig: " + _format_errors(exc, prefix="rig")) from None
+        extra = [e for e in Imperfections.model_fields
+                 if int(e[3:]) > rig.ema_count and self.imperfections.of(e) != EmaImperfections()]
+        if extra:
+            raise ValueError(f"field 'imperfections.{extra[0]}': the rig has {rig.ema_count} EMAs (rig.ema_count)")
+        if rig.ema_count < 2 and (self.controllers.feedback.enabled or self.controllers.grnn.enabled):
+            raise ValueError("field 'controllers': force-fight compensation needs at least two EMAs (rig.ema_count)")
+        if rig.ema_count != 2 and self.controllers.feedback.split_ema1 != 0.5:
+            raise ValueError("field 'controllers.feedback.split_ema1': an uneven split is defined for two EMAs only")
         return self
 
     @model_validator(mode="after")

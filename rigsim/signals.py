@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .names import emas
 from .records import Record
 
 
@@ -64,11 +65,7 @@ RIG_LOG = Record("rig log row", {s.field: f"{s.description} [{s.unit}]" for s in
 EMA_LOG = Record("EMA log row", {s.field: f"{s.description} [{s.unit}]" for s in EMA_SIGNALS})
 
 
-def ema_names(n_ema: int) -> tuple[str, ...]:
-    return tuple(f"ema{i + 1}" for i in range(n_ema))
-
-
 def loop_signal_names(n_ema: int) -> tuple[str, ...]:
     """The names of the loop's signals, in log order: rig-wide, then each EMA's."""
     return (tuple(s.name for s in RIG_SIGNALS)
-            + tuple(f"{e}/{s.name}" for e in ema_names(n_ema) for s in EMA_SIGNALS))
+            + tuple(f"{e}/{s.name}" for e in emas(n_ema) for s in EMA_SIGNALS))

@@ -135,9 +135,9 @@ class Simulator:
                               if rig.rates.bus_latency_s > 0 else 0)
         self.n_steps = int(round(scenario.duration_s / dt))
         self.n_rig = -(-self.n_steps // self.rig_div)
-        self.ema_names = names.EMAS
+        self.ema_names = names.emas(rig.ema_count)
         self.n_ema = len(self.ema_names)
-        self.imperfections = {e: getattr(scenario.imperfections, e) for e in self.ema_names}
+        self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
         self.builds = {e: ema_build(rig, self.imperfections[e]) for e in self.ema_names}
         self.spec = build_spec(rig, self.builds, physics_step_s=dt)
         self.model = self.spec.compile()

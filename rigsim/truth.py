@@ -19,7 +19,15 @@ the two EMAs make a mismatch.
 The true mismatch between the actuator outputs is Δx(x*, F) = p_1(x*, F) - p_2(x*, F), evaluated at
 the mean force F = (F_1 + F_2)/2; without compensation the static force fight is ΔF ≈ k·Δx (Eq. 10,
 equal stiffness k), and a compensation that adds -Δx/2 to EMA 1's reference and +Δx/2 to EMA 2's
-removes it.
+removes it. For N EMAs the mismatch is taken in the rig computer's force-fight coordinate 1
+(:mod:`rigsim.rig_computer`): Δx = p_1 - mean of the others' p.
+
+Static force distribution of N spring-attached EMAs (:func:`static_forces_N`): EMA i holds its output
+at q_i (its position at zero force: p_i(x*, 0) without the compliance term) through its loop stiffness
+k_i, the rigid surface's horn pins sit at s, so F_i = k_i·(q_i - s), and the surface's static balance
+Σ F_i = -T_h/l gives s = (Σ k_i·q_i + T_h/l) / Σ k_i. A clearance shifts q_i by -(c_i/2)·sign(F_i)
+(solved by fixed-point iteration on the signs). For N = 2, equal stiffness and T_h = 0:
+F_1 - F_2 = k·(q_1 - q_2), Eq. 10.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import numpy as np
 from . import drivetrain
 from .model import EmaBuild
 from .params import RigParameters
+from .rig_computer import force_fight_coordinates
 from .scenario import EmaImperfections
 
 
@@ -51,11 +60,20 @@ def output_position_m(x_ref_m, force_N, imp: EmaImperfections, build: EmaBuild, 
     return (x_ref_m - imp.lvdt_offset_m) / (1.0 + imp.lvdt_gain_error) + common
 
 
+def _stack(values) -> np.ndarray:
+    return np.stack([np.asarray(v, float) for v in values])
+
+
 def mismatch_m(x_ref_m, force_N, imps: dict[str, EmaImperfections], builds: dict[str, EmaBuild],
                rig: RigParameters | None = None):
-    """Δx(x*, F) = p_1 - p_2 [m]: the true position mismatch between the actuator outputs."""
-    return (output_position_m(x_ref_m, force_N, imps["ema1"], builds["ema1"], rig)
-            - output_position_m(x_ref_m, force_N, imps["ema2"], builds["ema2"], rig))
+    """Δx(x*, F) [m]: the true position mismatch in force-fight coordinate 1 (p_1 - p_2 for two EMAs)."""
+    S, _ = force_fight_coordinates(len(builds))
+    if not len(S):
+        return np.zeros_like(np.asarray(x_ref_m, float) + np.asarray(force_N, float))
+    out = 0.0
+    for i, e in enumerate(builds):
+        out = out + S[0, i] * output_position_m(x_ref_m, force_N, imps[e], builds[e], rig)
+    return out
 
 
 def loop_stiffness_N_per_m(build: EmaBuild, rig: RigParameters | None = None) -> float:
@@ -68,19 +86,43 @@ def loop_stiffness_N_per_m(build: EmaBuild, rig: RigParameters | None = None) ->
     return k
 
 
-def expected_static_force_fight_N(mismatch: np.ndarray, builds: dict[str, EmaBuild],
-                                  rig: RigParameters | None = None) -> np.ndarray:
-    """ΔF for a mismatch Δx with the two EMAs' load paths in a loop: 2*Δx/(1/k_1 + 1/k_2) (= k·Δx, Eq. 10)."""
-    k1, k2 = (loop_stiffness_N_per_m(builds[e], rig) for e in ("ema1", "ema2"))
-    return 2.0 * np.asarray(mismatch) / (1.0 / k1 + 1.0 / k2)
+def static_forces_N(x_ref_m: float, hinge_moment_N_m: float, imps: dict[str, EmaImperfections],
+                    builds: dict[str, EmaBuild], rig: RigParameters, iterations: int = 8) -> np.ndarray:
+    """F_i [N] (compression +) of every EMA at rest under the reference x* and the hinge moment T_h:
+    the closed form of the module docstring."""
+    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds])
+    q0 = np.array([float(output_position_m(x_ref_m, 0.0, imps[e], builds[e], rig)) for e in builds])
+    c = np.array([builds[e].surface_clearance_m + builds[e].structure_clearance_m for e in builds])
+    load = hinge_moment_N_m / rig.surface.lever_arm_m
+    sign = np.zeros(len(k))
+    for _ in range(iterations):
+        q = q0 - 0.5 * c * sign
+        s = (np.sum(k * q) + load) / np.sum(k)
+        f = k * (q - s)
+        sign = np.sign(f)
+    return f
+
+
+def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParameters | None = None):
+    """z_1 [N]: the force fight in coordinate 1 that outputs held at ``positions_m`` (one row per EMA)
+    make through the loop stiffnesses, with the load shared as the stiffnesses share it
+    (2·Δx/(1/k_1 + 1/k_2) for two EMAs: Eq. 10 with equal k)."""
+    S, _ = force_fight_coordinates(len(builds))
+    p = _stack(positions_m)
+    if not len(S):
+        return np.zeros(p.shape[1:])
+    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds]).reshape((-1,) + (1,) * (p.ndim - 1))
+    s = np.sum(k * p, axis=0) / np.sum(k)
+    return np.tensordot(S[0], k * (p - s), axes=1)
 
 
 def mismatch_signals(signals: dict[str, np.ndarray], imps, builds, rig: RigParameters | None = None) -> dict[str, np.ndarray]:
-    """Ground-truth signals along a run, from its logged reference and forces."""
-    f_mean = 0.5 * (signals["ema1/force_N"] + signals["ema2/force_N"])
-    x_ref = 0.5 * (signals["ema1/position_ref_m"] + signals["ema2/position_ref_m"])
-    dx = mismatch_m(x_ref, f_mean, imps, builds, rig)
+    """Ground-truth signals along a run, from its logged references and forces."""
+    n = len(builds)
+    f_mean = sum(signals[f"{e}/force_N"] for e in builds) / n
+    x_ref = sum(signals[f"{e}/position_ref_m"] for e in builds) / n
+    positions = [output_position_m(x_ref, f_mean, imps[e], builds[e], rig) for e in builds]
     return {
-        "truth/mismatch_m": dx,
-        "truth/static_force_fight_N": expected_static_force_fight_N(dx, builds, rig),
+        "truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
+        "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig),
     }

@@ -61,10 +61,11 @@ class RerunSink:
             self._log_geom(g)
         jq = lambda name: int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])  # noqa: E731
         self.q = {"hinge": jq("surface_hinge")}
-        for e in ("ema1", "ema2"):
+        self.emas = model_emas(m)
+        for e in self.emas:
             self.q[e] = (jq(f"{e}_housing_slide"), jq(f"{e}_motor"), jq(f"{e}_rod_slide"))
-        self.rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{e}_rod_end") for e in ("ema1", "ema2")}
-        self.rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{e}_rod") for e in ("ema1", "ema2")}
+        self.rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{e}_rod_end") for e in self.emas}
+        self.rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{e}_rod") for e in self.emas}
         # the drivetrain coefficient of the gearbox tendon (rod metres per motor radian), to turn the rotors
         self.ratio = 1.0
         t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, "ema1_gearbox")
@@ -142,11 +143,11 @@ class RerunSink:
         nb = m.nbody
         pos = np.zeros((len(t), nb, 3))
         quat = np.zeros((len(t), nb, 4))
-        arrows = {e: (np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.zeros((len(t), 3), np.uint8)) for e in ("ema1", "ema2")}
+        arrows = {e: (np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.zeros((len(t), 3), np.uint8)) for e in self.emas}
         for j in range(len(t)):
             d.qpos[:] = 0.0
             d.qpos[self.q["hinge"]] = rows[j, c["surface/deflection_rad"]]
-            for e in ("ema1", "ema2"):
+            for e in self.emas:
                 qh, qm, qr = self.q[e]
                 x_rod = rows[j, c[f"{e}/rod/position_m"]]
                 d.qpos[qh] = self.exaggeration * rows[j, c[f"{e}/housing/position_m"]]
@@ -209,16 +210,23 @@ class RerunSink:
         self.rec.flush()
 
 
-def blueprint(with_grnn: bool):
+def model_emas(m: mujoco.MjModel) -> list[str]:
+    """The EMAs of a rig model (``emaN_rod_slide`` joints), in order."""
+    found = [m.joint(j).name[: -len("_rod_slide")] for j in range(m.njnt) if m.joint(j).name.endswith("_rod_slide")]
+    return sorted(found, key=lambda e: int(e[3:]))
+
+
+def blueprint(with_grnn: bool, emas=("ema1", "ema2")):
     import rerun.blueprint as rrb
+
+    def each(*signals):
+        return [f"/series/{e}/{s}" for s in signals for e in emas]
 
     series = [
         rrb.TimeSeriesView(name="force fight", contents=["/series/force_fight/**"]),
-        rrb.TimeSeriesView(name="actuator forces", contents=["/series/ema1/force_N", "/series/ema2/force_N",
-                                                             "/series/ema1/load_cell/force_N", "/series/ema2/load_cell/force_N"]),
-        rrb.TimeSeriesView(name="rod positions", contents=["/series/ema1/rod/position_m", "/series/ema2/rod/position_m",
-                                                           "/series/ema1/position_ref_m", "/series/ema2/position_ref_m"]),
-        rrb.TimeSeriesView(name="motor currents", contents=["/series/ema1/motor/current_q_A", "/series/ema2/motor/current_q_A"]),
+        rrb.TimeSeriesView(name="actuator forces", contents=each("force_N", "load_cell/force_N")),
+        rrb.TimeSeriesView(name="rod positions", contents=each("rod/position_m", "position_ref_m")),
+        rrb.TimeSeriesView(name="motor currents", contents=each("motor/current_q_A")),
         rrb.TimeSeriesView(name="corrections vs true mismatch",
                            contents=["/series/feedback/correction_m", "/series/feedforward/correction_m",
                                      "/series/feedforward/identified_mismatch_m", "/series/truth/mismatch_m"]),
@@ -256,7 +264,7 @@ def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> 
     rng = _ranges(sim.grnn)
     sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, grnn=sim.grnn, truth_fn=truth_fn,
                      **rng)
-    rec.send_blueprint(blueprint(sim.grnn is not None))
+    rec.send_blueprint(blueprint(sim.grnn is not None, sim.ema_names))
     return sink
 
 
@@ -311,9 +319,9 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1], imps_builds[2])  # noqa: E731
     name = str(log_path)
     rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr)
-    rec.send_blueprint(blueprint(grnn is not None))
     sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, grnn=grnn,
                      truth_fn=truth_fn, **_ranges(grnn))
+    rec.send_blueprint(blueprint(grnn is not None, sink.emas))
     step = max(1, int(block_s / max(t[1] - t[0], 1e-9))) if n > 1 else 1
     for a in range(0, n, step):
         sink.write_block(t[a:a + step], rows[a:a + step])
