@@ -14,18 +14,20 @@ import math
 import numpy as np
 
 from rigsim import truth
+from rigsim.metrics import rms as _rms
 
 EVAL_STEP_S = 0.01  # operating points sampled every 10 ms for the identification error
 LAST_FRACTION = 0.1  # "end of learning": the last 10 % of the run
 
 
-def _rms(x) -> float:
-    x = np.asarray(x, float)
-    return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
-
-
 def _mean_over_emas(result, signal: str) -> np.ndarray:
     return sum(result.signals[f"{e}/{signal}"] for e in result.builds) / len(result.builds)
+
+
+def coordinate1_weights(result) -> np.ndarray:
+    """The logged weights of force-fight coordinate 1's network (the logged rows hold every
+    coordinate's network in turn: one for two EMAs)."""
+    return result.arrays["grnn/weights_m"][:, :result.grnn.n_neurons]
 
 
 def network_inputs(result) -> np.ndarray:
@@ -86,7 +88,7 @@ def learning_metrics(result) -> dict:
     last = t >= t[-1] * (1 - LAST_FRACTION)
     fb_rms = _rms(s["feedback/correction_m"][last]) if "feedback/correction_m" in s else 0.0
     ff_rms = _rms(s["feedforward/correction_m"][last])
-    W, wt = result.arrays["grnn/weights_m"], result.arrays["grnn/weights_time_s"]
+    W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
     span = float(np.max(np.abs(W))) if W.size else 0.0
     if len(wt) > 1 and span > 0:
         k0 = int(np.searchsorted(wt, wt[-1] * (1 - LAST_FRACTION)))
@@ -124,7 +126,7 @@ def weights_figure(result, path):
     """Fig. 12: the trajectories of all weights."""
     import matplotlib.pyplot as plt
 
-    W, wt = result.arrays["grnn/weights_m"], result.arrays["grnn/weights_time_s"]
+    W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
     fig, ax = plt.subplots(figsize=(9, 5))
     ax.plot(wt, W * 1e6, lw=0.8)
     ax.set_xlabel("time [s]")

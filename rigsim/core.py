@@ -115,7 +115,8 @@ def measure_tick(rk, views, rig, emas, noise, io):
         m.position_ref_m = pos_refs[i, rk]
         m.lvdt_position_m = lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos], rig_noise[b, NOISE_LVDT, i])
         m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m, qpos[ids[i].motor_qpos])
-        lat_buf[i, idx] = load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i])
+        sens_st[i].load_cell_sampled_N = load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i])
+        lat_buf[i, idx] = sens_st[i].load_cell_sampled_N
         m.load_cell_force_N = lat_buf[i, nxt]
         m.motor_speed_rad_s = qvel[ids[i].motor_dof]
         m.motor_current_q_A = mot_st[i].current_q_A
@@ -208,6 +209,7 @@ def log_row(views, rig, emas, loads, log, io):
         e.motor_torque_N_m = plant[i].torque_N_m
         e.force_N = plant[i].force_N
         e.load_cell_force_N = ema_in[i].load_cell_force_N
+        e.load_cell_sampled_N = emas[2][i].load_cell_sampled_N
         if S.shape[0] > 0:
             true_ff += S[0, i] * plant[i].force_N
             measured_ff += S[0, i] * ema_in[i].load_cell_force_N

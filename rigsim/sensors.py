@@ -32,6 +32,7 @@ SENSOR_PARAMETERS = Record("sensor parameters", {
 }, integers=("position_from_resolver",))
 SENSOR_STATE = Record("sensor state", {
     "load_cell_filtered_N": "the load cell's analogue filter output",
+    "load_cell_sampled_N": "its last sample, before the bus latency",
 })
 # noise columns of the rig-tick and ECU-tick noise blocks (axis 1 of (tick, sensor, EMA))
 RIG_NOISE = ("lvdt_m", "load_cell_N")

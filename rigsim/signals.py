@@ -55,6 +55,7 @@ EMA_SIGNALS = (
     Signal("force_N", "N", "force in the surface link (compression +)", "drivetrain"),
     Signal("load_cell/force_N", "N", "load-cell reading as the rig computer sees it (through the bus latency)",
            "sensors"),
+    Signal("load_cell/sampled_N", "N", "load-cell reading when sampled, before the bus latency", "sensors"),
 )
 TRUTH_SIGNALS = (
     Signal("truth/mismatch_m", "m", "injected static position mismatch between the actuator outputs", "truth"),

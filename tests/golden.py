@@ -53,6 +53,7 @@ DEFAULT = {
     "artificial_backlash": Case("artificial_backlash", ("duration_s=6.0", "stages=[]",
                                                         "imperfections.ema1.surface_clearance_m=1e-4"),
                                 ("force_fight_rms_N", "identified_backlash_step_m")),
+    "triplex": Case("triplex", ("duration_s=2.0",), stages=True),
 }
 # the full-length versions: the slow tier
 SLOW = {
@@ -63,6 +64,7 @@ SLOW = {
                                                             "handover_ratio_last10pct"), stages=True),
     "artificial_backlash": Case("artificial_backlash", (), ("force_fight_rms_N", "identified_backlash_step_m"),
                                 stages=True),
+    "triplex": Case("triplex", (), stages=True),
 }
 TIERS = {"default": DEFAULT, "slow": SLOW}
 
