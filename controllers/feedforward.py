@@ -43,6 +43,7 @@ from rigsim.jit import kernel
 from rigsim.params import RigParameters
 from rigsim.pi import clip
 from rigsim.records import Record
+from rigsim.rig_computer import measured_coordinate_N
 from rigsim.scenario import GrnnSettings
 from rigsim.signals import Signal
 
@@ -237,12 +238,10 @@ def grnn_update(data, inputs, ema_inputs, u, c):
     w_t, w_buf, w_st = data[7], data[8], data[9][0]
     Phi, Gamma, L, M, work, hist_u, a_now, hist_a = obs
     for j in range(theta.shape[0]):
-        y = 0.0
         applied = 0.0
         for i in range(S.shape[1]):
-            y += S[j, i] * ema_inputs[i].load_cell_force_N
             applied += S[j, i] * c[i]
-        ff_learn(y, u[j] + applied, theta[j], theta0[j], M[j], work, Phi, Gamma, L, hist_u[j], hist_a, a_now,
+        ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, theta[j], theta0[j], M[j], work, Phi, Gamma, L, hist_u[j], hist_a, a_now,
                  st[j], p)
     if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
         w_t[w_st.n] = inputs.time_s

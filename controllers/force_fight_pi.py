@@ -21,6 +21,7 @@ import numpy as np
 from rigsim.jit import kernel
 from rigsim.pi import clamped_pi_step
 from rigsim.records import Record
+from rigsim.rig_computer import measured_coordinate_N
 from rigsim.signals import Signal
 
 from .interface import CompiledController, RigContext
@@ -38,9 +39,7 @@ def pi_correct(data, inputs, ema_inputs, u, c):
     """u_j += PI(z*_j − z_j) in every force-fight coordinate."""
     p, st, S = data[0][0], data[1], data[2]
     for j in range(S.shape[0]):
-        z = 0.0
-        for i in range(S.shape[1]):
-            z += S[j, i] * ema_inputs[i].load_cell_force_N
+        z = measured_coordinate_N(S, j, ema_inputs)
         ref = inputs.force_fight_ref_N if j == 0 else 0.0
         out, st[j].integral_N_s = clamped_pi_step(st[j].integral_N_s, p.kp_m_per_N, p.ki_m_per_N_s, ref - z,
                                                   p.period_s, p.limit_m)

@@ -35,6 +35,7 @@ from rigsim.errors import ScenarioError
 from rigsim.jit import kernel
 from rigsim.pi import clamped_pi_step
 from rigsim.records import Record
+from rigsim.rig_computer import measured_coordinate_N
 from rigsim.signals import Signal
 
 NOTCH_PI_PARAMETERS = Record("notch PI parameters", {
@@ -81,9 +82,7 @@ def notch_pi_tick(p, st, z_N, ref_N):
 def notch_pi_correct(data, inputs, ema_inputs, u, c):
     p, st, S = data[0][0], data[1], data[2]
     for j in range(S.shape[0]):
-        z = 0.0
-        for i in range(S.shape[1]):
-            z += S[j, i] * ema_inputs[i].load_cell_force_N
+        z = measured_coordinate_N(S, j, ema_inputs)
         u[j] += notch_pi_tick(p, st[j], z, inputs.force_fight_ref_N if j == 0 else 0.0)
 
 
@@ -129,9 +128,7 @@ class PythonNotchPI(PythonController):
 
     def correct(self, inputs, ema_inputs, u, c) -> None:
         for j in range(self.S.shape[0]):
-            z = 0.0
-            for i in range(self.S.shape[1]):
-                z += self.S[j, i] * ema_inputs[i].load_cell_force_N
+            z = measured_coordinate_N.py_func(self.S, j, ema_inputs)
             u[j] += notch_pi_tick.py_func(self.params[0], self.state[j], z,
                                           inputs.force_fight_ref_N if j == 0 else 0.0)
 

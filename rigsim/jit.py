@@ -22,7 +22,7 @@ import numba
 
 _PKG = Path(__file__).resolve().parent
 KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "records.py", "motor.py", "cascade.py", "sensors.py",
-                                         "drivetrain.py", "load_control.py", "core.py")) + tuple(
+                                         "drivetrain.py", "load_control.py", "rig_computer.py", "core.py")) + tuple(
     _PKG.parent / "controllers" / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py"))
 STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
 

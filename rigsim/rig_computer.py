@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .jit import kernel
 from .records import Record
 
 RIG_INPUTS = Record("rig computer inputs", {
@@ -39,6 +40,15 @@ EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "motor_speed_rad_s": "resolver speed",
     "motor_current_q_A": "motor q-axis current",
 })
+
+
+@kernel
+def measured_coordinate_N(S, j, ema_inputs):
+    """z_j = Σ_i S_ji·F_i [N]: force-fight coordinate j from the load cells the rig computer sees."""
+    z = 0.0
+    for i in range(S.shape[1]):
+        z += S[j, i] * ema_inputs[i].load_cell_force_N
+    return z
 
 
 def force_fight_coordinates(n_ema: int, split_ema1: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
