@@ -10,7 +10,7 @@ Two configurations, each measured in this process next to a bare mj_step loop of
 Prints the cost per step, the ratios to bare mj_step (a Python loop of mj_step, and mj_step's own C
 loop ``nstep``) and the real-time factor. The compiled kernels are loaded (or compiled) by a short
 warm-up run first: that is a once-per-process cost, not a per-step one.
-Usage: python bench/step_cost.py [--duration S] [--profile]
+Usage: python bench/step_cost.py [--duration S] [--repeat N] [--profile]
 """
 
 from __future__ import annotations
@@ -47,12 +47,9 @@ def bare_step_s(model, n: int) -> tuple[float, float]:
     return (t1 - t0) / n, (time.perf_counter() - t1) / n
 
 
-def measure(name: str, duration: float, profile: bool = False) -> None:
-    scenario, sets = CONFIGS[name]
-    sc = rigsim.load_scenario(scenario, sets + [f"duration_s={duration}"])
+def closed_loop_s(name: str, sc, profile: bool = False) -> tuple[float, object, object]:
+    """(cost of one closed-loop physics step [s], the simulator, its result) of one run."""
     sim = rigsim.Simulator(sc)
-    n = sim.n_steps
-    bare, bare_c = bare_step_s(sim.model, n)
     with tempfile.TemporaryDirectory() as tmp:
         sinks = [open_run_log(Path(tmp) / "log.mcap", sim)] if name == "full" else []
         if profile:
@@ -64,27 +61,41 @@ def measure(name: str, duration: float, profile: bool = False) -> None:
             pstats.Stats(prof).sort_stats("tottime").print_stats(12)
         else:
             result = sim.run(sinks=sinks)
-    closed = result.wall_time_s / n
-    print(f"[{name}] scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us"
+    return result.wall_time_s / sim.n_steps, sim, result
+
+
+def measure(name: str, duration: float, repeat: int = 3, profile: bool = False) -> None:
+    """Bare and closed loop alternately ``repeat`` times, the fastest of each: on a shared machine
+    another process slows one run or the other, never makes it faster."""
+    scenario, sets = CONFIGS[name]
+    sc = rigsim.load_scenario(scenario, sets + [f"duration_s={duration}"])
+    bare = bare_c = closed = float("inf")
+    for _ in range(repeat):
+        c, sim, result = closed_loop_s(name, sc, profile)
+        b, bc = bare_step_s(sim.model, sim.n_steps)
+        bare, bare_c, closed = min(bare, b), min(bare_c, bc), min(closed, c)
+    n = sim.n_steps
+    print(f"[{name}] scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us, fastest of {repeat}"
           + (" (with the MCAP log)" if name == "full" else ""))
     print(f"  bare mj_step (Python loop):  {bare * 1e6:7.2f} us/step")
     print(f"  bare mj_step (nstep, C):     {bare_c * 1e6:7.2f} us/step")
     print(f"  closed loop:                 {closed * 1e6:7.2f} us/step")
     print(f"  ratio closed / bare:         {closed / bare:7.2f}   (to the C loop: {closed / bare_c:.2f})")
-    print(f"  real-time factor:            {result.metrics['real_time_factor']:7.2f}")
+    print(f"  real-time factor:            {sim.dt / closed:7.2f}")
 
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # examples/
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--repeat", type=int, default=3, help="alternate bare and closed loop this many times")
     ap.add_argument("--profile", action="store_true", help="cProfile the full configuration (slows it down)")
     args = ap.parse_args()
     rigsim.run(rigsim.load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.01"]))  # load the kernels
     for name in CONFIGS:
-        measure(name, args.duration)
+        measure(name, args.duration, args.repeat)
     if args.profile:
-        measure("full", args.duration, profile=True)
+        measure("full", args.duration, 1, profile=True)
 
 
 if __name__ == "__main__":

@@ -129,6 +129,16 @@ def measure_tick(rk, views, rig, emas, noise, io):
 
 
 @inline_kernel
+def start_corrections(io):
+    """Before the controllers: u = 0, c = the stepping API's external correction."""
+    u, c, external = io[2], io[3], io[4]
+    for j in range(u.shape[0]):
+        u[j] = 0.0
+    for i in range(c.shape[0]):
+        c[i] = external[i]
+
+
+@inline_kernel
 def command_positions(rig, emas, io):
     """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop."""
     D = rig[3]

@@ -295,12 +295,11 @@ class Simulator:
     def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
         """The same ticks with the controllers called from Python (a plain Python controller in the set)."""
         args = (loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log, loop.io)
-        rig_in, ema_in, u, c, ext = loop.io
+        rig_in, ema_in, u, c = loop.io[:4]
         st = loop.state
         for rk in range(rk0, rk1):
             core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
-            u[:] = 0.0
-            c[:] = ext
+            core.start_corrections(loop.io)
             for ctl in self.controllers:
                 ctl.correct(rig_in[0], ema_in, u, c)
             for ctl in self.controllers:
@@ -445,9 +444,9 @@ class Simulator:
         all float64, so each is a 2D view of its rows (the EMAs' rows side by side, EMA by EMA)."""
         loop = self._loop
         n = r1 - r0
-        parts = [loop.log[0][r0:r1].view(np.float64).reshape(n, -1),
-                 loop.log[1][r0:r1].view(np.float64).reshape(n, -1)]
-        parts += [buf[r0:r1].view(np.float64).reshape(n, -1) for buf in loop.controller_logs if buf.dtype.names]
+        # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
+        bufs = [loop.log[0], loop.log[1]] + [b for b in loop.controller_logs if b.dtype.names]
+        parts = [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
         return np.concatenate(parts, axis=1)
 
     def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
