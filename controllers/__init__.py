@@ -1,4 +1,2 @@
-"""Force-fight controllers of the rig (feedback PI from an LQ output regulator, GRNN feedforward).
-
-Filled by the force-fight issues; the rig runs without them (uncompensated).
-"""
+"""rigsim's force-fight controllers (installed as ``rigsim.controllers``): the controller interface,
+the PI feedback from an LQ output regulator, the GRNN feedforward, their design and analysis."""

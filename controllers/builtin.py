@@ -3,8 +3,8 @@
 Loop order: ``controllers.feedback`` (when enabled), ``controllers.grnn`` (when enabled), then every
 ``[[controllers.custom]]`` entry in the order given. A custom entry names a factory by an importable
 ``module:object``; it is called as ``factory(context, settings)`` with the
-:class:`~controllers.interface.RigContext` and the entry's ``settings`` table, and must return a
-:class:`~controllers.interface.Controller`.
+:class:`~rigsim.controllers.interface.RigContext` and the entry's ``settings`` table, and must return a
+:class:`~rigsim.controllers.interface.Controller`.
 """
 
 from __future__ import annotations

@@ -6,13 +6,13 @@ Design (:func:`design`):
   extended with the integral of the force fight (Eq. 11): outputs y = [ΔF, ∫ΔF];
 - weights of Eq. 13: Q = Cᵀ·diag(ρ1, ρ2)·C, R = ρ3 (scenario ``controllers.feedback``);
 - static output feedback u = -K·y, K = [K_P, K_I], from the conditions of Eq. 14
-  (:mod:`controllers.lq_output`);
+  (:mod:`rigsim.controllers.lq_output`);
 - initial-state covariance X (the paper's I): the squares of the states' characteristic magnitudes,
   i.e. X = I in scaled coordinates. Each state's magnitude is its peak in the response to a 10 µm step
   of Δx*_rod (a typical correction), ∫ΔF's is the resulting ΔF times the position-loop time
   constant. This makes J independent of the units the states happen to be written in.
 
-Runtime (:class:`controllers.force_fight_pi.ForceFightPI`), every rig-computer tick: e = ΔF* - ΔF_measured (load cells through the
+Runtime (:class:`rigsim.controllers.force_fight_pi.ForceFightPI`), every rig-computer tick: e = ΔF* - ΔF_measured (load cells through the
 bus latency), Δx* = K_P·e + K_I·∫e, limited to ±``correction_limit_m`` with clamping anti-windup
 (the integrator holds while the output is saturated and e drives it further out).
 """

@@ -8,7 +8,7 @@ EMAs ΔF = F_1 − F_2, :mod:`rigsim.rig_computer`), every rig tick:
 with clamping anti-windup (the integrator holds while u_j is saturated and e_j drives it further out);
 z*_1 = ΔF* (the scenario's force-fight reference), the other z*_j = 0. u goes to the rig computer in the
 force-fight coordinates, which puts +½u on EMA 1's and −½u on EMA 2's reference for two EMAs
-(``split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`controllers.feedback`):
+(``split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`rigsim.controllers.feedback`):
 the coordinates decouple with the same plant G for any number of EMAs, so one design serves all.
 
 Signals: ``feedback/correction_m`` (u_1), ``feedback/integral_N_s`` (∫e_1).

@@ -152,7 +152,7 @@ def check_controller(ctl, field_name: str) -> Controller:
     """``ctl`` if it satisfies the protocol; a ScenarioError naming ``field_name`` otherwise."""
     if not isinstance(ctl, Controller):
         raise ScenarioError(f"{field_name}: the factory returned {type(ctl).__name__}, not a "
-                            "controllers.interface.Controller")
+                            "rigsim.controllers.interface.Controller")
     if ctl.compiled:
         if len(ctl.kernels) != 3 or not all(hasattr(k, "py_func") for k in ctl.kernels):
             raise ScenarioError(f"{field_name}: a compiled controller needs kernels = (correct, update, log), "

@@ -1,7 +1,7 @@
 """What a run with the force-fight feedback on adds to its metrics and figures.
 
 - Always (feedback on): the gains, the predicted -3 dB bandwidth and the margins of the loop as run
-  (bus latency of the rig, load-cell filter), from :mod:`controllers.robustness`.
+  (bus latency of the rig, load-cell filter), from :mod:`rigsim.controllers.robustness`.
 - When the force-fight reference ΔF* is a chirp (Fig. 10): the measured frequency response ΔF/ΔF*
   by the H1 estimator, H1 = S_uy / S_uu (Welch cross and auto spectra, Hann windows of
   ``H1_SEGMENT_S``, half overlap), its coherence, and the measured -3 dB bandwidth, taken where the

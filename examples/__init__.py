@@ -1,1 +1,1 @@
-"""Example user controllers for rigsim's force-fight controller interface (``controllers.interface``)."""
+"""Example user controllers for rigsim's force-fight controller interface (``rigsim.controllers.interface``)."""

@@ -6,7 +6,7 @@ frequency pre-warped at f_n; the biquad of R. Bristow-Johnson's "Audio EQ Cookbo
 
     N(s) = (s² + ω_n²) / (s² + (ω_n/Q)·s + ω_n²)
 
-filters each force-fight coordinate z_j before the PI of :mod:`controllers.force_fight_pi`:
+filters each force-fight coordinate z_j before the PI of :mod:`rigsim.controllers.force_fight_pi`:
 e_j = z*_j − N·z_j, u_j = K_P·e_j + K_I·∫e_j, clamped at ±limit. The gains are the LQ design's of
 ``[controllers.feedback]``; the notch costs phase below f_n (at 150 Hz and Q = 2, about 14° at the
 45 Hz crossover of the default design), so check the margins when you place it.
@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from controllers.interface import CompiledController, PythonController, RigContext
+from rigsim.controllers.interface import CompiledController, PythonController, RigContext
 from rigsim.errors import ScenarioError
 from rigsim.jit import kernel
 from rigsim.pi import clamped_pi_step
@@ -98,7 +98,7 @@ def notch_pi_log(data, row):
 
 
 def _records(ctx: RigContext, settings: dict):
-    from controllers.feedback import design
+    from rigsim.controllers.feedback import design
 
     fb = ctx.scenario.controllers.feedback
     d = design(ctx.rig, fb)

@@ -282,7 +282,7 @@ def design_cmd(
             if set_:
                 raise errors.ScenarioError("--set needs a scenario to override")
             rig, settings = load_rig(), FeedbackSettings(enabled=True)
-        from controllers.report import build_report, write_figures
+        from rigsim.controllers.report import build_report, write_figures
 
         report = build_report(rig, settings)
         typer.echo(report.text())

@@ -4,7 +4,7 @@ A rig tick is two kernels with the force-fight controllers between them (:mod:`r
 compiles the three into one span function, :mod:`rigsim.sim` runs spans of ``CHUNK_RIG_TICKS``):
 
 - :func:`measure_tick`: the sensors of every EMA into the rig computer's inputs (:mod:`rigsim.rig_computer`);
-- the controllers' ``correct`` and ``update`` (:mod:`controllers.interface`);
+- the controllers' ``correct`` and ``update`` (:mod:`rigsim.controllers.interface`);
 - :func:`advance_tick`: each EMA's commanded position (reference + corrections), its P position loop,
   the hydraulic load control; then per ECU tick the PI speed and current loops, per physics step the
   PMSM, the ball screw's lead error, ``mj_step`` itself, the link forces and the load-cell filters;

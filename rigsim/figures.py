@@ -143,7 +143,7 @@ ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment
 
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
-    """The rig's figures, then each controller's own (:meth:`controllers.interface.Controller.figures`)."""
+    """The rig's figures, then each controller's own (:meth:`rigsim.controllers.interface.Controller.figures`)."""
     paths = [fn(result, folder / name) for name, fn in ALL.items()]
     for ctl in result.controllers:
         paths += [p for p in ctl.figures(result, result.analysis.get(ctl.name, {}), folder) if p is not None]

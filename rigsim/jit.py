@@ -16,14 +16,16 @@ before it loads the loop; the generated span modules carry a digest of these sou
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 from pathlib import Path
 
 import numba
 
 _PKG = Path(__file__).resolve().parent
+_CONTROLLERS = Path(importlib.util.find_spec("rigsim.controllers").origin).parent  # installed, or a source tree's
 KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "records.py", "motor.py", "cascade.py", "sensors.py",
                                          "drivetrain.py", "load_control.py", "rig_computer.py", "core.py")) + tuple(
-    _PKG.parent / "controllers" / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py"))
+    _CONTROLLERS / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py"))
 STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
 
 

@@ -9,6 +9,7 @@ design models read the same values. :class:`RigIds` resolves every id the hot lo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -17,8 +18,7 @@ import numpy as np
 from . import names
 from .params import RigParameters
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-MJCF_TEMPLATE = REPO_ROOT / "models" / "aileron_rig.xml"
+MJCF_TEMPLATE = Path(str(resources.files("rigsim.models") / "aileron_rig.xml"))
 
 # y positions of the horns on the shaft [m], spread evenly over +-0.3 m (the template's two EMAs); geometry
 # only: the shaft is rigid, so where a horn sits changes nothing in the dynamics

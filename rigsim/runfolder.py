@@ -83,7 +83,7 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
         write(r, sub, figures=figures)
     (tmp / "scenario.toml").write_text(to_toml(scenario.to_dict()))
     if figures:
-        from controllers.learning import stages_figure
+        from rigsim.controllers.learning import stages_figure
 
         stages_figure(results, tmp / "stages_identified.png")
     metrics = stage_metrics(results)

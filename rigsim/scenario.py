@@ -9,6 +9,7 @@ and the log rate. Unknown keys and non-physical values are errors naming the fil
 from __future__ import annotations
 
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -18,8 +19,8 @@ from .errors import ScenarioError
 from .params import RigParameters, load_rig
 from .trajectory import Constant, Trajectory
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-SCENARIO_DIR = REPO_ROOT / "scenarios"
+REPO_ROOT = Path(__file__).resolve().parent.parent  # a source tree's root (the Ray workers' PYTHONPATH)
+SCENARIO_DIR = Path(str(resources.files("rigsim.scenarios")))  # the shipped scenarios; sweeps in its sweeps/
 
 
 class _Strict(BaseModel):
@@ -140,7 +141,7 @@ class GrnnSettings(_Strict):
 
 
 class CustomController(_Strict):
-    """A user's force-fight controller (``controllers.interface``): ``object`` names an importable
+    """A user's force-fight controller (``rigsim.controllers.interface``): ``object`` names an importable
     ``module:object`` factory, called with the rig context and ``settings``."""
 
     object: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_.]*$")

@@ -5,7 +5,7 @@ MCAP topic (``/ema1``) and field (``motor_current_q_A``), the Rerun entity (``/s
 The compiled loop writes rows of two log records generated from this table — rig-wide signals
 (:data:`RIG_LOG`) and per-EMA signals (:data:`EMA_LOG`, one row per EMA) — so adding a signal is a line
 here and the line of the kernel that computes it. Controllers bring their own signals
-(:class:`controllers.interface.Controller.signals`), the ground truth adds ``truth/*`` after the run.
+(:class:`rigsim.controllers.interface.Controller.signals`), the ground truth adds ``truth/*`` after the run.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ Rates (all periods integer multiples of the physics step, refused otherwise):
 The hot loop is compiled (:mod:`rigsim.core`, :mod:`rigsim.loopgen`, numba): ids and array views
 resolved once, noise pre-drawn in blocks, signals buffered in preallocated log records; Python runs
 between spans of ``core.CHUNK_RIG_TICKS`` rig ticks (sinks, progress, Ctrl-C). With a plain Python
-controller (:class:`controllers.interface.PythonController`) the loop hands over to Python every rig
+controller (:class:`rigsim.controllers.interface.PythonController`) the loop hands over to Python every rig
 tick. :meth:`Simulator.reset` / :meth:`Simulator.advance` / :meth:`Simulator.finish` are the stepping
 API for external drivers (an FMU, a gymnasium environment): the same loop, n rig ticks at a time.
 """
@@ -80,7 +80,7 @@ class RunResult:
     analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
     grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
-    controllers: list = field(default_factory=list)  # the controllers that ran (controllers.interface)
+    controllers: list = field(default_factory=list)  # the controllers that ran (rigsim.controllers.interface)
 
     @property
     def time_s(self) -> np.ndarray:
@@ -121,7 +121,7 @@ class Simulator:
 
     def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
                  initial_weights_m: np.ndarray | None = None, controllers: list | None = None):
-        """``controllers``: extra controllers (:mod:`controllers.interface`) after the scenario's own."""
+        """``controllers``: extra controllers (:mod:`rigsim.controllers.interface`) after the scenario's own."""
         jit.ensure_fresh_caches()
         self.scenario = scenario
         self.rig = rig = scenario.rig_parameters()
@@ -143,8 +143,8 @@ class Simulator:
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
-        from controllers.builtin import scenario_controllers
-        from controllers.interface import RigContext
+        from rigsim.controllers.builtin import scenario_controllers
+        from rigsim.controllers.interface import RigContext
 
         S, D = force_fight_coordinates(self.n_ema, scenario.controllers.feedback.split_ema1)
         self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
@@ -316,13 +316,16 @@ class Simulator:
     # ------------------------------------------------------------------ the stepping API
     def reset(self) -> dict:
         """Start the run (t = 0) and return the rig computer's inputs of the first tick (:meth:`inputs`)."""
+        self._start()
+        self._measure(0)
+        return self.inputs()
+
+    def _start(self) -> None:
         if self._loop is not None:
             raise RuntimeError("Simulator.reset: this simulator has run; build a new one for another run")
         self._loop = self._build_loop()
         self._tick = 0
         self._t_wall0 = time.perf_counter()
-        self._measure(0)
-        return self.inputs()
 
     def _measure(self, rk: int) -> None:
         loop = self._loop
@@ -389,8 +392,9 @@ class Simulator:
         when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
         factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
         t_start = time.perf_counter()
-        self.reset()
+        self._start()  # the first span measures tick 0 itself
         loop = self._loop
+        self._noise_for(loop, 0)
         # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
         # wall time and real-time factor leave out
         t_load = time.perf_counter()
@@ -510,11 +514,11 @@ def builtin_kernels(scenario: Scenario) -> tuple | None:
         return None
     out = []
     if scenario.controllers.feedback.enabled:
-        from controllers.force_fight_pi import ForceFightPI
+        from rigsim.controllers.force_fight_pi import ForceFightPI
 
         out.append(ForceFightPI.kernels)
     if scenario.controllers.grnn.enabled:
-        from controllers.feedforward import GrnnFeedforward
+        from rigsim.controllers.feedforward import GrnnFeedforward
 
         out.append(GrnnFeedforward.kernels)
     return tuple(tuple(k) for k in out)

@@ -10,11 +10,11 @@ import pytest
 from scipy.linalg import expm
 from scipy.signal import butter, sosfiltfilt
 
-from controllers import lq_output
-from controllers.feedback import characteristic_scales, design, extended_plant
-from controllers.force_fight_pi import ForceFightPI
-from controllers.report import differential_channel
-from controllers.robustness import Loop, frequency_response, margins
+from rigsim.controllers import lq_output
+from rigsim.controllers.feedback import characteristic_scales, design, extended_plant
+from rigsim.controllers.force_fight_pi import ForceFightPI
+from rigsim.controllers.report import differential_channel
+from rigsim.controllers.robustness import Loop, frequency_response, margins
 from rigsim import load_rig, load_scenario, run
 from rigsim.cascade import design_gains
 from rigsim.errors import ScenarioError
@@ -225,7 +225,7 @@ def test_design_command_writes_its_report(cli, tmp_path):
 @pytest.mark.parametrize("n_steps", [20000, 1001, 7])
 def test_step_state_peaks_equal_python_controls_step_response(n_steps):
     """The blockwise exact step response behind the design's state scales against control.step_response."""
-    from controllers.feedback import step_state_peaks
+    from rigsim.controllers.feedback import step_state_peaks
 
     G = difference_model(load_rig())
     t_end = 0.2

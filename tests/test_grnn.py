@@ -9,8 +9,8 @@ import control
 import numpy as np
 import pytest
 
-from controllers.feedforward import build_network, error_model
-from controllers.grnn import Grnn, GrnnInput
+from rigsim.controllers.feedforward import build_network, error_model
+from rigsim.controllers.grnn import Grnn, GrnnInput
 from rigsim import load_rig, load_scenario, run
 from rigsim.errors import ScenarioError
 from rigsim.stages import run_stages
@@ -117,7 +117,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
 
 def test_the_stroke_input_is_the_position_the_loops_measure():
     """With the resolver as position feedback the network sees r * angle, not the LVDT (whose offsets differ)."""
-    from controllers.learning import network_inputs
+    from rigsim.controllers.learning import network_inputs
 
     sc = load_scenario("learning_trajectory", ["duration_s=1.0", 'rig.sensors.position_feedback="resolver"',
                                                "sensors.noise=false", 'position={kind="constant", value=0.02}'])

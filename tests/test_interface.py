@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO, run_cli
-from controllers.force_fight_pi import ForceFightPI
+from rigsim.controllers.force_fight_pi import ForceFightPI
 from rigsim import Simulator, load_scenario, run
 from rigsim.records import Record
 
@@ -133,3 +133,13 @@ def test_a_user_controller_runs_from_the_cli_on_a_controller_path(tmp_path):
     assert res.returncode == 0, res.stderr
     data = np.load(tmp_path / "run" / "signals.npz")
     assert "notch_pi.correction_m" in data.files and np.abs(data["notch_pi.correction_m"]).max() > 0
+
+
+def test_a_users_own_controllers_package_does_not_clash(tmp_path):
+    """rigsim's controllers install as rigsim.controllers: a project with its own ``controllers``
+    package (here one that fails to import) runs rigsim from its folder unharmed."""
+    (tmp_path / "controllers").mkdir()
+    (tmp_path / "controllers" / "__init__.py").write_text("raise ImportError('the user project s own package')\n")
+    res = run_cli("run", "imperfections", "--set", "duration_s=0.05", "--set", "controllers.feedback.enabled=true",
+                  "--no-figures", "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr

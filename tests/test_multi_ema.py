@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controllers.feedback import design
+from rigsim.controllers.feedback import design
 from rigsim import Simulator, linear, load_rig, load_scenario, run, truth
 from rigsim.errors import ScenarioError
 from rigsim.model import EmaBuild, RigIds, build_model

@@ -1,0 +1,1 @@
+"""Data of rigsim, installed as rigsim.models (read through importlib.resources)."""

@@ -1,0 +1,1 @@
+"""Data of rigsim, installed as rigsim.scenarios (read through importlib.resources)."""

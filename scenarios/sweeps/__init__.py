@@ -1,0 +1,1 @@
+"""Data of rigsim, installed as rigsim.scenarios.sweeps (read through importlib.resources)."""
