@@ -39,7 +39,7 @@ from functools import lru_cache
 import numpy as np
 
 from rigsim.errors import ScenarioError
-from rigsim.jit import kernel
+from rigsim.jit import inline_kernel, kernel
 from rigsim.params import RigParameters
 from rigsim.pi import clip
 from rigsim.records import Record
@@ -216,7 +216,7 @@ def network_inputs_into(q, inputs_code, p, ema_inputs):
         q[k] = p.inv_n_ema * s if code != GRNN_SPEED else p.inv_n_ema * p.ratio_m_per_rad * s
 
 
-@kernel
+@inline_kernel
 def grnn_correct(data, inputs, ema_inputs, u, c):
     """u_j += -NN_j(F, x, ...) in every force-fight coordinate j."""
     p, st, net, obs, theta = data[0][0], data[1], data[2], data[3], data[4]
@@ -231,7 +231,7 @@ def grnn_correct(data, inputs, ema_inputs, u, c):
         u[j] += -est
 
 
-@kernel
+@inline_kernel
 def grnn_update(data, inputs, ema_inputs, u, c):
     """Observer and gradient step of every coordinate with the applied totals; the weights log."""
     p, st, obs, theta, theta0, S = data[0][0], data[1], data[3], data[4], data[5], data[6]
@@ -249,7 +249,7 @@ def grnn_update(data, inputs, ema_inputs, u, c):
         w_st.n += 1
 
 
-@kernel
+@inline_kernel
 def grnn_log(data, row):
     st = data[1][0]
     row.correction_m = st.correction_m

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigsim.jit import kernel
+from rigsim.jit import inline_kernel, kernel
 from rigsim.pi import clamped_pi_step
 from rigsim.records import Record
 from rigsim.rig_computer import measured_coordinate_N
@@ -34,7 +34,7 @@ PI_STATE = Record("force-fight PI state", {
 })
 
 
-@kernel
+@inline_kernel
 def pi_correct(data, inputs, ema_inputs, u, c):
     """u_j += PI(z*_j − z_j) in every force-fight coordinate."""
     p, st, S = data[0][0], data[1], data[2]
@@ -47,12 +47,12 @@ def pi_correct(data, inputs, ema_inputs, u, c):
         u[j] += out
 
 
-@kernel
+@inline_kernel
 def pi_update(data, inputs, ema_inputs, u, c):
     """Nothing to learn."""
 
 
-@kernel
+@inline_kernel
 def pi_log(data, row):
     st = data[1]
     row.correction_m = st[0].correction_m
