@@ -19,9 +19,23 @@ from rich.table import Table
 from . import errors
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="rigsim: simulator of a two-EMA aileron force-fight test rig.")
+                  help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
 console = Console(stderr=True)
 out_console = Console()
+
+
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"rigsim {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="print the version and exit")] = False) -> None:
+    """rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four)."""
 
 
 ControllerPath = Annotated[Optional[list[Path]], typer.Option(
@@ -319,6 +333,32 @@ def list_cmd() -> None:
         except errors.RigsimError as exc:
             table.add_row(name, "-", f"[red]invalid: {exc}[/]")
     out_console.print(table)
+
+
+@app.command("signals")
+def signals_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario whose run to describe (its EMAs and controllers)")] = "uncompensated",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    controller_path: ControllerPath = None,
+) -> None:
+    """The signal catalogue of a run, from the one signal table: name, unit, rate, block, description."""
+    from .scenario import load_scenario
+    from .sim import Simulator
+
+    _add_controller_path(controller_path)
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        if sc.stages:
+            sc = sc.stage_scenario(len(sc.stages) - 1)
+        rows = Simulator(sc).signal_catalogue()
+    except errors.RigsimError as exc:
+        _fail(exc)
+    # one line a signal, not a wrapped table: greppable, and names are never cut
+    w = max(len(r["name"]) for r in rows)
+    wb = max(len(r["block"]) for r in rows)
+    typer.echo(f"{'signal':{w}s}  {'unit':6s}  {'rate':>8s}  {'block':{wb}s}  description")
+    for r in rows:
+        typer.echo(f"{r['name']:{w}s}  {r['unit']:6s}  {r['rate_Hz']:6g} Hz  {r['block']:{wb}s}  {r['description']}")
 
 
 @app.command("params")

@@ -68,6 +68,7 @@ def ensure_fresh_caches() -> None:
 
 
 kernel = numba.njit(cache=True, error_model="numpy")
-# for the loop's per-step pieces: inlined by numba into their caller, so the tuples of arrays they take
-# are not passed (with a reference-count update per array) at every physics step
+# for the loop's per-tick and per-step pieces and the built-in controllers' kernels: inlined by numba
+# into the span function rather than called (they take tuples of many arrays); measured 0.13-0.15 us a
+# physics step faster on the full rig
 inline_kernel = numba.njit(cache=True, error_model="numpy", inline="always")

@@ -161,6 +161,25 @@ class Simulator:
         self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
         self._loop: _Loop | None = None
 
+    def signal_catalogue(self) -> list[dict]:
+        """Every signal this run logs: name, unit, description, rate, the block that writes it."""
+        from .signals import EMA_SIGNALS, RIG_SIGNALS
+
+        rate = self.scenario.log_rate_Hz
+        rows = [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
+                for s in RIG_SIGNALS]
+        rows += [dict(name=f"{e}/{s.name}", unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
+                 for e in self.ema_names for s in EMA_SIGNALS]
+        rows += [dict(name=f"{c.name}/{s.name}", unit=s.unit, description=s.description, block=s.block,
+                      rate_Hz=rate) for c in self.controllers for s in c.signals]
+        rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
+                 for s in TRUTH_SIGNALS]
+        if self.grnn is not None:
+            g = self.scenario.controllers.grnn
+            rows.append(dict(name="grnn/weights_m", unit="m", block="feedforward", rate_Hz=g.weights_log_rate_Hz,
+                             description=f"the network's weights Θ ({self.grnn.n_neurons} a force-fight coordinate)"))
+        return rows
+
     # ------------------------------------------------------------------ building the loop
     def _references(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sc, rig = self.scenario, self.rig

@@ -143,3 +143,25 @@ def test_a_users_own_controllers_package_does_not_clash(tmp_path):
     res = run_cli("run", "imperfections", "--set", "duration_s=0.05", "--set", "controllers.feedback.enabled=true",
                   "--no-figures", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert res.returncode == 0, res.stderr
+
+
+def test_the_signal_catalogue_lists_every_signal_a_run_logs(tmp_path):
+    """`rigsim signals` is generated from the signal table: every signal a run of the scenario logs,
+    and nothing else, with its unit."""
+    sc = load_scenario("triplex", ["stages=[]", "duration_s=0.02", "controllers.feedback.enabled=true"])
+    r = run(sc)
+    names = {row["name"] for row in Simulator(sc).signal_catalogue()}
+    assert names - {"grnn/weights_m"} == set(r.signals)
+    res = run_cli("signals", "triplex", "--set", "controllers.feedback.enabled=true")
+    assert res.returncode == 0, res.stderr
+    for name in ("ema3/load_cell/sampled_N", "feedback/correction_m", "truth/mismatch_m"):
+        assert name in res.stdout
+
+
+def test_python_m_rigsim_and_version():
+    import subprocess
+
+    from rigsim import __version__
+
+    p = subprocess.run([sys.executable, "-m", "rigsim", "--version"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == f"rigsim {__version__}"

@@ -1,0 +1,5 @@
+"""``python -m rigsim``: the rigsim command."""
+
+from .cli import main
+
+main()
