@@ -22,7 +22,9 @@ DEFAULT_RIG_FILE = Path(__file__).parent / "data" / "default_rig.toml"
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, ignored_types=(cached_property,))
+    # strict: no "0.05" for a number, no "yes" for a switch; finite: no NaN or inf anywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
+                              ignored_types=(cached_property,))
 
 
 class BeamSpring(_Frozen):

@@ -7,6 +7,7 @@ failed or interrupted run never leaves a folder that looks complete.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -25,6 +26,27 @@ def _clean(obj):
     if isinstance(obj, list):
         return [_clean(v) for v in obj]
     return obj
+
+
+def strict_json_values(obj):
+    """``obj`` with every non-finite float (a metric that could not be computed: no samples, no
+    force-sign change, an unstable loop's bandwidth) as None: strict JSON has no NaN or Infinity."""
+    if isinstance(obj, dict):
+        return {k: strict_json_values(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json_values(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def metrics_json(metrics: dict) -> str:
+    """metrics.json: strict JSON; ``not_computed`` lists the metrics that are null."""
+    out = strict_json_values(metrics)
+    nulls = sorted(k for k, v in out.items() if v is None and metrics.get(k) is not None)
+    if nulls:
+        out["not_computed"] = nulls
+    return json.dumps(out, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
 
 def to_toml(obj: dict) -> str:
@@ -58,7 +80,7 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
 
         fig.write_all(result, tmp)
     # metrics last: its presence marks a complete folder content
-    (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2, sort_keys=True) + "\n")
+    (tmp / "metrics.json").write_text(metrics_json(result.metrics))
 
 
 def commit(tmp: Path, out: Path) -> Path:
@@ -87,5 +109,6 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
 
         stages_figure(results, tmp / "stages_identified.png")
     metrics = stage_metrics(results)
-    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    (tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,
+                                                 allow_nan=False) + "\n")
     return metrics

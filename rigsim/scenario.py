@@ -24,7 +24,8 @@ SCENARIO_DIR = Path(str(resources.files("rigsim.scenarios")))  # the shipped sce
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no "0.05" for a number, no "yes" for a switch; finite: no NaN or inf anywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class EmaImperfections(_Strict):

@@ -135,6 +135,9 @@ class Simulator:
                               if rig.rates.bus_latency_s > 0 else 0)
         self.n_steps = int(round(scenario.duration_s / dt))
         self.n_rig = -(-self.n_steps // self.rig_div)
+        if self.n_steps < self.rig_div:
+            raise ScenarioError(f"duration_s: {scenario.duration_s:g} s is shorter than one rig-computer tick "
+                                f"({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
         self.ema_names = names.emas(rig.ema_count)
         self.n_ema = len(self.ema_names)
         self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}

@@ -48,10 +48,10 @@ import tomllib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Annotated, Any, Callable, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, Strict, ValidationError, model_validator
 
 from .errors import ScenarioError
 from .scenario import (REPO_ROOT, SCENARIO_DIR, _format_errors, apply_overrides, read_scenario_dict,
@@ -61,12 +61,14 @@ DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no "0.05" for a number, no "yes" for a switch; finite: no NaN or inf anywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Distribution(_Strict):
-    uniform: tuple[float, float] | None = None
-    normal: tuple[float, float] | None = None
+    # a TOML array is a list: a pair given as [lo, hi] (strict mode takes no list for a tuple)
+    uniform: Annotated[tuple[float, float], Strict(False)] | None = None
+    normal: Annotated[tuple[float, float], Strict(False)] | None = None
 
     @model_validator(mode="after")
     def _one(self) -> "Distribution":
@@ -283,8 +285,15 @@ class LocalExecutor:
         suspects: list[tuple[int, dict]] = []
         while pending or running:
             while pending and len(running) < 2 * self.workers:
-                i, sc = pending.pop(0)
-                running[self._pool.submit(run_point, sc, os.environ.get("RIGSIM_TEST_KILL_POINT"))] = (i, sc)
+                try:
+                    fut = self._pool.submit(run_point, pending[0][1], os.environ.get("RIGSIM_TEST_KILL_POINT"))
+                except BrokenProcessPool:  # a worker died since the last wait: its futures fail below
+                    break
+                running[fut] = pending.pop(0)
+            if not running:  # broken with nothing running (the submit above failed): a fresh pool
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+                continue
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             broken = False
             for fut in done:

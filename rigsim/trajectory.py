@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, PositiveFlo
 
 
 class _Traj(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no "0.05" for a number, no "yes" for a switch; finite: no NaN or inf anywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Constant(_Traj):

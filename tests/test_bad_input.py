@@ -1,0 +1,82 @@
+"""Bad input refused where it came from: a corpus generated from the schemas (every numeric field ×
+NaN, ±inf, a string, a boolean; every switch × a string and a number), each a ScenarioError that names
+the field; a sample of it through the CLI: exit 2, no traceback, nothing written."""
+
+import json
+import math
+
+import pytest
+
+from conftest import run_cli
+from rigsim.errors import ScenarioError
+from rigsim.params import default_rig_dict
+from rigsim.scenario import (EmaImperfections, FeedbackSettings, GrnnSettings, SensorOptions, load_scenario)
+
+
+def _leaves(d: dict, prefix: str):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def _numeric_fields() -> list[str]:
+    fields = ["duration_s", "seed", "log_rate_Hz"]
+    fields += [k for k, v in _leaves(default_rig_dict(), "rig.") if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    for model, prefix in ((EmaImperfections, "imperfections.ema1."), (FeedbackSettings, "controllers.feedback."),
+                          (GrnnSettings, "controllers.grnn.")):
+        for name, info in model.model_fields.items():
+            if info.annotation in (float, int) or "float" in str(info.annotation) or "int" in str(info.annotation):
+                if "bool" not in str(info.annotation) and "list" not in str(info.annotation):
+                    fields.append(prefix + name)
+    return fields
+
+
+def _switches() -> list[str]:
+    out = [f"sensors.{n}" for n in SensorOptions.model_fields]
+    out += ["controllers.feedback.enabled", "controllers.grnn.enabled", "controllers.grnn.learning"]
+    return out
+
+
+NUMERIC = _numeric_fields()
+BAD_NUMBERS = ["nan", "inf", "-inf", '"0.05"', "true"]
+CASES = [(f, v) for f in NUMERIC for v in BAD_NUMBERS] + [(s, v) for s in _switches() for v in ('"yes"', "1", "nan")]
+
+
+def test_the_corpus_is_large():
+    assert len(NUMERIC) > 60 and len(CASES) >= 300
+
+
+@pytest.mark.parametrize("field, value", CASES, ids=[f"{f}={v}" for f, v in CASES])
+def test_a_bad_value_is_refused_naming_its_field(field, value):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("uncompensated", [f"{field}={value}"])
+    assert f"'{field}'" in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("field, value", [("imperfections.ema1.lvdt_offset_m", "nan"), ("duration_s", '"0.05"'),
+                                          ("sensors.noise", '"yes"'), ("seed", "true"),
+                                          ("rig.ema.motor.resistance_ohm", "inf")])
+def test_through_the_cli_exit_2_no_traceback_nothing_written(tmp_path, field, value):
+    res = run_cli("run", "uncompensated", "--set", f"{field}={value}", "--out", str(tmp_path / "run"))
+    assert res.returncode == 2, res.stderr
+    assert field in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "run").exists() and not list(tmp_path.glob(".run.partial-*"))
+
+
+def test_a_duration_shorter_than_one_rig_tick_is_refused():
+    from rigsim import Simulator
+
+    with pytest.raises(ScenarioError, match="duration_s"):
+        Simulator(load_scenario("uncompensated", ["duration_s=1e-5"]))
+
+
+def test_metrics_json_is_strict_json(tmp_path):
+    """A metric that cannot be computed (no force-sign change: no transition RMS) is null, not NaN."""
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--set", "rig.ema_count=1", "--no-figures",
+                  "--out", str(tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    text = (tmp_path / "run" / "metrics.json").read_text()
+    metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert all(v is None or not isinstance(v, float) or math.isfinite(v) for v in metrics.values())
