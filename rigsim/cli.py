@@ -6,6 +6,7 @@ Exit codes: 0 success, 2 bad input, 3 simulation diverged, 130 interrupted.
 from __future__ import annotations
 
 import datetime as _dt
+import re
 import sys
 import time
 from pathlib import Path
@@ -54,6 +55,10 @@ def _add_controller_path(paths) -> None:
         os.environ["PYTHONPATH"] = os.pathsep.join([p] + [x for x in [os.environ.get("PYTHONPATH")] if x])
 
 
+def _notice(message: str) -> None:
+    console.print(f"[yellow]note[/]: {message}", highlight=False)
+
+
 def _fail(exc: errors.RigsimError) -> None:
     typer.echo(f"error: {exc}", err=True)  # not wrapped: messages carry file names and fields
     raise typer.Exit(exc.exit_code)
@@ -81,12 +86,14 @@ def run_cmd(
     try:
         sc = load_scenario(scenario, set_ or [])
         if out is None:
-            out = Path("runs") / f"{sc.name}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+            # the scenario's name, made a safe folder name (it may hold '/', '..')
+            safe = re.sub(r"[^A-Za-z0-9_.-]", "_", sc.name).lstrip(".") or "run"
+            out = Path("runs") / f"{safe}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
         if sc.stages:
             lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save)
         else:
             sim = Simulator(sc)
-            tmp = runfolder.prepare(out, force)
+            tmp = runfolder.prepare(out, force, notify=_notice)
             sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name)
             with _progress(sc) as bar:
                 task = bar.add_task(sc.name, total=sc.duration_s)
@@ -156,7 +163,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
     from . import runfolder
     from .stages import run_stages
 
-    tmp = runfolder.prepare(out, force)
+    tmp = runfolder.prepare(out, force, notify=_notice)
 
     def sinks_for(i, name, sim):
         (tmp / name).mkdir(exist_ok=True)
@@ -301,7 +308,7 @@ def design_cmd(
         report = build_report(rig, settings)
         typer.echo(report.text())
         if out is not None:
-            tmp = runfolder.prepare(out, force)
+            tmp = runfolder.prepare(out, force, notify=_notice)
             (tmp / "design.txt").write_text(report.text() + "\n")
             write_figures(report, tmp)
             data = {"metrics": report.metrics(), "margins": report.margins.as_dict(), "delay_table": report.delay_table,

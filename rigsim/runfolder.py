@@ -54,16 +54,98 @@ def to_toml(obj: dict) -> str:
     return tomli_w.dumps(_clean(obj))
 
 
-def prepare(out: Path, force: bool) -> Path:
-    """Check the target and return the temporary folder to write into."""
+MARKER = ".rigsim-run"  # written into every folder rigsim makes: --force replaces only those
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _lock_path(out: Path) -> Path:
+    return out.parent / f".{out.name}.lock"
+
+
+def _lock(out: Path) -> None:
+    """Take ``out`` for this process (an exclusive lock file holding the PID); a live holder is an error,
+    a dead one's lock is taken over. The file appears with its PID in it (hard link of a written file),
+    so another process never reads an empty lock and takes it for a stale one."""
+    lock = _lock_path(out)
+    mine = out.parent / f".{out.name}.lock-{os.getpid()}"
+    mine.write_text(f"{os.getpid()}\n")
+    try:
+        for _ in range(2):
+            try:
+                os.link(mine, lock)
+                return
+            except FileExistsError:
+                try:
+                    pid = int(lock.read_text().strip())
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and pid != os.getpid() and _alive(pid):
+                    raise ScenarioError(f"--out {out}: another rigsim process ({pid}) is writing it now") from None
+                lock.unlink(missing_ok=True)  # stale: its process is gone
+        raise ScenarioError(f"--out {out}: cannot take its lock {lock}")
+    finally:
+        mine.unlink(missing_ok=True)
+
+
+def _unlock(out: Path) -> None:
+    lock = _lock_path(out)
+    try:
+        if int(lock.read_text().strip() or 0) == os.getpid():
+            lock.unlink()
+    except (OSError, ValueError):
+        pass
+
+
+def _clean_stale_partials(out: Path, notify) -> None:
+    """Partial folders of runs into ``out`` whose process died (SIGKILL, a crash): their log is kept
+    beside ``out`` (``rigsim inspect`` reads it up to its last flush), the rest removed."""
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        try:
+            pid = int(p.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid == os.getpid() or _alive(pid):
+            continue
+        kept = ""
+        if (p / "log.mcap").exists():
+            dest = out.parent / f"{out.name}.recovered-{pid}.mcap"
+            shutil.move(str(p / "log.mcap"), dest)
+            kept = f"; its log is kept as {dest} (rigsim inspect reads it)"
+        shutil.rmtree(p, ignore_errors=True)
+        notify(f"removed the partial folder {p} of a run that did not finish (process {pid} is gone){kept}")
+
+
+def prepare(out: Path, force: bool, notify=lambda msg: None) -> Path:
+    """Check the target, take it for this process, and return the temporary folder to write into."""
     out = Path(out)
-    if out.exists() and not force:
-        raise ScenarioError(f"--out {out}: exists already (use --force to overwrite)")
     out.parent.mkdir(parents=True, exist_ok=True)
+    _lock(out)
+    try:  # checked under the lock: a run that just finished into it has made it
+        if out.exists():
+            if not force:
+                raise ScenarioError(f"--out {out}: exists already (use --force to overwrite)")
+            if not out.is_dir() or not (out / MARKER).exists():
+                what = "a folder" if out.is_dir() else "a file"
+                raise ScenarioError(f"--out {out}: {what} rigsim did not make (no {MARKER} in it): --force "
+                                    "replaces only rigsim's run folders; not touched")
+    except ScenarioError:
+        _unlock(out)
+        raise
+    _clean_stale_partials(out, notify)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    (tmp / MARKER).write_text("a rigsim run folder: rigsim run --force may replace it\n")
     return tmp
 
 
@@ -86,13 +168,19 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
 def commit(tmp: Path, out: Path) -> Path:
     out = Path(out)
     if out.exists():
-        shutil.rmtree(out)
+        shutil.rmtree(out)  # a rigsim folder (prepare checked it)
     tmp.rename(out)
+    _unlock(out)
     return out
+
+
+def _out_of(tmp: Path) -> Path:
+    return tmp.parent / tmp.name[1:].rsplit(".partial-", 1)[0]
 
 
 def discard(tmp: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
+    _unlock(_out_of(tmp))
 
 
 def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:

@@ -164,7 +164,7 @@ class Stage(_Strict):
     previous stage ended with (the network re-adapts), with ``"scenario"`` from the scenario's own.
     """
 
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    name: str = Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")  # a folder name: no '..', no '/', not hidden
     set: dict[str, Any] = Field(default_factory=dict)
     weights: Literal["previous", "scenario"] = "previous"
 

@@ -80,3 +80,58 @@ def test_metrics_json_is_strict_json(tmp_path):
     text = (tmp_path / "run" / "metrics.json").read_text()
     metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
     assert all(v is None or not isinstance(v, float) or math.isfinite(v) for v in metrics.values())
+
+
+# ---------------------------------------------------------------- the file system
+
+def test_a_stage_name_that_is_not_a_folder_name_is_refused():
+    for bad in ("..", ".hidden", "a/b", ""):
+        with pytest.raises(ScenarioError, match="stages"):
+            load_scenario("learning_trajectory", [f'stages=[{{name="{bad}"}}]'])
+
+
+def test_force_replaces_only_a_folder_rigsim_made(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(mine))
+    assert res.returncode == 2 and "rigsim did not make" in res.stderr, res.stderr
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(a_file))
+    assert res.returncode == 2 and "a file rigsim did not make" in res.stderr and a_file.read_text() == "x"
+    run = tmp_path / "run"  # a rigsim folder is replaced
+    for _ in range(2):
+        res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(run))
+        assert res.returncode == 0, res.stderr
+    assert not list(tmp_path.glob(".run.*"))  # no partial folder, no lock left
+
+
+def test_two_runs_into_one_out_at_once_one_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--set", "duration_s=1.0", "--no-figures",
+           "--out", str(out)]
+    procs = [subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    codes = sorted(rc for rc, _ in results)
+    assert codes == [0, 2], results
+    assert any("exists already" in err or "is writing it now" in err for rc, err in results if rc == 2)
+    assert json.loads((out / "metrics.json").read_text())["status"] == "completed"
+    assert not list(tmp_path.glob(".run.*"))
+
+
+def test_a_dead_runs_partial_folder_is_cleaned_and_its_log_kept(tmp_path):
+    stale = tmp_path / ".run.partial-999999"  # a PID no process has here
+    stale.mkdir()
+    (stale / "log.mcap").write_bytes(b"\x89MCAP0\r\n")
+    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    assert "did not finish" in res.stderr and not stale.exists()
+    assert (tmp_path / "run.recovered-999999.mcap").read_bytes() == b"\x89MCAP0\r\n"
