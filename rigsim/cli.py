@@ -181,7 +181,15 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
     except BaseException:
         runfolder.discard(tmp)
         raise
-    return [_summary(r.scenario.name, r.metrics) for _, r in results]
+    lines = [_summary(r.scenario.name, r.metrics) for _, r in results]
+    if results and results[-1][1].status == "interrupted":
+        for line in lines:
+            typer.echo(line)
+        done = len(results)
+        console.print(f"[yellow]interrupted[/] in stage {done} of {len(sc.stages)} ({results[-1][0]}): run folder "
+                      f"{out} kept with the stages run so far, status 'interrupted' in metrics.json")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    return lines
 
 
 @app.command("sweep")

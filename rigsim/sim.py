@@ -428,17 +428,18 @@ class Simulator:
         progress_every = max(1, self.n_rig // 100)
         next_progress = 0
         status = "completed"
-        # Ctrl-C sets a flag the loop checks between spans, so that it never lands inside a block being
-        # written to the sinks (a second Ctrl-C interrupts at once)
+        # Ctrl-C (and SIGTERM, as a batch system or `kill` sends it) sets a flag the loop checks between
+        # spans, so that it never lands inside a block being written to the sinks (a second one
+        # interrupts at once)
         stop = [False]
 
-        def on_sigint(signum, frame):
+        def on_interrupt(signum, frame):
             if stop[0]:
                 raise KeyboardInterrupt
             stop[0] = True
 
-        old_handler = (signal.signal(signal.SIGINT, on_sigint)
-                       if threading.current_thread() is threading.main_thread() else None)
+        main = threading.current_thread() is threading.main_thread()
+        old_handlers = ({s: signal.signal(s, on_interrupt) for s in (signal.SIGINT, signal.SIGTERM)} if main else {})
         try:
             while not self.done:
                 if stop[0]:
@@ -457,8 +458,8 @@ class Simulator:
                 s.close("diverged", {"error": str(exc)})
             raise
         finally:
-            if old_handler is not None:
-                signal.signal(signal.SIGINT, old_handler)
+            for s, handler in old_handlers.items():
+                signal.signal(s, handler)
         self._emit(sinks)
         result = self.finish(status, progress)
         for s in sinks:

@@ -32,9 +32,13 @@ def run_stages(scenario: Scenario,
         if "grnn/final_weights_m" in r.arrays:
             weights = r.arrays["grnn/final_weights_m"].copy()
         results.append((st.name, r))
+        if r.status == "interrupted":  # the user stopped the run, not a stage: the later stages do not run
+            break
     return results
 
 
 def stage_metrics(results: list[tuple[str, RunResult]]) -> dict:
-    return {"stages": {name: r.metrics for name, r in results},
-            "status": "completed" if all(r.status == "completed" for _, r in results) else "failed"}
+    statuses = [r.status for _, r in results]
+    status = ("interrupted" if "interrupted" in statuses
+              else "completed" if all(s == "completed" for s in statuses) else "failed")
+    return {"stages": {name: r.metrics for name, r in results}, "status": status}

@@ -218,3 +218,38 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=10)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
+def test_sigterm_is_an_interrupt_the_log_finished(tmp_path):
+    """SIGTERM (a batch system's or kill's) ends the run as Ctrl-C does: the log finished, exit 130."""
+    out = tmp_path / "t"
+    proc = _start_run(out, 60.0)
+    _wait_for_log(tmp_path)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130, proc.stderr.read()
+    d = read_log(out / "log.mcap")
+    assert d["complete"] and d["metadata"]["run_status"]["status"] == "interrupted"
+
+
+@pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
+def test_ctrl_c_in_a_staged_run_stops_every_stage(tmp_path):
+    """Ctrl-C in the first stage of a staged scenario: no later stage runs on the half-trained network,
+    the folder holds what ran, status interrupted, exit 130."""
+    import json
+
+    out = tmp_path / "s"
+    proc = subprocess.Popen([sys.executable, "-m", "rigsim.cli", "run", "learning_trajectory", "--out", str(out),
+                             "--no-figures"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not list(tmp_path.glob(".*partial*/learn/log.mcap")) or \
+            list(tmp_path.glob(".*partial*/learn/log.mcap"))[0].stat().st_size < 200_000:
+        assert time.time() - t0 < 120 and proc.poll() is None
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    assert proc.returncode == 130, proc.stderr.read()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "interrupted" and list(m["stages"]) == ["learn"]
+    assert not (out / "playback").exists()
