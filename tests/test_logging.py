@@ -138,12 +138,14 @@ def test_a_killed_run_keeps_its_log_up_to_the_last_flush(tmp_path, cli):
     assert res.returncode == 0 and "INCOMPLETE" in res.stdout
 
 
-@pytest.mark.skipif(os.name != "posix", reason="SIGINT to a child process")
-def test_ctrl_c_finishes_the_log_and_marks_the_run_interrupted(tmp_path):
+@pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl_c", "sigterm"])
+def test_ctrl_c_finishes_the_log_and_marks_the_run_interrupted(tmp_path, sig):
+    """Ctrl-C, and SIGTERM (a batch system's or kill's) the same way: the log finished, exit 130."""
     out = tmp_path / "i"
     proc = _start_run(out, 60.0)
     _wait_for_log(tmp_path)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     proc.wait(timeout=60)
     assert proc.returncode == 130
     d = read_log(out / "log.mcap")
@@ -218,19 +220,6 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=10)
-
-
-@pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
-def test_sigterm_is_an_interrupt_the_log_finished(tmp_path):
-    """SIGTERM (a batch system's or kill's) ends the run as Ctrl-C does: the log finished, exit 130."""
-    out = tmp_path / "t"
-    proc = _start_run(out, 60.0)
-    _wait_for_log(tmp_path)
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=60)
-    assert proc.returncode == 130, proc.stderr.read()
-    d = read_log(out / "log.mcap")
-    assert d["complete"] and d["metadata"]["run_status"]["status"] == "interrupted"
 
 
 @pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
