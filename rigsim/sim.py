@@ -109,10 +109,19 @@ class _Loop:
     rngs: tuple
     noise: tuple = ()
     span: object = None
+    bad_qacc: object = None  # MuJoCo's warning counter of a reset after a bad acceleration
 
     @property
     def state(self):
         return self.rig[1][0]
+
+    def counter(self, field: str) -> int:
+        """A field of the loop state, read fast (a plain field view, not a recarray record: Python reads
+        these every span)."""
+        return int(self._plain_state[field][0])
+
+    def __post_init__(self):
+        self._plain_state = np.asarray(self.rig[1])
 
 
 class Simulator:
@@ -288,6 +297,7 @@ class Simulator:
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
         if all(c.compiled for c in ctl):
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
+        loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         return loop
 
     def _noise_for(self, loop: _Loop, rk: int) -> None:
@@ -367,7 +377,7 @@ class Simulator:
 
     @property
     def done(self) -> bool:
-        return self._loop is not None and (self._tick >= self.n_rig or bool(self._loop.state.diverged))
+        return self._loop is not None and (self._tick >= self.n_rig or bool(self._loop.counter("diverged")))
 
     def advance(self, n_ticks: int = 1, correction_m=None) -> dict:
         """Run ``n_ticks`` rig ticks with the external per-EMA position-reference correction
@@ -385,23 +395,23 @@ class Simulator:
         """``n_ticks`` rig ticks (fewer at the end of the run); each span measures its ticks itself."""
         loop = self._loop
         end = min(self.n_rig, self._tick + int(n_ticks))
-        while self._tick < end and not loop.state.diverged:
+        while self._tick < end and not loop.counter("diverged"):
             self._noise_for(loop, self._tick)
             rk1 = min(end, loop.noise[2] + NOISE_BLOCK_RIG_TICKS)
             self._tick = self._span(loop, self._tick, rk1)
             self._check(loop)
 
     def _check(self, loop: _Loop) -> None:
-        st = loop.state
-        if st.diverged:
+        if loop.counter("diverged"):
+            st = loop.state
             code, e = int(st.diverged), int(st.diverged_ema)
             state = core.DIVERGED_STATES[code]
             state = f"{self.ema_names[e]}/{state}" if e >= 0 else state
             bound = None if math.isnan(st.divergence_bound) else float(st.divergence_bound)
             raise DivergenceError(int(st.step) * self.dt, state, float(st.divergence_value), bound)
-        bad = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        bad = loop.bad_qacc
         if bad.number:  # MuJoCo reset the state after a non-finite or huge acceleration
-            raise DivergenceError(int(st.step) * self.dt, f"qacc of degree of freedom {bad.lastinfo} "
+            raise DivergenceError(loop.counter("step") * self.dt, f"qacc of degree of freedom {bad.lastinfo} "
                                   "(MuJoCo reset the simulation)", math.inf)
 
     # ------------------------------------------------------------------ a whole run
@@ -446,9 +456,9 @@ class Simulator:
                     raise KeyboardInterrupt
                 self._run_ticks(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
                 if progress is not None and self._tick >= next_progress:
-                    progress(int(loop.state.step) * self.dt, time.perf_counter() - self._t_wall0)
+                    progress(loop.counter("step") * self.dt, time.perf_counter() - self._t_wall0)
                     next_progress = self._tick + progress_every
-                if sinks and int(loop.state.row) - self._flushed[0] >= flush_rows:
+                if sinks and loop.counter("row") - self._flushed[0] >= flush_rows:
                     self._emit(sinks)
         except KeyboardInterrupt:
             status = "interrupted"  # finish the record cleanly; the caller reports the interruption
@@ -488,7 +498,7 @@ class Simulator:
         if not sinks:
             return
         loop = self._loop
-        r0, r1 = self._flushed[0], int(loop.state.row)
+        r0, r1 = self._flushed[0], loop.counter("row")
         if r1 > r0:
             M = self._matrix(r0, r1)
             block = {name: M[:, k] for k, name in enumerate(self.signal_names)}
@@ -515,7 +525,7 @@ class Simulator:
     def finish(self, status: str = "completed", progress: Callable | None = None) -> RunResult:
         """The result of what has run so far (signals, metrics, the controllers' analysis)."""
         loop = self._loop
-        signals = {k: np.ascontiguousarray(v) for k, v in self._rows(0, int(loop.state.row)).items()}
+        signals = {k: np.ascontiguousarray(v) for k, v in self._rows(0, loop.counter("row")).items()}
         wall = time.perf_counter() - self._t_wall0
         if progress is not None:
             progress(self.n_steps * self.dt, wall)
