@@ -100,9 +100,18 @@ class ForceFightPI(CompiledController):
     correction_m = property(lambda self: float(self.state[0].correction_m))
 
     def analyse(self, result) -> tuple[dict, dict]:
+        """The design figures and margins (:func:`validation.feedback_analysis`), and how hard the
+        correction limit was used: its largest |Δx*| as a fraction of the limit and the fraction of the
+        log samples at the limit (coordinate 1)."""
         from .validation import feedback_analysis
 
-        return feedback_analysis(result, self.settings)
+        metrics, data = feedback_analysis(result, self.settings)
+        u = np.abs(result.signals.get(f"{self.name}/correction_m", np.zeros(0)))
+        limit = float(self.params[0].limit_m)
+        if u.size:
+            metrics["feedback_correction_max_of_limit"] = float(u.max() / limit)
+            metrics["feedback_correction_at_limit_fraction"] = float(np.mean(u >= limit * (1.0 - 1e-9)))
+        return metrics, data
 
     def figures(self, result, data, folder):
         from rigsim.figures import feedback as feedback_figure

@@ -20,6 +20,21 @@ from .scenario import Scenario
 TRANSITION_FORCE_N = 1500.0
 
 
+def transition_mask(mean_force_N: np.ndarray, band_N: float = TRANSITION_FORCE_N) -> np.ndarray:
+    """The samples of the force-sign changes: runs of |F| < band that the force enters from one side of
+    the band and leaves to the other (compression to tension or back). The start of a run, where the
+    force rises from zero, and a dwell near zero that returns to the same side are not transitions."""
+    f = np.asarray(mean_force_N, float)
+    inside = np.abs(f) < band_N
+    edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]  # runs [start, end)
+    mask = np.zeros(len(f), bool)
+    for k, j in zip(starts, ends):
+        if k > 0 and j < len(f) and np.sign(f[k - 1]) != np.sign(f[j]):
+            mask[k:j] = True
+    return mask
+
+
 def rms(x: np.ndarray) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
@@ -54,7 +69,8 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         "force_fight_mean_N": float(np.mean(ff)) if ff.size else float("nan"),
         "force_fight_measured_rms_N": rms(ffm),
         "force_fight_rms_last10pct_N": rms(ff[signals["time_s"] >= 0.9 * duration]),
-        "force_fight_rms_transitions_N": rms(ff[np.abs(total / n) < TRANSITION_FORCE_N]),
+        # NaN (null in metrics.json) when the run has no force-sign change
+        "force_fight_rms_transitions_N": rms(ff[transition_mask(total / n)]),
         "true_mismatch_rms_m": rms(dx),
         "true_mismatch_max_abs_m": float(np.max(np.abs(dx))) if dx.size else float("nan"),
         "seed": scenario.seed,

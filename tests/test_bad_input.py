@@ -135,3 +135,18 @@ def test_a_dead_runs_partial_folder_is_cleaned_and_its_log_kept(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "did not finish" in res.stderr and not stale.exists()
     assert (tmp_path / "run.recovered-999999.mcap").read_bytes() == b"\x89MCAP0\r\n"
+
+
+def test_transitions_are_force_sign_changes_not_the_start():
+    """force_fight_rms_transitions_N takes the samples of real force-sign changes only: not the start of a
+    run (force rising from zero) nor a dip toward zero that returns; none is NaN (null in metrics.json)."""
+    import numpy as np
+
+    from rigsim.metrics import transition_mask
+
+    f = np.concatenate([np.linspace(0, 3000, 10), np.linspace(3000, -3000, 13), np.full(5, -3000.0),
+                        np.linspace(-3000, -1000, 5), np.linspace(-1000, -3000, 5)])
+    np.testing.assert_array_equal(np.nonzero(transition_mask(f))[0], [14, 15, 16, 17, 18])
+    from rigsim import run
+
+    assert math.isnan(run(load_scenario("chirp", ["duration_s=2"])).metrics["force_fight_rms_transitions_N"])

@@ -233,3 +233,14 @@ def test_step_state_peaks_equal_python_controls_step_response(n_steps):
     ref = np.abs(np.asarray(resp.states).reshape(G.nstates, -1)).max(axis=1)
     got = step_state_peaks(np.asarray(G.A), np.asarray(G.B)[:, 0] * 1e-5, t_end, n_steps)
     np.testing.assert_allclose(got, ref, rtol=1e-10)
+
+
+def test_runs_report_how_hard_the_correction_limit_was_used():
+    """A 1 µm correction limit against a 15 µm LVDT offset: the PI sits at its limit most of the run."""
+    tight = run(load_scenario("imperfections", ["duration_s=0.5", "controllers.feedback.enabled=true",
+                                                "controllers.feedback.correction_limit_m=1e-6"]))
+    assert tight.metrics["feedback_correction_max_of_limit"] == pytest.approx(1.0)
+    assert tight.metrics["feedback_correction_at_limit_fraction"] > 0.5
+    free = run(load_scenario("imperfections", ["duration_s=0.5", "controllers.feedback.enabled=true"]))
+    assert free.metrics["feedback_correction_at_limit_fraction"] == 0.0
+    assert 0.0 < free.metrics["feedback_correction_max_of_limit"] < 1.0

@@ -87,7 +87,8 @@ def test_determinism_same_seed_same_metrics():
     a, b = run(sc), run(sc)
     for key, value in a.metrics.items():
         if key not in ("wall_time_s", "real_time_factor"):
-            assert value == b.metrics[key], key
+            both_nan = isinstance(value, float) and math.isnan(value) and math.isnan(b.metrics[key])
+            assert value == b.metrics[key] or both_nan, key  # NaN: not computed (no force-sign change)
     c = run(load_scenario("uncompensated", ["duration_s=0.3", "seed=2"]))
     assert c.metrics["force_fight_rms_N"] != a.metrics["force_fight_rms_N"]  # the seed drives the noise
 
