@@ -12,17 +12,32 @@ from __future__ import annotations
 from .interface import Controller, RigContext, check_controller, load_object
 
 
-def scenario_controllers(ctx: RigContext) -> list[Controller]:
-    sc = ctx.scenario.controllers
-    out: list[Controller] = []
+def _builtin(scenario) -> list[tuple]:
+    """(class, settings) of the built-in controllers the scenario enables, in loop order."""
+    sc = scenario.controllers
+    out = []
     if sc.feedback.enabled:
         from .force_fight_pi import ForceFightPI
 
-        out.append(ForceFightPI.from_settings(ctx, sc.feedback))
+        out.append((ForceFightPI, sc.feedback))
     if sc.grnn.enabled:
         from .feedforward import GrnnFeedforward
 
-        out.append(GrnnFeedforward.from_settings(ctx, sc.grnn))
+        out.append((GrnnFeedforward, sc.grnn))
+    return out
+
+
+def scenario_kernels(scenario) -> tuple | None:
+    """The controllers' kernels the scenario's loop compiles, without building the controllers (for the
+    compile notice); None with user controllers (unknown before they are built)."""
+    if scenario.controllers.custom:
+        return None
+    return tuple(tuple(cls.kernels) for cls, _ in _builtin(scenario))
+
+
+def scenario_controllers(ctx: RigContext) -> list[Controller]:
+    sc = ctx.scenario.controllers
+    out: list[Controller] = [cls.from_settings(ctx, settings) for cls, settings in _builtin(ctx.scenario)]
     for k, entry in enumerate(sc.custom):
         where = f"controllers.custom[{k}].object"
         factory = load_object(entry.object, where)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import json
+from collections import namedtuple
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -138,6 +139,10 @@ FF_STATE = Record("GRNN feedforward state (per force-fight coordinate)", {
     "correction_m": "Δx*_GRNN = -NN",
 }, integers=("hist_index",))
 WEIGHTS_LOG = Record("GRNN weights log state", {"n": "weight samples written"}, integers=("n",))
+# the feedforward's arrays, by name (the compiled kernels take them as one ``data``)
+GrnnNet = namedtuple("GrnnNet", "input_codes ranges exponents grid inv_2sigma2 scratch q")
+GrnnObserver = namedtuple("GrnnObserver", "Phi Gamma L M work hist_u a_now hist_a")
+GrnnData = namedtuple("GrnnData", "params state net observer theta theta0 S weights_time_s weights_m weights_log")
 # the network's possible inputs, as the loop computes them from the rig computer's inputs
 GRNN_INPUTS = ("force", "stroke", "speed")
 GRNN_FORCE, GRNN_STROKE, GRNN_SPEED = range(3)
@@ -219,11 +224,9 @@ def network_inputs_into(q, inputs_code, p, ema_inputs):
 @inline_kernel
 def grnn_correct(data, inputs, ema_inputs, u, c):
     """u_j += -NN_j(F, x, ...) in every force-fight coordinate j."""
-    p, st, net, obs, theta = data[0][0], data[1], data[2], data[3], data[4]
-    inputs_code, ranges, exponents, grid, inv2s2, scratch, q = net
-    a_now = obs[6]
-    network_inputs_into(q, inputs_code, p, ema_inputs)
-    activations_into(q, ranges, exponents, grid, inv2s2[0], scratch, a_now)
+    p, st, net, theta, a_now = data.params[0], data.state, data.net, data.theta, data.observer.a_now
+    network_inputs_into(net.q, net.input_codes, p, ema_inputs)
+    activations_into(net.q, net.ranges, net.exponents, net.grid, net.inv_2sigma2[0], net.scratch, a_now)
     for j in range(theta.shape[0]):
         est = ff_estimate(theta[j], a_now)
         st[j].estimate_m = est
@@ -234,15 +237,14 @@ def grnn_correct(data, inputs, ema_inputs, u, c):
 @inline_kernel
 def grnn_update(data, inputs, ema_inputs, u, c):
     """Observer and gradient step of every coordinate with the applied totals; the weights log."""
-    p, st, obs, theta, theta0, S = data[0][0], data[1], data[3], data[4], data[5], data[6]
-    w_t, w_buf, w_st = data[7], data[8], data[9][0]
-    Phi, Gamma, L, M, work, hist_u, a_now, hist_a = obs
+    p, st, obs, theta, theta0, S = data.params[0], data.state, data.observer, data.theta, data.theta0, data.S
+    w_t, w_buf, w_st = data.weights_time_s, data.weights_m, data.weights_log[0]
     for j in range(theta.shape[0]):
         applied = 0.0
         for i in range(S.shape[1]):
             applied += S[j, i] * c[i]
-        ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, theta[j], theta0[j], M[j], work, Phi, Gamma, L, hist_u[j], hist_a, a_now,
-                 st[j], p)
+        ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, theta[j], theta0[j], obs.M[j], obs.work,
+                 obs.Phi, obs.Gamma, obs.L, obs.hist_u[j], obs.hist_a, obs.a_now, st[j], p)
     if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
         w_t[w_st.n] = inputs.time_s
         w_buf[w_st.n] = theta
@@ -251,7 +253,7 @@ def grnn_update(data, inputs, ema_inputs, u, c):
 
 @inline_kernel
 def grnn_log(data, row):
-    st = data[1][0]
+    st = data.state[0]
     row.correction_m = st.correction_m
     row.identified_mismatch_m = st.estimate_m
     row.observer_error_N = st.error_N
@@ -294,15 +296,17 @@ class GrnnFeedforward(CompiledController):
             inv_n_ema=1.0 / n_ema, ratio_m_per_rad=ratio_m_per_rad, weights_div=w_div)
         self.state = FF_STATE.zeros(n_c)
         codes = np.array([GRNN_INPUTS.index(i.name) for i in settings.inputs], np.int64)
-        net_arrays = (codes, net.ranges, net.exponents, net.grid, np.array([net.inv_2sigma2]), net.scratch,
-                      np.zeros(len(codes)))
-        # observer state x̂ (column 0) and the filtered activations' states (columns 1..N) advance with Φ
-        observer = (em.Phi, em.Gamma, em.L, np.zeros((n_c, nx, 1 + N)), np.zeros((nx, 1 + N)),
-                    np.zeros((n_c, latency_ticks + 1)), np.zeros(N), np.zeros((latency_ticks + 1, N)))
+        net_arrays = GrnnNet(input_codes=codes, ranges=net.ranges, exponents=net.exponents, grid=net.grid,
+                             inv_2sigma2=np.array([net.inv_2sigma2]), scratch=net.scratch, q=np.zeros(len(codes)))
+        # observer state x̂ (column 0 of M) and the filtered activations' states (columns 1..N) advance with Φ
+        observer = GrnnObserver(Phi=em.Phi, Gamma=em.Gamma, L=em.L, M=np.zeros((n_c, nx, 1 + N)),
+                                work=np.zeros((nx, 1 + N)), hist_u=np.zeros((n_c, latency_ticks + 1)), a_now=np.zeros(N),
+                                hist_a=np.zeros((latency_ticks + 1, N)))
         self.weights_time_s, self.weights_m = np.zeros(n_w), np.zeros((n_w, n_c, N))
         self.weights_log = WEIGHTS_LOG.zeros()
-        self.data = (self.params, self.state, net_arrays, observer, theta, theta.copy(),
-                     np.ascontiguousarray(S, float), self.weights_time_s, self.weights_m, self.weights_log)
+        self.data = GrnnData(params=self.params, state=self.state, net=net_arrays, observer=observer, theta=theta,
+                             theta0=theta.copy(), S=np.ascontiguousarray(S, float), weights_time_s=self.weights_time_s,
+                             weights_m=self.weights_m, weights_log=self.weights_log)
 
     @classmethod
     def from_settings(cls, ctx, settings: GrnnSettings) -> "GrnnFeedforward":

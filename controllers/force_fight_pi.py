@@ -16,9 +16,11 @@ Signals: ``feedback/correction_m`` (u_1), ``feedback/integral_N_s`` (∫e_1).
 
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 
-from rigsim.jit import inline_kernel, kernel
+from rigsim.jit import inline_kernel
 from rigsim.pi import clamped_pi_step
 from rigsim.records import Record
 from rigsim.rig_computer import measured_coordinate_N
@@ -29,6 +31,7 @@ from .interface import CompiledController, RigContext
 PI_PARAMETERS = Record("force-fight PI parameters", {
     "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit (the integrator clamps there)",
 })
+PiData = namedtuple("PiData", "params state S")  # the kernels' ``data``
 PI_STATE = Record("force-fight PI state", {
     "integral_N_s": "∫e: the integral of the force-fight error", "correction_m": "u: the last correction",
 })
@@ -37,7 +40,7 @@ PI_STATE = Record("force-fight PI state", {
 @inline_kernel
 def pi_correct(data, inputs, ema_inputs, u, c):
     """u_j += PI(z*_j − z_j) in every force-fight coordinate."""
-    p, st, S = data[0][0], data[1], data[2]
+    p, st, S = data.params[0], data.state, data.S
     for j in range(S.shape[0]):
         z = measured_coordinate_N(S, j, ema_inputs)
         ref = inputs.force_fight_ref_N if j == 0 else 0.0
@@ -54,13 +57,14 @@ def pi_update(data, inputs, ema_inputs, u, c):
 
 @inline_kernel
 def pi_log(data, row):
-    st = data[1]
+    st = data.state
     row.correction_m = st[0].correction_m
     row.integral_N_s = st[0].integral_N_s
 
 
 class ForceFightPI(CompiledController):
-    """The runtime PI on the compiled-controller protocol; ``data`` = (parameters, state per coordinate, S)."""
+    """The runtime PI on the compiled-controller protocol; ``data`` = :data:`PiData` (parameters, state per
+    coordinate, S)."""
 
     name = "feedback"
     signals = (Signal("correction_m", "m", "Δx* of the PI feedback (coordinate 1)", "feedback"),
@@ -73,7 +77,7 @@ class ForceFightPI(CompiledController):
         self.params = PI_PARAMETERS.pack(kp_m_per_N=kp_m_per_N, ki_m_per_N_s=ki_m_per_N_s, period_s=period_s,
                                          limit_m=limit_m)
         self.state = PI_STATE.zeros(S.shape[0])
-        self.data = (self.params, self.state, S)
+        self.data = PiData(params=self.params, state=self.state, S=S)
         self.settings = settings
 
     @classmethod

@@ -36,7 +36,7 @@ a factory called as ``object(context, settings)`` that returns a :class:`Control
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -164,20 +164,3 @@ def check_controller(ctl, field_name: str) -> Controller:
             if not callable(getattr(ctl, m, None)):
                 raise ScenarioError(f"{field_name}: the controller has no method {m}()")
     return ctl
-
-
-@dataclass
-class ControllerSet:
-    """The controllers of a run, in loop order, with their log buffers."""
-
-    controllers: list[Controller] = field(default_factory=list)
-
-    @property
-    def all_compiled(self) -> bool:
-        return all(c.compiled for c in self.controllers)
-
-    def check_names(self) -> None:
-        names = [c.name for c in self.controllers]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ScenarioError(f"controllers: two controllers named {sorted(dup)} (their signals would clash)")

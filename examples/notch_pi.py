@@ -27,6 +27,7 @@ Scenario::
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -47,6 +48,7 @@ NOTCH_PI_STATE = Record("notch PI state (per force-fight coordinate)", {
     "s1_N": "biquad state 1", "s2_N": "biquad state 2", "filtered_N": "N·z: the notched force fight",
     "integral_N_s": "∫e", "correction_m": "u",
 })
+NotchData = namedtuple("NotchData", "params state S")  # the kernels' ``data``
 SIGNALS = (Signal("correction_m", "m", "Δx* of the notch PI (coordinate 1)", "notch_pi"),
            Signal("filtered_force_fight_N", "N", "the notched force fight N·z_1 the PI acts on", "notch_pi"))
 
@@ -80,7 +82,7 @@ def notch_pi_tick(p, st, z_N, ref_N):
 
 @kernel
 def notch_pi_correct(data, inputs, ema_inputs, u, c):
-    p, st, S = data[0][0], data[1], data[2]
+    p, st, S = data.params[0], data.state, data.S
     for j in range(S.shape[0]):
         z = measured_coordinate_N(S, j, ema_inputs)
         u[j] += notch_pi_tick(p, st[j], z, inputs.force_fight_ref_N if j == 0 else 0.0)
@@ -93,8 +95,8 @@ def notch_pi_update(data, inputs, ema_inputs, u, c):
 
 @kernel
 def notch_pi_log(data, row):
-    row.correction_m = data[1][0].correction_m
-    row.filtered_force_fight_N = data[1][0].filtered_N
+    row.correction_m = data.state[0].correction_m
+    row.filtered_force_fight_N = data.state[0].filtered_N
 
 
 def _records(ctx: RigContext, settings: dict):
@@ -107,7 +109,7 @@ def _records(ctx: RigContext, settings: dict):
         limit_m=float(settings.get("correction_limit_m", fb.correction_limit_m)),
         **notch_coefficients(float(settings.get("notch_frequency_Hz", 150.0)),
                              float(settings.get("notch_quality", 2.0)), ctx.rig_period_s))
-    return params, NOTCH_PI_STATE.zeros(ctx.n_coordinates), np.ascontiguousarray(ctx.S)
+    return NotchData(params=params, state=NOTCH_PI_STATE.zeros(ctx.n_coordinates), S=np.ascontiguousarray(ctx.S))
 
 
 class NotchPI(CompiledController):
@@ -124,7 +126,8 @@ class PythonNotchPI(PythonController):
     signals = SIGNALS
 
     def __init__(self, ctx: RigContext, settings: dict):
-        self.params, self.state, self.S = _records(ctx, settings)
+        d = _records(ctx, settings)
+        self.params, self.state, self.S = d.params, d.state, d.S
 
     def correct(self, inputs, ema_inputs, u, c) -> None:
         for j in range(self.S.shape[0]):

@@ -16,24 +16,17 @@ bindings own (``MjModel._address``, ``MjData._address``): the loop reads and wri
 the bindings' array views it is given. All loop state lives in records, so a call resumes where the
 last one stopped. The blocks' arithmetic is in their own modules; this module only sequences them.
 
-The kernels take a few tuples (built once by :mod:`rigsim.sim`):
-
-- ``mj``: (mj_step, model address, data address);
-- ``views``: MuJoCo's (qpos, qvel, ctrl, qfrc_applied, ten_length, ten_velocity, actuator_moment);
-- ``rig``: (:data:`RIG_PARAMETERS`, :data:`RIG_STATE`, S, D (force-fight coordinates), position
-  references (EMA × tick), :data:`RIG_REFERENCES` (per tick));
-- ``emas``: per-EMA records (:data:`EMA_IDS`, sensors, sensor state, latency ring (EMA × ticks),
-  drivetrain, PMSM, PMSM state, cascade, cascade state, :data:`EMA_PLANT`);
-- ``loads``: (load parameters, load state) per cylinder;
-- ``noise``: (rig-tick noise (tick, sensor, EMA), ECU-tick noise, first tick of the block);
-- ``log``: (rig log rows, EMA log rows (row, EMA));
-- ``io``: (:data:`~rigsim.rig_computer.RIG_INPUTS`, :data:`~rigsim.rig_computer.EMA_INPUTS`, u, c):
-  what the controllers read and write.
+The kernels take a few named tuples (built once by :mod:`rigsim.sim`; fields by name, :data:`Mj` ...
+:data:`Io` below): MuJoCo's ``mj_step`` and addresses, its array views, the rig-wide records
+(:data:`RIG_PARAMETERS`, :data:`RIG_STATE`, the force-fight coordinates S and D, the references), each
+block's per-EMA records, the load cylinders' records, the pre-drawn noise, the log records, and the
+rig computer's inputs with the corrections (``u``, ``c``, the stepping API's ``external``).
 """
 
 from __future__ import annotations
 
 import ctypes
+from collections import namedtuple
 from functools import lru_cache
 from pathlib import Path
 
@@ -42,7 +35,7 @@ import numpy as np
 
 from .cascade import ecu_tick, position_tick
 from .drivetrain import lead_error_m, link_force_N
-from .jit import inline_kernel, kernel
+from .jit import inline_kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
 from .motor import pmsm_step
 from .records import Record
@@ -50,6 +43,16 @@ from .sensors import (NOISE_CURRENT, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, l
                       load_cell_sample_N, lvdt_reading_m, measured_position_m)
 
 CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides the noise blocks
+
+# the groups of arrays the kernels take, by name (numba compiles a named field to a fixed slot)
+Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
+Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment")  # MuJoCo's
+Rig = namedtuple("Rig", "params state S D position_refs references")
+Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_state cascade cascade_state plant")
+Loads = namedtuple("Loads", "params state")
+Noise = namedtuple("Noise", "rig ecu first_tick")  # (tick, sensor, EMA) blocks and the block's first rig tick
+Log = namedtuple("Log", "rig emas")  # the rig-wide and the per-EMA log rows
+Io = namedtuple("Io", "rig_inputs ema_inputs u c external")  # what the controllers read and write
 
 RIG_PARAMETERS = Record("rig loop parameters", {
     "physics_step_s": "dt: MuJoCo's step", "rig_period_s": "T_rig: the rig computer's period",
@@ -100,11 +103,11 @@ def mj_step_c():
 @inline_kernel
 def measure_tick(rk, views, rig, emas, noise, io):
     """Sensors in at rig tick ``rk``: fills the rig computer's inputs ``io`` (once per tick)."""
-    qpos, qvel = views[0], views[1]
-    rig_p, st, pos_refs, refs = rig[0][0], rig[1][0], rig[4], rig[5]
-    ids, sens_p, sens_st, lat_buf, mot_st = emas[0], emas[1], emas[2], emas[3], emas[6]
-    rig_noise, noise_rk0 = noise[0], noise[2]
-    rig_in, ema_in = io[0][0], io[1]
+    qpos, qvel = views.qpos, views.qvel
+    rig_p, st, pos_refs, refs = rig.params[0], rig.state[0], rig.position_refs, rig.references
+    ids, sens_p, sens_st, lat_buf, mot_st = emas.ids, emas.sensors, emas.sensor_state, emas.latency, emas.pmsm_state
+    rig_noise, noise_rk0 = noise.rig, noise.first_tick
+    rig_in, ema_in = io.rig_inputs[0], io.ema_inputs
     if st.measured_tick == rk:
         return
     b = rk - noise_rk0
@@ -131,7 +134,7 @@ def measure_tick(rk, views, rig, emas, noise, io):
 @inline_kernel
 def start_corrections(io):
     """Before the controllers: u = 0, c = the stepping API's external correction."""
-    u, c, external = io[2], io[3], io[4]
+    u, c, external = io.u, io.c, io.external
     for j in range(u.shape[0]):
         u[j] = 0.0
     for i in range(c.shape[0]):
@@ -141,9 +144,9 @@ def start_corrections(io):
 @inline_kernel
 def command_positions(rig, emas, io):
     """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop."""
-    D = rig[3]
-    casc_p, casc_st, plant = emas[7], emas[8], emas[9]
-    ema_in, u, c = io[1], io[2], io[3]
+    D = rig.D
+    casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
+    ema_in, u, c = io.ema_inputs, io.u, io.c
     for i in range(ema_in.shape[0]):
         x = ema_in[i].position_ref_m
         for j in range(u.shape[0]):
@@ -157,13 +160,14 @@ def command_positions(rig, emas, io):
 def physics_step(rk, j, mj, views, rig, emas, noise):
     """One physics step of rig tick ``rk`` (sub-step ``j``): ECU tick when due, PMSM, lead error, mj_step,
     link forces and load-cell filters."""
-    qpos, qvel, ctrl, qfrc, ten_len, ten_vel = views[0], views[1], views[2], views[3], views[4], views[5]
-    rig_p = rig[0][0]
-    ids, sens_p, sens_st, drive_p, mot_p, mot_st, casc_p, casc_st, plant = (
-        emas[0], emas[1], emas[2], emas[4], emas[5], emas[6], emas[7], emas[8], emas[9])
-    ecu_noise = noise[1]
+    qpos, qvel, ctrl, qfrc = views.qpos, views.qvel, views.ctrl, views.qfrc_applied
+    ten_len, ten_vel = views.ten_length, views.ten_velocity
+    rig_p = rig.params[0]
+    ids, sens_p, sens_st, drive_p, plant = emas.ids, emas.sensors, emas.sensor_state, emas.drivetrain, emas.plant
+    mot_p, mot_st, casc_p, casc_st = emas.pmsm, emas.pmsm_state, emas.cascade, emas.cascade_state
+    ecu_noise = noise.ecu
     ecu_due = j % rig_p.ecu_div == 0
-    e = (rk - noise[2]) * rig_p.ecu_per_rig + j // rig_p.ecu_div
+    e = (rk - noise.first_tick) * rig_p.ecu_per_rig + j // rig_p.ecu_div
     lead_on = rig_p.lead_error_on
     for i in range(ids.shape[0]):
         ema, pl, cs, ms = ids[i], plant[i], casc_st[i], mot_st[i]
@@ -181,7 +185,7 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
                                                            d.lead_wavenumber_rad_per_m)
             qfrc[ema.rod_dof] = g
             qfrc[ema.motor_dof] = -d.ratio_m_per_rad * g
-    mj[0](mj[1], mj[2])
+    mj.step(mj.model, mj.data)
     for i in range(ids.shape[0]):
         d, t = drive_p[i], ids[i].link_tendon
         f = link_force_N(ten_len[t], ten_vel[t], d.link_stiffness_N_per_m, d.link_damping_N_s_per_m,
@@ -193,18 +197,18 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
 @inline_kernel
 def log_row(views, rig, emas, loads, log, io):
     """One row of the log records, from the state after the physics step."""
-    qpos, act_moment = views[0], views[6]
-    rig_p, st, S = rig[0][0], rig[1][0], rig[2]
-    ids, mot_st, casc_st, plant = emas[0], emas[6], emas[8], emas[9]
-    rig_in, ema_in = io[0][0], io[1]
-    r = log[0][st.row]
+    qpos, act_moment = views.qpos, views.actuator_moment
+    rig_p, st, S = rig.params[0], rig.state[0], rig.S
+    ids, mot_st, casc_st, plant = emas.ids, emas.pmsm_state, emas.cascade_state, emas.plant
+    rig_in, ema_in = io.rig_inputs[0], io.ema_inputs
+    r = log.rig[st.row]
     r.time_s = st.step * rig_p.physics_step_s
     r.surface_deflection_rad = qpos[rig_p.hinge_qpos]
     r.surface_hinge_moment_ref_N_m = rig_in.hinge_moment_ref_N_m
-    r.surface_hinge_moment_N_m = applied_hinge_moment_N_m(loads[0], loads[1], act_moment)
+    r.surface_hinge_moment_N_m = applied_hinge_moment_N_m(loads.params, loads.state, act_moment)
     true_ff = measured_ff = 0.0
     for i in range(ids.shape[0]):
-        e = log[1][st.row, i]
+        e = log.emas[st.row, i]
         e.position_ref_m = plant[i].position_cmd_m
         e.rod_position_m = qpos[ids[i].rod_qpos]
         e.lvdt_position_m = ema_in[i].lvdt_position_m
@@ -219,7 +223,7 @@ def log_row(views, rig, emas, loads, log, io):
         e.motor_torque_N_m = plant[i].torque_N_m
         e.force_N = plant[i].force_N
         e.load_cell_force_N = ema_in[i].load_cell_force_N
-        e.load_cell_sampled_N = emas[2][i].load_cell_sampled_N
+        e.load_cell_sampled_N = emas.sensor_state[i].load_cell_sampled_N
         if S.shape[0] > 0:
             true_ff += S[0, i] * plant[i].force_N
             measured_ff += S[0, i] * ema_in[i].load_cell_force_N
@@ -232,9 +236,9 @@ def log_row(views, rig, emas, loads, log, io):
 @inline_kernel
 def check_divergence(views, rig, emas):
     """Sets the rig state's divergence code, EMA, value and bound when a state left its bound."""
-    qpos, qvel = views[0], views[1]
-    rig_p, st = rig[0][0], rig[1][0]
-    ids, mot_st, plant = emas[0], emas[6], emas[9]
+    qpos, qvel = views.qpos, views.qvel
+    rig_p, st = rig.params[0], rig.state[0]
+    ids, mot_st, plant = emas.ids, emas.pmsm_state, emas.plant
     n = ids.shape[0]
     for code in range(1, 5):
         for i in range(n):
@@ -260,9 +264,9 @@ def check_divergence(views, rig, emas):
 def advance_tick(rk, mj, views, rig, emas, loads, noise, log, io):
     """Rig tick ``rk`` after the controllers: commanded positions, load control, then its physics steps
     with log rows. Returns True when the run ends (its last step, or a divergence)."""
-    rig_p, st = rig[0][0], rig[1][0]
+    rig_p, st = rig.params[0], rig.state[0]
     command_positions(rig, emas, io)
-    load_tick(loads[0], loads[1], io[0][0].hinge_moment_ref_N_m, views[6], views[2])
+    load_tick(loads.params, loads.state, io.rig_inputs[0].hinge_moment_ref_N_m, views.actuator_moment, views.ctrl)
     for j in range(rig_p.rig_div):
         physics_step(rk, j, mj, views, rig, emas, noise)
         st.step += 1

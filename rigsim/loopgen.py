@@ -34,7 +34,7 @@ from rigsim.jit import kernel
 @kernel
 def span(rk0, rk1, mj, views, rig, emas, loads, noise, log, io, controllers, controller_logs):
     """Rig ticks rk0 .. rk1-1; returns the next tick (rk1, or the tick after the one that ended the run)."""
-    state = rig[1][0]
+    state = rig.state[0]
     for rk in range(rk0, rk1):
         measure_tick(rk, views, rig, emas, noise, io)
         start_corrections(io)
@@ -90,7 +90,7 @@ def source(kernels: tuple[tuple, ...]) -> str:
                 raise TypeError(f"controller kernel {py.__qualname__}: must be defined at module level")
             imports.append(f"from {py.__module__} import {py.__name__} as {role}_{k}")
         names.append(getattr(fns[0], "py_func", fns[0]).__module__)
-        call = f"(controllers[{k}], io[0][0], io[1], io[2], io[3])"
+        call = f"(controllers[{k}], io.rig_inputs[0], io.ema_inputs, io.u, io.c)"
         correct.append(f"        correct_{k}{call}")
         update.append(f"        update_{k}{call}")
         log.append(f"            log_{k}(controllers[{k}], controller_logs[{k}][row])")

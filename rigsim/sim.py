@@ -113,7 +113,7 @@ class _Loop:
 
     @property
     def state(self):
-        return self.rig[1][0]
+        return self.rig.state[0]
 
     def counter(self, field: str) -> int:
         """A field of the loop state, read fast (a plain field view, not a recarray record: Python reads
@@ -121,7 +121,7 @@ class _Loop:
         return int(self._plain_state[field][0])
 
     def __post_init__(self):
-        self._plain_state = np.asarray(self.rig[1])
+        self._plain_state = np.asarray(self.rig.state)
 
 
 class Simulator:
@@ -178,14 +178,13 @@ class Simulator:
         from .signals import EMA_SIGNALS, RIG_SIGNALS
 
         rate = self.scenario.log_rate_Hz
-        rows = [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
-                for s in RIG_SIGNALS]
-        rows += [dict(name=f"{e}/{s.name}", unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
-                 for e in self.ema_names for s in EMA_SIGNALS]
-        rows += [dict(name=f"{c.name}/{s.name}", unit=s.unit, description=s.description, block=s.block,
-                      rate_Hz=rate) for c in self.controllers for s in c.signals]
-        rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
-                 for s in TRUTH_SIGNALS]
+
+        def row(prefix, s):
+            return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
+
+        rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in self.ema_names for s in EMA_SIGNALS]
+                + [row(f"{c.name}/", s) for c in self.controllers for s in c.signals]
+                + [row("", s) for s in TRUTH_SIGNALS])
         if self.grnn is not None:
             g = self.scenario.controllers.grnn
             rows.append(dict(name="grnn/weights_m", unit="m", block="feedforward", rate_Hz=g.weights_log_rate_Hz,
@@ -243,10 +242,13 @@ class Simulator:
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
                                 link_tendon=ids.link_tendon))
         n = self.n_ema
-        return (core.EMA_IDS.pack_rows(id_rows), SENSOR_PARAMETERS.pack_rows(sens_rows), SENSOR_STATE.zeros(n),
-                np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
-                DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), PMSM_PARAMETERS.pack_rows(mot_rows), PMSM_STATE.zeros(n),
-                CASCADE_PARAMETERS.pack_rows(casc_rows), CASCADE_STATE.zeros(n), core.EMA_PLANT.zeros(n))
+        return core.Emas(
+            ids=core.EMA_IDS.pack_rows(id_rows), sensors=SENSOR_PARAMETERS.pack_rows(sens_rows),
+            sensor_state=SENSOR_STATE.zeros(n),
+            latency=np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
+            drivetrain=DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), pmsm=PMSM_PARAMETERS.pack_rows(mot_rows),
+            pmsm_state=PMSM_STATE.zeros(n), cascade=CASCADE_PARAMETERS.pack_rows(casc_rows),
+            cascade_state=CASCADE_STATE.zeros(n), plant=core.EMA_PLANT.zeros(n))
 
     def _load_records(self) -> tuple:
         rig, d, t_rig = self.rig, self.data, self.rig_div * self.dt
@@ -258,7 +260,7 @@ class Simulator:
             rows.append(dict(ctrl=ctrl, moment_address=adr, share=1.0 / len(self.ids.load_actuators),
                              alpha=1.0 - math.exp(-2.0 * math.pi * rig.load.force_bandwidth_Hz * t_rig),
                              force_max_N=rig.load.force_max_N))
-        return LOAD_PARAMETERS.pack_rows(rows), LOAD_STATE.zeros(len(rows))
+        return core.Loads(params=LOAD_PARAMETERS.pack_rows(rows), state=LOAD_STATE.zeros(len(rows)))
 
     def _build_loop(self) -> _Loop:
         sc, rig, m, d = self.scenario, self.rig, self.model, self.data
@@ -281,28 +283,31 @@ class Simulator:
         ctx = self.context
         sens = rig.sensors
         ctl = self.controllers
+        compiled = all(c.compiled for c in ctl)  # else the loop hands over to Python every rig tick
         loop = _Loop(
-            mj=(core.mj_step_c(), m._address, d._address),
-            views=(d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.ten_length, d.ten_velocity, d.actuator_moment),
-            rig=(rig_p, rig_st, np.ascontiguousarray(ctx.S), np.ascontiguousarray(ctx.D), pos_refs, refs),
+            mj=core.Mj(step=core.mj_step_c(), model=m._address, data=d._address),
+            views=core.Views(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, qfrc_applied=d.qfrc_applied,
+                             ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment),
+            rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
+                         position_refs=pos_refs, references=refs),
             emas=emas, loads=self._load_records(),
-            log=(RIG_LOG.zeros(n_log), EMA_LOG.zeros(n_log, self.n_ema)),
-            io=(RIG_INPUTS.zeros(), EMA_INPUTS.zeros(self.n_ema), np.zeros(ctx.n_coordinates), np.zeros(self.n_ema),
-                np.zeros(self.n_ema)),
-            controllers=tuple(c.data for c in ctl) if all(c.compiled for c in ctl) else (),
+            log=core.Log(rig=RIG_LOG.zeros(n_log), emas=EMA_LOG.zeros(n_log, self.n_ema)),
+            io=core.Io(rig_inputs=RIG_INPUTS.zeros(), ema_inputs=EMA_INPUTS.zeros(self.n_ema),
+                       u=np.zeros(ctx.n_coordinates), c=np.zeros(self.n_ema), external=np.zeros(self.n_ema)),
+            controllers=tuple(c.data for c in ctl) if compiled else (),
             controller_logs=tuple(c.log_record.zeros(n_log) for c in ctl),
             # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
             rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
             ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A]),
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
-        if all(c.compiled for c in ctl):
+        if compiled:
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
         loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         return loop
 
     def _noise_for(self, loop: _Loop, rk: int) -> None:
         """Noise of the block holding rig tick ``rk`` (pre-drawn in blocks, in a seed-fixed order)."""
-        if loop.noise and loop.noise[2] <= rk < loop.noise[2] + NOISE_BLOCK_RIG_TICKS:
+        if loop.noise and loop.noise.first_tick <= rk < loop.noise.first_tick + NOISE_BLOCK_RIG_TICKS:
             return
         rk0 = rk - rk % NOISE_BLOCK_RIG_TICKS
         nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk0)
@@ -315,7 +320,7 @@ class Simulator:
                          ).reshape(nb * epr, len(ECU_NOISE), n)
         else:
             rig_noise, ecu_noise = np.zeros((nb, len(RIG_NOISE), n)), np.zeros((nb * epr, len(ECU_NOISE), n))
-        loop.noise = (rig_noise, ecu_noise, rk0)
+        loop.noise = core.Noise(rig=rig_noise, ecu=ecu_noise, first_tick=rk0)
 
     def _span(self, loop: _Loop, rk0: int, rk1: int) -> int:
         """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick."""
@@ -327,18 +332,18 @@ class Simulator:
     def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
         """The same ticks with the controllers called from Python (a plain Python controller in the set)."""
         args = (loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log, loop.io)
-        rig_in, ema_in, u, c = loop.io[:4]
-        st = loop.state
+        io = loop.io
+        inputs = io.rig_inputs[0]
         for rk in range(rk0, rk1):
-            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
-            core.start_corrections(loop.io)
+            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, io)
+            core.start_corrections(io)
             for ctl in self.controllers:
-                ctl.correct(rig_in[0], ema_in, u, c)
+                ctl.correct(inputs, io.ema_inputs, io.u, io.c)
             for ctl in self.controllers:
-                ctl.update(rig_in[0], ema_in, u, c)
-            row0 = int(st.row)
+                ctl.update(inputs, io.ema_inputs, io.u, io.c)
+            row0 = loop.counter("row")
             done = core.advance_tick(rk, *args)
-            for row in range(row0, int(st.row)):
+            for row in range(row0, loop.counter("row")):
                 for ctl, buf in zip(self.controllers, loop.controller_logs):
                     ctl.log(buf[row])
             if done:
@@ -368,7 +373,7 @@ class Simulator:
     def inputs(self) -> dict:
         """What the rig computer sees at the current tick: time, ΔF*, T_h* and per EMA its inputs
         (:data:`rigsim.rig_computer.EMA_INPUTS`), as arrays over the EMAs."""
-        rig_in, ema_in = self._loop.io[0][0], self._loop.io[1]
+        rig_in, ema_in = self._loop.io.rig_inputs[0], self._loop.io.ema_inputs
         out = {"time_s": float(rig_in.time_s), "tick": int(rig_in.tick),
                "force_fight_ref_N": float(rig_in.force_fight_ref_N),
                "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m)}
@@ -385,7 +390,7 @@ class Simulator:
         (after the run's last tick: that tick's). Raises DivergenceError when the run diverges."""
         if self._loop is None:
             raise RuntimeError("Simulator.advance: call reset() first")
-        self._loop.io[4][:] = (0.0 if correction_m is None
+        self._loop.io.external[:] = (0.0 if correction_m is None
                                else np.broadcast_to(np.asarray(correction_m, float), (self.n_ema,)))
         self._run_ticks(n_ticks)
         self._measure(self._tick)
@@ -397,7 +402,7 @@ class Simulator:
         end = min(self.n_rig, self._tick + int(n_ticks))
         while self._tick < end and not loop.counter("diverged"):
             self._noise_for(loop, self._tick)
-            rk1 = min(end, loop.noise[2] + NOISE_BLOCK_RIG_TICKS)
+            rk1 = min(end, loop.noise.first_tick + NOISE_BLOCK_RIG_TICKS)
             self._tick = self._span(loop, self._tick, rk1)
             self._check(loop)
 
@@ -482,16 +487,20 @@ class Simulator:
         loop = self._loop
         n = r1 - r0
         # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
-        bufs = [loop.log[0], loop.log[1]] + [b for b in loop.controller_logs if b.dtype.names]
+        bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
         parts = [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
         return np.concatenate(parts, axis=1)
 
+    def _block(self, r0: int, r1: int) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Log rows r0:r1: (the matrix, signal name -> its column, the ground truth along them)."""
+        M = self._matrix(r0, r1)
+        signals = {name: M[:, k] for k, name in enumerate(self.signal_names)}
+        return M, signals, truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)
+
     def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
         """Signal name -> samples of log rows r0:r1 (the loop's and the controllers'), with the ground truth."""
-        M = self._matrix(r0, r1)
-        out = {name: M[:, k] for k, name in enumerate(self.signal_names)}
-        out.update(truth.mismatch_signals(out, self.imperfections, self.builds, self.rig))
-        return out
+        _, signals, tr = self._block(r0, r1)
+        return {**signals, **tr}
 
     def _emit(self, sinks) -> None:
         """Send the rows (with their ground truth) and the weight rows not sent yet to every sink."""
@@ -500,9 +509,7 @@ class Simulator:
         loop = self._loop
         r0, r1 = self._flushed[0], loop.counter("row")
         if r1 > r0:
-            M = self._matrix(r0, r1)
-            block = {name: M[:, k] for k, name in enumerate(self.signal_names)}
-            tr = truth.mismatch_signals(block, self.imperfections, self.builds, self.rig)
+            M, _, tr = self._block(r0, r1)
             full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
             for s in sinks:
                 s.write_block(full[:, 0], full)
@@ -541,25 +548,11 @@ class Simulator:
         return result
 
 
-def builtin_kernels(scenario: Scenario) -> tuple | None:
-    """The controllers' kernels a scenario's loop compiles (None: it has user controllers, unknown here)."""
-    if scenario.controllers.custom:
-        return None
-    out = []
-    if scenario.controllers.feedback.enabled:
-        from rigsim.controllers.force_fight_pi import ForceFightPI
-
-        out.append(ForceFightPI.kernels)
-    if scenario.controllers.grnn.enabled:
-        from rigsim.controllers.feedforward import GrnnFeedforward
-
-        out.append(GrnnFeedforward.kernels)
-    return tuple(tuple(k) for k in out)
-
-
 def loop_cached(scenario: Scenario) -> bool:
     """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, ~20 s)."""
-    kernels = builtin_kernels(scenario)
+    from rigsim.controllers.builtin import scenario_kernels
+
+    kernels = scenario_kernels(scenario)
     return True if kernels is None else loopgen.cache_present(kernels)
 
 
