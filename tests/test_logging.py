@@ -208,8 +208,10 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
+    # its own session: the `rerun` entry point starts the viewer binary as a child, so the whole group
+    # is ended (terminating the entry point alone left the binary running, one per test run)
     server = subprocess.Popen([RERUN, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+                              stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         time.sleep(2.0)
         res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "chirp", "--set", "duration_s=0.2",
@@ -218,8 +220,27 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
                              cwd=REPO, capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
+    assert not _processes_with(f"--port {port}", timeout=5.0)  # nothing of the server left
+
+
+def _processes_with(text: str, timeout: float) -> list[int]:
+    """PIDs whose command line contains ``text``, after waiting up to ``timeout`` for them to go."""
+    t0 = time.time()
+    while True:
+        found = []
+        for proc in Path("/proc").iterdir():
+            if proc.name.isdigit():
+                try:
+                    cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                except OSError:
+                    continue
+                if text in cmd:
+                    found.append(int(proc.name))
+        if not found or time.time() - t0 > timeout:
+            return found
+        time.sleep(0.2)
 
 
 @pytest.mark.skipif(os.name != "posix", reason="signals to a child process")
