@@ -194,12 +194,19 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     nn = u_d
     for i in range(N):
         nn += theta[i] * hist_a[idx, i]
+    # row by row with the column index innermost (contiguous, so it vectorises); each element sums
+    # Φ[r, c]·M[c, j] over c in the same order as the plain triple loop: the same rounding
     for r in range(nx):
         for j in range(ncol):
-            acc = 0.0
-            for c in range(nx):
-                acc += Phi[r, c] * M[c, j]
-            work[r, j] = acc + Gamma[r] * (nn if j == 0 else hist_a[idx, j - 1])
+            work[r, j] = 0.0
+        for c in range(nx):
+            phi = Phi[r, c]
+            for j in range(ncol):
+                work[r, j] += phi * M[c, j]
+        g = Gamma[r]
+        work[r, 0] += g * nn
+        for j in range(1, ncol):
+            work[r, j] += g * hist_a[idx, j - 1]
         work[r, 0] += L[r] * y_meas_N
     M[:, :] = work
 

@@ -18,6 +18,7 @@ import hashlib
 import importlib.util
 import inspect
 import os
+import pickle
 import sys
 import tempfile
 from functools import lru_cache
@@ -126,3 +127,29 @@ def cache_present(kernels: tuple[tuple, ...]) -> bool:
         return Path(span_function(kernels)._cache._cache_file._index_path).exists()
     except AttributeError:
         return True
+
+
+# what loading a numba cache raises when it was written while the module had another import name
+_STALE_CACHE_ERRORS = (ModuleNotFoundError, AttributeError, pickle.UnpicklingError, EOFError)
+
+
+def first_call(span, args: tuple, functions) -> int:
+    """The span function's first call in a process (it compiles, or loads numba's cache, then runs).
+
+    numba names a kernel's cache after its source file, not its import name, and pickles the types
+    the kernel was compiled for (a controller's named tuples) by import name: a controller module
+    imported once as ``notch_pi`` (``--controller-path examples``) and later as ``examples.notch_pi``
+    finds the other name's cache and fails to load it. Then the caches of the controllers' own files
+    are dropped and the span compiles afresh (once; the next run under the other name compiles again)."""
+    try:
+        return span(*args)
+    except _STALE_CACHE_ERRORS:
+        if getattr(span, "signatures", True):  # it compiled: the error is the run's own
+            raise
+    for fn in functions:
+        f = Path(inspect.getfile(getattr(fn, "py_func", fn)))
+        if f.resolve().is_relative_to(Path(__file__).resolve().parent):
+            continue  # rigsim's own kernels are only ever imported under one name
+        for cached in (f.parent / "__pycache__").glob(f"{f.stem}.*.nb[ic]"):
+            cached.unlink(missing_ok=True)
+    return span(*args)

@@ -59,66 +59,88 @@ def git_revision() -> str:
 
 
 class _PackedMessageIndex(MessageIndex):
-    """A chunk's message index whose (time, offset) pairs are written at once (the writer's own
-    ``write`` packs them one integer at a time, two per message)."""
+    """A chunk's message index whose (time, offset) pairs come as arrays, one per block, written at
+    once (the writer's own ``write`` packs them one integer at a time, two per message)."""
 
     def write(self, stream) -> None:
+        pairs = np.concatenate(self.records) if self.records else np.zeros((0, 2), "<u8")
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
-        stream.write4(len(self.records) * 16)
-        stream.write(np.asarray(self.records, dtype="<u8").tobytes())
+        stream.write4(pairs.size * 8)
+        stream.write(np.ascontiguousarray(pairs, dtype="<u8").tobytes())
         stream.finish_record()
 
 
+# a message record: opcode u8, length u64, channel u16, sequence u32, log time u64, publish time u64, data
+_HEADER_BYTES = 1 + 8 + 2 + 4 + 8 + 8
+_LOG_TIME_AT, _PUBLISH_TIME_AT = 15, 23
+
+
 class BulkMessages:
-    """Message records of one channel for a block of samples, appended to the writer's open chunk at once.
+    """The message records of a block of samples on every channel, appended to the writer's open chunk
+    as one buffer, channel after channel (what ``add_message`` writes called in that order).
 
     Uses the ``mcap`` (1.x) writer's chunk builder and statistics (private attributes): the record
     layout is the MCAP specification's (opcode 0x05, u64 length, u16 channel, u32 sequence, u64 log
     time, u64 publish time, data), the message index and statistics are updated as ``add_message``
     updates them. :meth:`attach` returns None when those attributes are not there.
+
+    Each channel's message is all-double protobuf (a tag byte and 8 little-endian bytes per field), so a
+    record is a fixed template (opcode, length, channel, sequence 0, tags) with the times and values
+    written into it through strided views: a handful of numpy operations per channel and block.
     """
 
-    HEADER = [("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
-              ("log_time", "<u8"), ("publish_time", "<u8")]
-
-    def __init__(self, chunk_builder, statistics):
+    def __init__(self, chunk_builder, statistics, channels):
         self.cb, self.stats = chunk_builder, statistics
+        self.layout = []  # (channel id, signal columns, record size, template record)
+        for cid, idx in channels:
+            size = _HEADER_BYTES + 9 * len(idx)
+            tpl = np.zeros(size, np.uint8)
+            tpl[0] = int(Opcode.MESSAGE)
+            tpl[1:9] = np.frombuffer(np.uint64(size - 9).astype("<u8").tobytes(), np.uint8)
+            tpl[9:11] = np.frombuffer(np.uint16(cid).astype("<u2").tobytes(), np.uint8)
+            tpl[_HEADER_BYTES::9] = [((i + 1) << 3) | 1 for i in range(len(idx))]  # field i+1, 64-bit
+            self.layout.append((cid, np.asarray(idx), size, tpl))
 
     @classmethod
-    def attach(cls, writer) -> "BulkMessages | None":
+    def attach(cls, writer, channels) -> "BulkMessages | None":
         cb = getattr(writer, "_Writer__chunk_builder", None)
         stats = getattr(writer, "_Writer__statistics", None)
         needed = (hasattr(cb, "record_writer") and hasattr(cb, "message_indices") and hasattr(cb, "num_messages")
                   and hasattr(stats, "channel_message_counts") and hasattr(stats, "message_count"))
-        return cls(cb, stats) if needed else None
+        return cls(cb, stats, channels) if needed else None
 
-    def add(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
+    def add_block(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        """Rows (n x signals) at log times t_ns [ns] on every channel."""
         n = len(t_ns)
-        rec = np.empty(n, dtype=np.dtype(self.HEADER + [("data", payload.dtype)]))
-        rec["opcode"] = int(Opcode.MESSAGE)
-        rec["length"] = rec.dtype.itemsize - 9  # the record after opcode and length
-        rec["channel_id"] = channel_id
-        rec["sequence"] = 0
-        rec["log_time"] = t_ns
-        rec["publish_time"] = t_ns
-        rec["data"] = payload
+        t_bytes = np.ascontiguousarray(t_ns, "<u8").view(np.uint8).reshape(n, 8)
+        buf = np.empty(sum(size for _, _, size, _ in self.layout) * n, np.uint8)
         cb, stats = self.cb, self.stats
+        base, at = cb.record_writer.count, 0
+        for cid, idx, size, tpl in self.layout:
+            recs = buf[at:at + n * size].reshape(n, size)
+            recs[:] = tpl
+            recs[:, _LOG_TIME_AT:_LOG_TIME_AT + 8] = t_bytes
+            recs[:, _PUBLISH_TIME_AT:_PUBLISH_TIME_AT + 8] = t_bytes
+            values = np.ndarray((n, len(idx)), "<f8", buffer=buf, offset=at + _HEADER_BYTES + 1, strides=(size, 9))
+            values[:] = rows[:, idx]
+            pairs = np.empty((n, 2), "<u8")
+            pairs[:, 0] = t_ns
+            pairs[:, 1] = base + at + size * np.arange(n, dtype=np.uint64)
+            if not cb.message_indices.get(cid):
+                cb.message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+            cb.message_indices[cid].records.append(pairs)
+            stats.channel_message_counts[cid] += n
+            at += n * size
         t0, t1 = int(t_ns.min()), int(t_ns.max())
-        base = cb.record_writer.count
-        times = t_ns.tolist()
-        offsets = range(base, base + n * rec.dtype.itemsize, rec.dtype.itemsize)
-        if not cb.message_indices.get(channel_id):
-            cb.message_indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
-        cb.message_indices[channel_id].records.extend(zip(times, offsets))
+        n_all = n * len(self.layout)
         cb.message_start_time = t0 if cb.num_messages == 0 else min(cb.message_start_time, t0)
         cb.message_end_time = max(cb.message_end_time, t1)
-        cb.num_messages += n
-        cb.record_writer.write(rec.tobytes())
+        cb.num_messages += n_all
+        cb.record_writer.write(buf.tobytes())
         stats.message_start_time = t0 if stats.message_count == 0 else min(stats.message_start_time, t0)
         stats.message_end_time = max(stats.message_end_time, t1)
-        stats.channel_message_counts[channel_id] += n
-        stats.message_count += n
+        stats.message_count += n_all
 
 
 class McapLog:
@@ -157,14 +179,10 @@ class McapLog:
             msg.field.add(name="weights_m", number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
         fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
         schema_ids = {m: self.writer.register_schema(f"{PACKAGE}.{m}", "protobuf", fds) for m in seen}
-        self._channels = []
+        self._channels = []  # (channel id, the signal columns of its fields)
         for topic, cols in groups.items():
             cid = self.writer.register_channel(topic, "protobuf", schema_ids[_message_name(topic)])
-            idx = np.array([k for k, _ in cols])
-            # wire format of each field: tag byte (field number << 3 | 1 = 64-bit), 8 bytes LE double
-            dt = np.dtype([(f"{x}{i}", "u1" if x == "t" else "<f8") for i in range(len(cols)) for x in "tv"])
-            tags = [((i + 1) << 3) | 1 for i in range(len(cols))]
-            self._channels.append((cid, idx, dt, tags))
+            self._channels.append((cid, np.array([k for k, _ in cols])))
         self._weights_channel = None
         if n_weights:
             wsid = self.writer.register_schema(f"{PACKAGE}.GrnnWeights", "protobuf", fds)
@@ -178,38 +196,32 @@ class McapLog:
             self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
                                        text.encode())
         self.messages = 0
-        self._bulk = BulkMessages.attach(self.writer)
+        self._bulk = BulkMessages.attach(self.writer, self._channels)
         self.writer.flush()
 
     def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
-        """Rows of the signal table (n x n_signals, the order given at construction), then flush."""
-        if not len(rows):
-            return
-        t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64)
-        for cid, idx, dt, tags in self._channels:
-            payload = np.empty(len(rows), dtype=dt)
-            for i, k in enumerate(idx):
-                payload[f"t{i}"] = tags[i]
-                payload[f"v{i}"] = rows[:, k]
-            self._add_messages(cid, t_ns, payload)
-        self.messages += len(rows) * len(self._channels)
-        self.writer.flush()
-
-    def _add_messages(self, channel_id: int, t_ns: np.ndarray, payload: np.ndarray) -> None:
-        """Messages of one channel, log time = publish time = t_ns, sequence 0, data = the payload rows.
+        """Rows of the signal table (n x n_signals, the order given at construction), then flush.
 
         The ``mcap`` writer costs ~10 µs a message in Python (a record object and five struct packs
         each), as much as the compiled simulation of a physics step. :class:`BulkMessages` writes
         the same records for a whole block at once; the file is byte for byte what ``add_message``
         writes (tested), and when the writer's internals are not the ones it knows, this falls back to
         ``add_message``."""
-        if self._bulk is not None:
-            self._bulk.add(channel_id, t_ns, payload)
+        if not len(rows):
             return
-        blob, sz = payload.tobytes(), payload.dtype.itemsize
-        add = self.writer.add_message
-        for j, t in enumerate(t_ns.tolist()):
-            add(channel_id, t, blob[j * sz:(j + 1) * sz], t)
+        t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64)
+        if self._bulk is not None:
+            self._bulk.add_block(t_ns, rows)
+        else:
+            add = self.writer.add_message
+            for cid, idx in self._channels:
+                tags = np.array([((i + 1) << 3) | 1 for i in range(len(idx))], np.uint8)
+                for t, row in zip(t_ns.tolist(), rows[:, idx]):
+                    data = np.empty(len(idx), [("tag", "u1"), ("value", "<f8")])
+                    data["tag"], data["value"] = tags, row
+                    add(cid, t, data.tobytes(), t)
+        self.messages += len(rows) * len(self._channels)
+        self.writer.flush()
 
     def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
         if self._weights_channel is None or not len(weights):

@@ -325,8 +325,11 @@ class Simulator:
     def _span(self, loop: _Loop, rk0: int, rk1: int) -> int:
         """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick."""
         if loop.span is not None:
-            return loop.span(rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
-                             loop.io, loop.controllers, loop.controller_logs)
+            args = (rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
+                    loop.io, loop.controllers, loop.controller_logs)
+            if getattr(loop.span, "signatures", None) == []:  # not compiled yet (None: NUMBA_DISABLE_JIT)
+                return loopgen.first_call(loop.span, args, [fn for c in self.controllers for fn in c.kernels])
+            return loop.span(*args)
         return self._python_span(loop, rk0, rk1)
 
     def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:

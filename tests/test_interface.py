@@ -1,5 +1,7 @@
 """The open rig: named records, the controller interface (compiled and plain Python), the stepping API."""
 
+import os
+import subprocess
 import sys
 
 import numpy as np
@@ -165,3 +167,23 @@ def test_python_m_rigsim_and_version():
 
     p = subprocess.run([sys.executable, "-m", "rigsim", "--version"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.strip() == f"rigsim {__version__}"
+
+
+@pytest.mark.slow  # two fresh compiles of the rig loop (~10 s)
+def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
+    """numba keys a kernel's cache by its file, and pickles the controller's named tuples by import
+    name: the notch PI run as ``notch_pi`` (a controller path) and then as ``pkg.notch_pi`` found the
+    other name's cache and failed (ModuleNotFoundError). Both runs must work, each in a fresh process
+    compiling its own rig loop (a fresh loop cache folder)."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "notch_pi.py").write_text((REPO / "examples" / "notch_pi.py").read_text())
+    env = dict(os.environ, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
+    for name, path in (("notch_pi", pkg), ("pkg.notch_pi", tmp_path)):
+        res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "imperfections", "--set", "duration_s=0.01",
+                              "--set", _custom(f"{name}:factory"), "--controller-path", str(path), "--no-figures",
+                              "--out", str(tmp_path / "run"), "--force"], capture_output=True, text=True, cwd=REPO,
+                             env=env, timeout=300)
+        assert res.returncode == 0, (name, res.stderr[-2000:])
+        assert list((pkg / "__pycache__").glob("notch_pi.*.nbi")), name  # the notch kernels were compiled, cached
