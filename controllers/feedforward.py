@@ -293,6 +293,8 @@ class GrnnFeedforward(CompiledController):
                                     f"{n_c} x {N} (force-fight coordinates x neurons)")
             theta[:] = init.reshape(n_c, N)
         net.theta = theta[0]  # coordinate 1's network learns in place
+        self.series = (Signal("grnn/weights_m", "m", f"the network's weights Θ ({N} a force-fight coordinate, "
+                              "coordinate after coordinate)", "feedforward", rate_Hz=settings.weights_log_rate_Hz),)
         self.net, self.em, self.settings, self.theta = net, em, settings, theta
         w_div = max(1, int(round(rig_rate_Hz / settings.weights_log_rate_Hz)))
         n_w = n_rig_ticks // w_div + 1
@@ -325,12 +327,15 @@ class GrnnFeedforward(CompiledController):
     estimate_m = property(lambda self: float(self.state[0].estimate_m))  # NN at the current operating point
     error_N = property(lambda self: float(self.state[0].error_N))  # observer output error e
 
-    def arrays(self) -> dict[str, np.ndarray]:
+    def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        if name != "grnn/weights_m":
+            raise KeyError(name)
         n = int(self.weights_log[0].n)
-        w = self.weights_m[:n]
-        return {"grnn/weights_time_s": self.weights_time_s[:n].copy(),
-                "grnn/weights_m": (w[:, 0] if w.shape[1] == 1 else w.reshape(n, -1)).copy(),
-                "grnn/final_weights_m": self.theta.copy()}
+        return self.weights_time_s[:n], self.weights_m[:n].reshape(n, -1)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        t, w = self.series_samples("grnn/weights_m")
+        return {"grnn/weights_time_s": t.copy(), "grnn/weights_m": w.copy(), "grnn/final_weights_m": self.theta.copy()}
 
     def analyse(self, result) -> tuple[dict, dict]:
         from .learning import learning_metrics

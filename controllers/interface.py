@@ -71,10 +71,14 @@ class Controller:
 
     ``name``: the prefix of its signals (``feedback`` -> ``feedback/correction_m``), unique in a run.
     ``signals``: what it logs; its log record has one field per signal (``Signal.field`` without the prefix).
+    ``series``: what it records on its own time base (``Signal.rate_Hz``; full names, e.g. the GRNN's
+    ``grnn/weights_m``, one array a sample): :meth:`series_samples` gives them to the sinks while the
+    run goes on (MCAP topic :func:`rigsim.signals.series_channel`), :meth:`arrays` to the result.
     """
 
     name: str = "controller"
     signals: tuple[Signal, ...] = ()
+    series: tuple[Signal, ...] = ()
     compiled: bool = False
 
     @property
@@ -83,6 +87,10 @@ class Controller:
 
     def signal_names(self) -> tuple[str, ...]:
         return tuple(f"{self.name}/{s.name}" for s in self.signals)
+
+    def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(time_s (n,), values (n, width)) of series ``name`` recorded so far."""
+        raise KeyError(name)
 
     # ---- after the run
     def arrays(self) -> dict[str, np.ndarray]:

@@ -8,7 +8,8 @@ as a FileDescriptorSet, so any reader decodes them without rigsim.
 Channels: one per signal group, named by the first part of the signal name (``/ema1``, ``/ema2``,
 ``/surface``, ``/force_fight``, ``/feedback``, ``/feedforward``, ``/truth``; a controller that is
 off has no channel), one message per log sample, fields named by the rest of the signal name with ``/`` -> ``_`` (``ema1/rod/position_m`` ->
-``/ema1`` field ``rod_position_m``); ``/grnn/weights`` at the weights' log rate. Log time: simulated
+``/ema1`` field ``rod_position_m``); a controller's series on its own channel at its own rate
+(:func:`rigsim.signals.series_channel`: the GRNN's ``grnn/weights_m`` on ``/grnn/weights``). Log time: simulated
 time in ns. The hot path writes the protobuf wire format of all-double messages directly (a tag
 byte and 8 little-endian bytes per field, packed for a whole block with numpy); a test decodes it
 with the protobuf library from the file's own schema.
@@ -33,6 +34,8 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
+
+from .signals import series_channel
 
 PACKAGE = "rigsim"
 _F = descriptor_pb2.FieldDescriptorProto
@@ -144,11 +147,11 @@ class BulkMessages:
 
 
 class McapLog:
-    """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_weights`,
+    """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_series`,
     :meth:`close` (status)."""
 
     def __init__(self, path: Path, signal_names: list[str], metadata: dict[str, dict[str, str]],
-                 attachments: dict[str, str] | None = None, n_weights: int = 0):
+                 attachments: dict[str, str] | None = None, series: tuple[str, ...] = ()):
         self.path = Path(path)
         self._f = open(self.path, "wb")
         self.writer = Writer(self._f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
@@ -174,22 +177,25 @@ class McapLog:
             msg = fdp.message_type.add(name=mname)
             for i, f in enumerate(fields):
                 msg.field.add(name=f, number=i + 1, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
-        if n_weights:
-            msg = fdp.message_type.add(name="GrnnWeights")
-            msg.field.add(name="weights_m", number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
+        for name in series:  # one message of one repeated double a sample
+            topic, field = series_channel(name)
+            msg = fdp.message_type.add(name=_message_name(topic))
+            msg.field.add(name=field, number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
         fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
         schema_ids = {m: self.writer.register_schema(f"{PACKAGE}.{m}", "protobuf", fds) for m in seen}
         self._channels = []  # (channel id, the signal columns of its fields)
         for topic, cols in groups.items():
             cid = self.writer.register_channel(topic, "protobuf", schema_ids[_message_name(topic)])
             self._channels.append((cid, np.array([k for k, _ in cols])))
-        self._weights_channel = None
-        if n_weights:
-            wsid = self.writer.register_schema(f"{PACKAGE}.GrnnWeights", "protobuf", fds)
-            self._weights_channel = self.writer.register_channel("/grnn/weights", "protobuf", wsid)
+        self._series = {}  # name -> (channel id, message class, field)
+        if series:
             pool = descriptor_pool.DescriptorPool()
             pool.Add(fdp)
-            self._Weights = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.GrnnWeights"))
+        for name in series:
+            topic, field = series_channel(name)
+            mname = f"{PACKAGE}.{_message_name(topic)}"
+            cid = self.writer.register_channel(topic, "protobuf", self.writer.register_schema(mname, "protobuf", fds))
+            self._series[name] = (cid, message_factory.GetMessageClass(pool.FindMessageTypeByName(mname)), field)
         for name, data in metadata.items():
             self.writer.add_metadata(name, data)
         for name, text in (attachments or {}).items():
@@ -223,13 +229,15 @@ class McapLog:
         self.messages += len(rows) * len(self._channels)
         self.writer.flush()
 
-    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
-        if self._weights_channel is None or not len(weights):
+    def write_series(self, name: str, time_s: np.ndarray, values: np.ndarray) -> None:
+        """Samples of a series named at construction (a few a second: the writer's own path)."""
+        if name not in self._series or not len(values):
             return
-        for t, w in zip(np.asarray(time_s), np.asarray(weights)):
+        cid, message, field = self._series[name]
+        for t, v in zip(np.asarray(time_s), np.asarray(values)):
             tn = int(round(float(t) * 1e9))
-            self.writer.add_message(self._weights_channel, tn, self._Weights(weights_m=w.tolist()).SerializeToString(), tn)
-        self.messages += len(weights)
+            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn)
+        self.messages += len(values)
 
     def close(self, status: str, extra: dict | None = None) -> None:
         data = {"status": status}
@@ -327,5 +335,4 @@ def open_run_log(path: Path, sim) -> McapLog:
         "ground_truth": {e: json.dumps(sim.imperfections[e].model_dump(mode="json"), sort_keys=True)
                          for e in sim.imperfections},
     }
-    n_w = sim.grnn.n_neurons * sim.context.n_coordinates if sim.grnn is not None else 0
-    return McapLog(path, list(sim.log_signals), meta, {"model.xml": sim.spec.to_xml()}, n_weights=n_w)
+    return McapLog(path, list(sim.log_signals), meta, {"model.xml": sim.spec.to_xml()}, series=tuple(sim.series_names()))

@@ -22,6 +22,7 @@ class Signal:
     unit: str
     description: str
     block: str        # the block that writes it
+    rate_Hz: float | None = None  # a series on its own time base (None: a log-rate signal)
 
     @property
     def field(self) -> str:
@@ -64,6 +65,19 @@ TRUTH_SIGNALS = (
 
 RIG_LOG = Record("rig log row", {s.field: f"{s.description} [{s.unit}]" for s in RIG_SIGNALS})
 EMA_LOG = Record("EMA log row", {s.field: f"{s.description} [{s.unit}]" for s in EMA_SIGNALS})
+
+
+def series_channel(name: str) -> tuple[str, str]:
+    """MCAP topic and field of a series (a controller's lower-rate record, one array a sample):
+    ``grnn/weights_m`` -> ``/grnn/weights``, field ``weights_m``; its Rerun entities are the topic's
+    ``/00``, ``/01``... (one per value)."""
+    return "/" + name.rsplit("_", 1)[0], name.rsplit("/", 1)[-1]
+
+
+def series_name(topic: str, field: str) -> str:
+    """The inverse of :func:`series_channel`."""
+    head = topic.strip("/").rsplit("/", 1)[0]
+    return f"{head}/{field}" if "/" in topic.strip("/") else field
 
 
 def loop_signal_names(n_ema: int) -> tuple[str, ...]:

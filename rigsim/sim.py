@@ -185,10 +185,8 @@ class Simulator:
         rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in self.ema_names for s in EMA_SIGNALS]
                 + [row(f"{c.name}/", s) for c in self.controllers for s in c.signals]
                 + [row("", s) for s in TRUTH_SIGNALS])
-        if self.grnn is not None:
-            g = self.scenario.controllers.grnn
-            rows.append(dict(name="grnn/weights_m", unit="m", block="feedforward", rate_Hz=g.weights_log_rate_Hz,
-                             description=f"the network's weights Θ ({self.grnn.n_neurons} a force-fight coordinate)"))
+        rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
+                 for c in self.controllers for s in c.series]
         return rows
 
     # ------------------------------------------------------------------ building the loop
@@ -428,7 +426,8 @@ class Simulator:
         ``core.CHUNK_RIG_TICKS`` rig ticks).
 
         ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
-        of simulated time while the run goes on (``write_block``, ``write_weights``) and ``close(status)``
+        of simulated time while the run goes on (``write_block``; the controllers' series, ``write_series``)
+        and ``close(status)``
         when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
         factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
         t_start = time.perf_counter()
@@ -442,7 +441,7 @@ class Simulator:
         self._t_wall0 = t_start + (time.perf_counter() - t_load)
         sinks = list(sinks or [])
         flush_rows = max(1, int(round(FLUSH_EVERY_S * self.scenario.log_rate_Hz)))
-        self._flushed = [0, 0]
+        self._flushed = {"rows": 0}  # what the sinks have: log rows, and samples of each series by name
         progress_every = max(1, self.n_rig // 100)
         next_progress = 0
         status = "completed"
@@ -466,7 +465,7 @@ class Simulator:
                 if progress is not None and self._tick >= next_progress:
                     progress(loop.counter("step") * self.dt, time.perf_counter() - self._t_wall0)
                     next_progress = self._tick + progress_every
-                if sinks and loop.counter("row") - self._flushed[0] >= flush_rows:
+                if sinks and loop.counter("row") - self._flushed["rows"] >= flush_rows:
                     self._emit(sinks)
         except KeyboardInterrupt:
             status = "interrupted"  # finish the record cleanly; the caller reports the interruption
@@ -506,25 +505,29 @@ class Simulator:
         return {**signals, **tr}
 
     def _emit(self, sinks) -> None:
-        """Send the rows (with their ground truth) and the weight rows not sent yet to every sink."""
+        """Send the rows (with their ground truth) and the controllers' series samples not sent yet to every sink."""
         if not sinks:
             return
         loop = self._loop
-        r0, r1 = self._flushed[0], loop.counter("row")
+        r0, r1 = self._flushed["rows"], loop.counter("row")
         if r1 > r0:
             M, _, tr = self._block(r0, r1)
             full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
             for s in sinks:
                 s.write_block(full[:, 0], full)
+        self._flushed["rows"] = r1
         for ctl in self.controllers:
-            w_t, w = getattr(ctl, "weights_time_s", None), getattr(ctl, "weights_m", None)
-            if w_t is not None:
-                w0, w1 = self._flushed[1], int(ctl.weights_log[0].n)
-                if w1 > w0:
+            for series in ctl.series:
+                t, v = ctl.series_samples(series.name)
+                k0 = self._flushed.get(series.name, 0)
+                if len(t) > k0:
                     for s in sinks:
-                        s.write_weights(w_t[w0:w1], w[w0:w1].reshape(w1 - w0, -1))
-                self._flushed[1] = w1
-        self._flushed[0] = r1
+                        s.write_series(series.name, t[k0:], v[k0:])
+                self._flushed[series.name] = len(t)
+
+    def series_names(self) -> list[str]:
+        """The controllers' series of this run (:attr:`Controller.series`)."""
+        return [s.name for c in self.controllers for s in c.series]
 
     def _arrays(self) -> dict[str, np.ndarray]:
         out = {}

@@ -22,6 +22,8 @@ import math
 import mujoco
 import numpy as np
 
+from .signals import series_channel, series_name
+
 HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0
 # simulated time buffered before a send: Rerun's Python cost is per send_columns call (~0.1 ms, one
@@ -53,7 +55,7 @@ class RerunSink:
         self.grnn = grnn
         self._last_frame_t = -math.inf
         self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pending_weights: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_series: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         m = self.model
         rec.log("/rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody)]
@@ -108,19 +110,18 @@ class RerunSink:
         if t[-1] - self._pending_rows[0][0][0] >= SEND_EVERY_S - 1e-9:
             self._send_pending()
 
-    def write_weights(self, time_s: np.ndarray, weights: np.ndarray) -> None:
+    def write_series(self, name: str, time_s: np.ndarray, values: np.ndarray) -> None:
         if len(time_s):
-            self._pending_weights.append((np.array(time_s, float), np.array(weights, float)))
+            self._pending_series.setdefault(name, []).append((np.array(time_s, float), np.array(values, float)))
 
     def _send_pending(self) -> None:
         if self._pending_rows:
             self._send_rows(np.concatenate([t for t, _ in self._pending_rows]),
                             np.concatenate([r for _, r in self._pending_rows]))
             self._pending_rows = []
-        if self._pending_weights:
-            self._send_weights(np.concatenate([t for t, _ in self._pending_weights]),
-                               np.concatenate([w for _, w in self._pending_weights]))
-            self._pending_weights = []
+        for name, parts in self._pending_series.items():
+            self._send_series(name, np.concatenate([t for t, _ in parts]), np.concatenate([v for _, v in parts]))
+        self._pending_series = {}
 
     def _send_rows(self, t: np.ndarray, rows: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
@@ -170,12 +171,13 @@ class RerunSink:
             rec.send_columns(f"/rig/forces/{e}", indexes=idx,
                              columns=rr.Arrows3D.columns(origins=o, vectors=v, colors=col))
 
-    def _send_weights(self, t: np.ndarray, W: np.ndarray) -> None:
+    def _send_series(self, name: str, t: np.ndarray, W: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("sim_time", duration=t)]
+        topic = series_channel(name)[0]
         for i in range(W.shape[1]):
-            rec.send_columns(f"/grnn/weights/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
-        if self.grnn is not None and hasattr(self, "_surface_scale") and W.shape[1] == self.grnn.n_neurons:
+            rec.send_columns(f"{topic}/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
+        if name == "grnn/weights_m" and self.grnn is not None and hasattr(self, "_surface_scale") and W.shape[1] == self.grnn.n_neurons:
             rec.set_time("sim_time", duration=float(t[-1]))
             self._log_surface("/grnn/surface/identified", lambda x, f: self._net_output(W[-1], x, f), [40, 160, 90])
 
@@ -292,8 +294,11 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     log = read_log(log_path)
     if "model.xml" not in log["attachments"] or "/ema1" not in log["topics"]:
         raise ValueError(f"{log_path}: not a rigsim log (no model.xml attachment or /ema1 channel)")
-    topics = log["topics"]
-    n = min(len(topics[t]["log_time_ns"]) for t in topics if t != "/grnn/weights")
+    # a series (a controller's record on its own time base) is a topic of one repeated field
+    series = {tp: series_name(tp, f) for tp, cols in log["topics"].items() for f in cols
+              if f != "log_time_ns" and np.asarray(cols[f]).ndim == 2}
+    topics = {tp: cols for tp, cols in log["topics"].items() if tp not in series}
+    n = min(len(topics[t]["log_time_ns"]) for t in topics)
     t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
     # the signal names, the GRNN and the truth, from the resolved scenario stored in the log
     grnn, truth_fn, imps_builds, known = None, None, None, ()
@@ -303,14 +308,14 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
             sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
             sim = Simulator(sc)
             known = sim.log_signals
-            if sc.controllers.grnn.enabled and "/grnn/weights" in topics:
+            if sc.controllers.grnn.enabled and "grnn/weights_m" in series.values():
                 grnn = sim.grnn
                 imps_builds = (sim.imperfections, sim.builds, sim.rig)
         except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
             grnn = None
     # a field the scenario does not name (a foreign log): topic/field
     by_channel = {channel_of(nm): nm for nm in known}
-    names = ["time_s"] + [by_channel.get((tp, f), f"{tp.strip('/')}/{f}") for tp in topics if tp != "/grnn/weights"
+    names = ["time_s"] + [by_channel.get((tp, f), f"{tp.strip('/')}/{f}") for tp in topics
                           for f in topics[tp] if f != "log_time_ns"]
     rows = np.column_stack([t if nm == "time_s" else topics[channel_of(nm)[0]][channel_of(nm)[1]][:n] for nm in names])
     if imps_builds is not None:
@@ -325,15 +330,13 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     step = max(1, int(block_s / max(t[1] - t[0], 1e-9))) if n > 1 else 1
     for a in range(0, n, step):
         sink.write_block(t[a:a + step], rows[a:a + step])
-    if "/grnn/weights" in topics:
-        wt = topics["/grnn/weights"]["log_time_ns"] * 1e-9
-        W = np.asarray(topics["/grnn/weights"]["weights_m"], float)
-        for a in range(0, len(wt), 50):
-            sink.write_weights(wt[a:a + 50], W[a:a + 50])
+    counts = {f"/series/{nm}": n for nm in names if nm != "time_s"}
+    for tp, sname in series.items():
+        st = log["topics"][tp]["log_time_ns"] * 1e-9
+        V = np.asarray(log["topics"][tp][series_channel(sname)[1]], float)
+        for a in range(0, len(st), 50):
+            sink.write_series(sname, st[a:a + 50], V[a:a + 50])
+        counts.update({f"{tp}/{i:02d}": len(st) for i in range(V.shape[1])})
     status = log["metadata"].get("run_status", {}).get("status", "incomplete (recovered)")
     sink.close(status)
-    counts = {f"/series/{nm}": n for nm in names if nm != "time_s"}
-    if "/grnn/weights" in topics:
-        counts.update({f"/grnn/weights/{i:02d}": len(topics["/grnn/weights"]["log_time_ns"])
-                       for i in range(np.asarray(topics["/grnn/weights"]["weights_m"]).shape[1])})
     return counts

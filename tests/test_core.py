@@ -61,7 +61,7 @@ def test_a_run_in_spans_equals_the_same_run_with_sinks_and_progress():
         def write_block(self, t, rows):
             Sink.rows += len(rows)
 
-        def write_weights(self, t, w):
+        def write_series(self, name, t, v):
             pass
 
         def close(self, status, metrics=None):

@@ -187,3 +187,37 @@ def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
                              env=env, timeout=300)
         assert res.returncode == 0, (name, res.stderr[-2000:])
         assert list((pkg / "__pycache__").glob("notch_pi.*.nbi")), name  # the notch kernels were compiled, cached
+
+
+def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
+    """A controller records its own lower-rate series (here: the measured force fight every 10th rig
+    tick, 200 Hz); the run streams it to the MCAP log on its own channel, the signal catalogue lists it."""
+    from rigsim.controllers.interface import PythonController
+    from rigsim.mcaplog import open_run_log, read_log
+    from rigsim.signals import Signal, series_channel
+
+    class Probe(PythonController):
+        name = "probe"
+        series = (Signal("probe/force_fight_trace_N", "N", "measured ΔF every 10th tick", "probe", rate_Hz=200.0),)
+
+        def __init__(self):
+            self.t, self.v = [], []
+
+        def correct(self, inputs, ema_inputs, u, c):
+            if inputs.tick % 10 == 0:
+                self.t.append(float(inputs.time_s))
+                self.v.append([ema_inputs[0].load_cell_force_N - ema_inputs[1].load_cell_force_N])
+
+        def series_samples(self, name):
+            return np.array(self.t), np.array(self.v).reshape(len(self.t), 1)
+
+    probe = Probe()
+    sim = Simulator(load_scenario("imperfections", ["duration_s=0.6"]), controllers=[probe])
+    assert {"name": "probe/force_fight_trace_N", "rate_Hz": 200.0}.items() <= next(
+        r for r in sim.signal_catalogue() if r["name"] == "probe/force_fight_trace_N").items()
+    sim.run(sinks=[open_run_log(tmp_path / "log.mcap", sim)])
+    topic, field = series_channel("probe/force_fight_trace_N")
+    got = read_log(tmp_path / "log.mcap")["topics"][topic]
+    assert len(probe.t) == 120 and np.abs(probe.v).max() > 100  # 0.6 s at 200 Hz, a real force fight
+    np.testing.assert_array_equal(got["log_time_ns"], np.round(np.array(probe.t) * 1e9))
+    np.testing.assert_array_equal(np.asarray(got[field])[:, 0], np.array(probe.v)[:, 0])
