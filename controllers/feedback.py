@@ -112,17 +112,60 @@ class FeedbackDesign:
                     lat + 0.5 / rig.rates.rig_rate_Hz, rig.sensors.load_cell_bandwidth_Hz)
 
 
-def design_metrics(d: FeedbackDesign, rig: RigParameters, m: Margins, bandwidth_Hz: float) -> dict[str, float]:
-    """The design figures a run's metrics.json and `rigsim design` report, with the same names."""
+def design_metrics(d: FeedbackDesign, rig: RigParameters, m: Margins, bandwidth_Hz: float,
+                   warnings: tuple[str, ...] = ()) -> dict[str, float]:
+    """The design figures a run's metrics.json and `rigsim design` report, with the same names. The
+    bandwidth of a loop that is unstable at the rig's latency is not a number (null)."""
     return {
         "feedback_kp_m_per_N": d.kp_m_per_N,
         "feedback_ki_m_per_N_s": d.ki_m_per_N_s,
-        "bandwidth_3db_hz_predicted": bandwidth_Hz,
+        "bandwidth_3db_hz_predicted": bandwidth_Hz if m.stable else math.nan,
         "gain_margin_dB": m.gain_margin_dB,
         "phase_margin_deg": m.phase_margin_deg,
         "delay_margin_s": m.delay_margin_s,
         "critical_bus_latency_s": rig.rates.bus_latency_s + m.delay_margin_s,
+        "feedback_stable": bool(m.stable),
+        "feedback_margin_warnings": list(warnings),
     }
+
+
+def margin_warnings(m: Margins, settings: FeedbackSettings) -> tuple[str, ...]:
+    """What is unsafe about the loop as run: unstable, or a margin below the settings' minimum."""
+    out = []
+    if not m.stable:
+        out.append(f"the force-fight loop is UNSTABLE at the rig's bus latency (phase margin {m.phase_margin_deg:.1f} deg, "
+                   f"delay margin {m.delay_margin_s * 1e3:.3f} ms)")
+    if m.gain_margin_dB < settings.min_gain_margin_dB:
+        out.append(f"gain margin {m.gain_margin_dB:.2f} dB is below the minimum "
+                   f"controllers.feedback.min_gain_margin_dB = {settings.min_gain_margin_dB:g} dB")
+    if m.phase_margin_deg < settings.min_phase_margin_deg:
+        out.append(f"phase margin {m.phase_margin_deg:.1f} deg is below the minimum "
+                   f"controllers.feedback.min_phase_margin_deg = {settings.min_phase_margin_deg:g} deg")
+    return tuple(out)
+
+
+def check_design(rig: RigParameters, settings: FeedbackSettings) -> tuple[Margins, tuple[str, ...]]:
+    """(margins of the loop as run, warnings); a :class:`~.lq_output.DesignError` when the loop is unstable at
+    the rig's latency and ``settings.allow_unstable`` is false (a run and ``rigsim design`` refuse it)."""
+    return _check_cached(rig.model_dump_json(), settings.model_dump_json())
+
+
+@lru_cache(maxsize=64)
+def _check_cached(rig_json: str, settings_json: str) -> tuple[Margins, tuple[str, ...]]:
+    from .robustness import margins
+
+    rig = RigParameters.model_validate(json.loads(rig_json))
+    st = FeedbackSettings.model_validate(json.loads(settings_json))
+    d = design(rig, st)
+    m = margins(d.loop(rig))
+    if not m.stable and not st.allow_unstable:
+        raise lq_output.DesignError(
+            f"controllers.feedback: the designed PI (K_P = {d.kp_m_per_N:.4g} m/N, K_I = {d.ki_m_per_N_s:.4g} m/(N s)) "
+            f"makes the force-fight loop unstable at the rig's bus latency of {rig.rates.bus_latency_s * 1e3:.3g} ms "
+            f"(phase margin {m.phase_margin_deg:.1f} deg, stable only up to "
+            f"{(rig.rates.bus_latency_s + m.delay_margin_s) * 1e3:.3g} ms): raise rho_effort_per_m2 or lower the "
+            "gains; set controllers.feedback.allow_unstable = true to run it anyway (to study the instability)")
+    return m, margin_warnings(m, st)
 
 
 def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:

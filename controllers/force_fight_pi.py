@@ -83,9 +83,10 @@ class ForceFightPI(CompiledController):
     @classmethod
     def from_settings(cls, ctx: RigContext, settings) -> "ForceFightPI":
         """The PI of the scenario's ``controllers.feedback`` on the rig (LQ design, or explicit gains)."""
-        from .feedback import design
+        from .feedback import check_design, design
 
         d = design(ctx.rig, settings)
+        check_design(ctx.rig, settings)  # a loop unstable at the rig's latency is refused here, before the run
         return cls(d.kp_m_per_N, d.ki_m_per_N_s, ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
 
     def tick(self, reference_N: float, measured_N: float) -> float:

@@ -19,7 +19,7 @@ from rigsim.linear import difference_model, rig_model
 from rigsim.params import RigParameters, load_rig
 from rigsim.scenario import FeedbackSettings
 
-from .feedback import FeedbackDesign, design, design_metrics
+from .feedback import FeedbackDesign, design, design_metrics, margin_warnings
 from .robustness import DEFAULT_GRID_HZ, Loop, Margins, bandwidth_3db_Hz, margins
 
 NYQUIST_DELAYS_S = (0.0, 1.0e-3, 2.0e-3, 4.0e-3, 6.0e-3)
@@ -83,6 +83,7 @@ class DesignReport:
     margins: Margins
     delay_table: list[dict]
     variation_table: list[dict]
+    warnings: tuple[str, ...] = ()  # unstable at the rig's latency, margins below the settings' minimum
 
     @property
     def critical_bus_latency_s(self) -> float:
@@ -90,7 +91,7 @@ class DesignReport:
         return self.rig.rates.bus_latency_s + self.margins.delay_margin_s
 
     def metrics(self) -> dict[str, float]:
-        return design_metrics(self.design, self.rig, self.margins, self.bandwidth_3db_Hz)
+        return design_metrics(self.design, self.rig, self.margins, self.bandwidth_3db_Hz, self.warnings)
 
     def text(self) -> str:
         d, m = self.design, self.margins
@@ -109,29 +110,35 @@ class DesignReport:
                                  for p in poles if p.imag >= 0))
         lines.append(f"  loop delay {self.loop.delay_s * 1e3:.3g} ms (bus {self.rig.rates.bus_latency_s * 1e3:.3g} ms + "
                      f"half a rig period), load cells {self.rig.sensors.load_cell_bandwidth_Hz:g} Hz")
-        lines.append(f"  -3 dB bandwidth of dF/dF*: {self.bandwidth_3db_Hz:.2f} Hz")
+        lines.append(f"  -3 dB bandwidth of dF/dF*: {_hz(self.bandwidth_3db_Hz) + ' Hz' if m.stable else 'none (the loop is unstable)'}")
         lines.append(f"  gain margin {m.gain_margin_dB:.2f} dB at {m.phase_crossover_Hz:.2f} Hz, "
                      f"phase margin {m.phase_margin_deg:.1f} deg at {m.gain_crossover_Hz:.2f} Hz, "
                      f"delay margin {m.delay_margin_s * 1e3:.3f} ms")
         lines.append(f"  unstable beyond a bus latency of {self.critical_bus_latency_s * 1e3:.3f} ms")
+        lines += [f"  WARNING: {w}" for w in self.warnings]
         lines.append("")
         lines.append(f"  {'bus latency [ms]':>18} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} {'BW [Hz]':>8} stable")
         for r in self.delay_table:
             lines.append(f"  {r['bus_latency_s'] * 1e3:18.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
-                         f"{r['delay_margin_s'] * 1e3:8.3f} {r['bandwidth_3db_Hz']:8.2f} {r['stable']}")
+                         f"{r['delay_margin_s'] * 1e3:8.3f} {_hz(r['bandwidth_3db_Hz'], 8)} {r['stable']}")
         lines.append("")
         lines.append(f"  {'plant parameter (gains nominal)':>34} {'x':>4} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} "
                      f"{'BW [Hz]':>8} stable")
         for r in self.variation_table:
             lines.append(f"  {r['parameter']:>34} {r['factor']:4.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
-                         f"{r['delay_margin_s'] * 1e3:8.3f} {r['bandwidth_3db_Hz']:8.2f} {r['stable']}")
+                         f"{r['delay_margin_s'] * 1e3:8.3f} {_hz(r['bandwidth_3db_Hz'], 8)} {r['stable']}")
         return "\n".join(lines)
+
+
+def _hz(f: float, width: int = 0) -> str:
+    """A bandwidth for the tables: '-' where there is none (an unstable loop has no bandwidth)."""
+    return f"{f:{width}.2f}" if math.isfinite(f) else f"{'-':>{width}}"
 
 
 def _row(loop: Loop) -> dict:
     m = margins(loop)
-    return {"gain_margin_dB": m.gain_margin_dB, "phase_margin_deg": m.phase_margin_deg,
-            "delay_margin_s": m.delay_margin_s, "bandwidth_3db_Hz": bandwidth_3db_Hz(loop), "stable": m.stable}
+    return {"gain_margin_dB": m.gain_margin_dB, "phase_margin_deg": m.phase_margin_deg, "delay_margin_s": m.delay_margin_s,
+            "bandwidth_3db_Hz": bandwidth_3db_Hz(loop) if m.stable else math.nan, "stable": m.stable}
 
 
 def build_report(rig: RigParameters | None = None, settings: FeedbackSettings | None = None) -> DesignReport:
@@ -148,7 +155,8 @@ def build_report(rig: RigParameters | None = None, settings: FeedbackSettings | 
             rp = _override(rig, paths, f)
             plant = difference_model(rp, gains=gains) if kind == "diff" else differential_channel(rp, gains=gains)
             variations.append({"parameter": label, "factor": f} | _row(d.loop(rig, plant=plant)))
-    return DesignReport(rig, d, loop, bandwidth_3db_Hz(loop), m, delays, variations)
+    bw = bandwidth_3db_Hz(loop) if m.stable else math.nan
+    return DesignReport(rig, d, loop, bw, m, delays, variations, margin_warnings(m, settings))
 
 
 def write_figures(report: DesignReport, out: Path) -> list[Path]:
@@ -192,10 +200,12 @@ def write_figures(report: DesignReport, out: Path) -> list[Path]:
     T = report.loop.closed_loop(w)
     ax.semilogx(f, 20 * np.log10(np.abs(T)), label="closed-loop model ΔF/ΔF*")
     ax.axhline(-3, color="0.5", ls=":", lw=0.8)
-    ax.axvline(report.bandwidth_3db_Hz, color="0.5", ls=":", lw=0.8)
+    if math.isfinite(report.bandwidth_3db_Hz):
+        ax.axvline(report.bandwidth_3db_Hz, color="0.5", ls=":", lw=0.8)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("|ΔF/ΔF*| [dB]")
-    ax.set_title(f"-3 dB bandwidth {report.bandwidth_3db_Hz:.1f} Hz")
+    ax.set_title(f"-3 dB bandwidth {report.bandwidth_3db_Hz:.1f} Hz" if math.isfinite(report.bandwidth_3db_Hz)
+                 else "closed-loop model ΔF/ΔF*: UNSTABLE at the rig's latency (no bandwidth)")
     ax.grid(True, which="both", alpha=0.3)
     ax.set_ylim(-30, 10)
     ax.legend()

@@ -17,8 +17,8 @@ from scipy import signal
 
 from rigsim.trajectory import Chirp
 
-from .feedback import design, design_metrics
-from .robustness import bandwidth_3db_Hz, margins
+from .feedback import check_design, design, design_metrics
+from .robustness import bandwidth_3db_Hz
 
 H1_SEGMENT_S = 4.0
 MIN_COHERENCE = 0.9
@@ -53,9 +53,11 @@ def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
     """(metrics, data for figures) of a run with the feedback on (``settings``: its
     ``controllers.feedback``, default the scenario's)."""
     sc, rig = result.scenario, result.rig
-    d = design(rig, settings if settings is not None else sc.controllers.feedback)
+    st = settings if settings is not None else sc.controllers.feedback
+    d = design(rig, st)
     loop = d.loop(rig)
-    metrics = design_metrics(d, rig, margins(loop), bandwidth_3db_Hz(loop))
+    m, warnings = check_design(rig, st)
+    metrics = design_metrics(d, rig, m, bandwidth_3db_Hz(loop), warnings)
     data = {"loop": loop}
     ref = sc.controllers.force_fight_reference
     s = result.signals

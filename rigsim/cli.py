@@ -142,6 +142,8 @@ def _summary(name: str, m: dict) -> str:
     if "identification_error_relative" in m:
         line += (f"; GRNN identification error {m['identification_error_rms_m'] * 1e6:.2f} µm "
                  f"({m['identification_error_relative'] * 100:.1f} %)")
+    for w in m.get("feedback_margin_warnings", ()):  # an unsafe design is said where the result is
+        line += f"\n  warning: {w}"
     return line
 
 
@@ -315,6 +317,11 @@ def design_cmd(
 
         report = build_report(rig, settings)
         typer.echo(report.text())
+        if not report.margins.stable and not settings.allow_unstable:
+            from rigsim.controllers.lq_output import DesignError
+
+            raise DesignError("the designed force-fight loop is unstable at the rig's bus latency (above); "
+                              "set controllers.feedback.allow_unstable = true to write its report anyway")
         if out is not None:
             tmp = runfolder.prepare(out, force, notify=_notice)
             (tmp / "design.txt").write_text(report.text() + "\n")
@@ -323,7 +330,7 @@ def design_cmd(
                     "variation_table": report.variation_table,
                     "closed_loop_poles": [[p.real, p.imag] for p in report.design.closed_loop_poles],
                     "weights": list(report.design.weights)}
-            (tmp / "design.json").write_text(json.dumps(data, indent=2) + "\n")
+            (tmp / "design.json").write_text(json.dumps(runfolder.strict_json_values(data), indent=2, allow_nan=False) + "\n")
             runfolder.commit(tmp, out)
             tmp = None
             typer.echo(f"-> {out}")

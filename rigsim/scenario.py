@@ -93,6 +93,12 @@ class FeedbackSettings(_Strict):
     integral_gain_m_per_N_s: PositiveFloat | None = None
     correction_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="|Δx*| limit [m]; integrator clamps there")
     split_ema1: float = Field(0.5, ge=0.0, le=1.0)
+    # the loop as run (bus latency, half a rig period, load-cell filter) below these margins is a warning
+    # (console, metrics.json); the rule of thumb of the README: 6 dB and 45 deg
+    min_gain_margin_dB: float = Field(6.0, ge=0.0, le=60.0)
+    min_phase_margin_deg: float = Field(45.0, ge=0.0, le=90.0)
+    # a design unstable at the rig's latency is refused (exit 2) unless this is true (to study the instability)
+    allow_unstable: bool = False
 
     @model_validator(mode="after")
     def _gains_paired(self) -> "FeedbackSettings":

@@ -161,6 +161,7 @@ def test_predicted_critical_delay_holds_in_the_nonlinear_rig():
     ptp = {}
     for lat in (below, above):
         sc = load_scenario("chirp", ["duration_s=1.6", f"rig.rates.bus_latency_s={lat}", "sensors.noise=false",
+                                     "controllers.feedback.allow_unstable=true",
                                      'controllers.force_fight_reference={kind="step", time_s=0.1, after=1000.0}'])
         r = run(sc)
         ptp[lat] = (_oscillation_ptp(r, 0.35, 0.6), _oscillation_ptp(r, 1.35, 1.6))
@@ -173,6 +174,52 @@ def test_chirp_bandwidth_matches_the_linear_model():
     m = r.metrics
     assert m["bandwidth_3db_hz_measured"] == pytest.approx(m["bandwidth_3db_hz_predicted"], rel=0.05)
     assert m["frequency_response_max_deviation_dB"] < 1.0
+    # the PI works hardest near the bandwidth: the largest correction is the model's peak of
+    # |C_PI/(1 + L)| x the chirp's amplitude over the swept band (433 µm at 38 Hz; not the 40 µm of
+    # the static estimate 2 kN / k)
+    d = design(RIG, r.scenario.controllers.feedback)
+    ref = r.scenario.controllers.force_fight_reference
+    w = 2 * math.pi * np.logspace(math.log10(ref.start_frequency_Hz), math.log10(ref.end_frequency_Hz), 2000)
+    loop = d.loop(RIG)
+    peak_m = ref.amplitude * np.max(np.abs(loop.controller(w) / (1 + loop.open_loop(w))))
+    assert np.max(np.abs(r.signals["feedback/correction_m"])) == pytest.approx(peak_m, rel=0.05)
+    assert m["feedback_correction_max_of_limit"] == pytest.approx(peak_m / 5e-4, rel=0.05)
+    assert m["feedback_correction_at_limit_fraction"] == 0.0
+
+
+def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli, tmp_path):
+    """ρ3 = 1e5 gives a PI with a phase margin of -1.5 deg at the rig's 1 ms latency (it ran to
+    "completed" with an 810 N limit cycle, and `rigsim design` printed a bandwidth for it)."""
+    unsafe = ["--set", "controllers.feedback.rho_effort_per_m2=1e5"]
+    res = cli("design", "uncompensated", *unsafe, "--out", str(tmp_path / "d"))
+    assert res.returncode == 2 and "unstable" in res.stderr and "allow_unstable" in res.stderr
+    assert "none (the loop is unstable)" in res.stdout and "WARNING: the force-fight loop is UNSTABLE" in res.stdout
+    assert not (tmp_path / "d").exists()
+    res = cli("run", "imperfections", *unsafe, "--set", "controllers.feedback.enabled=true", "--set", "duration_s=0.1",
+              "--no-figures", "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and "controllers.feedback" in res.stderr and "phase margin -1.5 deg" in res.stderr
+    assert not (tmp_path / "r").exists()
+    # asked for explicitly, to study it: the report is written, with no bandwidth for the unstable loop
+    res = cli("design", "uncompensated", *unsafe, "--set", "controllers.feedback.allow_unstable=true",
+              "--out", str(tmp_path / "d"))
+    assert res.returncode == 0, res.stderr
+    metrics = json.loads((tmp_path / "d" / "design.json").read_text())["metrics"]
+    assert metrics["feedback_stable"] is False and metrics["bandwidth_3db_hz_predicted"] is None
+
+
+def test_margins_below_the_minimum_are_a_warning_in_the_metrics_and_on_the_console(cli, tmp_path):
+    """4 ms of bus latency: stable, but 2.75 dB and 22.3 deg, below the 6 dB / 45 deg rule."""
+    sets = ["duration_s=0.2", "controllers.feedback.enabled=true", "rig.rates.bus_latency_s=4e-3"]
+    m = run(load_scenario("imperfections", sets)).metrics
+    assert m["feedback_stable"] is True
+    assert [w.split(" is below")[0] for w in m["feedback_margin_warnings"]] == ["gain margin 2.75 dB",
+                                                                               "phase margin 22.3 deg"]
+    relaxed = run(load_scenario("imperfections", sets + ["controllers.feedback.min_gain_margin_dB=2",
+                                                         "controllers.feedback.min_phase_margin_deg=20"])).metrics
+    assert relaxed["feedback_margin_warnings"] == []
+    res = cli("run", "imperfections", *[a for s in sets for a in ("--set", s)], "--no-figures", "--out", str(tmp_path / "r"))
+    assert res.returncode == 0 and "warning: phase margin 22.3 deg is below the minimum" in res.stdout, res.stdout
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["feedback_margin_warnings"][1].startswith("phase")
 
 
 def _static(result):

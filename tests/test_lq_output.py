@@ -1,0 +1,122 @@
+"""The output-feedback LQ solver on random plants: equal to python-control's LQR where the state is the
+output, a stationary point of Eq. 14 that is a local minimum elsewhere, and a DesignError (never another
+exception) where there is nothing to find."""
+
+import warnings
+
+import control
+import numpy as np
+import pytest
+
+from rigsim.controllers import lq_output
+from rigsim.controllers.lq_output import DesignError
+
+
+def _spd(rng, n, floor=0.1):
+    G = rng.normal(size=(n, n))
+    return G @ G.T + floor * np.eye(n)
+
+
+def _full_state_case(rng):
+    """Random (A, B): stabilisable with probability one; A's scale over three decades."""
+    n, m = int(rng.integers(2, 7)), int(rng.integers(1, 4))
+    A = rng.normal(size=(n, n)) * rng.choice([0.1, 1.0, 10.0])
+    return A, rng.normal(size=(n, m)), np.eye(n), _spd(rng, n), _spd(rng, m)
+
+
+def _output_feedback_case(rng):
+    """Random (A, B, C, Q, R) with a known stabilising static output feedback K*: A = M + B K* C, M Hurwitz."""
+    n, m = int(rng.integers(2, 7)), int(rng.integers(1, 4))
+    p = int(rng.integers(1, n + 1))
+    B, C = rng.normal(size=(n, m)), rng.normal(size=(p, n))
+    M = rng.normal(size=(n, n))
+    M -= (np.max(np.linalg.eigvals(M).real) + rng.uniform(0.1, 2.0)) * np.eye(n)
+    A = M + B @ rng.normal(size=(m, p)) @ C
+    return A, B, C, _spd(rng, n), np.eye(m) * rng.choice([0.1, 1.0, 10.0])
+
+
+def test_with_the_state_as_output_it_is_python_controls_lqr_on_60_random_plants():
+    rng = np.random.default_rng(2026)
+    for case in range(60):
+        A, B, C, Q, R = _full_state_case(rng)
+        K_lqr, _, _ = control.lqr(A, B, Q, R)
+        res = lq_output.solve(A, B, C, Q, R)
+        rel = np.linalg.norm(res.K - K_lqr) / np.linalg.norm(K_lqr)
+        assert rel < 1e-6, (case, rel)
+        assert np.max(res.closed_loop_poles.real) < 0
+
+
+def test_on_60_random_output_feedback_plants_it_satisfies_eq14_and_no_nearby_gain_is_cheaper():
+    rng = np.random.default_rng(14)
+    for case in range(60):
+        A, B, C, Q, R = _output_feedback_case(rng)
+        X = np.eye(A.shape[0])
+        res = lq_output.solve(A, B, C, Q, R, X=X)
+        assert max(res.residuals) < 1e-8, (case, res.residuals)
+        # recomputed here from the returned K, P, L
+        assert max(lq_output.residuals(A, B, C, Q, R, X, res.K, res.P, res.L)) < 1e-8, case
+        for _ in range(8):
+            dK = rng.normal(size=res.K.shape)
+            dK *= 1e-3 * np.linalg.norm(res.K) / np.linalg.norm(dK)
+            assert lq_output.cost(A, B, C, Q, R, X, res.K + dK) > res.cost * (1 - 1e-12), case
+
+
+@pytest.mark.parametrize("n_cases, seed", [(30, 5), pytest.param(200, 6, marks=pytest.mark.slow)])
+def test_arbitrary_random_plants_are_solved_or_refused_with_a_design_error(n_cases, seed):
+    """Random unstable plants with fewer outputs than states, A's scale over five decades: many have no
+    stabilising static output feedback. Each is either solved (Eq. 14 to 1e-8) or a DesignError that
+    says why; no other exception escapes (there were raw LinAlgErrors and overflows)."""
+    rng = np.random.default_rng(seed)
+    solved = refused = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow or a singular solve is not to pass silently either
+        for case in range(n_cases):
+            n, m = int(rng.integers(2, 7)), int(rng.integers(1, 3))
+            p = int(rng.integers(1, n))
+            A = rng.normal(size=(n, n)) * 10 ** rng.uniform(-2, 3)
+            B, C = rng.normal(size=(n, m)), rng.normal(size=(p, n))
+            try:
+                res = lq_output.solve(A, B, C, np.eye(n), np.eye(m))
+            except DesignError as exc:
+                assert any(w in str(exc) for w in ("no stabilising", "stalled", "not converged")), str(exc)
+                refused += 1
+                continue
+            assert max(res.residuals) < 1e-8, case
+            solved += 1
+    assert solved > n_cases // 4 and refused > n_cases // 10  # both branches are exercised
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda p: p.update(A=p["A"] * np.nan), "A has non-finite"),
+    (lambda p: p.update(B=np.ones((3, 1))), "B is 3 x 1, expected 2 x 1"),
+    (lambda p: p.update(R=[[0.0]]), "R must be positive definite"),
+    (lambda p: p.update(Q=-np.eye(2)), "Q must be positive semi-definite"),
+    (lambda p: p.update(Q=np.array([[1.0, 1.0], [0.0, 1.0]])), "Q is not symmetric"),
+    (lambda p: p.update(C=np.array([[1.0, 0.0], [2.0, 0.0]])), "linearly dependent"),
+    (lambda p: p.update(A=[["a", 1], [0, 1]]), "not numeric"),
+])
+def test_a_malformed_problem_is_a_design_error_naming_what_is_wrong(change, match):
+    p = dict(A=np.array([[0.0, 1.0], [-1.0, -0.1]]), B=np.array([[0.0], [1.0]]), C=np.eye(2), Q=np.eye(2), R=[[1.0]])
+    change(p)
+    with pytest.raises(DesignError, match=match):
+        lq_output.solve(p["A"], p["B"], p["C"], p["Q"], p["R"])
+
+
+def test_stability_has_a_margin():
+    """A pole at -1e-14 1/s is stable only in exact arithmetic (its Lyapunov solution is 1e14): not stable."""
+    assert not lq_output.is_stable(np.diag([-1e-14, -1.0]))
+    assert lq_output.is_stable(np.diag([-1e-6, -1.0]))
+    assert lq_output.cost(np.diag([-1e-14, -1.0]), np.zeros((2, 1)), np.eye(2), np.eye(2), [[1.0]], np.eye(2),
+                          np.zeros((1, 2))) == float("inf")
+
+
+def test_the_start_gain_search_stops_once_stable_instead_of_running_away():
+    """A double integrator with a position and a speed output: more gain always moves the poles further
+    left, so minimising the spectral abscissa has no bound (it returned |K| ~ 1e7 before); the search
+    stops at a modest margin and the iteration then converges to the LQR."""
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    K0 = lq_output.stabilising_gain(A, B, np.eye(2), np.array([[-1.0, -1.0]]))
+    assert lq_output.is_stable(A - B @ K0) and np.linalg.norm(K0) < 1e3
+    res = lq_output.solve(A, B, np.eye(2), np.eye(2), [[1.0]], K0=[[-1.0, -1.0]])
+    np.testing.assert_allclose(res.K, control.lqr(A, B, np.eye(2), [[1.0]])[0], rtol=1e-8)
