@@ -14,11 +14,19 @@ filter; A_ff, B_ff, C_ff) on the known input plus the network's estimate:
 
 where d is the bus latency in rig ticks (the observer runs on the inputs delayed as the measurement
 is). The output error e = y - C x̂ obeys e = H·(m - Θᵀ Â) with the error transfer function
-H(z) = C (zI - Φ + L C)⁻¹ Γ, the discrete form of Eq. 15. Learning (gradient descent on e²/2):
+H(z) = C (zI - Φ + L C)⁻¹ Γ, the discrete form of Eq. 15.
 
-- H strictly positive real: Θ += η·T·e·Â / H(1) (the law of Fig. 7 as drawn);
-- otherwise (the rig's H has relative degree > 1, so it is not SPR): the filtered-activation form,
-  ζ = H·Â (each activation through H), Θ += η·T·e·ζ / (ε + ζᵀζ) (normalised gradient: e ≈ ζᵀ(Θ* - Θ)).
+The law of Fig. 7 as drawn, Θ += η·T·e·Â, needs H strictly positive real. A ZOH-discretised
+strictly proper H never is (Re H(e^{jω}) < 0 somewhere on the unit circle: the rig's reaches
+-0.16·H(1), even a first-order lag's -0.012), so it is not offered. Learning works on the filtered
+activations ζ = H·Â (each activation through H; e = ζᵀ(Θ* - Θ) while Θ is constant), by normalised
+gradient descent, Θ += η·T·ε·ζ / (ε₀ + ζᵀζ), with ε either
+
+- ``augmented`` (default): the augmented error ε = e + H·(ΘᵀÂ) - Θᵀζ = ζᵀ(Θ* - Θ) exactly, also while
+  Θ moves (H·(ΘᵀÂ) is one more filter state driven by the network's output). A normalised LMS on an
+  exact linear regression: stable for any η·T < 2 (η < 4000 1/s at 2 kHz), with no condition on H;
+- ``filtered``: ε = e, which equals ζᵀ(Θ* - Θ) only while Θ changes slowly against H: on a 20 ms
+  lag it diverges between η = 60 and 80 1/s (tested). Kept to compare.
 
 η [1/s] is the rate at which a fully active neuron takes in the error. Weights stay bounded by
 projection onto |Θ_i| <= ``weight_limit_m`` and, optionally, leakage toward the initial weights.
@@ -126,12 +134,12 @@ FF_PARAMETERS = Record("GRNN feedforward parameters", {
     "leak_T": "leakage rate per rig tick (pull toward the initial weights)",
     "eps": "ε of the normalised gradient [N²]",
     "static_gain_N_per_m": "H(1)",
-    "spr": "1: H is strictly positive real (the law of Fig. 7 as drawn)",
+    "augmented": "1: the augmented-error law; 0: the filtered-activation law on e",
     "learning": "1: learning on; 0: the weights are played back frozen",
     "inv_n_ema": "1/N: the inputs are the means over the EMAs",
     "ratio_m_per_rad": "r: rod speed per motor speed (the speed input)",
     "weights_div": "rig ticks per logged weights sample",
-}, integers=("spr", "learning", "weights_div"))
+}, integers=("augmented", "learning", "weights_div"))
 FF_STATE = Record("GRNN feedforward state (per force-fight coordinate)", {
     "hist_index": "the input history's ring position",
     "estimate_m": "NN: the network's mismatch estimate at the current operating point",
@@ -162,7 +170,7 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     """One tick: record the applied input, take the gradient step on the observer error, advance
     the observer and the filtered activations (see the module docstring). ``st``, ``p``: rows of
     :data:`FF_STATE`, :data:`FF_PARAMETERS`."""
-    nx, ncol = M.shape
+    nx, ncol = M.shape  # columns: x̂, ζ_1..ζ_N, H·(ΘᵀÂ)
     N = theta.shape[0]
     # the inputs that produced what the load cells show now: d ticks ago
     idx = st.hist_index
@@ -174,23 +182,24 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     e = y_meas_N - M[nx - 1, 0]  # C selects the load-cell filter state
     st.error_N = e
     if p.learning != 0:
-        if p.spr != 0:
-            g = p.eta_T * e / p.static_gain_N_per_m
+        # filtered activations ζ = H·Â: the observer-matrix row of the load-cell state
+        zz = 0.0
+        for i in range(N):
+            zz += M[nx - 1, 1 + i] * M[nx - 1, 1 + i]
+        err = e
+        if p.augmented != 0:  # ε = e + H·(ΘᵀÂ) - Θᵀζ
+            err += M[nx - 1, N + 1]
             for i in range(N):
-                theta[i] += g * hist_a[idx, i]
-        else:  # filtered activations ζ = H·Â: the observer-matrix row of the load-cell state
-            zz = 0.0
-            for i in range(N):
-                zz += M[nx - 1, 1 + i] * M[nx - 1, 1 + i]
-            g = p.eta_T * e / (p.eps + zz)
-            for i in range(N):
-                theta[i] += M[nx - 1, 1 + i] * g
+                err -= theta[i] * M[nx - 1, 1 + i]
+        g = p.eta_T * err / (p.eps + zz)
+        for i in range(N):
+            theta[i] += M[nx - 1, 1 + i] * g
         lim, leak = p.limit_m, p.leak_T
         for i in range(N):
             if leak != 0.0:
                 theta[i] -= leak * (theta[i] - theta0[i])
             theta[i] = clip(theta[i], lim)  # projection onto the bounds
-    # M <- Φ M + Γ [u_d + Θᵀâ_d, â_dᵀ] + L y e_0ᵀ
+    # M <- Φ M + Γ [u_d + Θᵀâ_d, â_dᵀ, Θᵀâ_d] + L y e_0ᵀ
     nn = u_d
     for i in range(N):
         nn += theta[i] * hist_a[idx, i]
@@ -205,8 +214,9 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
                 work[r, j] += phi * M[c, j]
         g = Gamma[r]
         work[r, 0] += g * nn
-        for j in range(1, ncol):
+        for j in range(1, N + 1):
             work[r, j] += g * hist_a[idx, j - 1]
+        work[r, N + 1] += g * (nn - u_d)
         work[r, 0] += L[r] * y_meas_N
     M[:, :] = work
 
@@ -301,15 +311,17 @@ class GrnnFeedforward(CompiledController):
         self.params = FF_PARAMETERS.pack(
             eta_T=settings.learning_rate_per_s * em.period_s, limit_m=settings.weight_limit_m,
             leak_T=settings.leakage_per_s * em.period_s, eps=(1e-3 * em.static_gain_N_per_m) ** 2,
-            static_gain_N_per_m=em.static_gain_N_per_m, spr=int(em.spr), learning=int(settings.learning),
+            static_gain_N_per_m=em.static_gain_N_per_m, augmented=int(settings.learning_law == "augmented"),
+            learning=int(settings.learning),
             inv_n_ema=1.0 / n_ema, ratio_m_per_rad=ratio_m_per_rad, weights_div=w_div)
         self.state = FF_STATE.zeros(n_c)
         codes = np.array([GRNN_INPUTS.index(i.name) for i in settings.inputs], np.int64)
         net_arrays = GrnnNet(input_codes=codes, ranges=net.ranges, exponents=net.exponents, grid=net.grid,
                              inv_2sigma2=np.array([net.inv_2sigma2]), scratch=net.scratch, q=np.zeros(len(codes)))
-        # observer state x̂ (column 0 of M) and the filtered activations' states (columns 1..N) advance with Φ
-        observer = GrnnObserver(Phi=em.Phi, Gamma=em.Gamma, L=em.L, M=np.zeros((n_c, nx, 1 + N)),
-                                work=np.zeros((nx, 1 + N)), hist_u=np.zeros((n_c, latency_ticks + 1)), a_now=np.zeros(N),
+        # observer state x̂ (column 0 of M), the filtered activations' states (columns 1..N) and the
+        # network output's (column N+1, the augmented error's) advance with Φ
+        observer = GrnnObserver(Phi=em.Phi, Gamma=em.Gamma, L=em.L, M=np.zeros((n_c, nx, 2 + N)),
+                                work=np.zeros((nx, 2 + N)), hist_u=np.zeros((n_c, latency_ticks + 1)), a_now=np.zeros(N),
                                 hist_a=np.zeros((latency_ticks + 1, N)))
         self.weights_time_s, self.weights_m = np.zeros(n_w), np.zeros((n_w, n_c, N))
         self.weights_log = WEIGHTS_LOG.zeros()

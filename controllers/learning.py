@@ -53,11 +53,12 @@ def _input_index(result, name: str) -> int | None:
     return names.index(name) if name in names else None
 
 
-def backlash_step(result) -> tuple[float, float, float]:
+def backlash_step(result, theta: np.ndarray | None = None) -> tuple[float, float, float]:
     """(identified, true step height of the mismatch across F = 0 [m], at force F_s [N]).
 
     Heights are m(x, +F_s) - m(x, -F_s) at F_s = the first non-zero force centre, averaged over the
-    strokes the run visited (other inputs, e.g. speed, at 0)."""
+    strokes the run visited (other inputs, e.g. speed, at 0). ``theta``: weights (n_samples, N) to
+    evaluate instead of the final ones; then the identified height is an array over them."""
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
     if kf is None:
         return math.nan, math.nan, math.nan
@@ -70,8 +71,13 @@ def backlash_step(result) -> tuple[float, float, float]:
     if kx is not None:
         pts[:, :, kx] = strokes[:, None]
     pts[:, 0, kf], pts[:, 1, kf] = f_s, -f_s
-    nn = net.output(pts)
-    ident = float(np.mean(nn[:, 0] - nn[:, 1]))
+    if theta is not None:
+        A = net.activations(pts)  # (strokes, 2, N)
+        ident = np.mean(np.einsum("sfn,kn->ksf", A, theta)[:, :, 0] - np.einsum("sfn,kn->ksf", A, theta)[:, :, 1],
+                        axis=1)
+    else:
+        nn = net.output(pts)
+        ident = float(np.mean(nn[:, 0] - nn[:, 1]))
     tr = true_mismatch(result, strokes, np.full_like(strokes, f_s)) - true_mismatch(result, strokes, np.full_like(strokes, -f_s))
     return ident, float(np.mean(tr)), f_s
 
@@ -117,7 +123,56 @@ def learning_metrics(result) -> dict:
         "true_backlash_step_m": true_step,
         "backlash_step_force_N": f_s,
         "observer_error_rms_last10pct_N": _rms(s["feedforward/observer_error_N"][last]),
+        "identification_time_to_90pct_s": time_to_identify_s(learning_progress(result)),
     }
+
+
+PROGRESS_SAMPLES = 300  # weight samples the progress curves are evaluated at (at most)
+HANDOVER_WINDOW_S = 5.0  # the hand-over ratio against time: RMS over this window ending at each sample
+PROGRESS_FRACTION = 0.9  # "identified": 90 % of the way from the initial to the final identification error
+
+
+def learning_progress(result) -> dict[str, np.ndarray]:
+    """How the learning went, against time (at up to ``PROGRESS_SAMPLES`` logged weight samples):
+
+    - ``identification_error_rms_m``: the network with the weights of that time, at every operating
+      point the whole run visits, against the truth there (the final value is the metric's);
+    - ``identified_backlash_step_m``: :func:`backlash_step` of the weights of that time;
+    - ``handover_ratio``: RMS of the feedback correction over that of the feedforward, over the
+      ``HANDOVER_WINDOW_S`` before that time.
+    """
+    s, t = result.signals, result.time_s
+    W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
+    if len(wt) < 2 or not len(t):
+        return {}
+    pick = np.unique(np.linspace(0, len(wt) - 1, min(PROGRESS_SAMPLES, len(wt))).round().astype(int))
+    Wp, tp = W[pick], wt[pick]
+    every = max(1, int(round(EVAL_STEP_S * result.scenario.log_rate_Hz)))
+    A = result.grnn.activations(network_inputs(result)[::every])
+    err = A @ Wp.T - s["truth/mismatch_m"][::every][:, None]
+    ident_step, _, _ = backlash_step(result, Wp)
+    fb = s.get("feedback/correction_m", np.zeros_like(t))
+    ff = s["feedforward/correction_m"]
+    c_fb, c_ff = np.concatenate([[0.0], np.cumsum(fb ** 2)]), np.concatenate([[0.0], np.cumsum(ff ** 2)])
+    i1 = np.searchsorted(t, tp, side="right")
+    i0 = np.searchsorted(t, tp - HANDOVER_WINDOW_S, side="left")
+    n = np.maximum(i1 - i0, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        handover = np.sqrt((c_fb[i1] - c_fb[i0]) / n) / np.sqrt((c_ff[i1] - c_ff[i0]) / n)
+    return {"time_s": tp, "identification_error_rms_m": np.sqrt(np.mean(err ** 2, axis=0)),
+            "identified_backlash_step_m": np.asarray(ident_step, float), "handover_ratio": handover}
+
+
+def time_to_identify_s(progress: dict) -> float:
+    """The first time the identification error has come ``PROGRESS_FRACTION`` of the way from its initial
+    to its final value (NaN when it did not improve)."""
+    if not progress:
+        return math.nan
+    e, tp = progress["identification_error_rms_m"], progress["time_s"]
+    if not e[-1] < e[0]:
+        return math.nan
+    target = e[-1] + (1.0 - PROGRESS_FRACTION) * (e[0] - e[-1])
+    return float(tp[np.argmax(e <= target)])
 
 
 # ---------------------------------------------------------------- figures
@@ -213,8 +268,45 @@ def transitions_figure(result, path):
     return path
 
 
+def progress_figure(result, path):
+    """The learning against time: identification error (with the 90 % time), the identified backlash
+    step against the true one, and the hand-over from the feedback to the feedforward."""
+    import matplotlib.pyplot as plt
+
+    p = learning_progress(result)
+    if not p:
+        return None
+    tp = p["time_s"]
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    a1.plot(tp, p["identification_error_rms_m"] * 1e6, label="network of that time, at every visited point")
+    t90 = result.metrics.get("identification_time_to_90pct_s", math.nan)
+    if math.isfinite(t90):
+        a1.axvline(t90, color="0.4", ls=":", lw=1.0, label=f"90 % identified at {t90:.1f} s")
+    a1.set_ylabel("identification error\nRMS [µm]")
+    a1.set_ylim(bottom=0)
+    a1.legend(fontsize=8)
+    _, true_step, f_s = backlash_step(result)
+    a2.plot(tp, p["identified_backlash_step_m"] * 1e6, label="identified")
+    a2.axhline(true_step * 1e6, color="k", ls="--", lw=0.9, label="true (injected)")
+    a2.set_ylabel(f"backlash step\nm(+{f_s / 1e3:.2f} kN) − m(−{f_s / 1e3:.2f} kN) [µm]")
+    a2.legend(fontsize=8)
+    a3.plot(tp, p["handover_ratio"])
+    a3.axhline(1.0, color="0.6", lw=0.8)
+    a3.set_yscale("log")
+    a3.set_ylabel(f"hand-over: RMS feedback /\nRMS feedforward ({HANDOVER_WINDOW_S:g} s)")
+    a3.set_xlabel("time [s]")
+    for a in (a1, a2, a3):
+        a.grid(True, which="both", alpha=0.3)
+    a1.set_title("GRNN learning progress: identification, backlash, hand-over from the feedback")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_figures(result, folder) -> list:
     paths = [weights_figure(result, folder / "grnn_weights.png"),
+             progress_figure(result, folder / "grnn_progress.png"),
              surface_figure(result, folder / "grnn_surface.png"),
              transitions_figure(result, folder / "grnn_transitions.png")]
     return [p for p in paths if p is not None]

@@ -25,7 +25,7 @@ _PKG = Path(__file__).resolve().parent
 _CONTROLLERS = Path(importlib.util.find_spec("rigsim.controllers").origin).parent  # installed, or a source tree's
 KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "records.py", "motor.py", "cascade.py", "sensors.py",
                                          "drivetrain.py", "load_control.py", "rig_computer.py", "core.py")) + tuple(
-    _CONTROLLERS / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py"))
+    _CONTROLLERS / f for f in ("grnn.py", "feedforward.py", "force_fight_pi.py", "learning_benchmark.py"))
 STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
 
 

@@ -130,6 +130,8 @@ class GrnnSettings(_Strict):
     enabled: bool = False
     learning: bool = Field(True, description="online learning on; off plays back the initial weights frozen")
     learning_rate_per_s: PositiveFloat = Field(4.0, le=1000.0, description="η [1/s]")
+    learning_law: Literal["augmented", "filtered"] = Field(
+        "augmented", description="augmented error (stable at any η·T < 2) or the plain error e on the filtered activations")
     inputs: list[GrnnInputSettings] = Field(default_factory=_default_grnn_inputs, min_length=1, max_length=3)
     centres_per_input: int = Field(7, ge=2, le=15)
     width: PositiveFloat = Field(0.6, le=5.0, description="Gaussian σ as a fraction of the centre spacing")

@@ -11,6 +11,7 @@ import pytest
 
 from rigsim.controllers.feedforward import build_network, error_model
 from rigsim.controllers.grnn import Grnn, GrnnInput
+from rigsim.controllers.learning_benchmark import run_benchmark
 from rigsim import load_rig, load_scenario, run
 from rigsim.errors import ScenarioError
 from rigsim.stages import run_stages
@@ -113,6 +114,16 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert np.mean(ident[:1000]) > -1.5e-5  # the first second: still learning
     assert abs(np.mean(ident[-1000:]) - (-2e-5)) < 2e-6  # the last second: found within 10 %
     assert m["handover_ratio_last10pct"] < 0.2
+    # the progress against time ends where the metrics are, and says when it was learnt
+    from rigsim.controllers.learning import learning_progress
+
+    p = learning_progress(r)
+    assert p["identification_error_rms_m"][-1] == pytest.approx(m["identification_error_rms_m"], rel=0.05)
+    assert p["identification_error_rms_m"][0] == pytest.approx(2e-5, rel=0.05)  # zero weights: the whole offset
+    assert 0.5 < m["identification_time_to_90pct_s"] < 6.0
+    # (8 s visit one force sign only: the step between +F_s, learnt, and -F_s, not visited, is not zero)
+    assert p["identified_backlash_step_m"][-1] == pytest.approx(m["identified_backlash_step_m"], rel=0.05)
+    assert p["handover_ratio"][-1] < 0.5 < 2.0 < p["handover_ratio"][2]  # the PI hands over as the network learns
 
 
 def test_the_stroke_input_is_the_position_the_loops_measure():
@@ -158,6 +169,7 @@ def test_staged_run_through_the_cli(cli, tmp_path):
     assert all(abs(s["duration_s"] - 0.3) < 2e-3 for s in m["stages"].values())  # --set wins over the stages
     assert (tmp_path / "ab" / "stages_identified.png").exists()
     assert (tmp_path / "ab" / "c050um" / "grnn_weights.json").exists()
+    assert (tmp_path / "ab" / "c050um" / "grnn_progress.png").exists()
     bad = cli("run", "artificial_backlash", "--set", "stages=3", "--out", str(tmp_path / "bad"))
     assert bad.returncode == 2 and "stages" in bad.stderr
 
@@ -197,3 +209,45 @@ def test_a_speed_input_learns_the_dynamic_force_fight():
     with_speed = m["force_stroke_speed"]["force_fight_rms_last10pct_N"]
     assert with_speed < 0.5 * m["force_stroke"]["force_fight_rms_last10pct_N"]
     assert with_speed < 0.5 * m["feedback_only"]["force_fight_rms_last10pct_N"]
+
+
+# ------------------------------------------------------------------ the learning law (synthetic benchmark)
+
+def test_a_zoh_discretised_first_order_lag_is_not_strictly_positive_real():
+    """Why the law of Fig. 7 as drawn (Θ += η·T·e·Â) is not offered: even the simplest error transfer
+    function, a first-order lag k/(1 + sτ) through a ZOH, has Re H(e^{jω}) < 0 near ω = π/T:
+    H(-1)/H(1) = -(1 - a)/(1 + a), a = e^{-T/τ} (-0.0125 for 20 ms at 2 kHz)."""
+    T, tau = 5e-4, 0.02
+    a = math.exp(-T / tau)
+    H = control.ss(a, 1.0 - a, 1.0, 0.0, T)  # unit static gain
+    w = np.linspace(0.0, math.pi / T, 2001)
+    re = np.array([complex(np.squeeze(H(np.exp(1j * x * T)))).real for x in w])
+    assert re.min() == pytest.approx(-(1 - a) / (1 + a), rel=1e-6) and re.min() < 0
+
+
+def test_the_augmented_error_law_stays_bounded_from_1_to_200_per_s():
+    """The synthetic benchmark (:mod:`rigsim.controllers.learning_benchmark`: the project's network and
+    ``ff_learn``, a known mismatch surface behind a 20 ms lag), 60 s, projection off: bounded at every
+    rate, weights the size of the least-squares solution's, the error within 10x the least-squares floor
+    and degrading gracefully at high rates (measured 2.5x at 10 /s, 7.7x at 200 /s)."""
+    ratios = {}
+    for eta in (1.0, 3.0, 10.0, 30.0, 100.0, 200.0):
+        r = run_benchmark(eta, "augmented", duration_s=60.0, weight_limit_m=None)
+        assert r.bounded, eta
+        assert r.theta_max_abs_m.max() < 2e-4, eta  # the mismatch is 40 µm peak to peak: no drift
+        ratios[eta] = r.final_ratio
+    assert max(ratios.values()) < 10.0, ratios
+    assert ratios[200.0] < 4.0 * min(ratios.values()), ratios
+
+
+def test_the_filtered_error_law_diverges_at_high_rates_where_the_augmented_one_does_not():
+    """ε = e (the law before) is only right while Θ moves slowly against H: at 200 /s its error grows
+    (98 µm at 30 s, 280 µm at 60 s, 500x the floor), the augmented law's stays 4 µm. At 1 /s the two
+    are the same law to 2 %."""
+    f = run_benchmark(200.0, "filtered", duration_s=60.0, weight_limit_m=None)
+    a = run_benchmark(200.0, "augmented", duration_s=60.0, weight_limit_m=None)
+    assert f.final_ratio > 50.0 and f.error_rms_m[-1] > 2.0 * f.error_rms_m[59]  # still growing after 30 s
+    assert a.final_ratio < 10.0
+    slow_f = run_benchmark(1.0, "filtered", duration_s=20.0).error_rms_m[-1]
+    slow_a = run_benchmark(1.0, "augmented", duration_s=20.0).error_rms_m[-1]
+    assert slow_a == pytest.approx(slow_f, rel=0.02)
