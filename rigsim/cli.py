@@ -391,11 +391,18 @@ def params_cmd(
     """Print the resolved rig parameter set with units and derived quantities."""
     from . import beam
     from .cascade import design_gains
-    from .params import load_rig
     from .scenario import load_scenario
 
     try:
-        rig = load_scenario(scenario, set_ or []).rig_parameters() if scenario else load_rig()
+        if scenario:
+            rig = load_scenario(scenario, set_ or []).rig_parameters()
+        else:  # the default rig, with the --set of rig.* fields (nothing else means anything here)
+            from .scenario import default_scenario
+
+            others = [s for s in set_ or [] if not s.strip().startswith("rig.")]
+            if others:
+                raise errors.ScenarioError(f"--set {others[0]}: without a scenario only rig.* fields can be set")
+            rig = default_scenario(set_ or []).rig_parameters()
     except errors.RigsimError as exc:
         _fail(exc)
     table = Table("parameter", "value")

@@ -8,12 +8,14 @@ and the log rate. Unknown keys and non-physical values are errors naming the fil
 
 from __future__ import annotations
 
+import re
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, ValidationError, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, PrivateAttr,
+                      ValidationError, model_validator)
 
 from .errors import ScenarioError
 from .params import RigParameters, load_rig
@@ -180,6 +182,8 @@ class Stage(_Strict):
 class Scenario(_Strict):
     """One simulated experiment on the rig."""
 
+    _origins: dict[str, str] = PrivateAttr(default_factory=dict)  # dotted field -> where it was set (messages)
+
     name: str
     description: str = ""
     duration_s: PositiveFloat = Field(description="simulated time [s]")
@@ -201,7 +205,7 @@ class Scenario(_Strict):
         try:
             rig = load_rig(self.rig)
         except ValidationError as exc:
-            raise ValueError("rig: " + _format_errors(exc, prefix="rig")) from None
+            raise ValueError(_format_errors(exc, prefix="rig", model=RigParameters)) from None
         extra = [e for e in Imperfections.model_fields
                  if int(e[3:]) > rig.ema_count and self.imperfections.of(e) != EmaImperfections()]
         if extra:
@@ -235,6 +239,10 @@ class Scenario(_Strict):
         data["name"] = f"{self.name}/{st.name}"
         return scenario_from_dict(data, source="set")
 
+    def origin_of(self, field: str) -> str:
+        """Where a field's value came from (the scenario file, a base it extends, ``--set key=value``)."""
+        return origin_of(field, self._origins or {"": self.name})
+
     def rig_parameters(self) -> RigParameters:
         return load_rig(self.rig)
 
@@ -242,7 +250,11 @@ class Scenario(_Strict):
         return self.model_dump(mode="json", exclude_none=True)
 
 
-def _format_errors(exc: ValidationError, prefix: str = "") -> str:
+def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, str] | None = None,
+                   model: type[BaseModel] | None = None) -> str:
+    """The errors of a validation, one ``field 'a.b': message`` each; with ``origins`` (dotted key -> where
+    it was set: a file, ``--set key=value``) each is prefixed by where its value came from, and with
+    ``model`` an unknown field gets the closest known names ("did you mean")."""
     parts = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
@@ -251,8 +263,51 @@ def _format_errors(exc: ValidationError, prefix: str = "") -> str:
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown field"
-        parts.append(f"field '{loc}': {msg}" if loc else msg)
+            if model is not None:
+                near = _near_fields(model, [str(p) for p in err["loc"]])
+                if near:
+                    msg += f" (did you mean {' or '.join(repr(n) for n in near)}?)"
+        text = f"field '{loc}': {msg}" if loc else msg
+        if origins is not None:
+            named = loc or (re.search(r"field '([^']+)'", msg) or [None, ""])[1]
+            text = f"{origin_of(named, origins)}: {text}"
+        parts.append(text)
     return "; ".join(parts)
+
+
+def origin_of(field: str, origins: dict[str, str]) -> str:
+    """Where the value of a dotted field came from: the longest of its prefixes that was set somewhere
+    (``--set rig.rates={...}`` sets every field below it), else the scenario itself (``origins[""]``)."""
+    below = sorted({o for k, o in origins.items() if k.startswith(field + ".") and o.startswith("--set")})
+    if below:  # a field set in parts, some from the command line: those are the likelier culprits
+        return ", ".join(below)
+    parts = field.split(".")
+    for k in range(len(parts), 0, -1):
+        key = ".".join(parts[:k])
+        if key in origins:
+            return origins[key]
+    return origins.get("", "<scenario>")
+
+
+def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
+    """The known field names closest to the unknown last part of ``loc`` in the model it belongs to."""
+    import difflib
+    import typing
+
+    node: Any = model
+    for part in loc[:-1]:
+        fields = getattr(node, "model_fields", None)
+        if fields is None or part not in fields:
+            if isinstance(node, type) and issubclass(node, BaseModel) and part in _UNION_TAGS:
+                continue
+            return []
+        ann = fields[part].annotation
+        models = [a for a in (typing.get_args(ann) or (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not models:
+            return []
+        node = models[0]
+    fields = getattr(node, "model_fields", {})
+    return difflib.get_close_matches(loc[-1], list(fields), n=2, cutoff=0.6)
 
 
 _UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum"}
@@ -291,19 +346,40 @@ def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
     return data
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",
+                       origins: dict[str, str] | None = None) -> Scenario:
+    """A validated scenario; ``origins``: where each field was set (:func:`origin_of`), for the messages
+    (then each error names its own source instead of ``source``)."""
     try:
-        return Scenario.model_validate(data)
+        sc = Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(f"{source}: {_format_errors(exc)}") from None
+        if origins is not None:
+            raise ScenarioError(_format_errors(exc, origins=origins, model=Scenario)) from None
+        raise ScenarioError(f"{source}: {_format_errors(exc, model=Scenario)}") from None
     except ValueError as exc:  # raised by our own validators outside pydantic's wrapping
         raise ScenarioError(f"{source}: {exc}") from None
+    sc._origins = dict(origins or {"": source})
+    return sc
 
 
-def read_scenario_dict(path: str | Path, _seen: tuple = ()) -> dict[str, Any]:
+def _record_origins(data: dict, origin: str, origins: dict[str, str], prefix: str = "", replace: bool = False) -> None:
+    """Record ``origin`` for every key of ``data`` (dotted, below ``prefix``). A value that is not a table,
+    or any value when ``replace`` (an override replaces a table whole), drops what was recorded below it;
+    a file's table merges key by key into its base's."""
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if replace or not isinstance(v, dict):
+            for old in [o for o in origins if o.startswith(key + ".")]:
+                del origins[old]
+        origins[key] = origin
+        if isinstance(v, dict):
+            _record_origins(v, origin, origins, key + ".")
+
+
+def read_scenario_dict(path: str | Path, _seen: tuple = (), origins: dict[str, str] | None = None) -> dict[str, Any]:
     """The raw table of a scenario file. ``extends = "other"`` (a shipped name, or a path relative to
     this file) starts from that scenario: tables merge key by key, other values (and lists, such as
-    stages) replace the base's."""
+    stages) replace the base's. ``origins``, when given, receives the file each key was set in."""
     path = resolve_scenario_path(path)
     try:
         with open(path, "rb") as f:
@@ -314,6 +390,8 @@ def read_scenario_dict(path: str | Path, _seen: tuple = ()) -> dict[str, Any]:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
     base = data.pop("extends", None)
     if base is None:
+        if origins is not None:
+            _record_origins(data, str(path), origins)
         return data
     if not isinstance(base, str):
         raise ScenarioError(f"{path}: field 'extends': expected a scenario name or path")
@@ -321,7 +399,13 @@ def read_scenario_dict(path: str | Path, _seen: tuple = ()) -> dict[str, Any]:
         raise ScenarioError(f"{path}: field 'extends': circular ({' -> '.join(str(p) for p in _seen)})")
     rel = path.parent / base
     base_path = rel if rel.exists() else base
-    return _merge(read_scenario_dict(base_path, _seen + (path.resolve(),)), data)
+    try:
+        merged = _merge(read_scenario_dict(base_path, _seen + (path.resolve(),), origins), data)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{exc} (the base that {path} field 'extends' names)") from None
+    if origins is not None:
+        _record_origins(data, str(path), origins)
+    return merged
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -334,7 +418,11 @@ def _merge(base: dict, over: dict) -> dict:
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
     """Read, override and validate a scenario file."""
     path = resolve_scenario_path(path)
-    data = apply_overrides(read_scenario_dict(path), overrides or [])
+    origins = {"": str(path)}
+    data = apply_overrides(read_scenario_dict(path, origins=origins), overrides or [])
+    for item in overrides or []:
+        keys, value = parse_override(item)
+        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
     # the command line wins over a stage's own overrides: --set duration_s=1 shortens every stage
     stage_wide = [o for o in (overrides or []) if not o.strip().startswith("stages")]
     for st in data.get("stages", []) if isinstance(data.get("stages"), list) else []:
@@ -343,7 +431,17 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
             for item in stage_wide:
                 keys, value = parse_override(item)
                 st["set"][".".join(keys)] = value
-    return scenario_from_dict(data, source=str(path))
+    return scenario_from_dict(data, source=str(path), origins=origins)
+
+
+def default_scenario(overrides: list[str] | None = None) -> Scenario:
+    """A scenario of defaults only (the default rig, no references), with ``--set`` overrides."""
+    origins = {"": "the default scenario"}
+    data = apply_overrides({"name": "default", "duration_s": 1.0}, overrides or [])
+    for item in overrides or []:
+        keys, value = parse_override(item)
+        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
+    return scenario_from_dict(data, origins=origins)
 
 
 def resolve_scenario_path(path: str | Path) -> Path:

@@ -44,12 +44,13 @@ from .signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
 NOISE_BLOCK_RIG_TICKS = 1000
 
 
-def _ratio(period_s: float, step_s: float, what: str) -> int:
+def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None = None, of: str = "the physics step") -> int:
     n = period_s / step_s
     k = int(round(n))
     if k < 1 or abs(n - k) > 1e-6 * max(1.0, n):
-        raise ScenarioError(f"{what}: period {period_s:.6g} s is not an integer multiple of the physics "
-                            f"step {step_s:.6g} s")
+        where = f"{scenario.origin_of(what)}: " if scenario is not None else ""
+        raise ScenarioError(f"{where}{what}: period {period_s:.6g} s is not an integer multiple of {of} "
+                            f"{step_s:.6g} s")
     return k
 
 
@@ -135,18 +136,20 @@ class Simulator:
         self.scenario = scenario
         self.rig = rig = scenario.rig_parameters()
         self.dt = dt = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
-        self.ecu_div = _ratio(1.0 / rig.rates.ecu_rate_Hz, dt, "rig.rates.ecu_rate_Hz")
-        self.rig_div = _ratio(1.0 / rig.rates.rig_rate_Hz, dt, "rig.rates.rig_rate_Hz")
+        self.ecu_div = _ratio(1.0 / rig.rates.ecu_rate_Hz, dt, "rig.rates.ecu_rate_Hz", scenario)
+        self.rig_div = _ratio(1.0 / rig.rates.rig_rate_Hz, dt, "rig.rates.rig_rate_Hz", scenario)
         if self.rig_div % self.ecu_div:
-            raise ScenarioError("rig.rates.rig_rate_Hz: the rig period must be a multiple of the ECU period")
-        self.log_div = _ratio(1.0 / scenario.log_rate_Hz, dt, "log_rate_Hz")
-        self.latency_ticks = (_ratio(rig.rates.bus_latency_s, 1.0 / rig.rates.rig_rate_Hz, "rig.rates.bus_latency_s")
+            raise ScenarioError(f"{scenario.origin_of('rig.rates.rig_rate_Hz')}: rig.rates.rig_rate_Hz: the rig "
+                                "period must be a multiple of the ECU period (rig.rates.ecu_rate_Hz)")
+        self.log_div = _ratio(1.0 / scenario.log_rate_Hz, dt, "log_rate_Hz", scenario)
+        self.latency_ticks = (_ratio(rig.rates.bus_latency_s, 1.0 / rig.rates.rig_rate_Hz, "rig.rates.bus_latency_s",
+                                     scenario, of="the rig-computer period")
                               if rig.rates.bus_latency_s > 0 else 0)
         self.n_steps = int(round(scenario.duration_s / dt))
         self.n_rig = -(-self.n_steps // self.rig_div)
         if self.n_steps < self.rig_div:
-            raise ScenarioError(f"duration_s: {scenario.duration_s:g} s is shorter than one rig-computer tick "
-                                f"({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
+            raise ScenarioError(f"{scenario.origin_of('duration_s')}: duration_s: {scenario.duration_s:g} s is shorter "
+                                f"than one rig-computer tick ({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
         self.ema_names = names.emas(rig.ema_count)
         self.n_ema = len(self.ema_names)
         self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
@@ -200,7 +203,7 @@ class Simulator:
             ref = pos_ref + half_diff if i == 0 else (pos_ref - half_diff if i == 1 else pos_ref.copy())
             k = int(np.argmax(np.abs(ref))) if len(ref) else 0
             if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
-                raise ScenarioError(f"position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
+                raise ScenarioError(f"{sc.origin_of('position')}: position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
                                     f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
             pos_refs[i] = ref
         refs = core.RIG_REFERENCES.zeros(len(t_grid))

@@ -50,9 +50,11 @@ def test_the_corpus_is_large():
 
 @pytest.mark.parametrize("field, value", CASES, ids=[f"{f}={v}" for f, v in CASES])
 def test_a_bad_value_is_refused_naming_its_field(field, value):
+    """... and where the value came from: the --set, not the scenario file it overrides."""
     with pytest.raises(ScenarioError) as err:
         load_scenario("uncompensated", [f"{field}={value}"])
     assert f"'{field}'" in str(err.value), str(err.value)
+    assert str(err.value).startswith(f"--set {field}={value}: "), str(err.value)
 
 
 @pytest.mark.parametrize("field, value", [("imperfections.ema1.lvdt_offset_m", "nan"), ("duration_s", '"0.05"'),
@@ -150,3 +152,46 @@ def test_transitions_are_force_sign_changes_not_the_start():
     from rigsim import run
 
     assert math.isnan(run(load_scenario("chirp", ["duration_s=2"])).metrics["force_fight_rms_transitions_N"])
+
+
+def test_a_bad_value_names_the_file_that_set_it_through_extends(tmp_path):
+    """A value from a base scenario is blamed on the base file, one from the extending file on that file,
+    one from --set on the --set; a missing base names the file and field that point to it."""
+    (tmp_path / "base.toml").write_text('name = "b"\nduration_s = 1.0\n[rig.surface]\ninertia_kg_m2 = -1.0\n')
+    (tmp_path / "top.toml").write_text('extends = "base.toml"\nname = "t"\nlog_rate_Hz = 1000.0\n')
+    with pytest.raises(ScenarioError, match=r"^.*base\.toml: field 'rig\.surface\.inertia_kg_m2'"):
+        load_scenario(tmp_path / "top.toml")
+    (tmp_path / "top.toml").write_text('extends = "base.toml"\nname = "t"\nlog_rate_Hz = -1.0\n'
+                                       '[rig.surface]\ninertia_kg_m2 = 5.0\n')
+    with pytest.raises(ScenarioError, match=r"^.*top\.toml: field 'log_rate_Hz'"):
+        load_scenario(tmp_path / "top.toml")
+    with pytest.raises(ScenarioError, match=r"^--set rig.surface.inertia_kg_m2=0: field 'rig.surface.inertia_kg_m2'"):
+        load_scenario(tmp_path / "top.toml", ["log_rate_Hz=1000.0", "rig.surface.inertia_kg_m2=0"])
+    (tmp_path / "orphan.toml").write_text('extends = "no_such_base"\nname = "o"\n')
+    with pytest.raises(ScenarioError, match=r"no_such_base.*orphan\.toml field 'extends'"):
+        load_scenario(tmp_path / "orphan.toml")
+
+
+@pytest.mark.parametrize("typo, meant", [("duraton_s", "duration_s"), ("rig.surface.inertai_kg_m2", "inertia_kg_m2"),
+                                         ("controllers.grnn.learnin_rate_per_s", "learning_rate_per_s"),
+                                         ("imperfections.ema1.lvdt_ofset_m", "lvdt_offset_m")])
+def test_an_unknown_field_says_did_you_mean(typo, meant):
+    with pytest.raises(ScenarioError, match=f"unknown field \\(did you mean '{meant}'"):
+        load_scenario("uncompensated", [f"{typo}=1.0"])
+
+
+def test_rate_and_duration_errors_found_at_build_time_name_their_source():
+    from rigsim import Simulator
+
+    for sets, field in ((["rig.rates.ecu_rate_Hz=3000.0"], "rig.rates.ecu_rate_Hz"),
+                        (["rig.rates.bus_latency_s=3e-4"], "rig.rates.bus_latency_s"),
+                        (["duration_s=1e-5"], "duration_s")):
+        with pytest.raises(ScenarioError, match=f"^--set {sets[0]}: {field}: "):
+            Simulator(load_scenario("uncompensated", sets))
+
+
+def test_params_applies_rig_overrides_without_a_scenario_and_refuses_others(cli):
+    res = cli("params", "--set", "rig.surface.inertia_kg_m2=2.5")
+    assert res.returncode == 0 and "│ 2.5 " in res.stdout.split("surface.inertia_kg_m2")[1][:30], res.stdout
+    res = cli("params", "--set", "duration_s=3")
+    assert res.returncode == 2 and "only rig.* fields" in res.stderr
