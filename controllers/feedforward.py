@@ -288,6 +288,26 @@ class GrnnFeedforward(CompiledController):
                Signal("observer_error_N", "N", "e = y - C x̂ of the learning observer (coordinate 1)",
                       "feedforward"))
     kernels = (grnn_correct, grnn_update, grnn_log)
+    metrics = (  # what analyse() adds to metrics.json (controllers.learning.learning_metrics)
+        Signal("identification_error_rms_m", "m", "final network against the true mismatch at the visited points",
+               "feedforward"),
+        Signal("identification_error_relative", "", "the same over the RMS of the true mismatch there", "feedforward"),
+        Signal("true_mismatch_rms_visited_m", "m", "RMS of the true mismatch at the visited points", "feedforward"),
+        Signal("identification_time_to_90pct_s", "s", "time to 90 % of the final identification (null: none)",
+               "feedforward"),
+        Signal("handover_ratio_last10pct", "", "RMS feedback over RMS feedforward correction, last 10 %", "feedforward"),
+        Signal("feedback_correction_rms_last10pct_m", "m", "RMS feedback correction, last 10 %", "feedforward"),
+        Signal("feedforward_correction_rms_last10pct_m", "m", "RMS feedforward correction, last 10 %", "feedforward"),
+        Signal("weights_change_last10pct_relative", "", "largest weight change over the last 10 %, of the largest",
+               "feedforward"),
+        Signal("weights_max_abs_m", "m", "largest |Θ_i| over the run", "feedforward"),
+        Signal("identified_surface_change_last10pct_relative", "", "how far the identified surface moved, last 10 %",
+               "feedforward"),
+        Signal("identified_backlash_step_m", "m", "m(x, +F_s) - m(x, -F_s) identified", "feedforward"),
+        Signal("true_backlash_step_m", "m", "the same of the true mismatch", "feedforward"),
+        Signal("backlash_step_force_N", "N", "F_s: the first force centre", "feedforward"),
+        Signal("observer_error_rms_last10pct_N", "N", "RMS of the observer's output error, last 10 %", "feedforward"),
+    )
 
     def __init__(self, net: Grnn, em: ErrorModel, settings: GrnnSettings, latency_ticks: int, S: np.ndarray,
                  ratio_m_per_rad: float, rig_rate_Hz: float, n_rig_ticks: int, initial_weights_m=None):

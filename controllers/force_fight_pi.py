@@ -70,6 +70,24 @@ class ForceFightPI(CompiledController):
     signals = (Signal("correction_m", "m", "Δx* of the PI feedback (coordinate 1)", "feedback"),
                Signal("integral_N_s", "N·s", "∫(ΔF* − ΔF) of the PI feedback (coordinate 1)", "feedback"))
     kernels = (pi_correct, pi_update, pi_log)
+    metrics = (  # what analyse() adds to metrics.json
+        Signal("feedback_kp_m_per_N", "m/N", "K_P of the PI", "feedback"),
+        Signal("feedback_ki_m_per_N_s", "m/(N·s)", "K_I of the PI", "feedback"),
+        Signal("bandwidth_3db_hz_predicted", "Hz", "-3 dB bandwidth of ΔF/ΔF*, linear model (null: unstable)",
+               "feedback"),
+        Signal("gain_margin_dB", "dB", "gain margin of the loop as run (latency, load cells)", "feedback"),
+        Signal("phase_margin_deg", "deg", "phase margin of the loop as run", "feedback"),
+        Signal("delay_margin_s", "s", "extra delay to the stability limit", "feedback"),
+        Signal("critical_bus_latency_s", "s", "bus latency at the stability limit", "feedback"),
+        Signal("feedback_stable", "", "the loop is stable at the rig's latency", "feedback"),
+        Signal("feedback_margin_warnings", "", "margins below the minimum (list of messages)", "feedback"),
+        Signal("feedback_correction_max_of_limit", "", "largest |Δx*| over the correction limit", "feedback"),
+        Signal("feedback_correction_at_limit_fraction", "", "fraction of the samples at the limit", "feedback"),
+        Signal("bandwidth_3db_hz_measured", "Hz", "-3 dB bandwidth from the run's H1 estimate (a chirp ΔF*)",
+               "feedback"),
+        Signal("frequency_response_max_deviation_dB", "dB", "largest |H1| - |model| below the bandwidth (a chirp)",
+               "feedback"),
+    )
 
     def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float,
                  S: np.ndarray | None = None, settings=None):

@@ -79,6 +79,7 @@ class Controller:
     name: str = "controller"
     signals: tuple[Signal, ...] = ()
     series: tuple[Signal, ...] = ()
+    metrics: tuple[Signal, ...] = ()  # what analyse() adds to metrics.json (the metric catalogue, sweeps)
     compiled: bool = False
 
     @property

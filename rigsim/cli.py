@@ -383,6 +383,28 @@ def signals_cmd(
         typer.echo(f"{r['name']:{w}s}  {r['unit']:6s}  {r['rate_Hz']:6g} Hz  {r['block']:{wb}s}  {r['description']}")
 
 
+@app.command("metrics")
+def metrics_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario whose metrics.json to describe")] = "uncompensated",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+) -> None:
+    """The metrics a run of the scenario writes to metrics.json: name, unit, who computes it, description."""
+    from .metrics import metric_catalogue
+    from .scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        rows = [m for i in range(max(1, len(sc.stages))) for m in
+                metric_catalogue(sc.stage_scenario(i) if sc.stages else sc)]
+    except errors.RigsimError as exc:
+        _fail(exc)
+    rows = list({m.name: m for m in rows}.values())
+    w, wb = max(len(m.name) for m in rows), max(len(m.block) for m in rows)
+    typer.echo(f"{'metric':{w}s}  {'unit':8s}  {'from':{wb}s}  description")
+    for m in rows:
+        typer.echo(f"{m.name:{w}s}  {m.unit or '-':8s}  {m.block:{wb}s}  {m.description}")
+
+
 @app.command("params")
 def params_cmd(
     scenario: Annotated[Optional[str], typer.Argument(help="resolve the rig of this scenario (default rig if omitted)")] = None,

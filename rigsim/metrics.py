@@ -13,6 +13,28 @@ from __future__ import annotations
 import numpy as np
 
 from .scenario import Scenario
+from .signals import Signal
+
+# the metrics every run reports (metrics.json; emaK: one per EMA): name, unit, description, who computes it
+METRICS = (
+    Signal("status", "", "completed, interrupted or diverged", "run"),
+    Signal("duration_s", "s", "simulated time of the last log sample", "run"),
+    Signal("wall_time_s", "s", "wall time of the simulation (compiling the loop left out)", "run"),
+    Signal("real_time_factor", "", "duration_s / wall_time_s", "run"),
+    Signal("ema_count", "", "EMAs on the surface", "run"),
+    Signal("seed", "", "the scenario's seed", "run"),
+    Signal("force_fight_rms_N", "N", "RMS of the true force fight ΔF (N > 2: the worst EMA's z_k)", "metrics"),
+    Signal("force_fight_max_abs_N", "N", "peak |ΔF|", "metrics"),
+    Signal("force_fight_mean_N", "N", "mean ΔF", "metrics"),
+    Signal("force_fight_measured_rms_N", "N", "RMS of the force fight the load cells show", "metrics"),
+    Signal("force_fight_rms_last10pct_N", "N", "RMS of ΔF over the last 10 % of the run", "metrics"),
+    Signal("force_fight_rms_transitions_N", "N", "RMS of ΔF during force-sign changes (null without one)",
+           "metrics"),
+    Signal("true_mismatch_rms_m", "m", "RMS of the injected position mismatch along the run", "truth"),
+    Signal("true_mismatch_max_abs_m", "m", "peak |injected mismatch|", "truth"),
+    Signal("emaK_force_max_abs_N", "N", "peak |force| of EMA k", "metrics"),
+    Signal("emaK_force_fight_rms_N", "N", "RMS of EMA k's force against the mean of the others'", "metrics"),
+)
 
 # Force-sign transitions: samples whose mean actuator force is within this band around zero, where
 # clearance is taken up and the backlash part of the force fight shows (about the first force centre
@@ -79,4 +101,29 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         out[f"{e}_force_max_abs_N"] = float(np.max(np.abs(f))) if f.size else float("nan")
         if e in per_ema:
             out[f"{e}_force_fight_rms_N"] = rms(per_ema[e])
+    return out
+
+
+def metric_catalogue(scenario: Scenario) -> list[Signal]:
+    """Every metric a run of ``scenario`` reports: the run's own (:data:`METRICS`, per EMA expanded) and
+    those of its built-in controllers (their ``metrics``); a user controller's are its own business
+    (its ``metrics`` attribute, when it declares one)."""
+    from .controllers.feedforward import GrnnFeedforward
+    from .controllers.force_fight_pi import ForceFightPI
+    from .names import emas
+
+    n = scenario.rig_parameters().ema_count
+    out = []
+    for m in METRICS:
+        if m.name.startswith("emaK_"):
+            if m.name == "emaK_force_fight_rms_N" and n < 2:
+                continue
+            out += [Signal(m.name.replace("emaK", e), m.unit, m.description.replace("EMA k", e), m.block)
+                    for e in emas(n)]
+        else:
+            out.append(m)
+    if scenario.controllers.feedback.enabled:
+        out += list(ForceFightPI.metrics)
+    if scenario.controllers.grnn.enabled:
+        out += list(GrnnFeedforward.metrics)
     return out

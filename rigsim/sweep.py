@@ -144,6 +144,7 @@ class Sweep:
                 data["seed"] = derived[i]
             sc = scenario_from_dict(data, source=f"{source}: point {i} {_short(p)}")
             self.scenarios.append(sc.to_dict())
+            _check_metrics(spec.metrics, sc, f"{source}: field 'metrics'" + (f" (point {i} {_short(p)})" if p else ""))
 
     def resolved_value(self, i: int, key: str):
         """The value of a dotted field at point i, defaults included (rig parameters from the parameter set)."""
@@ -158,6 +159,31 @@ class Sweep:
     def point_key(self, i: int) -> str:
         """A hash of the resolved scenario: a finished point is reused only if it is the same run."""
         return hashlib.sha256(json.dumps(self.scenarios[i], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check_metrics(names: list[str], scenario, where: str) -> None:
+    """Every metric asked for is one a run of ``scenario`` reports (a name it does not report would be a
+    column of NaN); a user controller's metrics cannot be known before it runs, so with one the names
+    not otherwise known pass."""
+    import difflib
+
+    from .metrics import metric_catalogue
+
+    known = [m.name for m in metric_catalogue(scenario)]
+    for name in names:
+        if name in known or scenario.controllers.custom:
+            continue
+        from .metrics import METRICS
+        from rigsim.controllers.feedforward import GrnnFeedforward
+        from rigsim.controllers.force_fight_pi import ForceFightPI
+
+        if name in {m.name for m in ForceFightPI.metrics}:
+            raise ScenarioError(f"{where}: {name!r} is reported only with controllers.feedback.enabled = true")
+        if name in {m.name for m in GrnnFeedforward.metrics}:
+            raise ScenarioError(f"{where}: {name!r} is reported only with controllers.grnn.enabled = true")
+        near = difflib.get_close_matches(name, list(dict.fromkeys(known + [m.name for m in METRICS])), n=2, cutoff=0.6)
+        hint = f" (did you mean {' or '.join(repr(n) for n in near)}?)" if near else " (rigsim metrics lists them)"
+        raise ScenarioError(f"{where}: {name!r} is not a metric a run reports{hint}")
 
 
 def _short(p: dict) -> str:

@@ -7,6 +7,7 @@ import pytest
 
 from rigsim import load_scenario, run
 from rigsim.errors import ScenarioError
+from rigsim.metrics import metric_catalogue
 from rigsim.scenario import shipped_scenarios
 
 
@@ -22,6 +23,10 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
     for folder in folders:
         m = json.loads((folder / "metrics.json").read_text())
         assert m["duration_s"] == pytest.approx(0.05, abs=2e-3)
+        # metrics.json holds exactly the documented metrics (rigsim metrics), the chirp's H1 ones only for a chirp
+        documented = {d.name for d in metric_catalogue(load_scenario(folder / "scenario.toml"))}
+        assert set(m) - {"not_computed"} <= documented, set(m) - documented
+        assert documented - set(m) <= {"bandwidth_3db_hz_measured", "frequency_response_max_deviation_dB"}
         for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
                   "hinge_moment.png"):
             assert (folder / f).exists(), f

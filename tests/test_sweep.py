@@ -121,6 +121,20 @@ def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
     assert not (tmp_path / "y").exists()
 
 
+@pytest.mark.parametrize("metric, says", [("no_such_metric", "is not a metric a run reports"),
+                                          ("force_fight_rms_n", "did you mean 'force_fight_rms_N'"),
+                                          ("phase_margin_deg", "only with controllers.feedback.enabled")])
+def test_a_metric_the_runs_do_not_report_is_refused_before_anything_runs(cli, tmp_path, metric, says):
+    """It was a silent column of NaN (and a summary figure of it)."""
+    text = SWEEP.replace('metrics = ["force_fight_rms_N", "force_fight_max_abs_N"]', f'metrics = ["{metric}"]')
+    res = cli("sweep", str(_write(tmp_path, text, "m.toml")), "--out", str(tmp_path / "m"))
+    assert res.returncode == 2 and "field 'metrics'" in res.stderr and says in res.stderr, res.stderr
+    assert not (tmp_path / "m").exists()
+    ok = text.replace("set = { duration_s = 0.1 }", 'set = { duration_s = 0.1, "controllers.feedback.enabled" = true }')
+    if metric == "phase_margin_deg":  # with the feedback on it is one
+        assert load_sweep(_write(tmp_path, ok, "m2.toml")).spec.metrics == [metric]
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
 def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
     path = _write(tmp_path)
