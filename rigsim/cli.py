@@ -240,7 +240,10 @@ def sweep_cmd(
         console.print(f"[yellow]interrupted[/]: finished points are kept in {out}; run the same command to resume")
         raise typer.Exit(errors.EXIT_INTERRUPTED)
     failed = [r for r in rows if r["status"] != "completed"]
-    typer.echo(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed -> {out / 'results.csv'}")
+    retried = [r for r in rows if r.get("retried")]
+    typer.echo(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed"
+               + (f", {len(retried)} run again after a worker process died (column 'retried')" if retried else "")
+               + f" -> {out / 'results.csv'}")
     for r in failed:
         typer.echo(f"  point {r['point']}: {r['status']}: {r['error']}")
 

@@ -156,6 +156,10 @@ class Sweep:
     def __len__(self) -> int:
         return len(self.points)
 
+    def digest(self) -> str:
+        """A hash of everything that decides the results: every resolved point and the metrics asked for."""
+        return hashlib.sha256(json.dumps([self.scenarios, self.spec.metrics], sort_keys=True).encode()).hexdigest()[:16]
+
     def point_key(self, i: int) -> str:
         """A hash of the resolved scenario: a finished point is reused only if it is the same run."""
         return hashlib.sha256(json.dumps(self.scenarios[i], sort_keys=True).encode()).hexdigest()[:16]
@@ -225,13 +229,12 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
 
 # ---------------------------------------------------------------- one point (runs in a worker)
 
-def run_point(scenario: dict, _test_kill: str | None = None) -> dict:
+def run_point(scenario: dict) -> dict:
     """Run one resolved scenario headless; never raises for a simulation failure (it is a result)."""
     from .errors import DivergenceError, RigsimError
     from .sim import run
 
     t0 = time.perf_counter()
-    _test_kill_hook(scenario.get("name", ""), _test_kill)
     try:
         result = run(scenario_from_dict(scenario, source=scenario.get("name", "point")))
         return {"status": result.status, "error": "", "metrics": _jsonable(result.metrics),
@@ -243,23 +246,6 @@ def run_point(scenario: dict, _test_kill: str | None = None) -> dict:
     except Exception as exc:  # a bug in a point is recorded, the sweep goes on
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "metrics": {},
                 "wall_time_s": time.perf_counter() - t0}
-
-
-def _test_kill_hook(name: str, spec: str | None) -> None:
-    """For the tests of worker death only: ``RIGSIM_TEST_KILL_POINT=NAME[:MARKER]`` in the runner's
-    environment makes the worker running point NAME die (os._exit), every time, or only while the file
-    MARKER does not exist. (Read by the runner and passed along: forkserver workers keep the
-    environment the server started with.)"""
-    if not spec:
-        return
-    target, _, marker = spec.partition(":")
-    if name != target:
-        return
-    if marker:
-        if Path(marker).exists():
-            return
-        Path(marker).write_text("killed once\n")
-    os._exit(9)
 
 
 def _jsonable(m: dict) -> dict:
@@ -277,8 +263,11 @@ class LocalExecutor:
     """Worker processes on this machine (default: one per core). A dead worker breaks the pool; the
     pool is rebuilt and the points it was running are handed back to the runner for a retry."""
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None, point: Callable[[dict], dict] = run_point):
+        """``point``: what a worker runs for a point (a picklable, module-level function; the tests of
+        worker death pass one that dies)."""
         self.workers = workers or os.cpu_count() or 1
+        self.point = point
         self._pool = None
 
     def __enter__(self):
@@ -312,7 +301,7 @@ class LocalExecutor:
         while pending or running:
             while pending and len(running) < 2 * self.workers:
                 try:
-                    fut = self._pool.submit(run_point, pending[0][1], os.environ.get("RIGSIM_TEST_KILL_POINT"))
+                    fut = self._pool.submit(self.point, pending[0][1])
                 except BrokenProcessPool:  # a worker died since the last wait: its futures fail below
                     break
                 running[fut] = pending.pop(0)
@@ -336,7 +325,11 @@ class LocalExecutor:
                 self._pool = self._new_pool()
         for i, sc in sorted(suspects):
             try:
-                on_result(i, self._pool.submit(run_point, sc, os.environ.get("RIGSIM_TEST_KILL_POINT")).result())
+                res = self._pool.submit(self.point, sc).result()
+                # said, not hidden: a worker died while this point may have been running on it
+                on_result(i, dict(res, retried="a worker process died while this point may have been running; "
+                                              "run again alone, it " + ("completed" if res["status"] == "completed"
+                                                                        else res["status"])))
             except BrokenProcessPool:
                 on_crash(i, "worker process died (after a retry)")
                 self._pool.shutdown(wait=False, cancel_futures=True)
@@ -409,16 +402,26 @@ class SweepRunner:
     def prepare(self) -> list[int]:
         """Create the folder (or check that it holds this same sweep); returns the points still to run."""
 
-        from .runfolder import to_toml
+        from .runfolder import MARKER, to_toml
 
-        self.out.mkdir(parents=True, exist_ok=True)
         marker = self.out / "sweep.json"
-        ident = {"name": self.sweep.spec.name, "points": len(self.sweep)}
+        ident = {"name": self.sweep.spec.name, "points": len(self.sweep), "digest": self.sweep.digest()}
+        if self.out.exists() and not marker.exists():
+            if (self.out / MARKER).exists():
+                raise ScenarioError(f"--out {self.out}: is a run folder, not a sweep's; use a new folder")
+            if self.out.is_dir() and any(self.out.iterdir()):
+                raise ScenarioError(f"--out {self.out}: is not empty and holds no sweep; use a new folder")
         if marker.exists():
-            old = json.loads(marker.read_text())
+            try:
+                old = json.loads(marker.read_text())
+            except (OSError, json.JSONDecodeError):
+                old = {}
             if old != ident:
-                raise ScenarioError(f"--out {self.out}: holds another sweep ({old['name']}, {old['points']} points); "
-                                    "use a new folder")
+                what = (f"{old.get('name')}, {old.get('points')} points" if old.get("name") != ident["name"]
+                        or old.get("points") != ident["points"] else "the same name and size, other settings")
+                raise ScenarioError(f"--out {self.out}: holds another sweep ({what}): resuming into it would mix "
+                                    "its results with this one's; use a new folder")
+        self.out.mkdir(parents=True, exist_ok=True)
         marker.write_text(json.dumps(ident) + "\n")
         (self.out / "sweep.toml").write_text(to_toml(self.sweep.spec.model_dump(mode="json")))
         todo = []
@@ -472,6 +475,7 @@ class SweepRunner:
                 row[m] = res.get("metrics", {}).get(m, math.nan)
             row["wall_time_s"] = res.get("wall_time_s", math.nan)
             row["error"] = res.get("error", "")
+            row["retried"] = res.get("retried", "")
             rows.append(row)
         return rows
 

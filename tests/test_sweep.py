@@ -5,6 +5,7 @@ import csv
 import importlib.util
 import json
 import os
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -79,14 +80,18 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_points(tmp_path):
         SweepRunner(other, tmp_path / "s").prepare()
 
 
-def test_a_dead_worker_is_retried_once(tmp_path, monkeypatch):
+def test_a_dead_worker_is_retried_once_and_reported(tmp_path):
+    """The fault is injected from here (tests/sweep_faults.py), not read by rigsim from the environment."""
+    from sweep_faults import dying_point
+
     sw = load_sweep(_write(tmp_path))
     marker = tmp_path / "killed-once"
-    monkeypatch.setenv("RIGSIM_TEST_KILL_POINT", f"small-0002:{marker}")
-    rows = SweepRunner(sw, tmp_path / "a").run(LocalExecutor(2))
-    assert marker.exists() and rows[2]["status"] == "completed"  # died once, retried, completed
-    monkeypatch.setenv("RIGSIM_TEST_KILL_POINT", "small-0003")
-    rows = SweepRunner(sw, tmp_path / "b").run(LocalExecutor(2))
+    rows = SweepRunner(sw, tmp_path / "a").run(LocalExecutor(2, point=partial(dying_point, "small-0002", str(marker))))
+    assert marker.exists() and rows[2]["status"] == "completed"  # died once, retried, completed ...
+    assert "a worker process died" in rows[2]["retried"]  # ... and said so
+    # the others it may have been running are retried too, and fine (point 0 diverges by design)
+    assert all(r["status"] == "completed" for r in rows[1:])
+    rows = SweepRunner(sw, tmp_path / "b").run(LocalExecutor(2, point=partial(dying_point, "small-0003", "")))
     assert rows[3]["status"] == "failed" and "worker process died (after a retry)" in rows[3]["error"]
     assert [r["status"] for r in rows[1:3]] == ["completed", "completed"] and rows[4]["status"] == "completed"
 
@@ -119,6 +124,25 @@ def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
     res = cli("sweep", str(_write(tmp_path, bad_point, "b2.toml")), "--out", str(tmp_path / "y"))
     assert res.returncode == 2 and "point 0" in res.stderr and "surface_clearance_m" in res.stderr
     assert not (tmp_path / "y").exists()
+
+
+def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(cli, tmp_path):
+    """Only the name and the size were compared: a sweep with other settings overwrote all results."""
+    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    before = (tmp_path / "s" / "results.csv").read_text()
+    other = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 0.15 }")  # same name, same points
+    res = cli("sweep", str(_write(tmp_path, other, "other.toml")), "--out", str(tmp_path / "s"))
+    assert res.returncode == 2 and "holds another sweep (the same name and size, other settings)" in res.stderr
+    assert (tmp_path / "s" / "results.csv").read_text() == before
+    run = cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "r"))
+    assert run.returncode == 0, run.stderr
+    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and "is a run folder" in res.stderr and not (tmp_path / "r" / "points").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "mine"))
+    assert res.returncode == 2 and "not empty" in res.stderr and sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]
 
 
 @pytest.mark.parametrize("metric, says", [("no_such_metric", "is not a metric a run reports"),
