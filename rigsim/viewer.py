@@ -252,8 +252,23 @@ def open_recording(name: str, save: str | None = None, addr: str | None = None, 
     elif addr:
         rec.connect_grpc(addr)
     elif spawn:
+        _require_display()
         rec.spawn()
     return rec
+
+
+def _require_display() -> None:
+    """A spawned viewer needs a display; without one (a headless Linux server, CI) it never comes up and
+    the stream waits for it forever: refuse at once, saying what works there."""
+    import os
+    import sys
+
+    from .errors import ScenarioError
+
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ScenarioError("no display for a Rerun viewer (DISPLAY and WAYLAND_DISPLAY are unset): record into a "
+                            "file with --rerun-save FILE.rrd (rigsim replay: --save FILE.rrd) and open it where there "
+                            "is a screen, or stream to a viewer running elsewhere with --rerun-addr")
 
 
 def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> RerunSink:

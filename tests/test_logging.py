@@ -263,3 +263,17 @@ def test_ctrl_c_in_a_staged_run_stops_every_stage(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "interrupted" and list(m["stages"]) == ["learn"]
     assert not (out / "playback").exists()
+
+
+def test_a_viewer_without_a_display_is_refused_at_once(tmp_path, logged_run):
+    """--rerun (and replay without --save) on a machine without a display waited forever for a viewer
+    that never came up; now exit 2 within seconds, saying what works there, nothing left."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    for args in (["run", "uncompensated", "--rerun", "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
+                 ["replay", str(logged_run[0] / "log.mcap")]):
+        t0 = time.time()
+        res = subprocess.run([sys.executable, "-m", "rigsim.cli", *args], capture_output=True, text=True, cwd=REPO,
+                             env=env, timeout=60)
+        assert res.returncode == 2 and "no display" in res.stderr and "--rerun-save" in res.stderr, res.stderr
+        assert time.time() - t0 < 30
+    assert not list(tmp_path.iterdir())
