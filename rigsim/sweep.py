@@ -259,6 +259,32 @@ def _jsonable(m: dict) -> dict:
 
 # ---------------------------------------------------------------- executors
 
+def die_with_parent() -> None:
+    """Make the kernel kill this process (SIGKILL) when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``).
+
+    A sweep killed with SIGKILL left its forkserver and workers running (640 MB, still busy 90 s later):
+    multiprocessing's own shutdown never runs then. The forkserver (``rigsim.preload``) and every worker
+    (the pool's initializer) call this, so the sweep's death takes the server and the server's the
+    workers; the resource tracker then sees its last writer gone and exits. Elsewhere a no-op (the
+    process is then left to the operating system's job control)."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import os
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the call: nothing would signal us
+        os._exit(1)
+
+
 class LocalExecutor:
     """Worker processes on this machine (default: one per core). A dead worker breaks the pool; the
     pool is rebuilt and the points it was running are handed back to the runner for a retry."""
@@ -289,7 +315,7 @@ class LocalExecutor:
             ctx.set_forkserver_preload(["rigsim.sim", "rigsim.sweep", "rigsim.preload"])
         else:  # pragma: no cover - Windows, macOS default
             ctx = mp.get_context("spawn")
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=die_with_parent)
 
     def map_unordered(self, items: list[tuple[int, dict]], on_result: Callable, on_crash: Callable) -> None:
         """Run the points; ``on_result(i, result)``, or ``on_crash(i, error)`` for a point whose worker died

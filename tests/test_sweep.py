@@ -173,3 +173,48 @@ def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
 def test_shipped_sweeps_load(name):
     sw = load_sweep(name)
     assert len(sw) >= 10 and os.path.basename(sw.source) == f"{name}.toml"
+
+
+def _session_processes(sid: int) -> list[str]:
+    """The live processes of session ``sid`` (zombies aside), as 'pid cmdline'."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            fields = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            if int(fields[3]) == sid and fields[0] != "Z":
+                out.append(f"{d} " + Path(f"/proc/{d}/cmdline").read_text().replace("\0", " ")[:100])
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+@pytest.mark.slow  # two long points must be running when the sweep is killed
+@pytest.mark.skipif(not Path("/proc").exists(), reason="reads /proc")
+def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
+    """Its forkserver, workers and resource tracker ran on, busy, 90 s later; now they die with it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    long = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 300.0 }").split("[[points]]")[0]
+    proc = subprocess.Popen([sys.executable, "-m", "rigsim.cli", "sweep", str(_write(tmp_path, long)), "--out",
+                             str(tmp_path / "s"), "--workers", "2"], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while len(_session_processes(proc.pid)) < 4 and time.time() - t0 < 60:  # sweep, server, 2 workers
+            time.sleep(0.2)
+        time.sleep(2.0)
+        assert len(_session_processes(proc.pid)) >= 4, _session_processes(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        t1 = time.time()
+        while _session_processes(proc.pid) and time.time() - t1 < 5.0:
+            time.sleep(0.1)
+        assert not _session_processes(proc.pid), _session_processes(proc.pid)
+    finally:
+        for line in _session_processes(proc.pid):  # whatever is left, so that the test run does not leak it
+            os.kill(int(line.split()[0]), signal.SIGKILL)
