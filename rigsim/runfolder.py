@@ -149,8 +149,23 @@ def prepare(out: Path, force: bool, notify=lambda msg: None) -> Path:
     return tmp
 
 
+def self_contained(scenario_dict: dict, folder: Path) -> dict:
+    """The scenario as the run folder's ``scenario.toml`` holds it: every file it names (GRNN initial
+    weights) copied into the folder and named relative to it, so the folder reproduces the run from
+    anywhere (``rigsim run FOLDER/scenario.toml``)."""
+    import copy
+
+    data = copy.deepcopy(scenario_dict)
+    grnn = data.get("controllers", {}).get("grnn", {})
+    src = grnn.get("initial_weights")
+    if src:
+        shutil.copyfile(src, folder / "initial_weights.json")
+        grnn["initial_weights"] = "initial_weights.json"
+    return data
+
+
 def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
-    (tmp / "scenario.toml").write_text(to_toml(result.scenario.to_dict()))
+    (tmp / "scenario.toml").write_text(to_toml(self_contained(result.scenario.to_dict(), tmp)))
     (tmp / "rig.toml").write_text(to_toml(result.rig.model_dump(mode="json")))
     (tmp / "model.xml").write_text(result.mjcf_xml)
     arrays = {k.replace("/", "."): v for k, v in {**result.signals, **result.arrays}.items()}
@@ -191,7 +206,7 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
         sub = tmp / name
         sub.mkdir(exist_ok=True)  # may hold the stage's log.mcap already
         write(r, sub, figures=figures)
-    (tmp / "scenario.toml").write_text(to_toml(scenario.to_dict()))
+    (tmp / "scenario.toml").write_text(to_toml(self_contained(scenario.to_dict(), tmp)))
     if figures:
         from rigsim.controllers.learning import stages_figure
 

@@ -139,7 +139,8 @@ class GrnnSettings(_Strict):
     width: PositiveFloat = Field(0.6, le=5.0, description="Gaussian σ as a fraction of the centre spacing")
     weight_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="projection bound |Θ_i| [m]")
     leakage_per_s: NonNegativeFloat = Field(0.0, description="pull toward the initial weights [1/s]")
-    initial_weights: str | None = Field(None, description="JSON weights file (rigsim-grnn-1), relative to the working directory")
+    initial_weights: str | None = Field(None, description="JSON weights file (rigsim-grnn-1), relative to the file "
+                                                          "that names it (--set: to the working directory)")
     observer_disturbance_m: PositiveFloat = Field(1.0e-6, description="Kalman design of L_ff: input disturbance per rig tick [m]")
     weights_log_rate_Hz: PositiveFloat = Field(20.0, description="rate of the logged weight trajectories [Hz]")
 
@@ -423,6 +424,7 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     for item in overrides or []:
         keys, value = parse_override(item)
         _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
+    data = resolve_paths(data, origins)
     # the command line wins over a stage's own overrides: --set duration_s=1 shortens every stage
     stage_wide = [o for o in (overrides or []) if not o.strip().startswith("stages")]
     for st in data.get("stages", []) if isinstance(data.get("stages"), list) else []:
@@ -432,6 +434,28 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
                 keys, value = parse_override(item)
                 st["set"][".".join(keys)] = value
     return scenario_from_dict(data, source=str(path), origins=origins)
+
+
+# fields that hold a path, resolved against the file that set them (an override: the working directory)
+PATH_FIELDS = ("controllers.grnn.initial_weights",)
+
+
+def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, Any]:
+    """``data`` with every path field (:data:`PATH_FIELDS`) made absolute: relative to the scenario file
+    that set it, so that a scenario runs the same from any working directory."""
+    for field in PATH_FIELDS:
+        *head, last = field.split(".")
+        node = data
+        for part in head:
+            node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or not isinstance(node.get(last), str):
+            continue
+        p = Path(node[last]).expanduser()
+        origin = origin_of(field, origins)
+        if not p.is_absolute() and not origin.startswith("--set") and Path(origin).exists():
+            p = Path(origin).resolve().parent / p
+        node[last] = str(p.resolve()) if not p.is_absolute() else str(p)
+    return data
 
 
 def default_scenario(overrides: list[str] | None = None) -> Scenario:

@@ -54,7 +54,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, Strict, ValidationError, model_validator
 
 from .errors import ScenarioError
-from .scenario import (REPO_ROOT, SCENARIO_DIR, _format_errors, apply_overrides, read_scenario_dict,
+from .scenario import (REPO_ROOT, SCENARIO_DIR, _format_errors, apply_overrides, read_scenario_dict, resolve_paths,
                        scenario_from_dict)
 
 DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
@@ -224,7 +224,9 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
         raise ScenarioError(f"{path}: {_format_errors(exc)}") from None
     base = Path(spec.base)
     base_path = path.parent / base if (path.parent / base).exists() else base
-    return Sweep(spec, read_scenario_dict(base_path), str(path))
+    origins = {"": str(base_path)}
+    base_data = resolve_paths(read_scenario_dict(base_path, origins=origins), origins)
+    return Sweep(spec, base_data, str(path))
 
 
 # ---------------------------------------------------------------- one point (runs in a worker)

@@ -195,3 +195,29 @@ def test_params_applies_rig_overrides_without_a_scenario_and_refuses_others(cli)
     assert res.returncode == 0 and "│ 2.5 " in res.stdout.split("surface.inertia_kg_m2")[1][:30], res.stdout
     res = cli("params", "--set", "duration_s=3")
     assert res.returncode == 2 and "only rig.* fields" in res.stderr
+
+
+def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folder(tmp_path, cli):
+    """initial_weights was resolved against the working directory: a scenario naming "w.json" beside
+    it failed from anywhere else, and a run folder's scenario.toml did not reproduce the run elsewhere."""
+    from rigsim import run
+
+    net = run(load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.3"])).grnn
+    (tmp_path / "a").mkdir()
+    net.save(tmp_path / "a" / "w.json")
+    (tmp_path / "a" / "s.toml").write_text('extends = "learning_trajectory"\nname = "from_w"\nduration_s = 0.2\n'
+                                           'stages = []\n[controllers.grnn]\ninitial_weights = "w.json"\n')
+    elsewhere = tmp_path / "b"
+    elsewhere.mkdir()
+    res = cli("run", str(tmp_path / "a" / "s.toml"), "--no-figures", "--out", str(tmp_path / "r1"), cwd=elsewhere)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "r1" / "initial_weights.json").read_text() == (tmp_path / "a" / "w.json").read_text()
+    assert 'initial_weights = "initial_weights.json"' in (tmp_path / "r1" / "scenario.toml").read_text()
+    (tmp_path / "a" / "w.json").unlink()  # the run folder alone reproduces the run, from another folder
+    res = cli("run", str(tmp_path / "r1" / "scenario.toml"), "--no-figures", "--out", str(tmp_path / "r2"),
+              cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m1, m2 = (json.loads((tmp_path / r / "metrics.json").read_text()) for r in ("r1", "r2"))
+    assert m1["force_fight_rms_N"] == m2["force_fight_rms_N"]
+    bad = cli("run", str(tmp_path / "a" / "s.toml"), "--no-figures", "--out", str(tmp_path / "r3"), cwd=elsewhere)
+    assert bad.returncode == 2 and "initial_weights" in bad.stderr and str(tmp_path / "a" / "w.json") in bad.stderr
