@@ -93,6 +93,7 @@ def run_cmd(
             lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save)
         else:
             sim = Simulator(sc)
+            _duration_notice(sim)
             tmp = runfolder.prepare(out, force, notify=_notice)
             sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name)
             with _progress(sc) as bar:
@@ -120,6 +121,14 @@ def run_cmd(
     for line in lines:
         typer.echo(line)
     typer.echo(f"-> {out}")
+
+
+def _duration_notice(sim) -> None:
+    """Say before a long run how long it will take (3-5 µs a physics step on a 2-core machine, Performance)."""
+    lo, hi = sim.n_steps * 3e-6 / 60, sim.n_steps * 5e-6 / 60
+    if lo > 10:
+        _notice(f"{sim.n_steps:.3g} physics steps of {sim.dt:g} s: about {lo:.0f}-{hi:.0f} min of wall time "
+                f"(Ctrl-C stops it and keeps what ran)")
 
 
 def _compile_notice(scenario) -> None:

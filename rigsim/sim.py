@@ -19,10 +19,12 @@ API for external drivers (an FMU, a gymnasium environment): the same loop, n rig
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import mujoco
@@ -52,6 +54,20 @@ def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None 
         raise ScenarioError(f"{where}{what}: period {period_s:.6g} s is not an integer multiple of {of} "
                             f"{step_s:.6g} s")
     return k
+
+
+def _available_memory_bytes() -> float | None:
+    """MemAvailable of /proc/meminfo (Linux), else the physical memory, else None (unknown: no check)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
@@ -152,6 +168,7 @@ class Simulator:
                                 f"than one rig-computer tick ({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
         self.ema_names = names.emas(rig.ema_count)
         self.n_ema = len(self.ema_names)
+        self._check_memory()
         self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
         self.builds = {e: ema_build(rig, self.imperfections[e]) for e in self.ema_names}
         self.spec = build_spec(rig, self.builds, physics_step_s=dt)
@@ -175,6 +192,31 @@ class Simulator:
                              + tuple(n for c in self.controllers for n in c.signal_names()))
         self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
         self._loop: _Loop | None = None
+
+    def memory_estimate_bytes(self) -> dict[str, float]:
+        """What a run holds in memory, by part [bytes]: the references over every rig tick (with the
+        trajectories' temporaries), the log records and the result's copy of them with the ground truth,
+        the GRNN's weight trajectory. Estimated before anything is allocated."""
+        sc = self.scenario
+        n_log = self.n_steps // self.log_div + 1
+        row = RIG_LOG.zeros(1).dtype.itemsize + self.n_ema * EMA_LOG.zeros(1).dtype.itemsize + 8 * 16
+        out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 3.0 * n_log * row}
+        g = sc.controllers.grnn
+        if g.enabled:
+            n_w = sc.duration_s * g.weights_log_rate_Hz + 1
+            out["GRNN weights"] = 2.0 * n_w * (self.n_ema - 1) * g.centres_per_input ** len(g.inputs) * 8
+        return out
+
+    def _check_memory(self) -> None:
+        need = self.memory_estimate_bytes()
+        total, avail = sum(need.values()), _available_memory_bytes()
+        if avail is not None and total > 0.8 * avail:
+            parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in need.items())
+            raise ScenarioError(
+                f"{self.scenario.origin_of('duration_s')}: duration_s: {self.scenario.duration_s:g} s needs about "
+                f"{total / 2**30:.3g} GiB of memory ({parts}; {self.n_steps:.3g} physics steps, log at "
+                f"{self.scenario.log_rate_Hz:g} Hz), this machine has {avail / 2**30:.3g} GiB available: shorten "
+                "duration_s, lower log_rate_Hz, or split the run into stages")
 
     def signal_catalogue(self) -> list[dict]:
         """Every signal this run logs: name, unit, description, rate, the block that writes it."""

@@ -221,3 +221,28 @@ def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folde
     assert m1["force_fight_rms_N"] == m2["force_fight_rms_N"]
     bad = cli("run", str(tmp_path / "a" / "s.toml"), "--no-figures", "--out", str(tmp_path / "r3"), cwd=elsewhere)
     assert bad.returncode == 2 and "initial_weights" in bad.stderr and str(tmp_path / "a" / "w.json") in bad.stderr
+
+
+def test_a_run_that_cannot_fit_in_memory_is_refused_saying_what_it_needs():
+    """duration_s = 1e7 ended in a MemoryError traceback (149 GiB for the references); now a ScenarioError
+    naming the source, what it needs and what the machine has, before anything is allocated."""
+    from rigsim import Simulator
+
+    with pytest.raises(ScenarioError, match=r"^--set duration_s=1e7: duration_s: .* needs about [0-9.e+]+ GiB .*"
+                                            r"this machine has [0-9.e+]+ GiB available"):
+        Simulator(load_scenario("uncompensated", ["duration_s=1e7"]))
+    # an hour at the default rates fits this CI machine class (24 GiB): about 5 GiB estimated
+    need = Simulator(load_scenario("uncompensated", ["duration_s=3600"])).memory_estimate_bytes()
+    assert 2 * 2**30 < sum(need.values()) < 8 * 2**30
+
+
+def test_a_long_run_says_how_long_it_will_take(monkeypatch):
+    from rigsim import Simulator, cli
+
+    said = []
+    monkeypatch.setattr(cli, "_notice", said.append)
+    cli._duration_notice(Simulator(load_scenario("uncompensated", ["duration_s=0.5"])))
+    assert said == []
+    sim = Simulator(load_scenario("uncompensated", ["duration_s=300", "rig.rates.physics_step_s=1e-6"]))
+    cli._duration_notice(sim)
+    assert len(said) == 1 and "3e+08 physics steps" in said[0] and "15-25 min" in said[0], said
