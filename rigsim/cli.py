@@ -113,6 +113,10 @@ def run_cmd(
         if tmp is not None:
             runfolder.discard(tmp)
         _fail(exc)
+    except OSError as exc:  # a full disk, a read-only folder: say it, leave nothing half-written
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(errors.OutputError.from_os_error(exc, f"the run folder {out}"))
     except KeyboardInterrupt:
         if tmp is not None:
             runfolder.discard(tmp)
@@ -245,6 +249,9 @@ def sweep_cmd(
             runner.write_figures(rows)
     except errors.RigsimError as exc:
         _fail(exc)
+    except OSError as exc:  # every file of a sweep is written whole or not at all: the finished points stay
+        _fail(errors.OutputError(f"cannot write the sweep folder {out}: {errors.OutputError.reason(exc)}; the "
+                                 "finished points are kept: free space and run the same command to resume"))
     except KeyboardInterrupt:
         console.print(f"[yellow]interrupted[/]: finished points are kept in {out}; run the same command to resume")
         raise typer.Exit(errors.EXIT_INTERRUPTED)

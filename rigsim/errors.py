@@ -3,6 +3,8 @@
 - :class:`ScenarioError` (exit 2): bad input. The message names the file and the field.
 - :class:`DivergenceError` (exit 3): the simulation left physical bounds or produced NaN.
   The message names the simulated time and the offending state.
+- :class:`OutputError` (exit 4): the output could not be written (no space left, no permission);
+  the partial output is removed.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+EXIT_OUTPUT = 4
 EXIT_INTERRUPTED = 130
 
 
@@ -46,3 +49,21 @@ class DivergenceError(RigsimError, RuntimeError):
         if bound is not None:
             what += f" beyond its bound {bound:.6g}"
         super().__init__(f"simulation diverged at t = {time_s:.6f} s: {what}")
+
+
+class OutputError(RigsimError, OSError):
+    """Writing the output failed (a full disk, a read-only folder); nothing partial is left behind."""
+
+    exit_code = EXIT_OUTPUT
+
+    @staticmethod
+    def reason(exc: OSError) -> str:
+        """'no space left on the device (FILE)', or the system's words for another failure."""
+        import errno
+
+        why = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+        return why + (f" ({exc.filename})" if getattr(exc, "filename", None) else "")
+
+    @classmethod
+    def from_os_error(cls, exc: OSError, what: str) -> "OutputError":
+        return cls(f"cannot write {what}: {cls.reason(exc)}; the partial output was removed")

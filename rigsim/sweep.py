@@ -165,6 +165,18 @@ class Sweep:
         return hashlib.sha256(json.dumps(self.scenarios[i], sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _write_whole(path: Path, text: str) -> None:
+    """Write a file whole or not at all (a temporary beside it, renamed): a full disk leaves no truncated
+    file that looks complete (it left 0-byte scenario.toml files), and the partial is removed."""
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def _check_metrics(names: list[str], scenario, where: str) -> None:
     """Every metric asked for is one a run of ``scenario`` reports (a name it does not report would be a
     column of NaN); a user controller's metrics cannot be known before it runs, so with one the names
@@ -450,23 +462,20 @@ class SweepRunner:
                 raise ScenarioError(f"--out {self.out}: holds another sweep ({what}): resuming into it would mix "
                                     "its results with this one's; use a new folder")
         self.out.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps(ident) + "\n")
-        (self.out / "sweep.toml").write_text(to_toml(self.sweep.spec.model_dump(mode="json")))
+        _write_whole(marker, json.dumps(ident) + "\n")
+        _write_whole(self.out / "sweep.toml", to_toml(self.sweep.spec.model_dump(mode="json")))
         todo = []
         for i, sc in enumerate(self.sweep.scenarios):
             d = self._point_dir(i)
             d.mkdir(parents=True, exist_ok=True)
-            (d / "scenario.toml").write_text(to_toml(sc))
+            _write_whole(d / "scenario.toml", to_toml(sc))
             if not self.finished(i):
                 todo.append(i)
         return todo
 
     def _record(self, i: int, res: dict) -> None:
         res = dict(res, key=self.sweep.point_key(i))
-        d = self._point_dir(i)
-        tmp = d / "result.json.partial"
-        tmp.write_text(json.dumps(res, indent=1, sort_keys=True, default=str) + "\n")
-        tmp.replace(d / "result.json")  # atomic: a result is either complete or absent
+        _write_whole(self._point_dir(i) / "result.json", json.dumps(res, indent=1, sort_keys=True, default=str) + "\n")
 
     def run(self, executor, progress: Callable[[dict], None] | None = None) -> list[dict]:
         todo = self.prepare()

@@ -4,6 +4,7 @@ the field; a sample of it through the CLI: exit 2, no traceback, nothing written
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -246,3 +247,36 @@ def test_a_long_run_says_how_long_it_will_take(monkeypatch):
     sim = Simulator(load_scenario("uncompensated", ["duration_s=300", "rig.rates.physics_step_s=1e-6"]))
     cli._duration_notice(sim)
     assert len(said) == 1 and "3e+08 physics steps" in said[0] and "15-25 min" in said[0], said
+
+
+def _with_full_disk(*names: str) -> dict:
+    """The environment of a rigsim process in which writing any of ``names`` fails with ENOSPC
+    (tests/faults/sitecustomize.py, loaded at interpreter start through PYTHONPATH)."""
+    import os
+
+    faults = str(Path(__file__).resolve().parent / "faults")
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([faults, os.environ.get("PYTHONPATH", "")]),
+                RIGSIM_FAULT_ENOSPC=",".join(names))
+
+
+def test_a_full_disk_is_said_and_leaves_nothing_half_written(tmp_path):
+    """It was an OSError traceback with the partial folder left filling the disk, and 0-byte
+    points/NNNN/scenario.toml files in a sweep."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--set", "duration_s=0.1",
+                          "--no-figures", "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=REPO,
+                         env=_with_full_disk("signals.npz"), timeout=120)
+    assert res.returncode == 4 and "no space left on the device" in res.stderr and "Traceback" not in res.stderr
+    assert not list(tmp_path.iterdir())  # no run folder, no partial folder, no lock
+    (tmp_path / "s.toml").write_text('name = "s"\nbase = "uncompensated"\nset = { duration_s = 0.05 }\n'
+                                     '[grid]\n"imperfections.ema1.lvdt_offset_m" = [0.0, 1e-5]\n')
+    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "sweep", str(tmp_path / "s.toml"), "--out",
+                          str(tmp_path / "sw")], capture_output=True, text=True, cwd=REPO,
+                         env=_with_full_disk("scenario.toml"), timeout=120)
+    assert res.returncode == 4 and "no space left on the device" in res.stderr and "resume" in res.stderr
+    files = [p for p in (tmp_path / "sw").rglob("*") if p.is_file()]
+    assert not any(p.name.endswith(".partial") or p.stat().st_size == 0 for p in files), files

@@ -1,0 +1,24 @@
+# injected fault for the tests: writing a file whose name is in $RIGSIM_FAULT_ENOSPC fails as on a full disk
+import errno
+import os
+import pathlib
+
+_names = set(filter(None, os.environ.get("RIGSIM_FAULT_ENOSPC", "").split(",")))
+if _names:
+    import numpy as np
+
+    _savez = np.savez_compressed
+    _write_text = pathlib.Path.write_text
+
+    def savez_compressed(file, *a, **k):
+        if pathlib.Path(file).name in _names:
+            raise OSError(errno.ENOSPC, "No space left on device", str(file))
+        return _savez(file, *a, **k)
+
+    def write_text(self, *a, **k):
+        if self.name in _names or self.name.removesuffix(".partial") in _names:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return _write_text(self, *a, **k)
+
+    np.savez_compressed = savez_compressed
+    pathlib.Path.write_text = write_text
