@@ -109,6 +109,19 @@ def run_cmd(
                 console.print(f"[yellow]interrupted at t = {result.metrics['duration_s']:.3f} s[/]: run folder "
                               f"{out} kept, status 'interrupted' in metrics.json and log.mcap")
                 raise typer.Exit(errors.EXIT_INTERRUPTED)
+    except errors.DivergenceError as exc:
+        if tmp is not None and getattr(exc, "result", None) is not None:
+            try:  # keep what ran, clearly marked: the log and signals up to the divergence, status "diverged"
+                runfolder.write(exc.result, tmp, figures=figures)
+                runfolder.commit(tmp, out)
+                tmp = None
+                console.print(f"[red]diverged[/]: run folder {out} kept up to the divergence, status 'diverged' in "
+                              "metrics.json and log.mcap")
+            except OSError:
+                pass
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
     except errors.RigsimError as exc:
         if tmp is not None:
             runfolder.discard(tmp)

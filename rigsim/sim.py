@@ -516,6 +516,12 @@ class Simulator:
             status = "interrupted"  # finish the record cleanly; the caller reports the interruption
         except DivergenceError as exc:
             self._emit(sinks)
+            # what ran up to the divergence, for the caller to keep (a run folder marked diverged)
+            try:
+                exc.result = self.finish("diverged")
+                exc.result.metrics["error"] = str(exc)
+            except Exception:  # noqa: BLE001 - an analysis that cannot cope with the blown-up signals
+                exc.result = None
             for s in sinks:
                 s.close("diverged", {"error": str(exc)})
             raise

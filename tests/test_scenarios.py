@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from rigsim import load_scenario, run
@@ -74,8 +75,16 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
               "--set", "rig.rates.ecu_rate_Hz=2000.0", "--set", "duration_s=0.5")
     assert res.returncode == 3, res.stderr
     msg = " ".join(res.stderr.split())
-    assert "diverged at t =" in msg and " s: " in msg
-    assert not out.exists() and not list(tmp_path.glob(".*partial*"))
+    assert "diverged at t =" in msg and " s: " in msg and "ema1/rod/position_m" in msg
+    # the folder is kept up to the divergence, clearly marked (it was deleted with the log)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "diverged" and "ema1/rod/position_m" in m["error"] and 0 < m["duration_s"] < 0.5
+    from rigsim.mcaplog import read_log
+
+    log = read_log(out / "log.mcap")
+    assert log["metadata"]["run_status"]["status"] == "diverged"
+    assert len(log["topics"]["/ema1"]["log_time_ns"]) == len(np.load(out / "signals.npz")["time_s"]) > 0
+    assert not list(tmp_path.glob(".*partial*")) and not list(tmp_path.glob(".*lock"))
 
 
 def test_refuses_to_overwrite_without_force(cli, tmp_path):
