@@ -37,7 +37,7 @@ from .cascade import ecu_tick, position_tick
 from .drivetrain import lead_error_m, link_force_N
 from .jit import inline_kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
-from .motor import pmsm_step
+from .motor import back_emf_speed, pmsm_step
 from .records import Record
 from .sensors import (NOISE_CURRENT, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step,
                       load_cell_sample_N, lvdt_reading_m, measured_position_m)
@@ -80,6 +80,7 @@ EMA_IDS = Record("EMA ids", {
 EMA_PLANT = Record("EMA values of the current tick and step", {
     "position_cmd_m": "commanded position x* (reference + corrections)",
     "speed_rad_s": "motor speed at the start of the physics step", "torque_N_m": "motor torque of the step",
+    "previous_speed_rad_s": "motor speed at the start of the previous physics step",
     "force_N": "link force after the step (compression +)",
 })
 # divergence codes -> the state named in the error (with the EMA)
@@ -172,10 +173,12 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
     for i in range(ids.shape[0]):
         ema, pl, cs, ms = ids[i], plant[i], casc_st[i], mot_st[i]
         w = qvel[ema.motor_dof]
+        pl.previous_speed_rad_s = pl.speed_rad_s
         pl.speed_rad_s = w
         if ecu_due:
             ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i])
-        torque = pmsm_step(ms, mot_p[i], cs.voltage_q_V, w)
+        # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
+        torque = pmsm_step(ms, mot_p[i], cs.voltage_q_V, back_emf_speed(w, pl.previous_speed_rad_s))
         pl.torque_N_m = torque
         ctrl[ema.motor_ctrl] = torque
         if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw

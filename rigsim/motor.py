@@ -5,9 +5,15 @@
 
 Inputs: q-axis voltage V_q [V] (held over a physics step, as the inverter's PWM holds it),
 rotor speed omega [rad/s] (held over the step). State: I_q [A]. Output: electromagnetic torque
-[N*m], the exact mean over the step. The step is the exact solution of the linear ODE for held
-inputs, so it is stable and accurate for any step (the electrical time constant L/R = 3.75 ms
-of the default motor is 37 physics steps).
+[N*m], the exact mean over the step. For held inputs the step is the exact solution of the linear
+ODE, stable for any step (the electrical time constant L/R = 3.75 ms of the default motor is 37
+physics steps).
+
+The speed is not constant over a step: MuJoCo integrates the torque after this. Holding the speed
+at the step's start lags the back-EMF coupling by half a step (first order: the free rotor's speed
+response 1.14 % off the exact coupled solution at the 100 µs step, 0.11 % at 10 µs). The loop holds
+it at the step's mid-point instead, extrapolated from the last two speeds (:func:`back_emf_speed`):
+second order, 0.020 % at 100 µs and 0.0002 % at 10 µs (``tests/test_powertrain.py``).
 """
 
 from __future__ import annotations
@@ -41,6 +47,13 @@ def pmsm_parameters(resistance_ohm: float, inductance_q_H: float, torque_constan
     return dict(resistance_ohm=resistance_ohm, torque_constant_V_s_per_rad=torque_constant_V_s_per_rad, decay=decay,
                 mean_factor=tau / step_s * (1.0 - decay), sq_factor=tau / (2.0 * step_s) * (1.0 - decay ** 2),
                 torque_per_amp_N_m_per_A=1.5 * torque_constant_V_s_per_rad)
+
+
+@kernel
+def back_emf_speed(speed_rad_s, previous_speed_rad_s):
+    """The speed to hold over a physics step [rad/s]: its mid-point, linearly extrapolated from the
+    speeds at the start of this step and of the previous one (see the module docstring)."""
+    return speed_rad_s + 0.5 * (speed_rad_s - previous_speed_rad_s)
 
 
 @kernel

@@ -45,6 +45,46 @@ def test_free_rotor_at_constant_voltage_reaches_no_load_speed():
     assert d.qvel[0] == pytest.approx(V / MOTOR.torque_constant_V_s_per_rad, rel=1e-4)
 
 
+def _free_rotor_speed_error(step_s: float, mid_point: bool) -> float:
+    """Max |ω - ω_exact| over a 0.1 s voltage step of the free rotor in MuJoCo, relative to V/k_t;
+    ω_exact from the exact solution of the coupled 2-state system (L dI/dt = V - RI - k_t ω, J dω/dt = 1.5 k_t I)."""
+    from scipy.linalg import expm
+
+    from rigsim.motor import back_emf_speed
+
+    J, R, L, kt = (MOTOR.rotor_inertia_kg_m2, MOTOR.resistance_ohm, MOTOR.inductance_q_H,
+                   MOTOR.torque_constant_V_s_per_rad)
+    xml = f"""<mujoco><option timestep="{step_s}" gravity="0 0 0"/><worldbody><body name="rotor">
+      <joint name="motor" type="hinge" axis="1 0 0"/><inertial pos="0 0 0" mass="1" diaginertia="{J} {J/2} {J/2}"/>
+      </body></worldbody><actuator><motor name="torque" joint="motor"/></actuator></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    motor = PmsmElectrical(R, L, kt, step_s)
+    V, n = 10.0, int(round(0.1 / step_s))
+    A = np.array([[-R / L, -kt / L], [1.5 * kt / J, 0.0]])
+    M = np.zeros((3, 3))
+    M[:2, :2], M[0, 2] = A * step_s, V / L * step_s
+    Phi = expm(M)  # one exact step of [I, ω, 1]
+    x, w_prev, err = np.array([0.0, 0.0, 1.0]), 0.0, 0.0
+    for _ in range(n):
+        w = d.qvel[0]
+        d.ctrl[0] = motor.step(V, back_emf_speed(w, w_prev) if mid_point else w)
+        w_prev = w
+        mujoco.mj_step(m, d)
+        x = Phi @ x
+        err = max(err, abs(d.qvel[0] - x[1]))
+    return err / (V / kt)
+
+
+def test_the_motor_mechanics_coupling_is_second_order_in_the_step():
+    """Holding the speed at the step's start lagged the back-EMF by half a step: 1.14 % at 100 µs,
+    0.11 % at 10 µs (first order). The loop's mid-point speed (back_emf_speed): 0.020 % and 0.0002 %."""
+    held = [_free_rotor_speed_error(dt, mid_point=False) for dt in (1e-4, 1e-5)]
+    mid = [_free_rotor_speed_error(dt, mid_point=True) for dt in (1e-4, 1e-5)]
+    assert held[0] == pytest.approx(0.0114, rel=0.05) and held[0] / held[1] == pytest.approx(10.0, rel=0.1)
+    assert mid[0] < 3e-4 and mid[0] / mid[1] > 50.0  # second order: 100x for 10x
+
+
 def _motion_scenario(*sets):
     sc = load_scenario("uncompensated", ["sensors.noise=false", "sensors.quantization=false", *sets])
     return sc
