@@ -419,7 +419,7 @@ class RayExecutor:
 
 class SweepRunner:
     """Runs a sweep into a folder: ``points/NNNN/{scenario.toml, result.json}``, ``results.csv``,
-    ``results.parquet`` (pyarrow, present with rerun-sdk), ``summary_*.png``, ``sweep.toml``."""
+    ``results.parquet`` (pyarrow), ``summary_*.png``, ``sweep.toml``."""
 
     def __init__(self, sweep: Sweep, out: Path):
         self.sweep = sweep
@@ -527,13 +527,12 @@ class SweepRunner:
             w.writeheader()
             w.writerows(rows)
         tmp.replace(self.out / "results.csv")
-        try:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
+        import pyarrow as pa
+        import pyarrow.parquet as pq
 
-            pq.write_table(pa.Table.from_pylist(rows), self.out / "results.parquet")
-        except ImportError:  # pragma: no cover - pyarrow comes with rerun-sdk
-            pass
+        tmp = self.out / "results.parquet.partial"
+        pq.write_table(pa.Table.from_pylist(rows), tmp)
+        tmp.replace(self.out / "results.parquet")  # whole or not at all, as the CSV
         return rows
 
     def write_figures(self, rows: list[dict]) -> list[Path]:
