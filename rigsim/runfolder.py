@@ -168,8 +168,11 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     (tmp / "scenario.toml").write_text(to_toml(self_contained(result.scenario.to_dict(), tmp)))
     (tmp / "rig.toml").write_text(to_toml(result.rig.model_dump(mode="json")))
     (tmp / "model.xml").write_text(result.mjcf_xml)
-    arrays = {k.replace("/", "."): v for k, v in {**result.signals, **result.arrays}.items()}
-    np.savez_compressed(tmp / "signals.npz", **arrays)
+    # one name per signal, as everywhere (``ema1/rod/position_m``); every column at the log rate, so that
+    # ``pandas.DataFrame(dict(np.load(...)))`` works; the controllers' series on their own time bases apart
+    np.savez_compressed(tmp / "signals.npz", **result.signals)
+    if result.arrays:
+        np.savez_compressed(tmp / "series.npz", **result.arrays)
     if result.grnn is not None:
         result.grnn.save(tmp / "grnn_weights.json")
     if figures:

@@ -134,7 +134,8 @@ def test_a_user_controller_runs_from_the_cli_on_a_controller_path(tmp_path):
                   "--controller-path", str(REPO / "examples"), "--no-figures", "--out", str(tmp_path / "run"))
     assert res.returncode == 0, res.stderr
     data = np.load(tmp_path / "run" / "signals.npz")
-    assert "notch_pi.correction_m" in data.files and np.abs(data["notch_pi.correction_m"]).max() > 0
+    assert "notch_pi/correction_m" in data.files and np.abs(data["notch_pi/correction_m"]).max() > 0
+    assert len({len(data[k]) for k in data.files}) == 1  # one time base: a table
 
 
 def test_a_users_own_controllers_package_does_not_clash(tmp_path):
