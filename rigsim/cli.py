@@ -9,6 +9,7 @@ import datetime as _dt
 import re
 import sys
 import time
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -19,9 +20,18 @@ from rich.table import Table
 
 from . import errors
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
 console = Console(stderr=True)
+
+
+class Engine(str, Enum):
+    """Where a sweep's points run."""
+
+    local = "local"
+    ray = "ray"
+
+
 out_console = Console()
 
 
@@ -225,7 +235,7 @@ def sweep_cmd(
     sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)")],
     out: Annotated[Path, typer.Option("--out", help="sweep folder; re-running into it resumes")],
     workers: Annotated[Optional[int], typer.Option("--workers", help="parallel points (default: one per core)")] = None,
-    engine: Annotated[str, typer.Option("--engine", help="local (worker processes) or ray")] = "local",
+    engine: Annotated[Engine, typer.Option("--engine", help="local (worker processes) or ray")] = Engine.local,
     address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="summary figures of the table")] = True,
@@ -235,12 +245,10 @@ def sweep_cmd(
     from .sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
 
     _add_controller_path(controller_path)
-    if engine not in ("local", "ray"):
-        _fail(errors.ScenarioError(f"--engine {engine!r}: expected local or ray"))
     try:
         sw = load_sweep(sweep, set_ or [])
         runner = SweepRunner(sw, out)
-        executor = LocalExecutor(workers) if engine == "local" else RayExecutor(address, workers)
+        executor = LocalExecutor(workers) if engine is Engine.local else RayExecutor(address, workers)
         if len(sw):  # the workers' server (or each Ray worker) compiles before the first point
             from .scenario import scenario_from_dict
 

@@ -158,3 +158,12 @@ def test_extends_merges_tables_and_refuses_cycles(tmp_path):
     b.write_text('extends = "a.toml"\nname = "b"\nduration_s = 1.0\n')
     with pytest.raises(ScenarioError, match="circular"):
         load_scenario(a)
+
+
+def test_help_shows_choices_flags_and_brackets_as_written(cli):
+    """rich markup ate '[[controllers.custom]]' and flags showed a '<bool>' metavar (``--force true`` fails)."""
+    run_help = cli("run", "--help").stdout
+    assert "[[controllers.custom]]" in run_help and "<bool>" not in run_help
+    assert "--engine <local|ray>" in cli("sweep", "--help").stdout
+    bad = cli("sweep", "x", "--out", "y", "--engine", "foo")
+    assert bad.returncode == 2 and "'foo' is not one of 'local', 'ray'" in bad.stderr
