@@ -272,7 +272,7 @@ def sweep_cmd(
         _fail(exc)
     except OSError as exc:  # every file of a sweep is written whole or not at all: the finished points stay
         _fail(errors.OutputError(f"cannot write the sweep folder {out}: {errors.OutputError.reason(exc)}; the "
-                                 "finished points are kept: free space and run the same command to resume"))
+                                 "finished points are kept: run the same command to resume once it is fixed"))
     except KeyboardInterrupt:
         console.print(f"[yellow]interrupted[/]: finished points are kept in {out}; run the same command to resume")
         raise typer.Exit(errors.EXIT_INTERRUPTED)

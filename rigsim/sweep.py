@@ -391,8 +391,12 @@ class RayExecutor:
         self.ray = ray
         kw = {"address": self.address} if self.address else {"num_cpus": self.workers or os.cpu_count()}
         repo = str(REPO_ROOT)
-        ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"PYTHONPATH": repo}} if not self.address else None, **kw)
+        try:
+            ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"PYTHONPATH": repo}} if not self.address else None, **kw)
+        except (ConnectionError, RuntimeError, ValueError) as exc:  # no cluster there, or it would not start
+            where = f"the Ray cluster at --address {self.address}" if self.address else "a local Ray runtime"
+            raise ScenarioError(f"cannot connect to {where}: {exc}") from None
         # a worker that dies is retried once by Ray itself (max_retries=1)
         self._remote = ray.remote(num_cpus=1, max_retries=1)(run_point)
         return self
@@ -478,6 +482,11 @@ class SweepRunner:
         _write_whole(self._point_dir(i) / "result.json", json.dumps(res, indent=1, sort_keys=True, default=str) + "\n")
 
     def run(self, executor, progress: Callable[[dict], None] | None = None) -> list[dict]:
+        # the engine first (a cluster that cannot be reached leaves no folder behind), then the folder
+        with executor as ex:
+            return self._run(ex, progress)
+
+    def _run(self, ex, progress: Callable[[dict], None] | None = None) -> list[dict]:
         todo = self.prepare()
         stats = {"total": len(self.sweep), "done": len(self.sweep) - len(todo), "failed": 0, "skipped": len(self.sweep) - len(todo),
                  "remaining": len(todo), "t0": time.perf_counter()}
@@ -494,8 +503,7 @@ class SweepRunner:
             on_result(i, {"status": "failed", "error": error, "metrics": {}, "wall_time_s": math.nan})
 
         if todo:
-            with executor as ex:
-                ex.map_unordered([(i, self.sweep.scenarios[i]) for i in todo], on_result, on_crash)
+            ex.map_unordered([(i, self.sweep.scenarios[i]) for i in todo], on_result, on_crash)
         return self.write_table()
 
     def rows(self) -> list[dict]:
