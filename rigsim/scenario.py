@@ -211,6 +211,11 @@ class Scenario(_Strict):
                  if int(e[3:]) > rig.ema_count and self.imperfections.of(e) != EmaImperfections()]
         if extra:
             raise ValueError(f"field 'imperfections.{extra[0]}': the rig has {rig.ema_count} EMAs (rig.ema_count)")
+        for e in Imperfections.model_fields:
+            off = self.imperfections.of(e).lvdt_offset_m
+            if abs(off) >= rig.ema.stroke_limit_m:  # the loop would drive the rod into its end stop
+                raise ValueError(f"field 'imperfections.{e}.lvdt_offset_m': {off:g} m is beyond the stroke "
+                                 f"(rig.ema.stroke_limit_m = {rig.ema.stroke_limit_m:g} m)")
         if rig.ema_count < 2 and (self.controllers.feedback.enabled or self.controllers.grnn.enabled):
             raise ValueError("field 'controllers': force-fight compensation needs at least two EMAs (rig.ema_count)")
         if rig.ema_count != 2 and self.controllers.feedback.split_ema1 != 0.5:

@@ -280,3 +280,11 @@ def test_a_full_disk_is_said_and_leaves_nothing_half_written(tmp_path):
     assert res.returncode == 4 and "no space left on the device" in res.stderr and "resume" in res.stderr
     files = [p for p in (tmp_path / "sw").rglob("*") if p.is_file()]
     assert not any(p.name.endswith(".partial") or p.stat().st_size == 0 for p in files), files
+
+
+def test_an_lvdt_offset_beyond_the_stroke_is_refused():
+    """1 m on a 52 mm stroke ran to the end stop and 'completed'."""
+    with pytest.raises(ScenarioError, match=r"^--set imperfections.ema1.lvdt_offset_m=1.0: field "
+                                            r"'imperfections.ema1.lvdt_offset_m': 1 m is beyond the stroke"):
+        load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1.0"])
+    assert load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1e-3"])  # 1 mm: a gross error, a run
