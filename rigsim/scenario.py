@@ -249,6 +249,10 @@ class Scenario(_Strict):
         """Where a field's value came from (the scenario file, a base it extends, ``--set key=value``)."""
         return origin_of(field, self._origins or {"": self.name})
 
+    def field_error(self, field: str, message: str) -> ScenarioError:
+        """The error for a field found wrong after validation (when the run is built): ``source: field: message``."""
+        return ScenarioError(f"{self.origin_of(field)}: {field}: {message}")
+
     def rig_parameters(self) -> RigParameters:
         return load_rig(self.rig)
 
@@ -382,6 +386,15 @@ def _record_origins(data: dict, origin: str, origins: dict[str, str], prefix: st
             _record_origins(v, origin, origins, key + ".")
 
 
+def _overridden(data: dict[str, Any], overrides: list[str], origins: dict[str, str]) -> dict[str, Any]:
+    """``data`` with the command line's ``--set`` overrides applied, each recorded in ``origins`` as the
+    source of what it sets (a table it sets replaces the one below whole)."""
+    for item in overrides:
+        keys, value = parse_override(item)
+        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
+    return apply_overrides(data, overrides)
+
+
 def read_scenario_dict(path: str | Path, _seen: tuple = (), origins: dict[str, str] | None = None) -> dict[str, Any]:
     """The raw table of a scenario file. ``extends = "other"`` (a shipped name, or a path relative to
     this file) starts from that scenario: tables merge key by key, other values (and lists, such as
@@ -425,11 +438,7 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     """Read, override and validate a scenario file."""
     path = resolve_scenario_path(path)
     origins = {"": str(path)}
-    data = apply_overrides(read_scenario_dict(path, origins=origins), overrides or [])
-    for item in overrides or []:
-        keys, value = parse_override(item)
-        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
-    data = resolve_paths(data, origins)
+    data = resolve_paths(_overridden(read_scenario_dict(path, origins=origins), overrides or [], origins), origins)
     # the command line wins over a stage's own overrides: --set duration_s=1 shortens every stage
     stage_wide = [o for o in (overrides or []) if not o.strip().startswith("stages")]
     for st in data.get("stages", []) if isinstance(data.get("stages"), list) else []:
@@ -466,11 +475,8 @@ def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, An
 def default_scenario(overrides: list[str] | None = None) -> Scenario:
     """A scenario of defaults only (the default rig, no references), with ``--set`` overrides."""
     origins = {"": "the default scenario"}
-    data = apply_overrides({"name": "default", "duration_s": 1.0}, overrides or [])
-    for item in overrides or []:
-        keys, value = parse_override(item)
-        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
-    return scenario_from_dict(data, origins=origins)
+    return scenario_from_dict(_overridden({"name": "default", "duration_s": 1.0}, overrides or [], origins),
+                              origins=origins)
 
 
 def resolve_scenario_path(path: str | Path) -> Path:

@@ -50,9 +50,8 @@ def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None 
     n = period_s / step_s
     k = int(round(n))
     if k < 1 or abs(n - k) > 1e-6 * max(1.0, n):
-        where = f"{scenario.origin_of(what)}: " if scenario is not None else ""
-        raise ScenarioError(f"{where}{what}: period {period_s:.6g} s is not an integer multiple of {of} "
-                            f"{step_s:.6g} s")
+        message = f"period {period_s:.6g} s is not an integer multiple of {of} {step_s:.6g} s"
+        raise scenario.field_error(what, message) if scenario is not None else ScenarioError(f"{what}: {message}")
     return k
 
 
@@ -155,8 +154,8 @@ class Simulator:
         self.ecu_div = _ratio(1.0 / rig.rates.ecu_rate_Hz, dt, "rig.rates.ecu_rate_Hz", scenario)
         self.rig_div = _ratio(1.0 / rig.rates.rig_rate_Hz, dt, "rig.rates.rig_rate_Hz", scenario)
         if self.rig_div % self.ecu_div:
-            raise ScenarioError(f"{scenario.origin_of('rig.rates.rig_rate_Hz')}: rig.rates.rig_rate_Hz: the rig "
-                                "period must be a multiple of the ECU period (rig.rates.ecu_rate_Hz)")
+            raise scenario.field_error("rig.rates.rig_rate_Hz", "the rig period must be a multiple of the ECU period "
+                                                                "(rig.rates.ecu_rate_Hz)")
         self.log_div = _ratio(1.0 / scenario.log_rate_Hz, dt, "log_rate_Hz", scenario)
         self.latency_ticks = (_ratio(rig.rates.bus_latency_s, 1.0 / rig.rates.rig_rate_Hz, "rig.rates.bus_latency_s",
                                      scenario, of="the rig-computer period")
@@ -164,8 +163,8 @@ class Simulator:
         self.n_steps = int(round(scenario.duration_s / dt))
         self.n_rig = -(-self.n_steps // self.rig_div)
         if self.n_steps < self.rig_div:
-            raise ScenarioError(f"{scenario.origin_of('duration_s')}: duration_s: {scenario.duration_s:g} s is shorter "
-                                f"than one rig-computer tick ({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
+            raise scenario.field_error("duration_s", f"{scenario.duration_s:g} s is shorter than one rig-computer tick "
+                                                     f"({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
         self.ema_names = names.emas(rig.ema_count)
         self.n_ema = len(self.ema_names)
         self._check_memory()
@@ -212,9 +211,8 @@ class Simulator:
         total, avail = sum(need.values()), _available_memory_bytes()
         if avail is not None and total > 0.8 * avail:
             parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in need.items())
-            raise ScenarioError(
-                f"{self.scenario.origin_of('duration_s')}: duration_s: {self.scenario.duration_s:g} s needs about "
-                f"{total / 2**30:.3g} GiB of memory ({parts}; {self.n_steps:.3g} physics steps, log at "
+            raise self.scenario.field_error(
+                "duration_s", f"{self.scenario.duration_s:g} s needs about {total / 2**30:.3g} GiB of memory ({parts}; {self.n_steps:.3g} physics steps, log at "
                 f"{self.scenario.log_rate_Hz:g} Hz), this machine has {avail / 2**30:.3g} GiB available: shorten "
                 "duration_s, lower log_rate_Hz, or split the run into stages")
 
@@ -245,8 +243,8 @@ class Simulator:
             ref = pos_ref + half_diff if i == 0 else (pos_ref - half_diff if i == 1 else pos_ref.copy())
             k = int(np.argmax(np.abs(ref))) if len(ref) else 0
             if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
-                raise ScenarioError(f"{sc.origin_of('position')}: position: {name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
-                                    f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
+                raise sc.field_error("position", f"{name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
+                                     f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
             pos_refs[i] = ref
         refs = core.RIG_REFERENCES.zeros(len(t_grid))
         refs.hinge_moment_N_m = sc.hinge_moment.evaluate(t_grid) * np.ones(len(t_grid))
