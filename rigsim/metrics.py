@@ -104,12 +104,26 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
     return out
 
 
+def builtin_controller_metrics() -> tuple[tuple[str, tuple[Signal, ...]], ...]:
+    """(the switch that turns a built-in controller on, the metrics its analysis adds)."""
+    from .controllers.feedforward import GrnnFeedforward
+    from .controllers.force_fight_pi import ForceFightPI
+
+    return (("controllers.feedback.enabled", ForceFightPI.metrics), ("controllers.grnn.enabled", GrnnFeedforward.metrics))
+
+
+def switch_on(scenario: Scenario, switch: str) -> bool:
+    """The value of a dotted boolean field of ``scenario`` (``controllers.grnn.enabled``)."""
+    node = scenario
+    for part in switch.split("."):
+        node = getattr(node, part)
+    return bool(node)
+
+
 def metric_catalogue(scenario: Scenario) -> list[Signal]:
     """Every metric a run of ``scenario`` reports: the run's own (:data:`METRICS`, per EMA expanded) and
     those of its built-in controllers (their ``metrics``); a user controller's are its own business
     (its ``metrics`` attribute, when it declares one)."""
-    from .controllers.feedforward import GrnnFeedforward
-    from .controllers.force_fight_pi import ForceFightPI
     from .names import emas
 
     n = scenario.rig_parameters().ema_count
@@ -122,8 +136,7 @@ def metric_catalogue(scenario: Scenario) -> list[Signal]:
                     for e in emas(n)]
         else:
             out.append(m)
-    if scenario.controllers.feedback.enabled:
-        out += list(ForceFightPI.metrics)
-    if scenario.controllers.grnn.enabled:
-        out += list(GrnnFeedforward.metrics)
+    for switch, metrics in builtin_controller_metrics():
+        if switch_on(scenario, switch):
+            out += list(metrics)
     return out

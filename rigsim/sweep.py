@@ -45,6 +45,7 @@ import math
 import os
 import time
 import tomllib
+from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -165,16 +166,22 @@ class Sweep:
         return hashlib.sha256(json.dumps(self.scenarios[i], sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _write_whole(path: Path, text: str) -> None:
-    """Write a file whole or not at all (a temporary beside it, renamed): a full disk leaves no truncated
-    file that looks complete (it left 0-byte scenario.toml files), and the partial is removed."""
+@contextmanager
+def _whole(path: Path):
+    """The temporary path to write ``path`` through: renamed onto it when the block ends, removed when it
+    fails. A full disk leaves no truncated file that looks complete (it left 0-byte scenario.toml files)."""
     tmp = path.with_name(path.name + ".partial")
     try:
-        tmp.write_text(text)
+        yield tmp
         tmp.replace(path)
-    except OSError:
+    except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _write_whole(path: Path, text: str) -> None:
+    with _whole(path) as tmp:
+        tmp.write_text(text)
 
 
 def _check_metrics(names: list[str], scenario, where: str) -> None:
@@ -183,20 +190,15 @@ def _check_metrics(names: list[str], scenario, where: str) -> None:
     not otherwise known pass."""
     import difflib
 
-    from .metrics import metric_catalogue
+    from .metrics import METRICS, builtin_controller_metrics, metric_catalogue
 
     known = [m.name for m in metric_catalogue(scenario)]
     for name in names:
         if name in known or scenario.controllers.custom:
             continue
-        from .metrics import METRICS
-        from rigsim.controllers.feedforward import GrnnFeedforward
-        from rigsim.controllers.force_fight_pi import ForceFightPI
-
-        if name in {m.name for m in ForceFightPI.metrics}:
-            raise ScenarioError(f"{where}: {name!r} is reported only with controllers.feedback.enabled = true")
-        if name in {m.name for m in GrnnFeedforward.metrics}:
-            raise ScenarioError(f"{where}: {name!r} is reported only with controllers.grnn.enabled = true")
+        for switch, metrics in builtin_controller_metrics():
+            if name in {m.name for m in metrics}:
+                raise ScenarioError(f"{where}: {name!r} is reported only with {switch} = true")
         near = difflib.get_close_matches(name, list(dict.fromkeys(known + [m.name for m in METRICS])), n=2, cutoff=0.6)
         hint = f" (did you mean {' or '.join(repr(n) for n in near)}?)" if near else " (rigsim metrics lists them)"
         raise ScenarioError(f"{where}: {name!r} is not a metric a run reports{hint}")
@@ -529,18 +531,15 @@ class SweepRunner:
 
         rows = self.rows()
         cols = list(rows[0]) if rows else []
-        tmp = self.out / "results.csv.partial"
-        with open(tmp, "w", newline="") as f:
+        with _whole(self.out / "results.csv") as tmp, open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols)
             w.writeheader()
             w.writerows(rows)
-        tmp.replace(self.out / "results.csv")
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        tmp = self.out / "results.parquet.partial"
-        pq.write_table(pa.Table.from_pylist(rows), tmp)
-        tmp.replace(self.out / "results.parquet")  # whole or not at all, as the CSV
+        with _whole(self.out / "results.parquet") as tmp:
+            pq.write_table(pa.Table.from_pylist(rows), tmp)
         return rows
 
     def write_figures(self, rows: list[dict]) -> list[Path]:
