@@ -190,6 +190,9 @@ class Scenario(_Strict):
     duration_s: PositiveFloat = Field(description="simulated time [s]")
     seed: NonNegativeInt = 0
     log_rate_Hz: PositiveFloat = Field(1000.0, description="rate of the logged signals [Hz]")
+    start: Literal["equilibrium", "rest"] = Field(
+        "equilibrium", description="the rig at t = 0: static equilibrium under the t = 0 references and hinge moment "
+        "(rigsim.equilibrium), or at rest with every spring unloaded and every loop at zero")
     rig: dict[str, Any] = Field(default_factory=dict, description="overrides of the default rig parameters")
     position: Trajectory = Field(default_factory=Constant, description="common rod position reference x*_rod [m]")
     hinge_moment: Trajectory = Field(default_factory=Constant, description="hinge moment T_h [N*m], + drives delta +")

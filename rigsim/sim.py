@@ -30,7 +30,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from . import core, jit, loopgen, names, truth
+from . import core, equilibrium, jit, loopgen, names, truth
 from .cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, design_gains
 from .drivetrain import DRIVETRAIN_PARAMETERS
 from .errors import DivergenceError, ScenarioError
@@ -197,7 +197,7 @@ class Simulator:
         trajectories' temporaries), the log records and the result's copy of them with the ground truth,
         the GRNN's weight trajectory. Estimated before anything is allocated."""
         sc = self.scenario
-        n_log = self.n_steps // self.log_div + 1
+        n_log = self.n_steps // self.log_div
         row = RIG_LOG.zeros(1).dtype.itemsize + self.n_ema * EMA_LOG.zeros(1).dtype.itemsize + 8 * 16
         out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 3.0 * n_log * row}
         g = sc.controllers.grnn
@@ -308,10 +308,16 @@ class Simulator:
         t_rig = self.rig_div * self.dt
         mujoco.mj_forward(m, d)
         pos_refs, refs = self._references(np.arange(self.n_rig) * t_rig)
-        emas = self._ema_records()
+        emas, loads = self._ema_records(), self._load_records()
         imps = self.imperfections.values()
         lead_on = any(imp.lead_error_per_m or imp.lead_error_periodic_m for imp in imps)
-        n_log = self.n_steps // self.log_div + 1
+        if sc.start == "equilibrium":
+            eq = equilibrium.solve(m, self.ids.hinge_dof, emas, loads.params, pos_refs[:, 0],
+                                   float(refs[0].hinge_moment_N_m), lead_on, force_scale_N=rig.ema.stall_force_N,
+                                   stroke_m=rig.ema.stroke_limit_m, lever_m=rig.surface.lever_arm_m)
+            equilibrium.apply(eq, d, emas, loads)
+            mujoco.mj_forward(m, d)
+        n_log = self.n_steps // self.log_div  # rows at steps log_div, 2 log_div, ... (each stamped at its time)
         rig_p = core.RIG_PARAMETERS.pack(
             physics_step_s=self.dt, rig_period_s=t_rig, ecu_div=self.ecu_div, rig_div=self.rig_div,
             log_div=self.log_div, ecu_per_rig=self.rig_div // self.ecu_div, n_steps=self.n_steps, n_log=n_log,
@@ -321,6 +327,7 @@ class Simulator:
             current_bound_A=10.0 * rig.ema.motor.current_max_A, force_bound_N=20.0 * rig.ema.stall_force_N)
         rig_st = core.RIG_STATE.zeros()
         rig_st[0].measured_tick = -1
+        rig_st[0].log_countdown = self.log_div - 1  # the first row after step log_div, at t = log_div * dt
         ctx = self.context
         sens = rig.sensors
         ctl = self.controllers
@@ -331,7 +338,7 @@ class Simulator:
                              ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment),
             rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
                          position_refs=pos_refs, references=refs),
-            emas=emas, loads=self._load_records(),
+            emas=emas, loads=loads,
             log=core.Log(rig=RIG_LOG.zeros(n_log), emas=EMA_LOG.zeros(n_log, self.n_ema)),
             io=core.Io(rig_inputs=RIG_INPUTS.zeros(), ema_inputs=EMA_INPUTS.zeros(self.n_ema),
                        u=np.zeros(ctx.n_coordinates), c=np.zeros(self.n_ema), external=np.zeros(self.n_ema)),

@@ -145,3 +145,15 @@ def test_editing_a_callee_kernel_changes_what_the_compiled_loop_runs(tmp_path):
                                  "    return 2.0 * p.torque_per_amp_N_m_per_A * mean\n"))
     after = peak_torque()
     assert after != pytest.approx(before, rel=0.05)  # the doubled torque changes the run
+
+
+@pytest.mark.parametrize("log_rate_Hz", [1000.0, 10000.0, 2000.0])
+def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
+    """Row k holds the state after physics step k * log_div and says t = k / log_rate: a 0.1 s run's
+    last sample is at 0.1 s (it said 0.0991 when every row was stamped one step late)."""
+    r = run(load_scenario("uncompensated", ["duration_s=0.1", f"log_rate_Hz={log_rate_Hz}"]))
+    t = r.time_s
+    expect = np.arange(1, len(t) + 1) / log_rate_Hz
+    assert len(t) == round(0.1 * log_rate_Hz)
+    np.testing.assert_allclose(t, expect, rtol=0, atol=1e-12)
+    assert r.metrics["duration_s"] == pytest.approx(0.1, abs=1e-12)

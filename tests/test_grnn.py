@@ -123,7 +123,9 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert 0.5 < m["identification_time_to_90pct_s"] < 6.0
     # (8 s visit one force sign only: the step between +F_s, learnt, and -F_s, not visited, is not zero)
     assert p["identified_backlash_step_m"][-1] == pytest.approx(m["identified_backlash_step_m"], rel=0.05)
-    assert p["handover_ratio"][-1] < 0.5 < 2.0 < p["handover_ratio"][2]  # the PI hands over as the network learns
+    # the PI carries more of the correction at first, the network at the end (from the equilibrium start;
+    # from rest the start transient inflated the PI's early share to 10x)
+    assert p["handover_ratio"][-1] < 0.5 < 1.0 < p["handover_ratio"][2]
 
 
 def test_the_stroke_input_is_the_position_the_loops_measure():

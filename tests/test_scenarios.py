@@ -1,6 +1,7 @@
 """Scenario files and the CLI: every shipped scenario runs, bad input is refused clearly, determinism."""
 
 import json
+import re
 import math
 
 import numpy as np
@@ -75,10 +76,11 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
               "--set", "rig.rates.ecu_rate_Hz=2000.0", "--set", "duration_s=0.5")
     assert res.returncode == 3, res.stderr
     msg = " ".join(res.stderr.split())
-    assert "diverged at t =" in msg and " s: " in msg and "ema1/rod/position_m" in msg
+    state = re.search(r"diverged at t = [0-9.]+ s: (ema\d/[a-z_/]+) = ", msg)
+    assert state, msg  # the time, then the state that left its bound
     # the folder is kept up to the divergence, clearly marked (it was deleted with the log)
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] == "diverged" and "ema1/rod/position_m" in m["error"] and 0 < m["duration_s"] < 0.5
+    assert m["status"] == "diverged" and state.group(1) in m["error"] and 0 < m["duration_s"] < 0.5
     from rigsim.mcaplog import read_log
 
     log = read_log(out / "log.mcap")
