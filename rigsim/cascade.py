@@ -17,6 +17,12 @@ motor gets consistent gains (:func:`design_gains`):
 - position loop P: closed-loop bandwidth omega_p with the speed loop ideal: K_PP = omega_p / r,
   r the rod travel per motor radian.
 
+The ECU's computation delay (``cascade.computation_delay_samples``, 0 or 1, default 0): a digital drive samples
+the currents at tick k, computes, and updates the PWM at tick k+1, so the voltage lags its computation by
+one ECU period (100 µs at 10 kHz: 36 deg of phase at the 1 kHz current crossover). The gains are designed
+for the ideal loop (hence the default 0), as the paper's tuning is; with the delay a 10 A current step overshoots to 14.76 A
+instead of 10.004 A (a test against the loop's z-domain step response, python-control).
+
 Limits a real EMA has, applied here: speed demand |omega*| <= rod speed limit / r, current
 demand |I*| <= I_max, voltage |V_q| <= V_dc/sqrt(3). Both integrators use conditional
 integration (clamping anti-windup): an integrator holds while its output is saturated and its
@@ -80,18 +86,20 @@ CASCADE_PARAMETERS = Record("cascade parameters", {
     "ecu_period_s": "period of the speed and current loops",
     "speed_max_rad_s": "|omega*| limit (rod speed limit / r)", "current_max_A": "|I*_q| limit",
     "voltage_max_V": "|V_q| limit (V_dc/sqrt(3))",
-})
+    "computation_delay": "1: a voltage computed at an ECU tick is applied from the next one (0: at once)",
+}, integers=("computation_delay",))
 CASCADE_STATE = Record("cascade state", {
     "speed_demand_rad_s": "omega*, from the position loop", "current_demand_A": "I*_q, from the speed loop",
-    "voltage_q_V": "V_q, from the current loop, held until the next ECU tick",
+    "voltage_q_V": "V_q applied to the motor, held until the next ECU tick",
+    "voltage_next_V": "V_q computed at this ECU tick, applied from the next (with the computation delay)",
     "speed_integral_rad": "int(e_s)", "current_integral_A_s": "int(e_c)",
 })
 
 
 def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
-                       voltage_max_V: float) -> dict:
+                       voltage_max_V: float, computation_delay_samples: int = 0) -> dict:
     """The fields of :data:`CASCADE_PARAMETERS`."""
-    return dict(current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
+    return dict(computation_delay=int(computation_delay_samples),current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
                 speed_p_A_s_per_rad=gains.speed_p_A_s_per_rad, speed_i_A_per_rad=gains.speed_i_A_per_rad,
                 position_p_rad_per_m_s=gains.position_p_rad_per_m_s, ecu_period_s=ecu_period_s,
                 speed_max_rad_s=speed_max_rad_s, current_max_A=current_max_A, voltage_max_V=voltage_max_V)
@@ -111,6 +119,18 @@ def ecu_tick(st, p, speed_meas_rad_s, current_meas_A):
                                                    st.speed_demand_rad_s - speed_meas_rad_s, p.ecu_period_s,
                                                    p.current_max_A)
     st.current_demand_A = i_ref
-    st.voltage_q_V, st.current_integral_A_s = clamped_pi_step(st.current_integral_A_s, p.current_p_V_per_A,
-                                                              p.current_i_V_per_A_s, i_ref - current_meas_A,
-                                                              p.ecu_period_s, p.voltage_max_V)
+    current_tick(st, p, i_ref, current_meas_A)
+
+
+@kernel
+def current_tick(st, p, current_demand_A, current_meas_A):
+    """PI current loop (ECU rate): V_q from the current error; with the computation delay the voltage
+    computed now is applied from the next tick and the one computed at the last tick from now."""
+    v, st.current_integral_A_s = clamped_pi_step(st.current_integral_A_s, p.current_p_V_per_A, p.current_i_V_per_A_s,
+                                                 current_demand_A - current_meas_A, p.ecu_period_s, p.voltage_max_V)
+    if p.computation_delay:
+        st.voltage_q_V = st.voltage_next_V
+        st.voltage_next_V = v
+    else:
+        st.voltage_q_V = v
+        st.voltage_next_V = v

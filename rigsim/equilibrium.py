@@ -132,7 +132,7 @@ def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
         ms.mean_current_sq_A2 = current * current
         cs.speed_demand_rad_s = 0.0
         cs.current_demand_A = current
-        cs.voltage_q_V = voltage
+        cs.voltage_q_V = cs.voltage_next_V = voltage
         cs.speed_integral_rad = current / cp.speed_i_A_per_rad
         cs.current_integral_A_s = voltage / cp.current_i_V_per_A_s
         pl = emas.plant[i]

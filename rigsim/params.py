@@ -154,6 +154,8 @@ class Cascade(_Frozen):
     speed_bandwidth_Hz: PositiveFloat
     speed_integral_ratio: PositiveFloat = Field(description="speed crossover / PI zero frequency")
     position_bandwidth_Hz: PositiveFloat
+    computation_delay_samples: int = Field(  # a strict int (Literal[0, 1] took true for 1)
+        0, ge=0, le=1, strict=True, description="ECU periods between sampling the currents and applying the voltage computed from them")
 
 
 class Rates(_Frozen):

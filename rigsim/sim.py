@@ -278,7 +278,8 @@ class Simulator:
                                             mot.inductance_q_H * imp.inductance_scale,
                                             mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt))
             casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
-                                                rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V))
+                                                rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V,
+                                                rig.cascade.computation_delay_samples))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
                                 link_tendon=ids.link_tendon))

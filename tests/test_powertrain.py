@@ -137,3 +137,54 @@ def test_large_step_saturates_without_windup():
         print(f"{e}: overshoot {100 * overshoot:.3f} %")
         assert overshoot < 0.01
         assert x[-1] == pytest.approx(step, rel=1e-3)
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(delay):
+    """A 10 A current-demand step, rotor locked: the PMSM (exact over each step) under the ECU's PI current
+    loop (``current_tick``) against the loop's z-domain step response from python-control — the plant
+    discretised exactly (ZOH), the PI as the ECU runs it, z^-1 for the computation delay. The delay
+    turns the pole-zero-cancelled first-order response (10.004 A of peak) into 14.76 A."""
+    import control
+
+    from rigsim.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick, design_gains
+
+    rig = load_rig({"cascade": {"computation_delay_samples": delay}})
+    T = 1.0 / rig.rates.ecu_rate_Hz
+    g = design_gains(rig)
+    p = CASCADE_PARAMETERS.pack(**cascade_parameters(g, T, 1e3, 1e3, 1e6, rig.cascade.computation_delay_samples))[0]
+    st = CASCADE_STATE.zeros()[0]
+    m = PmsmElectrical(MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad, T)
+    n = 60
+    sim = np.empty(n)
+    for k in range(n):
+        current_tick(st, p, 10.0, m.current_q_A)
+        m.step(st.voltage_q_V, 0.0)
+        sim[k] = m.current_q_A
+    R, L = MOTOR.resistance_ohm, MOTOR.inductance_q_H
+    a = math.exp(-R * T / L)
+    z = control.TransferFunction.z
+    plant = control.tf([(1 - a) / R], [1, -a], T)
+    pi = g.current_p_V_per_A + g.current_i_V_per_A_s * T / (z - 1)  # the integral takes e after the output
+    loop = pi * plant * (1 / z if delay else 1)
+    _, y = control.step_response(10.0 * control.feedback(loop, 1), T=np.arange(n + 1) * T)
+    np.testing.assert_allclose(sim, y[1:], rtol=0, atol=1e-9)
+    peak = sim.max()
+    if delay:
+        assert peak > 14.5  # 14.76 A: 48 % overshoot
+    else:
+        assert peak < 10.01  # 10.004 A: first order but for the discrete integrator
+
+
+def test_the_rig_runs_the_ecu_computation_delay_when_switched_on():
+    """The switch reaches the compiled loop: on the current-limited step the delayed ECU overshoots its
+    30 A current demand by 10 % (33.1 A), the delay-free one stays within 2 %."""
+    peaks = {}
+    for delay in (0, 1):
+        sc = _motion_scenario("duration_s=0.3", "rig.ema.motor.bus_voltage_V=190.0", "log_rate_Hz=10000.0",
+                              f"rig.cascade.computation_delay_samples={delay}")
+        sc = sc.model_copy(update={"position": Step(kind="step", time_s=0.05, after=0.03),
+                                   "hinge_moment": Constant(value=0.0)})
+        peaks[delay] = np.max(np.abs(run(sc).signals["ema1/motor/current_q_A"]))
+    limit = MOTOR.current_max_A
+    assert peaks[0] < 1.02 * limit < 1.05 * limit < peaks[1]
