@@ -359,6 +359,13 @@ class GrnnFeedforward(CompiledController):
     estimate_m = property(lambda self: float(self.state[0].estimate_m))  # NN at the current operating point
     error_N = property(lambda self: float(self.state[0].error_N))  # observer output error e
 
+    def static_correction(self, inputs, ema_inputs) -> np.ndarray:
+        """−NN(F, x, ...) of every coordinate at these inputs (its correct kernel on scratch arrays: what it
+        writes, the estimate and the activations, it writes again at the first tick)."""
+        u = np.zeros(self.theta.shape[0])
+        grnn_correct(self.data, inputs, ema_inputs, u, np.zeros(ema_inputs.shape[0]))
+        return u
+
     def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         if name != "grnn/weights_m":
             raise KeyError(name)

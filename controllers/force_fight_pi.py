@@ -67,6 +67,7 @@ class ForceFightPI(CompiledController):
     coordinate, S)."""
 
     name = "feedback"
+    integrating = True
     signals = (Signal("correction_m", "m", "Δx* of the PI feedback (coordinate 1)", "feedback"),
                Signal("integral_N_s", "N·s", "∫(ΔF* − ΔF) of the PI feedback (coordinate 1)", "feedback"))
     kernels = (pi_correct, pi_update, pi_log)
@@ -118,6 +119,15 @@ class ForceFightPI(CompiledController):
         u = np.zeros(1)
         pi_correct(self.data, inputs[0], ema, u, np.zeros(2))
         return float(u[0])
+
+    def hold(self, u_m: np.ndarray) -> bool:
+        """At zero error u = K_I·∫e: the integral that holds ``u_m`` (not beyond the correction limit)."""
+        u_m = np.asarray(u_m, float)
+        if u_m.shape != (self.state.shape[0],) or np.any(np.abs(u_m) > self.params[0].limit_m):
+            return False
+        self.state.integral_N_s[:] = u_m / self.params[0].ki_m_per_N_s
+        self.state.correction_m[:] = u_m
+        return True
 
     integral_N_s = property(lambda self: float(self.state[0].integral_N_s))
     correction_m = property(lambda self: float(self.state[0].correction_m))

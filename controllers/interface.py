@@ -29,6 +29,13 @@ Two ways to write one:
 - **plain Python** (:class:`PythonController`): methods ``correct``, ``update``, ``log`` called by the
   loop every rig tick (the compiled loop hands over to Python every tick: simple, slower).
 
+At the equilibrium start (:mod:`rigsim.equilibrium`) the rig begins at the static state of its first
+references. A controller that integrates the force-fight error (``integrating = True``: zero static
+force fight) holds there the correction the static mismatch needs: the simulator solves the rig with the
+force fight on its reference, asks every other controller for its correction at that state
+(:meth:`Controller.static_correction`, default none) and gives the rest to the first integrating
+controller (:meth:`Controller.hold`). Without one the rig starts at the uncompensated equilibrium.
+
 A scenario names a user controller by an importable ``module:object`` (``[[controllers.custom]]``),
 a factory called as ``object(context, settings)`` that returns a :class:`Controller`.
 """
@@ -77,6 +84,7 @@ class Controller:
     """
 
     name: str = "controller"
+    integrating: bool = False  # it integrates the force-fight error: at a static equilibrium it holds ΔF = ΔF*
     signals: tuple[Signal, ...] = ()
     series: tuple[Signal, ...] = ()
     metrics: tuple[Signal, ...] = ()  # what analyse() adds to metrics.json (the metric catalogue, sweeps)
@@ -88,6 +96,17 @@ class Controller:
 
     def signal_names(self) -> tuple[str, ...]:
         return tuple(f"{self.name}/{s.name}" for s in self.signals)
+
+    # ---- at the equilibrium start (see the module docstring)
+    def static_correction(self, inputs, ema_inputs) -> np.ndarray | None:
+        """Its correction u [m] (force-fight coordinates) at these inputs, without advancing its state;
+        None: it does not say (taken as zero). Called once, before the first tick."""
+        return None
+
+    def hold(self, u_m: np.ndarray) -> bool:
+        """An integrating controller: set its state so that at zero force-fight error it gives ``u_m`` [m]
+        (force-fight coordinates). False: it cannot (beyond its limit); the rig then starts uncompensated."""
+        return False
 
     def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(time_s (n,), values (n, width)) of series ``name`` recorded so far."""

@@ -20,6 +20,7 @@ from rigsim.signals import Signal
 
 class PythonPI(PythonController):
     name = "python_pi"
+    integrating = True  # at the equilibrium start it holds the static mismatch's correction (hold below)
     signals = (Signal("correction_m", "m", "Δx* of the Python PI (coordinate 1)", "python_pi"),
                Signal("integral_N_s", "N·s", "∫(ΔF* − ΔF) of the Python PI (coordinate 1)", "python_pi"))
 
@@ -48,6 +49,14 @@ class PythonPI(PythonController):
                 self.integral[j] += e * self.period
             self.correction[j] = out
             u[j] += out
+
+    def hold(self, u_m) -> bool:
+        """At zero error u = K_I·∫e: start with the integral that holds ``u_m`` (within the limit)."""
+        if any(abs(float(v)) > self.limit for v in u_m):
+            return False
+        self.integral = [float(v) / self.ki for v in u_m]
+        self.correction = [float(v) for v in u_m]
+        return True
 
     def log(self, row) -> None:
         row.correction_m = self.correction[0]

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import brentq, least_squares
 
-from .drivetrain import lead_error_m, link_force_N
+from .drivetrain import lead_error_m
 from .errors import ScenarioError
 
 
@@ -46,76 +46,159 @@ class Equilibrium:
     link_force_N: np.ndarray    # per EMA, compression +
     load_force_N: np.ndarray    # per load cylinder
     residual_N: float           # largest force imbalance left [N or N·m]
-
-
-def _load_forces(loads_p, hinge_moment_N_m: float, actuator_moment: np.ndarray) -> np.ndarray:
-    """Each cylinder's static force: its share of T_h over its moment arm, within its limit (load_tick's law)."""
-    f = np.array([p.share * hinge_moment_N_m / actuator_moment[p.moment_address] for p in loads_p])
-    return np.clip(f, -loads_p.force_max_N, loads_p.force_max_N)
+    correction_m: np.ndarray    # the controllers' correction u held (force-fight coordinates) [m]
 
 
 def solve(model: mujoco.MjModel, hinge_dof: int, emas, loads_p, position_refs_m: np.ndarray, hinge_moment_N_m: float,
-          lead_error_on: bool, force_scale_N: float, stroke_m: float, lever_m: float) -> Equilibrium:
+          lead_error_on: bool, force_scale_N: float, stroke_m: float, lever_m: float, D: np.ndarray, S: np.ndarray,
+          correction_m: np.ndarray | None = None, force_fight_ref_N: float = 0.0) -> Equilibrium:
     """The static state under the references ``position_refs_m`` (per EMA) and ``hinge_moment_N_m``.
     ``emas``: the loop's per-EMA records (:data:`rigsim.core.Emas`); ``force_scale_N``, ``stroke_m`` and
     ``lever_m`` scale the residuals (the stall force, the stroke, the hinge lever)."""
     d = mujoco.MjData(model)
     ids, sens, drive = emas.ids, emas.sensors, emas.drivetrain
     n, nq = ids.shape[0], model.nq
+    n_c = S.shape[0]
+    free_u = correction_m is None
     f = np.zeros(model.nv)
+    z_ref = np.zeros(n_c)
+    if n_c:
+        z_ref[0] = force_fight_ref_N
+    # plain arrays of the records' fields (the residual runs thousands of times)
+    col = lambda rec, name: np.array(rec[name])  # noqa: E731
+    rod_q, mot_q, rod_v, mot_v = col(ids, "rod_qpos"), col(ids, "motor_qpos"), col(ids, "rod_dof"), col(ids, "motor_dof")
+    mot_ctrl, link_t = col(ids, "motor_ctrl"), col(ids, "link_tendon")
+    r_m = col(drive, "ratio_m_per_rad")
+    k_gb, eps, amp, wave = (col(drive, k) for k in ("gearbox_stiffness_N_per_m", "lead_error_per_m",
+                                                     "lead_error_periodic_m", "lead_wavenumber_rad_per_m"))
+    k_link, low, high = col(drive, "link_stiffness_N_per_m"), col(drive, "link_low_m"), col(drive, "link_high_m")
+    resolver = col(sens, "position_from_resolver").astype(bool)
+    lvdt_g, lvdt_o = col(sens, "lvdt_gain"), col(sens, "lvdt_offset_m")
+    cell_g, cell_o = col(sens, "load_cell_gain"), col(sens, "load_cell_offset_N")
+    load_ctrl, load_adr = col(loads_p, "ctrl"), col(loads_p, "moment_address")
+    load_share, load_max = col(loads_p, "share"), col(loads_p, "force_max_N")
+    fixed_u = None if free_u else np.asarray(correction_m, float)
+    scale = np.ones(model.nv) / force_scale_N
+    scale[mot_v] /= r_m  # N·m at the motor -> N at the rod
+    scale[hinge_dof] /= lever_m  # hinge moment -> a force at the horn
+
+    def correction(z):
+        return z[nq + n:] if free_u else fixed_u
 
     def forces(z):
         d.qpos[:] = z[:nq]
         d.qvel[:] = 0.0
         mujoco.mj_fwdPosition(model, d)  # the moment arms at this pose
         d.ctrl[:] = 0.0
-        d.ctrl[loads_p.ctrl] = _load_forces(loads_p, hinge_moment_N_m, d.actuator_moment)
+        d.ctrl[load_ctrl] = np.clip(load_share * hinge_moment_N_m / d.actuator_moment[load_adr], -load_max, load_max)
+        d.ctrl[mot_ctrl] = z[nq:nq + n]
         d.qfrc_applied[:] = 0.0
-        for i in range(n):
-            d.ctrl[ids[i].motor_ctrl] = z[nq + i]
-            if lead_error_on:
-                p = drive[i]
-                g = p.gearbox_stiffness_N_per_m * lead_error_m(p.ratio_m_per_rad * z[ids[i].motor_qpos],
-                                                               p.lead_error_per_m, p.lead_error_periodic_m,
-                                                               p.lead_wavenumber_rad_per_m)
-                d.qfrc_applied[ids[i].rod_dof] = g
-                d.qfrc_applied[ids[i].motor_dof] = -p.ratio_m_per_rad * g
+        if lead_error_on:
+            g = k_gb * lead_error_m(r_m * z[mot_q], eps, amp, wave)
+            d.qfrc_applied[rod_v] = g
+            d.qfrc_applied[mot_v] = -r_m * g
         mujoco.mj_forward(model, d)
         mujoco.mj_mulM(model, d, f, d.qacc)  # the net generalised force
         return f
 
+    def link_forces():
+        length = d.ten_length[link_t]
+        return np.where(length > high, k_link * (high - length), np.where(length < low, k_link * (low - length), 0.0))
+
     def residual(z):
-        r = forces(z).copy()
-        for i in range(n):
-            r[ids[i].motor_dof] /= drive[i].ratio_m_per_rad  # N·m at the motor -> N at the rod
-        r[hinge_dof] /= lever_m  # hinge moment -> a force at the horn
-        meas = np.empty(n)
-        for i in range(n):
-            s = sens[i]
-            meas[i] = (s.ratio_m_per_rad * z[ids[i].motor_qpos] if s.position_from_resolver
-                       else s.lvdt_gain * z[ids[i].rod_qpos] + s.lvdt_offset_m)
-        return np.concatenate([r / force_scale_N, (meas - position_refs_m) / stroke_m])
+        r = forces(z) * scale
+        meas = np.where(resolver, r_m * z[mot_q], lvdt_g * z[rod_q] + lvdt_o)
+        out = [r, (meas - position_refs_m - D @ correction(z)) / stroke_m]
+        if free_u:
+            out.append((S @ (cell_g * link_forces() + cell_o) - z_ref) / force_scale_N)
+        return np.concatenate(out)
 
     # the kinematic guess: rods at their measured references, nuts on the nominal screw, unloaded springs
-    z0 = np.zeros(nq + n)
+    z0 = np.zeros(nq + n + (n_c if free_u else 0))
     for i in range(n):
         s = sens[i]
         x = position_refs_m[i] if s.position_from_resolver else (position_refs_m[i] - s.lvdt_offset_m) / s.lvdt_gain
         z0[ids[i].rod_qpos] = x
         z0[ids[i].motor_qpos] = x / drive[i].ratio_m_per_rad
-    sol = least_squares(residual, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000,
-                        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3)]))
-    fr = forces(sol.x)
-    worst = float(np.max(np.abs(fr))) if len(fr) else 0.0
-    if not np.isfinite(worst) or worst > 1e-6 * force_scale_N:
+    sol = least_squares(residual, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=500,
+                        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
+                                np.full(n_c if free_u else 0, stroke_m * 1e-3)]))
+    left = residual(sol.x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke
+    worst = float(np.max(np.abs(forces(sol.x))))
+    if not np.all(np.isfinite(left)) or np.max(np.abs(left)) > 1e-6:
         raise ScenarioError(f"start = \"equilibrium\": no static equilibrium under the references and hinge moment "
-                            f"of t = 0 (force imbalance {worst:.3g} N left; {sol.message}); start = \"rest\" starts "
-                            "from the unloaded rig")
+                            f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left; {sol.message}); "
+                            "start = \"rest\" starts from the unloaded rig")
     forces(sol.x)  # leaves d at the solution
-    link = np.array([link_force_N(d.ten_length[ids[i].link_tendon], 0.0, drive[i].link_stiffness_N_per_m, 0.0,
-                                  drive[i].link_low_m, drive[i].link_high_m) for i in range(n)])
-    return Equilibrium(qpos=sol.x[:nq].copy(), motor_torque_N_m=sol.x[nq:].copy(), link_force_N=link,
-                       load_force_N=d.ctrl[loads_p.ctrl].copy(), residual_N=worst)
+    link = link_forces()
+    return Equilibrium(qpos=sol.x[:nq].copy(), motor_torque_N_m=sol.x[nq:nq + n].copy(), link_force_N=link,
+                       load_force_N=d.ctrl[loads_p.ctrl].copy(), residual_N=worst,
+                       correction_m=np.array(correction(sol.x), float))
+
+
+def measured_force_fight_N(eq: Equilibrium, emas, S: np.ndarray) -> np.ndarray:
+    """z = S·(load cells) at the equilibrium [N]: the force-fight coordinates as the rig computer sees them."""
+    sens = emas.sensors
+    cells = np.array([sens[i].load_cell_gain * eq.link_force_N[i] + sens[i].load_cell_offset_N
+                      for i in range(len(eq.link_force_N))])
+    return S @ cells
+
+
+def solve_holding(solve_fixed, measured, z_ref: np.ndarray, span_m: float, tol_N: float = 1e-3,
+                  sweeps: int = 20) -> Equilibrium:
+    """The equilibrium whose measured force fight ``measured(eq)`` is ``z_ref``, over the correction u of
+    ``solve_fixed(u)`` (the rig solved with u held), one coordinate at a time by bracketing and Brent's
+    method (Gauss-Seidel over the coordinates). For when the joint solve stalls: with a clearance and no
+    load the links carry nothing over a band of u and the force fight does not move there, so a
+    gradient sees nothing; z_j is monotone in u_j, which bracketing needs and no more. ``span_m``: the
+    first bracket's half width."""
+    u = np.zeros(len(z_ref))
+    for _ in range(sweeps):
+        for j in range(len(u)):
+            def g(x, j=j):
+                v = u.copy()
+                v[j] = x
+                return float(measured(solve_fixed(v))[j] - z_ref[j])
+            a, ga = u[j], g(u[j])
+            if abs(ga) <= tol_N:
+                continue
+            step = span_m
+            for _ in range(40):  # expand until the sign changes (z_j falls or rises with u_j: try both)
+                lo, hi = a - step, a + step
+                glo, ghi = g(lo), g(hi)
+                if glo * ga <= 0.0:
+                    u[j] = brentq(g, lo, a, xtol=1e-13, rtol=1e-12)
+                    break
+                if ghi * ga <= 0.0:
+                    u[j] = brentq(g, a, hi, xtol=1e-13, rtol=1e-12)
+                    break
+                step *= 2.0
+            else:
+                raise ScenarioError("start = \"equilibrium\": no correction puts the force fight on its reference "
+                                    f"(coordinate {j + 1}); start = \"rest\" starts from the unloaded rig")
+        eq = solve_fixed(u)
+        if np.max(np.abs(measured(eq) - z_ref)) <= tol_N:
+            return eq
+    raise ScenarioError("start = \"equilibrium\": the force-fight coordinates did not settle on their references; "
+                        "start = \"rest\" starts from the unloaded rig")
+
+
+def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment_N_m: float, force_fight_ref_N: float,
+                rig_inputs, ema_inputs) -> None:
+    """The rig computer's inputs at the equilibrium, without noise or quantisation (for the controllers'
+    :meth:`~rigsim.controllers.interface.Controller.static_correction`)."""
+    ids, sens = emas.ids, emas.sensors
+    r = rig_inputs[0]
+    r.tick, r.time_s, r.force_fight_ref_N, r.hinge_moment_ref_N_m = 0, 0.0, force_fight_ref_N, hinge_moment_N_m
+    for i in range(ids.shape[0]):
+        s, m = sens[i], ema_inputs[i]
+        m.position_ref_m = position_refs_m[i]
+        m.lvdt_position_m = s.lvdt_gain * eq.qpos[ids[i].rod_qpos] + s.lvdt_offset_m
+        m.position_meas_m = (s.ratio_m_per_rad * eq.qpos[ids[i].motor_qpos] if s.position_from_resolver
+                             else m.lvdt_position_m)
+        m.load_cell_force_N = s.load_cell_gain * eq.link_force_N[i] + s.load_cell_offset_N
+        m.motor_speed_rad_s = 0.0
+        m.motor_current_q_A = eq.motor_torque_N_m[i] / emas.pmsm[i].torque_per_amp_N_m_per_A
 
 
 def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:

@@ -312,10 +312,11 @@ class Simulator:
         emas, loads = self._ema_records(), self._load_records()
         imps = self.imperfections.values()
         lead_on = any(imp.lead_error_per_m or imp.lead_error_periodic_m for imp in imps)
+        ctx = self.context
+        io = core.Io(rig_inputs=RIG_INPUTS.zeros(), ema_inputs=EMA_INPUTS.zeros(self.n_ema),
+                     u=np.zeros(ctx.n_coordinates), c=np.zeros(self.n_ema), external=np.zeros(self.n_ema))
         if sc.start == "equilibrium":
-            eq = equilibrium.solve(m, self.ids.hinge_dof, emas, loads.params, pos_refs[:, 0],
-                                   float(refs[0].hinge_moment_N_m), lead_on, force_scale_N=rig.ema.stall_force_N,
-                                   stroke_m=rig.ema.stroke_limit_m, lever_m=rig.surface.lever_arm_m)
+            eq = self._equilibrium(emas, loads, pos_refs[:, 0], refs[0], lead_on, io)
             equilibrium.apply(eq, d, emas, loads)
             mujoco.mj_forward(m, d)
         n_log = self.n_steps // self.log_div  # rows at steps log_div, 2 log_div, ... (each stamped at its time)
@@ -329,7 +330,6 @@ class Simulator:
         rig_st = core.RIG_STATE.zeros()
         rig_st[0].measured_tick = -1
         rig_st[0].log_countdown = self.log_div - 1  # the first row after step log_div, at t = log_div * dt
-        ctx = self.context
         sens = rig.sensors
         ctl = self.controllers
         compiled = all(c.compiled for c in ctl)  # else the loop hands over to Python every rig tick
@@ -341,8 +341,7 @@ class Simulator:
                          position_refs=pos_refs, references=refs),
             emas=emas, loads=loads,
             log=core.Log(rig=RIG_LOG.zeros(n_log), emas=EMA_LOG.zeros(n_log, self.n_ema)),
-            io=core.Io(rig_inputs=RIG_INPUTS.zeros(), ema_inputs=EMA_INPUTS.zeros(self.n_ema),
-                       u=np.zeros(ctx.n_coordinates), c=np.zeros(self.n_ema), external=np.zeros(self.n_ema)),
+            io=io,
             controllers=tuple(c.data for c in ctl) if compiled else (),
             controller_logs=tuple(c.log_record.zeros(n_log) for c in ctl),
             # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
@@ -353,6 +352,49 @@ class Simulator:
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
         loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         return loop
+
+    def _equilibrium(self, emas, loads, position_refs_m, refs0, lead_on: bool, io) -> "equilibrium.Equilibrium":
+        """The static state to start from, with the controllers' part in it (controllers.interface: the first
+        integrating controller holds the correction the others' static corrections leave; without one, the
+        others' static corrections are iterated to a fixed point with the rig)."""
+        rig, ctx = self.rig, self.context
+        ref_N, moment = float(refs0.force_fight_N), float(refs0.hinge_moment_N_m)
+
+        def solve(u):
+            return equilibrium.solve(self.model, self.ids.hinge_dof, emas, loads.params, position_refs_m, moment,
+                                     lead_on, force_scale_N=rig.ema.stall_force_N, stroke_m=rig.ema.stroke_limit_m,
+                                     lever_m=rig.surface.lever_arm_m, D=ctx.D, S=ctx.S, correction_m=u,
+                                     force_fight_ref_N=ref_N)
+
+        def static_u(eq):
+            equilibrium.inputs_into(eq, emas, position_refs_m, moment, ref_N, io.rig_inputs, io.ema_inputs)
+            u = np.zeros(ctx.n_coordinates)
+            for c in self.controllers:
+                if not c.integrating:
+                    v = c.static_correction(io.rig_inputs[0], io.ema_inputs)
+                    u += 0.0 if v is None else np.asarray(v, float)
+            return u
+
+        integrating = [c for c in self.controllers if c.integrating]
+        if integrating and ctx.n_coordinates:
+            clearance = sum(b.surface_clearance_m + b.structure_clearance_m for b in self.builds.values())
+            if clearance == 0.0:
+                eq = solve(None)
+            else:  # a link may carry nothing over a band of u: bracket the correction (no gradient needed)
+                z_ref = np.zeros(ctx.n_coordinates)
+                z_ref[0] = ref_N
+                eq = equilibrium.solve_holding(solve, lambda e: equilibrium.measured_force_fight_N(e, emas, ctx.S),
+                                               z_ref, span_m=1e-6 + clearance)
+            if integrating[0].hold(eq.correction_m - static_u(eq)):
+                return eq
+        u = np.zeros(ctx.n_coordinates)
+        for _ in range(8):  # a network's correction moves the state it is evaluated at, weakly
+            eq = solve(u)
+            u_next = static_u(eq)
+            if np.max(np.abs(u_next - u), initial=0.0) <= 1e-12:
+                break
+            u = u_next
+        return eq
 
     def _noise_for(self, loop: _Loop, rk: int) -> None:
         """Noise of the block holding rig tick ``rk`` (pre-drawn in blocks, in a seed-fixed order)."""

@@ -65,14 +65,13 @@ def test_resolver_feedback_with_lead_error_and_three_emas_start_at_rest():
 
 
 def test_a_reference_moving_at_t0_is_the_transient_that_remains():
-    """The learning trajectory's sine starts at 50 mm/s: the rig starts at rest and has to catch up,
-    a physical transient the equilibrium does not remove (a cosine start at zero speed has none)."""
+    """A stroke sine from 0 starts at 50 mm/s: the rig starts at rest and has to catch up, a physical
+    transient the equilibrium does not remove; the shipped scenarios start it at its crest (zero speed)."""
     base = ["duration_s=0.3", "stages=[]", "sensors.noise=false", "controllers.grnn.enabled=false",
             "controllers.feedback.enabled=false", "imperfections.ema1.surface_clearance_m=0",
             "hinge_moment={kind=\"constant\", value=0.0}"]
-    moving = run(load_scenario("learning_trajectory", base))
-    still = run(load_scenario("learning_trajectory", base + [
-        "position={kind=\"sine\", amplitude=0.02, frequency_Hz=0.2, phase_deg=90.0}"]))
+    moving = run(load_scenario("learning_trajectory", base + ["position.phase_deg=0.0"]))
+    still = run(load_scenario("learning_trajectory", base + ["position.phase_deg=90.0"]))  # as shipped
     dev = lambda r: np.ptp(r.signals["force_fight/true_N"][:100])  # first 0.1 s
     assert dev(still) < 0.05 * dev(moving)
 
@@ -82,3 +81,39 @@ def test_an_impossible_equilibrium_is_a_clear_error():
     # a rod reference outside the end stops does not have one inside them: refused before that
     with pytest.raises(ScenarioError, match="stroke"):
         _run("position={kind=\"constant\", value=0.06}")
+
+
+@pytest.mark.parametrize("name, sets", [
+    ("imperfections", ["controllers.feedback.enabled=true"]),
+    ("triplex", ["stages=[]", "controllers.feedback.enabled=true"]),
+])
+def test_the_feedback_starts_holding_the_static_mismatch(name, sets):
+    """With the integrating PI on, the equilibrium is the compensated one: the measured force fight on its
+    reference from the first sample (the true one then differs by the load cells' offsets and gain errors
+    only), the PI's integral holding the correction — against the uncompensated start, which begins at
+    the full static force fight (Eq. 10) and leaves the PI to take it down."""
+    base = ["duration_s=0.05", "sensors.noise=false", "hinge_moment={kind=\"constant\", value=800.0}"]
+    r = run(load_scenario(name, base + sets))
+    zm = r.signals["force_fight/measured_N"]
+    assert abs(zm[0]) < 2.0  # N (quantisation; against hundreds uncompensated)
+    assert abs(r.signals["feedback/correction_m"][0]) > 1e-6  # it holds a correction of micrometres
+    off = run(load_scenario(name, base + [s.replace("enabled=true", "enabled=false") for s in sets]))
+    assert abs(off.signals["force_fight/measured_N"][0]) > 50.0 * max(abs(zm[0]), 1.0)
+
+
+def test_a_trained_network_without_feedback_starts_with_its_correction_in_the_equilibrium():
+    """No integrating controller: the network's static correction at the start state, iterated with the
+    rig to a fixed point, is in the equilibrium — the first tick's correction moves nothing."""
+    from rigsim import Simulator
+
+    sc = load_scenario("learning_trajectory", ["duration_s=0.05", "stages=[]", "sensors.noise=false",
+                                               "controllers.feedback.enabled=false",
+                                               "controllers.grnn.learning=false"])
+    n = Simulator(sc).grnn.n_neurons
+    w = np.full(n, 20e-6)  # a trained network: 20 µm everywhere
+    r = Simulator(sc, initial_weights_m=w).run()
+    ref = Simulator(sc).run()
+    x = lambda res: res.signals["ema1/rod/position_m"] - res.signals["ema2/rod/position_m"]
+    dx = x(r) - x(ref)
+    assert abs(dx[0]) > 15e-6  # the correction is in the start state (−20 µm between the rods)
+    assert np.ptp(dx) < 0.5e-6  # and nothing moves when the first ticks apply it

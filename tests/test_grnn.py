@@ -104,8 +104,10 @@ def test_observer_follows_the_simulated_plant():
 
 def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     """An LVDT offset is representable exactly (all weights equal): learned within seconds, with the PI on."""
+    # the stroke sine from 0 (as recorded; the shipped one starts at its crest): 8 s are 1.6 stroke cycles,
+    # the operating points the weights are judged at depend on the phase (from the crest: 17.5 µm found)
     sc = load_scenario("learning_trajectory", [
-        "duration_s=8", "imperfections.ema1={lvdt_offset_m=2e-5}", "imperfections.ema2={}"])
+        "duration_s=8", "imperfections.ema1={lvdt_offset_m=2e-5}", "imperfections.ema2={}", "position.phase_deg=0.0"])
     r = run(sc.stage_scenario(0))
     m = r.metrics
     truth = r.signals["truth/mismatch_m"]
@@ -123,8 +125,8 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert 0.5 < m["identification_time_to_90pct_s"] < 6.0
     # (8 s visit one force sign only: the step between +F_s, learnt, and -F_s, not visited, is not zero)
     assert p["identified_backlash_step_m"][-1] == pytest.approx(m["identified_backlash_step_m"], rel=0.05)
-    # the PI carries more of the correction at first, the network at the end (from the equilibrium start;
-    # from rest the start transient inflated the PI's early share to 10x)
+    # the PI carries more of the correction at first, the network at the end (from the equilibrium start
+    # the PI holds the whole offset at t = 0; from rest the start transient inflated its early share to 10x)
     assert p["handover_ratio"][-1] < 0.5 < 1.0 < p["handover_ratio"][2]
 
 

@@ -90,7 +90,9 @@ def test_the_stepping_api_gives_the_loop_samples():
 def test_an_external_controller_through_the_stepping_api_equals_the_built_in_one():
     """An external driver (an FMU master, a gymnasium agent) that reads the load cells every tick and
     applies a PI's correction per EMA reproduces the built-in feedback run."""
-    sets = ["duration_s=0.3", "controllers.force_fight_reference={kind=\"step\", time_s=0.05, after=500.0}"]
+    # from rest: an external driver's PI is not in the equilibrium the built-in one starts holding
+    sets = ["duration_s=0.3", "controllers.force_fight_reference={kind=\"step\", time_s=0.05, after=500.0}",
+            "start=\"rest\""]
     built_in = run(load_scenario("imperfections", sets + ["controllers.feedback.enabled=true"]))
     d = built_in.controllers[0].data.params[0]
     pi = ForceFightPI(d.kp_m_per_N, d.ki_m_per_N_s, d.period_s, d.limit_m)
