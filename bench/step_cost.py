@@ -4,6 +4,8 @@ Two configurations, each measured in this process next to a bare mj_step loop of
 - ``plant``: the uncompensated scenario (two EMAs, sensors, cascades, load control, signal buffer);
 - ``full``: the learning trajectory's learning stage (plant + PI feedback + GRNN learning online)
   with the MCAP log at the default 1 kHz, as a run through the CLI does;
+- ``plant_no_friction`` / ``full_no_friction``: the same without the drivetrain's dry friction (MuJoCo's
+  friction loss with its noslip solver): what that physics costs;
 - ``pi_compiled`` / ``pi_python``: the plant with the force-fight PI, built in (compiled into the loop)
   and as a user's plain Python class (``examples/python_pi.py``; the loop hands over to Python every
   rig tick): what the hand-over costs.
@@ -30,6 +32,9 @@ from rigsim.mcaplog import open_run_log
 CONFIGS = {
     "plant": ("uncompensated", []),
     "full": ("learning_trajectory", ["stages=[]"]),
+    # the physics set's cost: the same without the drivetrain's dry friction (friction loss + noslip)
+    "plant_no_friction": ("uncompensated", ["rig.ema.drivetrain.friction=false"]),
+    "full_no_friction": ("learning_trajectory", ["stages=[]", "rig.ema.drivetrain.friction=false"]),
     # the same PI, built in (compiled into the loop) and as a user's plain Python class (examples/python_pi.py)
     "pi_compiled": ("uncompensated", ["controllers.feedback.enabled=true"]),
     "pi_python": ("uncompensated", ['controllers.custom=[{object="examples.python_pi:factory"}]']),
@@ -51,7 +56,7 @@ def closed_loop_s(name: str, sc, profile: bool = False) -> tuple[float, object, 
     """(cost of one closed-loop physics step [s], the simulator, its result) of one run."""
     sim = rigsim.Simulator(sc)
     with tempfile.TemporaryDirectory() as tmp:
-        sinks = [open_run_log(Path(tmp) / "log.mcap", sim)] if name == "full" else []
+        sinks = [open_run_log(Path(tmp) / "log.mcap", sim)] if name.startswith("full") else []
         if profile:
             import cProfile
             import pstats
@@ -76,7 +81,7 @@ def measure(name: str, duration: float, repeat: int = 3, profile: bool = False) 
         bare, bare_c, closed = min(bare, b), min(bare_c, bc), min(closed, c)
     n = sim.n_steps
     print(f"[{name}] scenario {sc.name}, {n} physics steps of {sim.dt * 1e6:.0f} us, fastest of {repeat}"
-          + (" (with the MCAP log)" if name == "full" else ""))
+          + (" (with the MCAP log)" if name.startswith("full") else ""))
     print(f"  bare mj_step (Python loop):  {bare * 1e6:7.2f} us/step")
     print(f"  bare mj_step (nstep, C):     {bare_c * 1e6:7.2f} us/step")
     print(f"  closed loop:                 {closed * 1e6:7.2f} us/step")

@@ -211,14 +211,17 @@ def surface_figure(result, path):
     pts[..., kf], pts[..., kx] = FF, XX
     ident = net.output(pts)
     tru = true_mismatch(result, XX, FF)
-    lim = np.nanmax(np.abs(tru)) * 1e6 * 1.1
+    # the colour range of both panels (a scenario without a static mismatch has a zero truth: friction_reversal)
+    lim = max(np.nanmax(np.abs(tru)), np.nanmax(np.abs(ident)), 1e-9) * 1e6 * 1.1
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.5), sharey=True)
     for ax, Z, title in ((axes[0], ident, "identified (GRNN)"), (axes[1], tru, "true (injected)")):
         cs = ax.contourf(FF / 1e3, XX * 1e3, Z * 1e6, levels=np.linspace(-lim, lim, 25), cmap="RdBu_r")
         ax.set_title(f"{title} mismatch [µm]")
         ax.set_xlabel("force F [kN]")
     fig.colorbar(cs, ax=axes[:2], shrink=0.9)
-    d = axes[2].contourf(FF / 1e3, XX * 1e3, (ident - tru) * 1e6, levels=21, cmap="PuOr")
+    diff = (ident - tru) * 1e6
+    dlim = max(np.nanmax(np.abs(diff)), 1e-3)
+    d = axes[2].contourf(FF / 1e3, XX * 1e3, diff, levels=np.linspace(-dlim, dlim, 21), cmap="PuOr")
     fig.colorbar(d, ax=axes[2], shrink=0.9)
     axes[2].plot(q[::50, kf] / 1e3, q[::50, kx] * 1e3, "k.", ms=1, alpha=0.4)
     axes[2].set_title("identified − true [µm], visited points")

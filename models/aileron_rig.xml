@@ -34,7 +34,7 @@
 -->
 <mujoco model="aileron_rig">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <option timestep="1e-4" gravity="0 0 0" integrator="implicitfast">
+  <option timestep="1e-4" gravity="0 0 0" integrator="implicitfast" noslip_iterations="10">
     <flag contact="disable"/>
   </option>
 
@@ -69,7 +69,7 @@
       <inertial pos="0 0 0" mass="11" diaginertia="0.1 0.1 0.1"/>
       <geom name="ema1_housing_body" type="cylinder" fromto="-0.2 0 0 0.1 0 0" size="0.045" rgba="0.2 0.45 0.3 1"/>
       <body name="ema1_rotor" pos="-0.12 0 0">
-        <joint name="ema1_motor" type="hinge" axis="1 0 0" damping="1e-4"/>
+        <joint name="ema1_motor" type="hinge" axis="1 0 0" damping="1e-4" frictionloss="0.05"/>
         <inertial pos="0 0 0" mass="1" diaginertia="3e-4 1.5e-4 1.5e-4"/>
         <geom name="ema1_rotor_marker" type="box" pos="0 0 0.03" size="0.01 0.005 0.01" rgba="1 1 1 1"/>
       </body>
@@ -87,7 +87,7 @@
       <inertial pos="0 0 0" mass="11" diaginertia="0.1 0.1 0.1"/>
       <geom name="ema2_housing_body" type="cylinder" fromto="-0.2 0 0 0.1 0 0" size="0.045" rgba="0.25 0.3 0.55 1"/>
       <body name="ema2_rotor" pos="-0.12 0 0">
-        <joint name="ema2_motor" type="hinge" axis="1 0 0" damping="1e-4"/>
+        <joint name="ema2_motor" type="hinge" axis="1 0 0" damping="1e-4" frictionloss="0.05"/>
         <inertial pos="0 0 0" mass="1" diaginertia="3e-4 1.5e-4 1.5e-4"/>
         <geom name="ema2_rotor_marker" type="box" pos="0 0 0.03" size="0.01 0.005 0.01" rgba="1 1 1 1"/>
       </body>

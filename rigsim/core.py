@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from .cascade import ecu_tick, position_tick
-from .drivetrain import lead_error_m, link_force_N
+from .drivetrain import friction_torque_N_m, lead_error_m, link_force_N
 from .jit import inline_kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
 from .motor import back_emf_speed, pmsm_step
@@ -46,7 +46,7 @@ CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides 
 
 # the groups of arrays the kernels take, by name (numba compiles a named field to a fixed slot)
 Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
-Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment")  # MuJoCo's
+Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss")  # MuJoCo's
 Rig = namedtuple("Rig", "params state S D position_refs references")
 Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_state cascade cascade_state plant")
 Loads = namedtuple("Loads", "params state")
@@ -76,7 +76,9 @@ EMA_IDS = Record("EMA ids", {
     "rod_qpos": "qpos of emaN_rod_slide", "rod_dof": "dof of emaN_rod_slide",
     "housing_qpos": "qpos of emaN_housing_slide", "motor_qpos": "qpos of emaN_motor",
     "motor_dof": "dof of emaN_motor", "motor_ctrl": "ctrl of emaN_motor_torque", "link_tendon": "emaN_surface_link",
-}, integers=("rod_qpos", "rod_dof", "housing_qpos", "motor_qpos", "motor_dof", "motor_ctrl", "link_tendon"))
+    "gearbox_tendon": "emaN_gearbox",
+}, integers=("rod_qpos", "rod_dof", "housing_qpos", "motor_qpos", "motor_dof", "motor_ctrl", "link_tendon",
+             "gearbox_tendon"))
 EMA_PLANT = Record("EMA values of the current tick and step", {
     "position_cmd_m": "commanded position x* (reference + corrections)",
     "speed_rad_s": "motor speed at the start of the physics step", "torque_N_m": "motor torque of the step",
@@ -181,8 +183,12 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         torque = pmsm_step(ms, mot_p[i], cs.voltage_q_V, back_emf_speed(w, pl.previous_speed_rad_s))
         pl.torque_N_m = torque
         ctrl[ema.motor_ctrl] = torque
+        d = drive_p[i]
+        # the drivetrain's dry friction level for this step (MuJoCo's friction loss holds or slips at it)
+        views.frictionloss[ema.motor_dof] = (friction_torque_N_m(d, torque, w, d.gearbox_stiffness_N_per_m
+                                                                 * ten_len[ema.gearbox_tendon])
+                                             if d.friction_on else 0.0)
         if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
-            d = drive_p[i]
             g = d.gearbox_stiffness_N_per_m * lead_error_m(d.ratio_m_per_rad * qpos[ema.motor_qpos],
                                                            d.lead_error_per_m, d.lead_error_periodic_m,
                                                            d.lead_wavenumber_rad_per_m)

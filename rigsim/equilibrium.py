@@ -56,6 +56,17 @@ def solve(model: mujoco.MjModel, hinge_dof: int, emas, loads_p, position_refs_m:
     ``emas``: the loop's per-EMA records (:data:`rigsim.core.Emas`); ``force_scale_N``, ``stroke_m`` and
     ``lever_m`` scale the residuals (the stall force, the stroke, the hinge lever)."""
     d = mujoco.MjData(model)
+    friction = model.dof_frictionloss.copy()
+    model.dof_frictionloss[:] = 0.0  # solved without dry friction (any held state inside it is one too)
+    try:
+        return _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on,
+                      force_scale_N, stroke_m, lever_m, D, S, correction_m, force_fight_ref_N)
+    finally:
+        model.dof_frictionloss[:] = friction
+
+
+def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on, force_scale_N,
+           stroke_m, lever_m, D, S, correction_m, force_fight_ref_N) -> Equilibrium:
     ids, sens, drive = emas.ids, emas.sensors, emas.drivetrain
     n, nq = ids.shape[0], model.nq
     n_c = S.shape[0]

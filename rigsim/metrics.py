@@ -28,6 +28,9 @@ METRICS = (
     Signal("force_fight_mean_N", "N", "mean ΔF", "metrics"),
     Signal("force_fight_measured_rms_N", "N", "RMS of the force fight the load cells show", "metrics"),
     Signal("force_fight_rms_last10pct_N", "N", "RMS of ΔF over the last 10 % of the run", "metrics"),
+    Signal("force_fight_rms_reversals_N", "N", "RMS of ΔF within ±50 ms of the rods' motion reversals "
+           "(null without one)", "metrics"),
+    Signal("force_fight_max_abs_reversals_N", "N", "largest |ΔF| there", "metrics"),
     Signal("force_fight_rms_transitions_N", "N", "RMS of ΔF during force-sign changes (null without one)",
            "metrics"),
     Signal("true_mismatch_rms_m", "m", "RMS of the injected position mismatch along the run", "truth"),
@@ -57,6 +60,30 @@ def transition_mask(mean_force_N: np.ndarray, band_N: float = TRANSITION_FORCE_N
     return mask
 
 
+REVERSAL_WINDOW_S = 0.05  # around a motion reversal: where the drivetrains' friction changes sign
+REVERSAL_MIN_SPEED_M_S = 1e-3  # a reversal is between speeds beyond this, of opposite signs
+
+
+def reversal_mask(time_s: np.ndarray, position_m: np.ndarray, window_s: float = REVERSAL_WINDOW_S,
+                  min_speed_m_s: float = REVERSAL_MIN_SPEED_M_S) -> np.ndarray:
+    """The samples within ±window of a motion reversal of ``position_m``: where its speed passes from
+    beyond +min_speed to beyond −min_speed or back (a hold at rest is not a reversal)."""
+    t, x = np.asarray(time_s, float), np.asarray(position_m, float)
+    mask = np.zeros(len(t), bool)
+    if len(t) < 3:
+        return mask
+    v = np.gradient(x, t)
+    moving = np.nonzero(np.abs(v) > min_speed_m_s)[0]
+    if len(moving) < 2:
+        return mask
+    flips = moving[1:][np.sign(v[moving[1:]]) != np.sign(v[moving[:-1]])]
+    prev = moving[:-1][np.sign(v[moving[1:]]) != np.sign(v[moving[:-1]])]
+    for a, b in zip(prev, flips):
+        centre = 0.5 * (t[a] + t[b])
+        mask |= np.abs(t - centre) <= window_s
+    return mask
+
+
 def rms(x: np.ndarray) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
@@ -80,6 +107,7 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
     if n > 2:  # the worst EMA; two EMAs keep ΔF = F_1 - F_2 itself
         ff = max(per_ema.values(), key=rms)
     duration = float(signals["time_s"][-1]) if len(signals["time_s"]) else 0.0
+    rev = reversal_mask(signals["time_s"], sum(signals[f"{e}/rod/position_m"] for e in emas) / max(n, 1))
     out = {
         "status": status,
         "duration_s": duration,
@@ -93,6 +121,8 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         "force_fight_rms_last10pct_N": rms(ff[signals["time_s"] >= 0.9 * duration]),
         # NaN (null in metrics.json) when the run has no force-sign change
         "force_fight_rms_transitions_N": rms(ff[transition_mask(total / n)]),
+        "force_fight_rms_reversals_N": rms(ff[rev]),
+        "force_fight_max_abs_reversals_N": float(np.max(np.abs(ff[rev]))) if rev.any() else float("nan"),
         "true_mismatch_rms_m": rms(dx),
         "true_mismatch_max_abs_m": float(np.max(np.abs(dx))) if dx.size else float("nan"),
         "seed": scenario.seed,

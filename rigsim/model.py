@@ -25,6 +25,9 @@ MJCF_TEMPLATE = Path(str(resources.files("rigsim.models") / "aileron_rig.xml"))
 EMA_SPAN_M = 0.3
 
 
+NOSLIP_ITERATIONS = 10
+
+
 def ema_y_positions_m(n_ema: int) -> dict[str, float]:
     ys = [0.0] if n_ema == 1 else [-EMA_SPAN_M + 2.0 * EMA_SPAN_M * i / (n_ema - 1) for i in range(n_ema)]
     return dict(zip(names.emas(n_ema), ys))
@@ -145,6 +148,9 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
         _add_ema(spec, e)
     y_of = ema_y_positions_m(len(ema_names))
     spec.option.timestep = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
+    # MuJoCo's friction loss is a soft constraint that creeps under a held load (13 mm/s at half the level
+    # on a 4 kg slide); its noslip post-solver holds it exactly (tests/test_friction.py)
+    spec.option.noslip_iterations = NOSLIP_ITERATIONS if rig.ema.drivetrain.friction else 0
     l = rig.surface.lever_arm_m
     link = rig.surface.link_length_m
     ema_p = rig.ema
@@ -171,6 +177,9 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
         rod.mass = ema_p.rod_mass_kg
         spec.joint(names.rod_slide(ema)).range = [-ema_p.stroke_limit_m, ema_p.stroke_limit_m]
         spec.joint(names.motor_joint(ema)).damping[0] = ema_p.motor.viscous_friction_N_m_s_per_rad
+        # the drivetrain's dry friction at rest (the rig loop sets its level every step from the load)
+        spec.joint(names.motor_joint(ema)).frictionloss = (ema_p.drivetrain.coulomb_torque_N_m
+                                                           if ema_p.drivetrain.friction else 0.0)
 
         t = spec.tendon(names.structure_spring(ema))
         t.stiffness[0] = b.structure_stiffness_N_per_m

@@ -116,6 +116,24 @@ class Drivetrain(_Frozen):
     stiffness_N_per_m: PositiveFloat = Field(description="k_GB seen at the rod")
     damping_N_s_per_m: NonNegativeFloat = Field(description="d_GB seen at the rod")
     rod_speed_max_m_s: PositiveFloat
+    # dry friction of gear and screw (rigsim.drivetrain.friction_torque_N_m), on the motor joint
+    friction: bool = Field(True, description="dry friction of gear and ball screw on (false: viscous only)")
+    gear_efficiency: float = Field(0.97, gt=0.5, le=1.0, description="forward (driving) efficiency of the gear")
+    screw_efficiency: float = Field(0.93, gt=0.5, le=1.0, description="forward (driving) efficiency of the ball screw")
+    coulomb_torque_N_m: NonNegativeFloat = Field(0.05, description="load-independent drag at the motor (nut preload, seals)")
+    stiction_ratio: float = Field(1.2, ge=1.0, le=3.0, description="breakaway over sliding friction")
+    stiction_speed_rad_s: PositiveFloat = Field(1.0, description="motor speed below which the breakaway level holds")
+
+    @property
+    def driving_efficiency(self) -> float:
+        """η_d of gear and screw in series, the motor driving the load."""
+        return self.gear_efficiency * self.screw_efficiency
+
+    @property
+    def backdriving_efficiency(self) -> float:
+        """η_b, the load driving the motor: 2 − 1/η per stage (the same friction angle, the power flowing the
+        other way through the lead or tooth angle; a stage with η <= 0.5 would self-lock)."""
+        return (2.0 - 1.0 / self.gear_efficiency) * (2.0 - 1.0 / self.screw_efficiency)
 
     @property
     def ratio_m_per_rad(self) -> float:

@@ -59,6 +59,8 @@ class EmaImperfections(_Strict):
     structure_stiffness_scale: PositiveFloat = 1.0
     gearbox_stiffness_scale: PositiveFloat = 1.0
     control_gain_scale: PositiveFloat = 1.0
+    friction_scale: NonNegativeFloat = Field(1.0, le=5.0, description=(
+        "scales this EMA's dry friction (its Coulomb drag and its efficiency losses 1/η_d − 1, 1 − η_b)"))
 
 
 class Imperfections(_Strict):

@@ -273,7 +273,12 @@ class Simulator:
                 lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
                 lead_wavenumber_rad_per_m=2.0 * math.pi / dr.screw_lead_m,
                 link_stiffness_N_per_m=m.tendon_stiffness[ids.link_tendon],
-                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high))
+                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high,
+                friction_on=int(dr.friction and imp.friction_scale > 0.0),
+                coulomb_torque_N_m=dr.coulomb_torque_N_m * imp.friction_scale,
+                drive_loss=(1.0 / dr.driving_efficiency - 1.0) * imp.friction_scale,
+                back_loss=(1.0 - dr.backdriving_efficiency) * imp.friction_scale,
+                stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s))
             mot_rows.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
                                             mot.inductance_q_H * imp.inductance_scale,
                                             mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt))
@@ -282,7 +287,7 @@ class Simulator:
                                                 rig.cascade.computation_delay_samples))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
-                                link_tendon=ids.link_tendon))
+                                link_tendon=ids.link_tendon, gearbox_tendon=ids.gearbox_tendon))
         n = self.n_ema
         return core.Emas(
             ids=core.EMA_IDS.pack_rows(id_rows), sensors=SENSOR_PARAMETERS.pack_rows(sens_rows),
@@ -336,7 +341,8 @@ class Simulator:
         loop = _Loop(
             mj=core.Mj(step=core.mj_step_c(), model=m._address, data=d._address),
             views=core.Views(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, qfrc_applied=d.qfrc_applied,
-                             ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment),
+                             ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment,
+                             frictionloss=m.dof_frictionloss),
             rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
                          position_refs=pos_refs, references=refs),
             emas=emas, loads=loads,

@@ -23,6 +23,7 @@ GOLDEN = Path(__file__).resolve().parent / "golden" / "metrics.toml"
 TOLERANCES = {
     "force_fight_rms_N": (1e-3, "deterministic on one machine; across platforms the last bits of BLAS/libm "
                                 "and the odd quantised-LVDT LSB flip move an RMS by < 1e-4"),
+    "force_fight_rms_reversals_N": (1e-3, "an RMS over the reversal windows, as force_fight_rms_N"),
     "force_fight_max_abs_N": (5e-3, "a single sample: more exposed to an LSB flip of the quantised sensors than an RMS"),
     "bandwidth_3db_hz_measured": (2e-3, "from an H1 estimate of a deterministic run; interpolated between 0.25 Hz bins"),
     "identification_error_relative": (1e-2, "online learning integrates 10^4-10^5 noisy gradient steps: an early "
@@ -54,6 +55,8 @@ DEFAULT = {
                                                         "imperfections.ema1.surface_clearance_m=1e-4"),
                                 ("force_fight_rms_N", "identified_backlash_step_m")),
     "triplex": Case("triplex", ("duration_s=2.0",), stages=True),
+    "friction_reversal": Case("friction_reversal", ("duration_s=4.0", "stages=[]", "controllers.feedback.enabled=true"),
+                              ("force_fight_rms_N", "force_fight_rms_reversals_N")),
 }
 # the full-length versions: the slow tier
 SLOW = {
@@ -65,6 +68,8 @@ SLOW = {
     "artificial_backlash": Case("artificial_backlash", (), ("force_fight_rms_N", "identified_backlash_step_m"),
                                 stages=True),
     "triplex": Case("triplex", (), stages=True),
+    "friction_reversal": Case("friction_reversal", (), ("force_fight_rms_N", "force_fight_rms_reversals_N"),
+                              stages=True),
 }
 TIERS = {"default": DEFAULT, "slow": SLOW}
 

@@ -160,7 +160,9 @@ def test_predicted_critical_delay_holds_in_the_nonlinear_rig():
     assert below < crit < above
     ptp = {}
     for lat in (below, above):
+        # the linear model has no dry friction: the rig without it (friction lowers the chirp's bandwidth 6 %)
         sc = load_scenario("chirp", ["duration_s=1.6", f"rig.rates.bus_latency_s={lat}", "sensors.noise=false",
+                                     "rig.ema.drivetrain.friction=false",
                                      "controllers.feedback.allow_unstable=true",
                                      'controllers.force_fight_reference={kind="step", time_s=0.1, after=1000.0}'])
         r = run(sc)
@@ -170,7 +172,8 @@ def test_predicted_critical_delay_holds_in_the_nonlinear_rig():
 
 
 def test_chirp_bandwidth_matches_the_linear_model():
-    r = run(load_scenario("chirp"))
+    # the linear model has no dry friction (with it the measured bandwidth is 43.0 Hz against 45.7 Hz: README)
+    r = run(load_scenario("chirp", ["rig.ema.drivetrain.friction=false"]))
     m = r.metrics
     assert m["bandwidth_3db_hz_measured"] == pytest.approx(m["bandwidth_3db_hz_predicted"], rel=0.05)
     assert m["frequency_response_max_deviation_dB"] < 1.0

@@ -45,7 +45,8 @@ def test_small_step_in_position_difference_matches_the_9_state_model(rig, tmp_pa
     """ΔF response to a 10 µm step in Δx*_rod: simulation vs Eq. 9 model, RMS error < 3 % of final value."""
     t0, dx = 0.05, 10e-6
     sc = load_scenario("uncompensated", ["sensors.noise=false", "sensors.quantization=false", "duration_s=0.6",
-                                         "imperfections.ema1.lvdt_offset_m=0.0"])
+                                         "imperfections.ema1.lvdt_offset_m=0.0",
+                                         "rig.ema.drivetrain.friction=false"])  # Eq. 9 has no dry friction
     sc = sc.model_copy(update={"position": _const(0.0), "hinge_moment": _const(0.0),
                                "position_difference": _step(t0, dx)})
     res = run(sc)

@@ -134,8 +134,9 @@ def analytic_mechanics(rig, builds=None):
 
 
 def test_mujoco_linearisation_matches_analytic_mechanics():
-    """mjd_transitionFD of the MJCF against Eq. 4 + 6-7 (with rod mass): eigenvalues within 1 %."""
-    rig = load_rig()
+    """mjd_transitionFD of the MJCF against Eq. 4 + 6-7 (with rod mass): eigenvalues within 1 %
+    (without the drivetrain's dry friction, which the analytic mechanics leave out)."""
+    rig = load_rig({"ema": {"drivetrain": {"friction": False}}})
     dt = 1e-6  # a tiny step so that the discrete map's eigenvalues are exp(λ·dt) to < 1e-4
     m = build_model(rig, physics_step_s=dt)
     d = mujoco.MjData(m)

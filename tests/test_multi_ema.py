@@ -14,6 +14,7 @@ from rigsim.rig_computer import force_fight_coordinates
 from rigsim.scenario import EmaImperfections
 
 QUIET = ["sensors.noise=false", "sensors.quantization=false"]
+LINEAR = QUIET + ["rig.ema.drivetrain.friction=false"]  # against the linear models, which have no dry friction
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4])
@@ -75,7 +76,7 @@ def test_each_force_fight_coordinate_of_three_emas_is_the_two_ema_difference_mod
     """A 10 µm correction in coordinate 1 of a triplex (applied per EMA with D through the stepping API):
     z_1 follows the 9-state model of Eq. 9 as ΔF does for two EMAs (same bound as tests/test_linear.py),
     and coordinate 2 stays decoupled."""
-    sc = load_scenario("uncompensated", QUIET + ["rig.ema_count=3", "duration_s=0.6", "imperfections.ema1.lvdt_offset_m=0.0"])
+    sc = load_scenario("uncompensated", LINEAR + ["rig.ema_count=3", "duration_s=0.6", "imperfections.ema1.lvdt_offset_m=0.0"])
     sc = sc.model_copy(update={"hinge_moment": _const(0.0), "position": _const(0.0)})
     S, D = force_fight_coordinates(3)
     sim = Simulator(sc)
