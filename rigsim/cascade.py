@@ -87,19 +87,22 @@ CASCADE_PARAMETERS = Record("cascade parameters", {
     "speed_max_rad_s": "|omega*| limit (rod speed limit / r)", "current_max_A": "|I*_q| limit",
     "voltage_max_V": "|V_q| limit (V_dc/sqrt(3))",
     "computation_delay": "1: a voltage computed at an ECU tick is applied from the next one (0: at once)",
-}, integers=("computation_delay",))
+    "d_axis": "1: a d-axis PI holds I_d = 0 and the voltage limit is the circle |v_dq|; 0: |V_q| alone",
+}, integers=("computation_delay", "d_axis"))
 CASCADE_STATE = Record("cascade state", {
     "speed_demand_rad_s": "omega*, from the position loop", "current_demand_A": "I*_q, from the speed loop",
     "voltage_q_V": "V_q applied to the motor, held until the next ECU tick",
     "voltage_next_V": "V_q computed at this ECU tick, applied from the next (with the computation delay)",
     "speed_integral_rad": "int(e_s)", "current_integral_A_s": "int(e_c)",
+    "voltage_d_V": "v_d applied to the motor", "voltage_d_next_V": "v_d computed at this ECU tick",
+    "current_d_integral_A_s": "int(0 - I_d): the d-axis PI's integral",
 })
 
 
 def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
-                       voltage_max_V: float, computation_delay_samples: int = 0) -> dict:
+                       voltage_max_V: float, computation_delay_samples: int = 0, d_axis: bool = False) -> dict:
     """The fields of :data:`CASCADE_PARAMETERS`."""
-    return dict(computation_delay=int(computation_delay_samples),current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
+    return dict(computation_delay=int(computation_delay_samples), d_axis=int(d_axis),current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
                 speed_p_A_s_per_rad=gains.speed_p_A_s_per_rad, speed_i_A_per_rad=gains.speed_i_A_per_rad,
                 position_p_rad_per_m_s=gains.position_p_rad_per_m_s, ecu_period_s=ecu_period_s,
                 speed_max_rad_s=speed_max_rad_s, current_max_A=current_max_A, voltage_max_V=voltage_max_V)
@@ -113,24 +116,33 @@ def position_tick(st, p, position_ref_m, position_meas_m):
 
 
 @kernel
-def ecu_tick(st, p, speed_meas_rad_s, current_meas_A):
-    """PI speed then PI current loop (ECU rate): the q-axis voltage, held until the next tick."""
+def ecu_tick(st, p, speed_meas_rad_s, current_meas_A, current_d_meas_A):
+    """PI speed then PI current loops (ECU rate): the d,q voltages, held until the next tick."""
     i_ref, st.speed_integral_rad = clamped_pi_step(st.speed_integral_rad, p.speed_p_A_s_per_rad, p.speed_i_A_per_rad,
                                                    st.speed_demand_rad_s - speed_meas_rad_s, p.ecu_period_s,
                                                    p.current_max_A)
     st.current_demand_A = i_ref
-    current_tick(st, p, i_ref, current_meas_A)
+    current_tick(st, p, i_ref, current_meas_A, current_d_meas_A)
 
 
 @kernel
-def current_tick(st, p, current_demand_A, current_meas_A):
-    """PI current loop (ECU rate): V_q from the current error; with the computation delay the voltage
-    computed now is applied from the next tick and the one computed at the last tick from now."""
+def current_tick(st, p, current_demand_A, current_meas_A, current_d_meas_A=0.0):
+    """PI current loops (ECU rate): v_q from the q-current error and, with the d axis, v_d from
+    I_d* = 0 − I_d, the d axis first within the voltage circle |v_dq| <= V_max and the q axis within
+    what it leaves (sqrt(V_max² − v_d²)), each PI clamping at its own limit. With the computation delay
+    the voltages computed now are applied from the next tick and those of the last tick from now."""
+    vq_max = p.voltage_max_V
+    vd = 0.0
+    if p.d_axis:
+        vd, st.current_d_integral_A_s = clamped_pi_step(st.current_d_integral_A_s, p.current_p_V_per_A,
+                                                        p.current_i_V_per_A_s, -current_d_meas_A, p.ecu_period_s,
+                                                        p.voltage_max_V)
+        vq_max = math.sqrt(max(p.voltage_max_V * p.voltage_max_V - vd * vd, 0.0))
     v, st.current_integral_A_s = clamped_pi_step(st.current_integral_A_s, p.current_p_V_per_A, p.current_i_V_per_A_s,
-                                                 current_demand_A - current_meas_A, p.ecu_period_s, p.voltage_max_V)
+                                                 current_demand_A - current_meas_A, p.ecu_period_s, vq_max)
     if p.computation_delay:
-        st.voltage_q_V = st.voltage_next_V
-        st.voltage_next_V = v
+        st.voltage_q_V, st.voltage_d_V = st.voltage_next_V, st.voltage_d_next_V
+        st.voltage_next_V, st.voltage_d_next_V = v, vd
     else:
-        st.voltage_q_V = v
-        st.voltage_next_V = v
+        st.voltage_q_V = st.voltage_next_V = v
+        st.voltage_d_V = st.voltage_d_next_V = vd

@@ -37,9 +37,9 @@ from .cascade import ecu_tick, position_tick
 from .drivetrain import friction_torque_N_m, lead_error_m, link_force_N
 from .jit import inline_kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
-from .motor import back_emf_speed, pmsm_step
+from .motor import back_emf_speed, cogging_torque_N_m, pmsm_step
 from .records import Record
-from .sensors import (NOISE_CURRENT, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step,
+from .sensors import (NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step,
                       load_cell_sample_N, lvdt_reading_m, measured_position_m)
 
 CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides the noise blocks
@@ -178,11 +178,15 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         pl.previous_speed_rad_s = pl.speed_rad_s
         pl.speed_rad_s = w
         if ecu_due:
-            ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i])
+            ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
+                     ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
         # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
-        torque = pmsm_step(ms, mot_p[i], cs.voltage_q_V, back_emf_speed(w, pl.previous_speed_rad_s))
+        torque = pmsm_step(ms, mot_p[i], cs.voltage_d_V, cs.voltage_q_V, back_emf_speed(w, pl.previous_speed_rad_s))
         pl.torque_N_m = torque
-        ctrl[ema.motor_ctrl] = torque
+        mp = mot_p[i]
+        # the shaft gets the electromagnetic torque and the cogging torque at the step's start angle
+        ctrl[ema.motor_ctrl] = (torque + cogging_torque_N_m(mp, qpos[ema.motor_qpos]) if mp.cogging_torque_N_m != 0.0
+                                else torque)
         d = drive_p[i]
         # the drivetrain's dry friction level for this step (MuJoCo's friction loss holds or slips at it)
         views.frictionloss[ema.motor_dof] = (friction_torque_N_m(d, torque, w, d.gearbox_stiffness_N_per_m
@@ -229,6 +233,8 @@ def log_row(views, rig, emas, loads, log, io):
         e.motor_current_q_A = mot_st[i].current_q_A
         e.motor_current_demand_A = casc_st[i].current_demand_A
         e.motor_voltage_q_V = casc_st[i].voltage_q_V
+        e.motor_current_d_A = mot_st[i].current_d_A
+        e.motor_voltage_d_V = casc_st[i].voltage_d_V
         e.motor_torque_N_m = plant[i].torque_N_m
         e.force_N = plant[i].force_N
         e.load_cell_force_N = ema_in[i].load_cell_force_N

@@ -10,8 +10,10 @@ Channels: one per signal group, named by the first part of the signal name (``/e
 off has no channel), one message per log sample, fields named by the rest of the signal name with ``/`` -> ``_`` (``ema1/rod/position_m`` ->
 ``/ema1`` field ``rod_position_m``); a controller's series on its own channel at its own rate
 (:func:`rigsim.signals.series_channel`: the GRNN's ``grnn/weights_m`` on ``/grnn/weights``). Log time: simulated
-time in ns. The hot path writes the protobuf wire format of all-double messages directly (a tag
-byte and 8 little-endian bytes per field, packed for a whole block with numpy); a test decodes it
+time in ns. The hot path writes the protobuf wire format of all-double messages directly (a tag of
+one byte up to field 15 and two beyond, and 8 little-endian bytes per field, packed for a whole block
+with numpy; the EMA channel has 17 fields since the d axis, a 2-byte tag was a corrupt message before
+it was mended, found by the official reader's test); a test decodes it
 with the protobuf library from the file's own schema.
 
 Metadata records ``rigsim`` (version, git revision, seed, resolved scenario and parameters as TOML),
@@ -79,6 +81,30 @@ _HEADER_BYTES = 1 + 8 + 2 + 4 + 8 + 8
 _LOG_TIME_AT, _PUBLISH_TIME_AT = 15, 23
 
 
+def message_template(n_fields: int) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+    """The protobuf wire bytes of an all-double message with fields 1..n (tags, values zero) and where its
+    values go: runs (first field, end field, byte offset of the first value, stride) of equal tag length
+    — a tag is the varint of (field << 3 | 1): one byte up to field 15, two from 16."""
+    parts, groups, off = [], [], 0
+    for i in range(n_fields):
+        key = ((i + 1) << 3) | 1
+        tag = bytes([key]) if key < 0x80 else bytes([(key & 0x7F) | 0x80, key >> 7])
+        if not groups or groups[-1][3] != len(tag) + 8:
+            groups.append([i, i, off + len(tag), len(tag) + 8])
+        groups[-1][1] = i + 1
+        parts.append(tag + bytes(8))
+        off += len(tag) + 8
+    return np.frombuffer(b"".join(parts), np.uint8).copy(), [tuple(g) for g in groups]
+
+
+def encode_doubles(values: np.ndarray, body: np.ndarray, groups) -> bytes:
+    """One all-double message from :func:`message_template`'s ``body`` and ``groups``."""
+    out = body.copy()
+    for c0, c1, off, stride in groups:
+        np.ndarray((c1 - c0,), "<f8", buffer=out, offset=off, strides=(stride,))[:] = values[c0:c1]
+    return out.tobytes()
+
+
 class BulkMessages:
     """The message records of a block of samples on every channel, appended to the writer's open chunk
     as one buffer, channel after channel (what ``add_message`` writes called in that order).
@@ -88,22 +114,25 @@ class BulkMessages:
     time, u64 publish time, data), the message index and statistics are updated as ``add_message``
     updates them. :meth:`attach` returns None when those attributes are not there.
 
-    Each channel's message is all-double protobuf (a tag byte and 8 little-endian bytes per field), so a
-    record is a fixed template (opcode, length, channel, sequence 0, tags) with the times and values
-    written into it through strided views: a handful of numpy operations per channel and block.
+    Each channel's message is all-double protobuf (a tag — one byte up to field 15, two beyond — and 8
+    little-endian bytes per field), so a record is a fixed template (opcode, length, channel, sequence 0,
+    tags) with the times and values written into it through strided views, one per run of equal tag
+    length: a handful of numpy operations per channel and block.
     """
 
     def __init__(self, chunk_builder, statistics, channels):
         self.cb, self.stats = chunk_builder, statistics
-        self.layout = []  # (channel id, signal columns, record size, template record)
+        self.layout = []  # (channel id, signal columns, record size, template record, value groups)
         for cid, idx in channels:
-            size = _HEADER_BYTES + 9 * len(idx)
+            body, groups = message_template(len(idx))
+            size = _HEADER_BYTES + len(body)
             tpl = np.zeros(size, np.uint8)
             tpl[0] = int(Opcode.MESSAGE)
             tpl[1:9] = np.frombuffer(np.uint64(size - 9).astype("<u8").tobytes(), np.uint8)
             tpl[9:11] = np.frombuffer(np.uint16(cid).astype("<u2").tobytes(), np.uint8)
-            tpl[_HEADER_BYTES::9] = [((i + 1) << 3) | 1 for i in range(len(idx))]  # field i+1, 64-bit
-            self.layout.append((cid, np.asarray(idx), size, tpl))
+            tpl[_HEADER_BYTES:] = body
+            self.layout.append((cid, np.asarray(idx), size, tpl,
+                                [(c0, c1, _HEADER_BYTES + off, stride) for c0, c1, off, stride in groups]))
 
     @classmethod
     def attach(cls, writer, channels) -> "BulkMessages | None":
@@ -117,16 +146,17 @@ class BulkMessages:
         """Rows (n x signals) at log times t_ns [ns] on every channel."""
         n = len(t_ns)
         t_bytes = np.ascontiguousarray(t_ns, "<u8").view(np.uint8).reshape(n, 8)
-        buf = np.empty(sum(size for _, _, size, _ in self.layout) * n, np.uint8)
+        buf = np.empty(sum(lay[2] for lay in self.layout) * n, np.uint8)
         cb, stats = self.cb, self.stats
         base, at = cb.record_writer.count, 0
-        for cid, idx, size, tpl in self.layout:
+        for cid, idx, size, tpl, groups in self.layout:
             recs = buf[at:at + n * size].reshape(n, size)
             recs[:] = tpl
             recs[:, _LOG_TIME_AT:_LOG_TIME_AT + 8] = t_bytes
             recs[:, _PUBLISH_TIME_AT:_PUBLISH_TIME_AT + 8] = t_bytes
-            values = np.ndarray((n, len(idx)), "<f8", buffer=buf, offset=at + _HEADER_BYTES + 1, strides=(size, 9))
-            values[:] = rows[:, idx]
+            for c0, c1, off, stride in groups:  # fields with 1-byte tags, then 2-byte ones (field 16 on)
+                values = np.ndarray((n, c1 - c0), "<f8", buffer=buf, offset=at + off, strides=(size, stride))
+                values[:] = rows[:, idx[c0:c1]]
             pairs = np.empty((n, 2), "<u8")
             pairs[:, 0] = t_ns
             pairs[:, 1] = base + at + size * np.arange(n, dtype=np.uint64)
@@ -221,11 +251,9 @@ class McapLog:
         else:
             add = self.writer.add_message
             for cid, idx in self._channels:
-                tags = np.array([((i + 1) << 3) | 1 for i in range(len(idx))], np.uint8)
+                body, groups = message_template(len(idx))
                 for t, row in zip(t_ns.tolist(), rows[:, idx]):
-                    data = np.empty(len(idx), [("tag", "u1"), ("value", "<f8")])
-                    data["tag"], data["value"] = tags, row
-                    add(cid, t, data.tobytes(), t)
+                    add(cid, t, encode_doubles(row, body, groups), t)
         self.messages += len(rows) * len(self._channels)
         self.writer.flush()
 

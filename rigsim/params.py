@@ -88,6 +88,10 @@ class Motor(_Frozen):
     current_max_A: PositiveFloat
     bus_voltage_V: PositiveFloat
     viscous_friction_N_m_s_per_rad: NonNegativeFloat
+    cogging_torque_N_m: NonNegativeFloat = Field(0.0, description="cogging torque amplitude (0: none)")
+    cogging_periods_per_rev: PositiveInt = Field(24, description="lcm(slots, poles): 24 for 12 slots, 8 poles")
+    d_axis: bool = Field(True, description="the d axis with its PI (I_d* = 0), the ω·L cross-coupling and the "
+                                           "voltage circle |v_dq| (false: Eq. 2's q axis alone, |V_q| limited)")
 
     @property
     def torque_constant_V_s_per_rad(self) -> float:
@@ -100,7 +104,7 @@ class Motor(_Frozen):
 
     @property
     def voltage_max_V(self) -> float:
-        """|V_q| limit: linear range of space-vector PWM, V_dc / sqrt(3)."""
+        """|v_dq| limit (|V_q| without the d axis): linear range of space-vector PWM, V_dc / sqrt(3)."""
         return self.bus_voltage_V / math.sqrt(3.0)
 
     @property

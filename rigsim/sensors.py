@@ -36,9 +36,9 @@ SENSOR_STATE = Record("sensor state", {
 })
 # noise columns of the rig-tick and ECU-tick noise blocks (axis 1 of (tick, sensor, EMA))
 RIG_NOISE = ("lvdt_m", "load_cell_N")
-ECU_NOISE = ("resolver_speed_rad_s", "current_A")
+ECU_NOISE = ("resolver_speed_rad_s", "current_A", "current_d_A")
 NOISE_LVDT, NOISE_LOAD_CELL = range(len(RIG_NOISE))
-NOISE_SPEED, NOISE_CURRENT = range(len(ECU_NOISE))
+NOISE_SPEED, NOISE_CURRENT, NOISE_CURRENT_D = range(len(ECU_NOISE))
 
 
 @kernel

@@ -52,6 +52,8 @@ EMA_SIGNALS = (
     Signal("motor/current_q_A", "A", "q-axis current I_q", "motor"),
     Signal("motor/current_demand_A", "A", "current demand of the speed loop", "cascade"),
     Signal("motor/voltage_q_V", "V", "q-axis voltage V_q of the current loop", "cascade"),
+    Signal("motor/current_d_A", "A", "d-axis current I_d (0 without rig.ema.motor.d_axis)", "motor"),
+    Signal("motor/voltage_d_V", "V", "d-axis voltage V_d of the current loop", "cascade"),
     Signal("motor/torque_N_m", "N·m", "electromagnetic torque, mean over the physics step", "motor"),
     Signal("force_N", "N", "force in the surface link (compression +)", "drivetrain"),
     Signal("load_cell/force_N", "N", "load-cell reading as the rig computer sees it (through the bus latency)",

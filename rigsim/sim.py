@@ -281,10 +281,14 @@ class Simulator:
                 stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s))
             mot_rows.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
                                             mot.inductance_q_H * imp.inductance_scale,
-                                            mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt))
+                                            mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt,
+                                            pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
+                                            cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale,
+                                            cogging_periods=mot.cogging_periods_per_rev,
+                                            cogging_phase_rad=imp.cogging_phase_rad))
             casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
                                                 rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V,
-                                                rig.cascade.computation_delay_samples))
+                                                rig.cascade.computation_delay_samples, d_axis=mot.d_axis))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
                                 link_tendon=ids.link_tendon, gearbox_tendon=ids.gearbox_tendon))
@@ -352,7 +356,7 @@ class Simulator:
             controller_logs=tuple(c.log_record.zeros(n_log) for c in ctl),
             # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
             rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
-            ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A]),
+            ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A, sens.current_noise_A]),
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
         if compiled:
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))

@@ -91,7 +91,8 @@ def _motion_scenario(*sets):
 
 
 def test_power_balance_electrical_equals_mechanical_plus_copper_plus_stored():
-    """Over a run: ∫1.5*V*I dt = ∫T*ω dt + ∫1.5*R*I² dt + ΔE_L within 1 % (logged at the physics rate)."""
+    """Over a run: ∫1.5*(v_q i_q + v_d i_d) dt = ∫T*ω dt + ∫1.5*R*|i|² dt + ΔE_L within 1 % (logged at the
+    physics rate)."""
     sc = _motion_scenario("duration_s=1.0", "log_rate_Hz=10000.0")
     # the hinge moment opposes the motion, so the motors deliver work against it
     sc = sc.model_copy(update={"position": Step(kind="step", time_s=0.05, after=0.01),
@@ -102,10 +103,11 @@ def test_power_balance_electrical_equals_mechanical_plus_copper_plus_stored():
     for e in ("ema1", "ema2"):
         torque, v, w, i_end = (s[f"{e}/motor/{k}"] for k in ("torque_N_m", "voltage_q_V", "speed_rad_s", "current_q_A"))
         i_mean = torque / (1.5 * kt)  # the torque is the step mean of the current times 1.5*k_t
-        e_el = np.sum(1.5 * v * i_mean) * dt
+        i_d, v_d = s[f"{e}/motor/current_d_A"], s[f"{e}/motor/voltage_d_V"]  # the d axis (end of step)
+        e_el = np.sum(1.5 * (v * i_mean + v_d * i_d)) * dt
         e_mech = np.sum(torque * w) * dt
-        e_cu = np.sum(1.5 * R * i_mean**2) * dt
-        e_l = 0.75 * L * (i_end[-1] ** 2 - 0.0)
+        e_cu = np.sum(1.5 * R * (i_mean**2 + i_d**2)) * dt
+        e_l = 0.75 * L * (i_end[-1] ** 2 + i_d[-1] ** 2)
         assert e_mech > 0.05 * e_el  # a run with real mechanical work, not only losses
         print(f"{e}: E_el {e_el:.3f} J, E_mech {e_mech:.3f} J, E_cu {e_cu:.3f} J, E_L {e_l:.4f} J, "
               f"balance error {100 * (e_el - e_mech - e_cu - e_l) / e_el:.4f} %")
@@ -131,6 +133,9 @@ def test_large_step_saturates_without_windup():
         assert np.max(np.abs(s[f"{e}/motor/current_demand_A"])) == pytest.approx(rig.ema.motor.current_max_A)
         assert np.max(np.abs(i)) < 1.1 * rig.ema.motor.current_max_A
         assert np.max(np.abs(v)) == pytest.approx(rig.ema.motor.voltage_max_V)  # the voltage limit was hit
+        v_dq = np.hypot(v, s[f"{e}/motor/voltage_d_V"])  # the inverter's circle holds both axes
+        assert np.max(v_dq) <= rig.ema.motor.voltage_max_V * (1 + 1e-12)
+        assert np.max(np.abs(s[f"{e}/motor/voltage_d_V"])) > 10.0  # the d axis took its share at speed
         assert np.max(np.abs(w)) < 1.05 * rig.ema.motor_speed_max_rad_s
         assert np.max(np.abs(w)) > 0.95 * rig.ema.motor_speed_max_rad_s
         overshoot = (np.max(x) - step) / step
@@ -188,3 +193,25 @@ def test_the_rig_runs_the_ecu_computation_delay_when_switched_on():
         peaks[delay] = np.max(np.abs(run(sc).signals["ema1/motor/current_q_A"]))
     limit = MOTOR.current_max_A
     assert peaks[0] < 1.02 * limit < 1.05 * limit < peaks[1]
+
+
+def test_cogging_torque_is_a_ripple_at_n_periods_per_revolution():
+    """Cogging on (0.03 N·m, 24 periods a revolution) with the rod moving at constant speed: the shaft
+    torque the drivetrain passes on ripples at 24 x the rotor's revolution frequency; the link force
+    carries it, against none without cogging (the closed form: frequency N·ω/2π)."""
+    sets = ["duration_s=0.8", "sensors.noise=false", "sensors.quantization=false", "imperfections.ema1={}",
+            "hinge_moment={kind=\"constant\", value=0.0}",
+            "position={kind=\"piecewise_linear\", times_s=[0.0, 0.2, 0.8], values=[0.0, 0.0, 0.006]}",
+            "log_rate_Hz=10000.0"]
+    base = run(load_scenario("uncompensated", sets))
+    cog = run(load_scenario("uncompensated", sets + ["rig.ema.motor.cogging_torque_N_m=0.03"]))
+    t = cog.time_s
+    steady = t > 0.4
+    w = np.mean(cog.signals["ema1/motor/speed_rad_s"][steady])  # 50 rad/s at 10 mm/s
+    f = cog.signals["ema1/force_N"][steady] - base.signals["ema1/force_N"][steady]
+    spec = np.abs(np.fft.rfft((f - f.mean()) * np.hanning(len(f))))
+    freqs = np.fft.rfftfreq(len(f), 1e-4)
+    expect = 24 * w / (2 * np.pi)
+    band = (freqs > 100.0) & (freqs < 1000.0)  # above the loops' own response (a 60 Hz mode is excited too)
+    assert abs(freqs[band][np.argmax(spec[band])] - expect) < 2 * (freqs[1] - freqs[0])
+    assert np.ptp(f) > 5.0  # N of ripple at the rod (9.9 N here: the loops reject most of 150 N)
