@@ -37,7 +37,7 @@ from .cascade import ecu_tick, position_tick
 from .drivetrain import friction_torque_N_m, lead_error_m, link_force_N
 from .jit import inline_kernel
 from .load_control import applied_hinge_moment_N_m, load_tick
-from .motor import back_emf_speed, cogging_torque_N_m, pmsm_step
+from .motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from .records import Record
 from .sensors import (NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step,
                       load_cell_sample_N, lvdt_reading_m, measured_position_m)
@@ -181,7 +181,11 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
             ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
                      ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
         # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
-        torque = pmsm_step(ms, mot_p[i], cs.voltage_d_V, cs.voltage_q_V, back_emf_speed(w, pl.previous_speed_rad_s))
+        v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
+        if mot_p[i].dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
+            dv_d, dv_q = dead_time_error_dq_V(mot_p[i], ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
+            v_d, v_q = v_d + dv_d, v_q + dv_q
+        torque = pmsm_step(ms, mot_p[i], v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
         pl.torque_N_m = torque
         mp = mot_p[i]
         # the shaft gets the electromagnetic torque and the cogging torque at the step's start angle

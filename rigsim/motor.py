@@ -46,6 +46,11 @@ PMSM_PARAMETERS = Record("pmsm parameters", {
     "mean_factor": "mean of exp(-t/tau) over a step (exact mean current)",
     "sq_factor": "mean of exp(-2t/tau) over a step (exact mean of I_q^2)",
     "torque_per_amp_N_m_per_A": "3/2 k_t",
+    "saturation_knee_A": "|i| above which the iron saturates (k_t and L fall linearly)",
+    "saturation_span_A": "from the knee to the current limit",
+    "flux_drop_at_max": "fraction of ψ_PM (k_t, back-EMF) lost at the current limit",
+    "inductance_drop_at_max": "fraction of L lost at the current limit",
+    "dead_time_voltage_V": "ΔV = V_dc·t_dead·f_PWM: the inverter's dead-time voltage error per phase (0: none)",
     "cogging_torque_N_m": "amplitude of the cogging torque (0: none)",
     "cogging_periods": "cogging periods per mechanical revolution (lcm of slots and poles)",
     "cogging_phase_rad": "phase of the cogging pattern at rotor angle 0 (where this unit was assembled)",
@@ -61,13 +66,17 @@ PMSM_STATE = Record("pmsm state", {
 
 def pmsm_parameters(resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
                     step_s: float, pole_pairs: int = 4, d_axis: bool = False, cogging_torque_N_m: float = 0.0,
-                    cogging_periods: int = 24, cogging_phase_rad: float = 0.0) -> dict:
+                    cogging_periods: int = 24, cogging_phase_rad: float = 0.0, dead_time_voltage_V: float = 0.0,
+                    saturation_knee_A: float = 1e9, saturation_span_A: float = 1.0, flux_drop_at_max: float = 0.0,
+                    inductance_drop_at_max: float = 0.0) -> dict:
     """The fields of :data:`PMSM_PARAMETERS` for one motor and a physics step."""
     tau = inductance_q_H / resistance_ohm
     decay = math.exp(-step_s / tau)
     return dict(d_axis=int(d_axis), inductance_H=inductance_q_H, pole_pairs=float(pole_pairs),
                 cogging_torque_N_m=cogging_torque_N_m, cogging_periods=float(cogging_periods),
-                cogging_phase_rad=cogging_phase_rad,
+                cogging_phase_rad=cogging_phase_rad, dead_time_voltage_V=dead_time_voltage_V,
+                saturation_knee_A=saturation_knee_A, saturation_span_A=saturation_span_A,
+                flux_drop_at_max=flux_drop_at_max, inductance_drop_at_max=inductance_drop_at_max,
                 flux_Wb=torque_constant_V_s_per_rad / pole_pairs, step_s=step_s,
                 resistance_ohm=resistance_ohm, torque_constant_V_s_per_rad=torque_constant_V_s_per_rad, decay=decay,
                 mean_factor=tau / step_s * (1.0 - decay), sq_factor=tau / (2.0 * step_s) * (1.0 - decay ** 2),
@@ -90,8 +99,13 @@ def pmsm_step(st, p, voltage_d_V, voltage_q_V, speed_rad_s):
         # i(t) = i_ss + (i0 - i_ss) exp(-a t). Written out in real arithmetic: the compiled loop and its
         # plain-Python execution then round alike (complex division and exp differ between them)
         we = p.pole_pairs * speed_rad_s
-        ar, ai = p.resistance_ohm / p.inductance_H, we  # a
-        br, bi = voltage_d_V / p.inductance_H, (voltage_q_V - we * p.flux_Wb) / p.inductance_H  # b
+        # saturation: L and ψ_PM at the step's start current (linear drop beyond the knee; 1 below it)
+        over = (math.sqrt(st.current_d_A ** 2 + st.current_q_A ** 2) - p.saturation_knee_A) / p.saturation_span_A
+        over = over if over > 0.0 else 0.0
+        ind = p.inductance_H * (1.0 - p.inductance_drop_at_max * over)
+        flux_factor = 1.0 - p.flux_drop_at_max * over
+        ar, ai = p.resistance_ohm / ind, we  # a
+        br, bi = voltage_d_V / ind, (voltage_q_V - we * p.flux_Wb * flux_factor) / ind  # b
         a2 = ar * ar + ai * ai
         sr, si = (br * ar + bi * ai) / a2, (bi * ar - br * ai) / a2  # i_ss = b / a
         cr, ci = st.current_d_A - sr, st.current_q_A - si  # i0 - i_ss
@@ -107,14 +121,34 @@ def pmsm_step(st, p, voltage_d_V, voltage_q_V, speed_rad_s):
         mean = si + cmi
         st.mean_current_sq_A2 = sr * sr + si * si + 2.0 * (sr * cmr + si * cmi) + (cr * cr + ci * ci) * m2
         st.current_d_A, st.current_q_A = sr + cr * er - ci * ei, si + cr * ei + ci * er
+        st.mean_current_q_A = mean
+        mean *= flux_factor  # the torque: 3/2·P·ψ(|i|)·i_q
     else:
         steady = (voltage_q_V - p.torque_constant_V_s_per_rad * speed_rad_s) / p.resistance_ohm
         c = st.current_q_A - steady
         mean = steady + c * p.mean_factor
         st.mean_current_sq_A2 = steady * steady + 2.0 * steady * c * p.mean_factor + c * c * p.sq_factor
         st.current_q_A = steady + c * p.decay
-    st.mean_current_q_A = mean
+        st.mean_current_q_A = mean
     return p.torque_per_amp_N_m_per_A * mean
+
+
+@kernel
+def dead_time_error_dq_V(p, current_d_A, current_q_A, rotor_angle_rad):
+    """(Δv_d, Δv_q) [V]: the inverter's dead time as an averaged voltage error. Each phase loses
+    ΔV = V_dc·t_dead·f_PWM against its current, Δv_k = −ΔV·sign(i_k), the phase currents from i_dq at the
+    electrical angle θ_e = P·φ; back to d,q by the amplitude-invariant Park transform. A six-step
+    pattern with |Δv_dq| = 4/3·ΔV that flips where a phase current crosses zero."""
+    th = p.pole_pairs * rotor_angle_rad
+    ed, eq = 0.0, 0.0
+    for k in range(3):
+        ang = th - k * (2.0 * math.pi / 3.0)
+        ca, sa = math.cos(ang), math.sin(ang)
+        i_k = current_d_A * ca - current_q_A * sa  # Re(i_dq e^{j(θ - 2πk/3)})
+        s = 1.0 if i_k > 0.0 else (-1.0 if i_k < 0.0 else 0.0)
+        ed += -p.dead_time_voltage_V * s * ca
+        eq += -p.dead_time_voltage_V * s * -sa
+    return (2.0 / 3.0) * ed, (2.0 / 3.0) * eq
 
 
 @kernel

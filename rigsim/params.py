@@ -89,9 +89,25 @@ class Motor(_Frozen):
     bus_voltage_V: PositiveFloat
     viscous_friction_N_m_s_per_rad: NonNegativeFloat
     cogging_torque_N_m: NonNegativeFloat = Field(0.0, description="cogging torque amplitude (0: none)")
+    saturation_knee_A: PositiveFloat = Field(20.0, description="|i| above which k_t and L fall (with the d axis)")
+    torque_constant_drop_at_max: float = Field(0.0, ge=0.0, lt=0.5, description="k_t lost at current_max_A")
+    inductance_drop_at_max: float = Field(0.0, ge=0.0, lt=0.8, description="L lost at current_max_A")
+    dead_time_s: NonNegativeFloat = Field(0.0, le=1e-5, description="inverter dead time per switching edge (0: none)")
+    pwm_frequency_Hz: PositiveFloat = Field(10000.0, description="inverter switching frequency (the ECU rate)")
     cogging_periods_per_rev: PositiveInt = Field(24, description="lcm(slots, poles): 24 for 12 slots, 8 poles")
     d_axis: bool = Field(True, description="the d axis with its PI (I_d* = 0), the ω·L cross-coupling and the "
                                            "voltage circle |v_dq| (false: Eq. 2's q axis alone, |V_q| limited)")
+
+    @model_validator(mode="after")
+    def _saturation(self) -> "Motor":
+        if (self.torque_constant_drop_at_max or self.inductance_drop_at_max) and not self.d_axis:
+            raise ValueError("field 'torque_constant_drop_at_max' / 'inductance_drop_at_max': saturation is modelled "
+                             "with the d axis (d_axis = true)")
+        if self.saturation_knee_A >= self.current_max_A and (self.torque_constant_drop_at_max
+                                                             or self.inductance_drop_at_max):
+            raise ValueError(f"field 'saturation_knee_A': {self.saturation_knee_A:g} A is not below "
+                             f"current_max_A = {self.current_max_A:g} A")
+        return self
 
     @property
     def torque_constant_V_s_per_rad(self) -> float:

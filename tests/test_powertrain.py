@@ -215,3 +215,57 @@ def test_cogging_torque_is_a_ripple_at_n_periods_per_revolution():
     band = (freqs > 100.0) & (freqs < 1000.0)  # above the loops' own response (a 60 Hz mode is excited too)
     assert abs(freqs[band][np.argmax(spec[band])] - expect) < 2 * (freqs[1] - freqs[0])
     assert np.ptp(f) > 5.0  # N of ripple at the rod (9.9 N here: the loops reject most of 150 N)
+
+
+def test_dead_time_is_four_thirds_of_the_phase_error_against_the_current():
+    """Locked rotor at θ_e = 0 with a d current: phase a carries +i, b and c −i/2, so every phase loses ΔV
+    against its current and Park gives Δv_d = −4/3·ΔV (closed form of the averaged six-step error):
+    the steady current is (v_d − 4/3·ΔV)/R; the sign flips with the current."""
+    from rigsim.motor import PMSM_PARAMETERS, dead_time_error_dq_V, pmsm_parameters
+
+    dv = MOTOR.bus_voltage_V * 1e-6 * 1e4  # 1 µs at 10 kHz: 2.7 V
+    p = PMSM_PARAMETERS.pack(**pmsm_parameters(MOTOR.resistance_ohm, MOTOR.inductance_q_H,
+                                               MOTOR.torque_constant_V_s_per_rad, 1e-4, MOTOR.pole_pairs, True,
+                                               dead_time_voltage_V=dv))[0]
+    assert dead_time_error_dq_V(p, 5.0, 0.0, 0.0) == pytest.approx((-4.0 / 3.0 * dv, 0.0), abs=1e-12)
+    assert dead_time_error_dq_V(p, -5.0, 0.0, 0.0) == pytest.approx((4.0 / 3.0 * dv, 0.0), abs=1e-12)
+    # any current at any angle: the error vector has the six-step magnitude 4/3·ΔV and opposes the current
+    # within ±30 degrees (the centre of its sextant); at θ_e = 45° and a q current: (−0.345, −1.288)·ΔV
+    dd, dq = dead_time_error_dq_V(p, 0.0, 5.0, math.radians(45.0) / MOTOR.pole_pairs)
+    assert math.hypot(dd, dq) == pytest.approx(4.0 / 3.0 * dv, rel=1e-12)
+    assert (dd, dq) == pytest.approx((-0.3451 * dv, -1.2879 * dv), abs=1e-3 * dv)
+    # in the rig: an EMA holding a load (DC phase currents) with dead time needs 4/3·ΔV more of its PI;
+    # the loops absorb it (the position and force are the same to < 0.1 %)
+    sets = ["duration_s=0.3", "sensors.noise=false", "hinge_moment={kind=\"constant\", value=1200.0}",
+            "position={kind=\"constant\", value=0.0}"]
+    base = run(load_scenario("uncompensated", sets))
+    dt = run(load_scenario("uncompensated", sets + ["rig.ema.motor.dead_time_s=1e-6"]))
+    assert dt.signals["ema1/force_N"][-1] == pytest.approx(base.signals["ema1/force_N"][-1], rel=1e-3)
+    v_shift = np.hypot(dt.signals["ema1/motor/voltage_d_V"][-1] - base.signals["ema1/motor/voltage_d_V"][-1],
+                       dt.signals["ema1/motor/voltage_q_V"][-1] - base.signals["ema1/motor/voltage_q_V"][-1])
+    assert v_shift == pytest.approx(4.0 / 3.0 * dv, rel=0.05)
+
+
+def test_saturation_lowers_the_torque_per_amp_and_speeds_up_the_current_beyond_the_knee():
+    """Locked rotor, a voltage step to 12 V (30 A steady): beyond the 20 A knee k_t falls linearly to
+    −10 % at 30 A and L to −20 %. The steady torque is 1.5·k_t·0.9·30 A (closed form), and where the
+    current crosses 25 A its slope is (V − R·i)/L(i) with L 10 % down."""
+    R, L, kt = MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad
+    from rigsim.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters, pmsm_step
+
+    p = PMSM_PARAMETERS.pack(**pmsm_parameters(R, L, kt, 1e-5, MOTOR.pole_pairs, True, saturation_knee_A=20.0,
+                                               saturation_span_A=10.0, flux_drop_at_max=0.1,
+                                               inductance_drop_at_max=0.2))[0]
+    st = PMSM_STATE.zeros()[0]
+    V = 12.0
+    prev, slope25 = 0.0, None
+    for _ in range(40000):  # 0.4 s = 100 time constants
+        torque = pmsm_step(st, p, 0.0, V, 0.0)
+        if slope25 is None and st.current_q_A >= 25.0:
+            slope25 = (st.current_q_A - prev) / 1e-5
+        prev = st.current_q_A
+    assert st.current_q_A == pytest.approx(V / R, rel=1e-9)
+    assert torque == pytest.approx(1.5 * kt * 0.9 * V / R, rel=1e-6)
+    assert slope25 == pytest.approx((V - R * 25.0) / (L * 0.9), rel=1e-3)
+    with pytest.raises(Exception, match="d_axis"):
+        load_rig({"ema": {"motor": {"d_axis": False, "torque_constant_drop_at_max": 0.1}}})
