@@ -34,6 +34,13 @@ CONFIGS = {
     "full": ("learning_trajectory", ["stages=[]"]),
     # the physics set's cost: the same without the drivetrain's dry friction (friction loss + noslip)
     "plant_no_friction": ("uncompensated", ["rig.ema.drivetrain.friction=false"]),
+    # every switchable effect on: the ECU delay, dead time, saturation and cogging on top of the defaults
+    "plant_all_physics": ("uncompensated", ["rig.cascade.computation_delay_samples=1", "rig.ema.motor.dead_time_s=1e-6",
+                                            "rig.ema.motor.torque_constant_drop_at_max=0.1",
+                                            "rig.ema.motor.inductance_drop_at_max=0.2",
+                                            "rig.ema.motor.cogging_torque_N_m=0.03"]),
+    # the paper's motor model: q axis alone (no d axis, no voltage circle) and no dry friction
+    "plant_paper_motor": ("uncompensated", ["rig.ema.motor.d_axis=false", "rig.ema.drivetrain.friction=false"]),
     "full_no_friction": ("learning_trajectory", ["stages=[]", "rig.ema.drivetrain.friction=false"]),
     # the same PI, built in (compiled into the loop) and as a user's plain Python class (examples/python_pi.py)
     "pi_compiled": ("uncompensated", ["controllers.feedback.enabled=true"]),
