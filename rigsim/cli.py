@@ -330,6 +330,31 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
         typer.echo("  attachments: " + ", ".join(d["attachments"]))
 
 
+class ExportFormat(str, Enum):
+    mat = "mat"
+    h5 = "h5"
+    csv = "csv"
+    parquet = "parquet"
+
+
+@app.command("export")
+def export_cmd(
+    run: Annotated[Path, typer.Argument(help="a run folder (a staged run: one file per stage)")],
+    format_: Annotated[ExportFormat, typer.Option("--format", help="mat (MATLAB), h5 (HDF5), csv or parquet")] = ExportFormat.mat,
+    out: Annotated[Optional[Path], typer.Option("--out", help="the file (one run) or a folder for the files; "
+                                                              "default: run.<format> in each run folder")] = None,
+) -> None:
+    """A run's signals with their units and descriptions, its series, scenario, rig and metrics, as a
+    MATLAB .mat, HDF5, CSV or Parquet file."""
+    from .export import export
+
+    try:
+        for path in export(run, format_.value, out):
+            typer.echo(f"-> {path}")
+    except errors.RigsimError as exc:
+        _fail(exc)
+
+
 @app.command("design")
 def design_cmd(
     scenario: Annotated[Optional[str], typer.Argument(help="take rig and feedback weights from this scenario (default rig and weights if omitted)")] = None,

@@ -171,6 +171,13 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     # one name per signal, as everywhere (``ema1/rod/position_m``); every column at the log rate, so that
     # ``pandas.DataFrame(dict(np.load(...)))`` works; the controllers' series on their own time bases apart
     np.savez_compressed(tmp / "signals.npz", **result.signals)
+    # what every column is (unit, description, block, rate): the exports' attributes, tools reading the npz
+    from .sim import signal_catalogue
+
+    emas = sorted({k.split("/")[0] for k in result.signals if k.startswith("ema") and k.count("/") >= 1},
+                  key=lambda e: int(e[3:]) if e[3:].isdigit() else 0)
+    (tmp / "signals.json").write_text(json.dumps(
+        signal_catalogue(emas, result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
     if result.arrays:
         np.savez_compressed(tmp / "series.npz", **result.arrays)
     if result.grnn is not None:

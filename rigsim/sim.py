@@ -218,19 +218,7 @@ class Simulator:
 
     def signal_catalogue(self) -> list[dict]:
         """Every signal this run logs: name, unit, description, rate, the block that writes it."""
-        from .signals import EMA_SIGNALS, RIG_SIGNALS
-
-        rate = self.scenario.log_rate_Hz
-
-        def row(prefix, s):
-            return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=rate)
-
-        rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in self.ema_names for s in EMA_SIGNALS]
-                + [row(f"{c.name}/", s) for c in self.controllers for s in c.signals]
-                + [row("", s) for s in TRUTH_SIGNALS])
-        rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
-                 for c in self.controllers for s in c.series]
-        return rows
+        return signal_catalogue(self.ema_names, self.controllers, self.scenario.log_rate_Hz)
 
     # ------------------------------------------------------------------ building the loop
     def _references(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -666,6 +654,22 @@ class Simulator:
             metrics.update(extra)
             result.analysis[ctl.name] = data
         return result
+
+
+def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:
+    """The signals of a run with these EMAs and controllers: name, unit, description, rate, block (the
+    run folder's ``signals.json``, ``rigsim signals``, the exports' units)."""
+    from .signals import EMA_SIGNALS, RIG_SIGNALS
+
+    def row(prefix, s):
+        return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=log_rate_Hz)
+
+    rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in ema_names for s in EMA_SIGNALS]
+            + [row(f"{c.name}/", s) for c in controllers for s in c.signals]
+            + [row("", s) for s in TRUTH_SIGNALS])
+    rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
+             for c in controllers for s in c.series]
+    return rows
 
 
 def loop_cached(scenario: Scenario) -> bool:
