@@ -87,7 +87,7 @@ EMA_PLANT = Record("EMA values of the current tick and step", {
 })
 # divergence codes -> the state named in the error (with the EMA)
 DIVERGED_STATES = {1: "rod/position_m", 2: "housing/position_m", 3: "motor/current_q_A", 4: "force_N",
-                   5: "surface/deflection_rad or motor/speed_rad_s (not finite)"}
+                   5: "surface/deflection_rad (not finite)", 6: "motor/speed_rad_s (not finite)"}
 
 
 @lru_cache(maxsize=1)
@@ -272,11 +272,18 @@ def check_divergence(views, rig, emas):
             if not abs(v) < bound:
                 st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = code, i, v, bound
                 return
+    # the states without a bound: one sum is the cheap test, then the culprit is named
     total = qpos[rig_p.hinge_qpos]
     for i in range(n):
         total += qvel[ids[i].motor_dof]
     if not np.isfinite(total):
-        st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 5, -1, total, np.nan
+        if not np.isfinite(qpos[rig_p.hinge_qpos]):
+            st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 5, -1, qpos[rig_p.hinge_qpos], np.nan
+            return
+        for i in range(n):
+            if not np.isfinite(qvel[ids[i].motor_dof]):
+                st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 6, i, qvel[ids[i].motor_dof], np.nan
+                return
 
 
 @inline_kernel

@@ -220,6 +220,10 @@ class Scenario(_Strict):
         if extra:
             raise ValueError(f"field 'imperfections.{extra[0]}': the rig has {rig.ema_count} EMAs (rig.ema_count)")
         for e in Imperfections.model_fields:
+            lc = self.imperfections.of(e).load_cell_offset_N
+            if abs(lc) >= rig.ema.stall_force_N:  # a reading beyond what the actuator can push
+                raise ValueError(f"field 'imperfections.{e}.load_cell_offset_N': {lc:g} N is beyond the EMA's stall "
+                                 f"force ({rig.ema.stall_force_N:.4g} N, rig.ema.motor and rig.ema.drivetrain)")
             off = self.imperfections.of(e).lvdt_offset_m
             if abs(off) >= rig.ema.stroke_limit_m:  # the loop would drive the rod into its end stop
                 raise ValueError(f"field 'imperfections.{e}.lvdt_offset_m': {off:g} m is beyond the stroke "

@@ -288,3 +288,11 @@ def test_an_lvdt_offset_beyond_the_stroke_is_refused():
                                             r"'imperfections.ema1.lvdt_offset_m': 1 m is beyond the stroke"):
         load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1.0"])
     assert load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1e-3"])  # 1 mm: a gross error, a run
+
+
+def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
+    """Any offset was accepted (1 MN ran and fed the PI a reading no actuator can make)."""
+    with pytest.raises(ScenarioError, match=r"^--set imperfections.ema2.load_cell_offset_N=1e6: field "
+                                            r"'imperfections.ema2.load_cell_offset_N': 1e\+06 N is beyond the EMA's stall"):
+        load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=1e6"])
+    assert load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=5000.0"])  # gross, but a run

@@ -157,3 +157,25 @@ def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
     assert len(t) == round(0.1 * log_rate_Hz)
     np.testing.assert_allclose(t, expect, rtol=0, atol=1e-12)
     assert r.metrics["duration_s"] == pytest.approx(0.1, abs=1e-12)
+
+
+def test_a_non_finite_state_is_named_with_its_ema():
+    """The states without a bound: a non-finite motor speed names the EMA and the speed (it said
+    'surface/deflection_rad or motor/speed_rad_s'), a non-finite deflection the surface."""
+    from rigsim import core
+
+    sim = Simulator(load_scenario("uncompensated", ["duration_s=0.01"]))
+    sim.reset()
+    loop = sim._loop
+    ema2 = sim.ids.emas["ema2"]
+    sim.data.qvel[ema2.motor_dof] = np.nan
+    core.check_divergence(loop.views, loop.rig, loop.emas)
+    st = loop.state
+    assert core.DIVERGED_STATES[int(st.diverged)] == "motor/speed_rad_s (not finite)" and int(st.diverged_ema) == 1
+    with pytest.raises(DivergenceError, match="ema2/motor/speed_rad_s"):
+        sim._check(loop)
+    st.diverged = 0
+    sim.data.qvel[ema2.motor_dof] = 0.0
+    sim.data.qpos[sim.ids.hinge_qpos] = np.inf
+    core.check_divergence(loop.views, loop.rig, loop.emas)
+    assert core.DIVERGED_STATES[int(loop.state.diverged)] == "surface/deflection_rad (not finite)"

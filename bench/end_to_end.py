@@ -1,0 +1,131 @@
+"""A run's whole wall time against its simulation time, with where the rest goes.
+
+For each case, in fresh processes (the compiled loop's cache warm, as after the first run of an
+install): the whole ``rigsim run`` from the shell (the user's wait), and the same run through the
+library with each phase timed — imports, loading the compiled kernels, building the simulator (model,
+controllers' design), the simulation with its MCAP log, the run folder's data files (signals.npz,
+signals.json, ...) and the figures. Prints the whole-process time, the simulation time and their ratio,
+then the breakdown. A 24-point sweep is timed whole (``rigsim sweep``) against the sum of its points'
+simulation times.
+
+Usage: python bench/end_to_end.py [--cases uncompensated,learning_trajectory,chirp,sweep] [--repeat N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CASES = {
+    "uncompensated": ["uncompensated"],
+    "learning_trajectory": ["learning_trajectory"],
+    "chirp": ["chirp"],
+}
+SWEEP = "backlash_delay"  # a shipped sweep of 24 points
+
+_PHASES = r"""
+import json, sys, time, tempfile
+from pathlib import Path
+t = {"start": time.perf_counter()}
+import rigsim
+from rigsim import runfolder
+from rigsim.mcaplog import open_run_log
+from rigsim.scenario import load_scenario
+from rigsim.sim import Simulator, load_kernels
+from rigsim.stages import run_stages
+t["imports"] = time.perf_counter()
+load_kernels()
+t["kernels"] = time.perf_counter()
+sc = load_scenario(sys.argv[1])
+out = Path(tempfile.mkdtemp())
+sim_s = build = data_s = figs_s = 0.0
+stages = [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]
+weights = None
+for i, s in enumerate(stages):
+    a = time.perf_counter()
+    sim = Simulator(s, initial_weights_m=weights if (sc.stages and sc.stages[i].weights == "previous") else None)
+    b = time.perf_counter()
+    sub = out / str(i); sub.mkdir()
+    r = sim.run(sinks=[open_run_log(sub / "log.mcap", sim)])
+    c = time.perf_counter()
+    runfolder.write(r, sub, figures=False)
+    d = time.perf_counter()
+    from rigsim import figures as fig
+    fig.write_all(r, sub)  # the rig's and the controllers' figures
+    e = time.perf_counter()
+    if "grnn/final_weights_m" in r.arrays:
+        weights = r.arrays["grnn/final_weights_m"].copy()
+    build += b - a; sim_s += c - b; data_s += d - c; figs_s += e - d
+    print(json.dumps({"stage": s.name, "simulated_s": r.metrics["duration_s"], "wall_s": r.metrics["wall_time_s"]}),
+          file=sys.stderr)
+t["end"] = time.perf_counter()
+print(json.dumps({"imports": t["imports"] - t["start"], "kernels": t["kernels"] - t["imports"], "build": build,
+                  "simulation (with its log)": sim_s, "data files": data_s, "figures": figs_s,
+                  "simulated_s": sum(s.duration_s for s in stages)}))
+"""
+
+
+def _timed(cmd: list[str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    return time.perf_counter() - t0
+
+
+def measure(case: str, repeat: int) -> None:
+    scenario = CASES[case][0]
+    with tempfile.TemporaryDirectory() as tmp:
+        whole, whole_nofig, phases = [], [], []
+        for k in range(repeat):
+            whole.append(_timed(["rigsim", "run", scenario, "--out", f"{tmp}/a{k}"], Path(tmp)))
+            whole_nofig.append(_timed(["rigsim", "run", scenario, "--no-figures", "--out", f"{tmp}/b{k}"], Path(tmp)))
+            p = subprocess.run([sys.executable, "-c", _PHASES, scenario], capture_output=True, text=True)
+            if p.returncode != 0:
+                raise SystemExit(p.stderr[-2000:])
+            phases.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        ph = min(phases, key=lambda d: d["simulation (with its log)"])
+        sim = ph["simulation (with its log)"]
+        print(f"[{case}] {ph['simulated_s']:g} s simulated, fastest of {repeat}")
+        print(f"  whole process, rigsim run:            {min(whole):7.2f} s   ({min(whole) / sim:5.2f} x the simulation)")
+        print(f"  whole process, --no-figures:          {min(whole_nofig):7.2f} s   "
+              f"({min(whole_nofig) / sim:5.2f} x; fixed cost beyond it {min(whole_nofig) - sim:.2f} s)")
+        for name in ("imports", "kernels", "build", "simulation (with its log)", "data files", "figures"):
+            print(f"    {name:28s} {ph[name]:7.2f} s")
+
+
+def measure_sweep(repeat: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        walls = []
+        for k in range(repeat):
+            walls.append(_timed(["rigsim", "sweep", SWEEP, "--out", f"{tmp}/s{k}"], Path(tmp)))
+        import csv
+
+        rows = list(csv.DictReader(open(Path(tmp) / f"s{repeat - 1}" / "results.csv")))
+        sim = sum(float(r["wall_time_s"]) for r in rows if r.get("wall_time_s"))
+        print(f"[sweep {SWEEP}] {len(rows)} points, fastest of {repeat}")
+        print(f"  whole process, rigsim sweep:          {min(walls):7.2f} s")
+        print(f"  sum of the points' simulation time:   {sim:7.2f} s   (on all workers; the machine's cores share it)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", default="uncompensated,learning_trajectory,chirp,sweep")
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args()
+    subprocess.run(["rigsim", "run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out",
+                    tempfile.mkdtemp() + "/warm"], capture_output=True)  # the compiled loops cached
+    for case in args.cases.split(","):
+        if case == "sweep":
+            measure_sweep(args.repeat)
+        else:
+            measure(case, args.repeat)
+
+
+if __name__ == "__main__":
+    main()
