@@ -34,6 +34,7 @@ import numpy as np
 from scipy.optimize import brentq, least_squares
 
 from .drivetrain import lead_error_m
+from .motor import current_for_torque_A
 from .errors import ScenarioError
 
 
@@ -209,7 +210,7 @@ def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment
                              else m.lvdt_position_m)
         m.load_cell_force_N = s.load_cell_gain * eq.link_force_N[i] + s.load_cell_offset_N
         m.motor_speed_rad_s = 0.0
-        m.motor_current_q_A = eq.motor_torque_N_m[i] / emas.pmsm[i].torque_per_amp_N_m_per_A
+        m.motor_current_q_A = current_for_torque_A(emas.pmsm[i], eq.motor_torque_N_m[i])
 
 
 def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
@@ -219,7 +220,7 @@ def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
     ids = emas.ids
     for i in range(ids.shape[0]):
         mot, cp, cs = emas.pmsm[i], emas.cascade[i], emas.cascade_state[i]
-        current = eq.motor_torque_N_m[i] / mot.torque_per_amp_N_m_per_A
+        current = current_for_torque_A(mot, eq.motor_torque_N_m[i])  # saturated k_t where it applies
         voltage = mot.resistance_ohm * current
         ms = emas.pmsm_state[i]
         ms.current_q_A = ms.mean_current_q_A = current

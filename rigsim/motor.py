@@ -133,6 +133,18 @@ def pmsm_step(st, p, voltage_d_V, voltage_q_V, speed_rad_s):
     return p.torque_per_amp_N_m_per_A * mean
 
 
+def current_for_torque_A(p, torque_N_m: float) -> float:
+    """The q current that makes ``torque_N_m`` at rest (I_d = 0), with the saturated k_t where it applies:
+    a fixed point of I = T / (3/2·k_t·(1 − drop·over(I))), a contraction for drops below 0.5."""
+    i = torque_N_m / p.torque_per_amp_N_m_per_A
+    if not p.d_axis or p.flux_drop_at_max == 0.0:
+        return i
+    for _ in range(60):
+        over = max((abs(i) - p.saturation_knee_A) / p.saturation_span_A, 0.0)
+        i = torque_N_m / (p.torque_per_amp_N_m_per_A * (1.0 - p.flux_drop_at_max * over))
+    return i
+
+
 @kernel
 def dead_time_error_dq_V(p, current_d_A, current_q_A, rotor_angle_rad):
     """(Δv_d, Δv_q) [V]: the inverter's dead time as an averaged voltage error. Each phase loses

@@ -59,6 +59,8 @@ class EmaImperfections(_Strict):
     structure_stiffness_scale: PositiveFloat = 1.0
     gearbox_stiffness_scale: PositiveFloat = 1.0
     control_gain_scale: PositiveFloat = 1.0
+    saturation_scale: NonNegativeFloat = Field(1.0, le=3.0, description=(
+        "scales this motor's saturation (its k_t and L drops at the current limit)"))
     cogging_scale: NonNegativeFloat = Field(1.0, le=5.0, description="scales this motor's cogging torque amplitude")
     cogging_phase_rad: float = Field(0.0, ge=-7.0, le=7.0, description=(
         "phase of this motor's cogging pattern (how its rotor sits against the screw after assembly)"))

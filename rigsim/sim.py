@@ -277,8 +277,9 @@ class Simulator:
                                             dead_time_voltage_V=mot.bus_voltage_V * mot.dead_time_s * mot.pwm_frequency_Hz,
                                             saturation_knee_A=mot.saturation_knee_A,
                                             saturation_span_A=max(mot.current_max_A - mot.saturation_knee_A, 1e-9),
-                                            flux_drop_at_max=mot.torque_constant_drop_at_max,
-                                            inductance_drop_at_max=mot.inductance_drop_at_max))
+                                            flux_drop_at_max=min(mot.torque_constant_drop_at_max * imp.saturation_scale, 0.9),
+                                            inductance_drop_at_max=min(mot.inductance_drop_at_max * imp.saturation_scale,
+                                                                       0.9)))
             casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
                                                 rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V,
                                                 rig.cascade.computation_delay_samples, d_axis=mot.d_axis))

@@ -117,3 +117,14 @@ def test_a_trained_network_without_feedback_starts_with_its_correction_in_the_eq
     dx = x(r) - x(ref)
     assert abs(dx[0]) > 15e-6  # the correction is in the start state (−20 µm between the rods)
     assert np.ptp(dx) < 0.5e-6  # and nothing moves when the first ticks apply it
+
+
+def test_a_saturated_motor_starts_with_the_current_its_torque_needs():
+    """Saturation on (10 % k_t lost at 30 A): the start current makes the equilibrium torque with the
+    saturated k_t, so that nothing moves at a hold without friction either."""
+    r = run(load_scenario("uncompensated", list(HOLD) + [
+        "hinge_moment={kind=\"constant\", value=8400.0}", "rig.ema.motor.torque_constant_drop_at_max=0.1",
+        "rig.ema.drivetrain.friction=false", "imperfections.ema1.lvdt_offset_m=0"]))
+    i = r.signals["ema1/motor/current_q_A"]
+    assert abs(i[0]) > 21.0  # beyond the knee
+    assert np.ptp(i) < 0.01 * abs(i[0])  # held: the equilibrium's current was the right one

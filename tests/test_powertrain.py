@@ -269,3 +269,18 @@ def test_saturation_lowers_the_torque_per_amp_and_speeds_up_the_current_beyond_t
     assert slope25 == pytest.approx((V - R * 25.0) / (L * 0.9), rel=1e-3)
     with pytest.raises(Exception, match="d_axis"):
         load_rig({"ema": {"motor": {"d_axis": False, "torque_constant_drop_at_max": 0.1}}})
+
+
+def test_a_saturation_spread_between_the_emas_is_a_torque_mismatch_at_high_current():
+    """saturation_scale 1.5 / 0.5 on a 10 % k_t drop: holding 35 kN per EMA (about 26 A, beyond the 20 A knee)
+    EMA 1 needs more current than EMA 2 for the same force; without saturation they need the same."""
+    sets = ["duration_s=0.3", "sensors.noise=false", "imperfections.ema1={saturation_scale=1.5}",
+            "imperfections.ema2={saturation_scale=0.5}", "hinge_moment={kind=\"constant\", value=8400.0}",
+            "position={kind=\"constant\", value=0.0}", "rig.ema.motor.torque_constant_drop_at_max=0.1",
+            # without dry friction: at a hold the stiction band (±0.9 N·m here) absorbs the 0.3 N·m deficit and
+            # the currents stay where the (unsaturated) equilibrium put them, a physical result but not this test
+            "rig.ema.drivetrain.friction=false"]
+    r = run(load_scenario("uncompensated", sets))
+    i1, i2 = (abs(r.signals[f"{e}/motor/current_q_A"][-1]) for e in ("ema1", "ema2"))
+    assert i1 > 20.0 and i2 > 20.0
+    assert i1 > i2 * 1.02  # the more saturated motor draws more current for its share of the load
