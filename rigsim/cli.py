@@ -127,8 +127,9 @@ def run_cmd(
                 tmp = None
                 console.print(f"[red]diverged[/]: run folder {out} kept up to the divergence, status 'diverged' in "
                               "metrics.json and log.mcap")
-            except OSError:
-                pass
+            except OSError as write_error:  # say why nothing is kept, then the divergence itself
+                console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                              f"({write_error.strerror or write_error}); nothing kept")
         if tmp is not None:
             runfolder.discard(tmp)
         _fail(exc)
@@ -150,11 +151,12 @@ def run_cmd(
     typer.echo(f"-> {out}")
 
 
-def _duration_notice(sim) -> None:
-    """Say before a long run how long it will take (3-5 µs a physics step on a 2-core machine, Performance)."""
-    lo, hi = sim.n_steps * 3e-6 / 60, sim.n_steps * 5e-6 / 60
+def _duration_notice(sim, what: str = "") -> None:
+    """Say before a long run (or stage) how long it will take (4-7 µs a physics step on a 2-core machine with
+    the drivetrain friction on, README Performance)."""
+    lo, hi = sim.n_steps * 4e-6 / 60, sim.n_steps * 7e-6 / 60
     if lo > 10:
-        _notice(f"{sim.n_steps:.3g} physics steps of {sim.dt:g} s: about {lo:.0f}-{hi:.0f} min of wall time "
+        _notice(f"{what}{sim.n_steps:.3g} physics steps of {sim.dt:g} s: about {lo:.0f}-{hi:.0f} min of wall time "
                 f"(Ctrl-C stops it and keeps what ran)")
 
 
@@ -204,6 +206,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
     tmp = runfolder.prepare(out, force, notify=_notice)
 
     def sinks_for(i, name, sim):
+        _duration_notice(sim, f"stage {name}: ")
         (tmp / name).mkdir(exist_ok=True)
         save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
         return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}")

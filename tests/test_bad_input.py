@@ -246,7 +246,10 @@ def test_a_long_run_says_how_long_it_will_take(monkeypatch):
     assert said == []
     sim = Simulator(load_scenario("uncompensated", ["duration_s=300", "rig.rates.physics_step_s=1e-6"]))
     cli._duration_notice(sim)
-    assert len(said) == 1 and "3e+08 physics steps" in said[0] and "15-25 min" in said[0], said
+    assert len(said) == 1 and "3e+08 physics steps" in said[0] and "20-35 min" in said[0], said
+    # a staged run says it per stage (the CLI's sinks_for): the same notice, named
+    cli._duration_notice(sim, "stage learn: ")
+    assert said[-1].startswith("stage learn: 3e+08 physics steps")
 
 
 def _with_full_disk(*names: str) -> dict:
@@ -296,3 +299,21 @@ def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
                                             r"'imperfections.ema2.load_cell_offset_N': 1e\+06 N is beyond the EMA's stall"):
         load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=1e6"])
     assert load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=5000.0"])  # gross, but a run
+
+
+def test_a_diverged_run_whose_folder_cannot_be_written_says_why(tmp_path):
+    """The diverged folder's write failure was swallowed (`except OSError: pass`): now said, exit 3 for
+    the divergence, nothing left behind."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--no-figures",
+                          "--set", "rig.rates.physics_step_s=5e-4", "--set", "rig.rates.ecu_rate_Hz=2000.0",
+                          "--set", "duration_s=0.5", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                         cwd=REPO, env=_with_full_disk("signals.npz"), timeout=120)
+    msg = " ".join(res.stderr.split())
+    assert res.returncode == 3, res.stderr
+    assert "could not be written" in msg and "nothing kept" in msg and "diverged at t =" in msg
+    assert not list(tmp_path.iterdir())
