@@ -1,4 +1,5 @@
-"""PNG figures of a run (matplotlib, headless Agg backend). Labels are the signal names."""
+"""PNG figures of a run (matplotlib, headless Agg backend): titles '<scenario>: <what is shown>', legends in
+words whose units are the axes', one colour and line style per EMA in every figure (``EMA_COLOURS``)."""
 
 from __future__ import annotations
 
@@ -44,97 +45,154 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+# one style for every figure: an EMA keeps its colour and line style in all of them, references are black
+# dashed, the measured (sensor) view is thin and pale behind the true one
+EMA_COLOURS = ("C0", "C1", "C2", "C3")
+EMA_STYLES = ("-", (0, (5, 2)), "-.", ":")  # EMA 2 dashed: it would hide EMA 1 where they agree
+REFERENCE = dict(color="k", ls="--", lw=1.0)
+MEASURED = dict(lw=0.6, alpha=0.55, color="0.45")
+LEGEND = dict(loc="best", fontsize=8, framealpha=0.85)
+TITLE_SIZE = 10
+
+
+def _ema_kw(k: int) -> dict:
+    return dict(color=EMA_COLOURS[k % 4], ls=EMA_STYLES[k % 4], lw=1.1)
+
+
+def _ema_label(e: str) -> str:
+    return f"EMA {e[3:]}"
+
+
+def _title(fig_or_ax, result: RunResult, what: str) -> None:
+    """'<scenario>: <what the figure shows>' (the same form on every figure)."""
+    fig_or_ax.set_title(f"{result.scenario.name}: {what}", fontsize=TITLE_SIZE)
+
+
+def _robust_max(*ys) -> float:
+    """The scale of the signals: the 99.9th percentile of |y| (a start transient or one spike does not set it)."""
+    v = np.concatenate([np.abs(np.asarray(y, float)) for y in ys if len(y)])
+    return float(np.percentile(v, 99.9)) if v.size else 1.0
+
+
 def force_fight(result: RunResult, path: Path) -> Path:
+    """Actuator forces, and the force fight — true and as the load cells see it — scaled to itself, with
+    the static prediction of the injected mismatch (Eq. 10) beside it where that is much larger (a
+    compensated run: ±4 kN of prediction would flatten a ±50 N result)."""
     s, t = result.signals, result.time_s
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    for e in result.builds:
-        _plot(a1, t, s[f"{e}/force_N"] / 1e3, label=f"{e}/force_N")
-    a1.set_ylabel("actuator force [kN] (compression +)")
-    a1.legend(loc="best")
-    a1.grid(True, alpha=0.3)
-    _plot(a2, t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N (load cells)")
-    _plot(a2, t, s["force_fight/true_N"], label="force_fight/true_N")
-    _plot(a2, t, s["truth/static_force_fight_N"], "k--", label="truth/static_force_fight_N (Eq. 10 x true mismatch)")
-    a2.set_ylabel("ΔF = F1 - F2 [N]" if len(result.builds) == 2 else "ΔF = F1 - mean of the others [N]")
-    a2.set_xlabel("time [s]")
-    a2.legend(loc="best")
-    a2.grid(True, alpha=0.3)
+    true, meas, static = s["force_fight/true_N"], s["force_fight/measured_N"], s["truth/static_force_fight_N"]
+    scale = _robust_max(true, meas)
+    separate = _robust_max(static) > 3.0 * scale
+    fig, axes = plt.subplots(3 if separate else 2, 1, figsize=(9, 8 if separate else 6), sharex=True)
+    a1, a2 = axes[0], axes[1]
+    for k, e in enumerate(result.builds):
+        _plot(a1, t, s[f"{e}/force_N"] / 1e3, label=_ema_label(e), **_ema_kw(k))
+    a1.set_ylabel("actuator force [kN]\n(compression +)")
+    a1.legend(**LEGEND)
+    two = len(result.builds) == 2
+    _plot(a2, t, meas, label="measured (load cells, through the bus)", **MEASURED)
+    _plot(a2, t, true, color="C3", lw=1.0, label="true (in the load paths)")
+    if separate:
+        a2.set_ylim(-1.25 * scale, 1.25 * scale)
+        a3 = axes[2]
+        _plot(a3, t, static / 1e3, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
+        _plot(a3, t, true / 1e3, color="C3", lw=1.0, label="true")
+        a3.set_ylabel("force fight [kN]")
+        a3.legend(**LEGEND)
+    else:
+        _plot(a2, t, static, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
+    a2.set_ylabel(("force fight F1 − F2 [N]" if two else "force fight F1 − mean of the others [N]"))
+    a2.legend(**LEGEND)
+    axes[-1].set_xlabel("time [s]")
+    for a in axes:
+        a.grid(True, alpha=0.3)
     m = result.metrics
-    a1.set_title(f"{result.scenario.name}: force fight RMS {m['force_fight_rms_N']:.1f} N, "
-                 f"peak {m['force_fight_max_abs_N']:.1f} N")
+    _title(a1, result, f"actuator forces and force fight (RMS {m['force_fight_rms_N']:.1f} N, "
+                       f"peak {m['force_fight_max_abs_N']:.1f} N)")
     return _save(fig, path)
 
 
 def positions(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    _plot(a1, t, s["ema1/position_ref_m"] * 1e3, "k--", label="ema1/position_ref_m")
-    for e in result.builds:
-        _plot(a1, t, s[f"{e}/rod/position_m"] * 1e3, label=f"{e}/rod/position_m")
+    _plot(a1, t, s["ema1/position_ref_m"] * 1e3, **REFERENCE, label="reference (EMA 1, with its corrections)")
+    for k, e in enumerate(result.builds):
+        _plot(a1, t, s[f"{e}/rod/position_m"] * 1e3, label=f"{_ema_label(e)} rod", **_ema_kw(k))
     a1.set_ylabel("rod position [mm]")
-    a1.legend(loc="best")
+    a1.legend(**LEGEND)
     # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
     # where they differ, the force fight is dynamic (tracking-lag differences from parameter mismatch)
-    k = result.rig.series_stiffness_N_per_m
-    _plot(a2, t, s["force_fight/true_N"] / k * 1e6, label="force_fight/true_N / (k_s k_h/(k_s+k_h))")
-    _plot(a2, t, s["truth/mismatch_m"] * 1e6, "k--", label="truth/mismatch_m (static, injected)")
+    k_s = result.rig.series_stiffness_N_per_m
+    _plot(a2, t, s["force_fight/true_N"] / k_s * 1e6, color="C3", lw=1.0,
+          label="force fight / series stiffness (Eq. 10)")
+    _plot(a2, t, s["truth/mismatch_m"] * 1e6, **REFERENCE, label="injected static mismatch (truth)")
     a2.set_ylabel("output mismatch [µm]")
-    a2.legend(loc="best")
-    _plot(a3, t, np.degrees(s["surface/deflection_rad"]), label="surface/deflection_rad")
+    a2.legend(**LEGEND)
+    _plot(a3, t, np.degrees(s["surface/deflection_rad"]), color="0.2", lw=1.0, label="aileron deflection")
     a3.set_ylabel("deflection [deg]")
     a3.set_xlabel("time [s]")
     for a in (a1, a2, a3):
         a.grid(True, alpha=0.3)
+    _title(a1, result, "rod positions, the mismatch they make and the surface")
     return _save(fig, path)
 
 
 def hinge_moment(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, ax = plt.subplots(figsize=(9, 4))
-    _plot(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, "k--", label="surface/hinge_moment_ref_N_m")
-    _plot(ax, t, s["surface/hinge_moment_N_m"] / 1e3, label="surface/hinge_moment_N_m (load actuators)")
+    _plot(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, **REFERENCE, label="demanded")
+    _plot(ax, t, s["surface/hinge_moment_N_m"] / 1e3, color="C4", lw=1.1, label="applied by the load cylinders")
     ax.set_ylabel("hinge moment [kN·m]")
     ax.set_xlabel("time [s]")
-    ax.legend(loc="best")
+    ax.legend(**LEGEND)
     ax.grid(True, alpha=0.3)
+    _title(ax, result, "hinge moment of the hydraulic load actuators")
     return _save(fig, path)
 
 
 def motors(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    for e in result.builds:
-        _plot(a1, t, s[f"{e}/motor/current_q_A"], label=f"{e}/motor/current_q_A")
-        _plot(a2, t, s[f"{e}/motor/speed_rad_s"], label=f"{e}/motor/speed_rad_s")
-        _plot(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{e}/motor/voltage_q_V")
-    a1.set_ylabel("I_q [A]")
-    a2.set_ylabel("speed [rad/s]")
-    a3.set_ylabel("V_q [V]")
+    for k, e in enumerate(result.builds):
+        kw = _ema_kw(k)
+        _plot(a1, t, s[f"{e}/motor/current_q_A"], label=f"{_ema_label(e)} I_q", **kw)
+        if np.any(s.get(f"{e}/motor/current_d_A", np.zeros(1))):
+            _plot(a1, t, s[f"{e}/motor/current_d_A"], label=f"{_ema_label(e)} I_d", **{**kw, "lw": 0.6, "alpha": 0.6})
+        _plot(a2, t, s[f"{e}/motor/speed_rad_s"], label=_ema_label(e), **kw)
+        _plot(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{_ema_label(e)} V_q", **kw)
+    a1.set_ylabel("current [A]")
+    a2.set_ylabel("motor speed [rad/s]")
+    a3.set_ylabel("voltage [V]")
+    a3.axhline(result.rig.ema.motor.voltage_max_V, color="0.6", lw=0.8)
+    a3.axhline(-result.rig.ema.motor.voltage_max_V, color="0.6", lw=0.8, label="inverter limit")
     a3.set_xlabel("time [s]")
     for a in (a1, a2, a3):
-        a.legend(loc="best")
+        a.legend(**LEGEND)
         a.grid(True, alpha=0.3)
+    _title(a1, result, "motor currents, speeds and voltages")
     return _save(fig, path)
 
 
 def feedback(result: RunResult, path: Path) -> Path:
-    """What the feedback found against what was injected: Δx* against the true mismatch (and its sensor floor)."""
+    """What the feedback found against what was injected: Δx* against the true mismatch."""
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    _plot(a1, t, s["feedback/correction_m"] * 1e6, label="feedback/correction_m (Δx* applied)")
-    _plot(a1, t, -s["truth/mismatch_m"] * 1e6, "k--", label="-truth/mismatch_m (what nulls the true ΔF)")
+    _plot(a1, t, s["feedback/correction_m"] * 1e6, color="C2", lw=1.0, label="correction Δx* applied by the PI")
+    _plot(a1, t, -s["truth/mismatch_m"] * 1e6, **REFERENCE, label="− injected static mismatch (nulls the static ΔF)")
     a1.set_ylabel("position [µm]")
-    a1.legend(loc="best")
-    _plot(a2, t, s["force_fight/reference_N"], "k--", label="force_fight/reference_N (ΔF*)")
-    _plot(a2, t, s["force_fight/measured_N"], lw=0.6, alpha=0.7, label="force_fight/measured_N")
-    _plot(a2, t, s["force_fight/true_N"], label="force_fight/true_N")
-    a2.set_ylabel("ΔF [N]")
+    a1.legend(**LEGEND)
+    _plot(a2, t, s["force_fight/reference_N"], **REFERENCE, label="demanded ΔF*")
+    _plot(a2, t, s["force_fight/measured_N"], label="measured (load cells)", **MEASURED)
+    _plot(a2, t, s["force_fight/true_N"], color="C3", lw=1.0, label="true")
+    a2.set_ylim(-1.25 * _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"]),
+                1.25 * _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"]))
+    a2.set_ylabel("force fight [N]")
     a2.set_xlabel("time [s]")
-    a2.legend(loc="best")
+    a2.legend(**LEGEND)
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
-    a1.set_title("force-fight feedback: the correction differs from the true mismatch by what the "
-                 "load-cell errors make it see", fontsize=9)
+    # no cause in the title: the correction departs from the static mismatch for dynamic mismatch
+    # (imperfections), the chirp's ΔF*, and load-cell errors alike
+    _title(a1, result, "the PI's correction against the injected static mismatch, and the force fight")
     return _save(fig, path)
 
 
