@@ -178,17 +178,45 @@ def time_to_identify_s(progress: dict) -> float:
 # ---------------------------------------------------------------- figures
 
 def weights_figure(result, path):
-    """Fig. 12: the trajectories of all weights."""
+    """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle could not be
+    told apart), and the final weights on the network's input grid (force × stroke; with a third input,
+    its middle slice, which is said)."""
     import matplotlib.pyplot as plt
 
     W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
-    fig, ax = plt.subplots(figsize=(9, 5))
-    ax.plot(wt, W * 1e6, lw=0.8)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("weights Θ_i [µm]")
-    ax.set_title(f"GRNN weights, {W.shape[1]} neurons (change over the last 10 %: "
-                 f"{result.metrics.get('weights_change_last10pct_relative', math.nan) * 100:.1f} % of the largest)")
-    ax.grid(True, alpha=0.3)
+    net = result.grnn
+    n = net.n_centres
+    lim = max(float(np.max(np.abs(W))) * 1e6, 1e-3)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [1.6, 1.0]})
+    im = a1.imshow(W.T * 1e6, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
+                   extent=(wt[0], wt[-1] if len(wt) > 1 else wt[0] + 1.0, -0.5, W.shape[1] - 0.5),
+                   interpolation="nearest")
+    a1.set_xlabel("time [s]")
+    a1.set_ylabel("neuron (row-major over the input grid)")
+    a1.set_title(f"{result.scenario.name}: the {W.shape[1]} GRNN weights over time\n(change over the last 10 %: "
+                 f"{result.metrics.get('weights_change_last10pct_relative', math.nan) * 100:.1f} % of the largest)",
+                 fontsize=10)
+    fig.colorbar(im, ax=a1, label="weight Θ_i [µm]")
+    final = W[-1].reshape((n,) * len(net.inputs))
+    names = [i.name for i in net.inputs]
+    slice_note = ""
+    if final.ndim > 2:  # the middle of each further input
+        idx = tuple([slice(None), slice(None)] + [n // 2] * (final.ndim - 2))
+        centre = [net.centres_physical()[k][n // 2] for k in range(2, final.ndim)]
+        slice_note = ", " + ", ".join(f"{names[k]} = {c:.3g}" for k, c in zip(range(2, final.ndim), centre))
+        final = final[idx]
+    c0, c1 = net.centres_physical()[0], net.centres_physical()[1]
+    scale = (1e-3, "kN") if names[0] == "force" else (1.0, "")
+    im2 = a2.imshow(final.T * 1e6, origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto")
+    a2.set_xticks(range(n), [f"{v * scale[0]:.1f}" for v in c0], fontsize=8)
+    a2.set_yticks(range(n), [f"{v * 1e3:.0f}" if names[1] == "stroke" else f"{v:.3g}" for v in c1], fontsize=8)
+    a2.set_xlabel(f"{names[0]} centre [{scale[1]}]" if scale[1] else f"{names[0]} centre")
+    a2.set_ylabel(f"{names[1]} centre [mm]" if names[1] == "stroke" else f"{names[1]} centre")
+    for i in range(n):
+        for j in range(n):
+            a2.text(i, j, f"{final[i, j] * 1e6 + 0.0:.0f}".replace("-0", "0") if abs(final[i, j]) < 0.5e-6
+                    else f"{final[i, j] * 1e6:.0f}", ha="center", va="center", fontsize=6)
+    a2.set_title(f"final weights on the input grid [µm]{slice_note}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
