@@ -170,7 +170,9 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     (tmp / "model.xml").write_text(result.mjcf_xml)
     # one name per signal, as everywhere (``ema1/rod/position_m``); every column at the log rate, so that
     # ``pandas.DataFrame(dict(np.load(...)))`` works; the controllers' series on their own time bases apart
-    np.savez_compressed(tmp / "signals.npz", **result.signals)
+    # uncompressed: float signals with noise compress by 13 % (30.1 against 34.6 MB for the learning stage)
+    # at 1.06 s of zlib against 0.02 s (bench/end_to_end.py: "data files")
+    np.savez(tmp / "signals.npz", **result.signals)
     # what every column is (unit, description, block, rate): the exports' attributes, tools reading the npz
     from .sim import signal_catalogue
 
@@ -179,7 +181,7 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     (tmp / "signals.json").write_text(json.dumps(
         signal_catalogue(emas, result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
     if result.arrays:
-        np.savez_compressed(tmp / "series.npz", **result.arrays)
+        np.savez(tmp / "series.npz", **result.arrays)
     if result.grnn is not None:
         result.grnn.save(tmp / "grnn_weights.json")
     if figures:
