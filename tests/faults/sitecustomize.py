@@ -7,12 +7,19 @@ _names = set(filter(None, os.environ.get("RIGSIM_FAULT_ENOSPC", "").split(",")))
 if _names:
     import numpy as np
 
-    _savez = np.savez_compressed
+    _savez_compressed, _savez = np.savez_compressed, np.savez
     _write_text = pathlib.Path.write_text
 
-    def savez_compressed(file, *a, **k):
+    def _full(file):
         if pathlib.Path(file).name in _names:
             raise OSError(errno.ENOSPC, "No space left on device", str(file))
+
+    def savez_compressed(file, *a, **k):
+        _full(file)
+        return _savez_compressed(file, *a, **k)
+
+    def savez(file, *a, **k):
+        _full(file)
         return _savez(file, *a, **k)
 
     def write_text(self, *a, **k):
@@ -20,5 +27,5 @@ if _names:
             raise OSError(errno.ENOSPC, "No space left on device", str(self))
         return _write_text(self, *a, **k)
 
-    np.savez_compressed = savez_compressed
+    np.savez_compressed, np.savez = savez_compressed, savez
     pathlib.Path.write_text = write_text
