@@ -21,6 +21,7 @@ from rich.table import Table
 from . import errors
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
+                  context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
                   help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
 console = Console(stderr=True)
 

@@ -169,3 +169,8 @@ def test_help_shows_choices_flags_and_brackets_as_written(cli):
     assert "--engine <local|ray>" in cli("sweep", "--help").stdout
     bad = cli("sweep", "x", "--out", "y", "--engine", "foo")
     assert bad.returncode == 2 and "'foo' is not one of 'local', 'ray'" in bad.stderr
+    # -h as well as --help, on every command (it was --help only: "No such option: -h")
+    for cmd in ([], ["run"], ["export"], ["sweep"]):
+        short = cli(*cmd, "-h")
+        assert short.returncode == 0 and short.stdout == cli(*cmd, "--help").stdout, cmd
+    assert "--format <mat|h5|csv|parquet>" in cli("export", "-h").stdout
