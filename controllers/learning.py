@@ -207,7 +207,7 @@ def weights_figure(result, path):
         final = final[idx]
     c0, c1 = net.centres_physical()[0], net.centres_physical()[1]
     scale = (1e-3, "kN") if names[0] == "force" else (1.0, "")
-    im2 = a2.imshow(final.T * 1e6, origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto")
+    a2.imshow(final.T * 1e6, origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto")
     a2.set_xticks(range(n), [f"{v * scale[0]:.1f}" for v in c0], fontsize=8)
     a2.set_yticks(range(n), [f"{v * 1e3:.0f}" if names[1] == "stroke" else f"{v:.3g}" for v in c1], fontsize=8)
     a2.set_xlabel(f"{names[0]} centre [{scale[1]}]" if scale[1] else f"{names[0]} centre")

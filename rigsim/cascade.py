@@ -102,7 +102,8 @@ CASCADE_STATE = Record("cascade state", {
 def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
                        voltage_max_V: float, computation_delay_samples: int = 0, d_axis: bool = False) -> dict:
     """The fields of :data:`CASCADE_PARAMETERS`."""
-    return dict(computation_delay=int(computation_delay_samples), d_axis=int(d_axis),current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
+    return dict(computation_delay=int(computation_delay_samples), d_axis=int(d_axis),
+                current_p_V_per_A=gains.current_p_V_per_A, current_i_V_per_A_s=gains.current_i_V_per_A_s,
                 speed_p_A_s_per_rad=gains.speed_p_A_s_per_rad, speed_i_A_per_rad=gains.speed_i_A_per_rad,
                 position_p_rad_per_m_s=gains.position_p_rad_per_m_s, ecu_period_s=ecu_period_s,
                 speed_max_rad_s=speed_max_rad_s, current_max_A=current_max_A, voltage_max_V=voltage_max_V)

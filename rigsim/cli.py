@@ -19,6 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from . import errors
+from .export import FORMATS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
@@ -334,17 +335,13 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
         typer.echo("  attachments: " + ", ".join(d["attachments"]))
 
 
-class ExportFormat(str, Enum):
-    mat = "mat"
-    h5 = "h5"
-    csv = "csv"
-    parquet = "parquet"
+ExportFormat = Enum("ExportFormat", {f: f for f in FORMATS}, type=str)  # rigsim.export.FORMATS, shown in --help
 
 
 @app.command("export")
 def export_cmd(
     run: Annotated[Path, typer.Argument(help="a run folder (a staged run: one file per stage)")],
-    format_: Annotated[ExportFormat, typer.Option("--format", help="mat (MATLAB), h5 (HDF5), csv or parquet")] = ExportFormat.mat,
+    format_: Annotated[ExportFormat, typer.Option("--format", help="mat (MATLAB), h5 (HDF5), csv or parquet")] = ExportFormat["mat"],
     out: Annotated[Optional[Path], typer.Option("--out", help="the file (one run) or a folder for the files; "
                                                               "default: run.<format> in each run folder")] = None,
 ) -> None:

@@ -181,13 +181,13 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
             ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
                      ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
         # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
-        v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
-        if mot_p[i].dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
-            dv_d, dv_q = dead_time_error_dq_V(mot_p[i], ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
-            v_d, v_q = v_d + dv_d, v_q + dv_q
-        torque = pmsm_step(ms, mot_p[i], v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
-        pl.torque_N_m = torque
         mp = mot_p[i]
+        v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
+        if mp.dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
+            dv_d, dv_q = dead_time_error_dq_V(mp, ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
+            v_d, v_q = v_d + dv_d, v_q + dv_q
+        torque = pmsm_step(ms, mp, v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
+        pl.torque_N_m = torque
         # the shaft gets the electromagnetic torque and the cogging torque at the step's start angle
         ctrl[ema.motor_ctrl] = (torque + cogging_torque_N_m(mp, qpos[ema.motor_qpos]) if mp.cogging_torque_N_m != 0.0
                                 else torque)

@@ -46,7 +46,6 @@ class Equilibrium:
     motor_torque_N_m: np.ndarray  # per EMA
     link_force_N: np.ndarray    # per EMA, compression +
     load_force_N: np.ndarray    # per load cylinder
-    residual_N: float           # largest force imbalance left [N or N·m]
     correction_m: np.ndarray    # the controllers' correction u held (force-fight coordinates) [m]
 
 
@@ -135,25 +134,24 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
     sol = least_squares(residual, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=500,
                         x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
                                 np.full(n_c if free_u else 0, stroke_m * 1e-3)]))
-    left = residual(sol.x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke
-    worst = float(np.max(np.abs(forces(sol.x))))
+    left = residual(sol.x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke; leaves d there
     if not np.all(np.isfinite(left)) or np.max(np.abs(left)) > 1e-6:
         raise ScenarioError(f"start = \"equilibrium\": no static equilibrium under the references and hinge moment "
                             f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left; {sol.message}); "
                             "start = \"rest\" starts from the unloaded rig")
-    forces(sol.x)  # leaves d at the solution
-    link = link_forces()
-    return Equilibrium(qpos=sol.x[:nq].copy(), motor_torque_N_m=sol.x[nq:nq + n].copy(), link_force_N=link,
-                       load_force_N=d.ctrl[loads_p.ctrl].copy(), residual_N=worst,
-                       correction_m=np.array(correction(sol.x), float))
+    return Equilibrium(qpos=sol.x[:nq].copy(), motor_torque_N_m=sol.x[nq:nq + n].copy(), link_force_N=link_forces(),
+                       load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(sol.x), float))
+
+
+def load_cells_N(eq: Equilibrium, emas) -> np.ndarray:
+    """Each load cell's reading at the equilibrium [N]: (1 + gain error)·F + offset, without noise."""
+    sens = emas.sensors
+    return np.asarray(sens["load_cell_gain"]) * eq.link_force_N + np.asarray(sens["load_cell_offset_N"])
 
 
 def measured_force_fight_N(eq: Equilibrium, emas, S: np.ndarray) -> np.ndarray:
     """z = S·(load cells) at the equilibrium [N]: the force-fight coordinates as the rig computer sees them."""
-    sens = emas.sensors
-    cells = np.array([sens[i].load_cell_gain * eq.link_force_N[i] + sens[i].load_cell_offset_N
-                      for i in range(len(eq.link_force_N))])
-    return S @ cells
+    return S @ load_cells_N(eq, emas)
 
 
 def solve_holding(solve_fixed, measured, z_ref: np.ndarray, span_m: float, tol_N: float = 1e-3,
@@ -200,6 +198,7 @@ def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment
     """The rig computer's inputs at the equilibrium, without noise or quantisation (for the controllers'
     :meth:`~rigsim.controllers.interface.Controller.static_correction`)."""
     ids, sens = emas.ids, emas.sensors
+    cells = load_cells_N(eq, emas)
     r = rig_inputs[0]
     r.tick, r.time_s, r.force_fight_ref_N, r.hinge_moment_ref_N_m = 0, 0.0, force_fight_ref_N, hinge_moment_N_m
     for i in range(ids.shape[0]):
@@ -208,7 +207,7 @@ def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment
         m.lvdt_position_m = s.lvdt_gain * eq.qpos[ids[i].rod_qpos] + s.lvdt_offset_m
         m.position_meas_m = (s.ratio_m_per_rad * eq.qpos[ids[i].motor_qpos] if s.position_from_resolver
                              else m.lvdt_position_m)
-        m.load_cell_force_N = s.load_cell_gain * eq.link_force_N[i] + s.load_cell_offset_N
+        m.load_cell_force_N = cells[i]
         m.motor_speed_rad_s = 0.0
         m.motor_current_q_A = current_for_torque_A(emas.pmsm[i], eq.motor_torque_N_m[i])
 
@@ -218,6 +217,7 @@ def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
     data.qpos[:] = eq.qpos
     data.qvel[:] = 0.0
     ids = emas.ids
+    cells = load_cells_N(eq, emas)
     for i in range(ids.shape[0]):
         mot, cp, cs = emas.pmsm[i], emas.cascade[i], emas.cascade_state[i]
         current = current_for_torque_A(mot, eq.motor_torque_N_m[i])  # saturated k_t where it applies
@@ -233,9 +233,9 @@ def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
         pl = emas.plant[i]
         pl.torque_N_m = eq.motor_torque_N_m[i]
         pl.force_N = eq.link_force_N[i]
-        sp, ss = emas.sensors[i], emas.sensor_state[i]
+        ss = emas.sensor_state[i]
         ss.load_cell_filtered_N = eq.link_force_N[i]
-        ss.load_cell_sampled_N = sp.load_cell_gain * eq.link_force_N[i] + sp.load_cell_offset_N
+        ss.load_cell_sampled_N = cells[i]
         emas.latency[i, :] = ss.load_cell_sampled_N
         data.ctrl[ids[i].motor_ctrl] = eq.motor_torque_N_m[i]
     loads.state.force_N[:] = eq.load_force_N

@@ -76,9 +76,8 @@ def reversal_mask(time_s: np.ndarray, position_m: np.ndarray, window_s: float = 
     moving = np.nonzero(np.abs(v) > min_speed_m_s)[0]
     if len(moving) < 2:
         return mask
-    flips = moving[1:][np.sign(v[moving[1:]]) != np.sign(v[moving[:-1]])]
-    prev = moving[:-1][np.sign(v[moving[1:]]) != np.sign(v[moving[:-1]])]
-    for a, b in zip(prev, flips):
+    flip = np.sign(v[moving[1:]]) != np.sign(v[moving[:-1]])  # between consecutive moving samples
+    for a, b in zip(moving[:-1][flip], moving[1:][flip]):
         centre = 0.5 * (t[a] + t[b])
         mask |= np.abs(t - centre) <= window_s
     return mask

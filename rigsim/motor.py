@@ -91,6 +91,14 @@ def back_emf_speed(speed_rad_s, previous_speed_rad_s):
 
 
 @kernel
+def saturation_over(p, current_abs_A):
+    """How far |i| is beyond the saturation knee, over the span to the current limit (0 below the knee):
+    L and ψ_PM fall by their drop at the limit times this."""
+    over = (current_abs_A - p.saturation_knee_A) / p.saturation_span_A
+    return over if over > 0.0 else 0.0
+
+
+@kernel
 def pmsm_step(st, p, voltage_d_V, voltage_q_V, speed_rad_s):
     """Advance one step with v_d, v_q and omega held; returns the mean torque [N*m] over it.
     ``st``, ``p``: one row of :data:`PMSM_STATE`, :data:`PMSM_PARAMETERS`."""
@@ -100,8 +108,7 @@ def pmsm_step(st, p, voltage_d_V, voltage_q_V, speed_rad_s):
         # plain-Python execution then round alike (complex division and exp differ between them)
         we = p.pole_pairs * speed_rad_s
         # saturation: L and ψ_PM at the step's start current (linear drop beyond the knee; 1 below it)
-        over = (math.sqrt(st.current_d_A ** 2 + st.current_q_A ** 2) - p.saturation_knee_A) / p.saturation_span_A
-        over = over if over > 0.0 else 0.0
+        over = saturation_over(p, math.sqrt(st.current_d_A ** 2 + st.current_q_A ** 2))
         ind = p.inductance_H * (1.0 - p.inductance_drop_at_max * over)
         flux_factor = 1.0 - p.flux_drop_at_max * over
         ar, ai = p.resistance_ohm / ind, we  # a
@@ -140,8 +147,7 @@ def current_for_torque_A(p, torque_N_m: float) -> float:
     if not p.d_axis or p.flux_drop_at_max == 0.0:
         return i
     for _ in range(60):
-        over = max((abs(i) - p.saturation_knee_A) / p.saturation_span_A, 0.0)
-        i = torque_N_m / (p.torque_per_amp_N_m_per_A * (1.0 - p.flux_drop_at_max * over))
+        i = torque_N_m / (p.torque_per_amp_N_m_per_A * (1.0 - p.flux_drop_at_max * saturation_over(p, abs(i))))
     return i
 
 

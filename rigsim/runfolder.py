@@ -176,10 +176,8 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
     # what every column is (unit, description, block, rate): the exports' attributes, tools reading the npz
     from .sim import signal_catalogue
 
-    emas = sorted({k.split("/")[0] for k in result.signals if k.startswith("ema") and k.count("/") >= 1},
-                  key=lambda e: int(e[3:]) if e[3:].isdigit() else 0)
     (tmp / "signals.json").write_text(json.dumps(
-        signal_catalogue(emas, result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
+        signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
     if result.arrays:
         np.savez(tmp / "series.npz", **result.arrays)
     if result.grnn is not None:
