@@ -37,7 +37,6 @@ from rigsim import runfolder
 from rigsim.mcaplog import open_run_log
 from rigsim.scenario import load_scenario
 from rigsim.sim import Simulator, load_kernels
-from rigsim.stages import run_stages
 t["imports"] = time.perf_counter()
 load_kernels()
 t["kernels"] = time.perf_counter()

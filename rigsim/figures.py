@@ -183,8 +183,8 @@ def feedback(result: RunResult, path: Path) -> Path:
     _plot(a2, t, s["force_fight/reference_N"], **REFERENCE, label="demanded ΔF*")
     _plot(a2, t, s["force_fight/measured_N"], label="measured (load cells)", **MEASURED)
     _plot(a2, t, s["force_fight/true_N"], color="C3", lw=1.0, label="true")
-    a2.set_ylim(-1.25 * _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"]),
-                1.25 * _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"]))
+    scale = _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"])
+    a2.set_ylim(-1.25 * scale, 1.25 * scale)
     a2.set_ylabel("force fight [N]")
     a2.set_xlabel("time [s]")
     a2.legend(**LEGEND)

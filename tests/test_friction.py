@@ -49,7 +49,7 @@ def _drive(torque_N_m, load_N, seconds=0.3, settle_s=0.05):
     d = mujoco.MjData(m)
     p = _params()
     n = int(seconds / m.opt.timestep)
-    phi, w, tf, work = np.empty(n), np.empty(n), np.empty(n), 0.0
+    phi, w, tf = np.empty(n), np.empty(n), np.empty(n)
     for k in range(n):
         a = min(1.0, k * m.opt.timestep / settle_s)
         tau = a * torque_N_m

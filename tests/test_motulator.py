@@ -10,8 +10,6 @@ Tolerances: 1e-6 A where both are exact for held inputs; the free rotor 5e-4 of 
 (rigsim holds the speed at the step's mid-point, second order: 0.02 % for the q axis alone).
 """
 
-import math
-
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
