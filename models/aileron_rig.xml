@@ -30,12 +30,14 @@
 
   Gravity is off: the rig's surface is mass-balanced about its hinge, and any weight moment is
   part of the applied hinge moment T_h. Contacts are off: parts touch only through joints and
-  tendons (contacts would cost 5x the step time and model nothing here).
+  tendons (contacts would cost 5x the step time and model nothing here). Auto-reset is off: MuJoCo
+  would silently reset a state whose acceleration is not finite and carry on from rest; rigsim instead
+  lets the bad value through to its own divergence check, which names the state and the step.
 -->
 <mujoco model="aileron_rig">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
   <option timestep="1e-4" gravity="0 0 0" integrator="implicitfast" noslip_iterations="10">
-    <flag contact="disable"/>
+    <flag contact="disable" autoreset="disable"/>
   </option>
 
   <default>

@@ -86,6 +86,7 @@ def run_cmd(
     rerun: Annotated[bool, typer.Option("--rerun", help="stream live into a spawned Rerun viewer")] = False,
     rerun_addr: Annotated[Optional[str], typer.Option("--rerun-addr", help="stream live into a running viewer (rerun+http://HOST:9876/proxy)")] = None,
     rerun_save: Annotated[Optional[Path], typer.Option("--rerun-save", help="stream into a Rerun recording file (.rrd), headless")] = None,
+    rerun_bind: Annotated[str, typer.Option("--rerun-bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
     controller_path: ControllerPath = None,
 ) -> None:
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
@@ -102,12 +103,12 @@ def run_cmd(
             safe = re.sub(r"[^A-Za-z0-9_.-]", "_", sc.name).lstrip(".") or "run"
             out = Path("runs") / f"{safe}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
         if sc.stages:
-            lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save)
+            lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save, rerun_bind)
         else:
             sim = Simulator(sc)
             _duration_notice(sim)
             tmp = runfolder.prepare(out, force, notify=_notice)
-            sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name)
+            sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
             with _progress(sc) as bar:
                 task = bar.add_task(sc.name, total=sc.duration_s)
                 result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
@@ -187,19 +188,21 @@ def _summary(name: str, m: dict) -> str:
     return line
 
 
-def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str) -> list:
+def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str, bind: str = "127.0.0.1") -> list:
     from .mcaplog import open_run_log
 
     sinks = [open_run_log(log_path, sim)]
     if rerun or rerun_addr or rerun_save:
         from .viewer import open_recording, sink_for_simulator
 
-        rec = open_recording(rec_name, save=str(rerun_save) if rerun_save else None, addr=rerun_addr, spawn=rerun)
+        rec = open_recording(rec_name, save=str(rerun_save) if rerun_save else None, addr=rerun_addr, spawn=rerun,
+                             bind=bind)
         sinks.append(sink_for_simulator(sim, rec))
     return sinks
 
 
-def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_addr=None, rerun_save=None) -> list[str]:
+def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_addr=None, rerun_save=None,
+                rerun_bind="127.0.0.1") -> list[str]:
     """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end).
     Each stage has its own log.mcap and, when asked, its own Rerun recording (FILE-STAGE.rrd)."""
     from . import runfolder
@@ -211,7 +214,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
         _duration_notice(sim, f"stage {name}: ")
         (tmp / name).mkdir(exist_ok=True)
         save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
-        return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}")
+        return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}", rerun_bind)
 
     try:
         with _progress(sc.stage_scenario(0)) as bar:
@@ -221,6 +224,21 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
                                  sinks_for=sinks_for)
         runfolder.write_stages(sc, results, tmp, figures=figures)
         runfolder.commit(tmp, out)
+    except errors.DivergenceError as exc:
+        # keep what ran, clearly marked: the stages before, the diverged stage up to the divergence
+        kept = getattr(exc, "stage_results", None)
+        try:
+            if not kept:
+                raise OSError("no stage ran")
+            runfolder.write_stages(sc, kept, tmp, figures=figures)
+            runfolder.commit(tmp, out)
+            console.print(f"[red]diverged[/] in stage {exc.stage}: run folder {out} kept with the stages run so far, "
+                          "status 'diverged' in metrics.json and the stage's log.mcap")
+        except OSError as write_error:
+            runfolder.discard(tmp)
+            console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                          f"({write_error.strerror or write_error}); nothing kept")
+        raise
     except BaseException:
         runfolder.discard(tmp)
         raise
@@ -296,6 +314,7 @@ def replay_cmd(
     save: Annotated[Optional[Path], typer.Option("--save", help="write a Rerun recording (.rrd) instead of opening a viewer")] = None,
     addr: Annotated[Optional[str], typer.Option("--addr", help="send to a running viewer (rerun+http://HOST:9876/proxy)")] = None,
     exaggeration: Annotated[float, typer.Option("--exaggeration", help="factor on the housings' micrometre motions in 3D")] = 1000.0,
+    bind: Annotated[str, typer.Option("--bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
 ) -> None:
     """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
     from .viewer import replay
@@ -304,7 +323,7 @@ def replay_cmd(
         _fail(errors.ScenarioError(f"{log}: no such file"))
     try:
         counts = replay(log, save=str(save) if save else None, addr=addr, spawn=not save and not addr,
-                        exaggeration=exaggeration)
+                        exaggeration=exaggeration, bind=bind)
     except ValueError as exc:
         _fail(errors.ScenarioError(str(exc)))
     n = max(counts.values()) if counts else 0

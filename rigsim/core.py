@@ -300,8 +300,9 @@ def advance_tick(rk, mj, views, rig, emas, loads, noise, log, io):
             st.log_countdown = rig_p.log_div
             if st.row < rig_p.n_log:
                 log_row(views, rig, emas, loads, log, io)
-                check_divergence(views, rig, emas)
         st.log_countdown -= 1
+        # every step, so that the reported time is the step that left a bound (0.05-0.1 µs a step)
+        check_divergence(views, rig, emas)
         if st.diverged or st.step >= rig_p.n_steps:
             return True
     return False

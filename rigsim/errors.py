@@ -40,15 +40,17 @@ class DivergenceError(RigsimError, RuntimeError):
 
     exit_code = EXIT_DIVERGED
 
-    def __init__(self, time_s: float, state: str, value: float, bound: float | None = None):
+    def __init__(self, time_s: float, state: str, value: float, bound: float | None = None, note: str = ""):
         self.time_s = time_s
         self.state = state
         self.value = value
         self.bound = bound
         what = f"{state} = {value:.6g}"
-        if bound is not None:
+        if value != value:  # NaN: no bound to be beyond
+            what += " (not finite)" if "not finite" not in state else ""
+        elif bound is not None:
             what += f" beyond its bound {bound:.6g}"
-        super().__init__(f"simulation diverged at t = {time_s:.6f} s: {what}")
+        super().__init__(f"simulation diverged at t = {time_s:.6f} s: {what}" + (f"; {note}" if note else ""))
 
 
 class OutputError(RigsimError, OSError):

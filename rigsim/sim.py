@@ -55,6 +55,48 @@ def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None 
     return k
 
 
+LOG_IN_MEMORY_MAX_BYTES = 2 * 2**30   # a longer log (and its result) lives in files mapped from disk ...
+LOG_IN_MEMORY_MAX_FRACTION = 0.25      # ... as does one above this share of the available memory
+
+
+def log_directory() -> Path:
+    """Where a long run maps its log from: ``$RIGSIM_LOG_DIR``, else the temporary folder ($TMPDIR)."""
+    import tempfile
+
+    return Path(os.environ.get("RIGSIM_LOG_DIR") or tempfile.gettempdir())
+
+
+def _mapped_zeros(dtype, shape: tuple, directory: Path) -> np.ndarray:
+    """Zeros of ``dtype`` and ``shape`` in a file mapped into memory: the OS pages them out, so a long run
+    does not need its whole log in RAM. The file is unlinked at once (the mapping keeps its space until
+    the array is dropped; a killed run leaves nothing) and its blocks reserved up front, so that a full disk
+    is an error here and not a SIGBUS mid-run."""
+    import mmap
+    import tempfile
+
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape))
+    if n == 0:
+        return np.zeros(shape, dtype)
+    fd, path = tempfile.mkstemp(prefix="rigsim-log-", suffix=".bin", dir=directory)
+    try:
+        os.unlink(path)
+        os.posix_fallocate(fd, 0, n * dtype.itemsize)
+        buf = mmap.mmap(fd, n * dtype.itemsize)
+    finally:
+        os.close(fd)
+    return np.frombuffer(buf, dtype=dtype, count=n).reshape(shape)
+
+
+def is_mapped(a: np.ndarray) -> bool:
+    """Whether an array's memory is a file mapping (:func:`_mapped_zeros`)."""
+    import mmap
+
+    while a is not None and not isinstance(a, mmap.mmap):
+        a = getattr(a, "base", None) if isinstance(a, np.ndarray) else getattr(a, "obj", None)
+    return a is not None
+
+
 def _available_memory_bytes() -> float | None:
     """MemAvailable of /proc/meminfo (Linux), else the physical memory, else None (unknown: no check)."""
     try:
@@ -145,8 +187,15 @@ class Simulator:
     outside: :meth:`reset`, then :meth:`advance` n rig ticks at a time, then :meth:`finish`."""
 
     def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
-                 initial_weights_m: np.ndarray | None = None, controllers: list | None = None):
-        """``controllers``: extra controllers (:mod:`rigsim.controllers.interface`) after the scenario's own."""
+                 initial_weights_m: np.ndarray | None = None, controllers: list | None = None,
+                 log_storage: str = "auto"):
+        """``controllers``: extra controllers (:mod:`rigsim.controllers.interface`) after the scenario's own.
+        ``log_storage``: where the log rows and the result's signals live: ``"memory"``, ``"disk"`` (files
+        mapped from :func:`log_directory`), or ``"auto"``: disk when they would take more than
+        ``LOG_IN_MEMORY_MAX_BYTES`` or ``LOG_IN_MEMORY_MAX_FRACTION`` of the available memory."""
+        if log_storage not in ("auto", "memory", "disk"):
+            raise ValueError(f"log_storage: 'auto', 'memory' or 'disk', not {log_storage!r}")
+        self.log_storage = log_storage
         jit.ensure_fresh_caches()
         self.scenario = scenario
         self.rig = rig = scenario.rig_parameters()
@@ -199,7 +248,7 @@ class Simulator:
         sc = self.scenario
         n_log = self.n_steps // self.log_div
         row = RIG_LOG.zeros(1).dtype.itemsize + self.n_ema * EMA_LOG.zeros(1).dtype.itemsize + 8 * 16
-        out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 3.0 * n_log * row}
+        out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 2.0 * n_log * row}
         g = sc.controllers.grnn
         if g.enabled:
             n_w = sc.duration_s * g.weights_log_rate_Hz + 1
@@ -207,14 +256,36 @@ class Simulator:
         return out
 
     def _check_memory(self) -> None:
+        """Refuse what cannot fit (memory first: the references cannot move to disk), and choose where the
+        log lives (:attr:`log_dir`: None in memory)."""
         need = self.memory_estimate_bytes()
-        total, avail = sum(need.values()), _available_memory_bytes()
+        avail = _available_memory_bytes()
+        log_bytes = need["log and result"]
+        to_disk = self.log_storage == "disk" or (self.log_storage == "auto" and (
+            log_bytes > LOG_IN_MEMORY_MAX_BYTES or (avail is not None and log_bytes > LOG_IN_MEMORY_MAX_FRACTION * avail)))
+        in_memory = {k: v for k, v in need.items() if not (to_disk and k == "log and result")}
+        total = sum(in_memory.values())
         if avail is not None and total > 0.8 * avail:
-            parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in need.items())
+            parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in in_memory.items())
             raise self.scenario.field_error(
                 "duration_s", f"{self.scenario.duration_s:g} s needs about {total / 2**30:.3g} GiB of memory ({parts}; {self.n_steps:.3g} physics steps, log at "
                 f"{self.scenario.log_rate_Hz:g} Hz), this machine has {avail / 2**30:.3g} GiB available: shorten "
                 "duration_s, lower log_rate_Hz, or split the run into stages")
+        self.log_dir = None
+        if to_disk:
+            import shutil
+
+            self.log_dir = log_directory()
+            try:
+                free = shutil.disk_usage(self.log_dir).free
+            except OSError as exc:
+                raise ScenarioError(f"the log folder {self.log_dir} ($RIGSIM_LOG_DIR or $TMPDIR) cannot be used: "
+                                    f"{exc.strerror or exc}") from None
+            if log_bytes > 0.9 * free:
+                raise self.scenario.field_error(
+                    "duration_s", f"{self.scenario.duration_s:g} s needs about {log_bytes / 2**30:.3g} GiB for its log "
+                    f"(mapped from {self.log_dir}; $RIGSIM_LOG_DIR or $TMPDIR choose it) and the disk there has "
+                    f"{free / 2**30:.3g} GiB free: shorten duration_s, lower log_rate_Hz, or choose another folder")
 
     def signal_catalogue(self) -> list[dict]:
         """Every signal this run logs: name, unit, description, rate, the block that writes it."""
@@ -344,10 +415,10 @@ class Simulator:
             rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
                          position_refs=pos_refs, references=refs),
             emas=emas, loads=loads,
-            log=core.Log(rig=RIG_LOG.zeros(n_log), emas=EMA_LOG.zeros(n_log, self.n_ema)),
+            log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema)),
             io=io,
             controllers=tuple(c.data for c in ctl) if compiled else (),
-            controller_logs=tuple(c.log_record.zeros(n_log) for c in ctl),
+            controller_logs=tuple(self._zeros(c.log_record, n_log) for c in ctl),
             # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
             rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
             ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A, sens.current_noise_A]),
@@ -511,11 +582,19 @@ class Simulator:
             state = core.DIVERGED_STATES[code]
             state = f"{self.ema_names[e]}/{state}" if e >= 0 else state
             bound = None if math.isnan(st.divergence_bound) else float(st.divergence_bound)
-            raise DivergenceError(int(st.step) * self.dt, state, float(st.divergence_value), bound)
+            # what MuJoCo saw first: the degree of freedom whose acceleration went bad
+            note = (f"MuJoCo: bad acceleration of {self._dof_name(loop.bad_qacc.lastinfo)}"
+                    if loop.bad_qacc.number else "")
+            raise DivergenceError(int(st.step) * self.dt, state, float(st.divergence_value), bound, note)
         bad = loop.bad_qacc
-        if bad.number:  # MuJoCo reset the state after a non-finite or huge acceleration
-            raise DivergenceError(loop.counter("step") * self.dt, f"qacc of degree of freedom {bad.lastinfo} "
-                                  "(MuJoCo reset the simulation)", math.inf)
+        if bad.number:  # a huge but finite acceleration that no bound caught (the model has auto-reset off)
+            raise DivergenceError(loop.counter("step") * self.dt, f"acceleration of {self._dof_name(bad.lastinfo)} "
+                                  "(MuJoCo: not finite or huge)", math.inf)
+
+    def _dof_name(self, dof: int) -> str:
+        """A degree of freedom by its joint's name (MuJoCo's warnings give the index)."""
+        m = self.model
+        return f"{m.joint(int(m.dof_jntid[dof])).name} (degree of freedom {dof})" if 0 <= dof < m.nv else f"dof {dof}"
 
     # ------------------------------------------------------------------ a whole run
     def run(self, progress: Callable[[float, float], None] | None = None, sinks: list | None = None) -> RunResult:
@@ -596,16 +675,32 @@ class Simulator:
         parts = [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
         return np.concatenate(parts, axis=1)
 
+    def _zeros(self, record, *shape: int) -> np.ndarray:
+        """Rows of a log record, in memory or (a long run) mapped from disk (:func:`_mapped_zeros`)."""
+        if self.log_dir is None:
+            return record.zeros(*shape)
+        return _mapped_zeros(record.dtype, shape, self.log_dir).view(np.recarray)
+
+    def _columns(self, n: int) -> dict[str, np.ndarray]:
+        """The result's signals: every log column of rows 0:n as its own contiguous array (rows of one
+        store, in memory or mapped from disk like the log), then the ground truth along them."""
+        loop = self._loop
+        bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
+        store = (np.empty((len(self.signal_names), n)) if self.log_dir is None
+                 else _mapped_zeros(np.float64, (len(self.signal_names), n), self.log_dir))
+        k = 0
+        for b in bufs:  # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
+            part = np.asarray(b[:n]).view(np.float64).reshape(n, -1)
+            store[k:k + part.shape[1]] = part.T
+            k += part.shape[1]
+        signals = {name: store[i] for i, name in enumerate(self.signal_names)}
+        return {**signals, **truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)}
+
     def _block(self, r0: int, r1: int) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Log rows r0:r1: (the matrix, signal name -> its column, the ground truth along them)."""
         M = self._matrix(r0, r1)
         signals = {name: M[:, k] for k, name in enumerate(self.signal_names)}
         return M, signals, truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)
-
-    def _rows(self, r0: int, r1: int) -> dict[str, np.ndarray]:
-        """Signal name -> samples of log rows r0:r1 (the loop's and the controllers'), with the ground truth."""
-        _, signals, tr = self._block(r0, r1)
-        return {**signals, **tr}
 
     def _emit(self, sinks) -> None:
         """Send the rows (with their ground truth) and the controllers' series samples not sent yet to every sink."""
@@ -641,7 +736,7 @@ class Simulator:
     def finish(self, status: str = "completed", progress: Callable | None = None) -> RunResult:
         """The result of what has run so far (signals, metrics, the controllers' analysis)."""
         loop = self._loop
-        signals = {k: np.ascontiguousarray(v) for k, v in self._rows(0, loop.counter("row")).items()}
+        signals = self._columns(loop.counter("row"))
         wall = time.perf_counter() - self._t_wall0
         if progress is not None:
             progress(self.n_steps * self.dt, wall)

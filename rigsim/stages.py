@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from .errors import DivergenceError
 from .scenario import Scenario
 from .sim import RunResult, Simulator
 
@@ -28,7 +29,13 @@ def run_stages(scenario: Scenario,
         init = weights if (st.weights == "previous" and sc.controllers.grnn.enabled) else None
         cb = (lambda t, w, i=i, n=st.name: progress(i, n, t, w)) if progress is not None else None
         sim = Simulator(sc, initial_weights_m=init)
-        r = sim.run(cb, sinks=sinks_for(i, st.name, sim) if sinks_for is not None else None)
+        try:
+            r = sim.run(cb, sinks=sinks_for(i, st.name, sim) if sinks_for is not None else None)
+        except DivergenceError as exc:  # the later stages do not run; what ran (this stage to the divergence) is kept
+            if getattr(exc, "result", None) is not None:
+                results.append((st.name, exc.result))
+            exc.stage_results, exc.stage = results, st.name
+            raise
         if "grnn/final_weights_m" in r.arrays:
             weights = r.arrays["grnn/final_weights_m"].copy()
         results.append((st.name, r))
@@ -39,6 +46,6 @@ def run_stages(scenario: Scenario,
 
 def stage_metrics(results: list[tuple[str, RunResult]]) -> dict:
     statuses = [r.status for _, r in results]
-    status = ("interrupted" if "interrupted" in statuses
+    status = ("interrupted" if "interrupted" in statuses else "diverged" if "diverged" in statuses
               else "completed" if all(s == "completed" for s in statuses) else "failed")
     return {"stages": {name: r.metrics for name, r in results}, "status": status}

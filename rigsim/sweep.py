@@ -378,6 +378,39 @@ class LocalExecutor:
                 self._pool = self._new_pool()
 
 
+RAY_PROBE_TIMEOUT_S = 5.0
+
+
+def probe_cluster_address(address: str, timeout_s: float = RAY_PROBE_TIMEOUT_S) -> None:
+    """Refuse a Ray address where nothing answers before handing it to Ray: ``ray.init`` retries a closed
+    port for longer than a user waits (killed after 10 min here). ``auto``/``local`` are Ray's to resolve."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    host, _, port = address.split("://", 1)[-1].rstrip("/").rpartition(":")
+    host = host.strip("[]")  # an IPv6 literal
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ScenarioError(f"--address {address!r}: expected HOST:PORT (the head node's GCS port, 6379 by "
+                            "default) or ray://HOST:PORT (Ray Client, 10001)")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as conn:
+            if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true"):
+                return  # a TLS handshake is Ray's to make
+            # Ray's head (GCS) and its Ray Client server speak gRPC, i.e. HTTP/2: its server answers the
+            # client preface with a SETTINGS frame (RFC 9113 §3.4). Anything else (a web server, a database)
+            # would keep ray.init retrying as a closed port does.
+            conn.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0]))
+            head = conn.recv(9)
+    except OSError as exc:
+        why = "no answer within %g s" % timeout_s if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise ScenarioError(f"cannot connect to the Ray cluster at --address {address}: nothing answers at "
+                            f"{host}:{port} ({why}); start one there (`ray start --head`) or check the address") from None
+    if len(head) < 4 or head[3] != 4:
+        raise ScenarioError(f"cannot connect to the Ray cluster at --address {address}: {host}:{port} answers, but "
+                            "not as a Ray head node (no gRPC there); the head's address is printed by `ray start --head`")
+
+
 class RayExecutor:
     """The same points on a Ray cluster (``address``), or on a local Ray runtime when none is given."""
 
@@ -386,6 +419,8 @@ class RayExecutor:
         self.workers = workers
 
     def __enter__(self):
+        if self.address:
+            probe_cluster_address(self.address)
         try:
             import ray
         except ImportError:

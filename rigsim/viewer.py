@@ -209,7 +209,12 @@ class RerunSink:
         self._send_pending()
         text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
         self.rec.log("/run/status", self.rr.TextDocument(text), static=True)
-        self.rec.flush()
+        try:  # a viewer that went away must not hang or fail the run: the log on disk is the record
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as exc:  # rerun raises its own error types here
+            import sys
+
+            print(f"rigsim: warning: the Rerun stream was not delivered: {exc}", file=sys.stderr)
 
 
 def model_emas(m: mujoco.MjModel) -> list[str]:
@@ -242,8 +247,10 @@ def blueprint(with_grnn: bool, emas=("ema1", "ema2")):
                          collapse_panels=False)
 
 
-def open_recording(name: str, save: str | None = None, addr: str | None = None, spawn: bool = False):
-    """A Rerun recording stream to a file (headless), a running viewer at ``addr``, or a spawned viewer."""
+def open_recording(name: str, save: str | None = None, addr: str | None = None, spawn: bool = False,
+                   bind: str = "127.0.0.1"):
+    """A Rerun recording stream to a file (headless), a running viewer at ``addr``, or a spawned viewer
+    listening on ``bind`` (loopback unless the user asks for more)."""
     import rerun as rr
 
     rec = rr.RecordingStream("rigsim-" + "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in name))
@@ -253,8 +260,71 @@ def open_recording(name: str, save: str | None = None, addr: str | None = None, 
         rec.connect_grpc(addr)
     elif spawn:
         _require_display()
-        rec.spawn()
+        rec.connect_grpc(spawn_viewer(bind=bind))
     return rec
+
+
+FLUSH_TIMEOUT_S = 30.0  # a stream's last flush waits this long for a viewer (rerun's default is forever)
+VIEWER_PORT = 9876  # Rerun's own default, so a viewer the user started by hand (`rerun`) is found and reused
+
+
+def viewer_command(port: int = VIEWER_PORT, bind: str = "127.0.0.1", memory_limit: str = "75%") -> list[str]:
+    """The command that starts a Rerun viewer for rigsim. Rerun's own spawn listens on 0.0.0.0 (every
+    interface); a simulator's viewer is for this machine, so it binds to loopback unless told otherwise."""
+    import sys
+
+    return [sys.executable, "-m", "rerun_cli", "--port", str(port), "--bind", bind, "--memory-limit", memory_limit,
+            "--hide-welcome-screen"]
+
+
+def _listening(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
+def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float = 20.0) -> str:
+    """Start a Rerun viewer (or reuse one already listening on ``port``) and return its proxy URL.
+
+    It waits until the viewer listens, and gives up with a clear error if the process ends first (no
+    usable display, a missing GPU driver) or never listens: a stream to a viewer that never came up waited
+    forever before."""
+    import subprocess
+    import tempfile
+    import time
+
+    from .errors import ScenarioError
+
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if _listening("127.0.0.1", port):
+        return url
+    # its own session: the viewer outlives rigsim (as Rerun's detached spawn does) and Ctrl-C in the
+    # terminal stops rigsim, not the window the user is looking at
+    err_file = tempfile.TemporaryFile()  # a file, not a pipe: a pipe nobody reads would stall the viewer
+    proc = subprocess.Popen(viewer_command(port, bind), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=err_file, start_new_session=True)
+    deadline, listening_since = time.monotonic() + wait_s, None
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            err_file.seek(0)
+            err = [ln for ln in err_file.read().decode(errors="replace").splitlines() if "Error" in ln] or ["no message"]
+            raise ScenarioError(f"the Rerun viewer exited at start (code {proc.returncode}): "
+                                f"{err[-1].strip()}; record into a file with --rerun-save FILE.rrd "
+                                "instead, or stream to a viewer running elsewhere with --rerun-addr")
+        if _listening("127.0.0.1", port):
+            # a viewer without a usable display listens first and exits a few ms later (winit): wait a
+            # moment for that, so the refusal comes here and not as a stream into nothing
+            if listening_since is None:
+                listening_since = time.monotonic()
+            elif time.monotonic() - listening_since > 1.0:
+                return url
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    raise ScenarioError(f"the Rerun viewer did not listen on port {port} within {wait_s:g} s; record into a file "
+                        "with --rerun-save FILE.rrd instead")
 
 
 def _require_display() -> None:
@@ -297,7 +367,7 @@ def _ranges(net) -> dict:
 
 
 def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bool = True,
-           exaggeration: float = HOUSING_EXAGGERATION, block_s: float = 5.0) -> dict:
+           exaggeration: float = HOUSING_EXAGGERATION, block_s: float = 5.0, bind: str = "127.0.0.1") -> dict:
     """Send a logged run (``log.mcap``) to Rerun; returns {entity path: samples sent} of the series."""
     import tomllib
 
@@ -338,7 +408,7 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
 
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1], imps_builds[2])  # noqa: E731
     name = str(log_path)
-    rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr)
+    rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr, bind=bind)
     sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, grnn=grnn,
                      truth_fn=truth_fn, **_ranges(grnn))
     rec.send_blueprint(blueprint(grnn is not None, sink.emas))

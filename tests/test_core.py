@@ -5,12 +5,13 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rigsim import Simulator, load_scenario, run
-from rigsim.errors import DivergenceError
+from rigsim.errors import DivergenceError, ScenarioError
 
 from conftest import REPO
 
@@ -79,10 +80,28 @@ def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence(tmp_path, monk
     """MuJoCo resets the state when an acceleration is not finite and only records a warning; the
     run must not go on from the reset state as if nothing happened."""
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working folder
-    sim = Simulator(load_scenario("uncompensated", ["duration_s=0.2"]))
+    sc = load_scenario("uncompensated", ["duration_s=0.2"])
+    sim = Simulator(sc)
     sim.data.qfrc_applied[sim.ids.hinge_dof] = math.nan  # nothing else writes it without lead error
-    with pytest.raises(DivergenceError, match=r"qacc of degree of freedom .*MuJoCo reset"):
+    with pytest.raises(DivergenceError) as err:
         sim.run()
+    # named at the very first step (MuJoCo's own warning time), not at the end of the span it was seen in
+    # (it said 1.1 ms for a 0.3 ms warning); the state that went bad, and the DOF MuJoCo flagged
+    assert err.value.time_s == pytest.approx(sim.dt)
+    assert "= nan (not finite)" in str(err.value)
+    assert "MuJoCo: bad acceleration of surface_hinge (degree of freedom 0)" in str(err.value)
+
+
+def test_a_divergence_is_timed_to_its_physics_step_not_its_log_row():
+    """The bounds were checked at log rows only (every 10 physics steps at 1 kHz): a state that leaves
+    its bound is now caught at the step it does, whatever the log rate."""
+    sets = ["rig.rates.physics_step_s=5e-4", "rig.rates.ecu_rate_Hz=2000.0", "duration_s=0.5"]
+    times = []
+    for rate in ("1000.0", "100.0"):
+        with pytest.raises(DivergenceError) as err:
+            Simulator(load_scenario("uncompensated", sets + [f"log_rate_Hz={rate}"])).run()
+        times.append(err.value.time_s)
+    assert times[0] == times[1] and round(times[0] / 5e-4) * 5e-4 == pytest.approx(times[0])
 
 
 def test_a_changed_kernel_source_drops_the_caches_of_every_kernel_module(tmp_path):
@@ -115,6 +134,7 @@ def test_a_changed_kernel_source_drops_the_caches_of_every_kernel_module(tmp_pat
 
 _TORQUE_RUN = """
 import sys
+from pathlib import Path
 from rigsim import load_scenario, run
 r = run(load_scenario("uncompensated", ["duration_s=0.05", "sensors.noise=false"]))
 print(repr(float(abs(r.signals["ema1/motor/torque_N_m"]).max())))
@@ -179,3 +199,59 @@ def test_a_non_finite_state_is_named_with_its_ema():
     sim.data.qpos[sim.ids.hinge_qpos] = np.inf
     core.check_divergence(loop.views, loop.rig, loop.emas)
     assert core.DIVERGED_STATES[int(loop.state.diverged)] == "surface/deflection_rad (not finite)"
+
+
+def _anonymous_MiB() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) / 1024
+    pytest.skip("no /proc/self/status RssAnon")
+
+
+def test_a_long_run_maps_its_log_from_disk_with_the_same_samples(tmp_path, monkeypatch):
+    """A run held its whole log in memory three times over (log rows, a matrix, the result's columns):
+    a 600 s run peaked at +607 MiB of anonymous memory. Now the result's columns are the only copy, and
+    a long run's log and result are files mapped from disk (unlinked at once): the same samples, bit for
+    bit, with the anonymous memory they hold a fraction of their size."""
+    import gc
+
+    from rigsim.sim import is_mapped
+
+    monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path))
+    sets = ["duration_s=20.0", "log_rate_Hz=10000.0"]
+    held, results = {}, {}
+    for storage in ("memory", "disk"):
+        gc.collect()
+        a0 = _anonymous_MiB()
+        results[storage] = Simulator(load_scenario("uncompensated", sets), log_storage=storage).run()
+        gc.collect()
+        held[storage] = _anonymous_MiB() - a0
+    mem, disk = results["memory"], results["disk"]
+    assert set(mem.signals) == set(disk.signals)
+    for name in mem.signals:
+        np.testing.assert_array_equal(mem.signals[name], disk.signals[name], err_msg=name)
+    size_MiB = sum(v.nbytes for v in mem.signals.values()) / 2**20
+    assert size_MiB > 50  # 20 s at 10 kHz: big enough to see
+    assert is_mapped(disk.signals["ema1/rod/position_m"]) and not is_mapped(mem.signals["ema1/rod/position_m"])
+    assert held["memory"] > 0.8 * size_MiB and held["disk"] < 0.3 * size_MiB, (held, size_MiB)
+    assert not list(tmp_path.iterdir())  # the mapped files are unlinked: nothing to clean up, even after a kill
+
+
+def test_auto_log_storage_follows_the_size_and_a_full_log_disk_is_refused(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from rigsim import sim as simmod
+
+    monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path))
+    assert Simulator(load_scenario("uncompensated", ["duration_s=1.0"])).log_dir is None
+    monkeypatch.setattr(simmod, "LOG_IN_MEMORY_MAX_BYTES", 1e5)  # 1 s: about 0.9 MB
+    assert Simulator(load_scenario("uncompensated", ["duration_s=1.0"])).log_dir == tmp_path
+    Usage = namedtuple("Usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(1e9, 1e9 - 1e5, 1e5))
+    with pytest.raises(ScenarioError, match=r"duration_s.*for its log \(mapped from .*free"):
+        Simulator(load_scenario("uncompensated", ["duration_s=1.0"]))
+    monkeypatch.undo()
+    monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path / "missing"))
+    with pytest.raises(ScenarioError, match="log folder .*missing.* cannot be used"):
+        Simulator(load_scenario("uncompensated", ["duration_s=1.0"]), log_storage="disk")

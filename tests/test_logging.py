@@ -277,3 +277,43 @@ def test_a_viewer_without_a_display_is_refused_at_once(tmp_path, logged_run):
         assert res.returncode == 2 and "no display" in res.stderr and "--rerun-save" in res.stderr, res.stderr
         assert time.time() - t0 < 30
     assert not list(tmp_path.iterdir())
+
+
+def test_the_spawned_viewer_listens_on_loopback_unless_asked():
+    """Rerun's own spawn listens on 0.0.0.0 (every interface): rigsim's binds to 127.0.0.1 unless the
+    user asks (--rerun-bind). Checked on the viewer binary's own report, started without a usable display
+    (it listens, then exits: winit finds no X server)."""
+    import socket
+
+    from rigsim.viewer import viewer_command
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="")
+    for bind in ("127.0.0.1", "0.0.0.0"):
+        for _ in range(10):  # it sometimes gives up on the window before its server is up: start it again
+            res = subprocess.run(viewer_command(port, bind), capture_output=True, text=True, env=env, timeout=60,
+                                 start_new_session=True)
+            assert "Failed to open connection to X server" in res.stderr  # and ended (its exit code is 0 then)
+            listening = re.findall(r"Listening for gRPC connections on (\S+):(\d+)", res.stderr)
+            if listening:
+                break
+        assert listening == [(bind, str(port))], res.stderr[-2000:]
+    assert "--bind" in viewer_command() and viewer_command()[viewer_command().index("--bind") + 1] == "127.0.0.1"
+    assert not _processes_with(f"--port {port}", timeout=5.0)
+
+
+def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
+    """A display that is set but unusable: the viewer listens for a moment, then exits; rigsim used to
+    stream into it (and wait). Now exit 2 with the viewer's own reason, nothing left, no process."""
+    env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="")
+    t0 = time.time()
+    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--rerun",
+                          "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, cwd=REPO, env=env, timeout=120)
+    msg = " ".join(res.stderr.split())
+    assert res.returncode == 2 and "the Rerun viewer exited at start" in msg and "X server" in msg, res.stderr
+    assert "--rerun-save" in msg and time.time() - t0 < 60
+    assert not list(tmp_path.iterdir())
+    assert not _processes_with("rerun_cli --port", timeout=5.0)

@@ -174,3 +174,29 @@ def test_help_shows_choices_flags_and_brackets_as_written(cli):
         short = cli(*cmd, "-h")
         assert short.returncode == 0 and short.stdout == cli(*cmd, "--help").stdout, cmd
     assert "--format <mat|h5|csv|parquet>" in cli("export", "-h").stdout
+
+
+def test_a_stage_that_diverges_keeps_the_stages_before_and_itself_marked(cli, tmp_path):
+    """A staged run whose second stage diverged kept nothing (the whole folder was discarded): now the
+    first stage is kept whole, the diverged stage up to the divergence, and the top-level status says it."""
+    sc = tmp_path / "staged.toml"
+    sc.write_text('extends = "uncompensated"\nname = "staged_divergence"\nduration_s = 0.05\n'
+                  '[[stages]]\nname = "fine"\n'
+                  '[[stages]]\nname = "explodes"\nset = { "rig.rates.physics_step_s" = 5e-4, '
+                  '"rig.rates.ecu_rate_Hz" = 2000.0, "duration_s" = 0.5 }\n'
+                  '[[stages]]\nname = "never"\n')
+    out = tmp_path / "run"
+    res = cli("run", str(sc), "--out", str(out), "--no-figures")
+    assert res.returncode == 3, res.stderr
+    msg = " ".join(res.stderr.split())
+    assert "diverged in stage explodes" in msg and "diverged at t =" in msg
+    top = json.loads((out / "metrics.json").read_text())
+    assert top["status"] == "diverged" and set(top["stages"]) == {"fine", "explodes"}
+    assert top["stages"]["fine"]["status"] == "completed"
+    assert top["stages"]["explodes"]["status"] == "diverged" and 0 < top["stages"]["explodes"]["duration_s"] < 0.5
+    from rigsim.mcaplog import read_log
+
+    assert read_log(out / "explodes" / "log.mcap")["metadata"]["run_status"]["status"] == "diverged"
+    assert read_log(out / "fine" / "log.mcap")["complete"]
+    assert not (out / "never").exists()
+    assert not list(tmp_path.glob(".*partial*")) and not list(tmp_path.glob(".*lock"))

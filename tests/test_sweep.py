@@ -169,6 +169,35 @@ def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
     assert _table(tmp_path / "local") == _table(tmp_path / "ray")
 
 
+def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(cli, tmp_path):
+    """`--address 127.0.0.1:1` hung in Ray's own retries (killed after 10 min); a port that answers but
+    is no Ray head (here a web server) would too. Both are refused before Ray is asked, with or without
+    the cluster extra installed, and nothing is written."""
+    import http.server
+    import socket
+    import threading
+    import time
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        closed = sock.getsockname()[1]
+    web = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    path = _write(tmp_path)
+    try:
+        for address, says in ((f"127.0.0.1:{closed}", "nothing answers at"),
+                              (f"ray://127.0.0.1:{closed}", "nothing answers at"),
+                              (f"127.0.0.1:{web.server_port}", "not as a Ray head node"),
+                              ("a-host-without-port", "expected HOST:PORT")):
+            t0 = time.time()
+            res = cli("sweep", str(path), "--out", str(tmp_path / "r"), "--engine", "ray", "--address", address)
+            assert res.returncode == 2 and says in " ".join(res.stderr.split()), res.stderr
+            assert time.time() - t0 < 60 and not (tmp_path / "r").exists()
+    finally:
+        web.shutdown()
+        web.server_close()
+
+
 @pytest.mark.parametrize("name", ["backlash_delay", "tolerances"])
 def test_shipped_sweeps_load(name):
     sw = load_sweep(name)
