@@ -119,7 +119,7 @@ def design_metrics(d: FeedbackDesign, rig: RigParameters, m: Margins, bandwidth_
     return {
         "feedback_kp_m_per_N": d.kp_m_per_N,
         "feedback_ki_m_per_N_s": d.ki_m_per_N_s,
-        "bandwidth_3db_hz_predicted": bandwidth_Hz if m.stable else math.nan,
+        "bandwidth_3db_predicted_Hz": bandwidth_Hz if m.stable else math.nan,
         "gain_margin_dB": m.gain_margin_dB,
         "phase_margin_deg": m.phase_margin_deg,
         "delay_margin_s": m.delay_margin_s,

@@ -74,7 +74,7 @@ class ForceFightPI(CompiledController):
     metrics = (  # what analyse() adds to metrics.json
         Signal("feedback_kp_m_per_N", "m/N", "K_P of the PI", "feedback"),
         Signal("feedback_ki_m_per_N_s", "m/(N·s)", "K_I of the PI", "feedback"),
-        Signal("bandwidth_3db_hz_predicted", "Hz", "-3 dB bandwidth of ΔF/ΔF*, linear model (null: unstable)",
+        Signal("bandwidth_3db_predicted_Hz", "Hz", "-3 dB bandwidth of ΔF/ΔF*, linear model (null: unstable)",
                "feedback"),
         Signal("gain_margin_dB", "dB", "gain margin of the loop as run (latency, load cells)", "feedback"),
         Signal("phase_margin_deg", "deg", "phase margin of the loop as run", "feedback"),
@@ -84,7 +84,7 @@ class ForceFightPI(CompiledController):
         Signal("feedback_margin_warnings", "", "margins below the minimum (list of messages)", "feedback"),
         Signal("feedback_correction_max_of_limit", "", "largest |Δx*| over the correction limit", "feedback"),
         Signal("feedback_correction_at_limit_fraction", "", "fraction of the samples at the limit", "feedback"),
-        Signal("bandwidth_3db_hz_measured", "Hz", "-3 dB bandwidth from the run's H1 estimate (a chirp ΔF*)",
+        Signal("bandwidth_3db_measured_Hz", "Hz", "-3 dB bandwidth from the run's H1 estimate (a chirp ΔF*)",
                "feedback"),
         Signal("frequency_response_max_deviation_dB", "dB", "largest |H1| - |model| below the bandwidth (a chirp)",
                "feedback"),

@@ -80,7 +80,7 @@ class Controller:
     ``signals``: what it logs; its log record has one field per signal (``Signal.field`` without the prefix).
     ``series``: what it records on its own time base (``Signal.rate_Hz``; full names, e.g. the GRNN's
     ``grnn/weights_m``, one array a sample): :meth:`series_samples` gives them to the sinks while the
-    run goes on (MCAP topic :func:`rigsim.signals.series_channel`), :meth:`arrays` to the result.
+    run goes on (MCAP topic and field :func:`rigsim.signals.channel_of`), :meth:`arrays` to the result.
     """
 
     name: str = "controller"

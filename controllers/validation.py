@@ -69,8 +69,8 @@ def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
         f, H, coh = h1_estimate(s["force_fight/reference_N"][win], s["force_fight/true_N"][win], fs)
         f_lo, f_hi = min(ref.start_frequency_Hz, ref.end_frequency_Hz), max(ref.start_frequency_Hz, ref.end_frequency_Hz)
         bw = measured_bandwidth_Hz(f, H, coh, f_lo, f_hi)
-        metrics["bandwidth_3db_hz_measured"] = bw
-        band = (f >= 2 * f_lo) & (f <= min(metrics["bandwidth_3db_hz_predicted"], f_hi)) & (coh >= MIN_COHERENCE)
+        metrics["bandwidth_3db_measured_Hz"] = bw
+        band = (f >= 2 * f_lo) & (f <= min(metrics["bandwidth_3db_predicted_Hz"], f_hi)) & (coh >= MIN_COHERENCE)
         model = loop.closed_loop(2 * math.pi * f[band])
         dev = 20 * np.log10(np.abs(H[band])) - 20 * np.log10(np.abs(model))
         metrics["frequency_response_max_deviation_dB"] = float(np.max(np.abs(dev))) if dev.size else math.nan
@@ -94,8 +94,8 @@ def frequency_response_figure(result, data: dict, path):
     a1.axhline(-3, color="0.5", ls=":", lw=0.8)
     a1.set_ylabel("|ΔF/ΔF*| [dB]")
     a1.set_ylim(-30, 10)
-    a1.set_title(f"bandwidth: predicted {m.get('bandwidth_3db_hz_predicted', math.nan):.2f} Hz, "
-                 f"measured {m.get('bandwidth_3db_hz_measured', math.nan):.2f} Hz")
+    a1.set_title(f"bandwidth: predicted {m.get('bandwidth_3db_predicted_Hz', math.nan):.2f} Hz, "
+                 f"measured {m.get('bandwidth_3db_measured_Hz', math.nan):.2f} Hz")
     a1.legend()
     a2.semilogx(fm, np.degrees(np.unwrap(np.angle(T))), "k-")
     a2.semilogx(f[keep], np.degrees(np.unwrap(np.angle(H[keep]))), ".", ms=3)

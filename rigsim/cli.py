@@ -14,14 +14,16 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
 from rich.table import Table
 
 from . import errors
 from .export import FORMATS
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
+app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
                   help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
 console = Console(stderr=True)
@@ -76,9 +78,23 @@ def _fail(exc: errors.RigsimError) -> None:
     raise typer.Exit(exc.exit_code)
 
 
+def _complete_scenarios(incomplete: str) -> list[str]:
+    """Shell completion: the shipped scenarios (a path completes as a file: the script's -o default)."""
+    from .scenario import shipped_scenarios
+
+    return [n for n in shipped_scenarios() if n.startswith(incomplete)]
+
+
+def _complete_sweeps(incomplete: str) -> list[str]:
+    from .scenario import SCENARIO_DIR
+
+    return sorted(p.stem for p in (SCENARIO_DIR / "sweeps").glob("*.toml") if p.stem.startswith(incomplete))
+
+
 @app.command("run")
 def run_cmd(
-    scenario: Annotated[str, typer.Argument(help="scenario file, or the name of a shipped scenario")],
+    scenario: Annotated[str, typer.Argument(help="scenario file, or the name of a shipped scenario",
+                                            autocompletion=_complete_scenarios)],
     out: Annotated[Optional[Path], typer.Option("--out", help="run folder (default runs/NAME-TIMESTAMP)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field: key=value (dotted keys)")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing run folder")] = False,
@@ -255,7 +271,8 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
 
 @app.command("sweep")
 def sweep_cmd(
-    sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)")],
+    sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)",
+                                         autocompletion=_complete_sweeps)],
     out: Annotated[Path, typer.Option("--out", help="sweep folder; re-running into it resumes")],
     workers: Annotated[Optional[int], typer.Option("--workers", help="parallel points (default: one per core)")] = None,
     engine: Annotated[Engine, typer.Option("--engine", help="local (worker processes) or ray")] = Engine.local,
@@ -344,7 +361,7 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
     meta = d["metadata"].get("rigsim", {})
     if meta:
         typer.echo(f"  rigsim {meta.get('version')} (git {meta.get('git_revision', '?')[:12]}), seed {meta.get('seed')}")
-    table = Table("channel", "messages", "first [s]", "last [s]", "fields")
+    table = Table("channel", "messages", escape("first [s]"), escape("last [s]"), "fields")
     for topic, cols in d["topics"].items():
         t = cols["log_time_ns"] * 1e-9
         table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if len(t) else "-", f"{t[-1]:.4f}" if len(t) else "-",
@@ -427,18 +444,28 @@ def design_cmd(
 
 @app.command("list")
 def list_cmd() -> None:
-    """List the shipped scenarios."""
-    from .scenario import load_scenario, shipped_scenarios
+    """List the shipped scenarios and sweeps (run them by name: rigsim run NAME, rigsim sweep NAME)."""
+    from .scenario import SCENARIO_DIR, load_scenario, shipped_scenarios
+    from .sweep import load_sweep
 
-    table = Table("scenario", "duration [s]", "description")
+    # the name and size columns never wrap; the description takes what is left of the terminal
+    table = Table("name", "kind", escape("simulated [s]"), "description", box=box.SIMPLE_HEAD, pad_edge=False)
+    table.columns[0].no_wrap = table.columns[1].no_wrap = table.columns[2].no_wrap = True
     for name in shipped_scenarios():
         try:
             sc = load_scenario(name)
-            dur = ("+".join(f"{sc.stage_scenario(i).duration_s:g}" for i in range(len(sc.stages)))
-                   + f" ({len(sc.stages)} stages)") if sc.stages else f"{sc.duration_s:g}"
-            table.add_row(name, dur, sc.description)
+            dur = (f"{sum(sc.stage_scenario(i).duration_s for i in range(len(sc.stages))):g} "
+                   f"in {len(sc.stages)}") if sc.stages else f"{sc.duration_s:g}"
+            table.add_row(name, "staged" if sc.stages else "scenario", dur, escape(sc.description))
         except errors.RigsimError as exc:
-            table.add_row(name, "-", f"[red]invalid: {exc}[/]")
+            table.add_row(name, "scenario", "-", f"[red]invalid: {escape(str(exc))}[/]")
+    for path in sorted((SCENARIO_DIR / "sweeps").glob("*.toml")):
+        try:
+            sw = load_sweep(path.stem)
+            table.add_row(path.stem, "sweep", f"{len(sw)} x {sw.scenarios[0]['duration_s']:g}" if len(sw) else "0",
+                          escape(sw.spec.description))
+        except errors.RigsimError as exc:
+            table.add_row(path.stem, "sweep", "-", f"[red]invalid: {escape(str(exc))}[/]")
     out_console.print(table)
 
 
@@ -546,9 +573,11 @@ def _rows(table: Table, prefix: str, values) -> None:
         table.add_row(prefix, f"{values:.6g}" if isinstance(values, float) else str(values))
 
 
-def main() -> None:  # console-script entry point
+def main() -> None:  # console-script entry point (and python -m rigsim / rigsim.cli)
     try:
-        app()
+        # one program name however it is started: the help's usage line and the completion variable
+        # (_RIGSIM_COMPLETE) are the command's
+        app(prog_name="rigsim")
     except errors.RigsimError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"error: {exc}", err=True)
         sys.exit(exc.exit_code)

@@ -5,11 +5,14 @@ fields (Rerun has no JSON decoder: JSON channels arrive there as opaque blobs), 
 and it is faster to write. The schemas are built at run time (no protoc step) and stored in the file
 as a FileDescriptorSet, so any reader decodes them without rigsim.
 
-Channels: one per signal group, named by the first part of the signal name (``/ema1``, ``/ema2``,
-``/surface``, ``/force_fight``, ``/feedback``, ``/feedforward``, ``/truth``; a controller that is
-off has no channel), one message per log sample, fields named by the rest of the signal name with ``/`` -> ``_`` (``ema1/rod/position_m`` ->
-``/ema1`` field ``rod_position_m``); a controller's series on its own channel at its own rate
-(:func:`rigsim.signals.series_channel`: the GRNN's ``grnn/weights_m`` on ``/grnn/weights``). Log time: simulated
+Channels: **one name per signal**: a signal ``a/b/c_unit`` is field ``c_unit`` of topic ``/a/b``
+(``ema1/rod/position_m`` -> ``/ema1/rod`` field ``position_m``; ``force_fight/true_N`` ->
+``/force_fight`` field ``true_N``), so that a plot path in Foxglove (``/ema1/rod.position_m``), the
+Rerun entity (``/series/ema1/rod/position_m``), the npz and CSV column and the Python key are the same
+name; channels of the same shape share a schema (``/ema1/motor`` and ``/ema2/motor``: ``rigsim.EmaMotor``);
+a controller that is off has no channel; one message per log sample. A controller's series is a
+channel of one repeated double by the same rule, at its own rate (the GRNN's ``grnn/weights_m`` on
+``/grnn`` field ``weights_m``). Log time: simulated
 time in ns. The hot path writes the protobuf wire format of all-double messages directly (a tag of
 one byte up to field 15 and two beyond, and 8 little-endian bytes per field, packed for a whole block
 with numpy; the EMA channel has 17 fields since the d axis, a 2-byte tag was a corrupt message before
@@ -37,21 +40,16 @@ from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
-from .signals import series_channel
+from .signals import channel_of
 
 PACKAGE = "rigsim"
 _F = descriptor_pb2.FieldDescriptorProto
 
 
-def channel_of(signal: str) -> tuple[str, str]:
-    """('/ema1', 'rod_position_m') for 'ema1/rod/position_m'."""
-    head, _, rest = signal.partition("/")
-    return "/" + head, rest.replace("/", "_")
-
-
 def _message_name(topic: str) -> str:
-    base = topic.strip("/").rstrip("0123456789")  # ema1, ema2 share the Ema schema
-    return "".join(p.capitalize() for p in base.replace("/", "_").split("_"))
+    """The schema of a topic: ``/ema1/motor`` and ``/ema2/motor`` share ``EmaMotor``."""
+    parts = [p.rstrip("0123456789") for p in topic.strip("/").split("/")]
+    return "".join(w.capitalize() for p in parts for w in p.split("_"))
 
 
 def git_revision() -> str:
@@ -208,7 +206,10 @@ class McapLog:
             for i, f in enumerate(fields):
                 msg.field.add(name=f, number=i + 1, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
         for name in series:  # one message of one repeated double a sample
-            topic, field = series_channel(name)
+            topic, field = channel_of(name)
+            if topic in groups or _message_name(topic) in seen:
+                raise ValueError(f"series {name!r}: its channel {topic} is a signal channel already; name the "
+                                 "series apart from the controller's signals (e.g. grnn/weights_m beside feedforward/...)")
             msg = fdp.message_type.add(name=_message_name(topic))
             msg.field.add(name=field, number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
         fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
@@ -222,7 +223,7 @@ class McapLog:
             pool = descriptor_pool.DescriptorPool()
             pool.Add(fdp)
         for name in series:
-            topic, field = series_channel(name)
+            topic, field = channel_of(name)
             mname = f"{PACKAGE}.{_message_name(topic)}"
             cid = self.writer.register_channel(topic, "protobuf", self.writer.register_schema(mname, "protobuf", fds))
             self._series[name] = (cid, message_factory.GetMessageClass(pool.FindMessageTypeByName(mname)), field)

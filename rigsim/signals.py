@@ -69,17 +69,17 @@ RIG_LOG = Record("rig log row", {s.field: f"{s.description} [{s.unit}]" for s in
 EMA_LOG = Record("EMA log row", {s.field: f"{s.description} [{s.unit}]" for s in EMA_SIGNALS})
 
 
-def series_channel(name: str) -> tuple[str, str]:
-    """MCAP topic and field of a series (a controller's lower-rate record, one array a sample):
-    ``grnn/weights_m`` -> ``/grnn/weights``, field ``weights_m``; its Rerun entities are the topic's
-    ``/00``, ``/01``... (one per value)."""
-    return "/" + name.rsplit("_", 1)[0], name.rsplit("/", 1)[-1]
+def channel_of(name: str) -> tuple[str, str]:
+    """MCAP topic and field of a signal or series: the name up to its last ``/``, and the rest
+    (``ema1/rod/position_m`` -> ``('/ema1/rod', 'position_m')``; ``grnn/weights_m`` -> ``('/grnn',
+    'weights_m')``): topic + ``/`` + field is the signal's one name."""
+    topic, _, field = name.rpartition("/")
+    return "/" + topic, field
 
 
-def series_name(topic: str, field: str) -> str:
-    """The inverse of :func:`series_channel`."""
-    head = topic.strip("/").rsplit("/", 1)[0]
-    return f"{head}/{field}" if "/" in topic.strip("/") else field
+def signal_of(topic: str, field: str) -> str:
+    """The inverse of :func:`channel_of`."""
+    return f"{topic.strip('/')}/{field}" if topic.strip("/") else field
 
 
 def loop_signal_names(n_ema: int) -> tuple[str, ...]:

@@ -10,7 +10,7 @@ What is sent (timeline ``sim_time``, simulated seconds; everything in blocks wit
   newton, red in compression, blue in tension.
 - ``/series/<signal>``: every logged signal as a time series (positions, speeds, currents, voltages,
   load-cell and true forces, force fight, references, corrections, true mismatch).
-- ``/grnn/weights/<i>``: the GRNN weights; ``/grnn/surface``: the identified mismatch surface over
+- ``/series/grnn/weights_m/<i>``: the GRNN weights (a controller's series: ``/series/<name>/<i>``); ``/grnn/surface``: the identified mismatch surface over
   (force, stroke) as a line grid, at each weights sample, beside the true one (static).
 - A default blueprint arranging them.
 """
@@ -22,7 +22,7 @@ import math
 import mujoco
 import numpy as np
 
-from .signals import series_channel, series_name
+from .signals import channel_of, signal_of
 
 HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0
@@ -174,9 +174,8 @@ class RerunSink:
     def _send_series(self, name: str, t: np.ndarray, W: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("sim_time", duration=t)]
-        topic = series_channel(name)[0]
-        for i in range(W.shape[1]):
-            rec.send_columns(f"{topic}/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
+        for i in range(W.shape[1]):  # the series' one name, a value an entity
+            rec.send_columns(f"/series/{name}/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
         if name == "grnn/weights_m" and self.grnn is not None and hasattr(self, "_surface_scale") and W.shape[1] == self.grnn.n_neurons:
             rec.set_time("sim_time", duration=float(t[-1]))
             self._log_surface("/grnn/surface/identified", lambda x, f: self._net_output(W[-1], x, f), [40, 160, 90])
@@ -240,7 +239,7 @@ def blueprint(with_grnn: bool, emas=("ema1", "ema2")):
     ]
     left = [rrb.Spatial3DView(name=f"rig (housing motion x{HOUSING_EXAGGERATION:g})", origin="/rig")]
     if with_grnn:
-        series.append(rrb.TimeSeriesView(name="GRNN weights", origin="/grnn/weights"))
+        series.append(rrb.TimeSeriesView(name="GRNN weights", origin="/series/grnn/weights_m"))
         left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)", origin="/grnn/surface"))
     left.append(rrb.TextDocumentView(origin="/run/status", name="run"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*series), column_shares=[2, 3]),
@@ -372,7 +371,7 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     import tomllib
 
     from .errors import RigsimError
-    from .mcaplog import channel_of, read_log
+    from .mcaplog import read_log
     from .scenario import scenario_from_dict
     from .sim import Simulator
 
@@ -380,29 +379,26 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     if "model.xml" not in log["attachments"] or "/ema1" not in log["topics"]:
         raise ValueError(f"{log_path}: not a rigsim log (no model.xml attachment or /ema1 channel)")
     # a series (a controller's record on its own time base) is a topic of one repeated field
-    series = {tp: series_name(tp, f) for tp, cols in log["topics"].items() for f in cols
+    series = {tp: signal_of(tp, f) for tp, cols in log["topics"].items() for f in cols
               if f != "log_time_ns" and np.asarray(cols[f]).ndim == 2}
     topics = {tp: cols for tp, cols in log["topics"].items() if tp not in series}
     n = min(len(topics[t]["log_time_ns"]) for t in topics)
     t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
     # the signal names, the GRNN and the truth, from the resolved scenario stored in the log
-    grnn, truth_fn, imps_builds, known = None, None, None, ()
+    grnn, truth_fn, imps_builds = None, None, None
     meta = log["metadata"].get("rigsim", {})
     if "scenario_toml" in meta:
         try:
             sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
             sim = Simulator(sc)
-            known = sim.log_signals
             if sc.controllers.grnn.enabled and "grnn/weights_m" in series.values():
                 grnn = sim.grnn
                 imps_builds = (sim.imperfections, sim.builds, sim.rig)
         except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
             grnn = None
-    # a field the scenario does not name (a foreign log): topic/field
-    by_channel = {channel_of(nm): nm for nm in known}
-    names = ["time_s"] + [by_channel.get((tp, f), f"{tp.strip('/')}/{f}") for tp in topics
-                          for f in topics[tp] if f != "log_time_ns"]
-    rows = np.column_stack([t if nm == "time_s" else topics[channel_of(nm)[0]][channel_of(nm)[1]][:n] for nm in names])
+    # topic + field is the signal's name (mcaplog): no table needed, a foreign field is named the same way
+    names = ["time_s"] + [signal_of(tp, f) for tp in topics for f in topics[tp] if f != "log_time_ns"]
+    rows = np.column_stack([t] + [topics[tp][f][:n] for tp in topics for f in topics[tp] if f != "log_time_ns"])
     if imps_builds is not None:
         from . import truth
 
@@ -418,10 +414,10 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     counts = {f"/series/{nm}": n for nm in names if nm != "time_s"}
     for tp, sname in series.items():
         st = log["topics"][tp]["log_time_ns"] * 1e-9
-        V = np.asarray(log["topics"][tp][series_channel(sname)[1]], float)
+        V = np.asarray(log["topics"][tp][channel_of(sname)[1]], float)
         for a in range(0, len(st), 50):
             sink.write_series(sname, st[a:a + 50], V[a:a + 50])
-        counts.update({f"{tp}/{i:02d}": len(st) for i in range(V.shape[1])})
+        counts.update({f"/series/{sname}/{i:02d}": len(st) for i in range(V.shape[1])})
     status = log["metadata"].get("run_status", {}).get("status", "incomplete (recovered)")
     sink.close(status)
     return counts

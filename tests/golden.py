@@ -25,7 +25,7 @@ TOLERANCES = {
                                 "and the odd quantised-LVDT LSB flip move an RMS by < 1e-4"),
     "force_fight_rms_reversals_N": (1e-3, "an RMS over the reversal windows, as force_fight_rms_N"),
     "force_fight_max_abs_N": (5e-3, "a single sample: more exposed to an LSB flip of the quantised sensors than an RMS"),
-    "bandwidth_3db_hz_measured": (2e-3, "from an H1 estimate of a deterministic run; interpolated between 0.25 Hz bins"),
+    "bandwidth_3db_measured_Hz": (2e-3, "from an H1 estimate of a deterministic run; interpolated between 0.25 Hz bins"),
     "identification_error_relative": (1e-2, "online learning integrates 10^4-10^5 noisy gradient steps: an early "
                                             "last-bit difference grows before it averages out"),
     "identified_backlash_step_m": (1e-2, "from the learned weights, as identification_error_relative"),
@@ -48,7 +48,7 @@ DEFAULT = {
     "uncompensated": Case("uncompensated"),
     "imperfections": Case("imperfections", ("duration_s=3.0",)),
     "feedback_only": Case("imperfections", ("duration_s=3.0", "controllers.feedback.enabled=true")),
-    "chirp": Case("chirp", CHIRP_SHORT, ("force_fight_rms_N", "bandwidth_3db_hz_measured")),
+    "chirp": Case("chirp", CHIRP_SHORT, ("force_fight_rms_N", "bandwidth_3db_measured_Hz")),
     "learning_trajectory": Case("learning_trajectory", ("duration_s=6.0", "stages=[]"),
                                 ("force_fight_rms_N", "identification_error_relative")),
     "artificial_backlash": Case("artificial_backlash", ("duration_s=6.0", "stages=[]",
@@ -62,7 +62,7 @@ DEFAULT = {
 SLOW = {
     "imperfections": Case("imperfections"),
     "feedback_only": Case("imperfections", ("controllers.feedback.enabled=true",)),
-    "chirp": Case("chirp", (), ("force_fight_rms_N", "bandwidth_3db_hz_measured")),
+    "chirp": Case("chirp", (), ("force_fight_rms_N", "bandwidth_3db_measured_Hz")),
     "learning_trajectory": Case("learning_trajectory", (), ("force_fight_rms_N", "identification_error_relative",
                                                             "handover_ratio_last10pct"), stages=True),
     "artificial_backlash": Case("artificial_backlash", (), ("force_fight_rms_N", "identified_backlash_step_m"),

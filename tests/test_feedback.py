@@ -175,7 +175,7 @@ def test_chirp_bandwidth_matches_the_linear_model():
     # the linear model has no dry friction (with it the measured bandwidth is 43.0 Hz against 45.7 Hz: README)
     r = run(load_scenario("chirp", ["rig.ema.drivetrain.friction=false"]))
     m = r.metrics
-    assert m["bandwidth_3db_hz_measured"] == pytest.approx(m["bandwidth_3db_hz_predicted"], rel=0.05)
+    assert m["bandwidth_3db_measured_Hz"] == pytest.approx(m["bandwidth_3db_predicted_Hz"], rel=0.05)
     assert m["frequency_response_max_deviation_dB"] < 1.0
     # the PI works hardest near the bandwidth: the largest correction is the model's peak of
     # |C_PI/(1 + L)| x the chirp's amplitude over the swept band (433 µm at 38 Hz; not the 40 µm of
@@ -207,7 +207,7 @@ def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli,
               "--out", str(tmp_path / "d"))
     assert res.returncode == 0, res.stderr
     metrics = json.loads((tmp_path / "d" / "design.json").read_text())["metrics"]
-    assert metrics["feedback_stable"] is False and metrics["bandwidth_3db_hz_predicted"] is None
+    assert metrics["feedback_stable"] is False and metrics["bandwidth_3db_predicted_Hz"] is None
 
 
 def test_margins_below_the_minimum_are_a_warning_in_the_metrics_and_on_the_console(cli, tmp_path):

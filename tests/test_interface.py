@@ -197,7 +197,7 @@ def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
     tick, 200 Hz); the run streams it to the MCAP log on its own channel, the signal catalogue lists it."""
     from rigsim.controllers.interface import PythonController
     from rigsim.mcaplog import open_run_log, read_log
-    from rigsim.signals import Signal, series_channel
+    from rigsim.signals import Signal, channel_of
 
     class Probe(PythonController):
         name = "probe"
@@ -219,7 +219,7 @@ def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
     assert {"name": "probe/force_fight_trace_N", "rate_Hz": 200.0}.items() <= next(
         r for r in sim.signal_catalogue() if r["name"] == "probe/force_fight_trace_N").items()
     sim.run(sinks=[open_run_log(tmp_path / "log.mcap", sim)])
-    topic, field = series_channel("probe/force_fight_trace_N")
+    topic, field = channel_of("probe/force_fight_trace_N")
     got = read_log(tmp_path / "log.mcap")["topics"][topic]
     assert len(probe.t) == 120 and np.abs(probe.v).max() > 100  # 0.6 s at 200 Hz, a real force fight
     np.testing.assert_array_equal(got["log_time_ns"], np.round(np.array(probe.t) * 1e9))

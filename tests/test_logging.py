@@ -47,15 +47,21 @@ def test_mcap_reads_back_with_the_official_reader(logged_run):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             first.setdefault(channel.topic, decoded)
         summary = reader.get_summary()
-    expected_topics = {channel_of(n)[0] for n in twin.signals if n != "time_s"} | {"/grnn/weights"}
+    expected_topics = {channel_of(n)[0] for n in twin.signals if n != "time_s"} | {"/grnn"}
     assert set(counts) == expected_topics
     n = round(sc.duration_s * sc.log_rate_Hz)
     for topic, c in counts.items():
-        if topic == "/grnn/weights":
+        if topic == "/grnn":
             assert c == pytest.approx(sc.duration_s * sc.controllers.grnn.weights_log_rate_Hz, abs=1)
         else:
             assert c == n, topic
-    assert first["/ema1"].rod_position_m == twin.signals["ema1/rod/position_m"][0]
+    # one name: topic + "/" + field is the signal's name (it was /ema1 field rod_position_m)
+    assert first["/ema1/rod"].position_m == twin.signals["ema1/rod/position_m"][0]
+    assert first["/force_fight"].true_N == twin.signals["force_fight/true_N"][0]
+    for topic, msg in first.items():
+        for field in msg.DESCRIPTOR.fields_by_name:
+            name = f"{topic[1:]}/{field}"
+            assert name in twin.signals or name in twin.arrays, name
     assert summary.statistics.message_count == sum(counts.values())
 
 
@@ -65,12 +71,12 @@ def test_mcap_values_equal_the_in_memory_signals(logged_run):
     assert d["complete"] and d["metadata"]["run_status"]["status"] == "completed"
     for name in twin.signals:
         if name == "time_s":
-            got = d["topics"]["/ema1"]["log_time_ns"] * 1e-9
+            got = d["topics"]["/ema1/rod"]["log_time_ns"] * 1e-9
             assert np.allclose(got, twin.signals["time_s"], atol=1e-9)
             continue
         topic, field = channel_of(name)
         assert np.array_equal(d["topics"][topic][field], twin.signals[name]), name
-    W = np.asarray(d["topics"]["/grnn/weights"]["weights_m"])
+    W = np.asarray(d["topics"]["/grnn"]["weights_m"])
     assert np.array_equal(W, twin.arrays["grnn/weights_m"])
 
 
@@ -179,8 +185,8 @@ def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
             continue
         topic, field = channel_of(name)
         assert rows.get(f"/series/{name}") == len(d["topics"][topic][field]), name
-    n_w = np.asarray(d["topics"]["/grnn/weights"]["weights_m"]).shape
-    assert rows.get("/grnn/weights/00") == n_w[0] and f"/grnn/weights/{n_w[1] - 1:02d}" in rows
+    n_w = np.asarray(d["topics"]["/grnn"]["weights_m"]).shape
+    assert rows.get("/series/grnn/weights_m/00") == n_w[0] and f"/series/grnn/weights_m/{n_w[1] - 1:02d}" in rows
     # the 3D rig: every moving body posed at 30 frames/s, the link loads as arrows, the geometry static
     frames = round(twin.scenario.duration_s * 30)
     poses = _rrd_rows(rrd, "Transform3D:translation")

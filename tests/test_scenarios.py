@@ -28,7 +28,7 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
         # metrics.json holds exactly the documented metrics (rigsim metrics), the chirp's H1 ones only for a chirp
         documented = {d.name for d in metric_catalogue(load_scenario(folder / "scenario.toml"))}
         assert set(m) - {"not_computed"} <= documented, set(m) - documented
-        assert documented - set(m) <= {"bandwidth_3db_hz_measured", "frequency_response_max_deviation_dB"}
+        assert documented - set(m) <= {"bandwidth_3db_measured_Hz", "frequency_response_max_deviation_dB"}
         for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
                   "hinge_moment.png"):
             assert (folder / f).exists(), f
@@ -110,8 +110,15 @@ def test_determinism_same_seed_same_metrics():
 
 
 def test_list_and_params_commands(cli):
-    res = cli("list")
-    assert res.returncode == 0 and "uncompensated" in res.stdout
+    res = cli("list", env_extra={"COLUMNS": "80"})
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert max(len(ln) for ln in lines) <= 80  # fits a terminal of 80 columns
+    assert "simulated [s]" in res.stdout  # the unit (rich markup ate "[s]")
+    rows = {ln.split()[0]: ln.split()[1:3] for ln in lines if len(ln.split()) > 2 and ln.split()[1] in
+            ("scenario", "staged", "sweep")}
+    assert rows["uncompensated"] == ["scenario", "2"] and rows["learning_trajectory"] == ["staged", "150"]
+    assert rows["backlash_delay"][0] == "sweep" and rows["tolerances"][0] == "sweep"  # sweeps too
     res = cli("params")
     assert res.returncode == 0
     assert "surface.inertia_kg_m2" in res.stdout and "K_PP" in res.stdout
@@ -200,3 +207,17 @@ def test_a_stage_that_diverges_keeps_the_stages_before_and_itself_marked(cli, tm
     assert read_log(out / "fine" / "log.mcap")["complete"]
     assert not (out / "never").exists()
     assert not list(tmp_path.glob(".*partial*")) and not list(tmp_path.glob(".*lock"))
+
+
+def test_shell_completion_offers_commands_scenarios_sweeps_and_options(cli):
+    """`rigsim --install-completion` (bash, zsh, fish) installs what these answers come from."""
+    def complete(words: str, cword: int) -> list[str]:
+        res = cli(env_extra={"COMP_WORDS": words, "COMP_CWORD": str(cword), "_RIGSIM_COMPLETE": "complete_bash"})
+        assert res.returncode == 0, res.stderr
+        return res.stdout.split()
+
+    assert complete("rigsim ru", 1) == ["run"]
+    assert complete("rigsim run imp", 2) == ["imperfections", "imperfections_compensated"]
+    assert complete("rigsim sweep ", 2) == ["backlash_delay", "tolerances"]
+    assert "--rerun-bind" in complete("rigsim run chirp --rer", 3)
+    assert "--install-completion" in cli("--help").stdout
