@@ -361,11 +361,14 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
     meta = d["metadata"].get("rigsim", {})
     if meta:
         typer.echo(f"  rigsim {meta.get('version')} (git {meta.get('git_revision', '?')[:12]}), seed {meta.get('seed')}")
-    table = Table("channel", "messages", escape("first [s]"), escape("last [s]"), "fields")
+    table = Table("channel", "messages", escape("first [s]"), escape("last [s]"), "fields or schema")
     for topic, cols in d["topics"].items():
         t = cols["log_time_ns"] * 1e-9
         table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if len(t) else "-", f"{t[-1]:.4f}" if len(t) else "-",
                       str(len(cols) - 1))
+    for topic, o in d["other_topics"].items():  # the Foxglove scene: whole messages of a well-known schema
+        t = [v * 1e-9 for v in o["log_time_ns"]]
+        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if t else "-", f"{t[-1]:.4f}" if t else "-", o["schema"])
     out_console.print(table)
     if d["attachments"]:
         typer.echo("  attachments: " + ", ".join(d["attachments"]))

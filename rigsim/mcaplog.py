@@ -31,6 +31,7 @@ block. :func:`read_log` reads finished and unfinished files alike (``rigsim insp
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -76,7 +77,7 @@ class _PackedMessageIndex(MessageIndex):
 
 # a message record: opcode u8, length u64, channel u16, sequence u32, log time u64, publish time u64, data
 _HEADER_BYTES = 1 + 8 + 2 + 4 + 8 + 8
-_LOG_TIME_AT, _PUBLISH_TIME_AT = 15, 23
+_SEQUENCE_AT, _LOG_TIME_AT, _PUBLISH_TIME_AT = 11, 15, 23
 
 
 def message_template(n_fields: int) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
@@ -113,13 +114,14 @@ class BulkMessages:
     updates them. :meth:`attach` returns None when those attributes are not there.
 
     Each channel's message is all-double protobuf (a tag — one byte up to field 15, two beyond — and 8
-    little-endian bytes per field), so a record is a fixed template (opcode, length, channel, sequence 0,
-    tags) with the times and values written into it through strided views, one per run of equal tag
+    little-endian bytes per field), so a record is a fixed template (opcode, length, channel, tags) with
+    the sequence numbers (per channel, from 0), times and values written into it through strided views, one per run of equal tag
     length: a handful of numpy operations per channel and block.
     """
 
     def __init__(self, chunk_builder, statistics, channels):
         self.cb, self.stats = chunk_builder, statistics
+        self.sequence: dict[int, int] = {}
         self.layout = []  # (channel id, signal columns, record size, template record, value groups)
         for cid, idx in channels:
             body, groups = message_template(len(idx))
@@ -152,6 +154,9 @@ class BulkMessages:
             recs[:] = tpl
             recs[:, _LOG_TIME_AT:_LOG_TIME_AT + 8] = t_bytes
             recs[:, _PUBLISH_TIME_AT:_PUBLISH_TIME_AT + 8] = t_bytes
+            seq0 = self.sequence.get(cid, 0)  # per channel, from 0: a reader sees a lost message as a gap
+            recs[:, _SEQUENCE_AT:_SEQUENCE_AT + 4] = np.arange(seq0, seq0 + n, dtype="<u4").view(np.uint8).reshape(n, 4)
+            self.sequence[cid] = seq0 + n
             for c0, c1, off, stride in groups:  # fields with 1-byte tags, then 2-byte ones (field 16 on)
                 values = np.ndarray((n, c1 - c0), "<f8", buffer=buf, offset=at + off, strides=(size, stride))
                 values[:] = rows[:, idx[c0:c1]]
@@ -174,12 +179,167 @@ class BulkMessages:
         stats.message_count += n_all
 
 
+def file_descriptor_set(message_class) -> bytes:
+    """The FileDescriptorSet of a protobuf message with every file it imports (dependencies first): an
+    MCAP protobuf schema's data, which lets any reader decode the message without its .proto files."""
+    fds, seen = descriptor_pb2.FileDescriptorSet(), set()
+
+    def add(fd):
+        for dep in fd.dependencies:
+            add(dep)
+        if fd.name not in seen:
+            seen.add(fd.name)
+            fd.CopyToProto(fds.file.add())
+
+    add(message_class.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+def _quat_x_to(v) -> tuple[float, float, float, float]:
+    """The (x, y, z, w) rotation taking +x to the direction of ``v`` (Foxglove's arrows point along +x)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    n = math.sqrt(x * x + y * y + z * z)
+    if n == 0.0:
+        return 0.0, 0.0, 0.0, 1.0
+    if x / n < -1.0 + 1e-12:  # opposite: half a turn about z
+        return 0.0, 0.0, 1.0, 0.0
+    # axis x × u, angle from the half-way vector: (0, -u_z, u_y, 1 + u_x), normalised
+    qy, qz, qw = -z / n, y / n, 1.0 + x / n
+    k = 1.0 / math.sqrt(qy * qy + qz * qz + qw * qw)
+    return 0.0, qy * k, qz * k, qw * k
+
+
+class FoxgloveScene:
+    """The rig in 3D with Foxglove's well-known schemas, so that Foxglove's 3D panel (and Rerun's MCAP
+    importer, which maps ``foxglove.FrameTransforms`` to transforms) shows the rig with no custom work:
+
+    - ``/rig/scene`` (``foxglove.SceneUpdate``, once at t = 0): an entity per body in the body's own
+      frame (``frame_locked``: it moves with the frame), its geoms as cubes, cylinders and spheres (a
+      capsule is a cylinder with two spheres);
+    - ``/rig/tf`` (``foxglove.FrameTransforms``, at ``FRAME_RATE_HZ`` of simulated time): every body's
+      pose in the ``world`` frame from MuJoCo's kinematics (housing motion × the exaggeration, as in
+      the Rerun viewer);
+    - ``/rig/forces`` (``foxglove.SceneUpdate``, same rate): the load in each surface link as an arrow
+      (red compression, blue tension; ``ARROW_M_PER_N``).
+    """
+
+    def __init__(self, writer, model_xml: str, signal_names: list[str]):
+        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+        from .scene import RigScene
+
+        self.writer, self.scene = writer, RigScene(model_xml)
+        self.col = {n: k for k, n in enumerate(signal_names)}
+        self.sequence = {}
+        self.last_frame_t = -float("inf")
+        sid_tf = writer.register_schema("foxglove.FrameTransforms", "protobuf", file_descriptor_set(FrameTransforms))
+        sid_sc = writer.register_schema("foxglove.SceneUpdate", "protobuf", file_descriptor_set(SceneUpdate))
+        self.ch_scene = writer.register_channel("/rig/scene", "protobuf", sid_sc)
+        self.ch_tf = writer.register_channel("/rig/tf", "protobuf", sid_tf)
+        self.ch_forces = writer.register_channel("/rig/forces", "protobuf", sid_sc)
+        self._add(self.ch_scene, 0, self._bodies_message())
+
+    def _add(self, channel: int, t_ns: int, message) -> None:
+        seq = self.sequence.get(channel, 0)
+        self.sequence[channel] = seq + 1
+        self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=seq)
+
+    def _bodies_message(self):
+        from foxglove_schemas_protobuf.Color_pb2 import Color
+        from foxglove_schemas_protobuf.Pose_pb2 import Pose
+        from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+        from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+        entities = {}
+        for g in self.scene.geoms():
+            e = entities.setdefault(g.body, SceneEntity(frame_id=g.body, id=g.body, frame_locked=True))
+            w, x, y, z = g.quat_wxyz
+            pose = Pose(position=Vector3(x=g.pos[0], y=g.pos[1], z=g.pos[2]), orientation=Quaternion(x=x, y=y, z=z, w=w))
+            color = Color(r=g.rgba[0], g=g.rgba[1], b=g.rgba[2], a=g.rgba[3])
+            if g.kind == "box":
+                e.cubes.add(pose=pose, size=Vector3(x=2 * g.size[0], y=2 * g.size[1], z=2 * g.size[2]), color=color)
+            elif g.kind == "sphere":
+                e.spheres.add(pose=pose, size=Vector3(x=2 * g.size[0], y=2 * g.size[0], z=2 * g.size[0]), color=color)
+            else:  # cylinder or capsule: along the geom's z axis, as MuJoCo's
+                r, h = g.size
+                e.cylinders.add(pose=pose, size=Vector3(x=2 * r, y=2 * r, z=2 * h), bottom_scale=1.0, top_scale=1.0,
+                                color=color)
+                if g.kind == "capsule":
+                    axis = _rotate(g.quat_wxyz, (0.0, 0.0, h))
+                    for sgn in (1.0, -1.0):
+                        c = [g.pos[i] + sgn * axis[i] for i in range(3)]
+                        e.spheres.add(pose=Pose(position=Vector3(x=c[0], y=c[1], z=c[2]), orientation=pose.orientation),
+                                      size=Vector3(x=2 * r, y=2 * r, z=2 * r), color=color)
+        return SceneUpdate(entities=list(entities.values()))
+
+    def _templates(self):
+        """One FrameTransforms and one SceneUpdate message, built once and refilled every frame: setting
+        a field of an existing protobuf message costs a tenth of building the message (130 µs a frame)."""
+        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+        sc = self.scene
+        tf = FrameTransforms()
+        for b in sc.bodies[1:]:
+            tf.transforms.add(parent_frame_id=sc.bodies[0], child_frame_id=b)
+        forces = SceneUpdate()
+        for e in sc.emas:
+            forces.entities.add(frame_id=sc.bodies[0], id=f"force/{e}").arrows.add(shaft_diameter=0.004,
+                                                                                  head_diameter=0.01)
+        return tf, forces
+
+    def write_block(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        frames, self.last_frame_t = self.scene.frame_rows(t_ns * 1e-9, self.last_frame_t)
+        if not frames:
+            return
+        if not hasattr(self, "_tf"):
+            self._tf, self._forces = self._templates()
+        sc, tf_msg, forces = self.scene, self._tf, self._forces
+        P = sc.poses({n: rows[frames, k] for n, k in self.col.items()})
+        pos, quat = P["pos"].tolist(), P["quat_wxyz"].tolist()
+        for j, row in enumerate(frames):
+            tn = int(t_ns[row])
+            sec, nanos = divmod(tn, 1_000_000_000)
+            for b, tf in enumerate(tf_msg.transforms, start=1):
+                (px, py, pz), (qw, qx, qy, qz) = pos[j][b], quat[j][b]
+                tf.timestamp.seconds, tf.timestamp.nanos = sec, nanos
+                tr, rot = tf.translation, tf.rotation
+                tr.x, tr.y, tr.z = px, py, pz
+                rot.x, rot.y, rot.z, rot.w = qx, qy, qz, qw
+            self._add(self.ch_tf, tn, tf_msg)
+            for e, ent in zip(sc.emas, forces.entities):
+                o, v = P[f"arrow_origin/{e}"][j], P[f"arrow_vector/{e}"][j]
+                n = float(np.sqrt(v @ v))
+                red = bool(P[f"arrow_compression/{e}"][j])
+                ent.timestamp.seconds, ent.timestamp.nanos = sec, nanos
+                a = ent.arrows[0]
+                a.pose.position.x, a.pose.position.y, a.pose.position.z = float(o[0]), float(o[1]), float(o[2])
+                q = a.pose.orientation
+                q.x, q.y, q.z, q.w = _quat_x_to(v)
+                a.shaft_length, a.head_length = 0.8 * n, 0.2 * n
+                a.color.r, a.color.g, a.color.b, a.color.a = (0.86, 0.2, 0.16, 1.0) if red else (0.16, 0.35, 0.86, 1.0)
+            self._add(self.ch_forces, tn, forces)
+
+
+def _rotate(q_wxyz, v) -> list[float]:
+    """v rotated by the unit quaternion q (w, x, y, z)."""
+    w, x, y, z = q_wxyz
+    u = np.array([x, y, z])
+    v = np.asarray(v, float)
+    return list(v + 2.0 * np.cross(u, np.cross(u, v) + w * v))
+
+
 class McapLog:
     """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_series`,
     :meth:`close` (status)."""
 
     def __init__(self, path: Path, signal_names: list[str], metadata: dict[str, dict[str, str]],
-                 attachments: dict[str, str] | None = None, series: tuple[str, ...] = ()):
+                 attachments: dict[str, str] | None = None, series: tuple[str, ...] = (), scene: bool = True):
+        """``scene``: the rig's 3D scene with Foxglove's schemas (:class:`FoxgloveScene`), from the
+        ``model.xml`` attachment (when there is one and the signals hold the rig's joint positions)."""
         self.path = Path(path)
         self._f = open(self.path, "wb")
         self.writer = Writer(self._f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
@@ -233,7 +393,11 @@ class McapLog:
             self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
                                        text.encode())
         self.messages = 0
+        self._sequence: dict[int, int] = {}  # the fallback path's; the bulk path keeps its own
         self._bulk = BulkMessages.attach(self.writer, self._channels)
+        self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names)
+                       if scene and attachments and "model.xml" in attachments
+                       and "surface/deflection_rad" in signal_names else None)
         self.writer.flush()
 
     def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
@@ -253,9 +417,13 @@ class McapLog:
             add = self.writer.add_message
             for cid, idx in self._channels:
                 body, groups = message_template(len(idx))
-                for t, row in zip(t_ns.tolist(), rows[:, idx]):
-                    add(cid, t, encode_doubles(row, body, groups), t)
+                seq = self._sequence.get(cid, 0)
+                for k, (t, row) in enumerate(zip(t_ns.tolist(), rows[:, idx])):
+                    add(cid, t, encode_doubles(row, body, groups), t, sequence=seq + k)
+                self._sequence[cid] = seq + len(rows)
         self.messages += len(rows) * len(self._channels)
+        if self._scene is not None:
+            self._scene.write_block(t_ns, rows)
         self.writer.flush()
 
     def write_series(self, name: str, time_s: np.ndarray, values: np.ndarray) -> None:
@@ -265,7 +433,9 @@ class McapLog:
         cid, message, field = self._series[name]
         for t, v in zip(np.asarray(time_s), np.asarray(values)):
             tn = int(round(float(t) * 1e9))
-            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn)
+            seq = self._sequence.get(cid, 0)
+            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn, sequence=seq)
+            self._sequence[cid] = seq + 1
         self.messages += len(values)
 
     def close(self, status: str, extra: dict | None = None) -> None:
@@ -304,14 +474,16 @@ _TRUNCATION_ERRORS = _truncation_errors()
 def read_log(path: str | Path) -> dict:
     """Everything in a log, decoded with the file's own protobuf schemas; works on unfinished files.
 
-    Returns {"topics": {topic: {"log_time_ns": array, field: array, ...}}, "metadata": {...},
-    "attachments": {name: bytes}, "complete": bool}.
+    Returns {"topics": {topic: {"log_time_ns": array, field: array, ...}} (rigsim's own channels),
+    "other_topics": {topic: {"schema", "log_time_ns", "sequence", "messages"}} (the Foxglove scene:
+    decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
     """
     from mcap.records import Attachment, Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
     schemas, channels, classes = {}, {}, {}
     data: dict[str, dict[str, list]] = {}
+    other: dict[str, dict] = {}
     metadata, attachments = {}, {}
     complete = False
     with open(path, "rb") as f:
@@ -332,6 +504,13 @@ def read_log(path: str | Path) -> dict:
                             pool.Add(fd)
                         classes[ch.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(sch.name))
                     msg = classes[ch.id].FromString(record.data)
+                    if not schemas[ch.schema_id].name.startswith(PACKAGE + "."):  # foxglove.*: whole messages
+                        o = other.setdefault(ch.topic, {"schema": schemas[ch.schema_id].name, "log_time_ns": [],
+                                                        "sequence": [], "messages": []})
+                        o["log_time_ns"].append(record.log_time)
+                        o["sequence"].append(record.sequence)
+                        o["messages"].append(msg)
+                        continue
                     cols = data.setdefault(ch.topic, {"log_time_ns": []})
                     cols["log_time_ns"].append(record.log_time)
                     for fd in msg.DESCRIPTOR.fields:
@@ -345,7 +524,7 @@ def read_log(path: str | Path) -> dict:
         except _TRUNCATION_ERRORS:  # a killed writer: keep every complete record before the cut
             pass
     topics = {t: {k: np.asarray(v) for k, v in cols.items()} for t, cols in data.items()}
-    return {"topics": topics, "metadata": metadata, "attachments": attachments,
+    return {"topics": topics, "metadata": metadata, "attachments": attachments, "other_topics": other,
             "complete": complete and "run_status" in metadata}
 
 

@@ -19,17 +19,14 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 
 from .signals import channel_of, signal_of
 
-HOUSING_EXAGGERATION = 1000.0
-FRAME_RATE_HZ = 30.0
+from .scene import HOUSING_EXAGGERATION, RigScene
 # simulated time buffered before a send: Rerun's Python cost is per send_columns call (~0.1 ms, one
 # per signal), and the simulator runs 5-10x faster than real time, so 1 s is ~0.1-0.2 s of wall time
 SEND_EVERY_S = 1.0
-ARROW_M_PER_N = 1.0e-5  # 0.1 m per 10 kN
 SURFACE_BOX_M = (0.4, 0.3, 0.2)  # the (force, stroke, mismatch) surface drawn in a box of this size
 SURFACE_GRID = (25, 17)
 
@@ -48,55 +45,35 @@ class RerunSink:
 
         self.rr, self.rec = rr, rec
         self.names = list(signal_names)
-        self.col = {n: k for k, n in enumerate(self.names)}
         self.exaggeration = exaggeration
-        self.model = mujoco.MjModel.from_xml_string(model_xml)
-        self.data = mujoco.MjData(self.model)
+        self.scene = RigScene(model_xml, exaggeration)
         self.grnn = grnn
         self._last_frame_t = -math.inf
         self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_series: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-        m = self.model
         rec.log("/rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        self.bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody)]
-        for g in range(m.ngeom):
+        self.bodies = self.scene.bodies
+        self.emas = self.scene.emas
+        for g in self.scene.geoms():
             self._log_geom(g)
-        jq = lambda name: int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])  # noqa: E731
-        self.q = {"hinge": jq("surface_hinge")}
-        self.emas = model_emas(m)
-        for e in self.emas:
-            self.q[e] = (jq(f"{e}_housing_slide"), jq(f"{e}_motor"), jq(f"{e}_rod_slide"))
-        self.rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{e}_rod_end") for e in self.emas}
-        self.rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{e}_rod") for e in self.emas}
-        # the drivetrain coefficient of the gearbox tendon (rod metres per motor radian), to turn the rotors
-        self.ratio = 1.0
-        t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, "ema1_gearbox")
-        if t >= 0:
-            adr = int(m.tendon_adr[t])
-            self.ratio = abs(float(m.wrap_prm[adr]))
         if grnn is not None and truth_fn is not None:
             self._surface_scale = (force_range_N, stroke_range_m)
             self._log_surface("/grnn/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)
 
     # ------------------------------------------------------------ geometry
-    def _log_geom(self, g: int) -> None:
-        rr, m = self.rr, self.model
-        body = self.bodies[int(m.geom_bodyid[g])]
-        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
-        size, rgba = m.geom_size[g], (np.asarray(m.geom_rgba[g]) * 255).astype(np.uint8)
-        kind = m.geom_type[g]
-        path = f"/rig/{body}/{name}"
-        pose = rr.Transform3D(translation=m.geom_pos[g], quaternion=_quat_xyzw(m.geom_quat[g]))
-        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+    def _log_geom(self, g) -> None:
+        rr = self.rr
+        size, rgba = g.size, (np.asarray(g.rgba) * 255).astype(np.uint8)
+        path = f"/rig/{g.body}/{g.name}"
+        pose = rr.Transform3D(translation=g.pos, quaternion=_quat_xyzw(g.quat_wxyz))
+        if g.kind == "box":
             shape = rr.Boxes3D(half_sizes=[size], colors=[rgba])
-        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        elif g.kind == "cylinder":
             shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
-        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        elif g.kind == "capsule":
             shape = rr.Capsules3D(lengths=[2 * size[1]], radii=[size[0]], colors=[rgba])
-        elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
-            shape = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[rgba])
         else:
-            return
+            shape = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[rgba])
         self.rec.log(path, pose, static=True)
         self.rec.log(path, shape, static=True)
 
@@ -131,45 +108,23 @@ class RerunSink:
                 continue
             rec.send_columns(f"/series/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=rows[:, k]))
         # 3D frames at the frame rate
-        frames = []
-        for j, tj in enumerate(t):
-            if tj - self._last_frame_t >= 1.0 / FRAME_RATE_HZ - 1e-9:
-                frames.append(j)
-                self._last_frame_t = tj
+        frames, self._last_frame_t = RigScene.frame_rows(t, self._last_frame_t)
         if frames:
             self._send_frames(t[frames], rows[frames])
 
     def _send_frames(self, t: np.ndarray, rows: np.ndarray) -> None:
-        rr, rec, m, d, c = self.rr, self.rec, self.model, self.data, self.col
-        nb = m.nbody
-        pos = np.zeros((len(t), nb, 3))
-        quat = np.zeros((len(t), nb, 4))
-        arrows = {e: (np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.zeros((len(t), 3), np.uint8)) for e in self.emas}
-        for j in range(len(t)):
-            d.qpos[:] = 0.0
-            d.qpos[self.q["hinge"]] = rows[j, c["surface/deflection_rad"]]
-            for e in self.emas:
-                qh, qm, qr = self.q[e]
-                x_rod = rows[j, c[f"{e}/rod/position_m"]]
-                d.qpos[qh] = self.exaggeration * rows[j, c[f"{e}/housing/position_m"]]
-                d.qpos[qr] = x_rod
-                d.qpos[qm] = x_rod / self.ratio
-            mujoco.mj_kinematics(m, d)
-            pos[j], quat[j] = d.xpos, d.xquat
-            for e in ("ema1", "ema2"):
-                f = rows[j, c[f"{e}/force_N"]]
-                axis = d.xmat[self.rod_body[e]].reshape(3, 3)[:, 0]
-                o, v, col = arrows[e]
-                o[j] = d.site_xpos[self.rod_end[e]]
-                v[j] = -axis * f * ARROW_M_PER_N  # compression pushes the rod back into its housing
-                col[j] = (220, 50, 40) if f > 0 else (40, 90, 220)
+        rr, rec = self.rr, self.rec
+        P = self.scene.poses({n: rows[:, k] for k, n in enumerate(self.names)})
         idx = [rr.TimeColumn("sim_time", duration=t)]
-        for b in range(1, nb):
+        for b in range(1, len(self.bodies)):
             rec.send_columns(f"/rig/{self.bodies[b]}", indexes=idx,
-                             columns=rr.Transform3D.columns(translation=pos[:, b], quaternion=_quat_xyzw(quat[:, b])))
-        for e, (o, v, col) in arrows.items():
+                             columns=rr.Transform3D.columns(translation=P["pos"][:, b],
+                                                            quaternion=_quat_xyzw(P["quat_wxyz"][:, b])))
+        for e in self.emas:
+            col = np.where(P[f"arrow_compression/{e}"][:, None], np.uint8([220, 50, 40]), np.uint8([40, 90, 220]))
             rec.send_columns(f"/rig/forces/{e}", indexes=idx,
-                             columns=rr.Arrows3D.columns(origins=o, vectors=v, colors=col))
+                             columns=rr.Arrows3D.columns(origins=P[f"arrow_origin/{e}"],
+                                                         vectors=P[f"arrow_vector/{e}"], colors=col))
 
     def _send_series(self, name: str, t: np.ndarray, W: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
@@ -214,12 +169,6 @@ class RerunSink:
             import sys
 
             print(f"rigsim: warning: the Rerun stream was not delivered: {exc}", file=sys.stderr)
-
-
-def model_emas(m: mujoco.MjModel) -> list[str]:
-    """The EMAs of a rig model (``emaN_rod_slide`` joints), in order."""
-    found = [m.joint(j).name[: -len("_rod_slide")] for j in range(m.njnt) if m.joint(j).name.endswith("_rod_slide")]
-    return sorted(found, key=lambda e: int(e[3:]))
 
 
 def blueprint(with_grnn: bool, emas=("ema1", "ema2")):

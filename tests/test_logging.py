@@ -48,9 +48,11 @@ def test_mcap_reads_back_with_the_official_reader(logged_run):
             first.setdefault(channel.topic, decoded)
         summary = reader.get_summary()
     expected_topics = {channel_of(n)[0] for n in twin.signals if n != "time_s"} | {"/grnn"}
-    assert set(counts) == expected_topics
+    assert set(counts) == expected_topics | {"/rig/scene", "/rig/tf", "/rig/forces"}  # + the 3D scene
     n = round(sc.duration_s * sc.log_rate_Hz)
     for topic, c in counts.items():
+        if topic.startswith("/rig/"):
+            continue  # test_the_log_holds_the_rig_in_3d_with_foxglove_schemas
         if topic == "/grnn":
             assert c == pytest.approx(sc.duration_s * sc.controllers.grnn.weights_log_rate_Hz, abs=1)
         else:
@@ -59,6 +61,8 @@ def test_mcap_reads_back_with_the_official_reader(logged_run):
     assert first["/ema1/rod"].position_m == twin.signals["ema1/rod/position_m"][0]
     assert first["/force_fight"].true_N == twin.signals["force_fight/true_N"][0]
     for topic, msg in first.items():
+        if topic.startswith("/rig/"):
+            continue  # the Foxglove scene, not signals
         for field in msg.DESCRIPTOR.fields_by_name:
             name = f"{topic[1:]}/{field}"
             assert name in twin.signals or name in twin.arrays, name
@@ -323,3 +327,78 @@ def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
     assert "--rerun-save" in msg and time.time() - t0 < 60
     assert not list(tmp_path.iterdir())
     assert not _processes_with("rerun_cli --port", timeout=5.0)
+
+
+def test_the_log_holds_the_rig_in_3d_with_foxglove_schemas(logged_run):
+    """Foxglove's 3D panel was empty (no foxglove.* schema). The log now holds foxglove.SceneUpdate (the
+    bodies' geometry, once) and foxglove.FrameTransforms (every body's pose at 30 frames/s): read with
+    the official mcap reader and the schemas stored in the file; each pose is checked against MuJoCo's
+    kinematics of the logged joint positions, and every channel numbers its messages from 0."""
+    import mujoco
+
+    out, twin = logged_run
+    msgs: dict[str, list] = {}
+    sequences: dict[str, list[int]] = {}
+    with open(out / "log.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            sequences.setdefault(channel.topic, []).append(message.sequence)
+            if channel.topic.startswith("/rig/"):
+                msgs.setdefault(channel.topic, []).append((schema.name, message.log_time, decoded))
+    for topic, seq in sequences.items():
+        assert seq == list(range(len(seq))), topic
+    model = mujoco.MjModel.from_xml_string((out / "model.xml").read_text())
+    bodies = [model.body(b).name for b in range(1, model.nbody)]
+    (schema, _, scene), = msgs["/rig/scene"]
+    assert schema == "foxglove.SceneUpdate"
+    ents = {e.id: e for e in scene.entities}
+    with_geoms = {model.body(int(model.geom_bodyid[g])).name for g in range(model.ngeom)} - {"world"}
+    assert with_geoms <= set(ents) and all(ents[b].frame_locked and ents[b].frame_id == b for b in with_geoms)
+    n_prims = sum(len(e.cubes) + len(e.cylinders) + len(e.spheres) for e in scene.entities)
+    n_capsules = int(np.sum(model.geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE))
+    assert n_prims == model.ngeom + 2 * n_capsules  # a capsule is a cylinder and two spheres
+
+    tfs = msgs["/rig/tf"]
+    assert {s for s, _, _ in tfs} == {"foxglove.FrameTransforms"}
+    assert abs(len(tfs) - round(twin.scenario.duration_s * 30)) <= 1
+    d = mujoco.MjData(model)
+    sig = twin.signals
+    q = {j: int(model.joint(j).qposadr[0]) for j in ("surface_hinge", "ema1_housing_slide", "ema1_rod_slide",
+                                                       "ema2_housing_slide", "ema2_rod_slide")}
+    for _, t_ns, m in tfs[::3]:
+        assert [tf.child_frame_id for tf in m.transforms] == bodies
+        assert {tf.parent_frame_id for tf in m.transforms} == {"world"}
+        k = int(np.argmin(np.abs(sig["time_s"] - t_ns * 1e-9)))
+        d.qpos[:] = 0.0
+        d.qpos[q["surface_hinge"]] = sig["surface/deflection_rad"][k]
+        for e in ("ema1", "ema2"):
+            d.qpos[q[f"{e}_housing_slide"]] = 1000.0 * sig[f"{e}/housing/position_m"][k]  # drawn x1000
+            d.qpos[q[f"{e}_rod_slide"]] = sig[f"{e}/rod/position_m"][k]
+        mujoco.mj_kinematics(model, d)
+        for tf in m.transforms:
+            b = model.body(tf.child_frame_id).id
+            if tf.child_frame_id.endswith("_rotor"):
+                continue  # the rotor's angle follows the rod through the screw: position only
+            np.testing.assert_allclose([tf.translation.x, tf.translation.y, tf.translation.z], d.xpos[b], atol=1e-12)
+            np.testing.assert_allclose([tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z], d.xquat[b],
+                                       atol=1e-12)
+    forces = msgs["/rig/forces"]
+    assert len(forces) == len(tfs) and {e.id for e in forces[0][2].entities} == {"force/ema1", "force/ema2"}
+
+
+def test_rerun_reads_the_foxglove_transforms_of_the_log_as_its_own(logged_run):
+    """Rerun's own MCAP importer (through its Python API, rerun.chunk.McapReader) maps the log's
+    foxglove.FrameTransforms to Transform3D with the rig's parent and child frames."""
+    import rerun.chunk as rrc
+
+    out, twin = logged_run
+    children: dict[str, int] = {}
+    for chunk in rrc.McapReader(out / "log.mcap", timeline_type="duration").stream():
+        if chunk.entity_path == "/rig/tf" and chunk.num_rows > 1:
+            cols = chunk.to_record_batch().to_pydict()
+            assert {p[0] for p in cols["Transform3D:parent_frame"]} == {"world"}
+            for c in cols["Transform3D:child_frame"]:
+                children[c[0]] = children.get(c[0], 0) + 1
+    frames = round(twin.scenario.duration_s * 30)
+    for body in ("surface", "ema1_housing", "ema1_rod", "ema2_rotor"):
+        assert abs(children.get(body, 0) - frames) <= 1, (body, children)
