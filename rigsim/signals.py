@@ -1,7 +1,8 @@
 """The signal table: every logged signal once, with its unit, description and the block that writes it.
 
 A signal's name is its path (``ema1/motor/current_q_A``): the key in :attr:`RunResult.signals`, the
-MCAP topic (``/ema1``) and field (``motor_current_q_A``), the Rerun entity (``/series/ema1/...``).
+MCAP topic (``/ema1/motor``) and field (``current_q_A``), the Rerun entity (``/series/ema1/motor/current_q_A``),
+the npz and CSV column (:func:`channel_of`).
 The compiled loop writes rows of two log records generated from this table — rig-wide signals
 (:data:`RIG_LOG`) and per-EMA signals (:data:`EMA_LOG`, one row per EMA) — so adding a signal is a line
 here and the line of the kernel that computes it. Controllers bring their own signals
@@ -26,7 +27,7 @@ class Signal:
 
     @property
     def field(self) -> str:
-        """The log record's field (and the MCAP field): the path with '/' -> '_'."""
+        """The compiled loop's log-record field: the path with '/' -> '_' (the MCAP field is the last part)."""
         return self.name.replace("/", "_")
 
 

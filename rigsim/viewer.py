@@ -36,6 +36,27 @@ def _quat_xyzw(q_wxyz) -> np.ndarray:
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
 
+# matplotlib's C0..C3 (tab10), the figures' EMA colours (rigsim.figures.EMA_COLOURS)
+EMA_RGB = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
+OTHER_RGB = (90, 90, 90)
+
+
+def series_style(name: str) -> tuple[str, tuple[int, int, int]]:
+    """A series' legend in words with its unit, from the signal table (``EMA 1 rod position x_rod
+    relative to the housing [m]``), and its colour: the EMA's, or grey for rig-wide signals. A name the
+    table does not hold (a controller's signal) is its own label."""
+    from .signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS
+
+    head, _, rest = name.partition("/")
+    if head.startswith("ema") and head[3:].isdigit():
+        k = int(head[3:]) - 1
+        sig = next((s for s in EMA_SIGNALS if s.name == rest), None)
+        label = f"EMA {k + 1} {sig.description} [{sig.unit}]" if sig else name
+        return label, EMA_RGB[k % len(EMA_RGB)]
+    sig = next((s for s in RIG_SIGNALS + TRUTH_SIGNALS if s.name == name), None)
+    return (f"{sig.description} [{sig.unit}]" if sig else name), OTHER_RGB
+
+
 class RerunSink:
     """A sink of :meth:`rigsim.sim.Simulator.run` (and of :func:`replay`) writing into a Rerun recording."""
 
@@ -56,6 +77,10 @@ class RerunSink:
         self.emas = self.scene.emas
         for g in self.scene.geoms():
             self._log_geom(g)
+        for name in self.names:  # each series named in words with its unit, coloured per EMA (as the figures)
+            if name != "time_s":
+                label, rgb = series_style(name)
+                rec.log(f"/series/{name}", rr.SeriesLines(names=[label], colors=[rgb]), static=True)
         if grnn is not None and truth_fn is not None:
             self._surface_scale = (force_range_N, stroke_range_m)
             self._log_surface("/grnn/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)

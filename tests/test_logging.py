@@ -167,13 +167,50 @@ def test_ctrl_c_finishes_the_log_and_marks_the_run_interrupted(tmp_path, sig):
 
 
 def _rrd_rows(path: Path, component: str = "Scalars:scalars") -> dict[str, int]:
-    """Rows per entity path of a component's columns, from `rerun rrd print`."""
-    out = subprocess.run([RERUN, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120).stdout
+    """Rows per entity path of a component's columns (a prefix such as ``Cylinders3D:`` matches any of its
+    columns), read through Rerun's Python API (``rerun.chunk.RrdReader``)."""
+    import rerun.chunk as rrc
+
     rows: dict[str, int] = {}
-    for m in re.finditer(r"with (\d+) rows .*? - (\S+) - data columns: \[([^\]]*)\]", out):
-        if component in m.group(3):
-            rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
+    for chunk in rrc.RrdReader(path).stream():
+        if any(f.name.startswith(component) for f in chunk.to_record_batch().schema):
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     return rows
+
+
+def _rrd_components(path: Path) -> dict[str, set[str]]:
+    import rerun.chunk as rrc
+
+    out: dict[str, set[str]] = {}
+    for chunk in rrc.RrdReader(path).stream():
+        out.setdefault(chunk.entity_path, set()).update(f.name for f in chunk.to_record_batch().schema
+                                                        if ":" in f.name)
+    return out
+
+
+def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_run, cli, tmp_path):
+    """Live there were 41 series and replayed 36 (all-zero feedforward series only live): the same
+    entities and components both ways now, each series named in words with its unit and coloured per EMA."""
+    import rerun.chunk as rrc
+
+    out, _ = logged_run
+    live, replayed = tmp_path / "live.rrd", tmp_path / "replay.rrd"
+    res = cli("run", "learning_trajectory", "--set", "duration_s=0.6", "--set", "stages=[]", "--no-figures",
+              "--out", str(tmp_path / "r"), "--rerun-save", str(live))
+    assert res.returncode == 0, res.stderr
+    assert cli("replay", str(tmp_path / "r" / "log.mcap"), "--save", str(replayed)).returncode == 0
+    a, b = _rrd_components(live), _rrd_components(replayed)
+    assert set(a) == set(b) and a == b
+    assert sum(1 for e in a if e.startswith("/series/") and "Scalars:scalars" in a[e]) >= 90
+    names = {}
+    for chunk in rrc.RrdReader(replayed).stream():
+        batch = chunk.to_record_batch()
+        if "SeriesLines:names" in batch.schema.names:
+            names[chunk.entity_path] = (batch.column("SeriesLines:names")[0][0].as_py(),
+                                        batch.column("SeriesLines:colors")[0][0].as_py())
+    label, colour = names["/series/ema2/rod/position_m"]
+    assert label == "EMA 2 rod position x_rod relative to the housing [m]"
+    assert colour != names["/series/ema1/rod/position_m"][1]  # one colour per EMA
 
 
 def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
