@@ -395,6 +395,52 @@ def export_cmd(
         _fail(exc)
 
 
+@app.command("compare")
+def compare_cmd(
+    run: Annotated[Path, typer.Argument(help="a run folder (one run, or one stage of a staged run)")],
+    measured: Annotated[Path, typer.Argument(help="measured rig data: CSV with a header row, or MAT")],
+    map_: Annotated[Optional[list[str]], typer.Option("--map", help="SIGNAL=COLUMN: which column is which rigsim "
+                                                                     "signal (time_s=t for the time); repeat")] = None,
+    fit: Annotated[str, typer.Option("--fit", help="the attachment whose stiffness scale a chirp's response is "
+                                                   "fitted with: surface or structure")] = "surface",
+    out: Annotated[Optional[Path], typer.Option("--out", help="folder for comparison.json and figures "
+                                                              "(default: RUN-vs-MEASURED beside the run)")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write PNG figures")] = True,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
+) -> None:
+    """Compare a run with measured rig data: align in time, overlay, differences; for a chirp the measured
+    frequency response beside the simulated one and the model, and the attachment stiffness it implies."""
+    from .compare import load_measured, parse_map, write
+
+    try:
+        if not (run / "signals.npz").is_file():
+            raise errors.ScenarioError(f"{run}: not a run folder with signals.npz (for a staged run, give one "
+                                       "stage's folder)")
+        import numpy as np
+
+        with np.load(run / "signals.npz") as z:
+            known = tuple(z.files)
+        data = load_measured(measured, parse_map(map_ or []), known)
+        dest = out or run.parent / f"{run.name}-vs-{measured.stem}"
+        res = write(run, data, dest, attachment=fit, figures=figures, force=force)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(errors.OutputError.from_os_error(exc, "the comparison folder"))
+    typer.echo(f"aligned on {res['aligned_on']}: measured lags the run by {res['lag_s'] * 1e3:.2f} ms")
+    for name, r in res["signals"].items():
+        typer.echo(f"  {name}: RMS difference {r['rms_difference']:.4g} {r['unit']} "
+                   f"({100 * r['rms_difference_relative']:.1f} % of the simulated RMS), correlation {r['correlation']:.4f}")
+    fr = res.get("frequency_response")
+    if fr:
+        typer.echo(f"  frequency response {fr['output']}/ΔF*: -3 dB bandwidth measured {fr['bandwidth_3db_measured_Hz']:.2f} Hz, "
+                   f"simulated {fr['bandwidth_3db_simulated_Hz']:.2f} Hz, model {fr['bandwidth_3db_model_Hz']:.2f} Hz; "
+                   f"max deviation from the simulated {fr['max_deviation_measured_vs_simulated_dB']:.2f} dB")
+        typer.echo(f"  the measured response implies the {fr['fit']['parameter']} × {fr['fit']['scale']:.4f} "
+                   f"({fr['fit']['stiffness_N_per_m']:.4g} N/m)")
+    typer.echo(f"-> {dest}")
+
+
 @app.command("design")
 def design_cmd(
     scenario: Annotated[Optional[str], typer.Argument(help="take rig and feedback weights from this scenario (default rig and weights if omitted)")] = None,
