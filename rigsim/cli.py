@@ -441,6 +441,31 @@ def compare_cmd(
     typer.echo(f"-> {dest}")
 
 
+@app.command("fmu")
+def fmu_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario the FMU simulates (file or shipped name)",
+                                            autocompletion=_complete_scenarios)] = "uncompensated",
+    out: Annotated[Path, typer.Option("--out", help="the FMU file (.fmu)")] = Path("rig.fmu"),
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing file")] = False,
+) -> None:
+    """Export the rig of a scenario as an FMI 2.0 co-simulation FMU (pythonfmu): per-EMA position-reference
+    corrections in; load cells, positions and force fight out."""
+    from .fmu import build
+    from .scenario import load_scenario
+
+    try:
+        if out.exists() and not force:
+            raise errors.ScenarioError(f"{out} exists: choose another --out or add --force")
+        sc = load_scenario(scenario, set_ or [])
+        path = build(sc, out)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(errors.OutputError.from_os_error(exc, f"the FMU {out}"))
+    typer.echo(f"-> {path}")
+
+
 @app.command("design")
 def design_cmd(
     scenario: Annotated[Optional[str], typer.Argument(help="take rig and feedback weights from this scenario (default rig and weights if omitted)")] = None,
@@ -548,13 +573,20 @@ def signals_cmd(
 def metrics_cmd(
     scenario: Annotated[str, typer.Argument(help="the scenario whose metrics.json to describe")] = "uncompensated",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    json_schema: Annotated[bool, typer.Option("--json-schema", help="print the JSON Schema of its metrics.json "
+                                                                    "(each run folder holds it: metrics.schema.json)")] = False,
 ) -> None:
     """The metrics a run of the scenario writes to metrics.json: name, unit, who computes it, description."""
-    from .metrics import metric_catalogue
+    import json
+
+    from .metrics import metric_catalogue, metrics_schema
     from .scenario import load_scenario
 
     try:
         sc = load_scenario(scenario, set_ or [])
+        if json_schema:
+            typer.echo(json.dumps(metrics_schema(sc), indent=1))
+            return
         rows = [m for i in range(max(1, len(sc.stages))) for m in
                 metric_catalogue(sc.stage_scenario(i) if sc.stages else sc)]
     except errors.RigsimError as exc:

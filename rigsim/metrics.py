@@ -169,3 +169,48 @@ def metric_catalogue(scenario: Scenario) -> list[Signal]:
         if switch_on(scenario, switch):
             out += list(metrics)
     return out
+
+
+# metrics.json's values that are not numbers (every other metric is a number, or null when it cannot be
+# computed: no samples, no force-sign change, an unstable loop's bandwidth)
+_JSON_TYPES = {
+    "status": {"type": "string", "enum": ["completed", "interrupted", "diverged"]},
+    "feedback_stable": {"type": "boolean"},
+    "feedback_margin_warnings": {"type": "array", "items": {"type": "string"}},
+}
+_EXTRA = {  # written by the run folder, not computed by a block
+    "not_computed": ({"type": "array", "items": {"type": "string"}}, "the metrics that are null, by name"),
+    "error": ({"type": "string"}, "the divergence (status diverged): time, state, value"),
+}
+CORE = ("status", "duration_s", "wall_time_s", "force_fight_rms_N", "force_fight_max_abs_N")
+SCHEMA_URI = "https://json-schema.org/draft/2020-12/schema"
+
+
+def _run_schema(scenario: Scenario) -> dict:
+    props = {}
+    for m in metric_catalogue(scenario):
+        p = dict(_JSON_TYPES.get(m.name, {"type": ["number", "null"]}))
+        p["description"] = m.description + (f" [{m.unit}]" if m.unit and m.unit != "-" else "")
+        p["x-unit"], p["x-block"] = m.unit, m.block
+        props[m.name] = p
+    for name, (typ, what) in _EXTRA.items():
+        props[name] = {**typ, "description": what}
+    # a controller of the user's may add its own metrics: allowed, and typed like the others
+    return {"type": "object", "required": list(CORE), "properties": props,
+            "additionalProperties": {"type": ["number", "null", "string", "boolean", "array"]}}
+
+
+def metrics_schema(scenario: Scenario) -> dict:
+    """The JSON Schema (draft 2020-12) of the ``metrics.json`` a run of ``scenario`` writes: a single
+    run's metrics by name (type, unit as ``x-unit``, the block that computes it as ``x-block``); a staged
+    run's ``status`` and ``stages``, each stage's metrics of exactly the single-run shape."""
+    head = {"$schema": SCHEMA_URI, "title": f"metrics.json of a rigsim run of {scenario.name}"}
+    if not scenario.stages:
+        return {**head, **_run_schema(scenario)}
+    stages = {st.name: _run_schema(scenario.stage_scenario(i)) for i, st in enumerate(scenario.stages)}
+    return {**head, "type": "object", "required": ["status", "stages"], "additionalProperties": False,
+            "properties": {
+                "status": {"type": "string", "enum": ["completed", "interrupted", "diverged", "failed"],
+                           "description": "interrupted or diverged if a stage was, else completed if all were"},
+                "stages": {"type": "object", "properties": stages, "additionalProperties": False,
+                           "description": "the stages run, in order, each a single run's metrics"}}}

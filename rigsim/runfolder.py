@@ -186,8 +186,15 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
         from . import figures as fig
 
         fig.write_all(result, tmp)
-    # metrics last: its presence marks a complete folder content
+    # metrics last: its presence marks a complete folder content; its JSON Schema before it
+    _write_schema(result.scenario, tmp)
     (tmp / "metrics.json").write_text(metrics_json(result.metrics))
+
+
+def _write_schema(scenario, folder: Path) -> None:
+    from .metrics import metrics_schema
+
+    (folder / "metrics.schema.json").write_text(json.dumps(metrics_schema(scenario), indent=1) + "\n")
 
 
 def commit(tmp: Path, out: Path) -> Path:
@@ -222,6 +229,7 @@ def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
 
         stages_figure(results, tmp / "stages_identified.png")
     metrics = stage_metrics(results)
+    _write_schema(scenario, tmp)
     (tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,
                                                  allow_nan=False) + "\n")
     return metrics

@@ -549,6 +549,18 @@ class Simulator:
         out.update({f: ema_in[f].copy() for f in EMA_INPUTS.fields})
         return out
 
+    def plant_outputs(self) -> dict:
+        """The rig's true state now (what a rig cannot measure, a simulator can): per EMA the link force
+        [N] and rod position [m] (arrays over the EMAs), the true force-fight coordinates [N] and the
+        surface deflection [rad] — the values the log row of this instant holds."""
+        loop = self._loop
+        if loop is None:
+            raise RuntimeError("Simulator.plant_outputs: call reset() first")
+        force = np.array([loop.emas.plant[i].force_N for i in range(self.n_ema)])
+        rod = np.array([float(self.data.qpos[loop.emas.ids[i].rod_qpos]) for i in range(self.n_ema)])
+        return {"force_N": force, "rod_position_m": rod, "force_fight_N": np.asarray(loop.rig.S) @ force,
+                "deflection_rad": float(self.data.qpos[self.ids.hinge_qpos])}
+
     @property
     def done(self) -> bool:
         return self._loop is not None and (self._tick >= self.n_rig or bool(self._loop.counter("diverged")))

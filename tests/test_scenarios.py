@@ -4,6 +4,7 @@ import json
 import re
 import math
 
+import jsonschema
 import numpy as np
 import pytest
 
@@ -20,6 +21,8 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed"
+    # metrics.json against the JSON Schema the folder holds (single and staged runs alike)
+    jsonschema.validate(metrics, json.loads((out / "metrics.schema.json").read_text()))
     stages = load_scenario(name).stages
     folders = [out / st.name for st in stages] if stages else [out]
     for folder in folders:
@@ -221,3 +224,27 @@ def test_shell_completion_offers_commands_scenarios_sweeps_and_options(cli):
     assert complete("rigsim sweep ", 2) == ["backlash_delay", "tolerances"]
     assert "--rerun-bind" in complete("rigsim run chirp --rer", 3)
     assert "--install-completion" in cli("--help").stdout
+
+
+def test_the_metrics_schema_has_teeth(cli):
+    """A value of the wrong type, a status that is none, a missing core metric, a stage that is not the
+    scenario's: each fails the schema `rigsim metrics --json-schema` prints."""
+    from rigsim.metrics import metrics_schema
+
+    res = cli("metrics", "learning_trajectory", "--json-schema")
+    assert res.returncode == 0, res.stderr
+    staged = json.loads(res.stdout)
+    assert staged == json.loads(json.dumps(metrics_schema(load_scenario("learning_trajectory"))))
+    jsonschema.Draft202012Validator.check_schema(staged)
+    single = metrics_schema(load_scenario("imperfections"))
+    good = {"status": "completed", "duration_s": 1.0, "wall_time_s": 0.1, "force_fight_rms_N": 12.0,
+            "force_fight_max_abs_N": None, "not_computed": ["force_fight_max_abs_N"]}
+    jsonschema.validate(good, single)
+    assert single["properties"]["force_fight_rms_N"]["x-unit"] == "N"
+    for bad in ({**good, "force_fight_rms_N": "12"}, {**good, "status": "done"},
+                {k: v for k, v in good.items() if k != "duration_s"}):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, single)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({"status": "completed", "stages": {"bogus": good}}, staged)
+    jsonschema.validate({"status": "completed", "stages": {"learn": good}}, staged)
