@@ -232,13 +232,15 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
         save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
         return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}", rerun_bind)
 
+    # each stage's data files as it ends, its figures drawn while the next stage simulates
+    writer = runfolder.StageWriter(sc, tmp, figures=figures)
     try:
         with _progress(sc.stage_scenario(0)) as bar:
             tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
                      for i, st in enumerate(sc.stages)]
             results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
-                                 sinks_for=sinks_for)
-        runfolder.write_stages(sc, results, tmp, figures=figures)
+                                 sinks_for=sinks_for, on_stage=writer.stage_done)
+        writer.finish(results)
         runfolder.commit(tmp, out)
     except errors.DivergenceError as exc:
         # keep what ran, clearly marked: the stages before, the diverged stage up to the divergence
@@ -246,16 +248,18 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
         try:
             if not kept:
                 raise OSError("no stage ran")
-            runfolder.write_stages(sc, kept, tmp, figures=figures)
+            writer.finish(kept)
             runfolder.commit(tmp, out)
             console.print(f"[red]diverged[/] in stage {exc.stage}: run folder {out} kept with the stages run so far, "
                           "status 'diverged' in metrics.json and the stage's log.mcap")
         except OSError as write_error:
+            writer.close()
             runfolder.discard(tmp)
             console.print(f"[red]diverged[/]: the run folder {out} could not be written "
                           f"({write_error.strerror or write_error}); nothing kept")
         raise
     except BaseException:
+        writer.close()  # no figure thread left drawing into a folder that goes
         runfolder.discard(tmp)
         raise
     lines = [_summary(r.scenario.name, r.metrics) for _, r in results]

@@ -72,3 +72,6 @@ kernel = numba.njit(cache=True, error_model="numpy")
 # into the span function rather than called (they take tuples of many arrays); measured 0.13-0.15 us a
 # physics step faster on the full rig
 inline_kernel = numba.njit(cache=True, error_model="numpy", inline="always")
+# the generated span function (rigsim.loopgen): it touches no Python object, so it releases the GIL —
+# a staged run draws the figures of a stage in a thread while the next stage simulates
+loop_kernel = numba.njit(cache=True, error_model="numpy", nogil=True)

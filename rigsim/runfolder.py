@@ -165,6 +165,15 @@ def self_contained(scenario_dict: dict, folder: Path) -> dict:
 
 
 def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
+    """A run's folder content: data files, figures, then metrics (its presence marks a complete folder)."""
+    write_data(result, tmp)
+    if figures:
+        write_figures(result, tmp)
+    write_metrics(result, tmp)
+
+
+def write_data(result: RunResult, tmp: Path) -> None:
+    """Scenario, parameters, MJCF, signals, catalogue, series, GRNN weights: all but figures and metrics."""
     (tmp / "scenario.toml").write_text(to_toml(self_contained(result.scenario.to_dict(), tmp)))
     (tmp / "rig.toml").write_text(to_toml(result.rig.model_dump(mode="json")))
     (tmp / "model.xml").write_text(result.mjcf_xml)
@@ -182,11 +191,16 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
         np.savez(tmp / "series.npz", **result.arrays)
     if result.grnn is not None:
         result.grnn.save(tmp / "grnn_weights.json")
-    if figures:
-        from . import figures as fig
 
-        fig.write_all(result, tmp)
-    # metrics last: its presence marks a complete folder content; its JSON Schema before it
+
+def write_figures(result: RunResult, tmp: Path) -> None:
+    from . import figures as fig
+
+    fig.write_all(result, tmp)
+
+
+def write_metrics(result: RunResult, tmp: Path) -> None:
+    """Last: its presence marks a complete folder content; its JSON Schema before it."""
     _write_schema(result.scenario, tmp)
     (tmp / "metrics.json").write_text(metrics_json(result.metrics))
 
@@ -215,21 +229,92 @@ def discard(tmp: Path) -> None:
     _unlock(_out_of(tmp))
 
 
+def _figures_child(result: RunResult, folder: Path) -> None:
+    """A forked child drawing a stage's figures: it dies with the run (no orphan), and says what failed."""
+    import os
+    import traceback
+
+    from .sweep import die_with_parent
+
+    die_with_parent()
+    try:
+        write_figures(result, folder)
+    except BaseException:  # noqa: BLE001 - the parent reports the exit code, the child the reason
+        traceback.print_exc()
+        os._exit(1)
+    os._exit(0)
+
+
+class StageWriter:
+    """A staged run's folder, written stage by stage: each stage's data files as it ends, its figures in
+    a forked child process while the next stage simulates (on two cores they cost the run nothing but
+    the last stage's; a thread shared the GIL and doubled the next stage's simulation time, 1.66 → 3.40 s),
+    then, in :meth:`finish`, each stage's metrics (after its figures: the marker of a complete stage
+    folder) and the top level. Where there is no fork (not Linux/macOS) the figures are drawn in line."""
+
+    def __init__(self, scenario, tmp: Path, figures: bool = True):
+        import multiprocessing as mp
+
+        self.scenario, self.tmp, self.figures = scenario, Path(tmp), figures
+        self._ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        self._child = None  # (process, stage name)
+
+    def stage_done(self, name: str, result: RunResult) -> None:
+        sub = self.tmp / name
+        sub.mkdir(exist_ok=True)  # may hold the stage's log.mcap already
+        write_data(result, sub)
+        if not self.figures:
+            return
+        self._wait()  # one child at a time: the simulation keeps the other core
+        if self._ctx is None:
+            write_figures(result, sub)
+            return
+        proc = self._ctx.Process(target=_figures_child, args=(result, sub), name=f"rigsim-figures-{name}",
+                                 daemon=True)
+        proc.start()
+        self._child = (proc, name)
+
+    def _wait(self) -> None:
+        if self._child is not None:
+            proc, name = self._child
+            self._child = None
+            proc.join()
+            if proc.exitcode != 0:
+                raise OSError(f"the figures of stage {name} failed (exit code {proc.exitcode}; its traceback above)")
+
+    def finish(self, results) -> dict:
+        from .stages import stage_metrics
+
+        try:
+            self._wait()
+        finally:
+            self.close()
+        for name, r in results:
+            write_metrics(r, self.tmp / name)
+        (self.tmp / "scenario.toml").write_text(to_toml(self_contained(self.scenario.to_dict(), self.tmp)))
+        if self.figures:
+            from rigsim.controllers.learning import stages_figure
+
+            stages_figure(results, self.tmp / "stages_identified.png")
+        metrics = stage_metrics(results)
+        _write_schema(self.scenario, self.tmp)
+        (self.tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,
+                                                          allow_nan=False) + "\n")
+        return metrics
+
+    def close(self) -> None:
+        """Stop a figure child still drawing (the run is abandoned, or it is done)."""
+        if self._child is not None:
+            proc, _ = self._child
+            self._child = None
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
+
+
 def write_stages(scenario, results, tmp: Path, figures: bool = True) -> dict:
     """A staged run: one complete run folder per stage, then the top-level scenario, figures, metrics."""
-    from .stages import stage_metrics
-
+    w = StageWriter(scenario, tmp, figures)
     for name, r in results:
-        sub = tmp / name
-        sub.mkdir(exist_ok=True)  # may hold the stage's log.mcap already
-        write(r, sub, figures=figures)
-    (tmp / "scenario.toml").write_text(to_toml(self_contained(scenario.to_dict(), tmp)))
-    if figures:
-        from rigsim.controllers.learning import stages_figure
-
-        stages_figure(results, tmp / "stages_identified.png")
-    metrics = stage_metrics(results)
-    _write_schema(scenario, tmp)
-    (tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,
-                                                 allow_nan=False) + "\n")
-    return metrics
+        w.stage_done(name, r)
+    return w.finish(results)

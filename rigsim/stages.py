@@ -19,9 +19,11 @@ from .sim import RunResult, Simulator
 
 def run_stages(scenario: Scenario,
                progress: Callable[[int, str, float, float], None] | None = None,
-               sinks_for: Callable[[int, str, Simulator], list] | None = None) -> list[tuple[str, RunResult]]:
+               sinks_for: Callable[[int, str, Simulator], list] | None = None,
+               on_stage: Callable[[str, RunResult], None] | None = None) -> list[tuple[str, RunResult]]:
     """Run every stage in order; ``progress(stage_index, name, sim_time_s, wall_time_s)``;
-    ``sinks_for(stage_index, name, simulator)`` gives each stage's sinks (its MCAP log, a Rerun stream)."""
+    ``sinks_for(stage_index, name, simulator)`` gives each stage's sinks (its MCAP log, a Rerun stream);
+    ``on_stage(name, result)`` is called as each stage ends (the diverged one too), before the next starts."""
     results: list[tuple[str, RunResult]] = []
     weights: np.ndarray | None = None
     for i, st in enumerate(scenario.stages):
@@ -34,11 +36,15 @@ def run_stages(scenario: Scenario,
         except DivergenceError as exc:  # the later stages do not run; what ran (this stage to the divergence) is kept
             if getattr(exc, "result", None) is not None:
                 results.append((st.name, exc.result))
+                if on_stage is not None:
+                    on_stage(st.name, exc.result)
             exc.stage_results, exc.stage = results, st.name
             raise
         if "grnn/final_weights_m" in r.arrays:
             weights = r.arrays["grnn/final_weights_m"].copy()
         results.append((st.name, r))
+        if on_stage is not None:
+            on_stage(st.name, r)
         if r.status == "interrupted":  # the user stopped the run, not a stage: the later stages do not run
             break
     return results

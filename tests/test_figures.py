@@ -20,3 +20,62 @@ def test_envelope_keeps_every_runs_extremes_in_time_order():
         assert run.min() in kept and run.max() in kept
     short = np.arange(5000.0)
     assert envelope(short, short)[1] is short  # short series pass unchanged
+
+
+def _staged_results():
+    from rigsim.scenario import load_scenario
+    from rigsim.stages import run_stages
+
+    sc = load_scenario("learning_trajectory", ["duration_s=0.05"])
+    return sc, run_stages(sc)
+
+
+def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, monkeypatch):
+    """Off the critical path: a stage's figures are drawn by a forked child while the next stage
+    simulates (a thread shared the GIL and doubled the next stage's simulation time); the folder is the
+    same, and no child is left."""
+    import os
+
+    from rigsim import runfolder
+
+    sc, results = _staged_results()
+    drawn = tmp_path / "pids"
+
+    real = runfolder.write_figures
+
+    def recording(result, folder):
+        with open(drawn, "a") as f:
+            f.write(f"{folder.name} {os.getpid()}\n")
+        real(result, folder)
+
+    monkeypatch.setattr(runfolder, "write_figures", recording)  # the forked child inherits it
+    out = tmp_path / "run"
+    out.mkdir()
+    runfolder.write_stages(sc, results, out)
+    pids = dict(line.split() for line in drawn.read_text().splitlines())
+    assert set(pids) == {"learn", "playback", "feedback_only"}
+    assert all(int(p) != os.getpid() for p in pids.values()) and len(set(pids.values())) == 3
+    for stage in pids:
+        assert (out / stage / "force_fight.png").stat().st_size > 10_000 and (out / stage / "metrics.json").exists()
+    assert (out / "stages_identified.png").exists() and (out / "metrics.json").exists()
+    import multiprocessing as mp
+
+    assert not mp.active_children()
+
+
+def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeypatch):
+    import pytest
+
+    from rigsim import runfolder
+
+    sc, results = _staged_results()
+
+    def broken(result, folder):
+        raise RuntimeError("no figure today")
+
+    monkeypatch.setattr(runfolder, "write_figures", broken)
+    out = tmp_path / "run"
+    out.mkdir()
+    with pytest.raises(OSError, match="the figures of stage learn failed"):
+        runfolder.write_stages(sc, results, out)
+    assert not (out / "metrics.json").exists()  # nothing that looks complete
