@@ -181,6 +181,7 @@ def weights_figure(result, path):
     """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle could not be
     told apart), and the final weights on the network's input grid (force × stroke; with a third input,
     its middle slice, which is said)."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
@@ -217,14 +218,12 @@ def weights_figure(result, path):
             a2.text(i, j, f"{final[i, j] * 1e6 + 0.0:.0f}".replace("-0", "0") if abs(final[i, j]) < 0.5e-6
                     else f"{final[i, j] * 1e6:.0f}", ha="center", va="center", fontsize=6)
     a2.set_title(f"final weights on the input grid [µm]{slice_note}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def surface_figure(result, path):
     """Fig. 13: identified mismatch over stroke and force next to the true one, and their difference."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     net = result.grnn
@@ -258,14 +257,13 @@ def surface_figure(result, path):
     m = result.metrics
     fig.suptitle(f"identification error {m.get('identification_error_rms_m', math.nan) * 1e6:.2f} µm RMS "
                  f"({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save(fig, path, tight_layout=False, bbox_inches="tight")
 
 
 def transitions_figure(result, path):
     """Fig. 14: feedback and feedforward corrections and the force fight around the force-sign changes
     in the last 10 % of the run (or the last sign change before it)."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     s, t = result.signals, result.time_s
@@ -293,15 +291,13 @@ def transitions_figure(result, path):
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
     a1.set_title("corrections around the tensile/compressive transition at the end of learning")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def progress_figure(result, path):
     """The learning against time: identification error (with the 90 % time), the identified backlash
     step against the true one, and the hand-over from the feedback to the feedforward."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     p = learning_progress(result)
@@ -329,10 +325,7 @@ def progress_figure(result, path):
     for a in (a1, a2, a3):
         a.grid(True, which="both", alpha=0.3)
     a1.set_title("GRNN learning progress: identification, backlash, hand-over from the feedback")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def write_figures(result, folder) -> list:
@@ -346,6 +339,7 @@ def write_figures(result, folder) -> list:
 def stages_figure(results, path):
     """Fig. 15: the identified mismatch against force (at the median visited stroke) of every stage
     with a GRNN, with the true curves dashed in the same colour."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5))
@@ -374,7 +368,4 @@ def stages_figure(results, path):
     ax.set_title("identified (solid) and true (dashed) mismatch, stage by stage")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)

@@ -164,6 +164,7 @@ def write_figures(report: DesignReport, out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     out = Path(out)
@@ -192,8 +193,7 @@ def write_figures(report: DesignReport, out: Path) -> list[Path]:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     p = out / "nyquist.png"
-    fig.savefig(p, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    p = save(fig, p, tight_layout=False, bbox_inches="tight")
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -210,7 +210,6 @@ def write_figures(report: DesignReport, out: Path) -> list[Path]:
     ax.set_ylim(-30, 10)
     ax.legend()
     p = out / "closed_loop_bode.png"
-    fig.savefig(p, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    p = save(fig, p, tight_layout=False, bbox_inches="tight")
     paths.append(p)
     return paths

@@ -80,6 +80,7 @@ def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
 
 def frequency_response_figure(result, data: dict, path):
     """Fig. 10: measured |ΔF/ΔF*| with coherence over the closed-loop model."""
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     f, H, coh, loop = data["f"], data["H"], data["coh"], data["loop"]
@@ -108,7 +109,4 @@ def frequency_response_figure(result, data: dict, path):
     a3.set_ylim(0, 1.05)
     for a in (a1, a2, a3):
         a.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)

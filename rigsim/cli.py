@@ -57,6 +57,20 @@ ControllerPath = Annotated[Optional[list[Path]], typer.Option(
     "--controller-path", help="a folder to import user controllers ([[controllers.custom]] object = 'module:object') from")]
 
 
+FigureFormat = Enum("FigureFormat", {f: f for f in ("png", "svg", "pdf")}, type=str)  # rigsim.figures.FIGURE_FORMATS
+FigureFormatOpt = Annotated[FigureFormat, typer.Option("--figure-format", help="figures as PNG (raster, --figure-dpi), "
+                                                                               "SVG or PDF (vector)")]
+FigureDpiOpt = Annotated[int, typer.Option("--figure-dpi", min=50, max=1200, help="PNG resolution [dots per inch]")]
+
+
+def _figure_output(fmt, dpi: int) -> None:
+    """Every figure this command writes in that format (rigsim.figures.set_output; the figure children
+    of a staged run inherit it)."""
+    from .figures import set_output
+
+    set_output(fmt.value, dpi)
+
+
 def _add_controller_path(paths) -> None:
     """Folders a scenario's user controllers import from: first on sys.path, and on PYTHONPATH for the
     sweep workers started after this."""
@@ -98,11 +112,13 @@ def run_cmd(
     out: Annotated[Optional[Path], typer.Option("--out", help="run folder (default runs/NAME-TIMESTAMP)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field: key=value (dotted keys)")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing run folder")] = False,
-    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write PNG figures")] = True,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write figures (--figure-format)")] = True,
     rerun: Annotated[bool, typer.Option("--rerun", help="stream live into a spawned Rerun viewer")] = False,
     rerun_addr: Annotated[Optional[str], typer.Option("--rerun-addr", help="stream live into a running viewer (rerun+http://HOST:9876/proxy)")] = None,
     rerun_save: Annotated[Optional[Path], typer.Option("--rerun-save", help="stream into a Rerun recording file (.rrd), headless")] = None,
     rerun_bind: Annotated[str, typer.Option("--rerun-bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
     controller_path: ControllerPath = None,
 ) -> None:
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
@@ -112,6 +128,7 @@ def run_cmd(
 
     tmp = None
     _add_controller_path(controller_path)
+    _figure_output(figure_format, figure_dpi)
     try:
         sc = load_scenario(scenario, set_ or [])
         if out is None:
@@ -283,12 +300,15 @@ def sweep_cmd(
     address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="summary figures of the table")] = True,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
     controller_path: ControllerPath = None,
 ) -> None:
     """Run every point of a sweep headless and write one table (results.csv, results.parquet)."""
     from .sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
 
     _add_controller_path(controller_path)
+    _figure_output(figure_format, figure_dpi)
     try:
         sw = load_sweep(sweep, set_ or [])
         runner = SweepRunner(sw, out)
@@ -409,13 +429,16 @@ def compare_cmd(
                                                    "fitted with: surface or structure")] = "surface",
     out: Annotated[Optional[Path], typer.Option("--out", help="folder for comparison.json and figures "
                                                               "(default: RUN-vs-MEASURED beside the run)")] = None,
-    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write PNG figures")] = True,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write figures")] = True,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
 ) -> None:
     """Compare a run with measured rig data: align in time, overlay, differences; for a chirp the measured
     frequency response beside the simulated one and the model, and the attachment stiffness it implies."""
     from .compare import load_measured, parse_map, write
 
+    _figure_output(figure_format, figure_dpi)
     try:
         if not (run / "signals.npz").is_file():
             raise errors.ScenarioError(f"{run}: not a run folder with signals.npz (for a staged run, give one "
@@ -476,8 +499,11 @@ def design_cmd(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="folder for design.txt, design.json and the figures")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
 ) -> None:
     """Design the force-fight PI (LQ output regulator, Eq. 11-14); print gains, poles, bandwidth, margins."""
+    _figure_output(figure_format, figure_dpi)
     import json
 
     from . import runfolder

@@ -303,6 +303,7 @@ def _model_bandwidth_Hz(loop, f_lo: float, f_hi: float, output: str, bus_latency
 
 
 def signals_figure(data: dict, out: dict, path: Path, title: str) -> None:
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     names = list(data["sim"])[:6]
@@ -322,12 +323,11 @@ def signals_figure(data: dict, out: dict, path: Path, title: str) -> None:
     axes[-1][0].set_xlabel("time [s]")
     axes[-1][1].set_xlabel("time [s]")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=200)
-    plt.close(fig)
+    save(fig, path)
 
 
 def frf_figure(data: dict, out: dict, path: Path, title: str) -> None:
+    from rigsim.figures import save
     import matplotlib.pyplot as plt
 
     f, band = data["f"], data["band"]
@@ -349,9 +349,7 @@ def frf_figure(data: dict, out: dict, path: Path, title: str) -> None:
     a2.set_xlabel("frequency [Hz]")
     for a in (a1, a2):
         a.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=200)
-    plt.close(fig)
+    save(fig, path)
 
 
 def write(run_folder: Path, measured: Measured, out_dir: Path, attachment: str = "surface",

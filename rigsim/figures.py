@@ -1,4 +1,4 @@
-"""PNG figures of a run (matplotlib, headless Agg backend): titles '<scenario>: <what is shown>', legends in
+"""Figures of a run (matplotlib, headless Agg backend; PNG at 200 dpi, or SVG/PDF: :func:`set_output`): titles '<scenario>: <what is shown>', legends in
 words whose units are the axes', one colour and line style per EMA in every figure (``EMA_COLOURS``)."""
 
 from __future__ import annotations
@@ -14,7 +14,37 @@ import numpy as np  # noqa: E402
 from .sim import RunResult  # noqa: E402
 
 
-ENVELOPE_BINS = 2000  # a 9-inch axis at 110 dpi is ~1000 pixels wide: 2 extremes a pixel or more
+ENVELOPE_BINS = 2000  # a 9-inch axis at 200 dpi is ~1800 pixels wide: 2 extremes a pixel or more
+
+# the output of every figure (the rig's, the controllers', sweeps, compare), set in one place
+FIGURE_FORMATS = ("png", "svg", "pdf")
+FIGURE_DPI = 200  # raster figures for a report or a journal (>= 200 dpi); svg and pdf are vector
+OUTPUT = {"format": "png", "dpi": FIGURE_DPI}
+STYLE = {  # one style for every figure
+    "font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "xtick.labelsize": 8, "ytick.labelsize": 8,
+    "legend.fontsize": 8, "lines.linewidth": 1.1, "axes.grid": False, "figure.dpi": 100,
+    "svg.fonttype": "none",  # text stays text in SVG (editable, searchable)
+    "pdf.fonttype": 42,      # TrueType fonts embedded in PDF (journals refuse Type 3)
+}
+plt.rcParams.update(STYLE)
+
+
+def set_output(fmt: str = "png", dpi: int = FIGURE_DPI) -> None:
+    """Every figure from here on as ``fmt`` (png, svg, pdf) at ``dpi`` (raster)."""
+    if fmt not in FIGURE_FORMATS:
+        raise ValueError(f"figure format {fmt!r}: one of {', '.join(FIGURE_FORMATS)}")
+    OUTPUT.update(format=fmt, dpi=int(dpi))
+
+
+def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
+    """Write ``fig`` to ``path`` with the chosen format's suffix and the figures' dpi, and close it;
+    returns the path written."""
+    if tight_layout:
+        fig.tight_layout()
+    path = Path(path).with_suffix("." + OUTPUT["format"])
+    fig.savefig(path, dpi=OUTPUT["dpi"], **kwargs)
+    plt.close(fig)
+    return path
 
 
 def envelope(t: np.ndarray, y: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, np.ndarray]:
@@ -39,10 +69,7 @@ def _plot(ax, t, y, *args, **kwargs):
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 # one style for every figure: an EMA keeps its colour and line style in all of them, references are black

@@ -1,6 +1,7 @@
 """Figure helpers."""
 
 import numpy as np
+import pytest
 
 from rigsim.figures import envelope
 
@@ -79,3 +80,35 @@ def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeyp
     with pytest.raises(OSError, match="the figures of stage learn failed"):
         runfolder.write_stages(sc, results, out)
     assert not (out / "metrics.json").exists()  # nothing that looks complete
+
+
+def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
+    """110-120 dpi PNG only before: now 200 dpi PNG by default, SVG (text kept as text) or PDF (fonts
+    embedded as TrueType) with --figure-format, for the rig's figures and the controllers' alike."""
+    from PIL import Image
+
+    from rigsim import figures, load_scenario, run
+
+    out = tmp_path / "svg"
+    res = cli("run", "imperfections", "--set", "duration_s=0.1", "--set", "controllers.feedback.enabled=true",
+              "--out", str(out), "--figure-format", "svg")
+    assert res.returncode == 0, res.stderr
+    files = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".svg", ".pdf"))
+    assert files and all(f.endswith(".svg") for f in files), files
+    assert {"force_fight.svg", "feedback.svg"} <= set(files)  # the rig's and a controller's
+    head = (out / "force_fight.svg").read_bytes()
+    assert b"<svg" in head[:2000] and b"force fight" in head  # text, not paths
+    r = run(load_scenario("imperfections", ["duration_s=0.1"]))
+    try:
+        for fmt in ("png", "pdf"):
+            figures.set_output(fmt)
+            path = figures.ALL["force_fight.png"](r, tmp_path / "force_fight.png")
+            assert path.suffix == "." + fmt
+            if fmt == "png":
+                assert Image.open(path).info["dpi"] == pytest.approx((200, 200), abs=0.5)
+            else:
+                assert path.read_bytes().startswith(b"%PDF") and b"/FontFile2" in path.read_bytes()
+    finally:
+        figures.set_output("png")
+    res = cli("run", "imperfections", "--set", "duration_s=0.1", "--out", str(tmp_path / "x"), "--figure-format", "jpg")
+    assert res.returncode == 2 and "png" in res.stderr

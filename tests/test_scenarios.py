@@ -14,10 +14,18 @@ from rigsim.metrics import metric_catalogue
 from rigsim.scenario import shipped_scenarios
 
 
+# the staged scenarios whose figures are those of another (the same figure functions): run without in the
+# default tier, to keep it short (each GRNN stage's figures cost ~1 s even for 50 ms of data); the slow
+# tier runs them with their figures (test_staged_scenarios_draw_their_figures_through_the_cli)
+FIGURES_ELSEWHERE = {"artificial_backlash", "friction_reversal", "grnn_speed_input", "imperfections_compensated",
+                     "triplex"}
+
+
 @pytest.mark.parametrize("name", shipped_scenarios())
 def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
     out = tmp_path / name
-    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
+    figures = name not in FIGURES_ELSEWHERE
+    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05", *([] if figures else ["--no-figures"]))
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed"
@@ -32,8 +40,8 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
         documented = {d.name for d in metric_catalogue(load_scenario(folder / "scenario.toml"))}
         assert set(m) - {"not_computed"} <= documented, set(m) - documented
         assert documented - set(m) <= {"bandwidth_3db_measured_Hz", "frequency_response_max_deviation_dB"}
-        for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz", "force_fight.png", "positions.png",
-                  "hinge_moment.png"):
+        for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz") + (
+                ("force_fight.png", "positions.png", "hinge_moment.png") if figures else ()):
             assert (folder / f).exists(), f
         # the resolved scenario written to the folder runs again and is itself valid
         assert load_scenario(folder / "scenario.toml").duration_s == pytest.approx(0.05)
@@ -248,3 +256,16 @@ def test_the_metrics_schema_has_teeth(cli):
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"status": "completed", "stages": {"bogus": good}}, staged)
     jsonschema.validate({"status": "completed", "stages": {"learn": good}}, staged)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(FIGURES_ELSEWHERE))
+def test_staged_scenarios_draw_their_figures_through_the_cli(name, cli, tmp_path):
+    out = tmp_path / name
+    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
+    assert res.returncode == 0, res.stderr
+    for st in load_scenario(name).stages:
+        for f in ("force_fight.png", "positions.png", "hinge_moment.png", "motors.png", "metrics.json"):
+            assert (out / st.name / f).exists(), (st.name, f)
+    jsonschema.validate(json.loads((out / "metrics.json").read_text()),
+                        json.loads((out / "metrics.schema.json").read_text()))
