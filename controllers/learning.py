@@ -221,9 +221,18 @@ def weights_figure(result, path):
     return save(fig, path)
 
 
+def _nice_levels(lim: float, n: int = 12) -> np.ndarray:
+    """Symmetric contour levels at round values covering ±lim (ticks 20, 40, ... rather than 26.67)."""
+    from matplotlib.ticker import MaxNLocator
+
+    return MaxNLocator(nbins=n, symmetric=True, steps=[1, 2, 2.5, 5, 10]).tick_values(-lim, lim)
+
+
 def surface_figure(result, path):
-    """Fig. 13: identified mismatch over stroke and force next to the true one, and their difference."""
-    from rigsim.figures import save
+    """Fig. 13 with Fig. 6: the identified mismatch over force and stroke beside the true one, and their
+    difference with the operating points visited; the neuron centres over the input space (+), all in
+    one diverging colour map at round levels."""
+    from rigsim.figures import TITLE_SIZE, save
     import matplotlib.pyplot as plt
 
     net = result.grnn
@@ -239,24 +248,32 @@ def surface_figure(result, path):
     ident = net.output(pts)
     tru = true_mismatch(result, XX, FF)
     # the colour range of both panels (a scenario without a static mismatch has a zero truth: friction_reversal)
-    lim = max(np.nanmax(np.abs(tru)), np.nanmax(np.abs(ident)), 1e-9) * 1e6 * 1.1
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5), sharey=True)
-    for ax, Z, title in ((axes[0], ident, "identified (GRNN)"), (axes[1], tru, "true (injected)")):
-        cs = ax.contourf(FF / 1e3, XX * 1e3, Z * 1e6, levels=np.linspace(-lim, lim, 25), cmap="RdBu_r")
-        ax.set_title(f"{title} mismatch [µm]")
+    lim = max(np.nanmax(np.abs(tru)), np.nanmax(np.abs(ident)), 1e-9) * 1e6
+    levels = _nice_levels(lim)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.6), sharey=True)
+    cf, cx = net.inputs[kf].centres_physical(net.n_centres), net.inputs[kx].centres_physical(net.n_centres)
+    CF, CX = np.meshgrid(cf, cx)
+    for ax, Z, title in ((axes[0], ident, "identified by the GRNN"), (axes[1], tru, "true (injected)")):
+        cs = ax.contourf(FF / 1e3, XX * 1e3, Z * 1e6, levels=levels, cmap="RdBu_r", extend="both")
+        ax.set_title(f"{title} [µm]", fontsize=TITLE_SIZE)
         ax.set_xlabel("force F [kN]")
-    fig.colorbar(cs, ax=axes[:2], shrink=0.9)
+    axes[0].plot(CF.ravel() / 1e3, CX.ravel() * 1e3, "k+", ms=6, mew=0.8)
+    axes[0].set_title("identified by the GRNN [µm]; + neuron centres (Fig. 6)", fontsize=TITLE_SIZE)
+    for ax in axes:  # the visited range (the network's own reaches beyond it)
+        ax.set_xlim(F[0] / 1e3, F[-1] / 1e3)
+        ax.set_ylim(X[0] * 1e3, X[-1] * 1e3)
+    fig.colorbar(cs, ax=axes[:2], shrink=0.9, label="mismatch [µm]")
     diff = (ident - tru) * 1e6
-    dlim = max(np.nanmax(np.abs(diff)), 1e-3)
-    d = axes[2].contourf(FF / 1e3, XX * 1e3, diff, levels=np.linspace(-dlim, dlim, 21), cmap="PuOr")
-    fig.colorbar(d, ax=axes[2], shrink=0.9)
+    dlevels = _nice_levels(max(np.nanmax(np.abs(diff)), 1e-3))
+    d = axes[2].contourf(FF / 1e3, XX * 1e3, diff, levels=dlevels, cmap="RdBu_r", extend="both")
+    fig.colorbar(d, ax=axes[2], shrink=0.9, label="identified − true [µm]")
     axes[2].plot(q[::50, kf] / 1e3, q[::50, kx] * 1e3, "k.", ms=1, alpha=0.4)
-    axes[2].set_title("identified − true [µm], visited points")
+    axes[2].set_title("identified − true [µm], with the points visited", fontsize=TITLE_SIZE)
     axes[2].set_xlabel("force F [kN]")
     axes[0].set_ylabel("stroke x_rod [mm]")
     m = result.metrics
-    fig.suptitle(f"identification error {m.get('identification_error_rms_m', math.nan) * 1e6:.2f} µm RMS "
-                 f"({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
+    fig.suptitle(f"{result.scenario.name}: identified mismatch, error {m.get('identification_error_rms_m', math.nan) * 1e6:.2f} "
+                 f"µm RMS ({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
     return save(fig, path, tight_layout=False, bbox_inches="tight")
 
 
@@ -328,8 +345,46 @@ def progress_figure(result, path):
     return save(fig, path)
 
 
+def inputs_figure(result, path):
+    """Fig. 11 with Fig. 6: the load and the stroke the network learns over, against time (two axes), and
+    the operating point's path over the (force, stroke) plane with the neuron centres: what the
+    trajectory covers, and where the network has no data."""
+    from rigsim.figures import TITLE_SIZE, envelope, save
+    import matplotlib.pyplot as plt
+
+    kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
+    if kf is None or kx is None:
+        return None
+    net, q, t = result.grnn, network_inputs(result), result.time_s
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.4), gridspec_kw={"width_ratios": [1.7, 1.0]})
+    a1.plot(*envelope(t, q[:, kf] / 1e3), color="C3", lw=0.9, label="load: mean load-cell force")
+    a1.set_xlabel("time [s]")
+    a1.set_ylabel("force F [kN] (compression +)", color="C3")
+    b1 = a1.twinx()
+    b1.plot(*envelope(t, q[:, kx] * 1e3), color="C0", lw=0.9, label="stroke: mean measured rod position")
+    b1.set_ylabel("stroke x_rod [mm]", color="C0")
+    a1.set_title("load and stroke along the run (Fig. 11)", fontsize=TITLE_SIZE)
+    lines = a1.get_legend_handles_labels(), b1.get_legend_handles_labels()
+    a1.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], loc="upper center", bbox_to_anchor=(0.5, -0.13),
+              ncol=2, fontsize=8, frameon=False)  # below the axes: the traces fill them
+    a1.grid(True, alpha=0.3)
+    step = max(1, len(q) // 20000)
+    a2.plot(q[::step, kf] / 1e3, q[::step, kx] * 1e3, "-", color="0.55", lw=0.4, label="operating point")
+    cf, cx = net.inputs[kf].centres_physical(net.n_centres), net.inputs[kx].centres_physical(net.n_centres)
+    CF, CX = np.meshgrid(cf, cx)
+    a2.plot(CF.ravel() / 1e3, CX.ravel() * 1e3, "k+", ms=7, mew=1.0, label="neuron centres")
+    a2.set_xlabel("force F [kN]")
+    a2.set_ylabel("stroke x_rod [mm]")
+    a2.set_title(f"the (F, x) plane covered, {net.n_centres}×{net.n_centres} centres (Fig. 6)", fontsize=TITLE_SIZE)
+    a2.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    a2.grid(True, alpha=0.3)
+    fig.suptitle(f"{result.scenario.name}: the GRNN's inputs", fontsize=TITLE_SIZE + 1)
+    return save(fig, path)
+
+
 def write_figures(result, folder) -> list:
     paths = [weights_figure(result, folder / "grnn_weights.png"),
+             inputs_figure(result, folder / "grnn_inputs.png"),
              progress_figure(result, folder / "grnn_progress.png"),
              surface_figure(result, folder / "grnn_surface.png"),
              transitions_figure(result, folder / "grnn_transitions.png")]

@@ -235,42 +235,168 @@ def write_all(result: RunResult, folder: Path) -> list[Path]:
     return paths
 
 
-def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path) -> list[Path]:
-    """Each metric against each varied parameter (failed points marked), and a heat map per metric
-    when the sweep is a two-parameter grid."""
+# a quantity's unit suffix in rigsim's names, and the engineering units it is drawn in (the largest |value|
+# below the threshold picks the first that fits); longest suffixes first
+_UNITS = (
+    ("_N_m", "N·m", ((1e3, 1.0, "N·m"), (np.inf, 1e-3, "kN·m"))),
+    ("_N_s", "N·s", ((np.inf, 1.0, "N·s"),)),
+    ("_rad_s", "rad/s", ((np.inf, 1.0, "rad/s"),)),
+    ("_m_s", "m/s", ((np.inf, 1.0, "m/s"),)),
+    ("_Hz", "Hz", ((np.inf, 1.0, "Hz"),)),
+    ("_dB", "dB", ((np.inf, 1.0, "dB"),)),
+    ("_deg", "deg", ((np.inf, 1.0, "deg"),)),
+    ("_rad", "rad", ((0.1, 1e3, "mrad"), (np.inf, 1.0, "rad"))),
+    ("_m", "m", ((1e-3, 1e6, "µm"), (1.0, 1e3, "mm"), (np.inf, 1.0, "m"))),
+    ("_s", "s", ((1.0, 1e3, "ms"), (np.inf, 1.0, "s"))),
+    ("_N", "N", ((1e3, 1.0, "N"), (np.inf, 1e-3, "kN"))),
+    ("_A", "A", ((np.inf, 1.0, "A"),)),
+)
+_PREFIXES = ("imperfections", "rig", "controllers", "sensors")
+
+
+def quantity(key: str, values=()) -> tuple[str, float]:
+    """A dotted field or metric name as a label in words with engineering units, and the factor from SI
+    to them: ``imperfections.ema1.surface_clearance_m`` over 0..200 µm -> ("EMA 1 surface clearance [µm]",
+    1e6); ``rig.rates.bus_latency_s`` -> ("bus latency [ms]", 1e3); ``force_fight_rms_N`` over
+    kilonewtons -> ("force fight rms [kN]", 1e-3)."""
+    parts = key.replace("/", ".").split(".")  # a field path or a signal name
+    if len(parts) > 1 and parts[0] in _PREFIXES:
+        parts = parts[1:]
+    if len(parts) > 1 and parts[0] == "rates":  # rig.rates.bus_latency_s: "bus latency"
+        parts = parts[1:]
+    last = parts[-1]
+    unit, scale = "", 1.0
+    finite = [abs(float(v)) for v in values if isinstance(v, (int, float)) and np.isfinite(v)]
+    big = max(finite) if finite else 0.0
+    for suffix, _si, choices in _UNITS:
+        if last.endswith(suffix):
+            last = last[: -len(suffix)]
+            for below, factor, name in choices:
+                if big < below:
+                    unit, scale = name, factor
+                    break
+            break
+    words = [f"EMA {p[3:]}" if p.startswith("ema") and p[3:].isdigit() else p for p in parts[:-1] + [last]]
+    label = " ".join(w.replace("_", " ") for w in words).strip()
+    return (f"{label} [{unit}]" if unit else label), scale
+
+
+def colour_norm(values):
+    """Log colours when the values are positive and span more than a factor of 20 (one unstable row of
+    2.8 kN hid the 77–256 N the rest of the grid holds), linear otherwise."""
+    from matplotlib.colors import LogNorm, Normalize
+
+    v = np.asarray([x for x in values if np.isfinite(x)], float)
+    if len(v) and v.min() > 0 and v.max() / v.min() > 20:
+        return LogNorm(v.min(), v.max())
+    return Normalize(v.min(), v.max()) if len(v) else Normalize()
+
+
+def stages_force_fight(results, path: Path) -> Path | None:
+    """Fig. 14's point: the force fight of every stage of a staged run in one plot (the feedback alone
+    against the feedback with the trained network on the same trajectory), each stage named with its
+    RMS; beside it the RMS per stage."""
+    if len(results) < 2:
+        return None
+    scenario = results[0][1].scenario.name.split("/")[0]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.6, 1.0]})
+    rms = [float(np.sqrt(np.mean(r.signals["force_fight/true_N"] ** 2))) if len(r.time_s) else np.nan
+           for _, r in results]
+    # over time, the stages that ran the same trajectory as the last (the comparison: playback against
+    # the feedback alone); a longer learning stage would flatten them
+    last = results[-1][1].scenario.duration_s
+    same = [k for k, (_, r) in enumerate(results) if abs(r.scenario.duration_s - last) < 1e-9]
+    for k in (same if len(same) >= 2 else range(len(results))):
+        name, r = results[k]
+        _plot(a1, r.time_s, r.signals["force_fight/true_N"], color=f"C{k % 10}", lw=0.8, alpha=0.9,
+              label=f"{name}: RMS {rms[k]:.0f} N")
+    a1.set_xlabel("time in the stage [s]")
+    a1.set_ylabel("true force fight ΔF [N]")
+    a1.legend(**LEGEND)
+    a1.grid(True, alpha=0.3)
+    a2.bar(range(len(results)), rms, color=[f"C{k % 10}" for k in range(len(results))])
+    a2.set_xticks(range(len(results)), [n for n, _ in results], rotation=20, ha="right")
+    a2.set_ylabel("RMS of ΔF [N]")
+    a2.grid(True, axis="y", alpha=0.3)
+    fig.suptitle(f"{scenario}: force fight of every stage", fontsize=TITLE_SIZE + 1)
+    return _save(fig, path)
+
+
+def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path,
+                  name: str = "sweep") -> list[Path]:
+    """Each metric against each varied parameter — in a two-parameter grid one line per value of the
+    other parameter — with unstable designs (``feedback_stable`` false) as red crosses and failed points as
+    red lines; and a heat map per metric when the sweep is a two-parameter grid (log colours when its
+    range spans more than 20×). Labels in words with engineering units, titles "sweep: what"."""
     paths = []
     ok = [r for r in rows if r["status"] == "completed"]
     bad = [r for r in rows if r["status"] != "completed"]
+    unstable = lambda r: r.get("feedback_stable") is False  # noqa: E731
+
+    def num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
     for m in metrics:
-        fig, axes = plt.subplots(1, len(varied), figsize=(4.5 * len(varied), 3.8), squeeze=False)
+        m_label, m_scale = quantity(m, [r[m] for r in ok if num(r.get(m))])
+        fig, axes = plt.subplots(1, len(varied), figsize=(4.8 * len(varied), 4.0), squeeze=False)
         for ax, k in zip(axes[0], varied):
-            xs = [r[k] for r in ok if isinstance(r[k], (int, float))]
-            ys = [r[m] for r in ok if isinstance(r[k], (int, float))]
-            ax.plot(xs, ys, "o", ms=4)
+            k_label, k_scale = quantity(k, [r[k] for r in rows if num(r.get(k))])
+            others = [o for o in varied if o != k]
+            groups = {}
+            for r in ok:
+                if num(r.get(k)) and num(r.get(m)):
+                    groups.setdefault(tuple(r[o] for o in others) if len(others) == 1 else (), []).append(r)
+            for j, (g, rs) in enumerate(sorted(groups.items(), key=lambda kv: kv[0])):
+                rs = sorted(rs, key=lambda r: r[k])
+                if g:
+                    o_label, o_scale = quantity(others[0], [r[others[0]] for r in rows if num(r.get(others[0]))])
+                    lab = f"{o_label.rsplit(' [', 1)[0]} {g[0] * o_scale:.3g}{' ' + o_label.rsplit('[', 1)[1][:-1] if '[' in o_label else ''}"
+                else:
+                    lab = None
+                xs = [r[k] * k_scale for r in rs]
+                ys = [r[m] * m_scale for r in rs]
+                ax.plot(xs, ys, "o-" if g else "o", ms=4, lw=0.9, color=f"C{j % 10}", label=lab)
+                bx = [r[k] * k_scale for r in rs if unstable(r)]
+                by = [r[m] * m_scale for r in rs if unstable(r)]
+                if bx:
+                    ax.plot(bx, by, "x", color="r", ms=9, mew=2, label="unstable design" if j == 0 else None)
             for r in bad:
-                if isinstance(r[k], (int, float)):
-                    ax.axvline(r[k], color="r", alpha=0.3, lw=0.8)
-            ax.set_xlabel(k)
-            ax.set_ylabel(m)
-            ax.grid(True, alpha=0.3)
-        if bad:
-            axes[0][0].set_title(f"{len(bad)} failed point(s): red lines", fontsize=8, color="r")
+                if num(r.get(k)):
+                    ax.axvline(r[k] * k_scale, color="r", alpha=0.3, lw=0.8)
+            ax.set_xlabel(k_label)
+            ax.set_ylabel(m_label)
+            vals = [r[m] for r in ok if num(r.get(m))]
+            if vals and min(vals) > 0 and max(vals) / min(vals) > 20:
+                ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+            if any(lbl for lbl in ax.get_legend_handles_labels()[1]):
+                ax.legend(**LEGEND)
+        fig.suptitle(f"{name}: {m_label.rsplit(' [', 1)[0]}" + (f" ({len(bad)} failed point(s): red lines)" if bad else ""),
+                     fontsize=TITLE_SIZE)
         paths.append(_save(fig, folder / f"summary_{m}.png"))
     if len(grid) == 2:
         (k1, v1), (k2, v2) = grid.items()
+        l1, s1 = quantity(k1, v1)
+        l2, s2 = quantity(k2, v2)
         for m in metrics:
             Z = np.full((len(v2), len(v1)), np.nan)
+            U = np.zeros((len(v2), len(v1)), bool)
             for r in ok:
                 if r[k1] in v1 and r[k2] in v2:
-                    Z[v2.index(r[k2]), v1.index(r[k1])] = r[m]
-            fig, ax = plt.subplots(figsize=(6.5, 5))
-            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
-            ax.set_xticks(range(len(v1)), [f"{v:.3g}" for v in v1])
-            ax.set_yticks(range(len(v2)), [f"{v:.3g}" for v in v2])
-            ax.set_xlabel(k1)
-            ax.set_ylabel(k2)
+                    Z[v2.index(r[k2]), v1.index(r[k1])] = r[m] if num(r.get(m)) else np.nan
+                    U[v2.index(r[k2]), v1.index(r[k1])] = unstable(r)
+            m_label, m_scale = quantity(m, Z[np.isfinite(Z)].ravel())
+            fig, ax = plt.subplots(figsize=(6.8, 5))
+            norm = colour_norm((Z * m_scale).ravel())
+            im = ax.imshow(Z * m_scale, origin="lower", aspect="auto", cmap="viridis", norm=norm)
+            ax.set_xticks(range(len(v1)), [f"{v * s1:.3g}" for v in v1])
+            ax.set_yticks(range(len(v2)), [f"{v * s2:.3g}" for v in v2])
+            ax.set_xlabel(l1)
+            ax.set_ylabel(l2)
             for (a, b), z in np.ndenumerate(Z):
-                ax.text(b, a, "failed" if np.isnan(z) else f"{z:.3g}", ha="center", va="center", fontsize=7, color="w")
-            fig.colorbar(im, ax=ax, label=m)
+                txt = "failed" if np.isnan(z) else f"{z * m_scale:.3g}" + ("\nunstable" if U[a, b] else "")
+                ax.text(b, a, txt, ha="center", va="center", fontsize=7, color="r" if U[a, b] else "w")
+            fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
+            ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
             paths.append(_save(fig, folder / f"heatmap_{m}.png"))
     return paths

@@ -295,7 +295,10 @@ class StageWriter:
         if self.figures:
             from rigsim.controllers.learning import stages_figure
 
+            from .figures import stages_force_fight
+
             stages_figure(results, self.tmp / "stages_identified.png")
+            stages_force_fight(results, self.tmp / "stages_force_fight.png")
         metrics = stage_metrics(results)
         _write_schema(self.scenario, self.tmp)
         (self.tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,

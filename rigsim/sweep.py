@@ -555,6 +555,8 @@ class SweepRunner:
             row["status"] = res["status"]
             for m in self.sweep.spec.metrics:
                 row[m] = res.get("metrics", {}).get(m, math.nan)
+            # marks a design unstable at the rig's latency in the figures (null: the feedback is off)
+            row["feedback_stable"] = res.get("metrics", {}).get("feedback_stable")
             row["wall_time_s"] = res.get("wall_time_s", math.nan)
             row["error"] = res.get("error", "")
             row["retried"] = res.get("retried", "")
@@ -580,7 +582,8 @@ class SweepRunner:
     def write_figures(self, rows: list[dict]) -> list[Path]:
         from .figures import sweep_figures
 
-        return sweep_figures(rows, self.sweep.varied, self.sweep.spec.metrics, self.sweep.spec.grid, self.out)
+        return sweep_figures(rows, self.sweep.varied, self.sweep.spec.metrics, self.sweep.spec.grid, self.out,
+                             name=self.sweep.spec.name)
 
 
 def _get(data: dict, dotted: str):

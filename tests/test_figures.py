@@ -112,3 +112,20 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
         figures.set_output("png")
     res = cli("run", "imperfections", "--set", "duration_s=0.1", "--out", str(tmp_path / "x"), "--figure-format", "jpg")
     assert res.returncode == 2 and "png" in res.stderr
+
+
+def test_sweep_figures_speak_in_words_and_engineering_units():
+    """Raw dotted keys in SI (0.00005 rather than 50 µm) and a linear colour scale that one unstable row
+    of 2.8 kN dominated: now labels in words with units chosen by magnitude, log colours past 20x."""
+    from matplotlib.colors import LogNorm, Normalize
+
+    from rigsim.figures import colour_norm, quantity
+
+    assert quantity("imperfections.ema1.surface_clearance_m", [0.0, 5e-5, 2e-4]) == ("EMA 1 surface clearance [µm]", 1e6)
+    assert quantity("rig.rates.bus_latency_s", [5e-4, 7e-3]) == ("bus latency [ms]", 1e3)
+    assert quantity("force_fight_rms_N", [77.0, 2800.0]) == ("force fight rms [kN]", 1e-3)
+    assert quantity("force_fight_rms_N", [77.0, 256.0]) == ("force fight rms [N]", 1.0)
+    assert quantity("surface/hinge_moment_N_m", [2400.0])[0].endswith("[kN·m]")
+    assert quantity("seed", [1, 2]) == ("seed", 1.0)
+    assert isinstance(colour_norm([77.0, 120.0, 2800.0]), LogNorm)
+    assert type(colour_norm([77.0, 256.0])) is Normalize and type(colour_norm([-1.0, 80.0])) is Normalize

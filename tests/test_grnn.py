@@ -166,14 +166,14 @@ def test_stages_chain_the_weights_and_playback_freezes_them():
 
 
 def test_staged_run_through_the_cli(cli, tmp_path):
-    res = cli("run", "artificial_backlash", "--set", "duration_s=0.3", "--out", str(tmp_path / "ab"))
+    # without figures (15 s with them): the GRNN's and the stages' figures are drawn by the slow tier's
+    # test_staged_scenarios_draw_their_figures_through_the_cli
+    res = cli("run", "artificial_backlash", "--set", "duration_s=0.3", "--out", str(tmp_path / "ab"), "--no-figures")
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "ab" / "metrics.json").read_text())
     assert set(m["stages"]) == {"c000um", "c050um", "c100um", "c200um"}
     assert all(abs(s["duration_s"] - 0.3) < 2e-3 for s in m["stages"].values())  # --set wins over the stages
-    assert (tmp_path / "ab" / "stages_identified.png").exists()
     assert (tmp_path / "ab" / "c050um" / "grnn_weights.json").exists()
-    assert (tmp_path / "ab" / "c050um" / "grnn_progress.png").exists()
     bad = cli("run", "artificial_backlash", "--set", "stages=3", "--out", str(tmp_path / "bad"))
     assert bad.returncode == 2 and "stages" in bad.stderr
 

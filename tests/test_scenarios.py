@@ -45,6 +45,8 @@ def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
             assert (folder / f).exists(), f
         # the resolved scenario written to the folder runs again and is itself valid
         assert load_scenario(folder / "scenario.toml").duration_s == pytest.approx(0.05)
+    if name == "learning_trajectory":  # Fig. 14's comparison of the stages, Fig. 11/6's inputs of the network
+        assert (out / "stages_force_fight.png").exists() and (out / "learn" / "grnn_inputs.png").exists()
     assert not list(tmp_path.glob(".*partial*"))
 
 
@@ -264,8 +266,13 @@ def test_staged_scenarios_draw_their_figures_through_the_cli(name, cli, tmp_path
     out = tmp_path / name
     res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
     assert res.returncode == 0, res.stderr
-    for st in load_scenario(name).stages:
-        for f in ("force_fight.png", "positions.png", "hinge_moment.png", "motors.png", "metrics.json"):
+    sc = load_scenario(name)
+    for i, st in enumerate(sc.stages):
+        grnn = sc.stage_scenario(i).controllers.grnn.enabled
+        for f in ("force_fight.png", "positions.png", "hinge_moment.png", "motors.png", "metrics.json") + (
+                ("grnn_weights.png", "grnn_transitions.png", "grnn_weights.json") if grnn else ()):
             assert (out / st.name / f).exists(), (st.name, f)
+    if any(sc.stage_scenario(i).controllers.grnn.enabled for i in range(len(sc.stages))):
+        assert (out / "stages_identified.png").exists()
     jsonschema.validate(json.loads((out / "metrics.json").read_text()),
                         json.loads((out / "metrics.schema.json").read_text()))

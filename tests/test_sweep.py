@@ -128,7 +128,7 @@ def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
 
 def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(cli, tmp_path):
     """Only the name and the size were compared: a sweep with other settings overwrote all results."""
-    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1")
+    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1", "--no-figures")
     assert res.returncode == 0, res.stderr
     before = (tmp_path / "s" / "results.csv").read_text()
     other = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 0.15 }")  # same name, same points
@@ -159,6 +159,7 @@ def test_a_metric_the_runs_do_not_report_is_refused_before_anything_runs(cli, tm
         assert load_sweep(_write(tmp_path, ok, "m2.toml")).spec.metrics == [metric]
 
 
+@pytest.mark.slow  # 10 s of Ray start-up
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
 def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
     path = _write(tmp_path)
