@@ -64,9 +64,9 @@ FigureDpiOpt = Annotated[int, typer.Option("--figure-dpi", min=50, max=1200, hel
 
 
 def _figure_output(fmt, dpi: int) -> None:
-    """Every figure this command writes in that format (rigsim.figures.set_output; the figure children
+    """Every figure this command writes in that format (rigsim.figure_output.set_output; the figure children
     of a staged run inherit it)."""
-    from .figures import set_output
+    from .figure_output import set_output
 
     set_output(fmt.value, dpi)
 

@@ -1,4 +1,4 @@
-"""Figures of a run (matplotlib, headless Agg backend; PNG at 200 dpi, or SVG/PDF: :func:`set_output`): titles '<scenario>: <what is shown>', legends in
+"""Figures of a run (matplotlib, headless Agg backend; PNG at 200 dpi, or SVG/PDF: :func:`rigsim.figure_output.set_output`): titles '<scenario>: <what is shown>', legends in
 words whose units are the axes', one colour and line style per EMA in every figure (``EMA_COLOURS``)."""
 
 from __future__ import annotations
@@ -17,9 +17,8 @@ from .sim import RunResult  # noqa: E402
 ENVELOPE_BINS = 2000  # a 9-inch axis at 200 dpi is ~1800 pixels wide: 2 extremes a pixel or more
 
 # the output of every figure (the rig's, the controllers', sweeps, compare), set in one place
-FIGURE_FORMATS = ("png", "svg", "pdf")
-FIGURE_DPI = 200  # raster figures for a report or a journal (>= 200 dpi); svg and pdf are vector
-OUTPUT = {"format": "png", "dpi": FIGURE_DPI}
+from .figure_output import OUTPUT  # noqa: E402
+
 STYLE = {  # one style for every figure
     "font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "xtick.labelsize": 8, "ytick.labelsize": 8,
     "legend.fontsize": 8, "lines.linewidth": 1.1, "axes.grid": False, "figure.dpi": 100,
@@ -27,13 +26,6 @@ STYLE = {  # one style for every figure
     "pdf.fonttype": 42,      # TrueType fonts embedded in PDF (journals refuse Type 3)
 }
 plt.rcParams.update(STYLE)
-
-
-def set_output(fmt: str = "png", dpi: int = FIGURE_DPI) -> None:
-    """Every figure from here on as ``fmt`` (png, svg, pdf) at ``dpi`` (raster)."""
-    if fmt not in FIGURE_FORMATS:
-        raise ValueError(f"figure format {fmt!r}: one of {', '.join(FIGURE_FORMATS)}")
-    OUTPUT.update(format=fmt, dpi=int(dpi))
 
 
 def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
@@ -229,7 +221,15 @@ ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
     """The rig's figures, then each controller's own (:meth:`rigsim.controllers.interface.Controller.figures`)."""
-    paths = [fn(result, folder / name) for name, fn in ALL.items()]
+    return rig_figures(result, folder) + controller_figures(result, folder)
+
+
+def rig_figures(result: RunResult, folder: Path) -> list[Path]:
+    return [fn(result, folder / name) for name, fn in ALL.items()]
+
+
+def controller_figures(result: RunResult, folder: Path) -> list[Path]:
+    paths = []
     for ctl in result.controllers:
         paths += [p for p in ctl.figures(result, result.analysis.get(ctl.name, {}), folder) if p is not None]
     return paths

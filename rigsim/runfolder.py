@@ -193,10 +193,44 @@ def write_data(result: RunResult, tmp: Path) -> None:
         result.grnn.save(tmp / "grnn_weights.json")
 
 
-def write_figures(result: RunResult, tmp: Path) -> None:
+def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:
+    """Every figure of a run, drawn by two processes at once where there is fork (two cores: about half
+    the wait): the controllers' (or, without controllers, every other rig figure) in a forked child, the
+    rest here. ``parallel`` false: all here (a stage's figure child)."""
     from . import figures as fig
 
-    fig.write_all(result, tmp)
+    rig = list(fig.ALL.items())
+    if result.controllers:  # (".": the controllers' figures take the folder, not a file name)
+        mine, theirs = rig, [(".", lambda r, folder: fig.controller_figures(r, folder))]
+    else:
+        mine, theirs = rig[0::2], rig[1::2]
+    if not (parallel and _fork_context() is not None):
+        mine, theirs = mine + theirs, []
+
+    def draw(jobs):
+        def run(r, folder):
+            for name, fn in jobs:
+                fn(r, folder / name)
+        return run
+
+    child = None
+    if theirs:
+        child = _fork_context().Process(target=_figures_child, args=(result, tmp, draw(theirs)),
+                                        name="rigsim-figures", daemon=True)
+        child.start()
+    try:
+        draw(mine)(result, tmp)
+    finally:
+        if child is not None:
+            child.join()
+    if child is not None and child.exitcode != 0:
+        raise OSError(f"the figures drawn in a child failed (exit code {child.exitcode}; its traceback above)")
+
+
+def _fork_context():
+    import multiprocessing as mp
+
+    return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
 
 
 def write_metrics(result: RunResult, tmp: Path) -> None:
@@ -229,8 +263,9 @@ def discard(tmp: Path) -> None:
     _unlock(_out_of(tmp))
 
 
-def _figures_child(result: RunResult, folder: Path) -> None:
-    """A forked child drawing a stage's figures: it dies with the run (no orphan), and says what failed."""
+def _figures_child(result: RunResult, folder: Path, draw=None) -> None:
+    """A forked child drawing figures (``draw``, default a stage's all): it dies with the run (no
+    orphan), and says what failed."""
     import os
     import traceback
 
@@ -238,7 +273,10 @@ def _figures_child(result: RunResult, folder: Path) -> None:
 
     die_with_parent()
     try:
-        write_figures(result, folder)
+        if draw is None:  # a stage's: all of them, here (a child of a child would be one process too many)
+            write_figures(result, folder, parallel=False)
+        else:
+            draw(result, folder)
     except BaseException:  # noqa: BLE001 - the parent reports the exit code, the child the reason
         traceback.print_exc()
         os._exit(1)
@@ -247,17 +285,15 @@ def _figures_child(result: RunResult, folder: Path) -> None:
 
 class StageWriter:
     """A staged run's folder, written stage by stage: each stage's data files as it ends, its figures in
-    a forked child process while the next stage simulates (on two cores they cost the run nothing but
-    the last stage's; a thread shared the GIL and doubled the next stage's simulation time, 1.66 → 3.40 s),
-    then, in :meth:`finish`, each stage's metrics (after its figures: the marker of a complete stage
-    folder) and the top level. Where there is no fork (not Linux/macOS) the figures are drawn in line."""
+    a forked child process while the next stages simulate (a thread shared the GIL and doubled the next
+    stage's simulation time, 1.66 → 3.40 s), then, in :meth:`finish`, the top-level figures while the
+    children finish, each stage's metrics (after its figures: the marker of a complete stage folder) and
+    the top level. Where there is no fork (not Linux/macOS) the figures are drawn in line."""
 
     def __init__(self, scenario, tmp: Path, figures: bool = True):
-        import multiprocessing as mp
-
         self.scenario, self.tmp, self.figures = scenario, Path(tmp), figures
-        self._ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        self._child = None  # (process, stage name)
+        self._ctx = _fork_context()
+        self._children = []  # (process, stage name)
 
     def stage_done(self, name: str, result: RunResult) -> None:
         sub = self.tmp / name
@@ -265,40 +301,43 @@ class StageWriter:
         write_data(result, sub)
         if not self.figures:
             return
-        self._wait()  # one child at a time: the simulation keeps the other core
         if self._ctx is None:
             write_figures(result, sub)
             return
+        # not waiting for the previous stage's child: a stage shorter than its figures would otherwise
+        # wait for them; the simulation keeps its core either way
         proc = self._ctx.Process(target=_figures_child, args=(result, sub), name=f"rigsim-figures-{name}",
                                  daemon=True)
         proc.start()
-        self._child = (proc, name)
+        self._children.append((proc, name))
 
     def _wait(self) -> None:
-        if self._child is not None:
-            proc, name = self._child
-            self._child = None
+        failed = []
+        while self._children:
+            proc, name = self._children.pop(0)
             proc.join()
             if proc.exitcode != 0:
-                raise OSError(f"the figures of stage {name} failed (exit code {proc.exitcode}; its traceback above)")
+                failed.append(f"{name} (exit code {proc.exitcode})")
+        if failed:
+            raise OSError(f"the figures of stage {', '.join(failed)} failed (the traceback above)")
 
     def finish(self, results) -> dict:
         from .stages import stage_metrics
 
         try:
+            if self.figures:  # drawn here while the last stages' children finish
+                from rigsim.controllers.learning import stages_figure
+
+                from .figures import stages_force_fight
+
+                stages_figure(results, self.tmp / "stages_identified.png")
+                stages_force_fight(results, self.tmp / "stages_force_fight.png")
             self._wait()
         finally:
             self.close()
         for name, r in results:
             write_metrics(r, self.tmp / name)
         (self.tmp / "scenario.toml").write_text(to_toml(self_contained(self.scenario.to_dict(), self.tmp)))
-        if self.figures:
-            from rigsim.controllers.learning import stages_figure
-
-            from .figures import stages_force_fight
-
-            stages_figure(results, self.tmp / "stages_identified.png")
-            stages_force_fight(results, self.tmp / "stages_force_fight.png")
         metrics = stage_metrics(results)
         _write_schema(self.scenario, self.tmp)
         (self.tmp / "metrics.json").write_text(json.dumps(strict_json_values(metrics), indent=2, sort_keys=True,
@@ -306,10 +345,9 @@ class StageWriter:
         return metrics
 
     def close(self) -> None:
-        """Stop a figure child still drawing (the run is abandoned, or it is done)."""
-        if self._child is not None:
-            proc, _ = self._child
-            self._child = None
+        """Stop the figure children still drawing (the run is abandoned, or it is done)."""
+        while self._children:
+            proc, _ = self._children.pop()
             if proc.is_alive():
                 proc.terminate()
             proc.join()

@@ -44,10 +44,10 @@ def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, mon
 
     real = runfolder.write_figures
 
-    def recording(result, folder):
+    def recording(result, folder, **kw):
         with open(drawn, "a") as f:
             f.write(f"{folder.name} {os.getpid()}\n")
-        real(result, folder)
+        real(result, folder, **kw)
 
     monkeypatch.setattr(runfolder, "write_figures", recording)  # the forked child inherits it
     out = tmp_path / "run"
@@ -71,13 +71,13 @@ def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeyp
 
     sc, results = _staged_results()
 
-    def broken(result, folder):
+    def broken(result, folder, **kw):
         raise RuntimeError("no figure today")
 
     monkeypatch.setattr(runfolder, "write_figures", broken)
     out = tmp_path / "run"
     out.mkdir()
-    with pytest.raises(OSError, match="the figures of stage learn failed"):
+    with pytest.raises(OSError, match="the figures of stage learn .*failed"):
         runfolder.write_stages(sc, results, out)
     assert not (out / "metrics.json").exists()  # nothing that looks complete
 
@@ -87,7 +87,7 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
     embedded as TrueType) with --figure-format, for the rig's figures and the controllers' alike."""
     from PIL import Image
 
-    from rigsim import figures, load_scenario, run
+    from rigsim import figure_output, figures, load_scenario, run
 
     out = tmp_path / "svg"
     res = cli("run", "imperfections", "--set", "duration_s=0.1", "--set", "controllers.feedback.enabled=true",
@@ -101,7 +101,7 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
     r = run(load_scenario("imperfections", ["duration_s=0.1"]))
     try:
         for fmt in ("png", "pdf"):
-            figures.set_output(fmt)
+            figure_output.set_output(fmt)
             path = figures.ALL["force_fight.png"](r, tmp_path / "force_fight.png")
             assert path.suffix == "." + fmt
             if fmt == "png":
@@ -109,7 +109,7 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
             else:
                 assert path.read_bytes().startswith(b"%PDF") and b"/FontFile2" in path.read_bytes()
     finally:
-        figures.set_output("png")
+        figure_output.set_output("png")
     res = cli("run", "imperfections", "--set", "duration_s=0.1", "--out", str(tmp_path / "x"), "--figure-format", "jpg")
     assert res.returncode == 2 and "png" in res.stderr
 
