@@ -200,7 +200,7 @@ def _compile_notice(scenario) -> None:
     from .sim import loop_cached
 
     if not loop_cached(scenario):
-        console.print("compiling the rig loop (numba; once after an install or a change of its code, ~20 s)")
+        console.print("compiling the rig loop (numba; once after an install or a change of its code: 4-15 s)")
 
 
 def _progress(scenario) -> Progress:
@@ -378,8 +378,13 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
 
     if not log.exists():
         _fail(errors.ScenarioError(f"{log}: no such file"))
-    d = read_log(log)
+    try:
+        d = read_log(log)
+    except errors.RigsimError as exc:
+        _fail(exc)
     status = d["metadata"].get("run_status", {}).get("status", "no status record: the run did not finish")
+    if d.get("corrupted"):
+        typer.echo(f"{log}: CORRUPTED ({d['corrupted']}); read up to the damaged chunk", err=True)
     typer.echo(f"{log}: {'complete' if d['complete'] else 'INCOMPLETE (read up to the last flushed chunk)'}; "
                f"status: {status}")
     meta = d["metadata"].get("rigsim", {})
@@ -396,6 +401,8 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
     out_console.print(table)
     if d["attachments"]:
         typer.echo("  attachments: " + ", ".join(d["attachments"]))
+    if d.get("corrupted"):  # what could be read is shown; the file itself is bad input
+        raise typer.Exit(errors.EXIT_BAD_INPUT)
 
 
 ExportFormat = Enum("ExportFormat", {f: f for f in FORMATS}, type=str)  # rigsim.export.FORMATS, shown in --help

@@ -469,6 +469,7 @@ def _truncation_errors() -> tuple:
 
 
 _TRUNCATION_ERRORS = _truncation_errors()
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the MCAP specification's leading (and trailing) magic
 
 
 def read_log(path: str | Path) -> dict:
@@ -479,13 +480,26 @@ def read_log(path: str | Path) -> dict:
     decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
     """
     from mcap.records import Attachment, Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.stream_reader import CRCValidationError, StreamReader
 
+    from .errors import ScenarioError
+
+    path = Path(path)
+    if path.is_dir():
+        raise ScenarioError(f"{path}: a folder, not a log (a run folder's log is {path / 'log.mcap'})")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if head != MCAP_MAGIC:  # it said "INCOMPLETE ... the run did not finish" of any file, exit 0
+        raise ScenarioError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes"
+                            f"{'; it is empty' if not head else ''})")
     schemas, channels, classes = {}, {}, {}
     data: dict[str, dict[str, list]] = {}
     other: dict[str, dict] = {}
     metadata, attachments = {}, {}
-    complete = False
+    complete, corrupted = False, None
     with open(path, "rb") as f:
         reader = StreamReader(f, validate_crcs=True)
         try:
@@ -523,9 +537,11 @@ def read_log(path: str | Path) -> dict:
             complete = True
         except _TRUNCATION_ERRORS:  # a killed writer: keep every complete record before the cut
             pass
+        except CRCValidationError as exc:  # a damaged file: what came before the bad chunk, said
+            corrupted = str(exc)
     topics = {t: {k: np.asarray(v) for k, v in cols.items()} for t, cols in data.items()}
     return {"topics": topics, "metadata": metadata, "attachments": attachments, "other_topics": other,
-            "complete": complete and "run_status" in metadata}
+            "complete": complete and "run_status" in metadata and corrupted is None, "corrupted": corrupted}
 
 
 def open_run_log(path: Path, sim) -> McapLog:

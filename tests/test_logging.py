@@ -439,3 +439,24 @@ def test_rerun_reads_the_foxglove_transforms_of_the_log_as_its_own(logged_run):
     frames = round(twin.scenario.duration_s * 30)
     for body in ("surface", "ema1_housing", "ema1_rod", "ema2_rotor"):
         assert abs(children.get(body, 0) - frames) <= 1, (body, children)
+
+
+def test_inspect_and_replay_refuse_what_is_not_a_log(cli, logged_run, tmp_path):
+    """`inspect` of any file said "INCOMPLETE ... the run did not finish" and exit 0, of a folder it was
+    a traceback, as was a corrupted chunk (CRCValidationError): now each is said for what it is."""
+    out, _ = logged_run
+    (tmp_path / "notes.txt").write_text("not a log\n")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    for args, says in ((["inspect", str(tmp_path / "notes.txt")], "not an MCAP file"),
+                       (["inspect", str(tmp_path / "empty.mcap")], "it is empty"),
+                       (["inspect", str(out)], "a folder, not a log"),
+                       (["replay", str(out), "--save", str(tmp_path / "r.rrd")], "a folder, not a log")):
+        res = cli(*args)
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+    data = bytearray((out / "log.mcap").read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = bytes(b ^ 0xFF for b in data[mid:mid + 64])
+    (tmp_path / "damaged.mcap").write_bytes(bytes(data))
+    res = cli("inspect", str(tmp_path / "damaged.mcap"))
+    assert res.returncode == 2 and "CORRUPTED (crc validation failed" in res.stderr and "Traceback" not in res.stderr
+    assert "/ema1/rod" in res.stdout  # what came before the damaged chunk is shown
