@@ -194,7 +194,7 @@ def write_data(result: RunResult, tmp: Path) -> None:
 
 
 def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:
-    """Every figure of a run, drawn by two processes at once where there is fork (two cores: about half
+    """Every figure of a run, drawn by two processes at once on Linux (fork; two cores: about half
     the wait): the controllers' (or, without controllers, every other rig figure) in a forked child, the
     rest here. ``parallel`` false: all here (a stage's figure child)."""
     from . import figures as fig
@@ -228,9 +228,12 @@ def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:
 
 
 def _fork_context():
+    """Linux's fork (copy-on-write: the result is not pickled); elsewhere None, figures drawn in line
+    (macOS offers fork, but its system frameworks are not fork-safe)."""
     import multiprocessing as mp
+    import sys
 
-    return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    return mp.get_context("fork") if sys.platform.startswith("linux") else None
 
 
 def write_metrics(result: RunResult, tmp: Path) -> None:
@@ -288,7 +291,7 @@ class StageWriter:
     a forked child process while the next stages simulate (a thread shared the GIL and doubled the next
     stage's simulation time, 1.66 → 3.40 s), then, in :meth:`finish`, the top-level figures while the
     children finish, each stage's metrics (after its figures: the marker of a complete stage folder) and
-    the top level. Where there is no fork (not Linux/macOS) the figures are drawn in line."""
+    the top level. Off Linux the figures are drawn in line."""
 
     def __init__(self, scenario, tmp: Path, figures: bool = True):
         self.scenario, self.tmp, self.figures = scenario, Path(tmp), figures
