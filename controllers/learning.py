@@ -272,8 +272,12 @@ def surface_figure(result, path):
     axes[2].set_xlabel("force F [kN]")
     axes[0].set_ylabel("stroke x_rod [mm]")
     m = result.metrics
-    fig.suptitle(f"{result.scenario.name}: identified mismatch, error {m.get('identification_error_rms_m', math.nan) * 1e6:.2f} "
-                 f"µm RMS ({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
+    # the other inputs (a speed input) are held at 0 in these maps: said, as the weights figure says it
+    others = [i.name for k, i in enumerate(net.inputs) if k not in (kf, kx)]
+    slice_note = f" ({', '.join(others)} = 0 slice)" if others else ""
+    fig.suptitle(f"{result.scenario.name}: identified mismatch{slice_note}, error "
+                 f"{m.get('identification_error_rms_m', math.nan) * 1e6:.2f} µm RMS "
+                 f"({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
     return save(fig, path, tight_layout=False, bbox_inches="tight")
 
 
