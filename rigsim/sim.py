@@ -677,15 +677,18 @@ class Simulator:
             s.close(status, result.metrics)
         return result
 
-    def _matrix(self, r0: int, r1: int) -> np.ndarray:
-        """Log rows r0:r1 as one (rows, signals) matrix in :attr:`signal_names` order: every log record is
-        all float64, so each is a 2D view of its rows (the EMAs' rows side by side, EMA by EMA)."""
+    def _parts(self, r0: int, r1: int) -> list[np.ndarray]:
+        """Log rows r0:r1 of every log record as (rows, its signals) views, in :attr:`signal_names` order:
+        every log record is all float64, so each is a 2D view of its rows (the EMAs' side by side)."""
         loop = self._loop
         n = r1 - r0
         # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
         bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
-        parts = [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
-        return np.concatenate(parts, axis=1)
+        return [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
+
+    def _matrix(self, r0: int, r1: int) -> np.ndarray:
+        """Log rows r0:r1 as one (rows, signals) matrix in :attr:`signal_names` order."""
+        return np.concatenate(self._parts(r0, r1), axis=1)
 
     def _zeros(self, record, *shape: int) -> np.ndarray:
         """Rows of a log record, in memory or (a long run) mapped from disk (:func:`_mapped_zeros`)."""
@@ -696,13 +699,10 @@ class Simulator:
     def _columns(self, n: int) -> dict[str, np.ndarray]:
         """The result's signals: every log column of rows 0:n as its own contiguous array (rows of one
         store, in memory or mapped from disk like the log), then the ground truth along them."""
-        loop = self._loop
-        bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
         store = (np.empty((len(self.signal_names), n)) if self.log_dir is None
                  else _mapped_zeros(np.float64, (len(self.signal_names), n), self.log_dir))
         k = 0
-        for b in bufs:  # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
-            part = np.asarray(b[:n]).view(np.float64).reshape(n, -1)
+        for part in self._parts(0, n):
             store[k:k + part.shape[1]] = part.T
             k += part.shape[1]
         signals = {name: store[i] for i, name in enumerate(self.signal_names)}
