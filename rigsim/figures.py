@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .names import ema_number  # noqa: E402
 from .sim import RunResult  # noqa: E402
 
 
@@ -276,7 +277,7 @@ def quantity(key: str, values=()) -> tuple[str, float]:
                     unit, scale = name, factor
                     break
             break
-    words = [f"EMA {p[3:]}" if p.startswith("ema") and p[3:].isdigit() else p for p in parts[:-1] + [last]]
+    words = [p if ema_number(p) is None else f"EMA {ema_number(p)}" for p in parts[:-1] + [last]]
     label = " ".join(w.replace("_", " ") for w in words).strip()
     return (f"{label} [{unit}]" if unit else label), scale
 

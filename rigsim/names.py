@@ -10,6 +10,11 @@ def emas(n: int) -> tuple[str, ...]:
     """The names of ``n`` EMAs: ema1 .. emaN."""
     return tuple(f"ema{i + 1}" for i in range(n))
 
+
+def ema_number(name: str) -> int | None:
+    """N of an EMA's name ``emaN`` (1-based), else None (``surface``, ``feedback``)."""
+    return int(name[3:]) if name.startswith("ema") and name[3:].isdigit() else None
+
 SURFACE_BODY = "surface"
 SURFACE_HINGE = "surface_hinge"
 

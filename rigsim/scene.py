@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from . import names
+
 HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0  # 3D poses per simulated second (video rate: the motion, not every sample)
 ARROW_M_PER_N = 1.0e-5  # 0.1 m per 10 kN
@@ -42,9 +44,10 @@ class Geom:
 
 
 def model_emas(m: mujoco.MjModel) -> list[str]:
-    """The EMAs of a rig model (``emaN_rod_slide`` joints), in order."""
-    found = [m.joint(j).name[: -len("_rod_slide")] for j in range(m.njnt) if m.joint(j).name.endswith("_rod_slide")]
-    return sorted(found, key=lambda e: int(e[3:]))
+    """The EMAs of a rig model (their rod slides, ``names.rod_slide``), in order."""
+    suffix = names.rod_slide("")
+    found = [m.joint(j).name[: -len(suffix)] for j in range(m.njnt) if m.joint(j).name.endswith(suffix)]
+    return sorted(found, key=names.ema_number)
 
 
 class RigScene:
@@ -61,13 +64,14 @@ class RigScene:
             return int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])
 
         self.emas = model_emas(m)
-        self._hinge = qadr("surface_hinge")
-        self._q = {e: (qadr(f"{e}_housing_slide"), qadr(f"{e}_motor"), qadr(f"{e}_rod_slide")) for e in self.emas}
-        self._rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{e}_rod_end") for e in self.emas}
-        self._rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{e}_rod") for e in self.emas}
+        self._hinge = qadr(names.SURFACE_HINGE)
+        self._q = {e: (qadr(names.housing_slide(e)), qadr(names.motor_joint(e)), qadr(names.rod_slide(e)))
+                   for e in self.emas}
+        self._rod_end = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, names.rod_end(e)) for e in self.emas}
+        self._rod_body = {e: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, names.rod_body(e)) for e in self.emas}
         # rod metres per motor radian (the gearbox tendon's coefficient), to turn the rotors with the rods
         self._ratio = 1.0
-        t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, "ema1_gearbox")
+        t = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, names.gearbox(self.emas[0])) if self.emas else -1
         if t >= 0:
             self._ratio = abs(float(m.wrap_prm[int(m.tendon_adr[t])]))
 

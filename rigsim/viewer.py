@@ -45,14 +45,15 @@ def series_style(name: str) -> tuple[str, tuple[int, int, int]]:
     """A series' legend in words with its unit, from the signal table (``EMA 1 rod position x_rod
     relative to the housing [m]``), and its colour: the EMA's, or grey for rig-wide signals. A name the
     table does not hold (a controller's signal) is its own label."""
+    from .names import ema_number
     from .signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS
 
     head, _, rest = name.partition("/")
-    if head.startswith("ema") and head[3:].isdigit():
-        k = int(head[3:]) - 1
+    k = ema_number(head)
+    if k is not None:
         sig = next((s for s in EMA_SIGNALS if s.name == rest), None)
-        label = f"EMA {k + 1} {sig.description} [{sig.unit}]" if sig else name
-        return label, EMA_RGB[k % len(EMA_RGB)]
+        label = f"EMA {k} {sig.description} [{sig.unit}]" if sig else name
+        return label, EMA_RGB[(k - 1) % len(EMA_RGB)]
     sig = next((s for s in RIG_SIGNALS + TRUTH_SIGNALS if s.name == name), None)
     return (f"{sig.description} [{sig.unit}]" if sig else name), OTHER_RGB
 
@@ -66,7 +67,6 @@ class RerunSink:
 
         self.rr, self.rec = rr, rec
         self.names = list(signal_names)
-        self.exaggeration = exaggeration
         self.scene = RigScene(model_xml, exaggeration)
         self.grnn = grnn
         self._last_frame_t = -math.inf
