@@ -62,6 +62,17 @@ def git_revision() -> str:
         return "unknown"
 
 
+class Sequences(dict):
+    """The next message sequence number of each channel of one writer (from 0: a reader sees a lost
+    message as a gap), shared by every path that writes messages (bulk, fallback, series, 3D scene)."""
+
+    def take(self, channel: int, n: int = 1) -> int:
+        """The first of ``n`` numbers for ``channel``'s next ``n`` messages."""
+        first = self.get(channel, 0)
+        self[channel] = first + n
+        return first
+
+
 class _PackedMessageIndex(MessageIndex):
     """A chunk's message index whose (time, offset) pairs come as arrays, one per block, written at
     once (the writer's own ``write`` packs them one integer at a time, two per message)."""
@@ -119,9 +130,9 @@ class BulkMessages:
     length: a handful of numpy operations per channel and block.
     """
 
-    def __init__(self, chunk_builder, statistics, channels):
+    def __init__(self, chunk_builder, statistics, channels, sequences: Sequences):
         self.cb, self.stats = chunk_builder, statistics
-        self.sequence: dict[int, int] = {}
+        self.sequences = sequences
         self.layout = []  # (channel id, signal columns, record size, template record, value groups)
         for cid, idx in channels:
             body, groups = message_template(len(idx))
@@ -135,12 +146,12 @@ class BulkMessages:
                                 [(c0, c1, _HEADER_BYTES + off, stride) for c0, c1, off, stride in groups]))
 
     @classmethod
-    def attach(cls, writer, channels) -> "BulkMessages | None":
+    def attach(cls, writer, channels, sequences: Sequences) -> "BulkMessages | None":
         cb = getattr(writer, "_Writer__chunk_builder", None)
         stats = getattr(writer, "_Writer__statistics", None)
         needed = (hasattr(cb, "record_writer") and hasattr(cb, "message_indices") and hasattr(cb, "num_messages")
                   and hasattr(stats, "channel_message_counts") and hasattr(stats, "message_count"))
-        return cls(cb, stats, channels) if needed else None
+        return cls(cb, stats, channels, sequences) if needed else None
 
     def add_block(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
         """Rows (n x signals) at log times t_ns [ns] on every channel."""
@@ -154,9 +165,8 @@ class BulkMessages:
             recs[:] = tpl
             recs[:, _LOG_TIME_AT:_LOG_TIME_AT + 8] = t_bytes
             recs[:, _PUBLISH_TIME_AT:_PUBLISH_TIME_AT + 8] = t_bytes
-            seq0 = self.sequence.get(cid, 0)  # per channel, from 0: a reader sees a lost message as a gap
+            seq0 = self.sequences.take(cid, n)
             recs[:, _SEQUENCE_AT:_SEQUENCE_AT + 4] = np.arange(seq0, seq0 + n, dtype="<u4").view(np.uint8).reshape(n, 4)
-            self.sequence[cid] = seq0 + n
             for c0, c1, off, stride in groups:  # fields with 1-byte tags, then 2-byte ones (field 16 on)
                 values = np.ndarray((n, c1 - c0), "<f8", buffer=buf, offset=at + off, strides=(size, stride))
                 values[:] = rows[:, idx[c0:c1]]
@@ -223,7 +233,7 @@ class FoxgloveScene:
       (red compression, blue tension; ``ARROW_M_PER_N``).
     """
 
-    def __init__(self, writer, model_xml: str, signal_names: list[str]):
+    def __init__(self, writer, model_xml: str, signal_names: list[str], sequences: Sequences):
         from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -231,7 +241,7 @@ class FoxgloveScene:
 
         self.writer, self.scene = writer, RigScene(model_xml)
         self.col = {n: k for k, n in enumerate(signal_names)}
-        self.sequence = {}
+        self.sequences = sequences
         self.last_frame_t = -float("inf")
         sid_tf = writer.register_schema("foxglove.FrameTransforms", "protobuf", file_descriptor_set(FrameTransforms))
         sid_sc = writer.register_schema("foxglove.SceneUpdate", "protobuf", file_descriptor_set(SceneUpdate))
@@ -241,11 +251,10 @@ class FoxgloveScene:
         self._add(self.ch_scene, 0, self._bodies_message())
 
     def _add(self, channel: int, t_ns: int, message) -> None:
-        seq = self.sequence.get(channel, 0)
-        self.sequence[channel] = seq + 1
-        self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=seq)
+        self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=self.sequences.take(channel))
 
     def _bodies_message(self):
+        import mujoco
         from foxglove_schemas_protobuf.Color_pb2 import Color
         from foxglove_schemas_protobuf.Pose_pb2 import Pose
         from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
@@ -268,7 +277,8 @@ class FoxgloveScene:
                 e.cylinders.add(pose=pose, size=Vector3(x=2 * r, y=2 * r, z=2 * h), bottom_scale=1.0, top_scale=1.0,
                                 color=color)
                 if g.kind == "capsule":
-                    axis = _rotate(g.quat_wxyz, (0.0, 0.0, h))
+                    axis = np.zeros(3)
+                    mujoco.mju_rotVecQuat(axis, np.array([0.0, 0.0, h]), np.asarray(g.quat_wxyz, float))
                     for sgn in (1.0, -1.0):
                         c = [g.pos[i] + sgn * axis[i] for i in range(3)]
                         e.spheres.add(pose=Pose(position=Vector3(x=c[0], y=c[1], z=c[2]), orientation=pose.orientation),
@@ -322,14 +332,6 @@ class FoxgloveScene:
                 a.shaft_length, a.head_length = 0.8 * n, 0.2 * n
                 a.color.r, a.color.g, a.color.b, a.color.a = (0.86, 0.2, 0.16, 1.0) if red else (0.16, 0.35, 0.86, 1.0)
             self._add(self.ch_forces, tn, forces)
-
-
-def _rotate(q_wxyz, v) -> list[float]:
-    """v rotated by the unit quaternion q (w, x, y, z)."""
-    w, x, y, z = q_wxyz
-    u = np.array([x, y, z])
-    v = np.asarray(v, float)
-    return list(v + 2.0 * np.cross(u, np.cross(u, v) + w * v))
 
 
 class McapLog:
@@ -393,9 +395,9 @@ class McapLog:
             self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
                                        text.encode())
         self.messages = 0
-        self._sequence: dict[int, int] = {}  # the fallback path's; the bulk path keeps its own
-        self._bulk = BulkMessages.attach(self.writer, self._channels)
-        self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names)
+        self._sequences = Sequences()
+        self._bulk = BulkMessages.attach(self.writer, self._channels, self._sequences)
+        self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names, self._sequences)
                        if scene and attachments and "model.xml" in attachments
                        and "surface/deflection_rad" in signal_names else None)
         self.writer.flush()
@@ -417,10 +419,9 @@ class McapLog:
             add = self.writer.add_message
             for cid, idx in self._channels:
                 body, groups = message_template(len(idx))
-                seq = self._sequence.get(cid, 0)
+                seq = self._sequences.take(cid, len(rows))
                 for k, (t, row) in enumerate(zip(t_ns.tolist(), rows[:, idx])):
                     add(cid, t, encode_doubles(row, body, groups), t, sequence=seq + k)
-                self._sequence[cid] = seq + len(rows)
         self.messages += len(rows) * len(self._channels)
         if self._scene is not None:
             self._scene.write_block(t_ns, rows)
@@ -433,9 +434,8 @@ class McapLog:
         cid, message, field = self._series[name]
         for t, v in zip(np.asarray(time_s), np.asarray(values)):
             tn = int(round(float(t) * 1e9))
-            seq = self._sequence.get(cid, 0)
-            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn, sequence=seq)
-            self._sequence[cid] = seq + 1
+            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn,
+                                    sequence=self._sequences.take(cid))
         self.messages += len(values)
 
     def close(self, status: str, extra: dict | None = None) -> None:
