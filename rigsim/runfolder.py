@@ -201,30 +201,39 @@ def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:
 
     rig = list(fig.ALL.items())
     if result.controllers:  # (".": the controllers' figures take the folder, not a file name)
-        mine, theirs = rig, [(".", lambda r, folder: fig.controller_figures(r, folder))]
+        mine, theirs = rig, [(".", fig.controller_figures)]
     else:
         mine, theirs = rig[0::2], rig[1::2]
     if not (parallel and _fork_context() is not None):
         mine, theirs = mine + theirs, []
-
-    def draw(jobs):
-        def run(r, folder):
-            for name, fn in jobs:
-                fn(r, folder / name)
-        return run
-
-    child = None
-    if theirs:
-        child = _fork_context().Process(target=_figures_child, args=(result, tmp, draw(theirs)),
-                                        name="rigsim-figures", daemon=True)
-        child.start()
+    child = _start_figures_child(result, tmp, theirs, "rigsim-figures") if theirs else None
     try:
-        draw(mine)(result, tmp)
+        _draw(result, tmp, mine)
     finally:
-        if child is not None:
-            child.join()
-    if child is not None and child.exitcode != 0:
-        raise OSError(f"the figures drawn in a child failed (exit code {child.exitcode}; its traceback above)")
+        failed = _joined([(child, "the figures drawn in a child")] if child is not None else [])
+    if failed:
+        raise OSError(f"{failed[0]} failed (its traceback above)")
+
+
+def _draw(result: RunResult, folder: Path, jobs) -> None:
+    for name, fn in jobs:
+        fn(result, folder / name)
+
+
+def _start_figures_child(result: RunResult, folder: Path, jobs, name: str):
+    proc = _fork_context().Process(target=_figures_child, args=(result, folder, jobs), name=name, daemon=True)
+    proc.start()
+    return proc
+
+
+def _joined(children) -> list[str]:
+    """Wait for every (process, what) and say which failed, with their exit codes."""
+    failed = []
+    for proc, what in children:
+        proc.join()
+        if proc.exitcode != 0:
+            failed.append(f"{what} (exit code {proc.exitcode})")
+    return failed
 
 
 def _fork_context():
@@ -266,9 +275,9 @@ def discard(tmp: Path) -> None:
     _unlock(_out_of(tmp))
 
 
-def _figures_child(result: RunResult, folder: Path, draw=None) -> None:
-    """A forked child drawing figures (``draw``, default a stage's all): it dies with the run (no
-    orphan), and says what failed."""
+def _figures_child(result: RunResult, folder: Path, jobs=None) -> None:
+    """A forked child drawing figures (``jobs``: (file name, function) pairs; None: a stage's all): it
+    dies with the run (no orphan), and says what failed."""
     import os
     import traceback
 
@@ -276,10 +285,10 @@ def _figures_child(result: RunResult, folder: Path, draw=None) -> None:
 
     die_with_parent()
     try:
-        if draw is None:  # a stage's: all of them, here (a child of a child would be one process too many)
+        if jobs is None:  # a stage's: all of them, here (a child of a child would be one process too many)
             write_figures(result, folder, parallel=False)
         else:
-            draw(result, folder)
+            _draw(result, folder, jobs)
     except BaseException:  # noqa: BLE001 - the parent reports the exit code, the child the reason
         traceback.print_exc()
         os._exit(1)
@@ -295,7 +304,6 @@ class StageWriter:
 
     def __init__(self, scenario, tmp: Path, figures: bool = True):
         self.scenario, self.tmp, self.figures = scenario, Path(tmp), figures
-        self._ctx = _fork_context()
         self._children = []  # (process, stage name)
 
     def stage_done(self, name: str, result: RunResult) -> None:
@@ -304,23 +312,16 @@ class StageWriter:
         write_data(result, sub)
         if not self.figures:
             return
-        if self._ctx is None:
+        if _fork_context() is None:
             write_figures(result, sub)
             return
         # not waiting for the previous stage's child: a stage shorter than its figures would otherwise
         # wait for them; the simulation keeps its core either way
-        proc = self._ctx.Process(target=_figures_child, args=(result, sub), name=f"rigsim-figures-{name}",
-                                 daemon=True)
-        proc.start()
-        self._children.append((proc, name))
+        self._children.append((_start_figures_child(result, sub, None, f"rigsim-figures-{name}"), name))
 
     def _wait(self) -> None:
-        failed = []
-        while self._children:
-            proc, name = self._children.pop(0)
-            proc.join()
-            if proc.exitcode != 0:
-                failed.append(f"{name} (exit code {proc.exitcode})")
+        children, self._children = self._children, []
+        failed = _joined(children)
         if failed:
             raise OSError(f"the figures of stage {', '.join(failed)} failed (the traceback above)")
 
