@@ -22,6 +22,7 @@ from rich.table import Table
 
 from . import errors
 from .export import FORMATS
+from .figure_output import FIGURE_FORMATS
 
 app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
@@ -57,7 +58,7 @@ ControllerPath = Annotated[Optional[list[Path]], typer.Option(
     "--controller-path", help="a folder to import user controllers ([[controllers.custom]] object = 'module:object') from")]
 
 
-FigureFormat = Enum("FigureFormat", {f: f for f in ("png", "svg", "pdf")}, type=str)  # rigsim.figures.FIGURE_FORMATS
+FigureFormat = Enum("FigureFormat", {f: f for f in FIGURE_FORMATS}, type=str)  # shown in --help
 FigureFormatOpt = Annotated[FigureFormat, typer.Option("--figure-format", help="figures as PNG (raster, --figure-dpi), "
                                                                                "SVG or PDF (vector)")]
 FigureDpiOpt = Annotated[int, typer.Option("--figure-dpi", min=50, max=1200, help="PNG resolution [dots per inch]")]
@@ -100,9 +101,9 @@ def _complete_scenarios(incomplete: str) -> list[str]:
 
 
 def _complete_sweeps(incomplete: str) -> list[str]:
-    from .scenario import SCENARIO_DIR
+    from .sweep import shipped_sweeps
 
-    return sorted(p.stem for p in (SCENARIO_DIR / "sweeps").glob("*.toml") if p.stem.startswith(incomplete))
+    return [n for n in shipped_sweeps() if n.startswith(incomplete)]
 
 
 @app.command("run")
@@ -556,8 +557,8 @@ def design_cmd(
 @app.command("list")
 def list_cmd() -> None:
     """List the shipped scenarios and sweeps (run them by name: rigsim run NAME, rigsim sweep NAME)."""
-    from .scenario import SCENARIO_DIR, load_scenario, shipped_scenarios
-    from .sweep import load_sweep
+    from .scenario import load_scenario, shipped_scenarios
+    from .sweep import load_sweep, shipped_sweeps
 
     # the name and size columns never wrap; the description takes what is left of the terminal
     table = Table("name", "kind", escape("simulated [s]"), "description", box=box.SIMPLE_HEAD, pad_edge=False)
@@ -570,13 +571,13 @@ def list_cmd() -> None:
             table.add_row(name, "staged" if sc.stages else "scenario", dur, escape(sc.description))
         except errors.RigsimError as exc:
             table.add_row(name, "scenario", "-", f"[red]invalid: {escape(str(exc))}[/]")
-    for path in sorted((SCENARIO_DIR / "sweeps").glob("*.toml")):
+    for name in shipped_sweeps():
         try:
-            sw = load_sweep(path.stem)
-            table.add_row(path.stem, "sweep", f"{len(sw)} x {sw.scenarios[0]['duration_s']:g}" if len(sw) else "0",
+            sw = load_sweep(name)
+            table.add_row(name, "sweep", f"{len(sw)} x {sw.scenarios[0]['duration_s']:g}" if len(sw) else "0",
                           escape(sw.spec.description))
         except errors.RigsimError as exc:
-            table.add_row(path.stem, "sweep", "-", f"[red]invalid: {escape(str(exc))}[/]")
+            table.add_row(name, "sweep", "-", f"[red]invalid: {escape(str(exc))}[/]")
     out_console.print(table)
 
 

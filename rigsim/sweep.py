@@ -220,10 +220,18 @@ def _random_points(r: RandomSection, seed: int) -> list[dict[str, Any]]:
     return [{n: float(cols[n][i]) for n in names} for i in range(r.samples)]
 
 
+SWEEP_DIR = SCENARIO_DIR / "sweeps"
+
+
+def shipped_sweeps() -> list[str]:
+    """The names of the shipped sweeps (``rigsim sweep NAME``)."""
+    return sorted(p.stem for p in SWEEP_DIR.glob("*.toml"))
+
+
 def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
     path = Path(path)
     if not path.exists():
-        cand = SCENARIO_DIR / "sweeps" / (path.name if path.suffix else f"{path.name}.toml")
+        cand = SWEEP_DIR / (path.name if path.suffix else f"{path.name}.toml")
         if not cand.exists():
             raise ScenarioError(f"{path}: no such sweep file")
         path = cand
