@@ -171,22 +171,18 @@ def _scaled_rig(rig, attachment: str, sigma: float):
                                                                  "beam": None})})
 
 
-def fit_stiffness_scale(f, H_meas, H_sim, band, rig, settings, attachment: str = "surface") -> float:
+def fit_stiffness_scale(f, H_meas, H_sim, band, rig, design, attachment: str = "surface") -> float:
     """σ minimising Σ |ln(H_meas/H_sim) − ln(T_σ/T_1)|² over ``band`` (module docstring): the closed
-    loop as designed for the nominal rig (the gains that ran), its plant with the attachment stiffness × σ."""
+    loop of ``design`` (the feedback designed for the nominal rig: the gains that ran), its plant with the
+    attachment stiffness × σ."""
     from scipy.optimize import minimize_scalar
 
-    from rigsim.controllers.feedback import design
-
-    from .linear import difference_model
-
-    d = design(rig, settings)
     w = 2 * math.pi * f[band]
-    T1 = d.loop(rig).closed_loop(w)
+    T1 = design.loop(rig).closed_loop(w)
     target = np.log(H_meas[band] / H_sim[band])
 
     def cost(log_sigma: float) -> float:
-        T = d.loop(rig, plant=difference_model(_scaled_rig(rig, attachment, math.exp(log_sigma)))).closed_loop(w)
+        T = design.loop(rig, plant=_linear_plant(rig, attachment, math.exp(log_sigma))).closed_loop(w)
         return float(np.sum(np.abs(target - np.log(T / T1)) ** 2))
 
     res = minimize_scalar(cost, bounds=(math.log(0.1), math.log(10.0)), method="bounded",
@@ -254,9 +250,10 @@ def compare(run_folder: Path, measured: Measured, attachment: str = "surface") -
         from .params import RigParameters
 
         rig = RigParameters.model_validate(tomllib.loads(run["rig_toml"]))
-        loop = design(rig, sc.controllers.feedback).loop(rig)
-        sigma = fit_stiffness_scale(f, Hm, Hs, band, rig, sc.controllers.feedback, attachment)
-        loop_fit = design(rig, sc.controllers.feedback).loop(rig, plant=_linear_plant(rig, attachment, sigma))
+        d = design(rig, sc.controllers.feedback)  # once: the LQ design is the costly part
+        loop = d.loop(rig)
+        sigma = fit_stiffness_scale(f, Hm, Hs, band, rig, d, attachment)
+        loop_fit = d.loop(rig, plant=_linear_plant(rig, attachment, sigma))
         T, T_fit = (_model_response(lp, f, y, rig.rates.bus_latency_s) for lp in (loop, loop_fit))
         dev_ms = 20 * np.log10(np.abs(Hm[band]) / np.abs(Hs[band]))
         dev_mm = 20 * np.log10(np.abs(Hm[band]) / np.abs(T[band]))
