@@ -61,10 +61,6 @@ def _plot(ax, t, y, *args, **kwargs):
     return ax.plot(*envelope(np.asarray(t), np.asarray(y)), *args, **kwargs)
 
 
-def _save(fig, path: Path) -> Path:
-    return save(fig, path)
-
-
 # one style for every figure: an EMA keeps its colour and line style in all of them, references are black
 # dashed, the measured (sensor) view is thin and pale behind the true one
 EMA_COLOURS = ("C0", "C1", "C2", "C3")
@@ -128,7 +124,7 @@ def force_fight(result: RunResult, path: Path) -> Path:
     m = result.metrics
     _title(a1, result, f"actuator forces and force fight (RMS {m['force_fight_rms_N']:.1f} N, "
                        f"peak {m['force_fight_max_abs_N']:.1f} N)")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def positions(result: RunResult, path: Path) -> Path:
@@ -153,7 +149,7 @@ def positions(result: RunResult, path: Path) -> Path:
     for a in (a1, a2, a3):
         a.grid(True, alpha=0.3)
     _title(a1, result, "rod positions, the mismatch they make and the surface")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def hinge_moment(result: RunResult, path: Path) -> Path:
@@ -166,7 +162,7 @@ def hinge_moment(result: RunResult, path: Path) -> Path:
     ax.legend(**LEGEND)
     ax.grid(True, alpha=0.3)
     _title(ax, result, "hinge moment of the hydraulic load actuators")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def motors(result: RunResult, path: Path) -> Path:
@@ -189,7 +185,7 @@ def motors(result: RunResult, path: Path) -> Path:
         a.legend(**LEGEND)
         a.grid(True, alpha=0.3)
     _title(a1, result, "motor currents, speeds and voltages")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def feedback(result: RunResult, path: Path) -> Path:
@@ -213,7 +209,7 @@ def feedback(result: RunResult, path: Path) -> Path:
     # no cause in the title: the correction departs from the static mismatch for dynamic mismatch
     # (imperfections), the chirp's ΔF*, and load-cell errors alike
     _title(a1, result, "the PI's correction against the injected static mismatch, and the force fight")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment.png": hinge_moment,
@@ -222,11 +218,7 @@ ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
     """The rig's figures, then each controller's own (:meth:`rigsim.controllers.interface.Controller.figures`)."""
-    return rig_figures(result, folder) + controller_figures(result, folder)
-
-
-def rig_figures(result: RunResult, folder: Path) -> list[Path]:
-    return [fn(result, folder / name) for name, fn in ALL.items()]
+    return [fn(result, folder / name) for name, fn in ALL.items()] + controller_figures(result, folder)
 
 
 def controller_figures(result: RunResult, folder: Path) -> list[Path]:
@@ -320,7 +312,7 @@ def stages_force_fight(results, path: Path) -> Path | None:
     a2.set_ylabel("RMS of ΔF [N]")
     a2.grid(True, axis="y", alpha=0.3)
     fig.suptitle(f"{scenario}: force fight of every stage", fontsize=TITLE_SIZE + 1)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path,
@@ -374,7 +366,7 @@ def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid:
                 ax.legend(**LEGEND)
         fig.suptitle(f"{name}: {m_label.rsplit(' [', 1)[0]}" + (f" ({len(bad)} failed point(s): red lines)" if bad else ""),
                      fontsize=TITLE_SIZE)
-        paths.append(_save(fig, folder / f"summary_{m}.png"))
+        paths.append(save(fig, folder / f"summary_{m}.png"))
     if len(grid) == 2:
         (k1, v1), (k2, v2) = grid.items()
         l1, s1 = quantity(k1, v1)
@@ -399,5 +391,5 @@ def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid:
                 ax.text(b, a, txt, ha="center", va="center", fontsize=7, color="r" if U[a, b] else "w")
             fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
             ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
-            paths.append(_save(fig, folder / f"heatmap_{m}.png"))
+            paths.append(save(fig, folder / f"heatmap_{m}.png"))
     return paths
