@@ -72,6 +72,8 @@ kernel = numba.njit(cache=True, error_model="numpy")
 # into the span function rather than called (they take tuples of many arrays); measured 0.13-0.15 us a
 # physics step faster on the full rig
 inline_kernel = numba.njit(cache=True, error_model="numpy", inline="always")
-# the generated span function (rigsim.loopgen): it touches no Python object, so it releases the GIL —
-# a staged run draws the figures of a stage in a thread while the next stage simulates
+# the generated span function (rigsim.loopgen): it touches no Python object, so it releases the GIL and
+# other threads (a Rerun stream's, a user's driver) run beside it. The staged run's figures are drawn in
+# forked processes, not threads: a figure thread still doubled the next stage's simulation (GIL hand-offs
+# between spans; rigsim.runfolder.StageWriter)
 loop_kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
