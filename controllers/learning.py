@@ -251,7 +251,7 @@ def surface_figure(result, path):
     lim = max(np.nanmax(np.abs(tru)), np.nanmax(np.abs(ident)), 1e-9) * 1e6
     levels = _nice_levels(lim)
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.6), sharey=True)
-    cf, cx = net.inputs[kf].centres_physical(net.n_centres), net.inputs[kx].centres_physical(net.n_centres)
+    cf, cx = (net.centres_physical()[k] for k in (kf, kx))
     CF, CX = np.meshgrid(cf, cx)
     for ax, Z, title in ((axes[0], ident, "identified by the GRNN"), (axes[1], tru, "true (injected)")):
         cs = ax.contourf(FF / 1e3, XX * 1e3, Z * 1e6, levels=levels, cmap="RdBu_r", extend="both")
@@ -374,7 +374,7 @@ def inputs_figure(result, path):
     a1.grid(True, alpha=0.3)
     step = max(1, len(q) // 20000)
     a2.plot(q[::step, kf] / 1e3, q[::step, kx] * 1e3, "-", color="0.55", lw=0.4, label="operating point")
-    cf, cx = net.inputs[kf].centres_physical(net.n_centres), net.inputs[kx].centres_physical(net.n_centres)
+    cf, cx = (net.centres_physical()[k] for k in (kf, kx))
     CF, CX = np.meshgrid(cf, cx)
     a2.plot(CF.ravel() / 1e3, CX.ravel() * 1e3, "k+", ms=7, mew=1.0, label="neuron centres")
     a2.set_xlabel("force F [kN]")
