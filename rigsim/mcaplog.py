@@ -249,6 +249,7 @@ class FoxgloveScene:
         self.ch_tf = writer.register_channel("/rig/tf", "protobuf", sid_tf)
         self.ch_forces = writer.register_channel("/rig/forces", "protobuf", sid_sc)
         self._add(self.ch_scene, 0, self._bodies_message())
+        self._tf, self._forces = self._templates()
 
     def _add(self, channel: int, t_ns: int, message) -> None:
         self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=self.sequences.take(channel))
@@ -305,8 +306,6 @@ class FoxgloveScene:
         frames, self.last_frame_t = self.scene.frame_rows(t_ns * 1e-9, self.last_frame_t)
         if not frames:
             return
-        if not hasattr(self, "_tf"):
-            self._tf, self._forces = self._templates()
         sc, tf_msg, forces = self.scene, self._tf, self._forces
         P = sc.poses({n: rows[frames, k] for n, k in self.col.items()})
         pos, quat = P["pos"].tolist(), P["quat_wxyz"].tolist()
