@@ -175,7 +175,10 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     # the inputs that produced what the load cells show now: d ticks ago
     idx = st.hist_index
     hist_u[idx] = u_applied_m
-    hist_a[idx, :] = a_now
+    # element loops, not slice copies: for a slice copy numba compiles its shape-mismatch message
+    # (string formatting), 3-9 s of a first run's compile
+    for i in range(a_now.shape[0]):
+        hist_a[idx, i] = a_now[i]
     idx = (idx + 1) % hist_u.shape[0]
     st.hist_index = idx
     u_d = hist_u[idx]
@@ -218,7 +221,9 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
             work[r, j] += g * hist_a[idx, j - 1]
         work[r, N + 1] += g * (nn - u_d)
         work[r, 0] += L[r] * y_meas_N
-    M[:, :] = work
+    for r in range(nx):
+        for j in range(ncol):
+            M[r, j] = work[r, j]
 
 
 @kernel
@@ -264,7 +269,9 @@ def grnn_update(data, inputs, ema_inputs, u, c):
                  obs.Phi, obs.Gamma, obs.L, obs.hist_u[j], obs.hist_a, obs.a_now, st[j], p)
     if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
         w_t[w_st.n] = inputs.time_s
-        w_buf[w_st.n] = theta
+        for j in range(theta.shape[0]):  # element loops: see ff_learn
+            for i in range(theta.shape[1]):
+                w_buf[w_st.n, j, i] = theta[j, i]
         w_st.n += 1
 
 
@@ -363,7 +370,8 @@ class GrnnFeedforward(CompiledController):
         """−NN(F, x, ...) of every coordinate at these inputs (its correct kernel on scratch arrays: what it
         writes, the estimate and the activations, it writes again at the first tick)."""
         u = np.zeros(self.theta.shape[0])
-        grnn_correct(self.data, inputs, ema_inputs, u, np.zeros(ema_inputs.shape[0]))
+        # executed as Python (once a run): compiled on its own it added ~2 s to a first run's compile
+        getattr(grnn_correct, "py_func", grnn_correct)(self.data, inputs, ema_inputs, u, np.zeros(ema_inputs.shape[0]))
         return u
 
     def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
