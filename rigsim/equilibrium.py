@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from scipy.optimize import brentq, least_squares
+from mujoco import minimize
 
 from .drivetrain import lead_error_m
 from .motor import current_for_torque_A
@@ -131,16 +131,21 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
         x = position_refs_m[i] if s.position_from_resolver else (position_refs_m[i] - s.lvdt_offset_m) / s.lvdt_gain
         z0[ids[i].rod_qpos] = x
         z0[ids[i].motor_qpos] = x / drive[i].ratio_m_per_rad
-    sol = least_squares(residual, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=500,
-                        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
-                                np.full(n_c if free_u else 0, stroke_m * 1e-3)]))
-    left = residual(sol.x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke; leaves d there
+    # MuJoCo's own Levenberg-Marquardt (mujoco.minimize, finite-difference Jacobian), not scipy's MINPACK
+    # one: importing scipy.optimize was 0.29 s of a short run's 1.1 s fixed cost; the two agree to 1e-12
+    # of the scales on every shipped scenario (checked when it was swapped). Its residual takes columns.
+    x, trace = minimize.least_squares(
+        z0, lambda zs: np.stack([residual(zs[:, k]) for k in range(zs.shape[1])], axis=1),
+        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
+                                np.full(n_c if free_u else 0, stroke_m * 1e-3)]),
+        xtol=1e-15, gtol=1e-15, max_iter=200, verbose=minimize.Verbosity.SILENT)
+    left = residual(x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke; leaves d there
     if not np.all(np.isfinite(left)) or np.max(np.abs(left)) > 1e-6:
         raise ScenarioError(f"start = \"equilibrium\": no static equilibrium under the references and hinge moment "
-                            f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left; {sol.message}); "
-                            "start = \"rest\" starts from the unloaded rig")
-    return Equilibrium(qpos=sol.x[:nq].copy(), motor_torque_N_m=sol.x[nq:nq + n].copy(), link_force_N=link_forces(),
-                       load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(sol.x), float))
+                            f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left after {len(trace)} "
+                            "Levenberg-Marquardt iterations); start = \"rest\" starts from the unloaded rig")
+    return Equilibrium(qpos=x[:nq].copy(), motor_torque_N_m=x[nq:nq + n].copy(), link_force_N=link_forces(),
+                       load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(x), float))
 
 
 def load_cells_N(eq: Equilibrium, emas) -> np.ndarray:
@@ -162,6 +167,8 @@ def solve_holding(solve_fixed, measured, z_ref: np.ndarray, span_m: float, tol_N
     load the links carry nothing over a band of u and the force fight does not move there, so a
     gradient sees nothing; z_j is monotone in u_j, which bracketing needs and no more. ``span_m``: the
     first bracket's half width."""
+    from scipy.optimize import brentq  # here: only this fallback needs it (its import is 0.3 s)
+
     u = np.zeros(len(z_ref))
     for _ in range(sweeps):
         for j in range(len(u)):
