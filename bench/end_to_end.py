@@ -8,6 +8,12 @@ signals.json, ...) and the figures. Prints the whole-process time, the simulatio
 then the breakdown. A 24-point sweep is timed whole (``rigsim sweep``) against the sum of its points'
 simulation times.
 
+The ratio that the targets speak of is taken within one run: the whole ``rigsim run`` against the
+simulation time that same run recorded (``wall_time_s`` in its metrics.json, summed over its stages),
+so a shared machine's slow moments move both. The floor printed first is what any run pays before
+rigsim's own code: Python with numpy, MuJoCo, pydantic and typer imported, and numba's first call of a
+cached one-line kernel (its target context loads every typing and lowering registry then).
+
 Usage: python bench/end_to_end.py [--cases uncompensated,learning_trajectory,chirp,sweep] [--repeat N]
 """
 
@@ -77,23 +83,55 @@ def _timed(cmd: list[str], cwd: Path) -> float:
     return time.perf_counter() - t0
 
 
+def _run_simulation_s(folder: Path) -> float:
+    """The simulation time a run folder's metrics.json recorded (summed over a staged run's stages)."""
+    m = json.loads((folder / "metrics.json").read_text())
+    return sum(s["wall_time_s"] for s in m["stages"].values()) if "stages" in m else m["wall_time_s"]
+
+
+_FLOOR_KERNEL = """
+import numba
+@numba.njit(cache=True)
+def f(x):
+    return x + 1.0
+"""
+
+
+def measure_floor(repeat: int) -> float:
+    """Seconds a process needs for the libraries every run loads and numba's first cached call."""
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "floor_kernel.py").write_text(_FLOOR_KERNEL)
+        code = "import numpy, mujoco, pydantic, typer, floor_kernel; floor_kernel.f(1.0)"
+        _timed([sys.executable, "-c", code], Path(tmp))  # compiles and caches the kernel
+        bare = min(_timed([sys.executable, "-c", "pass"], Path(tmp)) for _ in range(repeat))
+        floor = min(_timed([sys.executable, "-c", code], Path(tmp)) for _ in range(repeat))
+    print(f"[floor] python alone {bare:.2f} s; + numpy, mujoco, pydantic, typer and numba's first cached call "
+          f"{floor:.2f} s (fastest of {repeat})")
+    return floor
+
+
 def measure(case: str, repeat: int) -> None:
     scenario = CASES[case][0]
     with tempfile.TemporaryDirectory() as tmp:
         whole, whole_nofig, phases = [], [], []
         for k in range(repeat):
-            whole.append(_timed(["rigsim", "run", scenario, "--out", f"{tmp}/a{k}"], Path(tmp)))
-            whole_nofig.append(_timed(["rigsim", "run", scenario, "--no-figures", "--out", f"{tmp}/b{k}"], Path(tmp)))
+            # (whole process, the simulation time that run recorded)
+            w = _timed(["rigsim", "run", scenario, "--out", f"{tmp}/a{k}"], Path(tmp))
+            whole.append((w, _run_simulation_s(Path(tmp) / f"a{k}")))
+            w = _timed(["rigsim", "run", scenario, "--no-figures", "--out", f"{tmp}/b{k}"], Path(tmp))
+            whole_nofig.append((w, _run_simulation_s(Path(tmp) / f"b{k}")))
             p = subprocess.run([sys.executable, "-c", _PHASES, scenario], capture_output=True, text=True)
             if p.returncode != 0:
                 raise SystemExit(p.stderr[-2000:])
             phases.append(json.loads(p.stdout.strip().splitlines()[-1]))
         ph = min(phases, key=lambda d: d["simulation (with its log)"])
-        sim = ph["simulation (with its log)"]
         print(f"[{case}] {ph['simulated_s']:g} s simulated, fastest of {repeat}")
-        print(f"  whole process, rigsim run:            {min(whole):7.2f} s   ({min(whole) / sim:5.2f} x the simulation)")
-        print(f"  whole process, --no-figures:          {min(whole_nofig):7.2f} s   "
-              f"({min(whole_nofig) / sim:5.2f} x; fixed cost beyond it {min(whole_nofig) - sim:.2f} s)")
+        w, s = min(whole, key=lambda ws: ws[0] / ws[1])
+        print(f"  whole process, rigsim run:            {w:7.2f} s   ({w / s:5.2f} x its simulation, {s:.2f} s)")
+        w, s = min(whole_nofig, key=lambda ws: ws[0] - ws[1])
+        print(f"  whole process, --no-figures:          {w:7.2f} s   "
+              f"({w / s:5.2f} x its simulation, {s:.2f} s; fixed cost beyond it {w - s:.2f} s)")
+        print("  phases, through the library in another process:")
         for name in ("imports", "kernels", "build", "simulation (with its log)", "data files", "figures"):
             print(f"    {name:28s} {ph[name]:7.2f} s")
 
@@ -119,6 +157,7 @@ def main() -> None:
     args = ap.parse_args()
     subprocess.run(["rigsim", "run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out",
                     tempfile.mkdtemp() + "/warm"], capture_output=True)  # the compiled loops cached
+    measure_floor(max(args.repeat, 3))
     for case in args.cases.split(","):
         if case == "sweep":
             measure_sweep(args.repeat)

@@ -181,7 +181,7 @@ def weights_figure(result, path):
     """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle could not be
     told apart), and the final weights on the network's input grid (force × stroke; with a third input,
     its middle slice, which is said)."""
-    from rigsim.figures import save
+    from rigsim.figures import TITLE_SIZE, save
     import matplotlib.pyplot as plt
 
     W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
@@ -196,7 +196,7 @@ def weights_figure(result, path):
     a1.set_ylabel("neuron (row-major over the input grid)")
     a1.set_title(f"{result.scenario.name}: the {W.shape[1]} GRNN weights over time\n(change over the last 10 %: "
                  f"{result.metrics.get('weights_change_last10pct_relative', math.nan) * 100:.1f} % of the largest)",
-                 fontsize=10)
+                 fontsize=TITLE_SIZE)
     fig.colorbar(im, ax=a1, label="weight Θ_i [µm]")
     final = W[-1].reshape((n,) * len(net.inputs))
     names = [i.name for i in net.inputs]
@@ -217,7 +217,7 @@ def weights_figure(result, path):
         for j in range(n):
             a2.text(i, j, f"{final[i, j] * 1e6 + 0.0:.0f}".replace("-0", "0") if abs(final[i, j]) < 0.5e-6
                     else f"{final[i, j] * 1e6:.0f}", ha="center", va="center", fontsize=6)
-    a2.set_title(f"final weights on the input grid [µm]{slice_note}", fontsize=10)
+    a2.set_title(f"final weights on the input grid [µm]{slice_note}", fontsize=TITLE_SIZE)
     return save(fig, path)
 
 
@@ -282,9 +282,10 @@ def surface_figure(result, path):
 
 
 def transitions_figure(result, path):
-    """Fig. 14: feedback and feedforward corrections and the force fight around the force-sign changes
-    in the last 10 % of the run (or the last sign change before it)."""
-    from rigsim.figures import save
+    """Fig. 14: feedback and feedforward corrections and the force fight around the last force-sign change
+    (the tensile/compressive transition, where the backlash acts), or over the last 10 % of the run
+    when the force keeps its sign."""
+    from rigsim.figures import LEGEND, REFERENCE, TITLE_SIZE, save
     import matplotlib.pyplot as plt
 
     s, t = result.signals, result.time_s
@@ -293,32 +294,36 @@ def transitions_figure(result, path):
     if len(cross):
         tc = t[cross[-1]]
         win = (t > tc - 1.0) & (t < tc + 1.0)
+        where = f"around the last force-sign change, t = {tc:.1f} s"
     else:
         win = t >= t[-1] * (1 - LAST_FRACTION)
+        where = f"over the last {LAST_FRACTION * 100:.0f} % (the force keeps its sign)"
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     if "feedback/correction_m" in s:
-        a1.plot(t[win], s["feedback/correction_m"][win] * 1e6, label="feedback/correction_m (PI)")
-    a1.plot(t[win], s["feedforward/correction_m"][win] * 1e6, label="feedforward/correction_m (GRNN)")
-    a1.plot(t[win], -s["truth/mismatch_m"][win] * 1e6, "k--", lw=0.8, label="-truth/mismatch_m")
-    a1.set_ylabel("Δx* [µm]")
-    a1.legend(loc="best", fontsize=8)
-    a2.plot(t[win], s["force_fight/true_N"][win], label="force_fight/true_N")
+        a1.plot(t[win], s["feedback/correction_m"][win] * 1e6, color="C2", label="feedback correction (PI)")
+    a1.plot(t[win], s["feedforward/correction_m"][win] * 1e6, color="C4", label="feedforward correction (GRNN)")
+    a1.plot(t[win], -s["truth/mismatch_m"][win] * 1e6, **{**REFERENCE, "lw": 0.8},
+            label="− injected mismatch (truth: what nulls the static ΔF)")
+    a1.set_ylabel("position correction Δx* [µm]")
+    a1.legend(**LEGEND)
+    a2.plot(t[win], s["force_fight/true_N"][win], color="C3", lw=1.0, label="force fight, true [N] (left)")
     ax2 = a2.twinx()
-    ax2.plot(t[win], f[win] / 1e3, color="0.6", lw=0.8)
-    ax2.set_ylabel("mean actuator force [kN]", color="0.4")
-    a2.set_ylabel("ΔF [N]")
+    ax2.plot(t[win], f[win] / 1e3, color="0.6", lw=0.8, label="mean actuator force [kN] (right)")
+    ax2.set_ylabel("mean actuator force [kN]\n(compression +)", color="0.4")
+    a2.set_ylabel("force fight ΔF [N]")
     a2.set_xlabel("time [s]")
-    a2.legend(loc="upper left", fontsize=8)
+    lines = a2.get_legend_handles_labels(), ax2.get_legend_handles_labels()
+    a2.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], **{**LEGEND, "loc": "upper left"})
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
-    a1.set_title("corrections around the tensile/compressive transition at the end of learning")
+    a1.set_title(f"{result.scenario.name}: corrections and force fight {where}", fontsize=TITLE_SIZE)
     return save(fig, path)
 
 
 def progress_figure(result, path):
     """The learning against time: identification error (with the 90 % time), the identified backlash
     step against the true one, and the hand-over from the feedback to the feedforward."""
-    from rigsim.figures import save
+    from rigsim.figures import LEGEND, TITLE_SIZE, save
     import matplotlib.pyplot as plt
 
     p = learning_progress(result)
@@ -326,26 +331,29 @@ def progress_figure(result, path):
         return None
     tp = p["time_s"]
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    a1.plot(tp, p["identification_error_rms_m"] * 1e6, label="network of that time, at every visited point")
+    a1.plot(tp, p["identification_error_rms_m"] * 1e6, color="C4",
+            label="network of that time against the truth, over every point the run visits")
     t90 = result.metrics.get("identification_time_to_90pct_s", math.nan)
     if math.isfinite(t90):
         a1.axvline(t90, color="0.4", ls=":", lw=1.0, label=f"90 % identified at {t90:.1f} s")
     a1.set_ylabel("identification error\nRMS [µm]")
     a1.set_ylim(bottom=0)
-    a1.legend(fontsize=8)
+    a1.legend(**LEGEND)
     _, true_step, f_s = backlash_step(result)
-    a2.plot(tp, p["identified_backlash_step_m"] * 1e6, label="identified")
-    a2.axhline(true_step * 1e6, color="k", ls="--", lw=0.9, label="true (injected)")
+    a2.plot(tp, p["identified_backlash_step_m"] * 1e6, color="C4", label="identified by the network")
+    a2.axhline(true_step * 1e6, color="k", ls="--", lw=0.9, label="true (injected clearance)")
     a2.set_ylabel(f"backlash step\nm(+{f_s / 1e3:.2f} kN) − m(−{f_s / 1e3:.2f} kN) [µm]")
-    a2.legend(fontsize=8)
-    a3.plot(tp, p["handover_ratio"])
+    a2.legend(**LEGEND)
+    a3.plot(tp, p["handover_ratio"], color="C2", label="feedback / feedforward (below 1: the GRNN carries it)")
     a3.axhline(1.0, color="0.6", lw=0.8)
+    a3.legend(**LEGEND)
     a3.set_yscale("log")
     a3.set_ylabel(f"hand-over: RMS feedback /\nRMS feedforward ({HANDOVER_WINDOW_S:g} s)")
     a3.set_xlabel("time [s]")
     for a in (a1, a2, a3):
         a.grid(True, which="both", alpha=0.3)
-    a1.set_title("GRNN learning progress: identification, backlash, hand-over from the feedback")
+    a1.set_title(f"{result.scenario.name}: GRNN learning progress\n(identification error, backlash step, "
+                 "hand-over from the feedback)", fontsize=TITLE_SIZE)
     return save(fig, path)
 
 
@@ -370,7 +378,7 @@ def inputs_figure(result, path):
     a1.set_title("load and stroke along the run (Fig. 11)", fontsize=TITLE_SIZE)
     lines = a1.get_legend_handles_labels(), b1.get_legend_handles_labels()
     a1.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], loc="upper center", bbox_to_anchor=(0.5, -0.13),
-              ncol=2, fontsize=8, frameon=False)  # below the axes: the traces fill them
+              ncol=2, frameon=False)  # below the axes: the traces fill them
     a1.grid(True, alpha=0.3)
     step = max(1, len(q) // 20000)
     a2.plot(q[::step, kf] / 1e3, q[::step, kx] * 1e3, "-", color="0.55", lw=0.4, label="operating point")
@@ -380,7 +388,7 @@ def inputs_figure(result, path):
     a2.set_xlabel("force F [kN]")
     a2.set_ylabel("stroke x_rod [mm]")
     a2.set_title(f"the (F, x) plane covered, {net.n_centres}×{net.n_centres} centres (Fig. 6)", fontsize=TITLE_SIZE)
-    a2.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    a2.legend(loc="upper right", framealpha=0.85)
     a2.grid(True, alpha=0.3)
     fig.suptitle(f"{result.scenario.name}: the GRNN's inputs", fontsize=TITLE_SIZE + 1)
     return save(fig, path)
@@ -426,5 +434,5 @@ def stages_figure(results, path):
     ax.set_ylabel("mismatch at the median stroke [µm]")
     ax.set_title("identified (solid) and true (dashed) mismatch, stage by stage")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend()
     return save(fig, path)

@@ -191,7 +191,7 @@ def write_figures(report: DesignReport, out: Path) -> list[Path]:
     ax.set_ylabel("Im L(jω)")
     ax.set_title(r"Force-fight loop: Nyquist with bus delays (exact $e^{-j\omega\tau}$)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(loc="lower right")
     p = out / "nyquist.png"
     p = save(fig, p, tight_layout=False, bbox_inches="tight")
     paths.append(p)

@@ -311,12 +311,12 @@ def signals_figure(data: dict, out: dict, path: Path, title: str) -> None:
         unit = out["signals"][n]["unit"]
         a.plot(t, data["sim"][n], lw=1.0, label="simulated")
         a.plot(t, data["meas"][n], lw=0.8, ls="--", label="measured (aligned)")
-        a.set_ylabel(f"{n}\n[{unit}]", fontsize=8)
+        a.set_ylabel(f"{n}\n[{unit}]")
         b.plot(t, data["meas"][n] - data["sim"][n], lw=0.8, color="C3")
-        b.set_ylabel(f"measured − simulated [{unit}]", fontsize=8)
+        b.set_ylabel(f"measured − simulated [{unit}]")
         for ax in (a, b):
             ax.grid(True, alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    axes[0][0].legend()
     axes[-1][0].set_xlabel("time [s]")
     axes[-1][1].set_xlabel("time [s]")
     fig.suptitle(title)
@@ -341,7 +341,7 @@ def frf_figure(data: dict, out: dict, path: Path, title: str) -> None:
     a1.set_ylabel("|ΔF/ΔF*| [dB]")
     a1.set_title(f"{title}\nbandwidth: measured {fr['bandwidth_3db_measured_Hz']:.1f} Hz, simulated "
                  f"{fr['bandwidth_3db_simulated_Hz']:.1f} Hz, model {fr['bandwidth_3db_model_Hz']:.1f} Hz", fontsize=10)
-    a1.legend(fontsize=8)
+    a1.legend()
     a2.set_ylabel("phase [deg]")
     a2.set_xlabel("frequency [Hz]")
     for a in (a1, a2):

@@ -20,9 +20,9 @@ ENVELOPE_BINS = 2000  # a 9-inch axis at 200 dpi is ~1800 pixels wide: 2 extreme
 # the output of every figure (the rig's, the controllers', sweeps, compare), set in one place
 from .figure_output import OUTPUT  # noqa: E402
 
-STYLE = {  # one style for every figure
-    "font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "xtick.labelsize": 8, "ytick.labelsize": 8,
-    "legend.fontsize": 8, "lines.linewidth": 1.1, "axes.grid": False, "figure.dpi": 100,
+STYLE = {  # one style for every figure; sizes for a 9-inch figure shrunk to a page's text width (~0.7)
+    "font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "xtick.labelsize": 9, "ytick.labelsize": 9,
+    "legend.fontsize": 9, "lines.linewidth": 1.1, "axes.grid": False, "figure.dpi": 100,
     "svg.fonttype": "none",  # text stays text in SVG (editable, searchable)
     "pdf.fonttype": 42,      # TrueType fonts embedded in PDF (journals refuse Type 3)
 }
@@ -67,8 +67,8 @@ EMA_COLOURS = ("C0", "C1", "C2", "C3")
 EMA_STYLES = ("-", (0, (5, 2)), "-.", ":")  # EMA 2 dashed: it would hide EMA 1 where they agree
 REFERENCE = dict(color="k", ls="--", lw=1.0)
 MEASURED = dict(lw=0.6, alpha=0.55, color="0.45")
-LEGEND = dict(loc="best", fontsize=8, framealpha=0.85)
-TITLE_SIZE = 10
+LEGEND = dict(loc="best", framealpha=0.85)  # its font: STYLE's legend.fontsize
+TITLE_SIZE = 11
 
 
 def _ema_kw(k: int) -> dict:
