@@ -395,9 +395,12 @@ def inputs_figure(result, path):
 
 
 def write_figures(result, folder) -> list:
-    paths = [weights_figure(result, folder / "grnn_weights.png"),
+    """The GRNN's figures; a frozen network (``learning = false``: a playback) has no weights figure and
+    no learning progress (constant weights, a flat error: a third of a playback stage's figure time)."""
+    learning = result.scenario.controllers.grnn.learning
+    paths = [weights_figure(result, folder / "grnn_weights.png") if learning else None,
              inputs_figure(result, folder / "grnn_inputs.png"),
-             progress_figure(result, folder / "grnn_progress.png"),
+             progress_figure(result, folder / "grnn_progress.png") if learning else None,
              surface_figure(result, folder / "grnn_surface.png"),
              transitions_figure(result, folder / "grnn_transitions.png")]
     return [p for p in paths if p is not None]

@@ -268,10 +268,15 @@ def test_staged_scenarios_draw_their_figures_through_the_cli(name, cli, tmp_path
     assert res.returncode == 0, res.stderr
     sc = load_scenario(name)
     for i, st in enumerate(sc.stages):
-        grnn = sc.stage_scenario(i).controllers.grnn.enabled
+        grnn = sc.stage_scenario(i).controllers.grnn
         for f in ("force_fight.png", "positions.png", "hinge_moment.png", "motors.png", "metrics.json") + (
-                ("grnn_weights.png", "grnn_transitions.png", "grnn_weights.json") if grnn else ()):
+                ("grnn_transitions.png", "grnn_weights.json") if grnn.enabled else ()):
             assert (out / st.name / f).exists(), (st.name, f)
+        # a frozen network (a playback) draws no weights figure and no learning progress (a 0.05 s run
+        # has too few weight samples for the progress either way)
+        assert (out / st.name / "grnn_weights.png").exists() == (grnn.enabled and grnn.learning), st.name
+        if grnn.enabled and not grnn.learning:
+            assert not (out / st.name / "grnn_progress.png").exists(), st.name
     if any(sc.stage_scenario(i).controllers.grnn.enabled for i in range(len(sc.stages))):
         assert (out / "stages_identified.png").exists()
     jsonschema.validate(json.loads((out / "metrics.json").read_text()),
