@@ -32,6 +32,9 @@ plt.rcParams.update(STYLE)
 def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
     """Write ``fig`` to ``path`` with the chosen format's suffix and the figures' dpi, and close it;
     returns the path written."""
+    # laid out at the output's dpi: savefig then finds every text's extent in the canvas's renderer cache
+    # (laid out at 100 dpi and drawn at 200, each text was measured twice: 20 % of the figure time)
+    fig.set_dpi(OUTPUT["dpi"])
     if tight_layout:
         fig.tight_layout()
     path = Path(path).with_suffix("." + OUTPUT["format"])
