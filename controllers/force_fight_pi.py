@@ -98,15 +98,19 @@ class ForceFightPI(CompiledController):
         self.state = PI_STATE.zeros(S.shape[0])
         self.data = PiData(params=self.params, state=self.state, S=S)
         self.settings = settings
+        self.design_metrics = None  # the design's metrics, when built from_settings (analyse reports them)
 
     @classmethod
     def from_settings(cls, ctx: RigContext, settings) -> "ForceFightPI":
-        """The PI of the scenario's ``controllers.feedback`` on the rig (LQ design, or explicit gains)."""
-        from .feedback import check_design, design
+        """The PI of the scenario's ``controllers.feedback`` on the rig (LQ design, or explicit gains); a loop
+        unstable at the rig's latency is refused here, before the run (:mod:`.design_cache`: a design made
+        before is read back without importing python-control)."""
+        from .design_cache import run_design
 
-        d = design(ctx.rig, settings)
-        check_design(ctx.rig, settings)  # a loop unstable at the rig's latency is refused here, before the run
-        return cls(d.kp_m_per_N, d.ki_m_per_N_s, ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
+        d = run_design(ctx.rig, settings)
+        pi = cls(d["kp_m_per_N"], d["ki_m_per_N_s"], ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
+        pi.design_metrics = d["metrics"]
+        return pi
 
     def tick(self, reference_N: float, measured_N: float) -> float:
         """One step for two EMAs outside the loop: ΔF* and the measured ΔF [N] in, Δx* [m] out."""
@@ -136,9 +140,14 @@ class ForceFightPI(CompiledController):
         """The design figures and margins (:func:`validation.feedback_analysis`), and how hard the
         correction limit was used: its largest |Δx*| as a fraction of the limit and the fraction of the
         log samples at the limit (coordinate 1)."""
-        from .validation import feedback_analysis
+        from rigsim.trajectory import Chirp
 
-        metrics, data = feedback_analysis(result, self.settings)
+        if isinstance(result.scenario.controllers.force_fight_reference, Chirp) or self.design_metrics is None:
+            from .validation import feedback_analysis
+
+            metrics, data = feedback_analysis(result, self.settings)  # the measured response against the loop
+        else:
+            metrics, data = dict(self.design_metrics), {}
         u = np.abs(result.signals.get(f"{self.name}/correction_m", np.zeros(0)))
         limit = float(self.params[0].limit_m)
         if u.size:

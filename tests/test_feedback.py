@@ -294,3 +294,49 @@ def test_runs_report_how_hard_the_correction_limit_was_used():
     free = run(load_scenario("imperfections", ["duration_s=0.5", "controllers.feedback.enabled=true"]))
     assert free.metrics["feedback_correction_at_limit_fraction"] == 0.0
     assert 0.0 < free.metrics["feedback_correction_max_of_limit"] < 1.0
+
+
+def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_path):
+    """The design a run needs (gains, metrics, the refusal of an unsafe loop) is recorded by its inputs:
+    a later process reads it back without importing python-control (2 s of imports on a slow VM), with
+    the metrics the computation gives; another setting is another record."""
+    import subprocess
+    import sys
+
+    from rigsim.controllers import design_cache
+
+    sc = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.3e7"])
+    path = design_cache._path(sc.rig_parameters(), sc.controllers.feedback)
+    path.unlink(missing_ok=True)
+    computed = design_cache.run_design(sc.rig_parameters(), sc.controllers.feedback)
+    assert path.exists()
+    assert design_cache.run_design(sc.rig_parameters(), sc.controllers.feedback) == json.loads(path.read_text()) == computed
+    d = design(sc.rig_parameters(), sc.controllers.feedback)
+    assert computed["kp_m_per_N"] == d.kp_m_per_N and computed["ki_m_per_N_s"] == d.ki_m_per_N_s
+    other = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.4e7"])
+    assert design_cache._path(other.rig_parameters(), other.controllers.feedback) != path
+    code = ("import sys, json, rigsim\n"
+            "from rigsim.sim import Simulator\n"
+            "sc = rigsim.load_scenario('imperfections', ['controllers.feedback.enabled=true', "
+            "'controllers.feedback.rho_effort_per_m2=1.3e7', 'duration_s=0.02'])\n"
+            "m = Simulator(sc).run().metrics\n"
+            "print(json.dumps({'control': 'control' in sys.modules, 'kp': m['feedback_kp_m_per_N'], "
+            "'gm': m['gain_margin_dB'], 'bw': m['bandwidth_3db_predicted_Hz']}))\n")
+    out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                    timeout=300).stdout.strip().splitlines()[-1])
+    assert out == {"control": False, "kp": d.kp_m_per_N, "gm": computed["metrics"]["gain_margin_dB"],
+                   "bw": computed["metrics"]["bandwidth_3db_predicted_Hz"]}
+
+
+def test_an_unsafe_design_is_refused_from_its_record_with_the_same_message():
+    from rigsim.controllers import design_cache
+
+    sc = load_scenario("uncompensated", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1e5"])
+    path = design_cache._path(sc.rig_parameters(), sc.controllers.feedback)
+    path.unlink(missing_ok=True)
+    messages = []
+    for _ in range(2):  # computed, then read back
+        with pytest.raises(lq_output.DesignError) as exc:
+            design_cache.run_design(sc.rig_parameters(), sc.controllers.feedback)
+        messages.append(str(exc.value))
+    assert path.exists() and messages[0] == messages[1] and "phase margin -1.5 deg" in messages[0]
