@@ -201,7 +201,7 @@ def _compile_notice(scenario) -> None:
     from .sim import loop_cached
 
     if not loop_cached(scenario):
-        console.print("compiling the rig loop (numba; once after an install or a change of its code: 4-15 s)")
+        console.print("compiling the rig loop (numba; once after an install or a change of its code: 4-20 s on 2 cores)")
 
 
 def _progress(scenario) -> Progress:
