@@ -56,17 +56,14 @@ def _path(rig, settings) -> Path | None:
 
 
 def _compute(rig, settings) -> dict:
-    from .feedback import check_design, design, design_metrics
+    from .feedback import run_outcome
     from .lq_output import DesignError
-    from .robustness import bandwidth_3db_Hz
 
     try:
-        d = design(rig, settings)
-        m, warnings = check_design(rig, settings)
+        d, _, metrics = run_outcome(rig, settings)
     except DesignError as exc:
         return {"error": str(exc)}
-    return {"error": None, "kp_m_per_N": d.kp_m_per_N, "ki_m_per_N_s": d.ki_m_per_N_s,
-            "metrics": design_metrics(d, rig, m, bandwidth_3db_Hz(d.loop(rig)), warnings)}
+    return {"error": None, "kp_m_per_N": d.kp_m_per_N, "ki_m_per_N_s": d.ki_m_per_N_s, "metrics": metrics}
 
 
 def run_design(rig, settings) -> dict:

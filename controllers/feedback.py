@@ -168,6 +168,17 @@ def _check_cached(rig_json: str, settings_json: str) -> tuple[Margins, tuple[str
     return m, margin_warnings(m, st)
 
 
+def run_outcome(rig: RigParameters, settings: FeedbackSettings) -> tuple[FeedbackDesign, Loop, dict]:
+    """What a run reports of its design: the design, its loop as run and the design metrics (a
+    :class:`~.lq_output.DesignError` when the design fails or the loop is refused)."""
+    from .robustness import bandwidth_3db_Hz
+
+    d = design(rig, settings)
+    loop = d.loop(rig)
+    m, warnings = check_design(rig, settings)
+    return d, loop, design_metrics(d, rig, m, bandwidth_3db_Hz(loop), warnings)
+
+
 def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:
     """The PI gains for ``rig`` from the weights in ``settings`` (cached: sweeps design once per rig)."""
     return _design_cached(rig.model_dump_json(), settings.model_dump_json())

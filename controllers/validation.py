@@ -17,8 +17,7 @@ from scipy import signal
 
 from rigsim.trajectory import Chirp
 
-from .feedback import check_design, design, design_metrics
-from .robustness import bandwidth_3db_Hz
+from .feedback import run_outcome
 
 H1_SEGMENT_S = 4.0
 MIN_COHERENCE = 0.9
@@ -54,10 +53,7 @@ def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
     ``controllers.feedback``, default the scenario's)."""
     sc, rig = result.scenario, result.rig
     st = settings if settings is not None else sc.controllers.feedback
-    d = design(rig, st)
-    loop = d.loop(rig)
-    m, warnings = check_design(rig, st)
-    metrics = design_metrics(d, rig, m, bandwidth_3db_Hz(loop), warnings)
+    _, loop, metrics = run_outcome(rig, st)
     data = {"loop": loop}
     ref = sc.controllers.force_fight_reference
     s = result.signals
