@@ -2,7 +2,7 @@
 
 A run with the PI feedback needs its gains, the design metrics (margins, predicted bandwidth, warnings)
 and the refusal of a loop unstable at the rig's latency. Computing them imports python-control, and with
-it scipy.signal and scipy.stats: 2.0 s of imports on a slow 2-core VM (about 0.8 s on a faster one), the
+it scipy.signal and scipy.stats: 2.0 s of imports on a slow 2-core VM (less on a faster one), the
 largest part of a short feedback run's fixed cost, where the design itself takes milliseconds (and is
 then cached in memory, :func:`rigsim.controllers.feedback.design`). So the outcome is written once as a
 small JSON record and read back by later runs of the same design.
