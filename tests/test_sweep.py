@@ -229,16 +229,24 @@ def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     import sys
     import time
 
+    from rigsim.sim import load_kernels
+
+    # the forkserver loads (after a change: compiles, 20-60 s on a busy 2-core machine) these loops before
+    # it forks any worker: compiled here first, so the wait below is for the workers, not for a compile
+    load_kernels()
     long = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 300.0 }").split("[[points]]")[0]
     proc = subprocess.Popen([sys.executable, "-m", "rigsim.cli", "sweep", str(_write(tmp_path, long)), "--out",
                              str(tmp_path / "s"), "--workers", "2"], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
-        while len(_session_processes(proc.pid)) < 4 and time.time() - t0 < 60:  # sweep, server, 2 workers
+        # sweep, resource tracker, forkserver, 2 workers: 6 s on an idle 2-core machine; CI failed once at
+        # 60 s with the workers not yet forked (the other test worker busy): a bound to give up at, not a speed
+        while len(_session_processes(proc.pid)) < 4 and time.time() - t0 < 300:
             time.sleep(0.2)
         time.sleep(2.0)
-        assert len(_session_processes(proc.pid)) >= 4, _session_processes(proc.pid)
+        assert len(_session_processes(proc.pid)) >= 4, (f"after {time.time() - t0:.0f} s",
+                                                        _session_processes(proc.pid))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         t1 = time.time()
