@@ -123,15 +123,22 @@ def run_cmd(
     controller_path: ControllerPath = None,
 ) -> None:
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
-    from . import runfolder
     from .scenario import load_scenario
-    from .sim import Simulator
 
     tmp = None
     _add_controller_path(controller_path)
     _figure_output(figure_format, figure_dpi)
     try:
         sc = load_scenario(scenario, set_ or [])
+        if rerun and not (rerun_save or rerun_addr):  # a spawned viewer: refused now, not after the model build
+            from .viewer import _require_display
+
+            _require_display()
+        # the simulator (MuJoCo, numba: 1.2 s of imports) only once the scenario is valid: bad input is
+        # refused in about 1 s instead of 2.3 s
+        from . import runfolder
+        from .sim import Simulator
+
         if out is None:
             # the scenario's name, made a safe folder name (it may hold '/', '..')
             safe = re.sub(r"[^A-Za-z0-9_.-]", "_", sc.name).lstrip(".") or "run"

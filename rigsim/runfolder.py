@@ -11,12 +11,15 @@ import math
 import os
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import tomli_w
 
 from .errors import ScenarioError
-from .sim import RunResult
+
+if TYPE_CHECKING:  # annotations only: a refusal (--force on a foreign folder) needs no simulator
+    from .sim import RunResult
 
 
 def _clean(obj):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_in_process
 from rigsim.errors import ScenarioError
 from rigsim.params import default_rig_dict
 from rigsim.scenario import (EmaImperfections, FeedbackSettings, GrnnSettings, SensorOptions, load_scenario)
@@ -68,6 +68,20 @@ def test_through_the_cli_exit_2_no_traceback_nothing_written(tmp_path, field, va
     assert not (tmp_path / "run").exists() and not list(tmp_path.glob(".run.partial-*"))
 
 
+def test_a_scenario_refused_by_the_cli_imports_no_simulator(tmp_path):
+    """Bad input is refused before MuJoCo, numba and the compiled loop load (2.3 s before, about 1 s now)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom rigsim.cli import main\nsys.argv = ['rigsim', 'run', 'uncompensated', '--set', 'seed=true',"
+            f" '--out', {str(tmp_path / 'run')!r}]\ntry:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
+            "print(code, sorted(m for m in ('rigsim.sim', 'mujoco', 'numba') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.stdout.split()[0] == "2" and "seed" in res.stderr, (res.stdout, res.stderr)
+    assert res.stdout.strip().endswith("[]"), res.stdout  # none of them imported
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_duration_shorter_than_one_rig_tick_is_refused():
     from rigsim import Simulator
 
@@ -77,7 +91,7 @@ def test_a_duration_shorter_than_one_rig_tick_is_refused():
 
 def test_metrics_json_is_strict_json(tmp_path):
     """A metric that cannot be computed (no force-sign change: no transition RMS) is null, not NaN."""
-    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--set", "rig.ema_count=1", "--no-figures",
+    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--set", "rig.ema_count=1", "--no-figures",
                   "--out", str(tmp_path / "run"))
     assert res.returncode == 0, res.stderr
     text = (tmp_path / "run" / "metrics.json").read_text()
@@ -97,17 +111,20 @@ def test_force_replaces_only_a_folder_rigsim_made(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "thesis.tex").write_text("years of work")
-    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(mine))
+    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(mine))
     assert res.returncode == 2 and "rigsim did not make" in res.stderr, res.stderr
     assert (mine / "thesis.tex").read_text() == "years of work"
     a_file = tmp_path / "notes.txt"
     a_file.write_text("x")
-    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(a_file))
+    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(a_file))
     assert res.returncode == 2 and "a file rigsim did not make" in res.stderr and a_file.read_text() == "x"
-    run = tmp_path / "run"  # a rigsim folder is replaced
-    for _ in range(2):
-        res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--force", "--out", str(run))
-        assert res.returncode == 0, res.stderr
+    run = tmp_path / "run"  # a rigsim folder is kept without --force and replaced with it
+    for force in (["--force"], [], ["--force"]):
+        res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", *force, "--out", str(run))
+        if force:
+            assert res.returncode == 0, res.stderr
+        else:
+            assert res.returncode == 2 and "--force" in res.stderr and (run / "metrics.json").exists(), res.stderr
     assert not list(tmp_path.glob(".run.*"))  # no partial folder, no lock left
 
 
@@ -134,7 +151,7 @@ def test_a_dead_runs_partial_folder_is_cleaned_and_its_log_kept(tmp_path):
     stale = tmp_path / ".run.partial-999999"  # a PID no process has here
     stale.mkdir()
     (stale / "log.mcap").write_bytes(b"\x89MCAP0\r\n")
-    res = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "run"))
+    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "run"))
     assert res.returncode == 0, res.stderr
     assert "did not finish" in res.stderr and not stale.exists()
     assert (tmp_path / "run.recovered-999999.mcap").read_bytes() == b"\x89MCAP0\r\n"
@@ -198,6 +215,7 @@ def test_params_applies_rig_overrides_without_a_scenario_and_refuses_others(cli)
     assert res.returncode == 2 and "only rig.* fields" in res.stderr
 
 
+@pytest.mark.slow  # a GRNN run and three CLI processes (13-27 s); the weights file's own round trip is in test_grnn
 def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folder(tmp_path, cli):
     """initial_weights was resolved against the working directory: a scenario naming "w.json" beside
     it failed from anywhere else, and a run folder's scenario.toml did not reproduce the run elsewhere."""

@@ -7,13 +7,13 @@ import pytest
 
 from rigsim.export import export, load
 
-from conftest import run_cli
+from conftest import run_cli_in_process
 
 
 @pytest.fixture(scope="module")
 def run_folder(tmp_path_factory):
     out = tmp_path_factory.mktemp("export") / "run"
-    res = run_cli("run", "learning_trajectory", "--set", "duration_s=0.3", "--set", "stages=[]",
+    res = run_cli_in_process("run", "learning_trajectory", "--set", "duration_s=0.3", "--set", "stages=[]",
                   "--set", "controllers.grnn.weights_log_rate_Hz=100.0", "--out", str(out), "--no-figures")
     assert res.returncode == 0, res.stderr
     return out
@@ -73,11 +73,11 @@ def test_csv_and_parquet_round_trip_the_log_rate_signals(run_folder):
 
 def test_a_staged_run_exports_a_file_per_stage_and_a_non_run_is_refused(tmp_path):
     out = tmp_path / "staged"
-    res = run_cli("run", "triplex", "--set", "duration_s=0.05", "--out", str(out), "--no-figures")
+    res = run_cli_in_process("run", "triplex", "--set", "duration_s=0.05", "--out", str(out), "--no-figures")
     assert res.returncode == 0, res.stderr
-    res = run_cli("export", str(out), "--format", "mat", "--out", str(tmp_path / "mats"))
+    res = run_cli_in_process("export", str(out), "--format", "mat", "--out", str(tmp_path / "mats"))
     assert res.returncode == 0, res.stderr
     assert sorted(p.name for p in (tmp_path / "mats").iterdir()) == ["feedback.mat", "uncompensated.mat"]
-    res = run_cli("export", str(tmp_path), "--format", "csv")
+    res = run_cli_in_process("export", str(tmp_path), "--format", "csv")
     assert res.returncode == 2 and "not a rigsim run folder" in res.stderr
     assert not list(tmp_path.glob(".*partial*")) and not list((tmp_path / "mats").glob(".*partial*"))

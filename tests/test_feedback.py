@@ -190,6 +190,8 @@ def test_chirp_bandwidth_matches_the_linear_model():
     assert m["feedback_correction_at_limit_fraction"] == 0.0
 
 
+@pytest.mark.slow  # three CLI processes, two of them designs (17-21 s); the default tier refuses the same
+# design in-process (test_an_unsafe_design_is_refused_from_its_record_with_the_same_message)
 def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli, tmp_path):
     """ρ3 = 1e5 gives a PI with a phase margin of -1.5 deg at the rig's 1 ms latency (it ran to
     "completed" with an 810 N limit cycle, and `rigsim design` printed a bandwidth for it)."""

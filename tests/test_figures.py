@@ -31,6 +31,8 @@ def _staged_results():
     return sc, run_stages(sc)
 
 
+@pytest.mark.slow  # a staged GRNN run with every figure (13-15 s); the default tier fails a stage's figures
+# in the child (test_a_stage_whose_figures_fail_fails_the_folder_naming_it)
 def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, monkeypatch):
     """Off the critical path: a stage's figures are drawn by a forked child while the next stage
     simulates (a thread shared the GIL and doubled the next stage's simulation time); the folder is the
@@ -82,6 +84,7 @@ def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeyp
     assert not (out / "metrics.json").exists()  # nothing that looks complete
 
 
+@pytest.mark.slow  # two CLI runs with figures and one in-process (11-12 s)
 def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
     """110-120 dpi PNG only before: now 200 dpi PNG by default, SVG (text kept as text) or PDF (fonts
     embedded as TrueType) with --figure-format, for the rig's figures and the controllers' alike."""

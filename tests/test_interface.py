@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO, run_cli
+from conftest import REPO, run_cli, run_cli_in_process
 from rigsim.controllers.force_fight_pi import ForceFightPI
 from rigsim import Simulator, load_scenario, run
 from rigsim.records import Record
@@ -157,7 +157,7 @@ def test_the_signal_catalogue_lists_every_signal_a_run_logs(tmp_path):
     r = run(sc)
     names = {row["name"] for row in Simulator(sc).signal_catalogue()}
     assert names - {"grnn/weights_m"} == set(r.signals)
-    res = run_cli("signals", "triplex", "--set", "controllers.feedback.enabled=true")
+    res = run_cli_in_process("signals", "triplex", "--set", "controllers.feedback.enabled=true")
     assert res.returncode == 0, res.stderr
     for name in ("ema3/load_cell/sampled_N", "feedback/correction_m", "truth/mismatch_m"):
         assert name in res.stdout

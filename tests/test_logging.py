@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_cli
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -26,8 +27,6 @@ RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 @pytest.fixture(scope="module")
 def logged_run(tmp_path_factory):
     """A short run with feedback and GRNN on, through the CLI, with its log and an in-memory twin."""
-    from conftest import run_cli
-
     out = tmp_path_factory.mktemp("log") / "run"
     sets = ["duration_s=0.6", "stages=[]"]
     res = run_cli("run", "learning_trajectory", "--out", str(out), "--no-figures",
@@ -188,17 +187,19 @@ def _rrd_components(path: Path) -> dict[str, set[str]]:
     return out
 
 
-def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_run, cli, tmp_path):
+@pytest.mark.slow  # a live stream and a replay, each verified by rerun (15-16 s); the default tier verifies
+# each on its own (test_live_stream_to_a_recording_file, test_replay_to_rrd_verifies_and_matches_the_mcap)
+def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_run, tmp_path):
     """Live there were 41 series and replayed 36 (all-zero feedforward series only live): the same
     entities and components both ways now, each series named in words with its unit and coloured per EMA."""
     import rerun.chunk as rrc
 
     out, _ = logged_run
     live, replayed = tmp_path / "live.rrd", tmp_path / "replay.rrd"
-    res = cli("run", "learning_trajectory", "--set", "duration_s=0.6", "--set", "stages=[]", "--no-figures",
+    res = run_cli("run", "learning_trajectory", "--set", "duration_s=0.6", "--set", "stages=[]", "--no-figures",
               "--out", str(tmp_path / "r"), "--rerun-save", str(live))
     assert res.returncode == 0, res.stderr
-    assert cli("replay", str(tmp_path / "r" / "log.mcap"), "--save", str(replayed)).returncode == 0
+    assert run_cli("replay", str(tmp_path / "r" / "log.mcap"), "--save", str(replayed)).returncode == 0
     a, b = _rrd_components(live), _rrd_components(replayed)
     assert set(a) == set(b) and a == b
     assert sum(1 for e in a if e.startswith("/series/") and "Scalars:scalars" in a[e]) >= 90
@@ -213,10 +214,10 @@ def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_r
     assert colour != names["/series/ema1/rod/position_m"][1]  # one colour per EMA
 
 
-def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
+def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, tmp_path):
     out, twin = logged_run
     rrd = tmp_path / "replay.rrd"
-    res = cli("replay", str(out / "log.mcap"), "--save", str(rrd))
+    res = run_cli("replay", str(out / "log.mcap"), "--save", str(rrd))
     assert res.returncode == 0, res.stderr
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
     rows = _rrd_rows(rrd)
@@ -238,9 +239,9 @@ def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, cli, tmp_path):
     assert "/grnn/surface/true" in _rrd_rows(rrd, "LineStrips3D:")
 
 
-def test_live_stream_to_a_recording_file(cli, tmp_path):
+def test_live_stream_to_a_recording_file(tmp_path):
     rrd = tmp_path / "live.rrd"
-    res = cli("run", "chirp", "--set", "duration_s=0.3", "--out", str(tmp_path / "c"), "--no-figures",
+    res = run_cli("run", "chirp", "--set", "duration_s=0.3", "--out", str(tmp_path / "c"), "--no-figures",
               "--rerun-save", str(rrd))
     assert res.returncode == 0, res.stderr
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0

@@ -61,7 +61,8 @@ def test_on_60_random_output_feedback_plants_it_satisfies_eq14_and_no_nearby_gai
             assert lq_output.cost(A, B, C, Q, R, X, res.K + dK) > res.cost * (1 - 1e-12), case
 
 
-@pytest.mark.parametrize("n_cases, seed", [(30, 5), pytest.param(200, 6, marks=pytest.mark.slow)])
+# 12 cases: 6 solved, 6 refused, 7 s; 30 took 17-23 s (a refusal searches for up to 5 s); the slow tier runs 200
+@pytest.mark.parametrize("n_cases, seed", [(12, 5), pytest.param(200, 6, marks=pytest.mark.slow)])
 def test_arbitrary_random_plants_are_solved_or_refused_with_a_design_error(n_cases, seed):
     """Random unstable plants with fewer outputs than states, A's scale over five decades: many have no
     stabilising static output feedback. Each is either solved (Eq. 14 to 1e-8) or a DesignError that

@@ -7,6 +7,7 @@ import math
 import jsonschema
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from rigsim import load_scenario, run
 from rigsim.errors import ScenarioError
@@ -21,11 +22,14 @@ FIGURES_ELSEWHERE = {"artificial_backlash", "friction_reversal", "grnn_speed_inp
                      "triplex"}
 
 
-@pytest.mark.parametrize("name", shipped_scenarios())
-def test_every_shipped_scenario_runs_through_the_cli(name, cli, tmp_path):
+# the default tier runs the uncompensated scenario through the CLI (its staged and controlled cousins run
+# in-process in test_regression and test_grnn); the slow tier runs every shipped one (4-20 s each)
+@pytest.mark.parametrize("name", [n if n == "uncompensated" else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in shipped_scenarios()])
+def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
     out = tmp_path / name
     figures = name not in FIGURES_ELSEWHERE
-    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05", *([] if figures else ["--no-figures"]))
+    res = run_cli("run", name, "--out", str(out), "--set", "duration_s=0.05", *([] if figures else ["--no-figures"]))
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed"
@@ -102,13 +106,7 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
     assert not list(tmp_path.glob(".*partial*")) and not list(tmp_path.glob(".*lock"))
 
 
-def test_refuses_to_overwrite_without_force(cli, tmp_path):
-    out = tmp_path / "r"
-    assert cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures").returncode == 0
-    res = cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures")
-    assert res.returncode == 2 and "--force" in res.stderr
-    assert cli("run", "uncompensated", "--out", str(out), "--set", "duration_s=0.01", "--no-figures",
-               "--force").returncode == 0
+# refusing to overwrite a run folder without --force: test_bad_input.test_force_replaces_only_a_folder_rigsim_made
 
 
 def test_determinism_same_seed_same_metrics():
@@ -222,10 +220,10 @@ def test_a_stage_that_diverges_keeps_the_stages_before_and_itself_marked(cli, tm
     assert not list(tmp_path.glob(".*partial*")) and not list(tmp_path.glob(".*lock"))
 
 
-def test_shell_completion_offers_commands_scenarios_sweeps_and_options(cli):
+def test_shell_completion_offers_commands_scenarios_sweeps_and_options():
     """`rigsim --install-completion` (bash, zsh, fish) installs what these answers come from."""
     def complete(words: str, cword: int) -> list[str]:
-        res = cli(env_extra={"COMP_WORDS": words, "COMP_CWORD": str(cword), "_RIGSIM_COMPLETE": "complete_bash"})
+        res = run_cli(env_extra={"COMP_WORDS": words, "COMP_CWORD": str(cword), "_RIGSIM_COMPLETE": "complete_bash"})
         assert res.returncode == 0, res.stderr
         return res.stdout.split()
 
@@ -233,7 +231,7 @@ def test_shell_completion_offers_commands_scenarios_sweeps_and_options(cli):
     assert complete("rigsim run imp", 2) == ["imperfections", "imperfections_compensated"]
     assert complete("rigsim sweep ", 2) == ["backlash_delay", "tolerances"]
     assert "--rerun-bind" in complete("rigsim run chirp --rer", 3)
-    assert "--install-completion" in cli("--help").stdout
+    assert "--install-completion" in run_cli("--help").stdout
 
 
 def test_the_metrics_schema_has_teeth(cli):
@@ -262,9 +260,9 @@ def test_the_metrics_schema_has_teeth(cli):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(FIGURES_ELSEWHERE))
-def test_staged_scenarios_draw_their_figures_through_the_cli(name, cli, tmp_path):
+def test_staged_scenarios_draw_their_figures_through_the_cli(name, tmp_path):
     out = tmp_path / name
-    res = cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
+    res = run_cli("run", name, "--out", str(out), "--set", "duration_s=0.05")
     assert res.returncode == 0, res.stderr
     sc = load_scenario(name)
     for i, st in enumerate(sc.stages):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from rigsim.sweep import LocalExecutor, SweepRunner, load_sweep
 
@@ -41,8 +42,8 @@ def _table(folder: Path) -> list[dict]:
     return rows
 
 
-def test_local_sweep_records_failures_and_reproduces_points(cli, tmp_path):
-    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "2")
+def test_local_sweep_records_failures_and_reproduces_points(tmp_path):
+    res = run_cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "2")
     assert res.returncode == 0, res.stderr
     rows = _table(tmp_path / "s")
     assert len(rows) == 5
@@ -56,7 +57,7 @@ def test_local_sweep_records_failures_and_reproduces_points(cli, tmp_path):
         assert (tmp_path / "s" / f).exists(), f
     # any point re-runs bit for bit from its resolved scenario
     out = tmp_path / "p3"
-    assert cli("run", str(tmp_path / "s" / "points" / "0003" / "scenario.toml"), "--out", str(out),
+    assert run_cli("run", str(tmp_path / "s" / "points" / "0003" / "scenario.toml"), "--out", str(out),
                "--no-figures").returncode == 0
     m = json.loads((out / "metrics.json").read_text())
     assert repr(m["force_fight_rms_N"]) == rows[3]["force_fight_rms_N"]
@@ -126,22 +127,23 @@ def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
     assert not (tmp_path / "y").exists()
 
 
-def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(cli, tmp_path):
+@pytest.mark.slow  # five CLI processes (15 s); the default tier's sweep tests refuse bad sweep files
+def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(tmp_path):
     """Only the name and the size were compared: a sweep with other settings overwrote all results."""
-    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1", "--no-figures")
+    res = run_cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1", "--no-figures")
     assert res.returncode == 0, res.stderr
     before = (tmp_path / "s" / "results.csv").read_text()
     other = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 0.15 }")  # same name, same points
-    res = cli("sweep", str(_write(tmp_path, other, "other.toml")), "--out", str(tmp_path / "s"))
+    res = run_cli("sweep", str(_write(tmp_path, other, "other.toml")), "--out", str(tmp_path / "s"))
     assert res.returncode == 2 and "holds another sweep (the same name and size, other settings)" in res.stderr
     assert (tmp_path / "s" / "results.csv").read_text() == before
-    run = cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "r"))
+    run = run_cli("run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out", str(tmp_path / "r"))
     assert run.returncode == 0, run.stderr
-    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "r"))
+    res = run_cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "r"))
     assert res.returncode == 2 and "is a run folder" in res.stderr and not (tmp_path / "r" / "points").exists()
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("mine")
-    res = cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "mine"))
+    res = run_cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "mine"))
     assert res.returncode == 2 and "not empty" in res.stderr and sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]
 
 
@@ -161,16 +163,16 @@ def test_a_metric_the_runs_do_not_report_is_refused_before_anything_runs(cli, tm
 
 @pytest.mark.slow  # 10 s of Ray start-up
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
-def test_ray_engine_gives_the_same_table_as_the_local_one(cli, tmp_path):
+def test_ray_engine_gives_the_same_table_as_the_local_one(tmp_path):
     path = _write(tmp_path)
-    assert cli("sweep", str(path), "--out", str(tmp_path / "local"), "--no-figures").returncode == 0
-    res = cli("sweep", str(path), "--out", str(tmp_path / "ray"), "--engine", "ray", "--workers", "2",
+    assert run_cli("sweep", str(path), "--out", str(tmp_path / "local"), "--no-figures").returncode == 0
+    res = run_cli("sweep", str(path), "--out", str(tmp_path / "ray"), "--engine", "ray", "--workers", "2",
               "--no-figures", timeout=600)
     assert res.returncode == 0, res.stderr
     assert _table(tmp_path / "local") == _table(tmp_path / "ray")
 
 
-def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(cli, tmp_path):
+def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(tmp_path):
     """`--address 127.0.0.1:1` hung in Ray's own retries (killed after 10 min); a port that answers but
     is no Ray head (here a web server) would too. Both are refused before Ray is asked, with or without
     the cluster extra installed, and nothing is written."""
@@ -191,7 +193,7 @@ def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(cli, tmp_path
                               (f"127.0.0.1:{web.server_port}", "not as a Ray head node"),
                               ("a-host-without-port", "expected HOST:PORT")):
             t0 = time.time()
-            res = cli("sweep", str(path), "--out", str(tmp_path / "r"), "--engine", "ray", "--address", address)
+            res = run_cli("sweep", str(path), "--out", str(tmp_path / "r"), "--engine", "ray", "--address", address)
             assert res.returncode == 2 and says in " ".join(res.stderr.split()), res.stderr
             assert time.time() - t0 < 60 and not (tmp_path / "r").exists()
     finally:
