@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import run_cli, run_cli_in_process
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -26,10 +26,11 @@ RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 
 @pytest.fixture(scope="module")
 def logged_run(tmp_path_factory):
-    """A short run with feedback and GRNN on, through the CLI, with its log and an in-memory twin."""
+    """A short run with feedback and GRNN on, through the CLI (in this process), with its log and an
+    in-memory twin."""
     out = tmp_path_factory.mktemp("log") / "run"
     sets = ["duration_s=0.6", "stages=[]"]
-    res = run_cli("run", "learning_trajectory", "--out", str(out), "--no-figures",
+    res = run_cli_in_process("run", "learning_trajectory", "--out", str(out), "--no-figures",
                   *[a for s in sets for a in ("--set", s)])
     assert res.returncode == 0, res.stderr
     twin = run(load_scenario("learning_trajectory", sets))  # deterministic: the same numbers
