@@ -131,9 +131,9 @@ def run_cmd(
     try:
         sc = load_scenario(scenario, set_ or [])
         if rerun and not (rerun_save or rerun_addr):  # a spawned viewer: refused now, not after the model build
-            from .viewer import _require_display
+            from .viewer import require_display
 
-            _require_display()
+            require_display()
         # the simulator (MuJoCo, numba: 1.2 s of imports) only once the scenario is valid: bad input is
         # refused in about 1 s instead of 2.3 s
         from . import runfolder

@@ -18,7 +18,7 @@ import tomli_w
 
 from .errors import ScenarioError
 
-if TYPE_CHECKING:  # annotations only: a refusal (--force on a foreign folder) needs no simulator
+if TYPE_CHECKING:  # annotations only: importing runfolder (the design command, sweeps) loads no simulator
     from .sim import RunResult
 
 

@@ -232,7 +232,7 @@ def open_recording(name: str, save: str | None = None, addr: str | None = None, 
     elif addr:
         rec.connect_grpc(addr)
     elif spawn:
-        _require_display()
+        require_display()
         rec.connect_grpc(spawn_viewer(bind=bind))
     return rec
 
@@ -300,7 +300,7 @@ def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float
                         "with --rerun-save FILE.rrd instead")
 
 
-def _require_display() -> None:
+def require_display() -> None:
     """A spawned viewer needs a display; without one (a headless Linux server, CI) it never comes up and
     the stream waits for it forever: refuse at once, saying what works there."""
     import os
