@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import run_cli, run_cli_in_process
 
 from rigsim.sweep import LocalExecutor, SweepRunner, load_sweep
 
@@ -57,8 +57,8 @@ def test_local_sweep_records_failures_and_reproduces_points(tmp_path):
         assert (tmp_path / "s" / f).exists(), f
     # any point re-runs bit for bit from its resolved scenario
     out = tmp_path / "p3"
-    assert run_cli("run", str(tmp_path / "s" / "points" / "0003" / "scenario.toml"), "--out", str(out),
-               "--no-figures").returncode == 0
+    assert run_cli_in_process("run", str(tmp_path / "s" / "points" / "0003" / "scenario.toml"), "--out", str(out),
+                              "--no-figures").returncode == 0
     m = json.loads((out / "metrics.json").read_text())
     assert repr(m["force_fight_rms_N"]) == rows[3]["force_fight_rms_N"]
 
