@@ -8,9 +8,10 @@ the MJCF model (:mod:`rigsim.model`), the controllers (:mod:`rigsim.cascade`) an
 
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
@@ -269,9 +270,16 @@ def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]
     return out
 
 
-def default_rig_dict() -> dict[str, Any]:
+@lru_cache(maxsize=1)
+def _default_rig_data() -> dict[str, Any]:
     with open(DEFAULT_RIG_FILE, "rb") as f:
         return tomllib.load(f)
+
+
+def default_rig_dict() -> dict[str, Any]:
+    """The default rig's parameters as a fresh nested dict (the file parsed once per process: a sweep's
+    validation parsed it twice per point, 80 % of loading one)."""
+    return copy.deepcopy(_default_rig_data())
 
 
 def load_rig(overrides: dict[str, Any] | None = None) -> RigParameters:
