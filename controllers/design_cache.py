@@ -1,18 +1,20 @@
-"""The feedback design a run needs, kept on disk by its inputs.
+"""The designs a run needs, kept on disk by their inputs.
 
 A run with the PI feedback needs its gains, the design metrics (margins, predicted bandwidth, warnings)
-and the refusal of a loop unstable at the rig's latency. Computing them imports python-control, and with
-it scipy.signal and scipy.stats: 2.0 s of imports on a slow 2-core VM (less on a faster one), the
-largest part of a short feedback run's fixed cost, where the design itself takes milliseconds (and is
-then cached in memory, :func:`rigsim.controllers.feedback.design`). So the outcome is written once as a
-small JSON record and read back by later runs of the same design.
+and the refusal of a loop unstable at the rig's latency; a run with the GRNN feedforward needs its
+error model (the Luenberger observer and the error transfer function's static gain, Eq. 15). Computing
+either imports python-control, and with it scipy.signal and scipy.stats: 1.7-3.5 s of imports on a
+2-core VM, the largest part of a short controlled run's fixed cost, where the designs themselves take
+milliseconds (and are then cached in memory). So each outcome is written once as a small JSON record
+and read back by later runs of the same design.
 
-The record's name is a digest of everything the outcome depends on: the rig parameters and the
-feedback settings (as validated JSON), every source file of rigsim and its controllers (any change
-recomputes), and the numpy, scipy and python-control versions. A record that cannot be read is
-recomputed; a folder that cannot be written leaves the run uncached. A chirp run's analysis (its
-measured frequency response against the loop model) still computes the loop: it needs the model
-itself, not figures of it.
+A record's name is its kind and a digest of everything the outcome depends on: the inputs the caller
+names (the rig parameters and the settings, as validated JSON), every source file of rigsim and its
+controllers (any change recomputes), and the numpy, scipy and python-control versions. A record that
+cannot be read is recomputed; a folder that cannot be written leaves the run uncached. Floats are
+written by their shortest round-trip representation, so a record reads back bit for bit. A chirp
+run's analysis (its measured frequency response against the loop model) still computes the loop: it
+needs the model itself, not figures of it.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import json
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 _PACKAGES = ("numpy", "scipy", "control")
 
@@ -44,15 +47,46 @@ def _sources_digest() -> str:
     return h.hexdigest()
 
 
-def _path(rig, settings) -> Path | None:
+def _path(kind: str, inputs: tuple[str, ...]) -> Path | None:
     from rigsim import loopgen
 
-    key = hashlib.sha256("\n".join((_sources_digest(), rig.model_dump_json(), settings.model_dump_json()))
-                         .encode()).hexdigest()[:24]
+    key = hashlib.sha256("\n".join((_sources_digest(), *inputs)).encode()).hexdigest()[:24]
     try:
-        return loopgen._cache_dir() / "designs" / f"feedback-{key}.json"
+        return loopgen._cache_dir() / "designs" / f"{kind}-{key}.json"
     except RuntimeError:  # no writable cache folder
         return None
+
+
+def record(kind: str, inputs: tuple[str, ...], compute: Callable[[], dict]) -> dict:
+    """What ``compute()`` returns (a JSON-able dict) for ``inputs``, from its record on disk or computed
+    now and recorded."""
+    path = _path(kind, inputs)
+    rec = None
+    if path is not None:
+        try:
+            rec = json.loads(path.read_text())  # NaN (a bandwidth not computed) round-trips as NaN
+        except (OSError, ValueError):
+            rec = None
+    if rec is None:
+        rec = compute()
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".tmp-{os.getpid()}")
+                tmp.write_text(json.dumps(rec))
+                os.replace(tmp, path)  # atomic: sweep workers may write the same record at once
+            except OSError:
+                pass
+    return rec
+
+
+def feedback_path(rig, settings) -> Path | None:
+    """Where the feedback design of ``settings`` on ``rig`` is recorded."""
+    return _path("feedback", _feedback_inputs(rig, settings))
+
+
+def _feedback_inputs(rig, settings) -> tuple[str, str]:
+    return rig.model_dump_json(), settings.model_dump_json()
 
 
 def _compute(rig, settings) -> dict:
@@ -70,23 +104,7 @@ def run_design(rig, settings) -> dict:
     """``{kp_m_per_N, ki_m_per_N_s, metrics}`` of the scenario's feedback on ``rig``, from the record
     on disk or computed (and recorded); a :class:`~.lq_output.DesignError` when the design fails or the
     loop is refused (the same message as computed)."""
-    path = _path(rig, settings)
-    rec = None
-    if path is not None:
-        try:
-            rec = json.loads(path.read_text())  # NaN (a bandwidth not computed) round-trips as NaN
-        except (OSError, ValueError):
-            rec = None
-    if rec is None:
-        rec = _compute(rig, settings)
-        if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".tmp-{os.getpid()}")
-                tmp.write_text(json.dumps(rec))
-                os.replace(tmp, path)  # atomic: sweep workers may write the same record at once
-            except OSError:
-                pass
+    rec = record("feedback", _feedback_inputs(rig, settings), lambda: _compute(rig, settings))
     if rec.get("error"):
         from .lq_output import DesignError
 

@@ -39,10 +39,10 @@ error) for any positive weights, and trades observer speed against noise by a ph
 
 from __future__ import annotations
 
-import math
 import json
+import math
 from collections import namedtuple
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -396,12 +396,24 @@ class GrnnFeedforward(CompiledController):
 
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:
-    return _error_model_cached(rig.model_dump_json(), disturbance_m)
+    """The error model, from memory, from its record on disk (:mod:`.design_cache`: a run then does not
+    import python-control, 1.7-3.5 s) or computed."""
+    return _error_model_cached(rig.model_dump_json(), float(disturbance_m))
+
+
+_ERROR_MODEL_ARRAYS = ("Phi", "Gamma", "L", "C")
 
 
 @lru_cache(maxsize=32)
 def _error_model_cached(rig_json: str, disturbance_m: float) -> ErrorModel:
-    return error_model(RigParameters.model_validate(json.loads(rig_json)), disturbance_m)
+    from .design_cache import record
+
+    def compute() -> dict:
+        em = error_model(RigParameters.model_validate(json.loads(rig_json)), disturbance_m)
+        return {k: (v.tolist() if k in _ERROR_MODEL_ARRAYS else v) for k, v in asdict(em).items()}
+
+    rec = record("grnn-error-model", (rig_json, repr(disturbance_m)), compute)
+    return ErrorModel(**{k: (np.asarray(v, dtype=float) if k in _ERROR_MODEL_ARRAYS else v) for k, v in rec.items()})
 
 
 def build_network(settings: GrnnSettings, initial_weights_m: np.ndarray | None = None) -> Grnn:

@@ -158,9 +158,9 @@ class ForceFightPI(CompiledController):
     def figures(self, result, data, folder):
         from rigsim.figures import feedback as feedback_figure
 
-        from .validation import frequency_response_figure
-
         out = [feedback_figure(result, folder / "feedback.png")]
-        if "H" in data:
+        if "H" in data:  # a chirp's measured response: only then the loop model (python-control, 1-2 s)
+            from .validation import frequency_response_figure
+
             out.append(frequency_response_figure(result, data, folder / "frequency_response.png"))
         return out

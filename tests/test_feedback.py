@@ -308,7 +308,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
     from rigsim.controllers import design_cache
 
     sc = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.3e7"])
-    path = design_cache._path(sc.rig_parameters(), sc.controllers.feedback)
+    path = design_cache.feedback_path(sc.rig_parameters(), sc.controllers.feedback)
     path.unlink(missing_ok=True)
     computed = design_cache.run_design(sc.rig_parameters(), sc.controllers.feedback)
     assert path.exists()
@@ -316,7 +316,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
     d = design(sc.rig_parameters(), sc.controllers.feedback)
     assert computed["kp_m_per_N"] == d.kp_m_per_N and computed["ki_m_per_N_s"] == d.ki_m_per_N_s
     other = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.4e7"])
-    assert design_cache._path(other.rig_parameters(), other.controllers.feedback) != path
+    assert design_cache.feedback_path(other.rig_parameters(), other.controllers.feedback) != path
     code = ("import sys, json, rigsim\n"
             "from rigsim.sim import Simulator\n"
             "sc = rigsim.load_scenario('imperfections', ['controllers.feedback.enabled=true', "
@@ -334,7 +334,7 @@ def test_an_unsafe_design_is_refused_from_its_record_with_the_same_message():
     from rigsim.controllers import design_cache
 
     sc = load_scenario("uncompensated", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1e5"])
-    path = design_cache._path(sc.rig_parameters(), sc.controllers.feedback)
+    path = design_cache.feedback_path(sc.rig_parameters(), sc.controllers.feedback)
     path.unlink(missing_ok=True)
     messages = []
     for _ in range(2):  # computed, then read back

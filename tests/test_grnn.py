@@ -88,6 +88,39 @@ def test_error_transfer_function_matches_python_control_and_is_not_spr():
     assert resp.real.min() / em.static_gain_N_per_m == pytest.approx(em.min_real_part, abs=0.02)
 
 
+def test_the_error_model_is_read_back_from_its_record_bit_for_bit_without_python_control():
+    """A GRNN run's error model (observer, H(1)) is recorded by its inputs like the feedback design: read
+    back it equals the computation exactly, and a later process runs the GRNN without importing
+    python-control (a 0.5 s GRNN run through the CLI: 4.4-4.9 s -> 2.5-3.0 s whole, session 9)."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from rigsim.controllers import design_cache, feedforward
+
+    rig = load_rig({"sensors": {"load_cell_noise_N": 2.5}})  # a rig of this test's own: a fresh record
+    inputs = (rig.model_dump_json(), repr(1e-6))
+    path = design_cache._path("grnn-error-model", inputs)
+    path.unlink(missing_ok=True)
+    feedforward._error_model_cached.cache_clear()
+    computed = error_model(rig, 1e-6)
+    recorded = feedforward.cached_error_model(rig, 1e-6)  # computed and written
+    assert path.exists()
+    feedforward._error_model_cached.cache_clear()
+    read_back = feedforward.cached_error_model(rig, 1e-6)  # from the file
+    for em in (recorded, read_back):
+        for f in dataclasses.fields(computed):
+            a, b = getattr(computed, f.name), getattr(em, f.name)
+            assert np.array_equal(a, b) and np.asarray(a).dtype == np.asarray(b).dtype, f.name
+    code = ("import sys, rigsim\nfrom rigsim.sim import Simulator\n"
+            "r = Simulator(rigsim.load_scenario('learning_trajectory', ['stages=[]', 'duration_s=0.02'])).run()\n"
+            "print('control' in sys.modules, 'scipy.signal' in sys.modules, r.status)\n")
+    for _ in range(2):  # the first may compute the record of the shipped rig; the second reads it
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             timeout=300).stdout.split()
+    assert out[-3:] == ["False", "False", "completed"], out
+
+
 def test_observer_follows_the_simulated_plant():
     """Learning off, zero weights, no mismatch: the observer's output error is noise-sized while ΔF* steps."""
     sc = load_scenario("learning_trajectory", [
