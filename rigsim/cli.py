@@ -366,11 +366,13 @@ def replay_cmd(
     bind: Annotated[str, typer.Option("--bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
 ) -> None:
     """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
-    from .viewer import replay
+    from .viewer import replay, require_display
 
     if not log.exists():
         _fail(errors.ScenarioError(f"{log}: no such file"))
     try:
+        if not save and not addr:  # a spawned viewer: refused now, not after reading the log and the model
+            require_display()
         counts = replay(log, save=str(save) if save else None, addr=addr, spawn=not save and not addr,
                         exaggeration=exaggeration, bind=bind)
     except ValueError as exc:
