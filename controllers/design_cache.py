@@ -47,7 +47,8 @@ def _sources_digest() -> str:
     return h.hexdigest()
 
 
-def _path(kind: str, inputs: tuple[str, ...]) -> Path | None:
+def record_path(kind: str, inputs: tuple[str, ...]) -> Path | None:
+    """Where the record of ``kind`` for ``inputs`` lives (None: no writable cache folder)."""
     from rigsim import loopgen
 
     key = hashlib.sha256("\n".join((_sources_digest(), *inputs)).encode()).hexdigest()[:24]
@@ -60,7 +61,7 @@ def _path(kind: str, inputs: tuple[str, ...]) -> Path | None:
 def record(kind: str, inputs: tuple[str, ...], compute: Callable[[], dict]) -> dict:
     """What ``compute()`` returns (a JSON-able dict) for ``inputs``, from its record on disk or computed
     now and recorded."""
-    path = _path(kind, inputs)
+    path = record_path(kind, inputs)
     rec = None
     if path is not None:
         try:
@@ -82,7 +83,7 @@ def record(kind: str, inputs: tuple[str, ...], compute: Callable[[], dict]) -> d
 
 def feedback_path(rig, settings) -> Path | None:
     """Where the feedback design of ``settings`` on ``rig`` is recorded."""
-    return _path("feedback", _feedback_inputs(rig, settings))
+    return record_path("feedback", _feedback_inputs(rig, settings))
 
 
 def _feedback_inputs(rig, settings) -> tuple[str, str]:

@@ -404,6 +404,11 @@ def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:
 _ERROR_MODEL_ARRAYS = ("Phi", "Gamma", "L", "C")
 
 
+def error_model_inputs(rig_json: str, disturbance_m: float) -> tuple[str, str]:
+    """What the error model's record (kind ``grnn-error-model``) is keyed by."""
+    return rig_json, repr(float(disturbance_m))
+
+
 @lru_cache(maxsize=32)
 def _error_model_cached(rig_json: str, disturbance_m: float) -> ErrorModel:
     from .design_cache import record
@@ -412,7 +417,7 @@ def _error_model_cached(rig_json: str, disturbance_m: float) -> ErrorModel:
         em = error_model(RigParameters.model_validate(json.loads(rig_json)), disturbance_m)
         return {k: (v.tolist() if k in _ERROR_MODEL_ARRAYS else v) for k, v in asdict(em).items()}
 
-    rec = record("grnn-error-model", (rig_json, repr(disturbance_m)), compute)
+    rec = record("grnn-error-model", error_model_inputs(rig_json, disturbance_m), compute)
     return ErrorModel(**{k: (np.asarray(v, dtype=float) if k in _ERROR_MODEL_ARRAYS else v) for k, v in rec.items()})
 
 

@@ -130,10 +130,11 @@ def run_cmd(
     _figure_output(figure_format, figure_dpi)
     try:
         sc = load_scenario(scenario, set_ or [])
-        if rerun and not (rerun_save or rerun_addr):  # a spawned viewer: refused now, not after the model build
-            from .viewer import require_display
+        if rerun:  # a spawned viewer without a display: refused now, not after the model build
+            from .viewer import require_display, spawns_viewer
 
-            require_display()
+            if spawns_viewer(rerun_save, rerun_addr, rerun):
+                require_display()
         # the simulator (MuJoCo, numba: 1.2 s of imports) only once the scenario is valid: bad input is
         # refused in about 1 s instead of 2.3 s
         from . import runfolder
@@ -366,14 +367,15 @@ def replay_cmd(
     bind: Annotated[str, typer.Option("--bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
 ) -> None:
     """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
-    from .viewer import replay, require_display
+    from .viewer import replay, require_display, spawns_viewer
 
     if not log.exists():
         _fail(errors.ScenarioError(f"{log}: no such file"))
     try:
-        if not save and not addr:  # a spawned viewer: refused now, not after reading the log and the model
+        spawn = spawns_viewer(save, addr, True)
+        if spawn:  # refused now, not after reading the log and building the model
             require_display()
-        counts = replay(log, save=str(save) if save else None, addr=addr, spawn=not save and not addr,
+        counts = replay(log, save=str(save) if save else None, addr=addr, spawn=spawn,
                         exaggeration=exaggeration, bind=bind)
     except ValueError as exc:
         _fail(errors.ScenarioError(str(exc)))

@@ -300,6 +300,12 @@ def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float
                         "with --rerun-save FILE.rrd instead")
 
 
+def spawns_viewer(save: str | None, addr: str | None, spawn: bool) -> bool:
+    """Whether a recording asked for so spawns a viewer here: a file (``save``) comes first, then a
+    running viewer (``addr``), then a spawned one (:func:`open_recording`'s order)."""
+    return bool(spawn and not save and not addr)
+
+
 def require_display() -> None:
     """A spawned viewer needs a display; without one (a headless Linux server, CI) it never comes up and
     the stream waits for it forever: refuse at once, saying what works there."""

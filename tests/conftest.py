@@ -37,16 +37,16 @@ def run_cli_in_process(*args: str, cwd: Path | None = None, timeout: float | Non
     from rigsim.cli import app
 
     del timeout  # a process's timeout; a command that hangs here hangs the test (pytest-timeout is not used)
-    saved = os.getcwd(), list(sys.path), dict(os.environ), dict(figure_output.OUTPUT)
+    cwd0, path0, environ0, figures0 = os.getcwd(), list(sys.path), dict(os.environ), dict(figure_output.OUTPUT)
     try:
         os.chdir(cwd or REPO)
         res = CliRunner().invoke(app, list(args), env=env_extra, prog_name="rigsim")
     finally:
-        os.chdir(saved[0])
-        sys.path[:] = saved[1]
+        os.chdir(cwd0)
+        sys.path[:] = path0
         os.environ.clear()
-        os.environ.update(saved[2])
-        figure_output.OUTPUT.update(saved[3])
+        os.environ.update(environ0)
+        figure_output.OUTPUT.update(figures0)
     stderr, code = res.stderr, res.exit_code
     if res.exception is not None and not isinstance(res.exception, SystemExit):
         stderr += "Traceback (most recent call last):\n" + "".join(traceback.format_exception(res.exception))

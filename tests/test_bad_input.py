@@ -91,8 +91,8 @@ def test_a_duration_shorter_than_one_rig_tick_is_refused():
 
 def test_metrics_json_is_strict_json(tmp_path):
     """A metric that cannot be computed (no force-sign change: no transition RMS) is null, not NaN."""
-    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--set", "rig.ema_count=1", "--no-figures",
-                  "--out", str(tmp_path / "run"))
+    res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.01", "--set", "rig.ema_count=1",
+                             "--no-figures", "--out", str(tmp_path / "run"))
     assert res.returncode == 0, res.stderr
     text = (tmp_path / "run" / "metrics.json").read_text()
     metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))

@@ -99,8 +99,7 @@ def test_the_error_model_is_read_back_from_its_record_bit_for_bit_without_python
     from rigsim.controllers import design_cache, feedforward
 
     rig = load_rig({"sensors": {"load_cell_noise_N": 2.5}})  # a rig of this test's own: a fresh record
-    inputs = (rig.model_dump_json(), repr(1e-6))
-    path = design_cache._path("grnn-error-model", inputs)
+    path = design_cache.record_path("grnn-error-model", feedforward.error_model_inputs(rig.model_dump_json(), 1e-6))
     path.unlink(missing_ok=True)
     feedforward._error_model_cached.cache_clear()
     computed = error_model(rig, 1e-6)
