@@ -397,7 +397,7 @@ class GrnnFeedforward(CompiledController):
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:
     """The error model, from memory, from its record on disk (:mod:`.design_cache`: a run then does not
-    import python-control, 1.7-3.5 s) or computed."""
+    import python-control, 1.7-2.3 s) or computed."""
     return _error_model_cached(rig.model_dump_json(), float(disturbance_m))
 
 
