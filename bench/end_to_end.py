@@ -14,7 +14,7 @@ so a shared machine's slow moments move both. The floor printed first is what an
 rigsim's own code: Python with numpy, MuJoCo, pydantic and typer imported, and numba's first call of a
 cached one-line kernel (its target context loads every typing and lowering registry then).
 
-Usage: python bench/end_to_end.py [--cases uncompensated,learning_trajectory,chirp,sweep] [--repeat N]
+Usage: python bench/end_to_end.py [--cases uncompensated,learning_trajectory,chirp,sweep,first_run] [--repeat N]
 """
 
 from __future__ import annotations
@@ -33,6 +33,10 @@ CASES = {
     "chirp": ["chirp"],
 }
 SWEEP = "backlash_delay"  # a shipped sweep of 24 points
+REPO = Path(__file__).resolve().parent.parent
+# the shipped controller sets, each run as a fresh install's first command would
+FIRST_RUNS = {"no controller": [], "PI feedback": ["controllers.feedback.enabled=true"],
+              "PI + GRNN": ["controllers.feedback.enabled=true", "controllers.grnn.enabled=true"]}
 
 _PHASES = r"""
 import json, sys, time, tempfile
@@ -150,9 +154,40 @@ def measure_sweep(repeat: int) -> None:
         print(f"  sum of the points' simulation time:   {sim:7.2f} s   (on all workers; the machine's cores share it)")
 
 
+def measure_first_run(repeat: int) -> None:
+    """A fresh install's first and second run of ``uncompensated`` with each shipped controller set,
+    with and without the shipped kernel cache."""
+    import os
+    import shutil
+
+    print("[first_run] a fresh copy of the source tree, no caches; rigsim run uncompensated --no-figures "
+          "(2 s simulated), first run / second run, fastest of", repeat)
+    for shipped in (False, True):
+        for label, sets in FIRST_RUNS.items():
+            firsts, seconds = [], []
+            for k in range(repeat):
+                with tempfile.TemporaryDirectory() as tmp:
+                    tree = Path(tmp) / "tree"
+                    for folder in ("rigsim", "controllers", "models", "scenarios"):
+                        shutil.copytree(REPO / folder, tree / folder, ignore=shutil.ignore_patterns(
+                            "__pycache__", *(() if shipped else ("kernel_cache",))))
+                    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
+                    env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=f"{tmp}/cache")
+                    cmd = [sys.executable, "-m", "rigsim", "run", "uncompensated", "--no-figures",
+                           *[a for s in sets for a in ("--set", s)]]
+                    for runs, out in ((firsts, "a"), (seconds, "b")):
+                        t0 = time.perf_counter()
+                        p = subprocess.run([*cmd, "--out", f"{tmp}/{out}"], cwd=tmp, env=env, capture_output=True)
+                        if p.returncode != 0:
+                            raise SystemExit(p.stderr.decode()[-2000:])
+                        runs.append(time.perf_counter() - t0)
+            print(f"  {'shipped cache' if shipped else 'no shipped cache':16s} {label:14s} first {min(firsts):6.2f} s,"
+                  f" second {min(seconds):5.2f} s, first-run cost {min(firsts) - min(seconds):5.2f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cases", default="uncompensated,learning_trajectory,chirp,sweep")
+    ap.add_argument("--cases", default="uncompensated,learning_trajectory,chirp,sweep,first_run")
     ap.add_argument("--repeat", type=int, default=2)
     args = ap.parse_args()
     subprocess.run(["rigsim", "run", "uncompensated", "--set", "duration_s=0.01", "--no-figures", "--out",
@@ -161,6 +196,8 @@ def main() -> None:
     for case in args.cases.split(","):
         if case == "sweep":
             measure_sweep(args.repeat)
+        elif case == "first_run":
+            measure_first_run(args.repeat)
         else:
             measure(case, args.repeat)
 

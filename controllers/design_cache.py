@@ -32,13 +32,10 @@ _PACKAGES = ("numpy", "scipy", "control")
 
 @lru_cache(maxsize=1)
 def _sources_digest() -> str:
-    from rigsim import loopgen
+    from rigsim import jit
 
-    h = hashlib.sha256()
-    for pkg in (Path(loopgen.__file__).resolve().parent, Path(__file__).resolve().parent):
-        for f in sorted(pkg.glob("*.py")):
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
+    h = hashlib.sha256(jit.sources_digest(f for pkg in (jit._PKG, Path(__file__).resolve().parent)
+                                          for f in sorted(pkg.glob("*.py"))).encode())
     for name in _PACKAGES:
         try:
             h.update(f"{name}={importlib.metadata.version(name)}".encode())

@@ -11,15 +11,30 @@ kernels into themselves): an edit of ``motor.py`` alone would leave the loop run
 the kernel modules are listed here, and when any of their sources differs from the last seen, every
 kernel cache of these modules is dropped (:func:`drop_stale_caches`, called by :mod:`rigsim.loopgen`
 before it loads the loop; the generated span modules carry a digest of these sources in their names).
+
+The kernels are compiled for LLVM's ``generic`` x86-64 CPU rather than this machine's: a cache built
+once then loads on any x86-64 machine, and rigsim ships one (:mod:`rigsim.kernel_cache`), so the first
+run after an install compiles nothing. Measured: results bit for bit those of a host-CPU compile, and
+the loop's cost the same within noise (README "Performance"). This sets ``NUMBA_CPU_NAME=generic`` for
+the process when rigsim imports numba first and the variable is not set, so a user's own numba code
+compiled later in the same process is generic too; ``RIGSIM_HOST_CPU=1`` (or importing numba before
+rigsim) compiles for the host instead, and the shipped cache is then not used.
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib.util
+import os
+import sys
 from pathlib import Path
 
-import numba
+if "numba" not in sys.modules and not os.environ.get("RIGSIM_HOST_CPU"):
+    # before numba's first import: numba fixes its target machine when it first compiles, and a
+    # variable set after that would label host code "generic" in the cache
+    os.environ.setdefault("NUMBA_CPU_NAME", "generic")
+
+import numba  # noqa: E402
 
 _PKG = Path(__file__).resolve().parent
 _CONTROLLERS = Path(importlib.util.find_spec("rigsim.controllers").origin).parent  # installed, or a source tree's
@@ -29,14 +44,19 @@ KERNEL_FILES = tuple(_PKG / f for f in ("jit.py", "pi.py", "records.py", "motor.
 STAMP = _PKG / "__pycache__" / "kernel-sources.sha256"
 
 
-def drop_stale_caches(files=KERNEL_FILES, stamp: Path = STAMP) -> bool:
-    """Delete the numba caches (``__pycache__/<module>.*.nbi|nbc``) of ``files`` when their sources
-    changed since the digest in ``stamp``; returns whether it did. An unwritable tree is left as it is."""
+def sources_digest(files) -> str:
+    """sha256 over the files' names and contents (a missing file counts as empty)."""
     digest = hashlib.sha256()
     for f in files:
         digest.update(f.name.encode())
         digest.update(f.read_bytes() if f.exists() else b"")
-    digest = digest.hexdigest()
+    return digest.hexdigest()
+
+
+def drop_stale_caches(files=KERNEL_FILES, stamp: Path = STAMP) -> bool:
+    """Delete the numba caches (``__pycache__/<module>.*.nbi|nbc``) of ``files`` when their sources
+    changed since the digest in ``stamp``; returns whether it did. An unwritable tree is left as it is."""
+    digest = sources_digest(files)
     try:
         if stamp.exists() and stamp.read_text().strip() == digest:
             return False
@@ -55,7 +75,8 @@ _checked = False
 
 def ensure_fresh_caches() -> None:
     """:func:`drop_stale_caches` once per process, before the first kernel compiles or loads (the
-    simulator and the loop generator call it; importing rigsim deletes nothing)."""
+    simulator and the loop generator call it; importing rigsim deletes nothing); then the shipped
+    cache is copied in where it applies (:func:`rigsim.kernel_cache.install`)."""
     global _checked
     if not _checked:
         _checked = True
@@ -65,6 +86,9 @@ def ensure_fresh_caches() -> None:
                 old.unlink(missing_ok=True)
             for old in (loops / "__pycache__").glob("rigsim_loop_*"):
                 old.unlink(missing_ok=True)
+        from . import kernel_cache
+
+        kernel_cache.install()
 
 
 kernel = numba.njit(cache=True, error_model="numpy")

@@ -71,9 +71,7 @@ def _cache_dir() -> Path:
 
 
 def _source_digest(functions) -> str:
-    h = hashlib.sha256()
-    for f in jit.KERNEL_FILES:
-        h.update(f.read_bytes() if f.exists() else b"")
+    h = hashlib.sha256(jit.sources_digest(jit.KERNEL_FILES).encode())
     for fn in functions:
         py = getattr(fn, "py_func", fn)
         h.update(f"{py.__module__}:{py.__qualname__}".encode())

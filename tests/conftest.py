@@ -4,6 +4,8 @@ from pathlib import Path
 
 import pytest
 
+import rigsim.jit  # noqa: F401  before numba and any saved environment: it sets NUMBA_CPU_NAME for the process
+
 REPO = Path(__file__).resolve().parent.parent
 
 

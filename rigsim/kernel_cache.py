@@ -1,0 +1,179 @@
+"""The compiled rig loop shipped with rigsim: numba's cache, built once, copied in on first use.
+
+Why: numba compiles the rig loop for each controller set the first time it runs (the span function
+with every kernel it calls, :mod:`rigsim.loopgen`): 6-10 s per set on a 2-core VM, ~24 s for the three
+shipped sets, the wait after an install. numba's cache files are portable between installs when
+
+1. the CPU they were compiled for is the same: rigsim compiles for LLVM's ``generic`` x86-64 CPU
+   (:mod:`rigsim.jit` sets ``NUMBA_CPU_NAME``; results are bit for bit those compiled for the host, and
+   the loop's cost is the same within noise, README "Performance");
+2. numba and Python are the same versions (numba's index holds its version and refuses another;
+   Python's bytecode is hashed into each entry);
+3. the sources are the same: numba stamps an index with its source file's sha256 (not its mtime), and
+   the span modules are named by a digest of what they compile in.
+
+``data/kernel_cache/`` holds ``manifest.json`` (what it was built with, a digest of the kernel sources,
+each file's sha256), ``rigsim/`` and ``controllers/`` (the caches of those kernel modules, copied into
+their ``__pycache__``) and ``loops/`` (the span modules' caches, copied into :mod:`rigsim.loopgen`'s
+folder's ``__pycache__``; the modules themselves are written by loopgen as always).
+
+:func:`install` runs once per process (:func:`rigsim.jit.ensure_fresh_caches`): when the manifest
+matches this process it copies each shipped index that is absent (or of another numba) with its data
+files, and never overwrites a current one. Anything else — another numba or Python, another
+machine type, a kernel changed since the build, ``NUMBA_CPU_NAME`` set to another CPU, an unwritable
+tree — leaves numba's normal path: it compiles and caches as before. :func:`build` (``python -m
+rigsim.kernel_cache`` from a source tree) must follow any change of a kernel module;
+``tests/test_kernel_cache.py`` fails until it does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numba
+
+from . import jit
+
+SHIPPED = jit._PKG / "data" / "kernel_cache"
+MANIFEST = "manifest.json"
+# what the build runs: the shipped controller sets (sim.load_kernels) and every shipped scenario for
+# one rig tick each, so that every loop a shipped scenario needs is in the cache
+_BUILD_SCRIPT = """
+import sys
+import rigsim, rigsim.controllers
+from pathlib import Path
+tree = Path(sys.argv[1]).resolve()
+for m in (rigsim, rigsim.controllers):
+    assert Path(m.__file__).resolve().is_relative_to(tree), f"{m.__name__} imported from {m.__file__}, not {tree}"
+from rigsim.scenario import load_scenario, shipped_scenarios
+from rigsim.sim import Simulator, load_kernels
+load_kernels()
+for name in shipped_scenarios():
+    sc = load_scenario(name)
+    for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
+        Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
+"""
+
+
+def sources_digest() -> str:
+    """The digest the cache is valid for: every kernel module and the span modules' template."""
+    return jit.sources_digest((*jit.KERNEL_FILES, jit._PKG / "loopgen.py"))
+
+
+def _destinations() -> dict[str, Path]:
+    from . import loopgen
+
+    return {"rigsim": jit._PKG / "__pycache__", "controllers": jit._CONTROLLERS / "__pycache__",
+            "loops": loopgen._cache_dir() / "__pycache__"}
+
+
+def _this_process() -> dict[str, str]:
+    return {"numba": numba.__version__, "python": sys.implementation.cache_tag, "machine": platform.machine(),
+            "system": sys.platform, "cpu": str(numba.config.CPU_NAME)}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _index_version(path: Path):
+    """The numba version an index file was written by (its first pickle), None when unreadable."""
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError):
+        return None
+
+
+def _copy(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)  # atomic: sweep workers may install the same file at once
+
+
+def install(shipped: Path = SHIPPED, destinations: dict[str, Path] | None = None) -> int:
+    """Copy the shipped cache into place where it applies; returns how many index files it copied."""
+    try:
+        manifest = json.loads((shipped / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return 0
+    if manifest.get("built_with") != _this_process() or manifest.get("sources") != sources_digest():
+        return 0
+    try:
+        destinations = destinations or _destinations()
+    except RuntimeError:  # no writable folder for the loops
+        return 0
+    files, copied = manifest.get("files", {}), 0
+    for rel, digest in files.items():
+        folder, _, name = rel.partition("/")
+        if not name.endswith(".nbi") or folder not in destinations:
+            continue
+        dst_dir = destinations[folder]
+        if _index_version(dst_dir / name) == numba.__version__:
+            continue  # numba's own current index: never overwritten
+        base = name[:-len(".nbi")]
+        group = [r for r in files if r.startswith(f"{folder}/{base}.") and r.endswith(".nbc")] + [rel]
+        try:
+            if any(_sha256(shipped / r) != files[r] for r in group):
+                continue  # a damaged copy: numba compiles this one
+            dst_dir.mkdir(parents=True, exist_ok=True)
+            for r in group:  # the index last, so that it never names a data file not yet there
+                _copy(shipped / r, dst_dir / r.partition("/")[2])
+        except OSError:
+            continue
+        copied += 1
+    return copied
+
+
+def _package_dir(name: str) -> Path:
+    return Path(importlib.util.find_spec(name).submodule_search_locations[0])
+
+
+def build(out: Path = SHIPPED) -> dict:
+    """Compile the shipped controller sets and scenarios in a clean copy of this source tree for the
+    generic CPU, and write their caches to ``out`` (replacing it). Returns the manifest."""
+    if (jit._PKG / "controllers").exists():
+        raise RuntimeError("build the shipped kernel cache from a source tree (controllers/ beside rigsim/), "
+                           "not from an installed wheel")
+    with tempfile.TemporaryDirectory(prefix="rigsim-kernel-build-") as tmp:
+        tree, loops = Path(tmp) / "tree", Path(tmp) / "loops"
+        skip = shutil.ignore_patterns("__pycache__", "kernel_cache", "*.pyc")
+        for name, folder in (("rigsim", "rigsim"), ("rigsim.controllers", "controllers"),
+                             ("rigsim.models", "models"), ("rigsim.scenarios", "scenarios")):
+            shutil.copytree(_package_dir(name), tree / folder, ignore=skip)
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_", "PYTHON"))}
+        env.update(NUMBA_CPU_NAME="generic", RIGSIM_CACHE_DIR=str(loops), PYTHONPATH=str(tree))
+        subprocess.run([sys.executable, "-c", _BUILD_SCRIPT, str(tree)], env=env, cwd=tmp, check=True)
+        staged = Path(tmp) / "kernel_cache"
+        files = {}
+        for folder, src in (("rigsim", tree / "rigsim" / "__pycache__"),
+                            ("controllers", tree / "controllers" / "__pycache__"), ("loops", loops / "__pycache__")):
+            (staged / folder).mkdir(parents=True)
+            for f in sorted(src.glob("*.nb[ic]")):
+                shutil.copyfile(f, staged / folder / f.name)
+                files[f"{folder}/{f.name}"] = _sha256(f)
+        built_with = {**_this_process(), "cpu": "generic"}
+        manifest = {"built_with": built_with, "sources": sources_digest(), "files": files}
+        (staged / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.move(staged, out)
+    return manifest
+
+
+if __name__ == "__main__":
+    m = build()
+    size = sum((SHIPPED / r).stat().st_size for r in m["files"])
+    print(f"{SHIPPED}: {len(m['files'])} files, {size / 1e6:.2f} MB, numba {m['built_with']['numba']}, "
+          f"{m['built_with']['python']}, {m['built_with']['machine']}")

@@ -1,0 +1,168 @@
+"""The compiled rig loop shipped with rigsim (rigsim.kernel_cache): current, used, and safe to skip."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numba
+import numpy as np
+import pytest
+
+from rigsim import jit, kernel_cache
+
+REPO = Path(__file__).resolve().parent.parent
+MANIFEST = json.loads((kernel_cache.SHIPPED / kernel_cache.MANIFEST).read_text())
+BUILD = "python -m rigsim.kernel_cache"
+
+
+def test_the_shipped_cache_is_built_from_these_sources():
+    """Fails after a change of a kernel module until the cache is rebuilt (else every install compiles)."""
+    assert MANIFEST["sources"] == kernel_cache.sources_digest(), f"kernel sources changed: run `{BUILD}` and commit"
+    assert MANIFEST["built_with"]["cpu"] == "generic"
+    for rel, digest in MANIFEST["files"].items():
+        assert kernel_cache._sha256(kernel_cache.SHIPPED / rel) == digest, rel
+    indexes = [r for r in MANIFEST["files"] if r.endswith(".nbi")]
+    assert sum(r.startswith("loops/") for r in indexes) == 3  # the shipped controller sets: none, PI, PI + GRNN
+    assert not [p for p in kernel_cache.SHIPPED.rglob("*") if p.is_file()
+                and p.relative_to(kernel_cache.SHIPPED).as_posix() not in {*MANIFEST["files"], kernel_cache.MANIFEST}]
+
+
+def _matches_this_process():
+    built = MANIFEST["built_with"]
+    here = kernel_cache._this_process()
+    if built != here:
+        pytest.skip(f"the shipped cache was built with {built}; this process is {here} (it compiles instead)")
+
+
+# every shipped scenario (each stage) for one millisecond, counting numba's compilations
+_PROBE = """
+import rigsim.jit
+from numba.core import event
+compiled = []
+class Count(event.Listener):
+    def on_start(self, ev): compiled.append(ev.data["dispatcher"].py_func.__qualname__)
+    def on_end(self, ev): pass
+event.register("numba:compile", Count())
+import rigsim
+from rigsim.scenario import load_scenario, shipped_scenarios
+from rigsim.sim import Simulator, load_kernels
+load_kernels()
+for name in shipped_scenarios():
+    sc = load_scenario(name)
+    for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
+        Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
+print(rigsim.__file__)
+print("compiled:", ",".join(compiled))
+"""
+
+
+def _fresh_tree(root: Path) -> Path:
+    """A copy of this source tree as a fresh install has it: no __pycache__, the shipped cache included."""
+    tree = root / "tree"
+    for folder in ("rigsim", "controllers", "models", "scenarios"):
+        shutil.copytree(REPO / folder, tree / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    return tree
+
+
+def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path):
+    _matches_this_process()
+    tree = _fresh_tree(tmp_path)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
+    env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
+    res = subprocess.run([sys.executable, "-c", _PROBE], env=env, cwd=tmp_path, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    where, compiled = res.stdout.strip().splitlines()[-2:]
+    assert where == str(tree / "rigsim" / "__init__.py")
+    assert compiled == "compiled:", f"numba compiled {compiled[len('compiled:'):]} despite the shipped cache"
+    assert len(list((tmp_path / "loops" / "__pycache__").glob("*.nbi"))) == 3
+
+
+def _fake_shipped(tmp_path: Path, **built_with) -> Path:
+    """The shipped cache copied with a manifest saying it was built by this process (or by ``built_with``)."""
+    shipped = tmp_path / "shipped"
+    shutil.copytree(kernel_cache.SHIPPED, shipped)
+    manifest = dict(MANIFEST, built_with={**kernel_cache._this_process(), **built_with})
+    (shipped / kernel_cache.MANIFEST).write_text(json.dumps(manifest))
+    return shipped
+
+
+def _destinations(tmp_path: Path) -> dict[str, Path]:
+    return {folder: tmp_path / "dst" / folder for folder in ("rigsim", "controllers", "loops")}
+
+
+def test_install_copies_each_index_with_its_data_files(tmp_path):
+    dst = _destinations(tmp_path)
+    n = kernel_cache.install(_fake_shipped(tmp_path), dst)
+    assert n == sum(r.endswith(".nbi") for r in MANIFEST["files"])
+    for rel, digest in MANIFEST["files"].items():
+        folder, _, name = rel.partition("/")
+        assert kernel_cache._sha256(dst[folder] / name) == digest
+    assert kernel_cache.install(_fake_shipped(tmp_path / "again"), dst) == 0  # present and current: left alone
+
+
+@pytest.mark.parametrize("field,value", [("numba", "0.0.1"), ("python", "cpython-399"), ("machine", "riscv64"),
+                                         ("cpu", "None")])
+def test_install_copies_nothing_built_for_another_process(tmp_path, field, value):
+    dst = _destinations(tmp_path)
+    assert kernel_cache.install(_fake_shipped(tmp_path, **{field: value}), dst) == 0
+    assert not (tmp_path / "dst").exists()
+
+
+def test_install_copies_nothing_after_a_kernel_changed(tmp_path, monkeypatch):
+    monkeypatch.setattr(kernel_cache, "sources_digest", lambda: "0" * 64)
+    assert kernel_cache.install(_fake_shipped(tmp_path), _destinations(tmp_path)) == 0
+
+
+def test_install_keeps_a_current_index_and_skips_a_damaged_file(tmp_path):
+    shipped, dst = _fake_shipped(tmp_path), _destinations(tmp_path)
+    nbi = sorted(r for r in MANIFEST["files"] if r.startswith("rigsim/") and r.endswith(".nbi"))
+    kept, damaged = nbi[0].partition("/")[2], nbi[1][:-len(".nbi")]
+    dst["rigsim"].mkdir(parents=True)
+    import pickle
+
+    current = pickle.dumps(numba.__version__) + b"numba's own index"
+    (dst["rigsim"] / kept).write_bytes(current)
+    (shipped / f"{damaged}.1.nbc").write_bytes(b"damaged")
+    n = kernel_cache.install(shipped, dst)
+    assert n == sum(r.endswith(".nbi") for r in MANIFEST["files"]) - 2
+    assert (dst["rigsim"] / kept).read_bytes() == current
+    assert not list(dst["rigsim"].glob(f"{damaged.partition('/')[2]}.*"))
+    # an index numba would refuse (another numba's) is replaced
+    (dst["rigsim"] / kept).write_bytes(pickle.dumps("0.0.1") + b"old")
+    assert kernel_cache.install(shipped, dst) == 1
+    assert kernel_cache._sha256(dst["rigsim"] / kept) == MANIFEST["files"][nbi[0]]
+
+
+def test_the_process_compiles_for_the_generic_cpu():
+    assert numba.config.CPU_NAME == "generic" and os.environ["NUMBA_CPU_NAME"] == "generic"
+
+
+_SIGNALS = """
+import sys, numpy as np
+from rigsim.scenario import load_scenario
+from rigsim.sim import run
+r = run(load_scenario("uncompensated", ["duration_s=0.3", "controllers.feedback.enabled=true",
+                                        "controllers.grnn.enabled=true"]))
+np.savez(sys.argv[1], **{k: np.asarray(v) for k, v in r.signals.items()})
+"""
+
+
+@pytest.mark.slow
+def test_generic_and_host_compiles_give_the_same_run_to_the_last_bit(tmp_path):
+    """The claim behind compiling for the generic CPU: it changes the speed at most, never a result."""
+    runs = {}
+    for cpu, extra in (("generic", {}), ("host", {"RIGSIM_HOST_CPU": "1"})):
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
+        env.update(extra, RIGSIM_CACHE_DIR=str(tmp_path / cpu))
+        out = tmp_path / f"{cpu}.npz"
+        res = subprocess.run([sys.executable, "-c", _SIGNALS, str(out)], env=env, cwd=REPO, capture_output=True,
+                             text=True, timeout=900)
+        assert res.returncode == 0, res.stderr
+        runs[cpu] = np.load(out)
+    assert len(runs["generic"].files) > 20
+    for k in runs["generic"].files:
+        np.testing.assert_array_equal(runs["generic"][k], runs["host"][k], err_msg=k)
