@@ -11,7 +11,7 @@ import numba
 import numpy as np
 import pytest
 
-from rigsim import jit, kernel_cache
+from rigsim import kernel_cache
 
 REPO = Path(__file__).resolve().parent.parent
 MANIFEST = json.loads((kernel_cache.SHIPPED / kernel_cache.MANIFEST).read_text())
