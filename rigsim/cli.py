@@ -209,7 +209,11 @@ def _compile_notice(scenario) -> None:
     from .sim import loop_cached
 
     if not loop_cached(scenario):
-        console.print("compiling the rig loop (numba; once after an install or a change of its code: 4-20 s on 2 cores)")
+        from .kernel_cache import why_not_used
+
+        why = why_not_used() or "it holds the shipped controller sets only"
+        console.print(f"compiling the rig loop (numba; once per controller set and change of its code: 9-14 s on "
+                      f"2 cores; the compiled loop shipped with rigsim is not used: {why})")
 
 
 def _progress(scenario) -> Progress:

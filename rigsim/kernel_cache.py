@@ -102,13 +102,33 @@ def _copy(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)  # atomic: sweep workers may install the same file at once
 
 
+_WHAT = {"numba": "numba", "python": "Python", "machine": "machine", "system": "system"}
+
+
+def why_not_used(shipped: Path = SHIPPED) -> str | None:
+    """Why the shipped cache does not apply to this process, in words (None: it applies)."""
+    try:
+        manifest = json.loads((shipped / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return "this install has no shipped compiled loop"
+    built, here = manifest.get("built_with", {}), _this_process()
+    if here["cpu"] != "generic":
+        return "this process compiles for its own CPU (RIGSIM_HOST_CPU, NUMBA_CPU_NAME, or numba imported first)"
+    for key, what in _WHAT.items():
+        if built.get(key) != here[key]:
+            return f"it was built for {what} {built.get(key)}, this is {here[key]}"
+    if manifest.get("sources") != sources_digest():
+        return "the kernel sources changed since it was built (python -m rigsim.kernel_cache rebuilds it)"
+    return None
+
+
 def install(shipped: Path = SHIPPED, destinations: dict[str, Path] | None = None) -> int:
     """Copy the shipped cache into place where it applies; returns how many index files it copied."""
     try:
         manifest = json.loads((shipped / MANIFEST).read_text())
     except (OSError, ValueError):
         return 0
-    if manifest.get("built_with") != _this_process() or manifest.get("sources") != sources_digest():
+    if why_not_used(shipped) is not None or manifest.get("built_with") != _this_process():
         return 0
     try:
         destinations = destinations or _destinations()

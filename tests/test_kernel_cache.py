@@ -166,3 +166,15 @@ def test_generic_and_host_compiles_give_the_same_run_to_the_last_bit(tmp_path):
     assert len(runs["generic"].files) > 20
     for k in runs["generic"].files:
         np.testing.assert_array_equal(runs["generic"][k], runs["host"][k], err_msg=k)
+
+
+def test_why_the_shipped_cache_is_not_used_is_said_in_words(tmp_path, monkeypatch):
+    """The CLI's compile notice says why (rigsim.cli._compile_notice)."""
+    _matches_this_process()
+    assert kernel_cache.why_not_used() is None
+    assert "numba 0.0.1" in kernel_cache.why_not_used(_fake_shipped(tmp_path / "a", numba="0.0.1"))
+    assert kernel_cache.why_not_used(tmp_path / "nothing") == "this install has no shipped compiled loop"
+    monkeypatch.setattr(kernel_cache, "sources_digest", lambda: "0" * 64)
+    assert "python -m rigsim.kernel_cache" in kernel_cache.why_not_used()
+    monkeypatch.setattr(numba.config, "CPU_NAME", None)
+    assert "its own CPU" in kernel_cache.why_not_used()
