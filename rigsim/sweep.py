@@ -83,13 +83,13 @@ class Distribution(_Strict):
 
     def ppf(self, u: np.ndarray) -> np.ndarray:
         """Quantile function: maps uniform [0, 1) samples to this distribution."""
-        from scipy.stats import norm
+        from scipy.special import ndtri  # scipy.stats.norm.ppf's own function, without scipy.stats' 0.75 s import
 
         if self.uniform is not None:
             lo, hi = self.uniform
             return lo + (hi - lo) * u
         mean, sd = self.normal
-        return norm.ppf(np.clip(u, 1e-12, 1 - 1e-12), loc=mean, scale=sd)
+        return ndtri(np.clip(u, 1e-12, 1 - 1e-12)) * sd + mean
 
 
 class RandomSection(_Strict):
@@ -208,12 +208,23 @@ def _short(p: dict) -> str:
     return "(" + ", ".join(f"{k}={v}" for k, v in p.items()) + ")"
 
 
+def latin_hypercube(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
+    """``n`` points of a scrambled Latin hypercube in [0, 1)^d: each axis cut in n equal strata, one point
+    in each, at a uniform place within it. The algorithm and draws of scipy.stats.qmc.LatinHypercube(d,
+    seed=parent).random(n), which draws from ``parent.spawn(1)[0]``: given that ``rng``, equal to it bit for
+    bit (tested), without importing scipy.stats (0.75 s here: `rigsim list` and every sweep load paid it)."""
+    jitter = rng.uniform(size=(n, d))
+    perms = np.tile(np.arange(1, n + 1), (d, 1))
+    for i in range(d):
+        rng.shuffle(perms[i, :])
+    return (perms.T - jitter) / n
+
+
 def _random_points(r: RandomSection, seed: int) -> list[dict[str, Any]]:
     names = list(r.parameters)
     if r.method == "latin_hypercube":
-        from scipy.stats import qmc
-
-        u = qmc.LatinHypercube(d=len(names), seed=np.random.default_rng(seed)).random(r.samples)
+        # the generator scipy's sampler drew from when rigsim used it: the sweeps' points did not move
+        u = latin_hypercube(np.random.default_rng(seed).spawn(1)[0], r.samples, len(names))
     else:
         u = np.random.default_rng(seed).random((r.samples, len(names)))
     cols = {n: r.parameters[n].ppf(u[:, k]) for k, n in enumerate(names)}

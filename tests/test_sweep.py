@@ -118,6 +118,30 @@ method = "latin_hypercube"
     assert len(set(seeds)) == 10  # derived: a seed of its own per point
 
 
+@pytest.mark.parametrize("n,d,seed", [(1, 1, 0), (10, 2, 5), (50, 4, 2026), (7, 9, 123)])
+def test_the_latin_hypercube_is_scipys_bit_for_bit(n, d, seed):
+    """rigsim.sweep.latin_hypercube against scipy.stats.qmc.LatinHypercube, the sampler it replaced
+    (scipy.stats' import was most of `rigsim list`), and the normal quantile against norm.ppf."""
+    from scipy.stats import norm, qmc
+
+    from rigsim.sweep import Distribution, latin_hypercube
+
+    ours = latin_hypercube(np.random.default_rng(seed).spawn(1)[0], n, d)
+    np.testing.assert_array_equal(ours, qmc.LatinHypercube(d=d, seed=np.random.default_rng(seed)).random(n))
+    u = np.clip(ours[:, 0], 1e-12, 1 - 1e-12)
+    np.testing.assert_array_equal(Distribution(normal=[2.0, 3e-4]).ppf(ours[:, 0]), norm.ppf(u, loc=2.0, scale=3e-4))
+
+
+def test_loading_the_shipped_sweeps_imports_no_scipy_stats():
+    code = ("import sys; from rigsim.sweep import load_sweep, shipped_sweeps; [load_sweep(n) for n in shipped_sweeps()];"
+            "print('scipy.stats' in sys.modules)")
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "False", p.stderr
+
+
 def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
     res = cli("sweep", str(_write(tmp_path, SWEEP + "bogus = 1\n", "b1.toml")), "--out", str(tmp_path / "x"))
     assert res.returncode == 2 and "bogus" in res.stderr
