@@ -13,9 +13,10 @@ shipped sets, the wait after an install. numba's cache files are portable betwee
    the span modules are named by a digest of what they compile in.
 
 ``data/kernel_cache/`` holds ``manifest.json`` (what it was built with, a digest of the kernel sources,
-each file's sha256), ``rigsim/`` and ``controllers/`` (the caches of those kernel modules, copied into
-their ``__pycache__``) and ``loops/`` (the span modules' caches, copied into :mod:`rigsim.loopgen`'s
-folder's ``__pycache__``; the modules themselves are written by loopgen as always).
+each file's sha256), ``rigsim/`` and ``controllers/`` (the caches of those kernel modules) and ``loops/``
+(the span modules' caches; the modules themselves are written by :mod:`rigsim.loopgen` as always), each
+copied where numba keeps that folder's cache: ``__pycache__`` beside the sources, or the folder numba
+chose instead (``NUMBA_CACHE_DIR``, or its user-wide cache for an install it cannot write).
 
 :func:`install` runs once per process (:func:`rigsim.jit.ensure_fresh_caches`): when the manifest
 matches this process it copies each shipped index that is absent (or of another numba) with its data
@@ -69,11 +70,34 @@ def sources_digest() -> str:
     return jit.sources_digest((*jit.KERNEL_FILES, jit._PKG / "loopgen.py"))
 
 
-def _destinations() -> dict[str, Path]:
-    from . import loopgen
+def _numba_cache_dir(kernel, default: Path) -> Path:
+    """The folder numba keeps ``kernel``'s module's cache in: ``__pycache__`` beside it, or — for a
+    read-only install (a container's site-packages owned by root) or ``NUMBA_CACHE_DIR`` — the folder numba
+    chose instead (its locator's path; not a public API, so ``default`` when it moved)."""
+    try:
+        return Path(kernel._cache._cache_path)
+    except AttributeError:
+        return default
 
-    return {"rigsim": jit._PKG / "__pycache__", "controllers": jit._CONTROLLERS / "__pycache__",
-            "loops": loopgen._cache_dir() / "__pycache__"}
+
+def _destinations() -> dict[str, Path]:
+    from . import loopgen, motor
+    from .controllers import grnn
+
+    # loopgen chose a writable folder, so numba keeps the span modules' cache in its __pycache__ unless
+    # NUMBA_CACHE_DIR says otherwise (the span modules may not exist yet: no dispatcher to ask)
+    loops = loopgen._cache_dir() / "__pycache__"
+    if numba.config.CACHE_DIR:
+        try:
+            from numba.core.caching import UserProvidedCacheLocator
+
+            sub = UserProvidedCacheLocator.get_suitable_cache_subpath(str(loops.parent / "rigsim_loop.py"))
+            loops = Path(numba.config.CACHE_DIR) / sub
+        except (ImportError, AttributeError):
+            pass
+    return {"rigsim": _numba_cache_dir(motor.pmsm_step, jit._PKG / "__pycache__"),
+            "controllers": _numba_cache_dir(grnn.activations_into, jit._CONTROLLERS / "__pycache__"),
+            "loops": loops}
 
 
 def _this_process() -> dict[str, str]:

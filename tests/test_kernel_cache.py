@@ -67,18 +67,25 @@ def _fresh_tree(root: Path) -> Path:
     return tree
 
 
-def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path):
+@pytest.mark.parametrize("numba_cache_dir", [False, True])
+def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path, numba_cache_dir):
+    """With NUMBA_CACHE_DIR numba keeps every cache there, not in __pycache__, as it does for an install
+    it cannot write (a container's root-owned site-packages): the shipped cache goes where numba looks."""
     _matches_this_process()
     tree = _fresh_tree(tmp_path)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
     env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
+    if numba_cache_dir:
+        env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
     res = subprocess.run([sys.executable, "-c", _PROBE], env=env, cwd=tmp_path, capture_output=True, text=True,
                          timeout=600)
     assert res.returncode == 0, res.stderr
     where, compiled = res.stdout.strip().splitlines()[-2:]
     assert where == str(tree / "rigsim" / "__init__.py")
     assert compiled == "compiled:", f"numba compiled {compiled[len('compiled:'):]} despite the shipped cache"
-    assert len(list((tmp_path / "loops" / "__pycache__").glob("*.nbi"))) == 3
+    indexes = list((tmp_path / ("numba-cache" if numba_cache_dir else "loops")).rglob("rigsim_loop_*.nbi"))
+    assert len(indexes) == 3
+    assert bool(list((tree / "rigsim" / "__pycache__").glob("*.nbi"))) is not numba_cache_dir
 
 
 def _fake_shipped(tmp_path: Path, **built_with) -> Path:
