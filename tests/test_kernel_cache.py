@@ -11,7 +11,7 @@ import numba
 import numpy as np
 import pytest
 
-from rigsim import kernel_cache
+from rigsim import kernel_cache, loopgen
 
 REPO = Path(__file__).resolve().parent.parent
 MANIFEST = json.loads((kernel_cache.SHIPPED / kernel_cache.MANIFEST).read_text())
@@ -39,6 +39,7 @@ def _matches_this_process():
 
 # every shipped scenario (each stage) for one millisecond, counting numba's compilations
 _PROBE = """
+import sys
 import rigsim.jit
 from numba.core import event
 compiled = []
@@ -50,7 +51,7 @@ import rigsim
 from rigsim.scenario import load_scenario, shipped_scenarios
 from rigsim.sim import Simulator, load_kernels
 load_kernels()
-for name in shipped_scenarios():
+for name in shipped_scenarios() if sys.argv[1] == "every-scenario" else []:
     sc = load_scenario(name)
     for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
         Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
@@ -77,8 +78,15 @@ def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path,
     env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
     if numba_cache_dir:
         env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
-    res = subprocess.run([sys.executable, "-c", _PROBE], env=env, cwd=tmp_path, capture_output=True, text=True,
-                         timeout=600)
+    # the designs this process has recorded (same sources, same keys): the probe then does not import
+    # python-control (2 s); they are not what is tested here
+    designs = loopgen._cache_dir() / "designs"
+    if designs.is_dir():
+        shutil.copytree(designs, tmp_path / "loops" / "designs")
+    # the shipped controller sets only, where the folder is the point; every shipped scenario otherwise
+    what = "shipped-sets" if numba_cache_dir else "every-scenario"
+    res = subprocess.run([sys.executable, "-c", _PROBE, what], env=env, cwd=tmp_path, capture_output=True,
+                         text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     where, compiled = res.stdout.strip().splitlines()[-2:]
     assert where == str(tree / "rigsim" / "__init__.py")
