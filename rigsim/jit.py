@@ -13,8 +13,8 @@ kernel cache of these modules is dropped (:func:`drop_stale_caches`, called by :
 before it loads the loop; the generated span modules carry a digest of these sources in their names).
 
 The kernels are compiled for LLVM's ``generic`` x86-64 CPU rather than this machine's: a cache built
-once then loads on any x86-64 machine, and rigsim ships one (:mod:`rigsim.kernel_cache`), so the first
-run after an install compiles nothing. Measured: results bit for bit those of a host-CPU compile, and
+once then loads on any x86-64 machine with the same numba and Python, and rigsim ships one
+(:mod:`rigsim.kernel_cache`), so the first run after such an install compiles nothing. Measured: results bit for bit those of a host-CPU compile, and
 the loop's cost the same within noise (README "Performance"). This sets ``NUMBA_CPU_NAME=generic`` for
 the process when rigsim imports numba first and the variable is not set, so a user's own numba code
 compiled later in the same process is generic too; ``RIGSIM_HOST_CPU=1`` (or importing numba before
