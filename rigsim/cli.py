@@ -151,7 +151,7 @@ def run_cmd(
             _duration_notice(sim)
             tmp = runfolder.prepare(out, force, notify=_notice)
             sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
-            with _progress(sc) as bar:
+            with _progress(sc, sim) as bar:
                 task = bar.add_task(sc.name, total=sc.duration_s)
                 result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
             runfolder.write(result, tmp, figures=figures)
@@ -205,10 +205,12 @@ def _duration_notice(sim, what: str = "") -> None:
                 f"(Ctrl-C stops it and keeps what ran)")
 
 
-def _compile_notice(scenario) -> None:
+def _compile_notice(scenario, sim=None) -> None:
+    """Said before a run whose compiled loop is not on disk; ``sim``: the built run, which also knows
+    user controllers' kernels (a scenario alone does not)."""
     from .sim import loop_cached
 
-    if not loop_cached(scenario):
+    if not (sim.loop_cached() if sim is not None else loop_cached(scenario)):
         from .kernel_cache import why_not_used
 
         why = why_not_used() or "it holds the shipped controller sets only"
@@ -216,8 +218,8 @@ def _compile_notice(scenario) -> None:
                       f"2 cores; the compiled loop shipped with rigsim is not used: {why})")
 
 
-def _progress(scenario) -> Progress:
-    _compile_notice(scenario)
+def _progress(scenario, sim=None) -> Progress:
+    _compile_notice(scenario, sim)
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                     TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
                     TimeElapsedColumn(), console=console, transient=False)

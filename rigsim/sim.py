@@ -520,6 +520,14 @@ class Simulator:
         return rk1
 
     # ------------------------------------------------------------------ the stepping API
+    def loop_cached(self) -> bool:
+        """Whether this run's compiled loop is on disk (False: the first span compiles it, 9-14 s); True
+        also when a controller runs as Python (no compiled loop). Unlike :func:`loop_cached` it knows
+        user controllers' kernels: they are built."""
+        if not all(c.compiled for c in self.controllers):
+            return True
+        return loopgen.cache_present(tuple(tuple(c.kernels) for c in self.controllers))
+
     def reset(self) -> dict:
         """Start the run (t = 0) and return the rig computer's inputs of the first tick (:meth:`inputs`)."""
         self._start()
@@ -781,7 +789,9 @@ def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:
 
 
 def loop_cached(scenario: Scenario) -> bool:
-    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, ~20 s)."""
+    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, 9-14 s),
+    without building the run (a sweep's notice); True with user controllers, unknown before they are
+    built (:meth:`Simulator.loop_cached` knows)."""
     from rigsim.controllers.builtin import scenario_kernels
 
     kernels = scenario_kernels(scenario)

@@ -190,6 +190,9 @@ def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
                              env=env, timeout=300)
         assert res.returncode == 0, (name, res.stderr[-2000:])
         assert list((pkg / "__pycache__").glob("notch_pi.*.nbi")), name  # the notch kernels were compiled, cached
+        # and the user was told why the wait (a scenario alone does not know a user controller's kernels)
+        assert "the compiled loop shipped with rigsim is not used: it holds the shipped controller sets only" in \
+            " ".join(res.stderr.split()), res.stderr
 
 
 def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
