@@ -33,7 +33,6 @@ CASES = {
     "chirp": ["chirp"],
 }
 SWEEP = "backlash_delay"  # a shipped sweep of 24 points
-REPO = Path(__file__).resolve().parent.parent
 # the shipped controller sets, each run as a fresh install's first command would
 FIRST_RUNS = {"no controller": [], "PI feedback": ["controllers.feedback.enabled=true"],
               "PI + GRNN": ["controllers.feedback.enabled=true", "controllers.grnn.enabled=true"]}
@@ -157,8 +156,7 @@ def measure_sweep(repeat: int) -> None:
 def measure_first_run(repeat: int) -> None:
     """A fresh install's first and second run of ``uncompensated`` with each shipped controller set,
     with and without the shipped kernel cache."""
-    import os
-    import shutil
+    from rigsim import kernel_cache
 
     print("[first_run] a fresh copy of the source tree, no caches; rigsim run uncompensated --no-figures "
           "(2 s simulated), first run / second run, fastest of", repeat)
@@ -167,12 +165,8 @@ def measure_first_run(repeat: int) -> None:
             firsts, seconds = [], []
             for k in range(repeat):
                 with tempfile.TemporaryDirectory() as tmp:
-                    tree = Path(tmp) / "tree"
-                    for folder in ("rigsim", "controllers", "models", "scenarios"):
-                        shutil.copytree(REPO / folder, tree / folder, ignore=shutil.ignore_patterns(
-                            "__pycache__", *(() if shipped else ("kernel_cache",))))
-                    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
-                    env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=f"{tmp}/cache")
+                    tree = kernel_cache.copy_source_tree(Path(tmp) / "tree", shipped_cache=shipped)
+                    env = kernel_cache.child_env(tree, RIGSIM_CACHE_DIR=f"{tmp}/cache")
                     cmd = [sys.executable, "-m", "rigsim", "run", "uncompensated", "--no-figures",
                            *[a for s in sets for a in ("--set", s)]]
                     for runs, out in ((firsts, "a"), (seconds, "b")):

@@ -46,8 +46,7 @@ from . import jit
 
 SHIPPED = jit._PKG / "data" / "kernel_cache"
 MANIFEST = "manifest.json"
-# what the build runs: the shipped controller sets (sim.load_kernels) and every shipped scenario for
-# one rig tick each, so that every loop a shipped scenario needs is in the cache
+# the build's child process: rigsim from the clean copy, then every loop a shipped scenario needs
 _BUILD_SCRIPT = """
 import sys
 import rigsim, rigsim.controllers
@@ -55,14 +54,23 @@ from pathlib import Path
 tree = Path(sys.argv[1]).resolve()
 for m in (rigsim, rigsim.controllers):
     assert Path(m.__file__).resolve().is_relative_to(tree), f"{m.__name__} imported from {m.__file__}, not {tree}"
-from rigsim.scenario import load_scenario, shipped_scenarios
-from rigsim.sim import Simulator, load_kernels
-load_kernels()
-for name in shipped_scenarios():
-    sc = load_scenario(name)
-    for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
-        Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
+from rigsim.kernel_cache import run_shipped_loops
+run_shipped_loops()
 """
+
+
+def run_shipped_loops(every_scenario: bool = True) -> None:
+    """Run the shipped controller sets (:func:`rigsim.sim.load_kernels`), then, with ``every_scenario``,
+    one millisecond of every stage of every shipped scenario: what the cache must hold (the build) and
+    what a fresh install must run without compiling (its test)."""
+    from .scenario import load_scenario, shipped_scenarios
+    from .sim import Simulator, load_kernels
+
+    load_kernels()
+    for name in shipped_scenarios() if every_scenario else []:
+        sc = load_scenario(name)
+        for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
+            Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
 
 
 def sources_digest() -> str:
@@ -126,14 +134,23 @@ def _copy(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)  # atomic: sweep workers may install the same file at once
 
 
-_WHAT = {"numba": "numba", "python": "Python", "machine": "machine", "system": "system"}
+_WHAT = {"numba": "numba", "python": "Python", "machine": "machine", "system": "system", "cpu": "CPU"}
+
+
+def _manifest(shipped: Path) -> dict | None:
+    try:
+        return json.loads((shipped / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def why_not_used(shipped: Path = SHIPPED) -> str | None:
     """Why the shipped cache does not apply to this process, in words (None: it applies)."""
-    try:
-        manifest = json.loads((shipped / MANIFEST).read_text())
-    except (OSError, ValueError):
+    return _why_not(_manifest(shipped))
+
+
+def _why_not(manifest: dict | None) -> str | None:
+    if manifest is None:
         return "this install has no shipped compiled loop"
     built, here = manifest.get("built_with", {}), _this_process()
     if here["cpu"] != "generic":
@@ -148,18 +165,15 @@ def why_not_used(shipped: Path = SHIPPED) -> str | None:
 
 def install(shipped: Path = SHIPPED, destinations: dict[str, Path] | None = None) -> int:
     """Copy the shipped cache into place where it applies; returns how many index files it copied."""
-    try:
-        manifest = json.loads((shipped / MANIFEST).read_text())
-    except (OSError, ValueError):
-        return 0
-    if why_not_used(shipped) is not None or manifest.get("built_with") != _this_process():
+    manifest = _manifest(shipped)
+    if _why_not(manifest) is not None:
         return 0
     try:
         destinations = destinations or _destinations()
     except RuntimeError:  # no writable folder for the loops
         return 0
     files, copied = manifest.get("files", {}), 0
-    for rel, digest in files.items():
+    for rel in files:
         folder, _, name = rel.partition("/")
         if not name.endswith(".nbi") or folder not in destinations:
             continue
@@ -184,20 +198,32 @@ def _package_dir(name: str) -> Path:
     return Path(importlib.util.find_spec(name).submodule_search_locations[0])
 
 
+def copy_source_tree(dest: Path, shipped_cache: bool) -> Path:
+    """A copy of this source tree in ``dest`` as a fresh install has it: no ``__pycache__``, with or
+    without the shipped cache (the build, its tests, ``bench/end_to_end.py``'s first runs)."""
+    if (jit._PKG / "controllers").exists():
+        raise RuntimeError("copy a source tree (controllers/ beside rigsim/), not an installed wheel")
+    skip = shutil.ignore_patterns("__pycache__", *(() if shipped_cache else ("kernel_cache",)))
+    for name, folder in (("rigsim", "rigsim"), ("rigsim.controllers", "controllers"),
+                         ("rigsim.models", "models"), ("rigsim.scenarios", "scenarios")):
+        shutil.copytree(_package_dir(name), dest / folder, ignore=skip)
+    return dest
+
+
+def child_env(tree: Path, **extra: str) -> dict[str, str]:
+    """This process's environment for a child that imports rigsim from ``tree``: without numba's,
+    rigsim's and Python's own variables (they would change what it compiles, where, or what it imports)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_", "PYTHON"))}
+    env.update(PYTHONPATH=str(tree), **extra)
+    return env
+
+
 def build(out: Path = SHIPPED) -> dict:
     """Compile the shipped controller sets and scenarios in a clean copy of this source tree for the
     generic CPU, and write their caches to ``out`` (replacing it). Returns the manifest."""
-    if (jit._PKG / "controllers").exists():
-        raise RuntimeError("build the shipped kernel cache from a source tree (controllers/ beside rigsim/), "
-                           "not from an installed wheel")
     with tempfile.TemporaryDirectory(prefix="rigsim-kernel-build-") as tmp:
-        tree, loops = Path(tmp) / "tree", Path(tmp) / "loops"
-        skip = shutil.ignore_patterns("__pycache__", "kernel_cache", "*.pyc")
-        for name, folder in (("rigsim", "rigsim"), ("rigsim.controllers", "controllers"),
-                             ("rigsim.models", "models"), ("rigsim.scenarios", "scenarios")):
-            shutil.copytree(_package_dir(name), tree / folder, ignore=skip)
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_", "PYTHON"))}
-        env.update(NUMBA_CPU_NAME="generic", RIGSIM_CACHE_DIR=str(loops), PYTHONPATH=str(tree))
+        tree, loops = copy_source_tree(Path(tmp) / "tree", shipped_cache=False), Path(tmp) / "loops"
+        env = child_env(tree, NUMBA_CPU_NAME="generic", RIGSIM_CACHE_DIR=str(loops))
         subprocess.run([sys.executable, "-c", _BUILD_SCRIPT, str(tree)], env=env, cwd=tmp, check=True)
         staged = Path(tmp) / "kernel_cache"
         files = {}

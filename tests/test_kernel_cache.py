@@ -37,7 +37,7 @@ def _matches_this_process():
         pytest.skip(f"the shipped cache was built with {built}; this process is {here} (it compiles instead)")
 
 
-# every shipped scenario (each stage) for one millisecond, counting numba's compilations
+# the shipped sets, or also every stage of every shipped scenario, counting numba's compilations
 _PROBE = """
 import sys
 import rigsim.jit
@@ -48,24 +48,11 @@ class Count(event.Listener):
     def on_end(self, ev): pass
 event.register("numba:compile", Count())
 import rigsim
-from rigsim.scenario import load_scenario, shipped_scenarios
-from rigsim.sim import Simulator, load_kernels
-load_kernels()
-for name in shipped_scenarios() if sys.argv[1] == "every-scenario" else []:
-    sc = load_scenario(name)
-    for stage in [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]:
-        Simulator(stage.model_copy(update={"duration_s": 0.001})).run()
+from rigsim.kernel_cache import run_shipped_loops
+run_shipped_loops(every_scenario=sys.argv[1] == "every-scenario")
 print(rigsim.__file__)
 print("compiled:", ",".join(compiled))
 """
-
-
-def _fresh_tree(root: Path) -> Path:
-    """A copy of this source tree as a fresh install has it: no __pycache__, the shipped cache included."""
-    tree = root / "tree"
-    for folder in ("rigsim", "controllers", "models", "scenarios"):
-        shutil.copytree(REPO / folder, tree / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    return tree
 
 
 @pytest.mark.parametrize("numba_cache_dir", [False, True])
@@ -73,9 +60,8 @@ def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path,
     """With NUMBA_CACHE_DIR numba keeps every cache there, not in __pycache__, as it does for an install
     it cannot write (a container's root-owned site-packages): the shipped cache goes where numba looks."""
     _matches_this_process()
-    tree = _fresh_tree(tmp_path)
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
-    env.update(PYTHONPATH=str(tree), RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
+    tree = kernel_cache.copy_source_tree(tmp_path / "tree", shipped_cache=True)
+    env = kernel_cache.child_env(tree, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
     if numba_cache_dir:
         env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
     # the designs this process has recorded (same sources, same keys): the probe then does not import
@@ -171,8 +157,7 @@ def test_generic_and_host_compiles_give_the_same_run_to_the_last_bit(tmp_path):
     """The claim behind compiling for the generic CPU: it changes the speed at most, never a result."""
     runs = {}
     for cpu, extra in (("generic", {}), ("host", {"RIGSIM_HOST_CPU": "1"})):
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
-        env.update(extra, RIGSIM_CACHE_DIR=str(tmp_path / cpu))
+        env = kernel_cache.child_env(REPO, **extra, RIGSIM_CACHE_DIR=str(tmp_path / cpu))
         out = tmp_path / f"{cpu}.npz"
         res = subprocess.run([sys.executable, "-c", _SIGNALS, str(out)], env=env, cwd=REPO, capture_output=True,
                              text=True, timeout=900)
