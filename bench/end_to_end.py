@@ -43,9 +43,9 @@ from pathlib import Path
 t = {"start": time.perf_counter()}
 import rigsim
 from rigsim import runfolder
-from rigsim.mcaplog import open_run_log
-from rigsim.scenario import load_scenario
-from rigsim.sim import Simulator, load_kernels
+from rigsim.outputs.mcaplog import open_run_log
+from rigsim.simulation.scenario import load_scenario
+from rigsim.simulation.simulator import Simulator, load_kernels
 t["imports"] = time.perf_counter()
 load_kernels()
 t["kernels"] = time.perf_counter()
@@ -156,7 +156,7 @@ def measure_sweep(repeat: int) -> None:
 def measure_first_run(repeat: int) -> None:
     """A fresh install's first and second run of ``uncompensated`` with each shipped controller set,
     with and without the shipped kernel cache."""
-    from rigsim import kernel_cache
+    from rigsim.engine import kernel_cache
 
     print("[first_run] a fresh copy of the source tree, no caches; rigsim run uncompensated --no-figures "
           "(2 s simulated), first run / second run, fastest of", repeat)

@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 import rigsim
-from rigsim.mcaplog import open_run_log
+from rigsim.outputs.mcaplog import open_run_log
 
 
 def main() -> None:

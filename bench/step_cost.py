@@ -27,7 +27,7 @@ import sys
 import mujoco
 
 import rigsim
-from rigsim.mcaplog import open_run_log
+from rigsim.outputs.mcaplog import open_run_log
 
 CONFIGS = {
     "plant": ("uncompensated", []),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigsim.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
+from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
 
 
 def _one(duration: float) -> float:
@@ -46,7 +46,7 @@ def hardware_ceiling(duration: float) -> float:
 def point_setup(name: str, tmp: Path) -> None:
     """Each point's phases in this (warm) process, then the sweep through 2 workers for its point times."""
     import rigsim
-    from rigsim.errors import DivergenceError
+    from rigsim.base.errors import DivergenceError
 
     sw = load_sweep(name)
     rigsim.run(rigsim.scenario_from_dict(dict(sw.scenarios[0], duration_s=0.01)))  # the loop loaded, as in a worker

@@ -1,1 +1,1 @@
-"""Example user controllers for rigsim's force-fight controller interface (``rigsim.controllers.interface``)."""
+"""Example user controllers for rigsim's force-fight controller interface (``rigsim.simulation.controller``)."""

@@ -6,7 +6,7 @@ frequency pre-warped at f_n; the biquad of R. Bristow-Johnson's "Audio EQ Cookbo
 
     N(s) = (s² + ω_n²) / (s² + (ω_n/Q)·s + ω_n²)
 
-filters each force-fight coordinate z_j before the PI of :mod:`rigsim.controllers.force_fight_pi`:
+filters each force-fight coordinate z_j before the PI of :mod:`rigsim.controllers.runtime.force_fight_pi`:
 e_j = z*_j − N·z_j, u_j = K_P·e_j + K_I·∫e_j, clamped at ±limit. The gains are the LQ design's of
 ``[controllers.feedback]``; the notch costs phase below f_n (at 150 Hz and Q = 2, about 14° at the
 45 Hz crossover of the default design), so check the margins when you place it.
@@ -31,13 +31,13 @@ from collections import namedtuple
 
 import numpy as np
 
-from rigsim.controllers.interface import CompiledController, PythonController, RigContext
-from rigsim.errors import ScenarioError
-from rigsim.jit import kernel
-from rigsim.pi import clamped_pi_step
-from rigsim.records import Record
-from rigsim.rig_computer import measured_coordinate_N
-from rigsim.signals import Signal
+from rigsim.simulation.controller import CompiledController, PythonController, RigContext
+from rigsim.base.errors import ScenarioError
+from rigsim.base.jit import kernel
+from rigsim.blocks.pi import clamped_pi_step
+from rigsim.base.records import Record
+from rigsim.blocks.rig_computer import measured_coordinate_N
+from rigsim.engine.signals import Signal
 
 NOTCH_PI_PARAMETERS = Record("notch PI parameters", {
     "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit",
@@ -100,7 +100,7 @@ def notch_pi_log(data, row):
 
 
 def _records(ctx: RigContext, settings: dict):
-    from rigsim.controllers.feedback import design
+    from rigsim.controllers.design.feedback import design
 
     fb = ctx.scenario.controllers.feedback
     d = design(ctx.rig, fb)

@@ -1,6 +1,6 @@
-"""The shipped force-fight PI written as a user's plain Python controller (``rigsim.controllers.interface``).
+"""The shipped force-fight PI written as a user's plain Python controller (``rigsim.simulation.controller``).
 
-The same law as :mod:`rigsim.controllers.force_fight_pi` (e = ΔF* − z in each force-fight coordinate,
+The same law as :mod:`rigsim.controllers.runtime.force_fight_pi` (e = ΔF* − z in each force-fight coordinate,
 u = K_P·e + K_I·∫e, clamped at ±limit with conditional integration), with the gains of the same LQ
 design, in a few lines of Python that the rig loop calls every rig tick. A test shows it gives the
 built-in PI's samples bit for bit; ``bench/step_cost.py`` prints what the hand-over to Python costs.
@@ -14,8 +14,8 @@ Use it from a scenario::
 
 from __future__ import annotations
 
-from rigsim.controllers.interface import PythonController, RigContext
-from rigsim.signals import Signal
+from rigsim.simulation.controller import PythonController, RigContext
+from rigsim.engine.signals import Signal
 
 
 class PythonPI(PythonController):
@@ -65,7 +65,7 @@ class PythonPI(PythonController):
 
 def factory(ctx: RigContext, settings: dict) -> PythonPI:
     """The PI of the scenario's feedback design (``[controllers.feedback]`` weights) on the rig."""
-    from rigsim.controllers.feedback import design
+    from rigsim.controllers.design.feedback import design
 
     fb = ctx.scenario.controllers.feedback
     d = design(ctx.rig, fb)

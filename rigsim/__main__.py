@@ -1,5 +1,5 @@
 """``python -m rigsim``: the rigsim command."""
 
-from .cli import main
+from rigsim.apps.cli import main
 
 main()

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-import rigsim.jit  # noqa: F401  before numba and any saved environment: it sets NUMBA_CPU_NAME for the process
+import rigsim.base.jit  # noqa: F401  before numba and any saved environment: it sets NUMBA_CPU_NAME for the process
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -15,7 +15,7 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300,
     import os
 
     env = dict(os.environ, **env_extra) if env_extra else None
-    return subprocess.run([sys.executable, "-m", "rigsim.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "rigsim.apps.cli", *args], capture_output=True, text=True,
                           cwd=cwd or REPO, timeout=timeout, env=env)
 
 
@@ -35,8 +35,8 @@ def run_cli_in_process(*args: str, cwd: Path | None = None, timeout: float | Non
 
     from typer.testing import CliRunner
 
-    from rigsim import figure_output
-    from rigsim.cli import app
+    from rigsim.outputs import figure_output
+    from rigsim.apps.cli import app
 
     del timeout  # a process's timeout; a command that hangs here hangs the test (pytest-timeout is not used)
     cwd0, path0, environ0, figures0 = os.getcwd(), list(sys.path), dict(os.environ), dict(figure_output.OUTPUT)

@@ -76,7 +76,7 @@ TIERS = {"default": DEFAULT, "slow": SLOW}
 
 def measure(case: Case) -> dict[str, float]:
     from rigsim import load_scenario, run
-    from rigsim.stages import run_stages
+    from rigsim.simulation.stages import run_stages
 
     sc = load_scenario(case.scenario, list(case.sets))
     if case.stages:

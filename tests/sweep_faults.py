@@ -4,7 +4,7 @@ makes the worker running a given point die, as a crash or an out-of-memory kill 
 import os
 from pathlib import Path
 
-from rigsim.sweep import run_point
+from rigsim.apps.sweep import run_point
 
 
 def dying_point(target: str, marker: str, scenario: dict) -> dict:

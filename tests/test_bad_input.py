@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from conftest import run_cli, run_cli_in_process
-from rigsim.errors import ScenarioError
-from rigsim.params import default_rig_dict
-from rigsim.scenario import (EmaImperfections, FeedbackSettings, GrnnSettings, SensorOptions, load_scenario)
+from rigsim.base.errors import ScenarioError
+from rigsim.model.params import default_rig_dict
+from rigsim.simulation.scenario import EmaImperfections, FeedbackSettings, GrnnSettings, SensorOptions, load_scenario
 
 
 def _leaves(d: dict, prefix: str):
@@ -73,9 +73,9 @@ def test_a_scenario_refused_by_the_cli_imports_no_simulator(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys\nfrom rigsim.cli import main\nsys.argv = ['rigsim', 'run', 'uncompensated', '--set', 'seed=true',"
+    code = ("import sys\nfrom rigsim.apps.cli import main\nsys.argv = ['rigsim', 'run', 'uncompensated', '--set', 'seed=true',"
             f" '--out', {str(tmp_path / 'run')!r}]\ntry:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
-            "print(code, sorted(m for m in ('rigsim.sim', 'mujoco', 'numba') if m in sys.modules))")
+            "print(code, sorted(m for m in ('rigsim.simulation.simulator', 'mujoco', 'numba') if m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.stdout.split()[0] == "2" and "seed" in res.stderr, (res.stdout, res.stderr)
     assert res.stdout.strip().endswith("[]"), res.stdout  # none of them imported
@@ -135,7 +135,7 @@ def test_two_runs_into_one_out_at_once_one_is_refused(tmp_path):
     from conftest import REPO
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--set", "duration_s=1.0", "--no-figures",
+    cmd = [sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--set", "duration_s=1.0", "--no-figures",
            "--out", str(out)]
     procs = [subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
@@ -162,7 +162,7 @@ def test_transitions_are_force_sign_changes_not_the_start():
     run (force rising from zero) nor a dip toward zero that returns; none is NaN (null in metrics.json)."""
     import numpy as np
 
-    from rigsim.metrics import transition_mask
+    from rigsim.simulation.metrics import transition_mask
 
     f = np.concatenate([np.linspace(0, 3000, 10), np.linspace(3000, -3000, 13), np.full(5, -3000.0),
                         np.linspace(-3000, -1000, 5), np.linspace(-1000, -3000, 5)])
@@ -256,7 +256,8 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_saying_what_it_needs():
 
 
 def test_a_long_run_says_how_long_it_will_take(monkeypatch):
-    from rigsim import Simulator, cli
+    from rigsim import Simulator
+    from rigsim.apps import cli
 
     said = []
     monkeypatch.setattr(cli, "_notice", said.append)
@@ -288,14 +289,14 @@ def test_a_full_disk_is_said_and_leaves_nothing_half_written(tmp_path):
 
     from conftest import REPO
 
-    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--set", "duration_s=0.1",
+    res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--set", "duration_s=0.1",
                           "--no-figures", "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=REPO,
                          env=_with_full_disk("signals.npz"), timeout=120)
     assert res.returncode == 4 and "no space left on the device" in res.stderr and "Traceback" not in res.stderr
     assert not list(tmp_path.iterdir())  # no run folder, no partial folder, no lock
     (tmp_path / "s.toml").write_text('name = "s"\nbase = "uncompensated"\nset = { duration_s = 0.05 }\n'
                                      '[grid]\n"imperfections.ema1.lvdt_offset_m" = [0.0, 1e-5]\n')
-    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "sweep", str(tmp_path / "s.toml"), "--out",
+    res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "sweep", str(tmp_path / "s.toml"), "--out",
                           str(tmp_path / "sw")], capture_output=True, text=True, cwd=REPO,
                          env=_with_full_disk("scenario.toml"), timeout=120)
     assert res.returncode == 4 and "no space left on the device" in res.stderr and "resume" in res.stderr
@@ -327,7 +328,7 @@ def test_a_diverged_run_whose_folder_cannot_be_written_says_why(tmp_path):
 
     from conftest import REPO
 
-    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--no-figures",
+    res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--no-figures",
                           "--set", "rig.rates.physics_step_s=5e-4", "--set", "rig.rates.ecu_rate_Hz=2000.0",
                           "--set", "duration_s=0.5", "--out", str(tmp_path / "run")], capture_output=True, text=True,
                          cwd=REPO, env=_with_full_disk("signals.npz"), timeout=120)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import scipy.io
 
-from rigsim.compare import Measured, estimate_lag_s, load_measured
-from rigsim.errors import ScenarioError
+from rigsim.apps.compare import Measured, estimate_lag_s, load_measured
+from rigsim.base.errors import ScenarioError
 
 CHIRP = ["--set", "controllers.force_fight_reference.duration_s=8.0", "--set", "duration_s=9.5"]
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rigsim import Simulator, load_scenario, run
-from rigsim.errors import DivergenceError, ScenarioError
+from rigsim.base.errors import DivergenceError, ScenarioError
 
 from conftest import REPO
 
@@ -106,7 +106,7 @@ def test_a_divergence_is_timed_to_its_physics_step_not_its_log_row():
 
 def test_a_changed_kernel_source_drops_the_caches_of_every_kernel_module(tmp_path):
     """numba would keep a caller's cache when only a callee's file changed: the stamp catches it."""
-    from rigsim.jit import drop_stale_caches
+    from rigsim.engine.kernel_cache import drop_stale_caches
 
     a, b = tmp_path / "a.py", tmp_path / "b.py"
     a.write_text("x = 1\n")
@@ -182,7 +182,7 @@ def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
 def test_a_non_finite_state_is_named_with_its_ema():
     """The states without a bound: a non-finite motor speed names the EMA and the speed (it said
     'surface/deflection_rad or motor/speed_rad_s'), a non-finite deflection the surface."""
-    from rigsim import core
+    from rigsim.engine import core
 
     sim = Simulator(load_scenario("uncompensated", ["duration_s=0.01"]))
     sim.reset()
@@ -215,7 +215,7 @@ def test_a_long_run_maps_its_log_from_disk_with_the_same_samples(tmp_path, monke
     bit, with the anonymous memory they hold a fraction of their size."""
     import gc
 
-    from rigsim.sim import is_mapped
+    from rigsim.simulation.simulator import is_mapped
 
     monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path))
     sets = ["duration_s=20.0", "log_rate_Hz=10000.0"]
@@ -241,7 +241,7 @@ def test_auto_log_storage_follows_the_size_and_a_full_log_disk_is_refused(tmp_pa
     import shutil
     from collections import namedtuple
 
-    from rigsim import sim as simmod
+    from rigsim.simulation import simulator as simmod
 
     monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path))
     assert Simulator(load_scenario("uncompensated", ["duration_s=1.0"])).log_dir is None

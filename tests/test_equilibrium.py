@@ -1,15 +1,16 @@
 """The equilibrium start (rigsim/equilibrium.py): a run begins at the static state of its t = 0 references.
 
 Checked against what a static rig must show: no force fight without imperfections, the closed-form
-static force distribution (rigsim.truth.static_forces_N, Eq. 10) with them, and nothing moving while
+static force distribution (rigsim.model.truth.static_forces_N, Eq. 10) with them, and nothing moving while
 the references hold still; and against the old start at rest, which does not have these properties.
 """
 
 import numpy as np
 import pytest
 
-from rigsim import load_scenario, run, truth
-from rigsim.errors import ScenarioError
+from rigsim import load_scenario, run
+from rigsim.model import truth
+from rigsim.base.errors import ScenarioError
 
 HOLD = ["duration_s=0.2", "sensors.noise=false", "position={kind=\"constant\", value=0.01}",
         "hinge_moment={kind=\"constant\", value=1200.0}"]

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from rigsim.export import export, load
+from rigsim.outputs.export import export, load
 
 from conftest import run_cli_in_process
 

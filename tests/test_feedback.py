@@ -10,16 +10,16 @@ import pytest
 from scipy.linalg import expm
 from scipy.signal import butter, sosfiltfilt
 
-from rigsim.controllers import lq_output
-from rigsim.controllers.feedback import characteristic_scales, design, extended_plant
-from rigsim.controllers.force_fight_pi import ForceFightPI
-from rigsim.controllers.report import differential_channel
-from rigsim.controllers.robustness import Loop, frequency_response, margins
+from rigsim.controllers.design import lq_output
+from rigsim.controllers.design.feedback import characteristic_scales, design, extended_plant
+from rigsim.controllers.runtime.force_fight_pi import ForceFightPI
+from rigsim.controllers.design.report import differential_channel
+from rigsim.controllers.design.robustness import Loop, frequency_response, margins
 from rigsim import load_rig, load_scenario, run
-from rigsim.cascade import design_gains
-from rigsim.errors import ScenarioError
-from rigsim.linear import difference_model
-from rigsim.scenario import FeedbackSettings
+from rigsim.model.tuning import design_gains
+from rigsim.base.errors import ScenarioError
+from rigsim.model.linear import difference_model
+from rigsim.simulation.scenario import FeedbackSettings
 
 RIG = load_rig()
 SETTINGS = FeedbackSettings(enabled=True)
@@ -277,7 +277,7 @@ def test_design_command_writes_its_report(cli, tmp_path):
 @pytest.mark.parametrize("n_steps", [20000, 1001, 7])
 def test_step_state_peaks_equal_python_controls_step_response(n_steps):
     """The blockwise exact step response behind the design's state scales against control.step_response."""
-    from rigsim.controllers.feedback import step_state_peaks
+    from rigsim.controllers.design.feedback import step_state_peaks
 
     G = difference_model(load_rig())
     t_end = 0.2
@@ -305,7 +305,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
     import subprocess
     import sys
 
-    from rigsim.controllers import design_cache
+    from rigsim.controllers.design import design_cache
 
     sc = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.3e7"])
     path = design_cache.feedback_path(sc.rig_parameters(), sc.controllers.feedback)
@@ -318,7 +318,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
     other = load_scenario("imperfections", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1.4e7"])
     assert design_cache.feedback_path(other.rig_parameters(), other.controllers.feedback) != path
     code = ("import sys, json, rigsim\n"
-            "from rigsim.sim import Simulator\n"
+            "from rigsim.simulation.simulator import Simulator\n"
             "sc = rigsim.load_scenario('imperfections', ['controllers.feedback.enabled=true', "
             "'controllers.feedback.rho_effort_per_m2=1.3e7', 'duration_s=0.02'])\n"
             "m = Simulator(sc).run().metrics\n"
@@ -331,7 +331,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
 
 
 def test_an_unsafe_design_is_refused_from_its_record_with_the_same_message():
-    from rigsim.controllers import design_cache
+    from rigsim.controllers.design import design_cache
 
     sc = load_scenario("uncompensated", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1e5"])
     path = design_cache.feedback_path(sc.rig_parameters(), sc.controllers.feedback)

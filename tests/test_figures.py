@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rigsim.figures import envelope
+from rigsim.outputs.figures import envelope
 
 
 def test_envelope_keeps_every_runs_extremes_in_time_order():
@@ -24,8 +24,8 @@ def test_envelope_keeps_every_runs_extremes_in_time_order():
 
 
 def _staged_results():
-    from rigsim.scenario import load_scenario
-    from rigsim.stages import run_stages
+    from rigsim.simulation.scenario import load_scenario
+    from rigsim.simulation.stages import run_stages
 
     sc = load_scenario("learning_trajectory", ["duration_s=0.05"])
     return sc, run_stages(sc)
@@ -39,7 +39,7 @@ def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, mon
     same, and no child is left."""
     import os
 
-    from rigsim import runfolder
+    from rigsim.outputs import runfolder
 
     sc, results = _staged_results()
     drawn = tmp_path / "pids"
@@ -69,7 +69,7 @@ def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, mon
 def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeypatch):
     import pytest
 
-    from rigsim import runfolder
+    from rigsim.outputs import runfolder
 
     sc, results = _staged_results()
 
@@ -90,7 +90,8 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
     embedded as TrueType) with --figure-format, for the rig's figures and the controllers' alike."""
     from PIL import Image
 
-    from rigsim import figure_output, figures, load_scenario, run
+    from rigsim.outputs import figure_output, figures
+    from rigsim import load_scenario, run
 
     out = tmp_path / "svg"
     res = cli("run", "imperfections", "--set", "duration_s=0.1", "--set", "controllers.feedback.enabled=true",
@@ -122,7 +123,7 @@ def test_sweep_figures_speak_in_words_and_engineering_units():
     of 2.8 kN dominated: now labels in words with units chosen by magnitude, log colours past 20x."""
     from matplotlib.colors import LogNorm, Normalize
 
-    from rigsim.figures import colour_norm, quantity
+    from rigsim.outputs.figures import colour_norm, quantity
 
     assert quantity("imperfections.ema1.surface_clearance_m", [0.0, 5e-5, 2e-4]) == ("EMA 1 surface clearance [µm]", 1e6)
     assert quantity("rig.rates.bus_latency_s", [5e-4, 7e-3]) == ("bus latency [ms]", 1e3)

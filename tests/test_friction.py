@@ -1,4 +1,4 @@
-"""Dry friction of gear and ball screw (rigsim.drivetrain.friction_torque_N_m on MuJoCo's friction loss).
+"""Dry friction of gear and ball screw (rigsim.blocks.drivetrain.friction_torque_N_m on MuJoCo's friction loss).
 
 Against closed forms: the breakaway torque of a loaded drivetrain, the hold inside the stiction band
 without creep, the energy the friction dissipates, and in the rig the steady motor torque driving and
@@ -10,8 +10,8 @@ import pytest
 import mujoco
 
 from rigsim import load_scenario, run
-from rigsim.drivetrain import DRIVETRAIN_PARAMETERS, friction_torque_N_m
-from rigsim.params import load_rig
+from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS, friction_torque_N_m
+from rigsim.model.params import load_rig
 
 RIG = load_rig()
 DR = RIG.ema.drivetrain
@@ -169,7 +169,7 @@ def test_a_friction_mismatch_makes_force_fight_at_motion_reversal_and_the_pi_tak
 
 
 def test_the_reversal_mask_finds_the_reversals_and_not_a_hold():
-    from rigsim.metrics import reversal_mask
+    from rigsim.simulation.metrics import reversal_mask
 
     t = np.arange(0, 4, 1e-3)
     x = 0.02 * np.cos(np.pi * t)  # reversals at t = 1, 2, 3

@@ -9,12 +9,12 @@ import control
 import numpy as np
 import pytest
 
-from rigsim.controllers.feedforward import build_network, error_model
-from rigsim.controllers.grnn import Grnn, GrnnInput
-from rigsim.controllers.learning_benchmark import run_benchmark
+from rigsim.controllers.runtime.feedforward import build_network, error_model
+from rigsim.controllers.runtime.grnn import Grnn, GrnnInput
+from rigsim.controllers.runtime.learning_benchmark import run_benchmark
 from rigsim import load_rig, load_scenario, run
-from rigsim.errors import ScenarioError
-from rigsim.stages import run_stages
+from rigsim.base.errors import ScenarioError
+from rigsim.simulation.stages import run_stages
 
 RIG = load_rig()
 INPUTS = [GrnnInput("force", 12000.0, 2.0), GrnnInput("stroke", 0.05)]
@@ -96,7 +96,8 @@ def test_the_error_model_is_read_back_from_its_record_bit_for_bit_without_python
     import subprocess
     import sys
 
-    from rigsim.controllers import design_cache, feedforward
+    from rigsim.controllers.design import design_cache
+    from rigsim.controllers.runtime import feedforward
 
     rig = load_rig({"sensors": {"load_cell_noise_N": 2.5}})  # a rig of this test's own: a fresh record
     path = design_cache.record_path("grnn-error-model", feedforward.error_model_inputs(rig.model_dump_json(), 1e-6))
@@ -111,7 +112,7 @@ def test_the_error_model_is_read_back_from_its_record_bit_for_bit_without_python
         for f in dataclasses.fields(computed):
             a, b = getattr(computed, f.name), getattr(em, f.name)
             assert np.array_equal(a, b) and np.asarray(a).dtype == np.asarray(b).dtype, f.name
-    code = ("import sys, rigsim\nfrom rigsim.sim import Simulator\n"
+    code = ("import sys, rigsim\nfrom rigsim.simulation.simulator import Simulator\n"
             "r = Simulator(rigsim.load_scenario('learning_trajectory', ['stages=[]', 'duration_s=0.02'])).run()\n"
             "print('control' in sys.modules, 'scipy.signal' in sys.modules, r.status)\n")
     for _ in range(2):  # the first may compute the record of the shipped rig; the second reads it
@@ -149,7 +150,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert abs(np.mean(ident[-1000:]) - (-2e-5)) < 2e-6  # the last second: found within 10 %
     assert m["handover_ratio_last10pct"] < 0.2
     # the progress against time ends where the metrics are, and says when it was learnt
-    from rigsim.controllers.learning import learning_progress
+    from rigsim.controllers.analysis.learning import learning_progress
 
     p = learning_progress(r)
     assert p["identification_error_rms_m"][-1] == pytest.approx(m["identification_error_rms_m"], rel=0.05)
@@ -164,7 +165,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
 
 def test_the_stroke_input_is_the_position_the_loops_measure():
     """With the resolver as position feedback the network sees r * angle, not the LVDT (whose offsets differ)."""
-    from rigsim.controllers.learning import network_inputs
+    from rigsim.controllers.analysis.learning import network_inputs
 
     sc = load_scenario("learning_trajectory", ["duration_s=1.0", 'rig.sensors.position_feedback="resolver"',
                                                "sensors.noise=false", 'position={kind="constant", value=0.02}'])
@@ -262,7 +263,7 @@ def test_a_zoh_discretised_first_order_lag_is_not_strictly_positive_real():
 
 
 def test_the_augmented_error_law_stays_bounded_from_1_to_200_per_s():
-    """The synthetic benchmark (:mod:`rigsim.controllers.learning_benchmark`: the project's network and
+    """The synthetic benchmark (:mod:`rigsim.controllers.runtime.learning_benchmark`: the project's network and
     ``ff_learn``, a known mismatch surface behind a 20 ms lag), 60 s, projection off: bounded at every
     rate, weights the size of the least-squares solution's, the error within 10x the least-squares floor
     and degrading gracefully at high rates (measured 2.5x at 10 /s, 7.7x at 200 /s)."""

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO, run_cli, run_cli_in_process
-from rigsim.controllers.force_fight_pi import ForceFightPI
+from rigsim.controllers.runtime.force_fight_pi import ForceFightPI
 from rigsim import Simulator, load_scenario, run
-from rigsim.records import Record
+from rigsim.base.records import Record
 
 sys.path.insert(0, str(REPO))  # examples/ (a user's controllers) import from the repository root
 
@@ -184,7 +184,7 @@ def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
     (pkg / "notch_pi.py").write_text((REPO / "examples" / "notch_pi.py").read_text())
     env = dict(os.environ, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
     for name, path in (("notch_pi", pkg), ("pkg.notch_pi", tmp_path)):
-        res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "imperfections", "--set", "duration_s=0.01",
+        res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "imperfections", "--set", "duration_s=0.01",
                               "--set", _custom(f"{name}:factory"), "--controller-path", str(path), "--no-figures",
                               "--out", str(tmp_path / "run"), "--force"], capture_output=True, text=True, cwd=REPO,
                              env=env, timeout=300)
@@ -198,9 +198,9 @@ def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
 def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
     """A controller records its own lower-rate series (here: the measured force fight every 10th rig
     tick, 200 Hz); the run streams it to the MCAP log on its own channel, the signal catalogue lists it."""
-    from rigsim.controllers.interface import PythonController
-    from rigsim.mcaplog import open_run_log, read_log
-    from rigsim.signals import Signal, channel_of
+    from rigsim.simulation.controller import PythonController
+    from rigsim.outputs.mcaplog import open_run_log, read_log
+    from rigsim.engine.signals import Signal, channel_of
 
     class Probe(PythonController):
         name = "probe"

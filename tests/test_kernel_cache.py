@@ -1,4 +1,4 @@
-"""The compiled rig loop shipped with rigsim (rigsim.kernel_cache): current, used, and safe to skip."""
+"""The compiled rig loop shipped with rigsim (rigsim.engine.kernel_cache): current, used, and safe to skip."""
 
 import json
 import os
@@ -11,36 +11,46 @@ import numba
 import numpy as np
 import pytest
 
-from rigsim import kernel_cache, loopgen
+from rigsim.engine import kernel_cache
 
 REPO = Path(__file__).resolve().parent.parent
-MANIFEST = json.loads((kernel_cache.SHIPPED / kernel_cache.MANIFEST).read_text())
-BUILD = "python -m rigsim.kernel_cache"
+BUILD = "python -m rigsim.engine.kernel_cache"
 
 
-def test_the_shipped_cache_is_built_from_these_sources():
-    """Fails after a change of a kernel module until the cache is rebuilt (else every install compiles)."""
-    assert MANIFEST["sources"] == kernel_cache.sources_digest(), f"kernel sources changed: run `{BUILD}` and commit"
-    assert MANIFEST["built_with"]["cpu"] == "generic"
-    for rel, digest in MANIFEST["files"].items():
-        assert kernel_cache._sha256(kernel_cache.SHIPPED / rel) == digest, rel
-    indexes = [r for r in MANIFEST["files"] if r.endswith(".nbi")]
+def test_numba_is_a_version_the_cache_machinery_was_checked_against():
+    """rigsim.engine.kernel_cache reads numba's private cache API: another numba must fail here, not skip."""
+    assert kernel_cache.numba_supported(), (f"numba {numba.__version__} is outside {kernel_cache.NUMBA_CHECKED}: "
+                                            "check rigsim.engine.kernel_cache against it, then widen NUMBA_CHECKED")
+    assert not kernel_cache.numba_supported("0.60.0") and not kernel_cache.numba_supported("1.0.0")
+
+
+@pytest.fixture(scope="module")
+def built_cache(tmp_path_factory):
+    """The shipped cache built from these sources, as the release build does (``BUILD``)."""
+    out = tmp_path_factory.mktemp("built") / "kernel_cache"
+    manifest = kernel_cache.build(out)
+    return out, manifest
+
+
+@pytest.mark.slow
+def test_the_build_writes_every_shipped_loop_with_its_manifest(built_cache):
+    out, manifest = built_cache
+    assert manifest["sources"] == kernel_cache.sources_digest()
+    assert manifest["built_with"]["cpu"] == "generic"
+    for rel, digest in manifest["files"].items():
+        assert kernel_cache._sha256(out / rel) == digest, rel
+    indexes = [r for r in manifest["files"] if r.endswith(".nbi")]
     assert sum(r.startswith("loops/") for r in indexes) == 3  # the shipped controller sets: none, PI, PI + GRNN
-    assert not [p for p in kernel_cache.SHIPPED.rglob("*") if p.is_file()
-                and p.relative_to(kernel_cache.SHIPPED).as_posix() not in {*MANIFEST["files"], kernel_cache.MANIFEST}]
-
-
-def _matches_this_process():
-    built = MANIFEST["built_with"]
-    here = kernel_cache._this_process()
-    if built != here:
-        pytest.skip(f"the shipped cache was built with {built}; this process is {here} (it compiles instead)")
+    folders = {r.rpartition("/")[0] for r in indexes}
+    assert {"blocks", "engine", "controllers/runtime", "loops"} <= folders
+    assert not [p for p in out.rglob("*") if p.is_file()
+                and p.relative_to(out).as_posix() not in {*manifest["files"], kernel_cache.MANIFEST}]
 
 
 # the shipped sets, or also every stage of every shipped scenario, counting numba's compilations
 _PROBE = """
 import sys
-import rigsim.jit
+import rigsim.base.jit
 from numba.core import event
 compiled = []
 class Count(event.Listener):
@@ -48,25 +58,26 @@ class Count(event.Listener):
     def on_end(self, ev): pass
 event.register("numba:compile", Count())
 import rigsim
-from rigsim.kernel_cache import run_shipped_loops
+from rigsim.simulation.shipped import run_shipped_loops
 run_shipped_loops(every_scenario=sys.argv[1] == "every-scenario")
 print(rigsim.__file__)
 print("compiled:", ",".join(compiled))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("numba_cache_dir", [False, True])
-def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path, numba_cache_dir):
+def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path, numba_cache_dir, built_cache):
     """With NUMBA_CACHE_DIR numba keeps every cache there, not in __pycache__, as it does for an install
     it cannot write (a container's root-owned site-packages): the shipped cache goes where numba looks."""
-    _matches_this_process()
-    tree = kernel_cache.copy_source_tree(tmp_path / "tree", shipped_cache=True)
+    tree = kernel_cache.copy_source_tree(tmp_path / "tree", shipped_cache=False)
+    shutil.copytree(built_cache[0], tree / "rigsim" / "data" / "kernel_cache")
     env = kernel_cache.child_env(tree, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
     if numba_cache_dir:
         env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
     # the designs this process has recorded (same sources, same keys): the probe then does not import
     # python-control (2 s); they are not what is tested here
-    designs = loopgen._cache_dir() / "designs"
+    designs = kernel_cache.cache_dir() / "designs"
     if designs.is_dir():
         shutil.copytree(designs, tmp_path / "loops" / "designs")
     # the shipped controller sets only, where the folder is the point; every shipped scenario otherwise
@@ -79,28 +90,46 @@ def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path,
     assert compiled == "compiled:", f"numba compiled {compiled[len('compiled:'):]} despite the shipped cache"
     indexes = list((tmp_path / ("numba-cache" if numba_cache_dir else "loops")).rglob("rigsim_loop_*.nbi"))
     assert len(indexes) == 3
-    assert bool(list((tree / "rigsim" / "__pycache__").glob("*.nbi"))) is not numba_cache_dir
+    assert bool(list((tree / "rigsim" / "blocks" / "__pycache__").glob("*.nbi"))) is not numba_cache_dir
+
+
+FOLDERS = ("blocks", "controllers/runtime", "loops")
 
 
 def _fake_shipped(tmp_path: Path, **built_with) -> Path:
-    """The shipped cache copied with a manifest saying it was built by this process (or by ``built_with``)."""
+    """A shipped cache of two indexes per folder, each with a data file, and a manifest saying it was built
+    by this process from these sources (or by ``built_with``)."""
+    import pickle
+
     shipped = tmp_path / "shipped"
-    shutil.copytree(kernel_cache.SHIPPED, shipped)
-    manifest = dict(MANIFEST, built_with={**kernel_cache._this_process(), **built_with})
+    files = {}
+    for folder in FOLDERS:
+        (shipped / folder).mkdir(parents=True)
+        for k in (1, 2):
+            for name, data in ((f"m{k}.f-{k}.py311.nbi", pickle.dumps(numba.__version__) + b"index"),
+                               (f"m{k}.f-{k}.py311.1.nbc", f"data {folder} {k}".encode())):
+                (shipped / folder / name).write_bytes(data)
+                files[f"{folder}/{name}"] = kernel_cache._sha256(shipped / folder / name)
+    manifest = {"built_with": {**kernel_cache._this_process(), **built_with}, "sources": kernel_cache.sources_digest(),
+                "files": files}
     (shipped / kernel_cache.MANIFEST).write_text(json.dumps(manifest))
     return shipped
 
 
+def _manifest(shipped: Path) -> dict:
+    return json.loads((shipped / kernel_cache.MANIFEST).read_text())
+
+
 def _destinations(tmp_path: Path) -> dict[str, Path]:
-    return {folder: tmp_path / "dst" / folder for folder in ("rigsim", "controllers", "loops")}
+    return {folder: tmp_path / "dst" / folder for folder in FOLDERS}
 
 
 def test_install_copies_each_index_with_its_data_files(tmp_path):
-    dst = _destinations(tmp_path)
-    n = kernel_cache.install(_fake_shipped(tmp_path), dst)
-    assert n == sum(r.endswith(".nbi") for r in MANIFEST["files"])
-    for rel, digest in MANIFEST["files"].items():
-        folder, _, name = rel.partition("/")
+    dst, shipped = _destinations(tmp_path), _fake_shipped(tmp_path)
+    n = kernel_cache.install(shipped, dst)
+    assert n == 2 * len(FOLDERS)
+    for rel, digest in _manifest(shipped)["files"].items():
+        folder, _, name = rel.rpartition("/")
         assert kernel_cache._sha256(dst[folder] / name) == digest
     assert kernel_cache.install(_fake_shipped(tmp_path / "again"), dst) == 0  # present and current: left alone
 
@@ -114,28 +143,30 @@ def test_install_copies_nothing_built_for_another_process(tmp_path, field, value
 
 
 def test_install_copies_nothing_after_a_kernel_changed(tmp_path, monkeypatch):
+    shipped = _fake_shipped(tmp_path)  # built from these sources; then a kernel changes
     monkeypatch.setattr(kernel_cache, "sources_digest", lambda: "0" * 64)
-    assert kernel_cache.install(_fake_shipped(tmp_path), _destinations(tmp_path)) == 0
+    assert kernel_cache.install(shipped, _destinations(tmp_path)) == 0
 
 
 def test_install_keeps_a_current_index_and_skips_a_damaged_file(tmp_path):
     shipped, dst = _fake_shipped(tmp_path), _destinations(tmp_path)
-    nbi = sorted(r for r in MANIFEST["files"] if r.startswith("rigsim/") and r.endswith(".nbi"))
-    kept, damaged = nbi[0].partition("/")[2], nbi[1][:-len(".nbi")]
-    dst["rigsim"].mkdir(parents=True)
+    files = _manifest(shipped)["files"]
+    nbi = sorted(r for r in files if r.startswith("blocks/") and r.endswith(".nbi"))
+    kept, damaged = nbi[0].rpartition("/")[2], nbi[1][:-len(".nbi")]
+    dst["blocks"].mkdir(parents=True)
     import pickle
 
     current = pickle.dumps(numba.__version__) + b"numba's own index"
-    (dst["rigsim"] / kept).write_bytes(current)
+    (dst["blocks"] / kept).write_bytes(current)
     (shipped / f"{damaged}.1.nbc").write_bytes(b"damaged")
     n = kernel_cache.install(shipped, dst)
-    assert n == sum(r.endswith(".nbi") for r in MANIFEST["files"]) - 2
-    assert (dst["rigsim"] / kept).read_bytes() == current
-    assert not list(dst["rigsim"].glob(f"{damaged.partition('/')[2]}.*"))
+    assert n == 2 * len(FOLDERS) - 2
+    assert (dst["blocks"] / kept).read_bytes() == current
+    assert not list(dst["blocks"].glob(f"{damaged.rpartition('/')[2]}.*"))
     # an index numba would refuse (another numba's) is replaced
-    (dst["rigsim"] / kept).write_bytes(pickle.dumps("0.0.1") + b"old")
+    (dst["blocks"] / kept).write_bytes(pickle.dumps("0.0.1") + b"old")
     assert kernel_cache.install(shipped, dst) == 1
-    assert kernel_cache._sha256(dst["rigsim"] / kept) == MANIFEST["files"][nbi[0]]
+    assert kernel_cache._sha256(dst["blocks"] / kept) == files[nbi[0]]
 
 
 def test_the_process_compiles_for_the_generic_cpu():
@@ -144,8 +175,8 @@ def test_the_process_compiles_for_the_generic_cpu():
 
 _SIGNALS = """
 import sys, numpy as np
-from rigsim.scenario import load_scenario
-from rigsim.sim import run
+from rigsim.simulation.scenario import load_scenario
+from rigsim.simulation.simulator import run
 r = run(load_scenario("uncompensated", ["duration_s=0.3", "controllers.feedback.enabled=true",
                                         "controllers.grnn.enabled=true"]))
 np.savez(sys.argv[1], **{k: np.asarray(v) for k, v in r.signals.items()})
@@ -169,12 +200,12 @@ def test_generic_and_host_compiles_give_the_same_run_to_the_last_bit(tmp_path):
 
 
 def test_why_the_shipped_cache_is_not_used_is_said_in_words(tmp_path, monkeypatch):
-    """The CLI's compile notice says why (rigsim.cli._compile_notice)."""
-    _matches_this_process()
-    assert kernel_cache.why_not_used() is None
+    """The CLI's compile notice says why (rigsim.apps.cli._compile_notice)."""
+    assert kernel_cache.why_not_used(_fake_shipped(tmp_path / "ok")) is None
     assert "numba 0.0.1" in kernel_cache.why_not_used(_fake_shipped(tmp_path / "a", numba="0.0.1"))
     assert kernel_cache.why_not_used(tmp_path / "nothing") == "this install has no shipped compiled loop"
+    shipped = _fake_shipped(tmp_path / "b")
     monkeypatch.setattr(kernel_cache, "sources_digest", lambda: "0" * 64)
-    assert "python -m rigsim.kernel_cache" in kernel_cache.why_not_used()
+    assert "python -m rigsim.engine.kernel_cache" in kernel_cache.why_not_used(shipped)
     monkeypatch.setattr(numba.config, "CPU_NAME", None)
-    assert "its own CPU" in kernel_cache.why_not_used()
+    assert "its own CPU" in kernel_cache.why_not_used(shipped)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from rigsim import load_rig, load_scenario, run
-from rigsim.linear import difference_model
+from rigsim.model.linear import difference_model
 
 
 def _static(feedback: str, position_m: float):

@@ -4,8 +4,9 @@ import control
 import numpy as np
 import pytest
 
-from rigsim import linear, load_scenario, run
-from rigsim.params import load_rig
+from rigsim.model import linear
+from rigsim import load_scenario, run
+from rigsim.model.params import load_rig
 
 
 @pytest.fixture(scope="module")
@@ -80,12 +81,12 @@ def test_common_position_step_matches_the_rig_model(rig):
 
 
 def _const(v):
-    from rigsim.trajectory import Constant
+    from rigsim.model.trajectory import Constant
 
     return Constant(value=v)
 
 
 def _step(t, v):
-    from rigsim.trajectory import Step
+    from rigsim.model.trajectory import Step
 
     return Step(kind="step", time_s=t, after=v)

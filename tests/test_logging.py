@@ -17,8 +17,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from rigsim import load_scenario, run
-from rigsim.mcaplog import McapLog, channel_of, read_log
-from rigsim.sim import FLUSH_EVERY_S
+from rigsim.outputs.mcaplog import McapLog, channel_of, read_log
+from rigsim.simulation.simulator import FLUSH_EVERY_S
 
 REPO = Path(__file__).resolve().parent.parent
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -116,7 +116,7 @@ def test_mcap_metadata_and_attachment(logged_run):
 
 
 def _start_run(out: Path, duration: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--out", str(out),
                              "--no-figures", "--set", f"duration_s={duration}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -263,7 +263,7 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
                               stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         time.sleep(2.0)
-        res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "chirp", "--set", "duration_s=0.2",
+        res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "chirp", "--set", "duration_s=0.2",
                               "--out", str(tmp_path / "c"), "--no-figures",
                               "--rerun-addr", f"rerun+http://127.0.0.1:{port}/proxy"],
                              cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -299,7 +299,7 @@ def test_ctrl_c_in_a_staged_run_stops_every_stage(tmp_path):
     import json
 
     out = tmp_path / "s"
-    proc = subprocess.Popen([sys.executable, "-m", "rigsim.cli", "run", "learning_trajectory", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "rigsim.apps.cli", "run", "learning_trajectory", "--out", str(out),
                              "--no-figures"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not list(tmp_path.glob(".*partial*/learn/log.mcap")) or \
@@ -321,7 +321,7 @@ def test_a_viewer_without_a_display_is_refused_at_once(tmp_path, logged_run):
     for args in (["run", "uncompensated", "--rerun", "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
                  ["replay", str(logged_run[0] / "log.mcap")]):
         t0 = time.time()
-        res = subprocess.run([sys.executable, "-m", "rigsim.cli", *args], capture_output=True, text=True, cwd=REPO,
+        res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", *args], capture_output=True, text=True, cwd=REPO,
                              env=env, timeout=60)
         assert res.returncode == 2 and "no display" in res.stderr and "--rerun-save" in res.stderr, res.stderr
         assert time.time() - t0 < 30
@@ -334,7 +334,7 @@ def test_the_spawned_viewer_listens_on_loopback_unless_asked():
     (it listens, then exits: winit finds no X server)."""
     import socket
 
-    from rigsim.viewer import viewer_command
+    from rigsim.outputs.viewer import viewer_command
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -358,7 +358,7 @@ def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
     stream into it (and wait). Now exit 2 with the viewer's own reason, nothing left, no process."""
     env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="")
     t0 = time.time()
-    res = subprocess.run([sys.executable, "-m", "rigsim.cli", "run", "uncompensated", "--rerun",
+    res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--rerun",
                           "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
                          capture_output=True, text=True, cwd=REPO, env=env, timeout=120)
     msg = " ".join(res.stderr.split())

@@ -8,8 +8,8 @@ import control
 import numpy as np
 import pytest
 
-from rigsim.controllers import lq_output
-from rigsim.controllers.lq_output import DesignError
+from rigsim.controllers.design import lq_output
+from rigsim.controllers.design.lq_output import DesignError
 
 
 def _spd(rng, n, floor=0.1):

@@ -6,10 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from rigsim import names
-from rigsim.drivetrain import link_force_N
-from rigsim.model import MJCF_TEMPLATE, EmaBuild, RigIds, build_model
-from rigsim.params import load_rig
+from rigsim.model import names
+from rigsim.blocks.drivetrain import link_force_N
+from rigsim.model.mjcf import MJCF_TEMPLATE, EmaBuild, RigIds, build_model
+from rigsim.model.params import load_rig
 
 
 def _by_name(model, objtype, count):
@@ -208,7 +208,7 @@ def test_load_actuators_apply_the_demanded_hinge_moment_at_any_deflection():
         d.qpos[:] = 0
         d.qpos[ids.hinge_qpos] = math.radians(deg)
         mujoco.mj_forward(m, d)
-        from rigsim.model import moment_arms
+        from rigsim.model.mjcf import moment_arms
 
         arm = moment_arms(m, d, ids.load_actuators, ids.hinge_dof)
         arms.append(arm[0])

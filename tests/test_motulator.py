@@ -2,7 +2,7 @@
 
 motulator models the machine by its stator flux linkage in rotor coordinates,
 dψ/dt = u − R·i − j·P·ω·ψ, i = (ψ_d − ψ_f)/L_d + j·ψ_q/L_q, T = 3/2·P·Im(i·conj(ψ)) — written
-independently of rigsim's complex-exponential step (rigsim.motor.pmsm_step). Here its right-hand side
+independently of rigsim's complex-exponential step (rigsim.blocks.motor.pmsm_step). Here its right-hand side
 is integrated by scipy (DOP853, rtol 1e-11) on rigsim's motor parameters with the same held inputs, and
 compared at every physics step: locked rotor and spinning rotor voltage steps, a free rotor on its
 inertia, and a current-controlled torque step under the ECU's d,q current loops at speed.
@@ -17,9 +17,10 @@ from scipy.integrate import solve_ivp
 motulator_model = pytest.importorskip("motulator.drive.model")
 from motulator.drive.utils import SynchronousMachinePars  # noqa: E402
 
-from rigsim.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick, design_gains  # noqa: E402
-from rigsim.motor import PmsmElectrical  # noqa: E402
-from rigsim.params import load_rig  # noqa: E402
+from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick  # noqa: E402
+from rigsim.model.tuning import design_gains  # noqa: E402
+from rigsim.blocks.motor import PmsmElectrical  # noqa: E402
+from rigsim.model.params import load_rig  # noqa: E402
 
 RIG = load_rig()
 MOT = RIG.ema.motor
@@ -79,7 +80,7 @@ def test_free_rotor_matches_motulator_with_the_inertia():
     """v_q = 10 V on the free rotor (J, viscous drag), 0.1 s: rigsim's PMSM with the rotor integrated as
     the rig loop does it (the mid-point speed; here semi-implicit Euler, MuJoCo's integrator on a lone
     hinge) against motulator's machine with J dω/dt = T − b ω integrated with it."""
-    from rigsim.motor import back_emf_speed
+    from rigsim.blocks.motor import back_emf_speed
 
     J, b = MOT.rotor_inertia_kg_m2, MOT.viscous_friction_N_m_s_per_rad
     rig_m = PmsmElectrical(MOT.resistance_ohm, MOT.inductance_q_H, MOT.torque_constant_V_s_per_rad, DT,
@@ -99,7 +100,7 @@ def test_free_rotor_matches_motulator_with_the_inertia():
 
 
 def test_current_controlled_torque_step_at_speed_matches_motulator():
-    """The ECU's d,q current loops (rigsim.cascade.current_tick, I_d* = 0, voltage circle) stepping the
+    """The ECU's d,q current loops (rigsim.blocks.cascade.current_tick, I_d* = 0, voltage circle) stepping the
     q current to 20 A at 400 rad/s, once on rigsim's machine and once on motulator's: the same current
     samples, and the d-axis loop holding off the 1600 rad/s · L · i_q = 48 V cross-coupling."""
     g = design_gains(RIG)

@@ -6,12 +6,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from rigsim.controllers.feedback import design
-from rigsim import Simulator, linear, load_rig, load_scenario, run, truth
-from rigsim.errors import ScenarioError
-from rigsim.model import EmaBuild, RigIds, build_model
-from rigsim.rig_computer import force_fight_coordinates
-from rigsim.scenario import EmaImperfections
+from rigsim.controllers.design.feedback import design
+from rigsim import Simulator, load_rig, load_scenario, run
+from rigsim.model import linear, truth
+from rigsim.base.errors import ScenarioError
+from rigsim.model.mjcf import EmaBuild, RigIds, build_model
+from rigsim.blocks.rig_computer import force_fight_coordinates
+from rigsim.simulation.scenario import EmaImperfections
 
 QUIET = ["sensors.noise=false", "sensors.quantization=false"]
 LINEAR = QUIET + ["rig.ema.drivetrain.friction=false"]  # against the linear models, which have no dry friction
@@ -47,7 +48,7 @@ def test_the_closed_form_static_distribution_is_eq10_for_two_equal_emas():
 
 def test_the_static_force_distribution_of_three_emas_matches_the_closed_form():
     """Three EMAs, unequal offsets and stiffnesses, a clearance and a hinge moment: every EMA's force
-    at rest within 0.5 % of F_i = k_i (q_i - s) (module docstring of rigsim.truth)."""
+    at rest within 0.5 % of F_i = k_i (q_i - s) (module docstring of rigsim.model.truth)."""
     sets = QUIET + ["rig.ema_count=3", "duration_s=1.0", "imperfections.ema1.lvdt_offset_m=20e-6",
                     "imperfections.ema2.structure_stiffness_scale=1.2", "imperfections.ema3.lvdt_offset_m=-15e-6",
                     "imperfections.ema3.surface_stiffness_scale=0.8", "imperfections.ema2.surface_clearance_m=40e-6",
@@ -67,7 +68,7 @@ def test_the_static_force_distribution_of_three_emas_matches_the_closed_form():
 
 
 def _const(v):
-    from rigsim.trajectory import Constant
+    from rigsim.model.trajectory import Constant
 
     return Constant(value=v)
 

@@ -5,8 +5,8 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from rigsim import beam
-from rigsim.params import load_rig
+from rigsim.blocks import beam
+from rigsim.model.params import load_rig
 
 
 def test_beam_formula_matches_192EI_over_l3():

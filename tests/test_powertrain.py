@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from rigsim import load_scenario, run
-from rigsim.motor import PmsmElectrical
-from rigsim.params import load_rig
-from rigsim.trajectory import Constant, Step
+from rigsim.blocks.motor import PmsmElectrical
+from rigsim.model.params import load_rig
+from rigsim.model.trajectory import Constant, Step
 
 MOTOR = load_rig().ema.motor
 
@@ -50,7 +50,7 @@ def _free_rotor_speed_error(step_s: float, mid_point: bool) -> float:
     ω_exact from the exact solution of the coupled 2-state system (L dI/dt = V - RI - k_t ω, J dω/dt = 1.5 k_t I)."""
     from scipy.linalg import expm
 
-    from rigsim.motor import back_emf_speed
+    from rigsim.blocks.motor import back_emf_speed
 
     J, R, L, kt = (MOTOR.rotor_inertia_kg_m2, MOTOR.resistance_ohm, MOTOR.inductance_q_H,
                    MOTOR.torque_constant_V_s_per_rad)
@@ -152,7 +152,8 @@ def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(d
     turns the pole-zero-cancelled first-order response (10.004 A of peak) into 14.76 A."""
     import control
 
-    from rigsim.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick, design_gains
+    from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick
+    from rigsim.model.tuning import design_gains
 
     rig = load_rig({"cascade": {"computation_delay_samples": delay}})
     T = 1.0 / rig.rates.ecu_rate_Hz
@@ -221,7 +222,7 @@ def test_dead_time_is_four_thirds_of_the_phase_error_against_the_current():
     """Locked rotor at θ_e = 0 with a d current: phase a carries +i, b and c −i/2, so every phase loses ΔV
     against its current and Park gives Δv_d = −4/3·ΔV (closed form of the averaged six-step error):
     the steady current is (v_d − 4/3·ΔV)/R; the sign flips with the current."""
-    from rigsim.motor import PMSM_PARAMETERS, dead_time_error_dq_V, pmsm_parameters
+    from rigsim.blocks.motor import PMSM_PARAMETERS, dead_time_error_dq_V, pmsm_parameters
 
     dv = MOTOR.bus_voltage_V * 1e-6 * 1e4  # 1 µs at 10 kHz: 2.7 V
     p = PMSM_PARAMETERS.pack(**pmsm_parameters(MOTOR.resistance_ohm, MOTOR.inductance_q_H,
@@ -251,7 +252,7 @@ def test_saturation_lowers_the_torque_per_amp_and_speeds_up_the_current_beyond_t
     −10 % at 30 A and L to −20 %. The steady torque is 1.5·k_t·0.9·30 A (closed form), and where the
     current crosses 25 A its slope is (V − R·i)/L(i) with L 10 % down."""
     R, L, kt = MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad
-    from rigsim.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters, pmsm_step
+    from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters, pmsm_step
 
     p = PMSM_PARAMETERS.pack(**pmsm_parameters(R, L, kt, 1e-5, MOTOR.pole_pairs, True, saturation_knee_A=20.0,
                                                saturation_span_A=10.0, flux_drop_at_max=0.1,

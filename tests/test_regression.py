@@ -5,7 +5,7 @@ import pytest
 
 import golden
 from rigsim import load_scenario, run
-from rigsim.stages import run_stages
+from rigsim.simulation.stages import run_stages
 
 GOLD = golden.load()
 

@@ -10,9 +10,9 @@ import pytest
 from conftest import run_cli
 
 from rigsim import load_scenario, run
-from rigsim.errors import ScenarioError
-from rigsim.metrics import metric_catalogue
-from rigsim.scenario import shipped_scenarios
+from rigsim.base.errors import ScenarioError
+from rigsim.simulation.metrics import metric_catalogue
+from rigsim.simulation.scenario import shipped_scenarios
 
 
 # the staged scenarios whose figures are those of another (the same figure functions): run without in the
@@ -98,7 +98,7 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
     # the folder is kept up to the divergence, clearly marked (it was deleted with the log)
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "diverged" and state.group(1) in m["error"] and 0 < m["duration_s"] < 0.5
-    from rigsim.mcaplog import read_log
+    from rigsim.outputs.mcaplog import read_log
 
     log = read_log(out / "log.mcap")
     assert log["metadata"]["run_status"]["status"] == "diverged"
@@ -154,7 +154,7 @@ def test_ground_truth_mismatch_predicts_the_static_force_fight():
             "imperfections.ema1.lvdt_offset_m=1e-5", "imperfections.ema1.lvdt_gain_error=1e-3",
             "imperfections.ema2.surface_stiffness_scale=0.8", "imperfections.ema1.surface_clearance_m=4e-5"]
     sc = load_scenario("uncompensated", sets)
-    from rigsim.trajectory import Constant
+    from rigsim.model.trajectory import Constant
 
     sc = sc.model_copy(update={"position": Constant(value=0.02)})
     res = run(sc)
@@ -212,7 +212,7 @@ def test_a_stage_that_diverges_keeps_the_stages_before_and_itself_marked(cli, tm
     assert top["status"] == "diverged" and set(top["stages"]) == {"fine", "explodes"}
     assert top["stages"]["fine"]["status"] == "completed"
     assert top["stages"]["explodes"]["status"] == "diverged" and 0 < top["stages"]["explodes"]["duration_s"] < 0.5
-    from rigsim.mcaplog import read_log
+    from rigsim.outputs.mcaplog import read_log
 
     assert read_log(out / "explodes" / "log.mcap")["metadata"]["run_status"]["status"] == "diverged"
     assert read_log(out / "fine" / "log.mcap")["complete"]
@@ -237,7 +237,7 @@ def test_shell_completion_offers_commands_scenarios_sweeps_and_options():
 def test_the_metrics_schema_has_teeth(cli):
     """A value of the wrong type, a status that is none, a missing core metric, a stage that is not the
     scenario's: each fails the schema `rigsim metrics --json-schema` prints."""
-    from rigsim.metrics import metrics_schema
+    from rigsim.simulation.metrics import metrics_schema
 
     res = cli("metrics", "learning_trajectory", "--json-schema")
     assert res.returncode == 0, res.stderr

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import run_cli, run_cli_in_process
 
-from rigsim.sweep import LocalExecutor, SweepRunner, load_sweep
+from rigsim.apps.sweep import LocalExecutor, SweepRunner, load_sweep
 
 SWEEP = '''
 name = "small"
@@ -120,11 +120,11 @@ method = "latin_hypercube"
 
 @pytest.mark.parametrize("n,d,seed", [(1, 1, 0), (10, 2, 5), (50, 4, 2026), (7, 9, 123)])
 def test_the_latin_hypercube_is_scipys_bit_for_bit(n, d, seed):
-    """rigsim.sweep.latin_hypercube against scipy.stats.qmc.LatinHypercube, the sampler it replaced
+    """rigsim.apps.sweep.latin_hypercube against scipy.stats.qmc.LatinHypercube, the sampler it replaced
     (scipy.stats' import was most of `rigsim list`), and the normal quantile against norm.ppf."""
     from scipy.stats import norm, qmc
 
-    from rigsim.sweep import Distribution, latin_hypercube
+    from rigsim.apps.sweep import Distribution, latin_hypercube
 
     ours = latin_hypercube(np.random.default_rng(seed).spawn(1)[0], n, d)
     np.testing.assert_array_equal(ours, qmc.LatinHypercube(d=d, seed=np.random.default_rng(seed)).random(n))
@@ -133,7 +133,7 @@ def test_the_latin_hypercube_is_scipys_bit_for_bit(n, d, seed):
 
 
 def test_loading_the_shipped_sweeps_imports_no_scipy_stats():
-    code = ("import sys; from rigsim.sweep import load_sweep, shipped_sweeps; [load_sweep(n) for n in shipped_sweeps()];"
+    code = ("import sys; from rigsim.apps.sweep import load_sweep, shipped_sweeps; [load_sweep(n) for n in shipped_sweeps()];"
             "print('scipy.stats' in sys.modules)")
     import subprocess
     import sys
@@ -255,13 +255,13 @@ def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     import sys
     import time
 
-    from rigsim.sim import load_kernels
+    from rigsim.simulation.simulator import load_kernels
 
     # the forkserver loads (after a change: compiles, 20-60 s on a busy 2-core machine) these loops before
     # it forks any worker: compiled here first, so the wait below is for the workers, not for a compile
     load_kernels()
     long = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 300.0 }").split("[[points]]")[0]
-    proc = subprocess.Popen([sys.executable, "-m", "rigsim.cli", "sweep", str(_write(tmp_path, long)), "--out",
+    proc = subprocess.Popen([sys.executable, "-m", "rigsim.apps.cli", "sweep", str(_write(tmp_path, long)), "--out",
                              str(tmp_path / "s"), "--workers", "2"], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -1,0 +1,1 @@
+"""Post-run analysis: learning metrics and figures, frequency-response validation."""

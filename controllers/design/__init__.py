@@ -1,0 +1,1 @@
+"""Design tools: the LQ output regulator, the feedback design and its report."""

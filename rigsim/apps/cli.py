@@ -1,0 +1,710 @@
+"""The ``rigsim`` command: a thin layer over the library (rigsim.run, rigsim.load_scenario, ...).
+
+Exit codes: 0 success, 2 bad input, 3 simulation diverged, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import re
+import sys
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich import box
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
+from rich.table import Table
+
+from rigsim.base import errors
+from rigsim.base.plugins import entry_point
+from rigsim.outputs.export import FORMATS
+from rigsim.outputs.figure_output import FIGURE_FORMATS
+
+app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
+                  context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
+                  help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
+console = Console(stderr=True)
+
+
+class Engine(str, Enum):
+    """Where a sweep's points run."""
+
+    local = "local"
+    ray = "ray"
+
+
+out_console = Console()
+
+
+def _version(value: bool) -> None:
+    if value:
+        from rigsim import __version__
+
+        typer.echo(f"rigsim {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="print the version and exit")] = False) -> None:
+    """rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four)."""
+
+
+ControllerPath = Annotated[Optional[list[Path]], typer.Option(
+    "--controller-path", help="a folder to import user controllers ([[controllers.custom]] object = 'module:object') from")]
+
+
+FigureFormat = Enum("FigureFormat", {f: f for f in FIGURE_FORMATS}, type=str)  # shown in --help
+FigureFormatOpt = Annotated[FigureFormat, typer.Option("--figure-format", help="figures as PNG (raster, --figure-dpi), "
+                                                                               "SVG or PDF (vector)")]
+FigureDpiOpt = Annotated[int, typer.Option("--figure-dpi", min=50, max=1200, help="PNG resolution [dots per inch]")]
+
+
+def _figure_output(fmt, dpi: int) -> None:
+    """Every figure this command writes in that format (rigsim.outputs.figure_output.set_output; the figure children
+    of a staged run inherit it)."""
+    from rigsim.outputs.figure_output import set_output
+
+    set_output(fmt.value, dpi)
+
+
+def _add_controller_path(paths) -> None:
+    """Folders a scenario's user controllers import from: first on sys.path, and on PYTHONPATH for the
+    sweep workers started after this."""
+    import os
+
+    for p in reversed([str(Path(p).resolve()) for p in paths or []]):
+        if not Path(p).is_dir():
+            _fail(errors.ScenarioError(f"--controller-path {p}: not a folder"))
+        sys.path.insert(0, p)
+        os.environ["PYTHONPATH"] = os.pathsep.join([p] + [x for x in [os.environ.get("PYTHONPATH")] if x])
+
+
+def _notice(message: str) -> None:
+    console.print(f"[yellow]note[/]: {message}", highlight=False)
+
+
+def _fail(exc: errors.RigsimError) -> None:
+    typer.echo(f"error: {exc}", err=True)  # not wrapped: messages carry file names and fields
+    raise typer.Exit(exc.exit_code)
+
+
+def _complete_scenarios(incomplete: str) -> list[str]:
+    """Shell completion: the shipped scenarios (a path completes as a file: the script's -o default)."""
+    from rigsim.simulation.scenario import shipped_scenarios
+
+    return [n for n in shipped_scenarios() if n.startswith(incomplete)]
+
+
+def _complete_sweeps(incomplete: str) -> list[str]:
+    from rigsim.apps.sweep import shipped_sweeps
+
+    return [n for n in shipped_sweeps() if n.startswith(incomplete)]
+
+
+@app.command("run")
+def run_cmd(
+    scenario: Annotated[str, typer.Argument(help="scenario file, or the name of a shipped scenario",
+                                            autocompletion=_complete_scenarios)],
+    out: Annotated[Optional[Path], typer.Option("--out", help="run folder (default runs/NAME-TIMESTAMP)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field: key=value (dotted keys)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing run folder")] = False,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write figures (--figure-format)")] = True,
+    rerun: Annotated[bool, typer.Option("--rerun", help="stream live into a spawned Rerun viewer")] = False,
+    rerun_addr: Annotated[Optional[str], typer.Option("--rerun-addr", help="stream live into a running viewer (rerun+http://HOST:9876/proxy)")] = None,
+    rerun_save: Annotated[Optional[Path], typer.Option("--rerun-save", help="stream into a Rerun recording file (.rrd), headless")] = None,
+    rerun_bind: Annotated[str, typer.Option("--rerun-bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
+    controller_path: ControllerPath = None,
+) -> None:
+    """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
+    from rigsim.simulation.scenario import load_scenario
+
+    tmp = None
+    _add_controller_path(controller_path)
+    _figure_output(figure_format, figure_dpi)
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        if rerun:  # a spawned viewer without a display: refused now, not after the model build
+            from rigsim.outputs.viewer import require_display, spawns_viewer
+
+            if spawns_viewer(rerun_save, rerun_addr, rerun):
+                require_display()
+        # the simulator (MuJoCo, numba: 1.2 s of imports) only once the scenario is valid: bad input is
+        # refused in about 1 s instead of 2.3 s
+        from rigsim.outputs import runfolder
+        from rigsim.simulation.simulator import Simulator
+
+        if out is None:
+            # the scenario's name, made a safe folder name (it may hold '/', '..')
+            safe = re.sub(r"[^A-Za-z0-9_.-]", "_", sc.name).lstrip(".") or "run"
+            out = Path("runs") / f"{safe}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        if sc.stages:
+            lines = _run_stages(sc, out, force, figures, rerun, rerun_addr, rerun_save, rerun_bind)
+        else:
+            sim = Simulator(sc)
+            _duration_notice(sim)
+            tmp = runfolder.prepare(out, force, notify=_notice)
+            sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
+            with _progress(sc, sim) as bar:
+                task = bar.add_task(sc.name, total=sc.duration_s)
+                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
+            runfolder.write(result, tmp, figures=figures)
+            runfolder.commit(tmp, out)
+            tmp = None
+            lines = [_summary(sc.name, result.metrics)]
+            if result.status == "interrupted":
+                for line in lines:
+                    typer.echo(line)
+                console.print(f"[yellow]interrupted at t = {result.metrics['duration_s']:.3f} s[/]: run folder "
+                              f"{out} kept, status 'interrupted' in metrics.json and log.mcap")
+                raise typer.Exit(errors.EXIT_INTERRUPTED)
+    except errors.DivergenceError as exc:
+        if tmp is not None and getattr(exc, "result", None) is not None:
+            try:  # keep what ran, clearly marked: the log and signals up to the divergence, status "diverged"
+                runfolder.write(exc.result, tmp, figures=figures)
+                runfolder.commit(tmp, out)
+                tmp = None
+                console.print(f"[red]diverged[/]: run folder {out} kept up to the divergence, status 'diverged' in "
+                              "metrics.json and log.mcap")
+            except OSError as write_error:  # say why nothing is kept, then the divergence itself
+                console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                              f"({write_error.strerror or write_error}); nothing kept")
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
+    except errors.RigsimError as exc:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
+    except OSError as exc:  # a full disk, a read-only folder: say it, leave nothing half-written
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(errors.OutputError.from_os_error(exc, f"the run folder {out}"))
+    except KeyboardInterrupt:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        console.print("[yellow]interrupted[/]")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    for line in lines:
+        typer.echo(line)
+    typer.echo(f"-> {out}")
+
+
+def _duration_notice(sim, what: str = "") -> None:
+    """Say before a long run (or stage) how long it will take (4-7 µs a physics step on a 2-core machine with
+    the drivetrain friction on, README Performance)."""
+    lo, hi = sim.n_steps * 4e-6 / 60, sim.n_steps * 7e-6 / 60
+    if lo > 10:
+        _notice(f"{what}{sim.n_steps:.3g} physics steps of {sim.dt:g} s: about {lo:.0f}-{hi:.0f} min of wall time "
+                f"(Ctrl-C stops it and keeps what ran)")
+
+
+def _compile_notice(scenario, sim=None) -> None:
+    """Said before a run whose compiled loop is not on disk; ``sim``: the built run, which also knows
+    user controllers' kernels (a scenario alone does not)."""
+    from rigsim.simulation.simulator import loop_cached
+
+    if not (sim.loop_cached() if sim is not None else loop_cached(scenario)):
+        from rigsim.engine.kernel_cache import why_not_used
+
+        why = why_not_used() or "it holds the shipped controller sets only"
+        console.print(f"compiling the rig loop (numba; once per controller set and change of its code: 9-14 s on "
+                      f"2 cores; the compiled loop shipped with rigsim is not used: {why})")
+
+
+def _progress(scenario, sim=None) -> Progress:
+    _compile_notice(scenario, sim)
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                    TextColumn("sim {task.completed:.2f}/{task.total:.2f} s"), TextColumn("wall"),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+def _summary(name: str, m: dict) -> str:
+    line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
+            f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
+    if "identification_error_relative" in m:
+        line += (f"; GRNN identification error {m['identification_error_rms_m'] * 1e6:.2f} µm "
+                 f"({m['identification_error_relative'] * 100:.1f} %)")
+    for w in m.get("feedback_margin_warnings", ()):  # an unsafe design is said where the result is
+        line += f"\n  warning: {w}"
+    return line
+
+
+def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str, bind: str = "127.0.0.1") -> list:
+    from rigsim.outputs.mcaplog import open_run_log
+
+    sinks = [open_run_log(log_path, sim)]
+    if rerun or rerun_addr or rerun_save:
+        from rigsim.outputs.viewer import open_recording, sink_for_simulator
+
+        rec = open_recording(rec_name, save=str(rerun_save) if rerun_save else None, addr=rerun_addr, spawn=rerun,
+                             bind=bind)
+        sinks.append(sink_for_simulator(sim, rec))
+    return sinks
+
+
+def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_addr=None, rerun_save=None,
+                rerun_bind="127.0.0.1") -> list[str]:
+    """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end).
+    Each stage has its own log.mcap and, when asked, its own Rerun recording (FILE-STAGE.rrd)."""
+    from rigsim.outputs import runfolder
+    from rigsim.simulation.stages import run_stages
+
+    tmp = runfolder.prepare(out, force, notify=_notice)
+
+    def sinks_for(i, name, sim):
+        _duration_notice(sim, f"stage {name}: ")
+        (tmp / name).mkdir(exist_ok=True)
+        save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
+        return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}", rerun_bind)
+
+    # each stage's data files as it ends, its figures drawn while the next stage simulates
+    writer = runfolder.StageWriter(sc, tmp, figures=figures)
+    try:
+        with _progress(sc.stage_scenario(0)) as bar:
+            tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
+                     for i, st in enumerate(sc.stages)]
+            results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
+                                 sinks_for=sinks_for, on_stage=writer.stage_done)
+        writer.finish(results)
+        runfolder.commit(tmp, out)
+    except errors.DivergenceError as exc:
+        # keep what ran, clearly marked: the stages before, the diverged stage up to the divergence
+        kept = getattr(exc, "stage_results", None)
+        try:
+            if not kept:
+                raise OSError("no stage ran")
+            writer.finish(kept)
+            runfolder.commit(tmp, out)
+            console.print(f"[red]diverged[/] in stage {exc.stage}: run folder {out} kept with the stages run so far, "
+                          "status 'diverged' in metrics.json and the stage's log.mcap")
+        except OSError as write_error:
+            writer.close()
+            runfolder.discard(tmp)
+            console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                          f"({write_error.strerror or write_error}); nothing kept")
+        raise
+    except BaseException:
+        writer.close()  # no figure thread left drawing into a folder that goes
+        runfolder.discard(tmp)
+        raise
+    lines = [_summary(r.scenario.name, r.metrics) for _, r in results]
+    if results and results[-1][1].status == "interrupted":
+        for line in lines:
+            typer.echo(line)
+        done = len(results)
+        console.print(f"[yellow]interrupted[/] in stage {done} of {len(sc.stages)} ({results[-1][0]}): run folder "
+                      f"{out} kept with the stages run so far, status 'interrupted' in metrics.json")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    return lines
+
+
+@app.command("sweep")
+def sweep_cmd(
+    sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)",
+                                         autocompletion=_complete_sweeps)],
+    out: Annotated[Path, typer.Option("--out", help="sweep folder; re-running into it resumes")],
+    workers: Annotated[Optional[int], typer.Option("--workers", help="parallel points (default: one per core)")] = None,
+    engine: Annotated[Engine, typer.Option("--engine", help="local (worker processes) or ray")] = Engine.local,
+    address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="summary figures of the table")] = True,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
+    controller_path: ControllerPath = None,
+) -> None:
+    """Run every point of a sweep headless and write one table (results.csv, results.parquet)."""
+    from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
+
+    _add_controller_path(controller_path)
+    _figure_output(figure_format, figure_dpi)
+    try:
+        sw = load_sweep(sweep, set_ or [])
+        runner = SweepRunner(sw, out)
+        executor = LocalExecutor(workers) if engine is Engine.local else RayExecutor(address, workers)
+        if len(sw):  # the workers' server (or each Ray worker) compiles before the first point
+            from rigsim.simulation.scenario import scenario_from_dict
+
+            _compile_notice(scenario_from_dict(sw.scenarios[0]))
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                      TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task(sw.spec.name, total=len(sw), info="")
+
+            def progress(st):
+                elapsed = time.perf_counter() - st["t0"]
+                ran = st["done"] - st["skipped"]
+                eta = elapsed / ran * st["remaining"] if ran else float("nan")
+                bar.update(task, completed=st["done"], info=f"done {st['done']}, failed {st['failed']}, "
+                           f"remaining {st['remaining']}, ~{eta:.0f} s left")
+
+            bar.update(task, completed=0)
+            rows = runner.run(executor, progress=progress)
+        if figures:
+            runner.write_figures(rows)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:  # every file of a sweep is written whole or not at all: the finished points stay
+        _fail(errors.OutputError(f"cannot write the sweep folder {out}: {errors.OutputError.reason(exc)}; the "
+                                 "finished points are kept: run the same command to resume once it is fixed"))
+    except KeyboardInterrupt:
+        console.print(f"[yellow]interrupted[/]: finished points are kept in {out}; run the same command to resume")
+        raise typer.Exit(errors.EXIT_INTERRUPTED)
+    failed = [r for r in rows if r["status"] != "completed"]
+    retried = [r for r in rows if r.get("retried")]
+    typer.echo(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed"
+               + (f", {len(retried)} run again after a worker process died (column 'retried')" if retried else "")
+               + f" -> {out / 'results.csv'}")
+    for r in failed:
+        typer.echo(f"  point {r['point']}: {r['status']}: {r['error']}")
+
+
+@app.command("replay")
+def replay_cmd(
+    log: Annotated[Path, typer.Argument(help="a run's log.mcap (finished, or recovered from a killed run)")],
+    save: Annotated[Optional[Path], typer.Option("--save", help="write a Rerun recording (.rrd) instead of opening a viewer")] = None,
+    addr: Annotated[Optional[str], typer.Option("--addr", help="send to a running viewer (rerun+http://HOST:9876/proxy)")] = None,
+    exaggeration: Annotated[float, typer.Option("--exaggeration", help="factor on the housings' micrometre motions in 3D")] = 1000.0,
+    bind: Annotated[str, typer.Option("--bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
+) -> None:
+    """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
+    from rigsim.outputs.viewer import replay, require_display, spawns_viewer
+
+    if not log.exists():
+        _fail(errors.ScenarioError(f"{log}: no such file"))
+    try:
+        spawn = spawns_viewer(save, addr, True)
+        if spawn:  # refused now, not after reading the log and building the model
+            require_display()
+        counts = replay(log, save=str(save) if save else None, addr=addr, spawn=spawn,
+                        exaggeration=exaggeration, bind=bind)
+    except ValueError as exc:
+        _fail(errors.ScenarioError(str(exc)))
+    n = max(counts.values()) if counts else 0
+    typer.echo(f"replayed {len(counts)} series, {n} samples each" + (f" -> {save}" if save else ""))
+
+
+@app.command("inspect")
+def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished or cut short (killed run)")]) -> None:
+    """Read a log.mcap (recovering a killed run's up to its last flush): status, channels, sample counts."""
+    from rigsim.outputs.mcaplog import read_log
+
+    if not log.exists():
+        _fail(errors.ScenarioError(f"{log}: no such file"))
+    try:
+        d = read_log(log)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    status = d["metadata"].get("run_status", {}).get("status", "no status record: the run did not finish")
+    if d.get("corrupted"):
+        typer.echo(f"{log}: CORRUPTED ({d['corrupted']}); read up to the damaged chunk", err=True)
+    typer.echo(f"{log}: {'complete' if d['complete'] else 'INCOMPLETE (read up to the last flushed chunk)'}; "
+               f"status: {status}")
+    meta = d["metadata"].get("rigsim", {})
+    if meta:
+        typer.echo(f"  rigsim {meta.get('version')} (git {meta.get('git_revision', '?')[:12]}), seed {meta.get('seed')}")
+    table = Table("channel", "messages", escape("first [s]"), escape("last [s]"), "fields or schema")
+    for topic, cols in d["topics"].items():
+        t = cols["log_time_ns"] * 1e-9
+        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if len(t) else "-", f"{t[-1]:.4f}" if len(t) else "-",
+                      str(len(cols) - 1))
+    for topic, o in d["other_topics"].items():  # the Foxglove scene: whole messages of a well-known schema
+        t = [v * 1e-9 for v in o["log_time_ns"]]
+        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if t else "-", f"{t[-1]:.4f}" if t else "-", o["schema"])
+    out_console.print(table)
+    if d["attachments"]:
+        typer.echo("  attachments: " + ", ".join(d["attachments"]))
+    if d.get("corrupted"):  # what could be read is shown; the file itself is bad input
+        raise typer.Exit(errors.EXIT_BAD_INPUT)
+
+
+ExportFormat = Enum("ExportFormat", {f: f for f in FORMATS}, type=str)  # rigsim.outputs.export.FORMATS, shown in --help
+
+
+@app.command("export")
+def export_cmd(
+    run: Annotated[Path, typer.Argument(help="a run folder (a staged run: one file per stage)")],
+    format_: Annotated[ExportFormat, typer.Option("--format", help="mat (MATLAB), h5 (HDF5), csv or parquet")] = ExportFormat["mat"],
+    out: Annotated[Optional[Path], typer.Option("--out", help="the file (one run) or a folder for the files; "
+                                                              "default: run.<format> in each run folder")] = None,
+) -> None:
+    """A run's signals with their units and descriptions, its series, scenario, rig and metrics, as a
+    MATLAB .mat, HDF5, CSV or Parquet file."""
+    from rigsim.outputs.export import export
+
+    try:
+        for path in export(run, format_.value, out):
+            typer.echo(f"-> {path}")
+    except errors.RigsimError as exc:
+        _fail(exc)
+
+
+@app.command("compare")
+def compare_cmd(
+    run: Annotated[Path, typer.Argument(help="a run folder (one run, or one stage of a staged run)")],
+    measured: Annotated[Path, typer.Argument(help="measured rig data: CSV with a header row, or MAT")],
+    map_: Annotated[Optional[list[str]], typer.Option("--map", help="SIGNAL=COLUMN: which column is which rigsim "
+                                                                     "signal (time_s=t for the time); repeat")] = None,
+    fit: Annotated[str, typer.Option("--fit", help="the attachment whose stiffness scale a chirp's response is "
+                                                   "fitted with: surface or structure")] = "surface",
+    out: Annotated[Optional[Path], typer.Option("--out", help="folder for comparison.json and figures "
+                                                              "(default: RUN-vs-MEASURED beside the run)")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="write figures")] = True,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
+) -> None:
+    """Compare a run with measured rig data: align in time, overlay, differences; for a chirp the measured
+    frequency response beside the simulated one and the model, and the attachment stiffness it implies."""
+    from rigsim.apps.compare import load_measured, parse_map, write
+
+    _figure_output(figure_format, figure_dpi)
+    try:
+        if not (run / "signals.npz").is_file():
+            raise errors.ScenarioError(f"{run}: not a run folder with signals.npz (for a staged run, give one "
+                                       "stage's folder)")
+        import numpy as np
+
+        with np.load(run / "signals.npz") as z:
+            known = tuple(z.files)
+        data = load_measured(measured, parse_map(map_ or []), known)
+        dest = out or run.parent / f"{run.name}-vs-{measured.stem}"
+        res = write(run, data, dest, attachment=fit, figures=figures, force=force)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(errors.OutputError.from_os_error(exc, "the comparison folder"))
+    typer.echo(f"aligned on {res['aligned_on']}: measured lags the run by {res['lag_s'] * 1e3:.2f} ms")
+    for name, r in res["signals"].items():
+        typer.echo(f"  {name}: RMS difference {r['rms_difference']:.4g} {r['unit']} "
+                   f"({100 * r['rms_difference_relative']:.1f} % of the simulated RMS), correlation {r['correlation']:.4f}")
+    fr = res.get("frequency_response")
+    if fr:
+        typer.echo(f"  frequency response {fr['output']}/ΔF*: -3 dB bandwidth measured {fr['bandwidth_3db_measured_Hz']:.2f} Hz, "
+                   f"simulated {fr['bandwidth_3db_simulated_Hz']:.2f} Hz, model {fr['bandwidth_3db_model_Hz']:.2f} Hz; "
+                   f"max deviation from the simulated {fr['max_deviation_measured_vs_simulated_dB']:.2f} dB")
+        typer.echo(f"  the measured response implies the {fr['fit']['parameter']} × {fr['fit']['scale']:.4f} "
+                   f"({fr['fit']['stiffness_N_per_m']:.4g} N/m)")
+    typer.echo(f"-> {dest}")
+
+
+@app.command("fmu")
+def fmu_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario the FMU simulates (file or shipped name)",
+                                            autocompletion=_complete_scenarios)] = "uncompensated",
+    out: Annotated[Path, typer.Option("--out", help="the FMU file (.fmu)")] = Path("rig.fmu"),
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing file")] = False,
+) -> None:
+    """Export the rig of a scenario as an FMI 2.0 co-simulation FMU (pythonfmu): per-EMA position-reference
+    corrections in; load cells, positions and force fight out."""
+    from rigsim.apps.fmu import build
+    from rigsim.simulation.scenario import load_scenario
+
+    try:
+        if out.exists() and not force:
+            raise errors.ScenarioError(f"{out} exists: choose another --out or add --force")
+        sc = load_scenario(scenario, set_ or [])
+        path = build(sc, out)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(errors.OutputError.from_os_error(exc, f"the FMU {out}"))
+    typer.echo(f"-> {path}")
+
+
+@app.command("design")
+def design_cmd(
+    scenario: Annotated[Optional[str], typer.Argument(help="take rig and feedback weights from this scenario (default rig and weights if omitted)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="folder for design.txt, design.json and the figures")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing folder")] = False,
+    figure_format: FigureFormatOpt = FigureFormat["png"],
+    figure_dpi: FigureDpiOpt = 200,
+) -> None:
+    """Design the force-fight PI (LQ output regulator, Eq. 11-14); print gains, poles, bandwidth, margins."""
+    _figure_output(figure_format, figure_dpi)
+    from rigsim.outputs import runfolder
+    from rigsim.model.params import load_rig
+    from rigsim.simulation.scenario import FeedbackSettings, load_scenario
+
+    tmp = None
+    try:
+        if scenario:
+            sc = load_scenario(scenario, set_ or [])
+            rig, settings = sc.rig_parameters(), sc.controllers.feedback
+        else:
+            if set_:
+                raise errors.ScenarioError("--set needs a scenario to override")
+            rig, settings = load_rig(), FeedbackSettings(enabled=True)
+        design = entry_point("rigsim.designs", "feedback")(rig, settings)
+        typer.echo(design.text())
+        design.check()
+        if out is not None:
+            tmp = runfolder.prepare(out, force, notify=_notice)
+            design.write(tmp)
+            runfolder.commit(tmp, out)
+            tmp = None
+            typer.echo(f"-> {out}")
+    except errors.RigsimError as exc:
+        if tmp is not None:
+            runfolder.discard(tmp)
+        _fail(exc)
+
+
+@app.command("list")
+def list_cmd() -> None:
+    """List the shipped scenarios and sweeps (run them by name: rigsim run NAME, rigsim sweep NAME)."""
+    from rigsim.simulation.scenario import load_scenario, shipped_scenarios
+    from rigsim.apps.sweep import load_sweep, shipped_sweeps
+
+    # the name and size columns never wrap; the description takes what is left of the terminal
+    table = Table("name", "kind", escape("simulated [s]"), "description", box=box.SIMPLE_HEAD, pad_edge=False)
+    table.columns[0].no_wrap = table.columns[1].no_wrap = table.columns[2].no_wrap = True
+    for name in shipped_scenarios():
+        try:
+            sc = load_scenario(name)
+            dur = (f"{sum(sc.stage_scenario(i).duration_s for i in range(len(sc.stages))):g} "
+                   f"in {len(sc.stages)}") if sc.stages else f"{sc.duration_s:g}"
+            table.add_row(name, "staged" if sc.stages else "scenario", dur, escape(sc.description))
+        except errors.RigsimError as exc:
+            table.add_row(name, "scenario", "-", f"[red]invalid: {escape(str(exc))}[/]")
+    for name in shipped_sweeps():
+        try:
+            sw = load_sweep(name)
+            table.add_row(name, "sweep", f"{len(sw)} x {sw.scenarios[0]['duration_s']:g}" if len(sw) else "0",
+                          escape(sw.spec.description))
+        except errors.RigsimError as exc:
+            table.add_row(name, "sweep", "-", f"[red]invalid: {escape(str(exc))}[/]")
+    out_console.print(table)
+
+
+@app.command("signals")
+def signals_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario whose run to describe (its EMAs and controllers)")] = "uncompensated",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    controller_path: ControllerPath = None,
+) -> None:
+    """The signal catalogue of a run, from the one signal table: name, unit, rate, block, description."""
+    from rigsim.simulation.scenario import load_scenario
+    from rigsim.simulation.simulator import Simulator
+
+    _add_controller_path(controller_path)
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        if sc.stages:
+            sc = sc.stage_scenario(len(sc.stages) - 1)
+        rows = Simulator(sc).signal_catalogue()
+    except errors.RigsimError as exc:
+        _fail(exc)
+    # one line a signal, not a wrapped table: greppable, and names are never cut
+    w = max(len(r["name"]) for r in rows)
+    wb = max(len(r["block"]) for r in rows)
+    typer.echo(f"{'signal':{w}s}  {'unit':6s}  {'rate':>8s}  {'block':{wb}s}  description")
+    for r in rows:
+        typer.echo(f"{r['name']:{w}s}  {r['unit']:6s}  {r['rate_Hz']:6g} Hz  {r['block']:{wb}s}  {r['description']}")
+
+
+@app.command("metrics")
+def metrics_cmd(
+    scenario: Annotated[str, typer.Argument(help="the scenario whose metrics.json to describe")] = "uncompensated",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    json_schema: Annotated[bool, typer.Option("--json-schema", help="print the JSON Schema of its metrics.json "
+                                                                    "(each run folder holds it: metrics.schema.json)")] = False,
+) -> None:
+    """The metrics a run of the scenario writes to metrics.json: name, unit, who computes it, description."""
+    import json
+
+    from rigsim.simulation.metrics import metric_catalogue, metrics_schema
+    from rigsim.simulation.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario, set_ or [])
+        if json_schema:
+            typer.echo(json.dumps(metrics_schema(sc), indent=1))
+            return
+        rows = [m for i in range(max(1, len(sc.stages))) for m in
+                metric_catalogue(sc.stage_scenario(i) if sc.stages else sc)]
+    except errors.RigsimError as exc:
+        _fail(exc)
+    rows = list({m.name: m for m in rows}.values())
+    w, wb = max(len(m.name) for m in rows), max(len(m.block) for m in rows)
+    typer.echo(f"{'metric':{w}s}  {'unit':8s}  {'from':{wb}s}  description")
+    for m in rows:
+        typer.echo(f"{m.name:{w}s}  {m.unit or '-':8s}  {m.block:{wb}s}  {m.description}")
+
+
+@app.command("params")
+def params_cmd(
+    scenario: Annotated[Optional[str], typer.Argument(help="resolve the rig of this scenario (default rig if omitted)")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+) -> None:
+    """Print the resolved rig parameter set with units and derived quantities."""
+    from rigsim.blocks import beam
+    from rigsim.model.tuning import design_gains
+    from rigsim.simulation.scenario import load_scenario
+
+    try:
+        if scenario:
+            rig = load_scenario(scenario, set_ or []).rig_parameters()
+        else:  # the default rig, with the --set of rig.* fields (nothing else means anything here)
+            from rigsim.simulation.scenario import default_scenario
+
+            others = [s for s in set_ or [] if not s.strip().startswith("rig.")]
+            if others:
+                raise errors.ScenarioError(f"--set {others[0]}: without a scenario only rig.* fields can be set")
+            rig = default_scenario(set_ or []).rig_parameters()
+    except errors.RigsimError as exc:
+        _fail(exc)
+    table = Table("parameter", "value")
+    for section, values in rig.model_dump().items():
+        _rows(table, section, values)
+    out_console.print(table)
+    d = Table("derived quantity", "value")
+    g = design_gains(rig)
+    ema = rig.ema
+    d.add_row("series attachment stiffness k_s*k_h/(k_s+k_h) (Eq. 10)", f"{rig.series_stiffness_N_per_m:.4g} N/m")
+    for side in ("structure_attachment", "surface_attachment"):
+        k = getattr(rig, side).stiffness
+        depth = beam.beam_depth_for_stiffness_m(k, beam.STEEL_YOUNGS_MODULUS_PA, 0.3, 0.1)
+        d.add_row(f"{side}: steel beam 300 x 100 mm depth for k (Eq. 16)", f"{depth * 1e3:.2f} mm")
+    d.add_row("torque constant k_t = P*psi_PM", f"{ema.motor.torque_constant_V_s_per_rad:.4g} V*s/rad")
+    d.add_row("peak torque 1.5*k_t*I_max", f"{ema.motor.torque_per_amp_N_m_per_A * ema.motor.current_max_A:.4g} N*m")
+    d.add_row("rod travel per motor rad r", f"{ema.drivetrain.ratio_m_per_rad:.4g} m/rad")
+    d.add_row("ideal stall force", f"{ema.stall_force_N:.4g} N")
+    d.add_row("motor speed limit", f"{ema.motor_speed_max_rad_s:.4g} rad/s")
+    d.add_row("voltage limit V_dc/sqrt(3)", f"{ema.motor.voltage_max_V:.4g} V")
+    d.add_row("electrical time constant L/R", f"{ema.motor.electrical_time_constant_s:.4g} s")
+    d.add_row("K_PC, K_IC", f"{g.current_p_V_per_A:.4g} V/A, {g.current_i_V_per_A_s:.4g} V/(A*s)")
+    d.add_row("K_PS, K_IS", f"{g.speed_p_A_s_per_rad:.4g} A*s/rad, {g.speed_i_A_per_rad:.4g} A/rad")
+    d.add_row("K_PP", f"{g.position_p_rad_per_m_s:.4g} (rad/s)/m")
+    out_console.print(d)
+
+
+def _rows(table: Table, prefix: str, values) -> None:
+    if isinstance(values, dict):
+        for k, v in values.items():
+            if v is not None:
+                _rows(table, f"{prefix}.{k}", v)
+    else:
+        table.add_row(prefix, f"{values:.6g}" if isinstance(values, float) else str(values))
+
+
+def main() -> None:  # console-script entry point (and python -m rigsim / rigsim.apps.cli)
+    try:
+        # one program name however it is started: the help's usage line and the completion variable
+        # (_RIGSIM_COMPLETE) are the command's
+        app(prog_name="rigsim")
+    except errors.RigsimError as exc:  # pragma: no cover - commands catch their own
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""What every tier uses: errors, named records, the kernel compiler."""

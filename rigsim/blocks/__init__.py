@@ -1,0 +1,1 @@
+"""The physical blocks of Fig. 1: each a kernel with its named parameter and state records."""

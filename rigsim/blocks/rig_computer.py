@@ -1,0 +1,69 @@
+"""The rig computer: what the force-fight controllers see each rig tick, and how their corrections reach the EMAs.
+
+Every rig tick (``rig.rates.rig_rate_Hz``) the rig computer samples the sensors (:mod:`rigsim.blocks.sensors`)
+into two records the controllers read, :data:`RIG_INPUTS` (time, tick, the references) and
+:data:`EMA_INPUTS` (one row per EMA: LVDT, the position its loop measures, its load cell through the
+bus latency, motor speed and current), runs the controllers, and commands each EMA
+
+    x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i
+
+where u are corrections in the **force-fight coordinates** and c per-EMA corrections (both summed over
+the controllers, and the stepping API's external correction in c).
+
+Force-fight coordinates of N EMAs (:func:`force_fight_coordinates`): z_j = F_j − mean of the other
+EMAs' forces, j = 1 … N−1, i.e. z = S·F with S_j = N/(N−1)·(e_j − 1/N); for N = 2, z = F_1 − F_2, the
+paper's ΔF. D is the right inverse with zero column sums (D_j = (N−1)/N·(e_j − e_N), the least-norm
+one), so a correction u changes z by G·u and leaves Σ x* — hence the surface — alone. For identical
+EMAs with the surface held, z_j = G(s)·u_j for every j with the same 9-state G of Eq. 9: the loops
+decouple and a design for N = 2 holds for any N. ``split_ema1`` (N = 2 only) shares ΔF's correction
+unevenly, D = [s, −(1 − s)].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigsim.base.jit import kernel
+from rigsim.base.records import Record
+
+RIG_INPUTS = Record("rig computer inputs", {
+    "tick": "rig tick number k (t = k·T_rig)",
+    "time_s": "time of the tick",
+    "force_fight_ref_N": "ΔF*: the force fight demanded in coordinate 1 (F_1 - F_2 for two EMAs)",
+    "hinge_moment_ref_N_m": "T_h demanded of the load control",
+}, integers=("tick",))
+EMA_INPUTS = Record("EMA inputs of the rig computer", {
+    "position_ref_m": "x*_ref: the EMA's position reference before any correction",
+    "lvdt_position_m": "LVDT reading",
+    "position_meas_m": "the position the EMA's loop measures (LVDT, or r x resolver angle)",
+    "load_cell_force_N": "load cell at the actuator output as the rig computer sees it (through the bus latency)",
+    "motor_speed_rad_s": "resolver speed",
+    "motor_current_q_A": "motor q-axis current",
+})
+
+
+@kernel
+def measured_coordinate_N(S, j, ema_inputs):
+    """z_j = Σ_i S_ji·F_i [N]: force-fight coordinate j from the load cells the rig computer sees."""
+    z = 0.0
+    for i in range(S.shape[1]):
+        z += S[j, i] * ema_inputs[i].load_cell_force_N
+    return z
+
+
+def force_fight_coordinates(n_ema: int, split_ema1: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(S, D): S (N−1 × N) maps the EMA forces to the force-fight coordinates, D (N × N−1) maps
+    corrections in those coordinates to the EMAs (S·D = I; see the module docstring). Exact for N = 2."""
+    n = n_ema
+    if n < 2:
+        return np.zeros((0, n)), np.zeros((n, 0))
+    S = np.zeros((n - 1, n))
+    D = np.zeros((n, n - 1))
+    for j in range(n - 1):
+        S[j, :] = -1.0 / (n - 1)
+        S[j, j] = 1.0
+        D[j, j] = (n - 1) / n
+        D[n - 1, j] = -(n - 1) / n
+    if n == 2:
+        D[:, 0] = [split_ema1, -(1.0 - split_ema1)]
+    return S, D

@@ -1,0 +1,1 @@
+"""The compiled rig loop: tick kernels, signals, code generation, caches."""

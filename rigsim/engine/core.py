@@ -1,0 +1,307 @@
+"""The compiled rig loop: a rig tick's sensors, then (after the controllers) its actuation, ECU ticks and physics steps.
+
+A rig tick is two kernels with the force-fight controllers between them (:mod:`rigsim.engine.loopgen`
+compiles the three into one span function, :mod:`rigsim.simulation.simulator` runs spans of ``CHUNK_RIG_TICKS``):
+
+- :func:`measure_tick`: the sensors of every EMA into the rig computer's inputs (:mod:`rigsim.blocks.rig_computer`);
+- the controllers' ``correct`` and ``update`` (:mod:`rigsim.simulation.controller`);
+- :func:`advance_tick`: each EMA's commanded position (reference + corrections), its P position loop,
+  the hydraulic load control; then per ECU tick the PI speed and current loops, per physics step the
+  PMSM, the ball screw's lead error, ``mj_step`` itself, the link forces and the load-cell filters;
+  per log sample a row of the log records (:mod:`rigsim.engine.signals`) and the divergence checks.
+
+Every EMA is a row of its blocks' records (``for i in range(n_ema)``): the number of EMAs is data.
+``mj_step`` is called through its C symbol (ctypes, :func:`mj_step_c`) on the model and data the Python
+bindings own (``MjModel._address``, ``MjData._address``): the loop reads and writes the same memory as
+the bindings' array views it is given. All loop state lives in records, so a call resumes where the
+last one stopped. The blocks' arithmetic is in their own modules; this module only sequences them.
+
+The kernels take a few named tuples (built once by :mod:`rigsim.simulation.simulator`; fields by name, :data:`Mj` ...
+:data:`Io` below): MuJoCo's ``mj_step`` and addresses, its array views, the rig-wide records
+(:data:`RIG_PARAMETERS`, :data:`RIG_STATE`, the force-fight coordinates S and D, the references), each
+block's per-EMA records, the load cylinders' records, the pre-drawn noise, the log records, and the
+rig computer's inputs with the corrections (``u``, ``c``, the stepping API's ``external``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from collections import namedtuple
+from functools import lru_cache
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from rigsim.blocks.cascade import ecu_tick, position_tick
+from rigsim.blocks.drivetrain import friction_torque_N_m, lead_error_m, link_force_N
+from rigsim.base.jit import inline_kernel
+from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
+from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
+from rigsim.base.records import Record
+from rigsim.blocks.sensors import NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step, load_cell_sample_N, lvdt_reading_m, measured_position_m
+
+CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides the noise blocks
+
+# the groups of arrays the kernels take, by name (numba compiles a named field to a fixed slot)
+Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
+Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss")  # MuJoCo's
+Rig = namedtuple("Rig", "params state S D position_refs references")
+Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_state cascade cascade_state plant")
+Loads = namedtuple("Loads", "params state")
+Noise = namedtuple("Noise", "rig ecu first_tick")  # (tick, sensor, EMA) blocks and the block's first rig tick
+Log = namedtuple("Log", "rig emas")  # the rig-wide and the per-EMA log rows
+Io = namedtuple("Io", "rig_inputs ema_inputs u c external")  # what the controllers read and write
+
+RIG_PARAMETERS = Record("rig loop parameters", {
+    "physics_step_s": "dt: MuJoCo's step", "rig_period_s": "T_rig: the rig computer's period",
+    "ecu_div": "physics steps per ECU tick", "rig_div": "physics steps per rig tick",
+    "log_div": "physics steps per log sample", "ecu_per_rig": "ECU ticks per rig tick",
+    "n_steps": "physics steps of the run", "n_log": "log rows of the run",
+    "hinge_qpos": "qpos index of the surface hinge", "lead_error_on": "1: apply the ball screws' lead error",
+    "stroke_bound_m": "divergence: |x_rod| beyond this", "housing_bound_m": "divergence: |x_h| beyond this",
+    "current_bound_A": "divergence: |I_q| beyond this", "force_bound_N": "divergence: |F| beyond this",
+}, integers=("ecu_div", "rig_div", "log_div", "ecu_per_rig", "n_steps", "n_log", "hinge_qpos", "lead_error_on"))
+RIG_STATE = Record("rig loop state", {
+    "step": "physics steps done", "row": "log rows written", "log_countdown": "physics steps to the next log row",
+    "latency_index": "the load cells' latency ring position", "measured_tick": "the tick the inputs hold (-1: none)",
+    "diverged": "divergence code (DIVERGED_STATES; 0: none)", "diverged_ema": "the EMA that diverged (0-based)",
+    "divergence_value": "the value that crossed its bound", "divergence_bound": "that bound",
+}, integers=("step", "row", "log_countdown", "latency_index", "measured_tick", "diverged", "diverged_ema"))
+RIG_REFERENCES = Record("rig references", {
+    "hinge_moment_N_m": "T_h demanded of the load control", "force_fight_N": "ΔF* demanded of the controllers",
+})
+EMA_IDS = Record("EMA ids", {
+    "rod_qpos": "qpos of emaN_rod_slide", "rod_dof": "dof of emaN_rod_slide",
+    "housing_qpos": "qpos of emaN_housing_slide", "motor_qpos": "qpos of emaN_motor",
+    "motor_dof": "dof of emaN_motor", "motor_ctrl": "ctrl of emaN_motor_torque", "link_tendon": "emaN_surface_link",
+    "gearbox_tendon": "emaN_gearbox",
+}, integers=("rod_qpos", "rod_dof", "housing_qpos", "motor_qpos", "motor_dof", "motor_ctrl", "link_tendon",
+             "gearbox_tendon"))
+EMA_PLANT = Record("EMA values of the current tick and step", {
+    "position_cmd_m": "commanded position x* (reference + corrections)",
+    "speed_rad_s": "motor speed at the start of the physics step", "torque_N_m": "motor torque of the step",
+    "previous_speed_rad_s": "motor speed at the start of the previous physics step",
+    "force_N": "link force after the step (compression +)",
+})
+# divergence codes -> the state named in the error (with the EMA)
+DIVERGED_STATES = {1: "rod/position_m", 2: "housing/position_m", 3: "motor/current_q_A", 4: "force_N",
+                   5: "surface/deflection_rad (not finite)", 6: "motor/speed_rad_s (not finite)"}
+
+
+@lru_cache(maxsize=1)
+def mj_step_c():
+    """``mj_step(const mjModel*, mjData*)`` from the library the Python bindings loaded (same file,
+    so the same loaded copy). Declared on 64-bit integers: on the 64-bit ABIs MuJoCo ships for,
+    pointers and 64-bit integers are passed alike, and the addresses come as integers."""
+    pkg = Path(mujoco.__file__).parent
+    libs = sorted(pkg.glob("libmujoco.so*")) + sorted(pkg.glob("libmujoco*.dylib")) + sorted(pkg.glob("mujoco*.dll"))
+    if not libs:
+        raise RuntimeError(f"no MuJoCo shared library next to {mujoco.__file__}")
+    lib = ctypes.CDLL(str(libs[0]))
+    return ctypes.CFUNCTYPE(None, ctypes.c_uint64, ctypes.c_uint64)(("mj_step", lib))
+
+
+@inline_kernel
+def measure_tick(rk, views, rig, emas, noise, io):
+    """Sensors in at rig tick ``rk``: fills the rig computer's inputs ``io`` (once per tick)."""
+    qpos, qvel = views.qpos, views.qvel
+    rig_p, st, pos_refs, refs = rig.params[0], rig.state[0], rig.position_refs, rig.references
+    ids, sens_p, sens_st, lat_buf, mot_st = emas.ids, emas.sensors, emas.sensor_state, emas.latency, emas.pmsm_state
+    rig_noise, noise_rk0 = noise.rig, noise.first_tick
+    rig_in, ema_in = io.rig_inputs[0], io.ema_inputs
+    if st.measured_tick == rk:
+        return
+    b = rk - noise_rk0
+    idx = st.latency_index
+    nxt = (idx + 1) % lat_buf.shape[1]
+    for i in range(ids.shape[0]):
+        m = ema_in[i]
+        m.position_ref_m = pos_refs[i, rk]
+        m.lvdt_position_m = lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos], rig_noise[b, NOISE_LVDT, i])
+        m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m, qpos[ids[i].motor_qpos])
+        sens_st[i].load_cell_sampled_N = load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i])
+        lat_buf[i, idx] = sens_st[i].load_cell_sampled_N
+        m.load_cell_force_N = lat_buf[i, nxt]
+        m.motor_speed_rad_s = qvel[ids[i].motor_dof]
+        m.motor_current_q_A = mot_st[i].current_q_A
+    st.latency_index = nxt
+    rig_in.tick = rk
+    rig_in.time_s = rk * rig_p.rig_period_s
+    rig_in.force_fight_ref_N = refs[rk].force_fight_N
+    rig_in.hinge_moment_ref_N_m = refs[rk].hinge_moment_N_m
+    st.measured_tick = rk
+
+
+@inline_kernel
+def start_corrections(io):
+    """Before the controllers: u = 0, c = the stepping API's external correction."""
+    u, c, external = io.u, io.c, io.external
+    for j in range(u.shape[0]):
+        u[j] = 0.0
+    for i in range(c.shape[0]):
+        c[i] = external[i]
+
+
+@inline_kernel
+def command_positions(rig, emas, io):
+    """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop."""
+    D = rig.D
+    casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
+    ema_in, u, c = io.ema_inputs, io.u, io.c
+    for i in range(ema_in.shape[0]):
+        x = ema_in[i].position_ref_m
+        for j in range(u.shape[0]):
+            x += D[i, j] * u[j]
+        x += c[i]
+        plant[i].position_cmd_m = x
+        position_tick(casc_st[i], casc_p[i], x, ema_in[i].position_meas_m)
+
+
+@inline_kernel
+def physics_step(rk, j, mj, views, rig, emas, noise):
+    """One physics step of rig tick ``rk`` (sub-step ``j``): ECU tick when due, PMSM, lead error, mj_step,
+    link forces and load-cell filters."""
+    qpos, qvel, ctrl, qfrc = views.qpos, views.qvel, views.ctrl, views.qfrc_applied
+    ten_len, ten_vel = views.ten_length, views.ten_velocity
+    rig_p = rig.params[0]
+    ids, sens_p, sens_st, drive_p, plant = emas.ids, emas.sensors, emas.sensor_state, emas.drivetrain, emas.plant
+    mot_p, mot_st, casc_p, casc_st = emas.pmsm, emas.pmsm_state, emas.cascade, emas.cascade_state
+    ecu_noise = noise.ecu
+    ecu_due = j % rig_p.ecu_div == 0
+    e = (rk - noise.first_tick) * rig_p.ecu_per_rig + j // rig_p.ecu_div
+    lead_on = rig_p.lead_error_on
+    for i in range(ids.shape[0]):
+        ema, pl, cs, ms = ids[i], plant[i], casc_st[i], mot_st[i]
+        w = qvel[ema.motor_dof]
+        pl.previous_speed_rad_s = pl.speed_rad_s
+        pl.speed_rad_s = w
+        if ecu_due:
+            ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
+                     ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
+        # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
+        mp = mot_p[i]
+        v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
+        if mp.dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
+            dv_d, dv_q = dead_time_error_dq_V(mp, ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
+            v_d, v_q = v_d + dv_d, v_q + dv_q
+        torque = pmsm_step(ms, mp, v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
+        pl.torque_N_m = torque
+        # the shaft gets the electromagnetic torque and the cogging torque at the step's start angle
+        ctrl[ema.motor_ctrl] = (torque + cogging_torque_N_m(mp, qpos[ema.motor_qpos]) if mp.cogging_torque_N_m != 0.0
+                                else torque)
+        d = drive_p[i]
+        # the drivetrain's dry friction level for this step (MuJoCo's friction loss holds or slips at it)
+        views.frictionloss[ema.motor_dof] = (friction_torque_N_m(d, torque, w, d.gearbox_stiffness_N_per_m
+                                                                 * ten_len[ema.gearbox_tendon])
+                                             if d.friction_on else 0.0)
+        if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
+            g = d.gearbox_stiffness_N_per_m * lead_error_m(d.ratio_m_per_rad * qpos[ema.motor_qpos],
+                                                           d.lead_error_per_m, d.lead_error_periodic_m,
+                                                           d.lead_wavenumber_rad_per_m)
+            qfrc[ema.rod_dof] = g
+            qfrc[ema.motor_dof] = -d.ratio_m_per_rad * g
+    mj.step(mj.model, mj.data)
+    for i in range(ids.shape[0]):
+        d, t = drive_p[i], ids[i].link_tendon
+        f = link_force_N(ten_len[t], ten_vel[t], d.link_stiffness_N_per_m, d.link_damping_N_s_per_m,
+                         d.link_low_m, d.link_high_m)
+        plant[i].force_N = f
+        load_cell_filter_step(sens_st[i], sens_p[i], f)
+
+
+@inline_kernel
+def log_row(views, rig, emas, loads, log, io):
+    """One row of the log records, from the state after the physics step."""
+    qpos, act_moment = views.qpos, views.actuator_moment
+    rig_p, st, S = rig.params[0], rig.state[0], rig.S
+    ids, mot_st, casc_st, plant = emas.ids, emas.pmsm_state, emas.cascade_state, emas.plant
+    rig_in, ema_in = io.rig_inputs[0], io.ema_inputs
+    r = log.rig[st.row]
+    r.time_s = st.step * rig_p.physics_step_s
+    r.surface_deflection_rad = qpos[rig_p.hinge_qpos]
+    r.surface_hinge_moment_ref_N_m = rig_in.hinge_moment_ref_N_m
+    r.surface_hinge_moment_N_m = applied_hinge_moment_N_m(loads.params, loads.state, act_moment)
+    true_ff = measured_ff = 0.0
+    for i in range(ids.shape[0]):
+        e = log.emas[st.row, i]
+        e.position_ref_m = plant[i].position_cmd_m
+        e.rod_position_m = qpos[ids[i].rod_qpos]
+        e.lvdt_position_m = ema_in[i].lvdt_position_m
+        e.position_meas_m = ema_in[i].position_meas_m
+        e.housing_position_m = qpos[ids[i].housing_qpos]
+        e.motor_angle_rad = qpos[ids[i].motor_qpos]
+        e.motor_speed_rad_s = plant[i].speed_rad_s
+        e.motor_speed_demand_rad_s = casc_st[i].speed_demand_rad_s
+        e.motor_current_q_A = mot_st[i].current_q_A
+        e.motor_current_demand_A = casc_st[i].current_demand_A
+        e.motor_voltage_q_V = casc_st[i].voltage_q_V
+        e.motor_current_d_A = mot_st[i].current_d_A
+        e.motor_voltage_d_V = casc_st[i].voltage_d_V
+        e.motor_torque_N_m = plant[i].torque_N_m
+        e.force_N = plant[i].force_N
+        e.load_cell_force_N = ema_in[i].load_cell_force_N
+        e.load_cell_sampled_N = emas.sensor_state[i].load_cell_sampled_N
+        if S.shape[0] > 0:
+            true_ff += S[0, i] * plant[i].force_N
+            measured_ff += S[0, i] * ema_in[i].load_cell_force_N
+    r.force_fight_true_N = true_ff
+    r.force_fight_measured_N = measured_ff
+    r.force_fight_reference_N = rig_in.force_fight_ref_N
+    st.row += 1
+
+
+@inline_kernel
+def check_divergence(views, rig, emas):
+    """Sets the rig state's divergence code, EMA, value and bound when a state left its bound."""
+    qpos, qvel = views.qpos, views.qvel
+    rig_p, st = rig.params[0], rig.state[0]
+    ids, mot_st, plant = emas.ids, emas.pmsm_state, emas.plant
+    n = ids.shape[0]
+    for code in range(1, 5):
+        for i in range(n):
+            if code == 1:
+                v, bound = qpos[ids[i].rod_qpos], rig_p.stroke_bound_m
+            elif code == 2:
+                v, bound = qpos[ids[i].housing_qpos], rig_p.housing_bound_m
+            elif code == 3:
+                v, bound = mot_st[i].current_q_A, rig_p.current_bound_A
+            else:
+                v, bound = plant[i].force_N, rig_p.force_bound_N
+            if not abs(v) < bound:
+                st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = code, i, v, bound
+                return
+    # the states without a bound: one sum is the cheap test, then the culprit is named
+    total = qpos[rig_p.hinge_qpos]
+    for i in range(n):
+        total += qvel[ids[i].motor_dof]
+    if not np.isfinite(total):
+        if not np.isfinite(qpos[rig_p.hinge_qpos]):
+            st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 5, -1, qpos[rig_p.hinge_qpos], np.nan
+            return
+        for i in range(n):
+            if not np.isfinite(qvel[ids[i].motor_dof]):
+                st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 6, i, qvel[ids[i].motor_dof], np.nan
+                return
+
+
+@inline_kernel
+def advance_tick(rk, mj, views, rig, emas, loads, noise, log, io):
+    """Rig tick ``rk`` after the controllers: commanded positions, load control, then its physics steps
+    with log rows. Returns True when the run ends (its last step, or a divergence)."""
+    rig_p, st = rig.params[0], rig.state[0]
+    command_positions(rig, emas, io)
+    load_tick(loads.params, loads.state, io.rig_inputs[0].hinge_moment_ref_N_m, views.actuator_moment, views.ctrl)
+    for j in range(rig_p.rig_div):
+        physics_step(rk, j, mj, views, rig, emas, noise)
+        st.step += 1
+        if st.log_countdown == 0:
+            st.log_countdown = rig_p.log_div
+            if st.row < rig_p.n_log:
+                log_row(views, rig, emas, loads, log, io)
+        st.log_countdown -= 1
+        # every step, so that the reported time is the step that left a bound (0.05-0.1 µs a step)
+        check_divergence(views, rig, emas)
+        if st.diverged or st.step >= rig_p.n_steps:
+            return True
+    return False

@@ -1,0 +1,249 @@
+"""The rig's static equilibrium at t = 0: where a run starts (``Scenario.start = "equilibrium"``).
+
+A rig that starts with every spring unloaded and every loop at zero is not at rest under its first
+references: within 10 ms its position loops pull the rods onto their (offset) measured positions
+while the load cylinders build up the hinge moment, a force-fight transient (970 N on the learning
+trajectory) that is an artefact of the start, not a property of the rig. Instead, the run starts at
+the static state the closed loop holds under the references and the hinge moment of t = 0, with the
+force-fight controllers' corrections at zero (they start from their own initial state):
+
+- mechanics (MuJoCo): at zero velocity every generalised force balances, M·q̈ = 0 — the structure and
+  surface attachments, the gearbox, the links' dead bands, the load cylinders' moment and the ball
+  screws' lead error as the loop applies it (``qfrc_applied``) — with the motor torques τ_i unknown;
+- position loops: each EMA's measured position equals its reference (its speed integrator removes any
+  static error): LVDT ``(1 + g)·x_rod + o = x*`` or resolver ``r·φ = x*``, without noise or
+  quantisation (their first samples then move the loop by at most half a resolution step);
+- electrical and ECU state at rest: I_q = τ/(3/2·k_t), V_q = R·I_q, the speed and current integrators
+  holding I_q and V_q with zero error; the load cells' filters, samples and latency ring at the link
+  force (through their gain and offset); the load cylinders at their share of T_h over their arm.
+
+That is 1 + 3N positions and N torques for 1 + 3N force balances and N position conditions, solved by
+least squares on scaled residuals (:func:`solve`). With a clearance and no load the link may sit
+anywhere in its dead band: the solution is one of the equivalent ones (the nearest to the nominal
+kinematic guess). What remains physical at the start: a reference that moves at t = 0 (the rig starts
+at rest, the trajectory does not), and the compensation engaging against the static mismatch the
+imperfections make (Eq. 10) — the controllers' own transient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import minimize
+
+from rigsim.blocks.drivetrain import lead_error_m
+from rigsim.blocks.motor import current_for_torque_A
+from rigsim.base.errors import ScenarioError
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """The solved static state (SI units): what :func:`solve` returns and :func:`apply` writes."""
+
+    qpos: np.ndarray            # MuJoCo generalised positions [m, rad]
+    motor_torque_N_m: np.ndarray  # per EMA
+    link_force_N: np.ndarray    # per EMA, compression +
+    load_force_N: np.ndarray    # per load cylinder
+    correction_m: np.ndarray    # the controllers' correction u held (force-fight coordinates) [m]
+
+
+def solve(model: mujoco.MjModel, hinge_dof: int, emas, loads_p, position_refs_m: np.ndarray, hinge_moment_N_m: float,
+          lead_error_on: bool, force_scale_N: float, stroke_m: float, lever_m: float, D: np.ndarray, S: np.ndarray,
+          correction_m: np.ndarray | None = None, force_fight_ref_N: float = 0.0) -> Equilibrium:
+    """The static state under the references ``position_refs_m`` (per EMA) and ``hinge_moment_N_m``.
+    ``emas``: the loop's per-EMA records (:data:`rigsim.engine.core.Emas`); ``force_scale_N``, ``stroke_m`` and
+    ``lever_m`` scale the residuals (the stall force, the stroke, the hinge lever)."""
+    d = mujoco.MjData(model)
+    friction = model.dof_frictionloss.copy()
+    model.dof_frictionloss[:] = 0.0  # solved without dry friction (any held state inside it is one too)
+    try:
+        return _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on,
+                      force_scale_N, stroke_m, lever_m, D, S, correction_m, force_fight_ref_N)
+    finally:
+        model.dof_frictionloss[:] = friction
+
+
+def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on, force_scale_N,
+           stroke_m, lever_m, D, S, correction_m, force_fight_ref_N) -> Equilibrium:
+    ids, sens, drive = emas.ids, emas.sensors, emas.drivetrain
+    n, nq = ids.shape[0], model.nq
+    n_c = S.shape[0]
+    free_u = correction_m is None
+    f = np.zeros(model.nv)
+    z_ref = np.zeros(n_c)
+    if n_c:
+        z_ref[0] = force_fight_ref_N
+    # plain arrays of the records' fields (the residual runs thousands of times)
+    col = lambda rec, name: np.array(rec[name])  # noqa: E731
+    rod_q, mot_q, rod_v, mot_v = col(ids, "rod_qpos"), col(ids, "motor_qpos"), col(ids, "rod_dof"), col(ids, "motor_dof")
+    mot_ctrl, link_t = col(ids, "motor_ctrl"), col(ids, "link_tendon")
+    r_m = col(drive, "ratio_m_per_rad")
+    k_gb, eps, amp, wave = (col(drive, k) for k in ("gearbox_stiffness_N_per_m", "lead_error_per_m",
+                                                     "lead_error_periodic_m", "lead_wavenumber_rad_per_m"))
+    k_link, low, high = col(drive, "link_stiffness_N_per_m"), col(drive, "link_low_m"), col(drive, "link_high_m")
+    resolver = col(sens, "position_from_resolver").astype(bool)
+    lvdt_g, lvdt_o = col(sens, "lvdt_gain"), col(sens, "lvdt_offset_m")
+    cell_g, cell_o = col(sens, "load_cell_gain"), col(sens, "load_cell_offset_N")
+    load_ctrl, load_adr = col(loads_p, "ctrl"), col(loads_p, "moment_address")
+    load_share, load_max = col(loads_p, "share"), col(loads_p, "force_max_N")
+    fixed_u = None if free_u else np.asarray(correction_m, float)
+    scale = np.ones(model.nv) / force_scale_N
+    scale[mot_v] /= r_m  # N·m at the motor -> N at the rod
+    scale[hinge_dof] /= lever_m  # hinge moment -> a force at the horn
+
+    def correction(z):
+        return z[nq + n:] if free_u else fixed_u
+
+    def forces(z):
+        d.qpos[:] = z[:nq]
+        d.qvel[:] = 0.0
+        mujoco.mj_fwdPosition(model, d)  # the moment arms at this pose
+        d.ctrl[:] = 0.0
+        d.ctrl[load_ctrl] = np.clip(load_share * hinge_moment_N_m / d.actuator_moment[load_adr], -load_max, load_max)
+        d.ctrl[mot_ctrl] = z[nq:nq + n]
+        d.qfrc_applied[:] = 0.0
+        if lead_error_on:
+            g = k_gb * lead_error_m(r_m * z[mot_q], eps, amp, wave)
+            d.qfrc_applied[rod_v] = g
+            d.qfrc_applied[mot_v] = -r_m * g
+        mujoco.mj_forward(model, d)
+        mujoco.mj_mulM(model, d, f, d.qacc)  # the net generalised force
+        return f
+
+    def link_forces():
+        length = d.ten_length[link_t]
+        return np.where(length > high, k_link * (high - length), np.where(length < low, k_link * (low - length), 0.0))
+
+    def residual(z):
+        r = forces(z) * scale
+        meas = np.where(resolver, r_m * z[mot_q], lvdt_g * z[rod_q] + lvdt_o)
+        out = [r, (meas - position_refs_m - D @ correction(z)) / stroke_m]
+        if free_u:
+            out.append((S @ (cell_g * link_forces() + cell_o) - z_ref) / force_scale_N)
+        return np.concatenate(out)
+
+    # the kinematic guess: rods at their measured references, nuts on the nominal screw, unloaded springs
+    z0 = np.zeros(nq + n + (n_c if free_u else 0))
+    for i in range(n):
+        s = sens[i]
+        x = position_refs_m[i] if s.position_from_resolver else (position_refs_m[i] - s.lvdt_offset_m) / s.lvdt_gain
+        z0[ids[i].rod_qpos] = x
+        z0[ids[i].motor_qpos] = x / drive[i].ratio_m_per_rad
+    # MuJoCo's own Levenberg-Marquardt (mujoco.minimize, finite-difference Jacobian), not scipy's MINPACK
+    # one: importing scipy.optimize was 0.29 s of a short run's 1.1 s fixed cost; the two agree to 1e-12
+    # of the scales on every shipped scenario (checked when it was swapped). Its residual takes columns.
+    x, trace = minimize.least_squares(
+        z0, lambda zs: np.stack([residual(zs[:, k]) for k in range(zs.shape[1])], axis=1),
+        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
+                                np.full(n_c if free_u else 0, stroke_m * 1e-3)]),
+        xtol=1e-15, gtol=1e-15, max_iter=200, verbose=minimize.Verbosity.SILENT)
+    left = residual(x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke; leaves d there
+    if not np.all(np.isfinite(left)) or np.max(np.abs(left)) > 1e-6:
+        raise ScenarioError(f"start = \"equilibrium\": no static equilibrium under the references and hinge moment "
+                            f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left after {len(trace)} "
+                            "Levenberg-Marquardt iterations); start = \"rest\" starts from the unloaded rig")
+    return Equilibrium(qpos=x[:nq].copy(), motor_torque_N_m=x[nq:nq + n].copy(), link_force_N=link_forces(),
+                       load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(x), float))
+
+
+def load_cells_N(eq: Equilibrium, emas) -> np.ndarray:
+    """Each load cell's reading at the equilibrium [N]: (1 + gain error)·F + offset, without noise."""
+    sens = emas.sensors
+    return np.asarray(sens["load_cell_gain"]) * eq.link_force_N + np.asarray(sens["load_cell_offset_N"])
+
+
+def measured_force_fight_N(eq: Equilibrium, emas, S: np.ndarray) -> np.ndarray:
+    """z = S·(load cells) at the equilibrium [N]: the force-fight coordinates as the rig computer sees them."""
+    return S @ load_cells_N(eq, emas)
+
+
+def solve_holding(solve_fixed, measured, z_ref: np.ndarray, span_m: float, tol_N: float = 1e-3,
+                  sweeps: int = 20) -> Equilibrium:
+    """The equilibrium whose measured force fight ``measured(eq)`` is ``z_ref``, over the correction u of
+    ``solve_fixed(u)`` (the rig solved with u held), one coordinate at a time by bracketing and Brent's
+    method (Gauss-Seidel over the coordinates). For when the joint solve stalls: with a clearance and no
+    load the links carry nothing over a band of u and the force fight does not move there, so a
+    gradient sees nothing; z_j is monotone in u_j, which bracketing needs and no more. ``span_m``: the
+    first bracket's half width."""
+    from scipy.optimize import brentq  # here: only this fallback needs it (its import is 0.3 s)
+
+    u = np.zeros(len(z_ref))
+    for _ in range(sweeps):
+        for j in range(len(u)):
+            def g(x, j=j):
+                v = u.copy()
+                v[j] = x
+                return float(measured(solve_fixed(v))[j] - z_ref[j])
+            a, ga = u[j], g(u[j])
+            if abs(ga) <= tol_N:
+                continue
+            step = span_m
+            for _ in range(40):  # expand until the sign changes (z_j falls or rises with u_j: try both)
+                lo, hi = a - step, a + step
+                glo, ghi = g(lo), g(hi)
+                if glo * ga <= 0.0:
+                    u[j] = brentq(g, lo, a, xtol=1e-13, rtol=1e-12)
+                    break
+                if ghi * ga <= 0.0:
+                    u[j] = brentq(g, a, hi, xtol=1e-13, rtol=1e-12)
+                    break
+                step *= 2.0
+            else:
+                raise ScenarioError("start = \"equilibrium\": no correction puts the force fight on its reference "
+                                    f"(coordinate {j + 1}); start = \"rest\" starts from the unloaded rig")
+        eq = solve_fixed(u)
+        if np.max(np.abs(measured(eq) - z_ref)) <= tol_N:
+            return eq
+    raise ScenarioError("start = \"equilibrium\": the force-fight coordinates did not settle on their references; "
+                        "start = \"rest\" starts from the unloaded rig")
+
+
+def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment_N_m: float, force_fight_ref_N: float,
+                rig_inputs, ema_inputs) -> None:
+    """The rig computer's inputs at the equilibrium, without noise or quantisation (for the controllers'
+    :meth:`~rigsim.simulation.controller.Controller.static_correction`)."""
+    ids, sens = emas.ids, emas.sensors
+    cells = load_cells_N(eq, emas)
+    r = rig_inputs[0]
+    r.tick, r.time_s, r.force_fight_ref_N, r.hinge_moment_ref_N_m = 0, 0.0, force_fight_ref_N, hinge_moment_N_m
+    for i in range(ids.shape[0]):
+        s, m = sens[i], ema_inputs[i]
+        m.position_ref_m = position_refs_m[i]
+        m.lvdt_position_m = s.lvdt_gain * eq.qpos[ids[i].rod_qpos] + s.lvdt_offset_m
+        m.position_meas_m = (s.ratio_m_per_rad * eq.qpos[ids[i].motor_qpos] if s.position_from_resolver
+                             else m.lvdt_position_m)
+        m.load_cell_force_N = cells[i]
+        m.motor_speed_rad_s = 0.0
+        m.motor_current_q_A = current_for_torque_A(emas.pmsm[i], eq.motor_torque_N_m[i])
+
+
+def apply(eq: Equilibrium, data: mujoco.MjData, emas, loads) -> None:
+    """Write the equilibrium into MuJoCo's state and every block's records (see the module docstring)."""
+    data.qpos[:] = eq.qpos
+    data.qvel[:] = 0.0
+    ids = emas.ids
+    cells = load_cells_N(eq, emas)
+    for i in range(ids.shape[0]):
+        mot, cp, cs = emas.pmsm[i], emas.cascade[i], emas.cascade_state[i]
+        current = current_for_torque_A(mot, eq.motor_torque_N_m[i])  # saturated k_t where it applies
+        voltage = mot.resistance_ohm * current
+        ms = emas.pmsm_state[i]
+        ms.current_q_A = ms.mean_current_q_A = current
+        ms.mean_current_sq_A2 = current * current
+        cs.speed_demand_rad_s = 0.0
+        cs.current_demand_A = current
+        cs.voltage_q_V = cs.voltage_next_V = voltage
+        cs.speed_integral_rad = current / cp.speed_i_A_per_rad
+        cs.current_integral_A_s = voltage / cp.current_i_V_per_A_s
+        pl = emas.plant[i]
+        pl.torque_N_m = eq.motor_torque_N_m[i]
+        pl.force_N = eq.link_force_N[i]
+        ss = emas.sensor_state[i]
+        ss.load_cell_filtered_N = eq.link_force_N[i]
+        ss.load_cell_sampled_N = cells[i]
+        emas.latency[i, :] = ss.load_cell_sampled_N
+        data.ctrl[ids[i].motor_ctrl] = eq.motor_torque_N_m[i]
+    loads.state.force_N[:] = eq.load_force_N
+    data.ctrl[loads.params.ctrl] = eq.load_force_N

@@ -1,0 +1,128 @@
+"""Ground truth the simulator knows and the physical rig does not: the position mismatch it injected.
+
+The output position of EMA i (where its load path holds the horn pin), for a position reference
+x*_rod, carrying the force F (compression +), at steady state under its own position loop:
+
+- position loop on the LVDT (default):
+      p_i(x*, F) = (x* - o_i) / (1 + g_i)  -  F / k_i  -  (c_i / 2) * sign(F)
+  the loop drives the *measured* position to x* (LVDT offset o_i, gain error g_i); the gearbox
+  compliance and the ball-screw lead error are inside the loop and cause no static mismatch;
+- position loop on the motor resolver (``rig.sensors.position_feedback = "resolver"``):
+      p_i(x*, F) = x* + e_i(x*)  -  F / k_GB,i  -  F / k_i  -  (c_i / 2) * sign(F)
+  the loop drives the nut travel r*φ to x*; the lead error e_i(s) = ε_i*s + A_i*sin(2π s/lead) and
+  the gearbox compliance reach the output, the LVDT errors do not;
+
+with k_i = k_s,i*k_h,i/(k_s,i + k_h,i) the series attachment stiffness of this EMA (Eq. 10) and
+c_i = surface + structure clearance, taken up in the direction of the force. Only differences between
+the two EMAs make a mismatch.
+
+The true mismatch between the actuator outputs is Δx(x*, F) = p_1(x*, F) - p_2(x*, F), evaluated at
+the mean force F = (F_1 + F_2)/2; without compensation the static force fight is ΔF ≈ k·Δx (Eq. 10,
+equal stiffness k), and a compensation that adds -Δx/2 to EMA 1's reference and +Δx/2 to EMA 2's
+removes it. For N EMAs the mismatch is taken in the rig computer's force-fight coordinate 1
+(:mod:`rigsim.blocks.rig_computer`): Δx = p_1 - mean of the others' p.
+
+Static force distribution of N spring-attached EMAs (:func:`static_forces_N`): EMA i holds its output
+at q_i (its position at zero force: p_i(x*, 0) without the compliance term) through its loop stiffness
+k_i, the rigid surface's horn pins sit at s, so F_i = k_i·(q_i - s), and the surface's static balance
+Σ F_i = -T_h/l gives s = (Σ k_i·q_i + T_h/l) / Σ k_i. A clearance shifts q_i by -(c_i/2)·sign(F_i)
+(solved by fixed-point iteration on the signs). For N = 2, equal stiffness and T_h = 0:
+F_1 - F_2 = k·(q_1 - q_2), Eq. 10.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigsim.blocks import drivetrain
+from rigsim.model.mjcf import EmaBuild
+from rigsim.model.params import RigParameters
+from rigsim.blocks.rig_computer import force_fight_coordinates
+from rigsim.model.imperfections import EmaImperfections
+
+
+def lead_error_m(s_m, imp: EmaImperfections, screw_lead_m: float):
+    """e(s): the rod's deviation from the nominal screw for a nut travel s [m] (the loop's own law,
+    :func:`rigsim.blocks.drivetrain.lead_error_m`)."""
+    return drivetrain.lead_error_m(np.asarray(s_m, dtype=float), imp.lead_error_per_m, imp.lead_error_periodic_m,
+                                   2.0 * np.pi / screw_lead_m)
+
+
+def output_position_m(x_ref_m, force_N, imp: EmaImperfections, build: EmaBuild, rig: RigParameters | None = None):
+    """p_i(x*, F) of the module docstring, vectorised (``rig`` chooses the position feedback; default LVDT)."""
+    x_ref_m = np.asarray(x_ref_m, dtype=float)
+    force_N = np.asarray(force_N, dtype=float)
+    clearance = build.surface_clearance_m + build.structure_clearance_m
+    common = -force_N / build.series_stiffness_N_per_m - 0.5 * clearance * np.sign(force_N)
+    if rig is not None and rig.sensors.position_feedback == "resolver":
+        return (x_ref_m + lead_error_m(x_ref_m, imp, rig.ema.drivetrain.screw_lead_m)
+                - force_N / build.gearbox_stiffness_N_per_m + common)
+    return (x_ref_m - imp.lvdt_offset_m) / (1.0 + imp.lvdt_gain_error) + common
+
+
+def _stack(values) -> np.ndarray:
+    return np.stack([np.asarray(v, float) for v in values])
+
+
+def mismatch_m(x_ref_m, force_N, imps: dict[str, EmaImperfections], builds: dict[str, EmaBuild],
+               rig: RigParameters | None = None):
+    """Δx(x*, F) [m]: the true position mismatch in force-fight coordinate 1 (p_1 - p_2 for two EMAs)."""
+    S, _ = force_fight_coordinates(len(builds))
+    if not len(S):
+        return np.zeros_like(np.asarray(x_ref_m, float) + np.asarray(force_N, float))
+    out = 0.0
+    for i, e in enumerate(builds):
+        out = out + S[0, i] * output_position_m(x_ref_m, force_N, imps[e], builds[e], rig)
+    return out
+
+
+def loop_stiffness_N_per_m(build: EmaBuild, rig: RigParameters | None = None) -> float:
+    """The stiffness through which EMA i's output mismatch loads the other: the attachments in series
+    (Eq. 10), and with the resolver as position feedback the gearbox too (the LVDT loop holds the rod
+    against the gearbox's compliance, the resolver loop does not)."""
+    k = build.series_stiffness_N_per_m
+    if rig is not None and rig.sensors.position_feedback == "resolver":
+        k = 1.0 / (1.0 / k + 1.0 / build.gearbox_stiffness_N_per_m)
+    return k
+
+
+def static_forces_N(x_ref_m: float, hinge_moment_N_m: float, imps: dict[str, EmaImperfections],
+                    builds: dict[str, EmaBuild], rig: RigParameters, iterations: int = 8) -> np.ndarray:
+    """F_i [N] (compression +) of every EMA at rest under the reference x* and the hinge moment T_h:
+    the closed form of the module docstring."""
+    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds])
+    q0 = np.array([float(output_position_m(x_ref_m, 0.0, imps[e], builds[e], rig)) for e in builds])
+    c = np.array([builds[e].surface_clearance_m + builds[e].structure_clearance_m for e in builds])
+    load = hinge_moment_N_m / rig.surface.lever_arm_m
+    sign = np.zeros(len(k))
+    for _ in range(iterations):
+        q = q0 - 0.5 * c * sign
+        s = (np.sum(k * q) + load) / np.sum(k)
+        f = k * (q - s)
+        sign = np.sign(f)
+    return f
+
+
+def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParameters | None = None):
+    """z_1 [N]: the force fight in coordinate 1 that outputs held at ``positions_m`` (one row per EMA)
+    make through the loop stiffnesses, with the load shared as the stiffnesses share it
+    (2·Δx/(1/k_1 + 1/k_2) for two EMAs: Eq. 10 with equal k)."""
+    S, _ = force_fight_coordinates(len(builds))
+    p = _stack(positions_m)
+    if not len(S):
+        return np.zeros(p.shape[1:])
+    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds]).reshape((-1,) + (1,) * (p.ndim - 1))
+    s = np.sum(k * p, axis=0) / np.sum(k)
+    return np.tensordot(S[0], k * (p - s), axes=1)
+
+
+def mismatch_signals(signals: dict[str, np.ndarray], imps, builds, rig: RigParameters | None = None) -> dict[str, np.ndarray]:
+    """Ground-truth signals along a run, from its logged references and forces."""
+    n = len(builds)
+    f_mean = sum(signals[f"{e}/force_N"] for e in builds) / n
+    x_ref = sum(signals[f"{e}/position_ref_m"] for e in builds) / n
+    positions = [output_position_m(x_ref, f_mean, imps[e], builds[e], rig) for e in builds]
+    return {
+        "truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
+        "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig),
+    }

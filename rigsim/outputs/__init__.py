@@ -1,0 +1,1 @@
+"""What a run writes: run folders, MCAP logs, the Rerun viewer, exports, figures."""

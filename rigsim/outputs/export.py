@@ -1,0 +1,176 @@
+"""A run folder's signals in the formats the field's tools read: MATLAB ``.mat``, HDF5, CSV, Parquet.
+
+Every format carries the same names as everywhere (``ema1/rod/position_m``: the signal table,
+:mod:`rigsim.engine.signals`), each signal's unit and description (from the folder's ``signals.json``), the
+controllers' series on their own time bases (``series.npz``: the GRNN's weights), and the run's
+scenario, rig parameters and metrics:
+
+- ``mat`` (scipy): structs by path, ``signals.ema1.rod.position_m``, with ``units`` and
+  ``descriptions`` structs of the same shape, ``series`` likewise, and ``scenario_toml``,
+  ``rig_toml``, ``metrics_json`` as strings (MATLAB: ``r = load("run.mat"); plot(r.signals.time_s,
+  r.signals.force_fight.true_N)``);
+- ``h5`` (h5py, ``pip install rigsim[export]``): a dataset per signal at its path under ``/signals`` and
+  ``/series``, attributes ``unit`` and ``description``; the scenario, rig and metrics as attributes of ``/``;
+- ``csv``: the log-rate signals, one column each, headed ``name [unit]``, values to 17 digits (exact);
+- ``parquet`` (pyarrow): the log-rate signals, unit and description in each field's metadata, the
+  scenario, rig and metrics in the schema's.
+
+A staged run folder exports one file per stage. The file appears whole or not at all (written aside,
+then renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from rigsim.base.errors import OutputError, ScenarioError
+
+FORMATS = ("mat", "h5", "csv", "parquet")
+_IDENT = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")  # a MATLAB field name
+
+
+def run_folders(folder: Path) -> list[Path]:
+    """The folder itself for a single run; its stage folders for a staged one (in their order)."""
+    import tomllib
+
+    folder = Path(folder)
+    if (folder / "signals.npz").exists():
+        return [folder]
+    stages = []
+    if (folder / "scenario.toml").exists():  # the stages in the scenario's order
+        try:
+            names = [st["name"] for st in tomllib.loads((folder / "scenario.toml").read_text()).get("stages", [])]
+        except (tomllib.TOMLDecodeError, KeyError, TypeError, UnicodeDecodeError):
+            names = []
+        stages = [folder / n for n in names if (folder / n / "signals.npz").exists()]
+    if not stages:
+        raise ScenarioError(f"{folder}: not a rigsim run folder (no signals.npz, no stage folders with one)")
+    return stages
+
+
+def load(folder: Path) -> dict:
+    """A run folder's content: signals, series, catalogue (by name), scenario, rig and metrics texts."""
+    folder = Path(folder)
+    with np.load(folder / "signals.npz") as z:
+        signals = {k: z[k] for k in z.files}
+    series = {}
+    if (folder / "series.npz").exists():
+        with np.load(folder / "series.npz") as z:
+            series = {k: z[k] for k in z.files}
+    cat_path = folder / "signals.json"
+    catalogue = {r["name"]: r for r in json.loads(cat_path.read_text())} if cat_path.exists() else {}
+    text = lambda name: (folder / name).read_text() if (folder / name).exists() else ""  # noqa: E731
+    return dict(signals=signals, series=series, catalogue=catalogue, scenario_toml=text("scenario.toml"),
+                rig_toml=text("rig.toml"), metrics_json=text("metrics.json"))
+
+
+def _unit(run: dict, name: str) -> tuple[str, str]:
+    row = run["catalogue"].get(name, {})
+    return row.get("unit", ""), row.get("description", "")
+
+
+def _nest(flat: dict) -> dict:
+    """{"a/b/c": v} -> {"a": {"b": {"c": v}}}, each part a MATLAB field name."""
+    out: dict = {}
+    for name, v in flat.items():
+        parts = name.split("/")
+        bad = [p for p in parts if not _IDENT.match(p)]
+        if bad:
+            raise ScenarioError(f"export: signal {name!r} has a part that is not a MATLAB name ({bad[0]!r})")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = v
+    return out
+
+
+def _write_mat(run: dict, path: Path) -> None:
+    with open(path, "wb") as f:  # a file object: savemat would append ".mat" to the temporary name
+        _savemat(f, run)
+
+
+def _savemat(f, run: dict) -> None:
+    from scipy.io import savemat
+
+    names = list(run["signals"]) + list(run["series"])
+    savemat(f, {
+        "signals": _nest(run["signals"]),
+        "series": _nest(run["series"]) if run["series"] else {},
+        "units": _nest({n: _unit(run, n)[0] for n in names}),
+        "descriptions": _nest({n: _unit(run, n)[1] for n in names}),
+        "scenario_toml": run["scenario_toml"], "rig_toml": run["rig_toml"], "metrics_json": run["metrics_json"],
+    }, long_field_names=True, do_compression=True, oned_as="column")
+
+
+def _write_h5(run: dict, path: Path) -> None:
+    try:
+        import h5py
+    except ImportError:
+        raise ScenarioError("export --format h5 needs h5py: pip install 'rigsim[export]'") from None
+    with h5py.File(path, "w") as f:
+        for group, data in (("signals", run["signals"]), ("series", run["series"])):
+            for name, v in data.items():
+                ds = f.create_dataset(f"{group}/{name}", data=v, compression="gzip")
+                ds.attrs["unit"], ds.attrs["description"] = _unit(run, name)
+        for key in ("scenario_toml", "rig_toml", "metrics_json"):
+            f.attrs[key] = run[key]
+
+
+def _columns(run: dict) -> list[str]:
+    names = list(run["signals"])
+    return ["time_s"] + [n for n in names if n != "time_s"]
+
+
+def _write_csv(run: dict, path: Path) -> None:
+    cols = _columns(run)
+    header = ",".join(f"{n} [{_unit(run, n)[0]}]" for n in cols)
+    data = np.column_stack([run["signals"][n] for n in cols])
+    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.17g")
+
+
+def _write_parquet(run: dict, path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = _columns(run)
+    fields = [pa.field(n, pa.float64(), metadata={"unit": _unit(run, n)[0], "description": _unit(run, n)[1]})
+              for n in cols]
+    schema = pa.schema(fields, metadata={k: run[k] for k in ("scenario_toml", "rig_toml", "metrics_json")})
+    pq.write_table(pa.table([run["signals"][n] for n in cols], schema=schema), path)
+
+
+_WRITERS = {"mat": _write_mat, "h5": _write_h5, "csv": _write_csv, "parquet": _write_parquet}
+
+
+def export(folder: Path, fmt: str = "mat", out: Path | None = None) -> list[Path]:
+    """Export a run folder (each stage of a staged one); returns the files written. ``out``: the file
+    (a single run) or the folder for the files (default: beside the signals, ``run.<fmt>``)."""
+    if fmt not in FORMATS:
+        raise ScenarioError(f"export: format {fmt!r} is not one of {', '.join(FORMATS)}")
+    folders = run_folders(Path(folder))
+    written = []
+    for sub in folders:
+        if out is None:
+            path = sub / f"run.{fmt}"
+        elif len(folders) == 1 and Path(out).suffix:
+            path = Path(out)
+        else:
+            Path(out).mkdir(parents=True, exist_ok=True)
+            path = Path(out) / f"{sub.name}.{fmt}"
+        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+        try:
+            _WRITERS[fmt](load(sub), tmp)
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise OutputError(f"export: cannot write {path}: {exc.strerror or exc}") from None
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        written.append(path)
+    return written

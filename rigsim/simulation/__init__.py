@@ -1,0 +1,1 @@
+"""Scenarios, the simulator, the controller protocol and metrics."""

@@ -1,0 +1,206 @@
+"""The rig computer's force-fight controller interface: what a controller receives, returns, owns and reports.
+
+Every rig tick (``rig.rates.rig_rate_Hz``) the rig computer (:mod:`rigsim.blocks.rig_computer`) samples the
+sensors and calls each controller of the scenario, in order, twice:
+
+1. ``correct(inputs, ema_inputs, u, c)``: add this controller's position-reference corrections [m] —
+   to ``u`` in the force-fight coordinates (N−1 values; the rig computer distributes them with D so
+   that they sum to zero over the EMAs and leave the surface alone) and/or to ``c`` per EMA (applied as
+   they are). Both arrays arrive holding the previous controllers' corrections (and ``c`` the stepping
+   API's external correction): add to them, never overwrite.
+2. ``update(inputs, ema_inputs, u, c)``: once every controller has corrected, the totals that will be
+   applied this tick (a learning law needs the applied input, not its own share).
+
+and, for every log sample during the tick, ``log(row)``: write its signals into ``row`` (a record with a
+field per signal of :attr:`Controller.signals`).
+
+``inputs`` is a :data:`~rigsim.blocks.rig_computer.RIG_INPUTS` record (tick, time, ΔF*, T_h*), ``ema_inputs``
+an array of :data:`~rigsim.blocks.rig_computer.EMA_INPUTS` records, one per EMA (LVDT, the position its loop
+measures, its load cell through the bus latency, motor speed and current). A controller owns its state
+and parameters; it is built from the rig and its settings (:class:`RigContext`) and analyses the run
+afterwards (metrics, figures).
+
+Two ways to write one:
+
+- **compiled** (:class:`CompiledController`): ``kernels = (correct, update, log)``, numba kernels
+  (:func:`rigsim.base.jit.kernel`) defined at module level of an importable module, each taking the
+  controller's ``data`` (a tuple of numpy arrays and records: its state and parameters) as first
+  argument. They are compiled into the rig loop (:mod:`rigsim.engine.loopgen`): full speed.
+- **plain Python** (:class:`PythonController`): methods ``correct``, ``update``, ``log`` called by the
+  loop every rig tick (the compiled loop hands over to Python every tick: simple, slower).
+
+At the equilibrium start (:mod:`rigsim.model.equilibrium`) the rig begins at the static state of its first
+references. A controller that integrates the force-fight error (``integrating = True``: zero static
+force fight) holds there the correction the static mismatch needs: the simulator solves the rig with the
+force fight on its reference, asks every other controller for its correction at that state
+(:meth:`Controller.static_correction`, default none) and gives the rest to the first integrating
+controller (:meth:`Controller.hold`). Without one the rig starts at the uncompensated equilibrium.
+
+A scenario names a user controller by an importable ``module:object`` (``[[controllers.custom]]``),
+a factory called as ``object(context, settings)`` that returns a :class:`Controller`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rigsim.base.errors import ScenarioError
+from rigsim.base.records import Record
+from rigsim.engine.signals import Signal
+
+
+@dataclass(frozen=True)
+class RigContext:
+    """What a controller is built from."""
+
+    rig: Any                   # rigsim.model.params.RigParameters
+    scenario: Any              # rigsim.simulation.scenario.Scenario
+    n_ema: int
+    rig_period_s: float        # T_rig
+    latency_ticks: int         # bus latency of the load cells, in rig ticks
+    n_rig_ticks: int           # rig ticks of the run
+    S: np.ndarray              # force-fight coordinates z = S·F (N−1 × N)
+    D: np.ndarray              # distribution of u to the EMAs (N × N−1)
+    initial_weights_m: np.ndarray | None = None  # a previous stage's GRNN weights (staged scenarios)
+
+    @property
+    def n_coordinates(self) -> int:
+        return self.S.shape[0]
+
+
+class Controller:
+    """Base of every force-fight controller (see the module docstring for the protocol).
+
+    ``name``: the prefix of its signals (``feedback`` -> ``feedback/correction_m``), unique in a run.
+    ``signals``: what it logs; its log record has one field per signal (``Signal.field`` without the prefix).
+    ``series``: what it records on its own time base (``Signal.rate_Hz``; full names, e.g. the GRNN's
+    ``grnn/weights_m``, one array a sample): :meth:`series_samples` gives them to the sinks while the
+    run goes on (MCAP topic and field :func:`rigsim.engine.signals.channel_of`), :meth:`arrays` to the result.
+    """
+
+    name: str = "controller"
+    integrating: bool = False  # it integrates the force-fight error: at a static equilibrium it holds ΔF = ΔF*
+    signals: tuple[Signal, ...] = ()
+    series: tuple[Signal, ...] = ()
+    metrics: tuple[Signal, ...] = ()  # what analyse() adds to metrics.json (the metric catalogue, sweeps)
+    compiled: bool = False
+
+    @property
+    def log_record(self) -> Record:
+        return Record(f"{self.name} log row", {s.field: f"{s.description} [{s.unit}]" for s in self.signals})
+
+    def signal_names(self) -> tuple[str, ...]:
+        return tuple(f"{self.name}/{s.name}" for s in self.signals)
+
+    # ---- at the equilibrium start (see the module docstring)
+    def static_correction(self, inputs, ema_inputs) -> np.ndarray | None:
+        """Its correction u [m] (force-fight coordinates) at these inputs, without advancing its state;
+        None: it does not say (taken as zero). Called once, before the first tick."""
+        return None
+
+    def hold(self, u_m: np.ndarray) -> bool:
+        """An integrating controller: set its state so that at zero force-fight error it gives ``u_m`` [m]
+        (force-fight coordinates). False: it cannot (beyond its limit); the rig then starts uncompensated."""
+        return False
+
+    def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(time_s (n,), values (n, width)) of series ``name`` recorded so far."""
+        raise KeyError(name)
+
+    @classmethod
+    def memory_estimate_bytes(cls, settings, scenario, n_ema: int) -> dict[str, float]:
+        """What it will hold over a run of ``scenario`` with these settings, by part [bytes], estimated
+        before it is built (the run refuses what cannot fit)."""
+        return {}
+
+    # ---- after the run
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Lower-rate series it recorded (e.g. weights), by name."""
+        return {}
+
+    def analyse(self, result) -> tuple[dict, dict]:
+        """(metrics added to metrics.json, data for its figures)."""
+        return {}, {}
+
+    def figures(self, result, data: dict, folder: Path) -> list[Path]:
+        """Its figures of the run, written into ``folder``."""
+        return []
+
+    @classmethod
+    def stage_figures(cls, results: list, folder: Path) -> list[Path]:
+        """Its figures over the stages of a staged run (``results``: (stage name, result) pairs, every
+        stage that ran, in order), written into ``folder``; called once per controller class."""
+        return []
+
+
+class CompiledController(Controller):
+    """A controller whose ``kernels = (correct, update, log)`` are compiled into the rig loop.
+    Each kernel takes ``data`` first: ``correct(data, inputs, ema_inputs, u, c)``, likewise ``update``,
+    ``log(data, row)``."""
+
+    compiled = True
+    kernels: tuple = ()
+    data: tuple = ()
+
+    # the loop's Python path calls the same kernels (a mix with plain Python controllers)
+    def correct(self, inputs, ema_inputs, u, c) -> None:
+        self.kernels[0](self.data, inputs, ema_inputs, u, c)
+
+    def update(self, inputs, ema_inputs, u, c) -> None:
+        self.kernels[1](self.data, inputs, ema_inputs, u, c)
+
+    def log(self, row) -> None:
+        self.kernels[2](self.data, row)
+
+
+class PythonController(Controller):
+    """A controller in plain Python: override :meth:`correct` (and :meth:`update`, :meth:`log` as needed)."""
+
+    def correct(self, inputs, ema_inputs, u, c) -> None:
+        raise NotImplementedError
+
+    def update(self, inputs, ema_inputs, u, c) -> None:
+        pass
+
+    def log(self, row) -> None:
+        pass
+
+
+def load_object(spec: str, field_name: str):
+    """The object named ``module:attribute`` (importable, or on a path the caller added to sys.path)."""
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        raise ScenarioError(f"{field_name}: {spec!r} is not 'module:object'")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - any import failure of user code is a bad scenario
+        raise ScenarioError(f"{field_name}: cannot import {module_name!r}: {type(exc).__name__}: {exc}") from None
+    obj = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ScenarioError(f"{field_name}: module {module_name!r} has no {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def check_controller(ctl, field_name: str) -> Controller:
+    """``ctl`` if it satisfies the protocol; a ScenarioError naming ``field_name`` otherwise."""
+    if not isinstance(ctl, Controller):
+        raise ScenarioError(f"{field_name}: the factory returned {type(ctl).__name__}, not a "
+                            "rigsim.simulation.controller.Controller")
+    if ctl.compiled:
+        if len(ctl.kernels) != 3 or not all(hasattr(k, "py_func") for k in ctl.kernels):
+            raise ScenarioError(f"{field_name}: a compiled controller needs kernels = (correct, update, log), "
+                                "each a rigsim.base.jit.kernel")
+        if not isinstance(ctl.data, tuple):
+            raise ScenarioError(f"{field_name}: a compiled controller's data must be a tuple")
+    else:
+        for m in ("correct", "update", "log"):
+            if not callable(getattr(ctl, m, None)):
+                raise ScenarioError(f"{field_name}: the controller has no method {m}()")
+    return ctl

@@ -1,0 +1,455 @@
+"""Scenario files: a typed, validated TOML schema.
+
+A scenario names what is simulated: duration, seed, rig parameter overrides, the rod position and
+hinge-moment trajectories, the injected imperfections (with their ground truth), sensor noise on/off
+and the log rate. Unknown keys and non-physical values are errors naming the file and the field.
+``--set key=value`` overrides use dotted keys (``--set imperfections.ema1.lvdt_offset_m=2e-5``).
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import (BaseModel, Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, PrivateAttr,
+                      ValidationError, model_validator)
+
+from rigsim.base.errors import ScenarioError
+from rigsim.base.schema import Strict
+from rigsim.model.imperfections import EmaImperfections, Imperfections
+from rigsim.model.params import RigParameters, load_rig
+from rigsim.model.trajectory import Constant, Trajectory
+
+REPO_ROOT = Path(__file__).resolve().parents[2]  # a source tree's root (the Ray workers' PYTHONPATH)
+SCENARIO_DIR = Path(str(resources.files("rigsim.scenarios")))  # the shipped scenarios; sweeps in its sweeps/
+
+
+class SensorOptions(Strict):
+    noise: bool = Field(True, description="random sensor noise on (seeded from the scenario seed)")
+    quantization: bool = True
+
+
+class FeedbackSettings(Strict):
+    """The force-fight PI feedback (Chapter 3.1): LQ output-regulator weights of Eq. 13 or explicit gains.
+
+    Weights (SI): ρ1 on ΔF² [1/N²] (dynamic force fight), ρ2 on (∫ΔF)² [1/(N*s)²] (static force fight),
+    ρ3 on Δx*² [1/m²] (robustness, control effort). Explicit gains, when both are given, replace the
+    design. The correction Δx* goes +split_ema1*Δx* to EMA 1's and -(1-split_ema1)*Δx* to EMA 2's
+    position reference (0.5: the mean position, hence the surface, is left alone).
+    """
+
+    enabled: bool = False
+    rho_dynamic_per_N2: PositiveFloat = 1.0e-6
+    rho_static_per_N2_s2: PositiveFloat = 1.0e-4
+    rho_effort_per_m2: PositiveFloat = 1.0e7
+    proportional_gain_m_per_N: PositiveFloat | None = None
+    integral_gain_m_per_N_s: PositiveFloat | None = None
+    correction_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="|Δx*| limit [m]; integrator clamps there")
+    split_ema1: float = Field(0.5, ge=0.0, le=1.0)
+    # the loop as run (bus latency, half a rig period, load-cell filter) below these margins is a warning
+    # (console, metrics.json); the rule of thumb of the README: 6 dB and 45 deg
+    min_gain_margin_dB: float = Field(6.0, ge=0.0, le=60.0)
+    min_phase_margin_deg: float = Field(45.0, ge=0.0, le=90.0)
+    # a design unstable at the rig's latency is refused (exit 2) unless this is true (to study the instability)
+    allow_unstable: bool = False
+
+    @model_validator(mode="after")
+    def _gains_paired(self) -> "FeedbackSettings":
+        if (self.proportional_gain_m_per_N is None) != (self.integral_gain_m_per_N_s is None):
+            raise ValueError("give both proportional_gain_m_per_N and integral_gain_m_per_N_s, or neither")
+        return self
+
+
+class GrnnInputSettings(Strict):
+    """One network input: ``force`` = mean load-cell force [N] (compression +), ``stroke`` = mean of the
+    rod positions the position loops measure (LVDT, or r * resolver angle) [m], ``speed`` = mean rod speed from the resolvers [m/s]. ``range``: |q| mapped to [-1, 1];
+    ``centre_exponent`` p > 1 concentrates the centres around 0 (at range*sign(s)|s|^p, s even in [-1, 1])."""
+
+    name: Literal["force", "stroke", "speed"]
+    range: PositiveFloat
+    centre_exponent: float = Field(1.0, ge=1.0, le=4.0)
+
+
+def _default_grnn_inputs() -> list[GrnnInputSettings]:
+    # force range: 12 kN covers the default load (T_h up to 2.4 kN*m is 10 kN per EMA at l = 0.12 m);
+    # exponent 2 puts the centres at 0, +-1.33, +-5.33, +-12 kN: steep backlash around F = 0.
+    return [GrnnInputSettings(name="force", range=12000.0, centre_exponent=2.0),
+            GrnnInputSettings(name="stroke", range=0.05)]
+
+
+class GrnnSettings(Strict):
+    """The GRNN feedforward (Chapter 3.2) and its online learning (Fig. 7, Eq. 15)."""
+
+    enabled: bool = False
+    learning: bool = Field(True, description="online learning on; off plays back the initial weights frozen")
+    learning_rate_per_s: PositiveFloat = Field(4.0, le=1000.0, description="η [1/s]")
+    learning_law: Literal["augmented", "filtered"] = Field(
+        "augmented", description="augmented error (stable at any η·T < 2) or the plain error e on the filtered activations")
+    inputs: list[GrnnInputSettings] = Field(default_factory=_default_grnn_inputs, min_length=1, max_length=3)
+    centres_per_input: int = Field(7, ge=2, le=15)
+    width: PositiveFloat = Field(0.6, le=5.0, description="Gaussian σ as a fraction of the centre spacing")
+    weight_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="projection bound |Θ_i| [m]")
+    leakage_per_s: NonNegativeFloat = Field(0.0, description="pull toward the initial weights [1/s]")
+    initial_weights: str | None = Field(None, description="JSON weights file (rigsim-grnn-1), relative to the file "
+                                                          "that names it (--set: to the working directory)")
+    observer_disturbance_m: PositiveFloat = Field(1.0e-6, description="Kalman design of L_ff: input disturbance per rig tick [m]")
+    weights_log_rate_Hz: PositiveFloat = Field(20.0, description="rate of the logged weight trajectories [Hz]")
+
+    @model_validator(mode="after")
+    def _distinct_inputs(self) -> "GrnnSettings":
+        names = [i.name for i in self.inputs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"inputs: each input at most once (got {names})")
+        return self
+
+
+class CustomController(Strict):
+    """A user's force-fight controller (``rigsim.simulation.controller``): ``object`` names an importable
+    ``module:object`` factory, called with the rig context and ``settings``."""
+
+    object: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_.]*$")
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
+class ControllerSettings(Strict):
+    feedback: FeedbackSettings = FeedbackSettings()
+    grnn: GrnnSettings = GrnnSettings()
+    custom: list[CustomController] = Field(default_factory=list, description="user controllers after the built-in ones")
+    force_fight_reference: Trajectory = Field(default_factory=Constant,
+                                              description="ΔF* = F_1 - F_2 demanded of the feedback [N]")
+
+
+class Stage(Strict):
+    """One stage of a staged scenario: the base scenario with ``set`` overrides (dotted keys, as --set).
+
+    Stages run in order; with ``weights = "previous"`` a stage's GRNN starts from the weights the
+    previous stage ended with (the network re-adapts), with ``"scenario"`` from the scenario's own.
+    """
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")  # a folder name: no '..', no '/', not hidden
+    set: dict[str, Any] = Field(default_factory=dict)
+    weights: Literal["previous", "scenario"] = "previous"
+
+
+class Scenario(Strict):
+    """One simulated experiment on the rig."""
+
+    _origins: dict[str, str] = PrivateAttr(default_factory=dict)  # dotted field -> where it was set (messages)
+
+    name: str
+    description: str = ""
+    duration_s: PositiveFloat = Field(description="simulated time [s]")
+    seed: NonNegativeInt = 0
+    log_rate_Hz: PositiveFloat = Field(1000.0, description="rate of the logged signals [Hz]")
+    start: Literal["equilibrium", "rest"] = Field(
+        "equilibrium", description="the rig at t = 0: static equilibrium under the t = 0 references and hinge moment "
+        "(rigsim.model.equilibrium), or at rest with every spring unloaded and every loop at zero")
+    rig: dict[str, Any] = Field(default_factory=dict, description="overrides of the default rig parameters")
+    position: Trajectory = Field(default_factory=Constant, description="common rod position reference x*_rod [m]")
+    hinge_moment: Trajectory = Field(default_factory=Constant, description="hinge moment T_h [N*m], + drives delta +")
+    position_difference: Trajectory = Field(
+        default_factory=Constant,
+        description="Δx*_rod [m] added as +Δ/2 to EMA 1's and -Δ/2 to EMA 2's position reference (open-loop test input)")
+    imperfections: Imperfections = Imperfections()
+    sensors: SensorOptions = SensorOptions()
+    controllers: ControllerSettings = ControllerSettings()
+    stages: list[Stage] = Field(default_factory=list, description="run the scenario as a sequence of stages")
+
+    @model_validator(mode="after")
+    def _rig_valid(self) -> "Scenario":
+        try:
+            rig = load_rig(self.rig)
+        except ValidationError as exc:
+            raise ValueError(_format_errors(exc, prefix="rig", model=RigParameters)) from None
+        extra = [e for e in Imperfections.model_fields
+                 if int(e[3:]) > rig.ema_count and self.imperfections.of(e) != EmaImperfections()]
+        if extra:
+            raise ValueError(f"field 'imperfections.{extra[0]}': the rig has {rig.ema_count} EMAs (rig.ema_count)")
+        for e in Imperfections.model_fields:
+            lc = self.imperfections.of(e).load_cell_offset_N
+            if abs(lc) >= rig.ema.stall_force_N:  # a reading beyond what the actuator can push
+                raise ValueError(f"field 'imperfections.{e}.load_cell_offset_N': {lc:g} N is beyond the EMA's stall "
+                                 f"force ({rig.ema.stall_force_N:.4g} N, rig.ema.motor and rig.ema.drivetrain)")
+            off = self.imperfections.of(e).lvdt_offset_m
+            if abs(off) >= rig.ema.stroke_limit_m:  # the loop would drive the rod into its end stop
+                raise ValueError(f"field 'imperfections.{e}.lvdt_offset_m': {off:g} m is beyond the stroke "
+                                 f"(rig.ema.stroke_limit_m = {rig.ema.stroke_limit_m:g} m)")
+        if rig.ema_count < 2 and (self.controllers.feedback.enabled or self.controllers.grnn.enabled):
+            raise ValueError("field 'controllers': force-fight compensation needs at least two EMAs (rig.ema_count)")
+        if rig.ema_count != 2 and self.controllers.feedback.split_ema1 != 0.5:
+            raise ValueError("field 'controllers.feedback.split_ema1': an uneven split is defined for two EMAs only")
+        return self
+
+    @model_validator(mode="after")
+    def _stages_valid(self) -> "Scenario":
+        names = [st.name for st in self.stages]
+        if len(set(names)) != len(names):
+            raise ValueError(f"stages: names must be unique (got {names})")
+        for i, st in enumerate(self.stages):
+            if any(k == "stages" or k.startswith("stages.") for k in st.set):
+                raise ValueError(f"stages[{i}] ({st.name}): a stage cannot set stages")
+            try:
+                self.stage_scenario(i)
+            except ScenarioError as exc:
+                raise ValueError(f"stages[{i}] ({st.name}): {exc}") from None
+        return self
+
+    def stage_scenario(self, index: int) -> "Scenario":
+        """The scenario of stage ``index``: this one without stages, with the stage's overrides."""
+        st = self.stages[index]
+        base = self.model_dump(mode="json", exclude_none=True)
+        base.pop("stages", None)
+        data = apply_overrides(base, [(k.split("."), v) for k, v in st.set.items()])
+        data["name"] = f"{self.name}/{st.name}"
+        return scenario_from_dict(data, source="set")
+
+    def origin_of(self, field: str) -> str:
+        """Where a field's value came from (the scenario file, a base it extends, ``--set key=value``)."""
+        return origin_of(field, self._origins or {"": self.name})
+
+    def field_error(self, field: str, message: str) -> ScenarioError:
+        """The error for a field found wrong after validation (when the run is built): ``source: field: message``."""
+        return ScenarioError(f"{self.origin_of(field)}: {field}: {message}")
+
+    def rig_parameters(self) -> RigParameters:
+        return load_rig(self.rig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, str] | None = None,
+                   model: type[BaseModel] | None = None) -> str:
+    """The errors of a validation, one ``field 'a.b': message`` each; with ``origins`` (dotted key -> where
+    it was set: a file, ``--set key=value``) each is prefixed by where its value came from, and with
+    ``model`` an unknown field gets the closest known names ("did you mean")."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
+        if prefix:
+            loc = f"{prefix}.{loc}" if loc else prefix
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+            if model is not None:
+                near = _near_fields(model, [str(p) for p in err["loc"]])
+                if near:
+                    msg += f" (did you mean {' or '.join(repr(n) for n in near)}?)"
+        text = f"field '{loc}': {msg}" if loc else msg
+        if origins is not None:
+            named = loc or (re.search(r"field '([^']+)'", msg) or [None, ""])[1]
+            text = f"{origin_of(named, origins)}: {text}"
+        parts.append(text)
+    return "; ".join(parts)
+
+
+def origin_of(field: str, origins: dict[str, str]) -> str:
+    """Where the value of a dotted field came from: the longest of its prefixes that was set somewhere
+    (``--set rig.rates={...}`` sets every field below it), else the scenario itself (``origins[""]``)."""
+    below = sorted({o for k, o in origins.items() if k.startswith(field + ".") and o.startswith("--set")})
+    if below:  # a field set in parts, some from the command line: those are the likelier culprits
+        return ", ".join(below)
+    parts = field.split(".")
+    for k in range(len(parts), 0, -1):
+        key = ".".join(parts[:k])
+        if key in origins:
+            return origins[key]
+    return origins.get("", "<scenario>")
+
+
+def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
+    """The known field names closest to the unknown last part of ``loc`` in the model it belongs to."""
+    import difflib
+    import typing
+
+    node: Any = model
+    for part in loc[:-1]:
+        fields = getattr(node, "model_fields", None)
+        if fields is None or part not in fields:
+            if isinstance(node, type) and issubclass(node, BaseModel) and part in _UNION_TAGS:
+                continue
+            return []
+        ann = fields[part].annotation
+        models = [a for a in (typing.get_args(ann) or (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not models:
+            return []
+        node = models[0]
+    fields = getattr(node, "model_fields", {})
+    return difflib.get_close_matches(loc[-1], list(fields), n=2, cutoff=0.6)
+
+
+_UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum"}
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``a.b.c=value`` -> (['a','b','c'], value); value parsed as a TOML value, else a string."""
+    if "=" not in item:
+        raise ScenarioError(f"--set {item!r}: expected key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ScenarioError(f"--set {item!r}: malformed key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
+    """Overrides: ``key=value`` strings (the CLI's --set) or (key path, value) pairs."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for item in overrides:
+        path, value = parse_override(item) if isinstance(item, str) else item
+        node = data
+        for part in path[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                what = item if isinstance(item, str) else ".".join(path)
+                raise ScenarioError(f"override {what!r}: '{part}' is not a table")
+            node = nxt
+        node[path[-1]] = value
+    return data
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",
+                       origins: dict[str, str] | None = None) -> Scenario:
+    """A validated scenario; ``origins``: where each field was set (:func:`origin_of`), for the messages
+    (then each error names its own source instead of ``source``)."""
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        if origins is not None:
+            raise ScenarioError(_format_errors(exc, origins=origins, model=Scenario)) from None
+        raise ScenarioError(f"{source}: {_format_errors(exc, model=Scenario)}") from None
+    except ValueError as exc:  # raised by our own validators outside pydantic's wrapping
+        raise ScenarioError(f"{source}: {exc}") from None
+    sc._origins = dict(origins or {"": source})
+    return sc
+
+
+def _record_origins(data: dict, origin: str, origins: dict[str, str], prefix: str = "", replace: bool = False) -> None:
+    """Record ``origin`` for every key of ``data`` (dotted, below ``prefix``). A value that is not a table,
+    or any value when ``replace`` (an override replaces a table whole), drops what was recorded below it;
+    a file's table merges key by key into its base's."""
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if replace or not isinstance(v, dict):
+            for old in [o for o in origins if o.startswith(key + ".")]:
+                del origins[old]
+        origins[key] = origin
+        if isinstance(v, dict):
+            _record_origins(v, origin, origins, key + ".")
+
+
+def _overridden(data: dict[str, Any], overrides: list[str], origins: dict[str, str]) -> dict[str, Any]:
+    """``data`` with the command line's ``--set`` overrides applied, each recorded in ``origins`` as the
+    source of what it sets (a table it sets replaces the one below whole)."""
+    for item in overrides:
+        keys, value = parse_override(item)
+        _record_origins({".".join(keys): value}, f"--set {item}", origins, replace=True)
+    return apply_overrides(data, overrides)
+
+
+def read_scenario_dict(path: str | Path, _seen: tuple = (), origins: dict[str, str] | None = None) -> dict[str, Any]:
+    """The raw table of a scenario file. ``extends = "other"`` (a shipped name, or a path relative to
+    this file) starts from that scenario: tables merge key by key, other values (and lists, such as
+    stages) replace the base's. ``origins``, when given, receives the file each key was set in."""
+    path = resolve_scenario_path(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    base = data.pop("extends", None)
+    if base is None:
+        if origins is not None:
+            _record_origins(data, str(path), origins)
+        return data
+    if not isinstance(base, str):
+        raise ScenarioError(f"{path}: field 'extends': expected a scenario name or path")
+    if path.resolve() in _seen:
+        raise ScenarioError(f"{path}: field 'extends': circular ({' -> '.join(str(p) for p in _seen)})")
+    rel = path.parent / base
+    base_path = rel if rel.exists() else base
+    try:
+        merged = _merge(read_scenario_dict(base_path, _seen + (path.resolve(),), origins), data)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{exc} (the base that {path} field 'extends' names)") from None
+    if origins is not None:
+        _record_origins(data, str(path), origins)
+    return merged
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read, override and validate a scenario file."""
+    path = resolve_scenario_path(path)
+    origins = {"": str(path)}
+    data = resolve_paths(_overridden(read_scenario_dict(path, origins=origins), overrides or [], origins), origins)
+    # the command line wins over a stage's own overrides: --set duration_s=1 shortens every stage
+    stage_wide = [o for o in (overrides or []) if not o.strip().startswith("stages")]
+    for st in data.get("stages", []) if isinstance(data.get("stages"), list) else []:
+        if isinstance(st, dict) and stage_wide:
+            st["set"] = dict(st.get("set", {}))
+            for item in stage_wide:
+                keys, value = parse_override(item)
+                st["set"][".".join(keys)] = value
+    return scenario_from_dict(data, source=str(path), origins=origins)
+
+
+# fields that hold a path, resolved against the file that set them (an override: the working directory)
+PATH_FIELDS = ("controllers.grnn.initial_weights",)
+
+
+def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, Any]:
+    """``data`` with every path field (:data:`PATH_FIELDS`) made absolute: relative to the scenario file
+    that set it, so that a scenario runs the same from any working directory."""
+    for field in PATH_FIELDS:
+        *head, last = field.split(".")
+        node = data
+        for part in head:
+            node = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or not isinstance(node.get(last), str):
+            continue
+        p = Path(node[last]).expanduser()
+        origin = origin_of(field, origins)
+        if not p.is_absolute() and not origin.startswith("--set") and Path(origin).exists():
+            p = Path(origin).resolve().parent / p
+        node[last] = str(p.resolve()) if not p.is_absolute() else str(p)
+    return data
+
+
+def default_scenario(overrides: list[str] | None = None) -> Scenario:
+    """A scenario of defaults only (the default rig, no references), with ``--set`` overrides."""
+    origins = {"": "the default scenario"}
+    return scenario_from_dict(_overridden({"name": "default", "duration_s": 1.0}, overrides or [], origins),
+                              origins=origins)
+
+
+def resolve_scenario_path(path: str | Path) -> Path:
+    """A path as given, or the name of a shipped scenario (``uncompensated``)."""
+    p = Path(path)
+    if p.exists():
+        return p
+    shipped = SCENARIO_DIR / (p.name if p.suffix == ".toml" else f"{p.name}.toml")
+    if shipped.exists():
+        return shipped
+    raise ScenarioError(f"{path}: no such scenario file (shipped: {', '.join(shipped_scenarios())})")
+
+
+def shipped_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))

@@ -1,0 +1,810 @@
+"""The simulation loop: MuJoCo mechanics stepped with the Python EMAs, sensors and rig computer.
+
+Rates (all periods integer multiples of the physics step, refused otherwise):
+- physics step (``rates.physics_step_s``): mj_step, PMSM electrical dynamics (exact step), load-cell
+  analogue filters;
+- ECU rate (``rates.ecu_rate_Hz``): PI speed and PI current loops of each EMA;
+- rig computer rate (``rates.rig_rate_Hz``): P position loops, load control of the hydraulic
+  actuators, load-cell sampling through the bus latency;
+- log rate (scenario ``log_rate_Hz``).
+
+The hot loop is compiled (:mod:`rigsim.engine.core`, :mod:`rigsim.engine.loopgen`, numba): ids and array views
+resolved once, noise pre-drawn in blocks, signals buffered in preallocated log records; Python runs
+between spans of ``core.CHUNK_RIG_TICKS`` rig ticks (sinks, progress, Ctrl-C). With a plain Python
+controller (:class:`rigsim.simulation.controller.PythonController`) the loop hands over to Python every rig
+tick. :meth:`Simulator.reset` / :meth:`Simulator.advance` / :meth:`Simulator.finish` are the stepping
+API for external drivers (an FMU, a gymnasium environment): the same loop, n rig ticks at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from rigsim.engine import core, kernel_cache, loopgen
+from rigsim.model import equilibrium, names, truth
+from rigsim.base import jit
+from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters
+from rigsim.model.tuning import design_gains
+from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
+from rigsim.base.errors import DivergenceError, ScenarioError
+from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
+from rigsim.model.mjcf import EmaBuild, RigIds, build_spec
+from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters
+from rigsim.model.params import RigParameters
+from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
+from rigsim.simulation.scenario import EmaImperfections, Scenario
+from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
+from rigsim.engine.signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
+
+NOISE_BLOCK_RIG_TICKS = 1000
+
+
+def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None = None, of: str = "the physics step") -> int:
+    n = period_s / step_s
+    k = int(round(n))
+    if k < 1 or abs(n - k) > 1e-6 * max(1.0, n):
+        message = f"period {period_s:.6g} s is not an integer multiple of {of} {step_s:.6g} s"
+        raise scenario.field_error(what, message) if scenario is not None else ScenarioError(f"{what}: {message}")
+    return k
+
+
+LOG_IN_MEMORY_MAX_BYTES = 2 * 2**30   # a longer log (and its result) lives in files mapped from disk ...
+LOG_IN_MEMORY_MAX_FRACTION = 0.25      # ... as does one above this share of the available memory
+
+
+def log_directory() -> Path:
+    """Where a long run maps its log from: ``$RIGSIM_LOG_DIR``, else the temporary folder ($TMPDIR)."""
+    import tempfile
+
+    return Path(os.environ.get("RIGSIM_LOG_DIR") or tempfile.gettempdir())
+
+
+def _mapped_zeros(dtype, shape: tuple, directory: Path) -> np.ndarray:
+    """Zeros of ``dtype`` and ``shape`` in a file mapped into memory: the OS pages them out, so a long run
+    does not need its whole log in RAM. The file is unlinked at once (the mapping keeps its space until
+    the array is dropped; a killed run leaves nothing) and its blocks reserved up front, so that a full disk
+    is an error here and not a SIGBUS mid-run."""
+    import mmap
+    import tempfile
+
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape))
+    if n == 0:
+        return np.zeros(shape, dtype)
+    fd, path = tempfile.mkstemp(prefix="rigsim-log-", suffix=".bin", dir=directory)
+    try:
+        os.unlink(path)
+        os.posix_fallocate(fd, 0, n * dtype.itemsize)
+        buf = mmap.mmap(fd, n * dtype.itemsize)
+    finally:
+        os.close(fd)
+    return np.frombuffer(buf, dtype=dtype, count=n).reshape(shape)
+
+
+def is_mapped(a: np.ndarray) -> bool:
+    """Whether an array's memory is a file mapping (:func:`_mapped_zeros`)."""
+    import mmap
+
+    while a is not None and not isinstance(a, mmap.mmap):
+        a = getattr(a, "base", None) if isinstance(a, np.ndarray) else getattr(a, "obj", None)
+    return a is not None
+
+
+def _available_memory_bytes() -> float | None:
+    """MemAvailable of /proc/meminfo (Linux), else the physical memory, else None (unknown: no check)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
+    nominal = EmaBuild.nominal(rig)
+    return EmaBuild(
+        structure_stiffness_N_per_m=nominal.structure_stiffness_N_per_m * imp.structure_stiffness_scale,
+        surface_stiffness_N_per_m=nominal.surface_stiffness_N_per_m * imp.surface_stiffness_scale,
+        gearbox_stiffness_N_per_m=nominal.gearbox_stiffness_N_per_m * imp.gearbox_stiffness_scale,
+        rotor_inertia_kg_m2=nominal.rotor_inertia_kg_m2 * imp.rotor_inertia_scale,
+        structure_clearance_m=imp.structure_clearance_m,
+        surface_clearance_m=imp.surface_clearance_m,
+    )
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced. ``signals`` maps each signal name to its samples at the log rate."""
+
+    scenario: Scenario
+    rig: RigParameters
+    signals: dict[str, np.ndarray]
+    metrics: dict[str, float | str]
+    status: str
+    wall_time_s: float
+    mjcf_xml: str
+    builds: dict[str, EmaBuild] = field(default_factory=dict)
+    analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
+    grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
+    controllers: list = field(default_factory=list)  # the controllers that ran (rigsim.simulation.controller)
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.signals["time_s"]
+
+
+TRUTH_NAMES = tuple(s.name for s in TRUTH_SIGNALS)
+FLUSH_EVERY_S = 0.25  # simulated time between blocks sent to the sinks (and MCAP flushes)
+
+
+@dataclass
+class _Loop:
+    """The compiled loop's arguments for one run (built by :meth:`Simulator._build_loop`)."""
+
+    mj: tuple
+    views: tuple
+    rig: tuple
+    emas: tuple
+    loads: tuple
+    log: tuple
+    io: tuple
+    controllers: tuple
+    controller_logs: tuple
+    rig_sigma: np.ndarray
+    ecu_sigma: np.ndarray
+    rngs: tuple
+    noise: tuple = ()
+    span: object = None
+    bad_qacc: object = None  # MuJoCo's warning counter of a reset after a bad acceleration
+
+    @property
+    def state(self):
+        return self.rig.state[0]
+
+    def counter(self, field: str) -> int:
+        """A field of the loop state, read fast (a plain field view, not a recarray record: Python reads
+        these every span)."""
+        return int(self._plain_state[field][0])
+
+    def __post_init__(self):
+        self._plain_state = np.asarray(self.rig.state)
+
+
+class Simulator:
+    """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run` — or drive it from
+    outside: :meth:`reset`, then :meth:`advance` n rig ticks at a time, then :meth:`finish`."""
+
+    def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
+                 initial_weights_m: np.ndarray | None = None, controllers: list | None = None,
+                 log_storage: str = "auto"):
+        """``controllers``: extra controllers (:mod:`rigsim.simulation.controller`) after the scenario's own.
+        ``log_storage``: where the log rows and the result's signals live: ``"memory"``, ``"disk"`` (files
+        mapped from :func:`log_directory`), or ``"auto"``: disk when they would take more than
+        ``LOG_IN_MEMORY_MAX_BYTES`` or ``LOG_IN_MEMORY_MAX_FRACTION`` of the available memory."""
+        if log_storage not in ("auto", "memory", "disk"):
+            raise ValueError(f"log_storage: 'auto', 'memory' or 'disk', not {log_storage!r}")
+        self.log_storage = log_storage
+        kernel_cache.ensure_ready()
+        self.scenario = scenario
+        self.rig = rig = scenario.rig_parameters()
+        self.dt = dt = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
+        self.ecu_div = _ratio(1.0 / rig.rates.ecu_rate_Hz, dt, "rig.rates.ecu_rate_Hz", scenario)
+        self.rig_div = _ratio(1.0 / rig.rates.rig_rate_Hz, dt, "rig.rates.rig_rate_Hz", scenario)
+        if self.rig_div % self.ecu_div:
+            raise scenario.field_error("rig.rates.rig_rate_Hz", "the rig period must be a multiple of the ECU period "
+                                                                "(rig.rates.ecu_rate_Hz)")
+        self.log_div = _ratio(1.0 / scenario.log_rate_Hz, dt, "log_rate_Hz", scenario)
+        self.latency_ticks = (_ratio(rig.rates.bus_latency_s, 1.0 / rig.rates.rig_rate_Hz, "rig.rates.bus_latency_s",
+                                     scenario, of="the rig-computer period")
+                              if rig.rates.bus_latency_s > 0 else 0)
+        self.n_steps = int(round(scenario.duration_s / dt))
+        self.n_rig = -(-self.n_steps // self.rig_div)
+        if self.n_steps < self.rig_div:
+            raise scenario.field_error("duration_s", f"{scenario.duration_s:g} s is shorter than one rig-computer tick "
+                                                     f"({self.rig_div * dt:g} s, rig.rates.rig_rate_Hz)")
+        self.ema_names = names.emas(rig.ema_count)
+        self.n_ema = len(self.ema_names)
+        self._check_memory()
+        self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
+        self.builds = {e: ema_build(rig, self.imperfections[e]) for e in self.ema_names}
+        self.spec = build_spec(rig, self.builds, physics_step_s=dt)
+        self.model = self.spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.ids = RigIds.resolve(self.model)
+        from rigsim.simulation.registry import scenario_controllers
+        from rigsim.simulation.controller import RigContext
+
+        S, D = force_fight_coordinates(self.n_ema, scenario.controllers.feedback.split_ema1)
+        self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
+                                  latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
+                                  initial_weights_m=initial_weights_m)
+        self.controllers = scenario_controllers(self.context) + list(controllers or [])
+        # the learnt network of a learning controller (its weights in place), for the viewer and the run folder
+        self.grnn = next((c.net for c in self.controllers if getattr(c, "net", None) is not None), None)
+        names_ = [c.name for c in self.controllers]
+        if len(set(names_)) != len(names_):
+            raise ScenarioError(f"controllers: two controllers share a name ({names_}): their signals would clash")
+        self.signal_names = (loop_signal_names(self.n_ema)
+                             + tuple(n for c in self.controllers for n in c.signal_names()))
+        self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
+        self._loop: _Loop | None = None
+
+    def memory_estimate_bytes(self) -> dict[str, float]:
+        """What a run holds in memory, by part [bytes]: the references over every rig tick (with the
+        trajectories' temporaries), the log records and the result's copy of them with the ground truth,
+        the registered controllers' own (:meth:`~rigsim.simulation.controller.Controller.memory_estimate_bytes`).
+        Estimated before the run allocates its log."""
+        sc = self.scenario
+        n_log = self.n_steps // self.log_div
+        row = RIG_LOG.zeros(1).dtype.itemsize + self.n_ema * EMA_LOG.zeros(1).dtype.itemsize + 8 * 16
+        out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 2.0 * n_log * row}
+        from rigsim.simulation.registry import memory_estimates
+
+        out.update(memory_estimates(sc, self.n_ema))
+        return out
+
+    def _check_memory(self) -> None:
+        """Refuse what cannot fit (memory first: the references cannot move to disk), and choose where the
+        log lives (:attr:`log_dir`: None in memory)."""
+        need = self.memory_estimate_bytes()
+        avail = _available_memory_bytes()
+        log_bytes = need["log and result"]
+        to_disk = self.log_storage == "disk" or (self.log_storage == "auto" and (
+            log_bytes > LOG_IN_MEMORY_MAX_BYTES or (avail is not None and log_bytes > LOG_IN_MEMORY_MAX_FRACTION * avail)))
+        in_memory = {k: v for k, v in need.items() if not (to_disk and k == "log and result")}
+        total = sum(in_memory.values())
+        if avail is not None and total > 0.8 * avail:
+            parts = ", ".join(f"{k} {v / 2**30:.3g} GiB" for k, v in in_memory.items())
+            raise self.scenario.field_error(
+                "duration_s", f"{self.scenario.duration_s:g} s needs about {total / 2**30:.3g} GiB of memory ({parts}; {self.n_steps:.3g} physics steps, log at "
+                f"{self.scenario.log_rate_Hz:g} Hz), this machine has {avail / 2**30:.3g} GiB available: shorten "
+                "duration_s, lower log_rate_Hz, or split the run into stages")
+        self.log_dir = None
+        if to_disk:
+            import shutil
+
+            self.log_dir = log_directory()
+            try:
+                free = shutil.disk_usage(self.log_dir).free
+            except OSError as exc:
+                raise ScenarioError(f"the log folder {self.log_dir} ($RIGSIM_LOG_DIR or $TMPDIR) cannot be used: "
+                                    f"{exc.strerror or exc}") from None
+            if log_bytes > 0.9 * free:
+                raise self.scenario.field_error(
+                    "duration_s", f"{self.scenario.duration_s:g} s needs about {log_bytes / 2**30:.3g} GiB for its log "
+                    f"(mapped from {self.log_dir}; $RIGSIM_LOG_DIR or $TMPDIR choose it) and the disk there has "
+                    f"{free / 2**30:.3g} GiB free: shorten duration_s, lower log_rate_Hz, or choose another folder")
+
+    def signal_catalogue(self) -> list[dict]:
+        """Every signal this run logs: name, unit, description, rate, the block that writes it."""
+        return signal_catalogue(self.ema_names, self.controllers, self.scenario.log_rate_Hz)
+
+    # ------------------------------------------------------------------ building the loop
+    def _references(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sc, rig = self.scenario, self.rig
+        pos_ref = sc.position.evaluate(t_grid)
+        half_diff = 0.5 * sc.position_difference.evaluate(t_grid)
+        pos_refs = np.zeros((self.n_ema, len(t_grid)))
+        for i, name in enumerate(self.ema_names):
+            # the open-loop difference input goes +1/2 to EMA 1 and -1/2 to EMA 2 (the others: none)
+            ref = pos_ref + half_diff if i == 0 else (pos_ref - half_diff if i == 1 else pos_ref.copy())
+            k = int(np.argmax(np.abs(ref))) if len(ref) else 0
+            if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
+                raise sc.field_error("position", f"{name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
+                                     f"beyond the stroke limit +-{rig.ema.stroke_limit_m * 1e3:.1f} mm (rig.ema.stroke_limit_m)")
+            pos_refs[i] = ref
+        refs = core.RIG_REFERENCES.zeros(len(t_grid))
+        refs.hinge_moment_N_m = sc.hinge_moment.evaluate(t_grid) * np.ones(len(t_grid))
+        refs.force_fight_N = sc.controllers.force_fight_reference.evaluate(t_grid) * np.ones(len(t_grid))
+        return pos_refs, refs
+
+    def _ema_records(self) -> tuple:
+        """Each block's records of every EMA (one row per EMA), built by keyword from the rig and the imperfections."""
+        rig, m, dt, sc = self.rig, self.model, self.dt, self.scenario
+        mot, sens, dr = rig.ema.motor, rig.sensors, rig.ema.drivetrain
+        gains = design_gains(rig)
+        sens_rows, drive_rows, mot_rows, casc_rows, id_rows = [], [], [], [], []
+        for e in self.ema_names:
+            imp, ids = self.imperfections[e], self.ids.emas[e]
+            low, high = m.tendon_lengthspring[ids.link_tendon]
+            sens_rows.append(dict(
+                lvdt_gain=1.0 + imp.lvdt_gain_error, lvdt_offset_m=imp.lvdt_offset_m,
+                lvdt_resolution_m=sens.lvdt_resolution_m if sc.sensors.quantization else 0.0,
+                position_from_resolver=int(sens.position_feedback == "resolver"),
+                resolver_resolution_rad=sens.resolver_resolution_rad if sc.sensors.quantization else 0.0,
+                ratio_m_per_rad=dr.ratio_m_per_rad, load_cell_gain=1.0 + imp.load_cell_gain_error,
+                load_cell_offset_N=imp.load_cell_offset_N,
+                load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * dt)))
+            drive_rows.append(dict(
+                ratio_m_per_rad=dr.ratio_m_per_rad, gearbox_stiffness_N_per_m=m.tendon_stiffness[ids.gearbox_tendon],
+                lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
+                lead_wavenumber_rad_per_m=2.0 * math.pi / dr.screw_lead_m,
+                link_stiffness_N_per_m=m.tendon_stiffness[ids.link_tendon],
+                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high,
+                friction_on=int(dr.friction and imp.friction_scale > 0.0),
+                coulomb_torque_N_m=dr.coulomb_torque_N_m * imp.friction_scale,
+                drive_loss=(1.0 / dr.driving_efficiency - 1.0) * imp.friction_scale,
+                back_loss=(1.0 - dr.backdriving_efficiency) * imp.friction_scale,
+                stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s))
+            mot_rows.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
+                                            mot.inductance_q_H * imp.inductance_scale,
+                                            mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt,
+                                            pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
+                                            cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale,
+                                            cogging_periods=mot.cogging_periods_per_rev,
+                                            cogging_phase_rad=imp.cogging_phase_rad,
+                                            dead_time_voltage_V=mot.bus_voltage_V * mot.dead_time_s * mot.pwm_frequency_Hz,
+                                            saturation_knee_A=mot.saturation_knee_A,
+                                            saturation_span_A=max(mot.current_max_A - mot.saturation_knee_A, 1e-9),
+                                            flux_drop_at_max=min(mot.torque_constant_drop_at_max * imp.saturation_scale, 0.9),
+                                            inductance_drop_at_max=min(mot.inductance_drop_at_max * imp.saturation_scale,
+                                                                       0.9)))
+            casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
+                                                rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V,
+                                                rig.cascade.computation_delay_samples, d_axis=mot.d_axis))
+            id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
+                                motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
+                                link_tendon=ids.link_tendon, gearbox_tendon=ids.gearbox_tendon))
+        n = self.n_ema
+        return core.Emas(
+            ids=core.EMA_IDS.pack_rows(id_rows), sensors=SENSOR_PARAMETERS.pack_rows(sens_rows),
+            sensor_state=SENSOR_STATE.zeros(n),
+            latency=np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
+            drivetrain=DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), pmsm=PMSM_PARAMETERS.pack_rows(mot_rows),
+            pmsm_state=PMSM_STATE.zeros(n), cascade=CASCADE_PARAMETERS.pack_rows(casc_rows),
+            cascade_state=CASCADE_STATE.zeros(n), plant=core.EMA_PLANT.zeros(n))
+
+    def _load_records(self) -> tuple:
+        rig, d, t_rig = self.rig, self.data, self.rig_div * self.dt
+        rows = []
+        for a, ctrl in zip(self.ids.load_actuators, self.ids.load_ctrl):
+            adr, nnz = int(d.moment_rowadr[a]), int(d.moment_rownnz[a])
+            if nnz != 1 or int(d.moment_colind[adr]) != self.ids.hinge_dof:
+                raise RuntimeError("load actuator transmission must act on the surface hinge only")
+            rows.append(dict(ctrl=ctrl, moment_address=adr, share=1.0 / len(self.ids.load_actuators),
+                             alpha=1.0 - math.exp(-2.0 * math.pi * rig.load.force_bandwidth_Hz * t_rig),
+                             force_max_N=rig.load.force_max_N))
+        return core.Loads(params=LOAD_PARAMETERS.pack_rows(rows), state=LOAD_STATE.zeros(len(rows)))
+
+    def _build_loop(self) -> _Loop:
+        sc, rig, m, d = self.scenario, self.rig, self.model, self.data
+        t_rig = self.rig_div * self.dt
+        mujoco.mj_forward(m, d)
+        pos_refs, refs = self._references(np.arange(self.n_rig) * t_rig)
+        emas, loads = self._ema_records(), self._load_records()
+        imps = self.imperfections.values()
+        lead_on = any(imp.lead_error_per_m or imp.lead_error_periodic_m for imp in imps)
+        ctx = self.context
+        io = core.Io(rig_inputs=RIG_INPUTS.zeros(), ema_inputs=EMA_INPUTS.zeros(self.n_ema),
+                     u=np.zeros(ctx.n_coordinates), c=np.zeros(self.n_ema), external=np.zeros(self.n_ema))
+        if sc.start == "equilibrium":
+            eq = self._equilibrium(emas, loads, pos_refs[:, 0], refs[0], lead_on, io)
+            equilibrium.apply(eq, d, emas, loads)
+            mujoco.mj_forward(m, d)
+        n_log = self.n_steps // self.log_div  # rows at steps log_div, 2 log_div, ... (each stamped at its time)
+        rig_p = core.RIG_PARAMETERS.pack(
+            physics_step_s=self.dt, rig_period_s=t_rig, ecu_div=self.ecu_div, rig_div=self.rig_div,
+            log_div=self.log_div, ecu_per_rig=self.rig_div // self.ecu_div, n_steps=self.n_steps, n_log=n_log,
+            hinge_qpos=self.ids.hinge_qpos, lead_error_on=int(lead_on),
+            # divergence bounds: 10 mm in a 1e8 N/m attachment is 1 MN, not a physical state
+            stroke_bound_m=1.5 * rig.ema.stroke_limit_m, housing_bound_m=0.01,
+            current_bound_A=10.0 * rig.ema.motor.current_max_A, force_bound_N=20.0 * rig.ema.stall_force_N)
+        rig_st = core.RIG_STATE.zeros()
+        rig_st[0].measured_tick = -1
+        rig_st[0].log_countdown = self.log_div - 1  # the first row after step log_div, at t = log_div * dt
+        sens = rig.sensors
+        ctl = self.controllers
+        compiled = all(c.compiled for c in ctl)  # else the loop hands over to Python every rig tick
+        loop = _Loop(
+            mj=core.Mj(step=core.mj_step_c(), model=m._address, data=d._address),
+            views=core.Views(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, qfrc_applied=d.qfrc_applied,
+                             ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment,
+                             frictionloss=m.dof_frictionloss),
+            rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
+                         position_refs=pos_refs, references=refs),
+            emas=emas, loads=loads,
+            log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema)),
+            io=io,
+            controllers=tuple(c.data for c in ctl) if compiled else (),
+            controller_logs=tuple(self._zeros(c.log_record, n_log) for c in ctl),
+            # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
+            rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
+            ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A, sens.current_noise_A]),
+            rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
+        if compiled:
+            loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
+        loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        return loop
+
+    def _equilibrium(self, emas, loads, position_refs_m, refs0, lead_on: bool, io) -> "equilibrium.Equilibrium":
+        """The static state to start from, with the controllers' part in it (controllers.interface: the first
+        integrating controller holds the correction the others' static corrections leave; without one, the
+        others' static corrections are iterated to a fixed point with the rig)."""
+        rig, ctx = self.rig, self.context
+        ref_N, moment = float(refs0.force_fight_N), float(refs0.hinge_moment_N_m)
+
+        def solve(u):
+            return equilibrium.solve(self.model, self.ids.hinge_dof, emas, loads.params, position_refs_m, moment,
+                                     lead_on, force_scale_N=rig.ema.stall_force_N, stroke_m=rig.ema.stroke_limit_m,
+                                     lever_m=rig.surface.lever_arm_m, D=ctx.D, S=ctx.S, correction_m=u,
+                                     force_fight_ref_N=ref_N)
+
+        def static_u(eq):
+            equilibrium.inputs_into(eq, emas, position_refs_m, moment, ref_N, io.rig_inputs, io.ema_inputs)
+            u = np.zeros(ctx.n_coordinates)
+            for c in self.controllers:
+                if not c.integrating:
+                    v = c.static_correction(io.rig_inputs[0], io.ema_inputs)
+                    u += 0.0 if v is None else np.asarray(v, float)
+            return u
+
+        integrating = [c for c in self.controllers if c.integrating]
+        if integrating and ctx.n_coordinates:
+            clearance = sum(b.surface_clearance_m + b.structure_clearance_m for b in self.builds.values())
+            if clearance == 0.0:
+                eq = solve(None)
+            else:  # a link may carry nothing over a band of u: bracket the correction (no gradient needed)
+                z_ref = np.zeros(ctx.n_coordinates)
+                z_ref[0] = ref_N
+                eq = equilibrium.solve_holding(solve, lambda e: equilibrium.measured_force_fight_N(e, emas, ctx.S),
+                                               z_ref, span_m=1e-6 + clearance)
+            if integrating[0].hold(eq.correction_m - static_u(eq)):
+                return eq
+        u = np.zeros(ctx.n_coordinates)
+        for _ in range(8):  # a network's correction moves the state it is evaluated at, weakly
+            eq = solve(u)
+            u_next = static_u(eq)
+            if np.max(np.abs(u_next - u), initial=0.0) <= 1e-12:
+                break
+            u = u_next
+        return eq
+
+    def _noise_for(self, loop: _Loop, rk: int) -> None:
+        """Noise of the block holding rig tick ``rk`` (pre-drawn in blocks, in a seed-fixed order)."""
+        if loop.noise and loop.noise.first_tick <= rk < loop.noise.first_tick + NOISE_BLOCK_RIG_TICKS:
+            return
+        rk0 = rk - rk % NOISE_BLOCK_RIG_TICKS
+        nb = min(NOISE_BLOCK_RIG_TICKS, self.n_rig - rk0)
+        epr, n = self.rig_div // self.ecu_div, self.n_ema
+        if self.scenario.sensors.noise:
+            rng_rig, rng_ecu = loop.rngs
+            rig_noise = (rng_rig.standard_normal((nb, len(RIG_NOISE) * n)) * np.repeat(loop.rig_sigma, n)
+                         ).reshape(nb, len(RIG_NOISE), n)
+            ecu_noise = (rng_ecu.standard_normal((nb * epr, len(ECU_NOISE) * n)) * np.repeat(loop.ecu_sigma, n)
+                         ).reshape(nb * epr, len(ECU_NOISE), n)
+        else:
+            rig_noise, ecu_noise = np.zeros((nb, len(RIG_NOISE), n)), np.zeros((nb * epr, len(ECU_NOISE), n))
+        loop.noise = core.Noise(rig=rig_noise, ecu=ecu_noise, first_tick=rk0)
+
+    def _span(self, loop: _Loop, rk0: int, rk1: int) -> int:
+        """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick."""
+        if loop.span is not None:
+            args = (rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
+                    loop.io, loop.controllers, loop.controller_logs)
+            if getattr(loop.span, "signatures", None) == []:  # not compiled yet (None: NUMBA_DISABLE_JIT)
+                return loopgen.first_call(loop.span, args, [fn for c in self.controllers for fn in c.kernels])
+            return loop.span(*args)
+        return self._python_span(loop, rk0, rk1)
+
+    def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
+        """The same ticks with the controllers called from Python (a plain Python controller in the set)."""
+        args = (loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log, loop.io)
+        io = loop.io
+        inputs = io.rig_inputs[0]
+        for rk in range(rk0, rk1):
+            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, io)
+            core.start_corrections(io)
+            for ctl in self.controllers:
+                ctl.correct(inputs, io.ema_inputs, io.u, io.c)
+            for ctl in self.controllers:
+                ctl.update(inputs, io.ema_inputs, io.u, io.c)
+            row0 = loop.counter("row")
+            done = core.advance_tick(rk, *args)
+            for row in range(row0, loop.counter("row")):
+                for ctl, buf in zip(self.controllers, loop.controller_logs):
+                    ctl.log(buf[row])
+            if done:
+                return rk + 1
+        return rk1
+
+    # ------------------------------------------------------------------ the stepping API
+    def loop_cached(self) -> bool:
+        """Whether this run's compiled loop is on disk (False: the first span compiles it, 9-14 s); True
+        also when a controller runs as Python (no compiled loop). Unlike :func:`loop_cached` it knows
+        user controllers' kernels: they are built."""
+        if not all(c.compiled for c in self.controllers):
+            return True
+        return loopgen.cache_present(tuple(tuple(c.kernels) for c in self.controllers))
+
+    def reset(self) -> dict:
+        """Start the run (t = 0) and return the rig computer's inputs of the first tick (:meth:`inputs`)."""
+        self._start()
+        self._measure(0)
+        return self.inputs()
+
+    def _start(self) -> None:
+        if self._loop is not None:
+            raise RuntimeError("Simulator.reset: this simulator has run; build a new one for another run")
+        self._loop = self._build_loop()
+        self._tick = 0
+        self._t_wall0 = time.perf_counter()
+
+    def _measure(self, rk: int) -> None:
+        loop = self._loop
+        if rk < self.n_rig:
+            self._noise_for(loop, rk)
+            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
+
+    def inputs(self) -> dict:
+        """What the rig computer sees at the current tick: time, ΔF*, T_h* and per EMA its inputs
+        (:data:`rigsim.blocks.rig_computer.EMA_INPUTS`), as arrays over the EMAs."""
+        rig_in, ema_in = self._loop.io.rig_inputs[0], self._loop.io.ema_inputs
+        out = {"time_s": float(rig_in.time_s), "tick": int(rig_in.tick),
+               "force_fight_ref_N": float(rig_in.force_fight_ref_N),
+               "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m)}
+        out.update({f: ema_in[f].copy() for f in EMA_INPUTS.fields})
+        return out
+
+    def plant_outputs(self) -> dict:
+        """The rig's true state now (what a rig cannot measure, a simulator can): per EMA the link force
+        [N] and rod position [m] (arrays over the EMAs), the true force-fight coordinates [N] and the
+        surface deflection [rad] — the values the log row of this instant holds."""
+        loop = self._loop
+        if loop is None:
+            raise RuntimeError("Simulator.plant_outputs: call reset() first")
+        force = np.array([loop.emas.plant[i].force_N for i in range(self.n_ema)])
+        rod = np.array([float(self.data.qpos[loop.emas.ids[i].rod_qpos]) for i in range(self.n_ema)])
+        return {"force_N": force, "rod_position_m": rod, "force_fight_N": np.asarray(loop.rig.S) @ force,
+                "deflection_rad": float(self.data.qpos[self.ids.hinge_qpos])}
+
+    @property
+    def done(self) -> bool:
+        return self._loop is not None and (self._tick >= self.n_rig or bool(self._loop.counter("diverged")))
+
+    def advance(self, n_ticks: int = 1, correction_m=None) -> dict:
+        """Run ``n_ticks`` rig ticks with the external per-EMA position-reference correction
+        ``correction_m`` [m] (held; added to the controllers' own) and return the inputs of the next tick
+        (after the run's last tick: that tick's). Raises DivergenceError when the run diverges."""
+        if self._loop is None:
+            raise RuntimeError("Simulator.advance: call reset() first")
+        self._loop.io.external[:] = (0.0 if correction_m is None
+                               else np.broadcast_to(np.asarray(correction_m, float), (self.n_ema,)))
+        self._run_ticks(n_ticks)
+        self._measure(self._tick)
+        return self.inputs()
+
+    def _run_ticks(self, n_ticks: int) -> None:
+        """``n_ticks`` rig ticks (fewer at the end of the run); each span measures its ticks itself."""
+        loop = self._loop
+        end = min(self.n_rig, self._tick + int(n_ticks))
+        while self._tick < end and not loop.counter("diverged"):
+            self._noise_for(loop, self._tick)
+            rk1 = min(end, loop.noise.first_tick + NOISE_BLOCK_RIG_TICKS)
+            self._tick = self._span(loop, self._tick, rk1)
+            self._check(loop)
+
+    def _check(self, loop: _Loop) -> None:
+        if loop.counter("diverged"):
+            st = loop.state
+            code, e = int(st.diverged), int(st.diverged_ema)
+            state = core.DIVERGED_STATES[code]
+            state = f"{self.ema_names[e]}/{state}" if e >= 0 else state
+            bound = None if math.isnan(st.divergence_bound) else float(st.divergence_bound)
+            # what MuJoCo saw first: the degree of freedom whose acceleration went bad
+            note = (f"MuJoCo: bad acceleration of {self._dof_name(loop.bad_qacc.lastinfo)}"
+                    if loop.bad_qacc.number else "")
+            raise DivergenceError(int(st.step) * self.dt, state, float(st.divergence_value), bound, note)
+        bad = loop.bad_qacc
+        if bad.number:  # a huge but finite acceleration that no bound caught (the model has auto-reset off)
+            raise DivergenceError(loop.counter("step") * self.dt, f"acceleration of {self._dof_name(bad.lastinfo)} "
+                                  "(MuJoCo: not finite or huge)", math.inf)
+
+    def _dof_name(self, dof: int) -> str:
+        """A degree of freedom by its joint's name (MuJoCo's warnings give the index)."""
+        m = self.model
+        return f"{m.joint(int(m.dof_jntid[dof])).name} (degree of freedom {dof})" if 0 <= dof < m.nv else f"dof {dof}"
+
+    # ------------------------------------------------------------------ a whole run
+    def run(self, progress: Callable[[float, float], None] | None = None, sinks: list | None = None) -> RunResult:
+        """Simulate the scenario. ``progress(sim_time_s, wall_time_s)`` is called about 100 times (at most once per
+        ``core.CHUNK_RIG_TICKS`` rig ticks).
+
+        ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
+        of simulated time while the run goes on (``write_block``; the controllers' series, ``write_series``)
+        and ``close(status)``
+        when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
+        factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
+        t_start = time.perf_counter()
+        self._start()  # the first span measures tick 0 itself
+        loop = self._loop
+        self._noise_for(loop, 0)
+        # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
+        # wall time and real-time factor leave out
+        t_load = time.perf_counter()
+        self._span(loop, 0, 0)
+        self._t_wall0 = t_start + (time.perf_counter() - t_load)
+        sinks = list(sinks or [])
+        flush_rows = max(1, int(round(FLUSH_EVERY_S * self.scenario.log_rate_Hz)))
+        self._flushed = {"rows": 0}  # what the sinks have: log rows, and samples of each series by name
+        progress_every = max(1, self.n_rig // 100)
+        next_progress = 0
+        status = "completed"
+        # Ctrl-C (and SIGTERM, as a batch system or `kill` sends it) sets a flag the loop checks between
+        # spans, so that it never lands inside a block being written to the sinks (a second one
+        # interrupts at once)
+        stop = [False]
+
+        def on_interrupt(signum, frame):
+            if stop[0]:
+                raise KeyboardInterrupt
+            stop[0] = True
+
+        main = threading.current_thread() is threading.main_thread()
+        old_handlers = ({s: signal.signal(s, on_interrupt) for s in (signal.SIGINT, signal.SIGTERM)} if main else {})
+        try:
+            while not self.done:
+                if stop[0]:
+                    raise KeyboardInterrupt
+                self._run_ticks(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
+                if progress is not None and self._tick >= next_progress:
+                    progress(loop.counter("step") * self.dt, time.perf_counter() - self._t_wall0)
+                    next_progress = self._tick + progress_every
+                if sinks and loop.counter("row") - self._flushed["rows"] >= flush_rows:
+                    self._emit(sinks)
+        except KeyboardInterrupt:
+            status = "interrupted"  # finish the record cleanly; the caller reports the interruption
+        except DivergenceError as exc:
+            self._emit(sinks)
+            # what ran up to the divergence, for the caller to keep (a run folder marked diverged)
+            try:
+                exc.result = self.finish("diverged")
+                exc.result.metrics["error"] = str(exc)
+            except Exception:  # noqa: BLE001 - an analysis that cannot cope with the blown-up signals
+                exc.result = None
+            for s in sinks:
+                s.close("diverged", {"error": str(exc)})
+            raise
+        finally:
+            for s, handler in old_handlers.items():
+                signal.signal(s, handler)
+        self._emit(sinks)
+        result = self.finish(status, progress)
+        for s in sinks:
+            s.close(status, result.metrics)
+        return result
+
+    def _parts(self, r0: int, r1: int) -> list[np.ndarray]:
+        """Log rows r0:r1 of every log record as (rows, its signals) views, in :attr:`signal_names` order:
+        every log record is all float64, so each is a 2D view of its rows (the EMAs' side by side)."""
+        loop = self._loop
+        n = r1 - r0
+        # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
+        bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
+        return [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
+
+    def _matrix(self, r0: int, r1: int) -> np.ndarray:
+        """Log rows r0:r1 as one (rows, signals) matrix in :attr:`signal_names` order."""
+        return np.concatenate(self._parts(r0, r1), axis=1)
+
+    def _zeros(self, record, *shape: int) -> np.ndarray:
+        """Rows of a log record, in memory or (a long run) mapped from disk (:func:`_mapped_zeros`)."""
+        if self.log_dir is None:
+            return record.zeros(*shape)
+        return _mapped_zeros(record.dtype, shape, self.log_dir).view(np.recarray)
+
+    def _columns(self, n: int) -> dict[str, np.ndarray]:
+        """The result's signals: every log column of rows 0:n as its own contiguous array (rows of one
+        store, in memory or mapped from disk like the log), then the ground truth along them."""
+        store = (np.empty((len(self.signal_names), n)) if self.log_dir is None
+                 else _mapped_zeros(np.float64, (len(self.signal_names), n), self.log_dir))
+        k = 0
+        for part in self._parts(0, n):
+            store[k:k + part.shape[1]] = part.T
+            k += part.shape[1]
+        signals = {name: store[i] for i, name in enumerate(self.signal_names)}
+        return {**signals, **truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)}
+
+    def _block(self, r0: int, r1: int) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Log rows r0:r1: (the matrix, signal name -> its column, the ground truth along them)."""
+        M = self._matrix(r0, r1)
+        signals = {name: M[:, k] for k, name in enumerate(self.signal_names)}
+        return M, signals, truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)
+
+    def _emit(self, sinks) -> None:
+        """Send the rows (with their ground truth) and the controllers' series samples not sent yet to every sink."""
+        if not sinks:
+            return
+        loop = self._loop
+        r0, r1 = self._flushed["rows"], loop.counter("row")
+        if r1 > r0:
+            M, _, tr = self._block(r0, r1)
+            full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
+            for s in sinks:
+                s.write_block(full[:, 0], full)
+        self._flushed["rows"] = r1
+        for ctl in self.controllers:
+            for series in ctl.series:
+                t, v = ctl.series_samples(series.name)
+                k0 = self._flushed.get(series.name, 0)
+                if len(t) > k0:
+                    for s in sinks:
+                        s.write_series(series.name, t[k0:], v[k0:])
+                self._flushed[series.name] = len(t)
+
+    def series_names(self) -> list[str]:
+        """The controllers' series of this run (:attr:`Controller.series`)."""
+        return [s.name for c in self.controllers for s in c.series]
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for ctl in self.controllers:
+            out.update(ctl.arrays())
+        return out
+
+    def finish(self, status: str = "completed", progress: Callable | None = None) -> RunResult:
+        """The result of what has run so far (signals, metrics, the controllers' analysis)."""
+        loop = self._loop
+        signals = self._columns(loop.counter("row"))
+        wall = time.perf_counter() - self._t_wall0
+        if progress is not None:
+            progress(self.n_steps * self.dt, wall)
+        from rigsim.simulation.metrics import compute_metrics
+
+        metrics = compute_metrics(signals, self.scenario, wall, status)
+        result = RunResult(self.scenario, self.rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds,
+                           arrays=self._arrays(), grnn=self.grnn, controllers=list(self.controllers))
+        for ctl in self.controllers:
+            extra, data = ctl.analyse(result)
+            metrics.update(extra)
+            result.analysis[ctl.name] = data
+        return result
+
+
+def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:
+    """The signals of a run with these EMAs and controllers: name, unit, description, rate, block (the
+    run folder's ``signals.json``, ``rigsim signals``, the exports' units)."""
+    from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS
+
+    def row(prefix, s):
+        return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=log_rate_Hz)
+
+    rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in ema_names for s in EMA_SIGNALS]
+            + [row(f"{c.name}/", s) for c in controllers for s in c.signals]
+            + [row("", s) for s in TRUTH_SIGNALS])
+    rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
+             for c in controllers for s in c.series]
+    return rows
+
+
+def loop_cached(scenario: Scenario) -> bool:
+    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, 9-14 s),
+    without building the run (a sweep's notice); True with user controllers, unknown before they are
+    built (:meth:`Simulator.loop_cached` knows)."""
+    from rigsim.simulation.registry import scenario_kernels
+
+    kernels = scenario_kernels(scenario)
+    return True if kernels is None else loopgen.cache_present(kernels)
+
+
+def run(scenario: Scenario, progress: Callable[[float, float], None] | None = None,
+        physics_step_s: float | None = None, initial_weights_m: np.ndarray | None = None) -> RunResult:
+    """Run ``scenario`` on its rig; the library entry point used by the CLI, the tests and the sweeps.
+
+    ``initial_weights_m``: GRNN weights to start from (a previous stage's), instead of the scenario's.
+    """
+    return Simulator(scenario, physics_step_s=physics_step_s, initial_weights_m=initial_weights_m).run(progress)

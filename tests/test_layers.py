@@ -1,0 +1,49 @@
+"""rigsim's tiers import only downwards and the core never imports the controllers: the import-linter
+contracts of pyproject.toml, checked on the package laid out as an install has it (``rigsim.controllers``
+inside ``rigsim/``; in the source tree it is the top-level ``controllers/`` folder, which grimp, reading
+folders, would not see as part of rigsim)."""
+
+import ast
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from rigsim.engine import kernel_cache
+
+REPO = Path(__file__).resolve().parent.parent
+LINT = Path(sys.executable).with_name("lint-imports")
+
+
+def test_the_import_contracts_hold(tmp_path):
+    tree = kernel_cache.copy_source_tree(tmp_path / "tree", shipped_cache=False)
+    shutil.copy(REPO / "pyproject.toml", tree / "pyproject.toml")
+    res = subprocess.run([str(LINT), "--no-cache"], cwd=tree, env={"PYTHONPATH": str(tree), "PATH": ""},
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "3 kept, 0 broken" in res.stdout
+
+
+# heavy optional dependencies, imported where they are needed (each import says why in a comment)
+LAZY_ALLOWED = {"matplotlib", "control", "ray", "h5py", "pythonfmu", "scipy", "rerun", "pyarrow", "mcap",
+                "mcap_protobuf", "foxglove_schemas_protobuf", "google", "numba", "mujoco"}
+
+
+def _function_imports(path: Path):
+    tree = ast.parse(path.read_text())
+    for fn in ast.walk(tree):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                    yield node.module, node.lineno
+                elif isinstance(node, ast.Import):
+                    for a in node.names:
+                        yield a.name, node.lineno
+
+
+def test_the_block_and_model_tiers_import_nothing_inside_functions():
+    """The lowest tiers have no lazy imports at all: each module's dependencies are at its top."""
+    found = [(p.relative_to(REPO).as_posix(), m, n) for d in ("base", "blocks", "model")
+             for p in sorted((REPO / "rigsim" / d).glob("*.py")) for m, n in _function_imports(p)
+             if m.split(".")[0] == "rigsim"]
+    assert not found, found
