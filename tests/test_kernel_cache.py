@@ -209,3 +209,14 @@ def test_why_the_shipped_cache_is_not_used_is_said_in_words(tmp_path, monkeypatc
     assert "python -m rigsim.engine.kernel_cache" in kernel_cache.why_not_used(shipped)
     monkeypatch.setattr(numba.config, "CPU_NAME", None)
     assert "its own CPU" in kernel_cache.why_not_used(shipped)
+
+
+@pytest.mark.parametrize("module", ["rigsim.engine.kernel_cache", "rigsim.engine.core", "rigsim.blocks.motor",
+                                    "rigsim.simulation.simulator", "rigsim.controllers.runtime.feedforward"])
+def test_any_rigsim_module_imported_first_compiles_for_the_generic_cpu(module):
+    """Whichever module a process imports first, numba is set up for the CPU the shipped cache is built for."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "RIGSIM_"))}
+    res = subprocess.run([sys.executable, "-c", f"import {module}, numba; print(numba.config.CPU_NAME)"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "generic"

@@ -3,8 +3,8 @@
 A run with the PI feedback needs its gains, the design metrics (margins, predicted bandwidth, warnings)
 and the refusal of a loop unstable at the rig's latency; a run with the GRNN feedforward needs its
 error model (the Luenberger observer and the error transfer function's static gain, Eq. 15). Computing
-either imports python-control, and with it scipy.signal and scipy.stats: 1.7-2.3 s of imports on a
-2-core VM, the largest part of a short controlled run's fixed cost, where the designs themselves take
+either imports python-control, and with it scipy.signal and scipy.stats: seconds of imports, the
+largest part of a short controlled run's fixed cost, where the designs themselves take
 milliseconds (and are then cached in memory). So each outcome is written once as a small JSON record
 and read back by later runs of the same design.
 

@@ -11,7 +11,7 @@ their names (:mod:`rigsim.engine.loopgen`).
 **The shipped cache.** numba compiles the rig loop for each controller set the first time it runs: a
 few seconds per set, the wait after an install. numba's cache files are portable between installs when
 
-1. the CPU they were compiled for is the same: rigsim compiles for LLVM's ``generic`` x86-64 CPU
+1. the CPU they are compiled for is the same: rigsim compiles for LLVM's ``generic`` x86-64 CPU
    (:mod:`rigsim.base.jit` sets ``NUMBA_CPU_NAME``; results are bit for bit those compiled for the host);
 2. numba and Python are the same versions (numba's index holds its version and refuses another;
    Python's bytecode is hashed into each entry);
@@ -20,7 +20,7 @@ few seconds per set, the wait after an install. numba's cache files are portable
 
 :func:`build` (``python -m rigsim.engine.kernel_cache``, run by the release build before the wheel is
 made) compiles the shipped controller sets and every stage of every shipped scenario in a clean copy of
-the source tree and writes ``data/kernel_cache/``: ``manifest.json`` (what it was built with, a digest
+the source tree and writes ``data/kernel_cache/``: ``manifest.json`` (what it is built with, a digest
 of the kernel sources, each file's sha256) and one folder per kernel folder (``blocks``, ``engine``,
 ``controllers/runtime``, …, named relative to the rigsim package) plus ``loops`` (the span modules'
 caches). It is a build product, not a source: a source tree without it compiles on first use.
@@ -32,7 +32,7 @@ absent or of another numba, with its data files, where numba keeps that folder's
 overwrites a current index. Anything else leaves numba's normal path: it compiles and caches.
 
 numba's private attributes are used here and only here (:data:`NUMBA_CHECKED`); a test fails when the
-installed numba is outside the versions they were checked against.
+installed numba is outside the versions they are checked against.
 """
 
 from __future__ import annotations
@@ -48,13 +48,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numba
+from rigsim.base import jit  # before numba: it sets the CPU numba compiles for (rigsim.base.jit)
 
-from rigsim.base import jit
+import numba  # noqa: E402  (isort: skip)
 from rigsim.base.plugins import entry_points
 
 # numba versions whose private cache API (``CacheImpl._locator_classes``, a locator's
-# ``get_cache_path``, a dispatcher's ``_cache._cache_file._index_path``) this module was checked against
+# ``get_cache_path``, a dispatcher's ``_cache._cache_file._index_path``) this module is checked against
 NUMBA_CHECKED = ((0, 61), (0, 68))
 PACKAGE = jit.PACKAGE_DIR
 SHIPPED = PACKAGE / "data" / "kernel_cache"
@@ -210,7 +210,7 @@ def _sha256(path: Path) -> str:
 
 
 def _index_version(path: Path):
-    """The numba version an index file was written by (its first pickle), None when unreadable."""
+    """The numba version that wrote an index file (its first pickle), None when unreadable."""
     import pickle
 
     try:
