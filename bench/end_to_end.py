@@ -42,10 +42,11 @@ import json, sys, time, tempfile
 from pathlib import Path
 t = {"start": time.perf_counter()}
 import rigsim
-from rigsim import runfolder
+from rigsim.outputs import runfolder
 from rigsim.outputs.mcaplog import open_run_log
 from rigsim.simulation.scenario import load_scenario
-from rigsim.simulation.simulator import Simulator, load_kernels
+from rigsim.simulation.shipped import load_kernels
+from rigsim.simulation.simulator import Simulator
 t["imports"] = time.perf_counter()
 load_kernels()
 t["kernels"] = time.perf_counter()
@@ -63,7 +64,7 @@ for i, s in enumerate(stages):
     c = time.perf_counter()
     runfolder.write(r, sub, figures=False)
     d = time.perf_counter()
-    from rigsim import figures as fig
+    from rigsim.outputs import figures as fig
     fig.write_all(r, sub)  # the rig's and the controllers' figures
     e = time.perf_counter()
     if "grnn/final_weights_m" in r.arrays:

@@ -8,7 +8,7 @@ Then, for every point of a shipped sweep (default ``backlash_delay``), where its
 warm worker-like process: validating the scenario, building the simulator (MJCF model, equilibrium
 start, the feedback design read from its record), the simulation itself (``RunResult.wall_time_s``)
 and the rest (metrics, result); and the same sweep through two real workers, whose per-point wall time
-(``results.csv``) is set against the in-process sum. Target (issue 18): a point of ``backlash_delay``
+(``results.csv``) is set against the in-process sum. Target: a point of ``backlash_delay``
 spends less than 20 % of its wall time outside the simulation.
 Usage: python bench/sweep_scaling.py [--points N] [--duration S] [--ray] [--setup-sweep NAME] [--setup-only]
 """

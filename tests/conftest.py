@@ -23,7 +23,7 @@ def run_cli_in_process(*args: str, cwd: Path | None = None, timeout: float | Non
                        env_extra: dict | None = None) -> subprocess.CompletedProcess:
     """The same CLI command run in this process by typer's CliRunner, returned as run_cli returns it.
 
-    2-3 s less a call than a process (Python, MuJoCo and numba start once per test worker, not per
+    Seconds less a call than a process (Python, MuJoCo and numba start once per test worker, not per
     call): for tests of what a command does — its files, messages and exit code. What a *process* does
     (signals and kills, no traceback on the terminal, its environment, concurrent runs, user
     controllers imported by path, sweep workers, Rerun) stays with :func:`run_cli`. An exception that

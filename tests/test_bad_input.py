@@ -69,7 +69,7 @@ def test_through_the_cli_exit_2_no_traceback_nothing_written(tmp_path, field, va
 
 
 def test_a_scenario_refused_by_the_cli_imports_no_simulator(tmp_path):
-    """Bad input is refused before MuJoCo, numba and the compiled loop load (2.3 s before, about 1 s now)."""
+    """Bad input is refused before MuJoCo, numba and the compiled loop load (their imports are the slow part)."""
     import subprocess
     import sys
 
@@ -215,10 +215,10 @@ def test_params_applies_rig_overrides_without_a_scenario_and_refuses_others(cli)
     assert res.returncode == 2 and "only rig.* fields" in res.stderr
 
 
-@pytest.mark.slow  # a GRNN run and three CLI processes (13-27 s); the weights file's own round trip is in test_grnn
+@pytest.mark.slow  # a GRNN run and three CLI processes (slow); the weights file's own round trip is in test_grnn
 def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folder(tmp_path, cli):
-    """initial_weights was resolved against the working directory: a scenario naming "w.json" beside
-    it failed from anywhere else, and a run folder's scenario.toml did not reproduce the run elsewhere."""
+    """initial_weights is resolved against the scenario file, not the working directory: a scenario naming
+    "w.json" beside it runs from anywhere, and a run folder's scenario.toml reproduces the run elsewhere."""
     from rigsim import run
 
     net = run(load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.3"])).grnn
@@ -243,8 +243,9 @@ def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folde
 
 
 def test_a_run_that_cannot_fit_in_memory_is_refused_saying_what_it_needs():
-    """duration_s = 1e7 ended in a MemoryError traceback (149 GiB for the references); now a ScenarioError
-    naming the source, what it needs and what the machine has, before anything is allocated."""
+    """duration_s = 1e7 (far more memory for the references than a machine has) is a ScenarioError, not a
+    MemoryError traceback: it names the source, what it needs and what the machine has, before anything
+    is allocated."""
     from rigsim import Simulator
 
     with pytest.raises(ScenarioError, match=r"^--set duration_s=1e7: duration_s: .* needs about [0-9.e+]+ GiB .*"
@@ -282,8 +283,8 @@ def _with_full_disk(*names: str) -> dict:
 
 
 def test_a_full_disk_is_said_and_leaves_nothing_half_written(tmp_path):
-    """It was an OSError traceback with the partial folder left filling the disk, and 0-byte
-    points/NNNN/scenario.toml files in a sweep."""
+    """A full disk is said, not an OSError traceback: no partial folder is left filling the disk, and no
+    0-byte points/NNNN/scenario.toml files in a sweep."""
     import subprocess
     import sys
 
@@ -301,11 +302,11 @@ def test_a_full_disk_is_said_and_leaves_nothing_half_written(tmp_path):
                          env=_with_full_disk("scenario.toml"), timeout=120)
     assert res.returncode == 4 and "no space left on the device" in res.stderr and "resume" in res.stderr
     files = [p for p in (tmp_path / "sw").rglob("*") if p.is_file()]
-    assert not any(p.name.endswith(".partial") or p.stat().st_size == 0 for p in files), files
+    assert not any(".partial" in p.name or p.stat().st_size == 0 for p in files), files
 
 
 def test_an_lvdt_offset_beyond_the_stroke_is_refused():
-    """1 m on a 52 mm stroke ran to the end stop and 'completed'."""
+    """1 m on a 52 mm stroke is refused, not run to the end stop and 'completed'."""
     with pytest.raises(ScenarioError, match=r"^--set imperfections.ema1.lvdt_offset_m=1.0: field "
                                             r"'imperfections.ema1.lvdt_offset_m': 1 m is beyond the stroke"):
         load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1.0"])
@@ -313,7 +314,7 @@ def test_an_lvdt_offset_beyond_the_stroke_is_refused():
 
 
 def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
-    """Any offset was accepted (1 MN ran and fed the PI a reading no actuator can make)."""
+    """An offset no actuator can make is refused (1 MN would feed the PI an impossible reading)."""
     with pytest.raises(ScenarioError, match=r"^--set imperfections.ema2.load_cell_offset_N=1e6: field "
                                             r"'imperfections.ema2.load_cell_offset_N': 1e\+06 N is beyond the EMA's stall"):
         load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=1e6"])
@@ -321,8 +322,8 @@ def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
 
 
 def test_a_diverged_run_whose_folder_cannot_be_written_says_why(tmp_path):
-    """The diverged folder's write failure was swallowed (`except OSError: pass`): now said, exit 3 for
-    the divergence, nothing left behind."""
+    """The diverged folder's write failure is said, not swallowed: exit 3 for the divergence, nothing
+    left behind."""
     import subprocess
     import sys
 

@@ -53,10 +53,10 @@ def test_measured_files_are_read_with_a_map_and_bad_ones_refused(tmp_path):
 
 @pytest.mark.slow
 def test_compare_finds_a_softer_attachment_in_measured_chirp_data(cli, tmp_path):
-    """Done-when of issue 15: the comparison finds a perturbed stiffness. The 'measured' run has both
+    """The comparison finds a perturbed stiffness. The 'measured' run has both
     surface attachments at 0.7 and its own noise seed, is exported to CSV, given a rig's column names and
     a 137 ms time offset; the comparison, on the load cells' ΔF as a real rig measures it, finds the lag
-    to 0.1 ms and the stiffness scale within 2 % (0.6935 here). The nominal rig measured with another seed
+    to 0.1 ms and the stiffness scale within 2 %. The nominal rig measured with another seed
     is found at 1 within 1 %."""
     nominal, softer, same = tmp_path / "nominal", tmp_path / "softer", tmp_path / "same"
     assert cli("run", "chirp", *CHIRP, "--out", str(nominal), "--no-figures").returncode == 0

@@ -85,16 +85,16 @@ def test_mujoco_resetting_a_bad_state_is_reported_as_a_divergence(tmp_path, monk
     sim.data.qfrc_applied[sim.ids.hinge_dof] = math.nan  # nothing else writes it without lead error
     with pytest.raises(DivergenceError) as err:
         sim.run()
-    # named at the very first step (MuJoCo's own warning time), not at the end of the span it was seen in
-    # (it said 1.1 ms for a 0.3 ms warning); the state that went bad, and the DOF MuJoCo flagged
+    # named at the very first step (MuJoCo's own warning time), not at the end of the span it is seen in;
+    # the state that went bad, and the DOF MuJoCo flagged
     assert err.value.time_s == pytest.approx(sim.dt)
     assert "= nan (not finite)" in str(err.value)
     assert "MuJoCo: bad acceleration of surface_hinge (degree of freedom 0)" in str(err.value)
 
 
 def test_a_divergence_is_timed_to_its_physics_step_not_its_log_row():
-    """The bounds were checked at log rows only (every 10 physics steps at 1 kHz): a state that leaves
-    its bound is now caught at the step it does, whatever the log rate."""
+    """The bounds are checked every physics step, not at log rows only (every 10 physics steps at 1 kHz):
+    a state that leaves its bound is caught at the step it does, whatever the log rate."""
     sets = ["rig.rates.physics_step_s=5e-4", "rig.rates.ecu_rate_Hz=2000.0", "duration_s=0.5"]
     times = []
     for rate in ("1000.0", "100.0"):
@@ -145,20 +145,19 @@ print(repr(float(abs(r.signals["ema1/motor/torque_N_m"]).max())))
 def test_editing_a_callee_kernel_changes_what_the_compiled_loop_runs(tmp_path):
     """End to end in a copy of the tree: double the PMSM's torque in motor.py only, and the loop in
     core.py (which compiles pmsm_step into itself) must run the new code."""
-    import shutil
+    from rigsim.engine import kernel_cache
 
-    for d in ("rigsim", "controllers", "models", "scenarios"):
-        shutil.copytree(REPO / d, tmp_path / d, ignore=shutil.ignore_patterns("__pycache__"))
+    kernel_cache.copy_source_tree(tmp_path, shipped_cache=False)
 
     def peak_torque():
-        env = dict(os.environ, PYTHONPATH=str(tmp_path))
+        env = kernel_cache.child_env(tmp_path, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
         p = subprocess.run([sys.executable, "-c", _TORQUE_RUN], cwd=tmp_path, env=env, capture_output=True,
                            text=True, timeout=600)
         assert p.returncode == 0, p.stderr
         return float(p.stdout.strip().splitlines()[-1])
 
     before = peak_torque()
-    motor = tmp_path / "rigsim" / "motor.py"
+    motor = tmp_path / "rigsim" / "blocks" / "motor.py"
     src = motor.read_text()
     assert "    return p.torque_per_amp_N_m_per_A * mean\n" in src
     motor.write_text(src.replace("    return p.torque_per_amp_N_m_per_A * mean\n",
@@ -170,7 +169,7 @@ def test_editing_a_callee_kernel_changes_what_the_compiled_loop_runs(tmp_path):
 @pytest.mark.parametrize("log_rate_Hz", [1000.0, 10000.0, 2000.0])
 def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
     """Row k holds the state after physics step k * log_div and says t = k / log_rate: a 0.1 s run's
-    last sample is at 0.1 s (it said 0.0991 when every row was stamped one step late)."""
+    last sample is at 0.1 s (not 0.0991, as a row stamped one step late would say)."""
     r = run(load_scenario("uncompensated", ["duration_s=0.1", f"log_rate_Hz={log_rate_Hz}"]))
     t = r.time_s
     expect = np.arange(1, len(t) + 1) / log_rate_Hz
@@ -180,7 +179,7 @@ def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
 
 
 def test_a_non_finite_state_is_named_with_its_ema():
-    """The states without a bound: a non-finite motor speed names the EMA and the speed (it said
+    """The states without a bound: a non-finite motor speed names the EMA and the speed (not
     'surface/deflection_rad or motor/speed_rad_s'), a non-finite deflection the surface."""
     from rigsim.engine import core
 
@@ -209,13 +208,13 @@ def _anonymous_MiB() -> float:
 
 
 def test_a_long_run_maps_its_log_from_disk_with_the_same_samples(tmp_path, monkeypatch):
-    """A run held its whole log in memory three times over (log rows, a matrix, the result's columns):
-    a 600 s run peaked at +607 MiB of anonymous memory. Now the result's columns are the only copy, and
-    a long run's log and result are files mapped from disk (unlinked at once): the same samples, bit for
-    bit, with the anonymous memory they hold a fraction of their size."""
+    """A run holds its log in memory once, not three times over (log rows, a matrix, the result's
+    columns): the result's columns are the only copy, and a long run's log and result are files mapped
+    from disk (unlinked at once): the same samples, bit for bit, with the anonymous memory they hold a
+    fraction of their size."""
     import gc
 
-    from rigsim.simulation.simulator import is_mapped
+    from rigsim.simulation.log_store import is_mapped
 
     monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path))
     sets = ["duration_s=20.0", "log_rate_Hz=10000.0"]

@@ -2,7 +2,8 @@
 
 Checked against what a static rig must show: no force fight without imperfections, the closed-form
 static force distribution (rigsim.model.truth.static_forces_N, Eq. 10) with them, and nothing moving while
-the references hold still; and against the old start at rest, which does not have these properties.
+the references hold still; and against the start at rest (``start = "rest"``), which does not have
+these properties.
 """
 
 import numpy as np
@@ -31,7 +32,7 @@ def test_a_rig_without_imperfections_starts_and_stays_without_force_fight():
         x = r.signals[f"{e}/rod/position_m"]
         assert np.ptp(x) < 2e-6  # the LVDT's resolution: nothing moves
     rest = _run("imperfections.ema1.lvdt_offset_m=0", start="rest")
-    assert abs(rest.signals["ema1/force_N"][0]) < 0.1 * load  # the old start: unloaded, then a transient
+    assert abs(rest.signals["ema1/force_N"][0]) < 0.1 * load  # the start at rest: unloaded, then a transient
 
 
 @pytest.mark.parametrize("sets", [
@@ -128,4 +129,4 @@ def test_a_saturated_motor_starts_with_the_current_its_torque_needs():
         "rig.ema.drivetrain.friction=false", "imperfections.ema1.lvdt_offset_m=0"]))
     i = r.signals["ema1/motor/current_q_A"]
     assert abs(i[0]) > 21.0  # beyond the knee
-    assert np.ptp(i) < 0.01 * abs(i[0])  # held: the equilibrium's current was the right one
+    assert np.ptp(i) < 0.01 * abs(i[0])  # held: the equilibrium's current is the right one

@@ -190,11 +190,11 @@ def test_chirp_bandwidth_matches_the_linear_model():
     assert m["feedback_correction_at_limit_fraction"] == 0.0
 
 
-@pytest.mark.slow  # three CLI processes, two of them designs (17-21 s); the default tier refuses the same
+@pytest.mark.slow  # three CLI processes, two of them designs (tens of seconds); the default tier refuses the same
 # design in-process (test_an_unsafe_design_is_refused_from_its_record_with_the_same_message)
 def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli, tmp_path):
-    """ρ3 = 1e5 gives a PI with a phase margin of -1.5 deg at the rig's 1 ms latency (it ran to
-    "completed" with an 810 N limit cycle, and `rigsim design` printed a bandwidth for it)."""
+    """ρ3 = 1e5 gives a PI with a phase margin of -1.5 deg at the rig's 1 ms latency: refused, not
+    run to "completed" in a limit cycle, and `rigsim design` prints no bandwidth for it."""
     unsafe = ["--set", "controllers.feedback.rho_effort_per_m2=1e5"]
     res = cli("design", "uncompensated", *unsafe, "--out", str(tmp_path / "d"))
     assert res.returncode == 2 and "unstable" in res.stderr and "allow_unstable" in res.stderr
@@ -300,7 +300,7 @@ def test_runs_report_how_hard_the_correction_limit_was_used():
 
 def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_path):
     """The design a run needs (gains, metrics, the refusal of an unsafe loop) is recorded by its inputs:
-    a later process reads it back without importing python-control (2 s of imports on a slow VM), with
+    a later process reads it back without importing python-control (seconds of imports), with
     the metrics the computation gives; another setting is another record."""
     import subprocess
     import sys

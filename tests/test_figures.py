@@ -31,11 +31,11 @@ def _staged_results():
     return sc, run_stages(sc)
 
 
-@pytest.mark.slow  # a staged GRNN run with every figure (13-15 s); the default tier fails a stage's figures
+@pytest.mark.slow  # a staged GRNN run with every figure (tens of seconds); the default tier fails a stage's figures
 # in the child (test_a_stage_whose_figures_fail_fails_the_folder_naming_it)
 def test_a_staged_run_draws_each_stages_figures_in_a_child_process(tmp_path, monkeypatch):
     """Off the critical path: a stage's figures are drawn by a forked child while the next stage
-    simulates (a thread shared the GIL and doubled the next stage's simulation time); the folder is the
+    simulates (a thread would share the GIL and slow the next stage's simulation); the folder is the
     same, and no child is left."""
     import os
 
@@ -84,9 +84,9 @@ def test_a_stage_whose_figures_fail_fails_the_folder_naming_it(tmp_path, monkeyp
     assert not (out / "metrics.json").exists()  # nothing that looks complete
 
 
-@pytest.mark.slow  # two CLI runs with figures and one in-process (11-12 s)
+@pytest.mark.slow  # two CLI runs with figures and one in-process (tens of seconds)
 def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
-    """110-120 dpi PNG only before: now 200 dpi PNG by default, SVG (text kept as text) or PDF (fonts
+    """200 dpi PNG by default, SVG (text kept as text) or PDF (fonts
     embedded as TrueType) with --figure-format, for the rig's figures and the controllers' alike."""
     from PIL import Image
 
@@ -119,8 +119,8 @@ def test_figures_come_as_200_dpi_png_or_as_vector_svg_and_pdf(cli, tmp_path):
 
 
 def test_sweep_figures_speak_in_words_and_engineering_units():
-    """Raw dotted keys in SI (0.00005 rather than 50 µm) and a linear colour scale that one unstable row
-    of 2.8 kN dominated: now labels in words with units chosen by magnitude, log colours past 20x."""
+    """Labels in words with units chosen by magnitude (50 µm, not a raw dotted key in SI, 0.00005), and
+    log colours past 20x, so that one unstable row of kilonewtons does not dominate the scale."""
     from matplotlib.colors import LogNorm, Normalize
 
     from rigsim.outputs.figures import colour_norm, quantity

@@ -91,7 +91,7 @@ def test_error_transfer_function_matches_python_control_and_is_not_spr():
 def test_the_error_model_is_read_back_from_its_record_bit_for_bit_without_python_control():
     """A GRNN run's error model (observer, H(1)) is recorded by its inputs like the feedback design: read
     back it equals the computation exactly, and a later process runs the GRNN without importing
-    python-control (a 0.5 s GRNN run through the CLI: 4.4-4.9 s -> 2.5-3.0 s whole, session 9)."""
+    python-control (whose imports are a large share of a short GRNN run's whole wall time)."""
     import dataclasses
     import subprocess
     import sys
@@ -138,7 +138,7 @@ def test_observer_follows_the_simulated_plant():
 def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     """An LVDT offset is representable exactly (all weights equal): learned within seconds, with the PI on."""
     # the stroke sine from 0 (as recorded; the shipped one starts at its crest): 8 s are 1.6 stroke cycles,
-    # the operating points the weights are judged at depend on the phase (from the crest: 17.5 µm found)
+    # the operating points the weights are judged at depend on the phase (from the crest the offset found falls short)
     sc = load_scenario("learning_trajectory", [
         "duration_s=8", "imperfections.ema1={lvdt_offset_m=2e-5}", "imperfections.ema2={}", "position.phase_deg=0.0"])
     r = run(sc.stage_scenario(0))
@@ -149,7 +149,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     assert np.mean(ident[:1000]) > -1.5e-5  # the first second: still learning
     assert abs(np.mean(ident[-1000:]) - (-2e-5)) < 2e-6  # the last second: found within 10 %
     assert m["handover_ratio_last10pct"] < 0.2
-    # the progress against time ends where the metrics are, and says when it was learnt
+    # the progress against time ends where the metrics are, and says when it is learnt
     from rigsim.controllers.analysis.learning import learning_progress
 
     p = learning_progress(r)
@@ -159,7 +159,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     # (8 s visit one force sign only: the step between +F_s, learnt, and -F_s, not visited, is not zero)
     assert p["identified_backlash_step_m"][-1] == pytest.approx(m["identified_backlash_step_m"], rel=0.05)
     # the PI carries more of the correction at first, the network at the end (from the equilibrium start
-    # the PI holds the whole offset at t = 0; from rest the start transient inflated its early share to 10x)
+    # the PI holds the whole offset at t = 0; from rest the start transient would inflate its early share)
     assert p["handover_ratio"][-1] < 0.5 < 1.0 < p["handover_ratio"][2]
 
 
@@ -199,7 +199,7 @@ def test_stages_chain_the_weights_and_playback_freezes_them():
 
 
 def test_staged_run_through_the_cli(cli, tmp_path):
-    # without figures (15 s with them): the GRNN's and the stages' figures are drawn by the slow tier's
+    # without figures (far slower with them): the GRNN's and the stages' figures are drawn by the slow tier's
     # test_staged_scenarios_draw_their_figures_through_the_cli
     res = cli("run", "artificial_backlash", "--set", "duration_s=0.3", "--out", str(tmp_path / "ab"), "--no-figures")
     assert res.returncode == 0, res.stderr
@@ -266,7 +266,7 @@ def test_the_augmented_error_law_stays_bounded_from_1_to_200_per_s():
     """The synthetic benchmark (:mod:`rigsim.controllers.runtime.learning_benchmark`: the project's network and
     ``ff_learn``, a known mismatch surface behind a 20 ms lag), 60 s, projection off: bounded at every
     rate, weights the size of the least-squares solution's, the error within 10x the least-squares floor
-    and degrading gracefully at high rates (measured 2.5x at 10 /s, 7.7x at 200 /s)."""
+    and degrading gracefully at high rates (at 200 /s within 4x of the best rate's)."""
     ratios = {}
     for eta in (1.0, 3.0, 10.0, 30.0, 100.0, 200.0):
         r = run_benchmark(eta, "augmented", duration_s=60.0, weight_limit_m=None)
@@ -278,9 +278,9 @@ def test_the_augmented_error_law_stays_bounded_from_1_to_200_per_s():
 
 
 def test_the_filtered_error_law_diverges_at_high_rates_where_the_augmented_one_does_not():
-    """ε = e (the law before) is only right while Θ moves slowly against H: at 200 /s its error grows
-    (98 µm at 30 s, 280 µm at 60 s, 500x the floor), the augmented law's stays 4 µm. At 1 /s the two
-    are the same law to 2 %."""
+    """ε = e (the ``filtered`` law) is only right while Θ moves slowly against H: at 200 /s its error
+    grows (still after 30 s, over 50x the floor at 60 s), the augmented law's stays within 10x. At 1 /s
+    the two are the same law to 2 %."""
     f = run_benchmark(200.0, "filtered", duration_s=60.0, weight_limit_m=None)
     a = run_benchmark(200.0, "augmented", duration_s=60.0, weight_limit_m=None)
     assert f.final_ratio > 50.0 and f.error_rms_m[-1] > 2.0 * f.error_rms_m[59]  # still growing after 30 s

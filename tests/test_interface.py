@@ -11,6 +11,7 @@ from conftest import REPO, run_cli, run_cli_in_process
 from rigsim.controllers.runtime.force_fight_pi import ForceFightPI
 from rigsim import Simulator, load_scenario, run
 from rigsim.base.records import Record
+from rigsim.engine import kernel_cache
 
 sys.path.insert(0, str(REPO))  # examples/ (a user's controllers) import from the repository root
 
@@ -54,7 +55,7 @@ def test_the_shipped_pi_written_as_a_python_controller_equals_the_built_in_one()
     built_in = run(load_scenario("imperfections", BASE + ["controllers.feedback.enabled=true"]))
     python = run(load_scenario("imperfections", BASE + [_custom("examples.python_pi:factory")]))
     # the feedback acts (so that the comparison means something): it tracks ΔF* after 0.2 s far better
-    # than the open loop's 0.9 kN error (measured 72 N)
+    # than the open loop's 0.9 kN error
     off = run(load_scenario("imperfections", BASE))
     assert _tracking_error_N(built_in) < 0.2 * _tracking_error_N(off)
     _same_rig_signals(built_in, python, renamed=[("feedback", "python_pi")])
@@ -172,11 +173,11 @@ def test_python_m_rigsim_and_version():
     assert p.returncode == 0 and p.stdout.strip() == f"rigsim {__version__}"
 
 
-@pytest.mark.slow  # two fresh compiles of the rig loop (~10 s)
+@pytest.mark.slow  # two fresh compiles of the rig loop (seconds each)
 def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
     """numba keys a kernel's cache by its file, and pickles the controller's named tuples by import
-    name: the notch PI run as ``notch_pi`` (a controller path) and then as ``pkg.notch_pi`` found the
-    other name's cache and failed (ModuleNotFoundError). Both runs must work, each in a fresh process
+    name: the notch PI run as ``notch_pi`` (a controller path) and then as ``pkg.notch_pi`` finds the
+    other name's cache, which fails to load (ModuleNotFoundError). Both runs must work, each in a fresh process
     compiling its own rig loop (a fresh loop cache folder)."""
     pkg = tmp_path / "pkg"
     pkg.mkdir()
@@ -189,10 +190,10 @@ def test_a_controller_module_imported_under_two_names_runs_under_both(tmp_path):
                               "--out", str(tmp_path / "run"), "--force"], capture_output=True, text=True, cwd=REPO,
                              env=env, timeout=300)
         assert res.returncode == 0, (name, res.stderr[-2000:])
-        assert list((pkg / "__pycache__").glob("notch_pi.*.nbi")), name  # the notch kernels were compiled, cached
-        # and the user was told why the wait (a scenario alone does not know a user controller's kernels)
-        assert "the compiled loop shipped with rigsim is not used: it holds the shipped controller sets only" in \
-            " ".join(res.stderr.split()), res.stderr
+        assert list((pkg / "__pycache__").glob("notch_pi.*.nbi")), name  # the notch kernels are compiled, cached
+        # and the user is told why the wait (a scenario alone does not know a user controller's kernels)
+        why = kernel_cache.why_not_used() or "it holds the shipped controller sets only"
+        assert f"the compiled loop shipped with rigsim is not used: {why}" in " ".join(res.stderr.split()), res.stderr
 
 
 def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):

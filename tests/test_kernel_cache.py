@@ -42,7 +42,7 @@ def test_the_build_writes_every_shipped_loop_with_its_manifest(built_cache):
     indexes = [r for r in manifest["files"] if r.endswith(".nbi")]
     assert sum(r.startswith("loops/") for r in indexes) == 3  # the shipped controller sets: none, PI, PI + GRNN
     folders = {r.rpartition("/")[0] for r in indexes}
-    assert {"blocks", "engine", "controllers/runtime", "loops"} <= folders
+    assert {"blocks", "controllers/runtime", "loops"} <= folders  # the blocks', the controllers' and the spans' kernels
     assert not [p for p in out.rglob("*") if p.is_file()
                 and p.relative_to(out).as_posix() not in {*manifest["files"], kernel_cache.MANIFEST}]
 
@@ -76,7 +76,7 @@ def test_a_fresh_install_runs_every_shipped_scenario_without_compiling(tmp_path,
     if numba_cache_dir:
         env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
     # the designs this process has recorded (same sources, same keys): the probe then does not import
-    # python-control (2 s); they are not what is tested here
+    # python-control (seconds); they are not what is tested here
     designs = kernel_cache.cache_dir() / "designs"
     if designs.is_dir():
         shutil.copytree(designs, tmp_path / "loops" / "designs")
@@ -97,8 +97,8 @@ FOLDERS = ("blocks", "controllers/runtime", "loops")
 
 
 def _fake_shipped(tmp_path: Path, **built_with) -> Path:
-    """A shipped cache of two indexes per folder, each with a data file, and a manifest saying it was built
-    by this process from these sources (or by ``built_with``)."""
+    """A shipped cache of two indexes per folder, each with a data file, and a manifest saying this process
+    built it from these sources (or ``built_with`` did)."""
     import pickle
 
     shipped = tmp_path / "shipped"

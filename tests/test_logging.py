@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from rigsim import load_scenario, run
-from rigsim.outputs.mcaplog import McapLog, channel_of, read_log
+from rigsim.engine.signals import channel_of
+from rigsim.outputs.mcaplog import McapLog, read_log
 from rigsim.simulation.simulator import FLUSH_EVERY_S
 
 REPO = Path(__file__).resolve().parent.parent
@@ -57,7 +58,7 @@ def test_mcap_reads_back_with_the_official_reader(logged_run):
             assert c == pytest.approx(sc.duration_s * sc.controllers.grnn.weights_log_rate_Hz, abs=1)
         else:
             assert c == n, topic
-    # one name: topic + "/" + field is the signal's name (it was /ema1 field rod_position_m)
+    # one name: topic + "/" + field is the signal's name (not /ema1 field rod_position_m)
     assert first["/ema1/rod"].position_m == twin.signals["ema1/rod/position_m"][0]
     assert first["/force_fight"].true_N == twin.signals["force_fight/true_N"][0]
     for topic, msg in first.items():
@@ -188,11 +189,11 @@ def _rrd_components(path: Path) -> dict[str, set[str]]:
     return out
 
 
-@pytest.mark.slow  # a live stream and a replay, each verified by rerun (15-16 s); the default tier verifies
+@pytest.mark.slow  # a live stream and a replay, each verified by rerun (tens of seconds); the default tier verifies
 # each on its own (test_live_stream_to_a_recording_file, test_replay_to_rrd_verifies_and_matches_the_mcap)
 def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_run, tmp_path):
-    """Live there were 41 series and replayed 36 (all-zero feedforward series only live): the same
-    entities and components both ways now, each series named in words with its unit and coloured per EMA."""
+    """The same entities and components live and replayed (all-zero feedforward series included), each
+    series named in words with its unit and coloured per EMA."""
     import rerun.chunk as rrc
 
     out, _ = logged_run
@@ -257,8 +258,8 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    # its own session: the `rerun` entry point starts the viewer binary as a child, so the whole group
-    # is ended (terminating the entry point alone left the binary running, one per test run)
+    # a new process group: the `rerun` entry point starts the viewer binary as a child, so the whole group
+    # is ended (terminating the entry point alone would leave the binary running, one per test run)
     server = subprocess.Popen([RERUN, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     try:
@@ -315,8 +316,8 @@ def test_ctrl_c_in_a_staged_run_stops_every_stage(tmp_path):
 
 
 def test_a_viewer_without_a_display_is_refused_at_once(tmp_path, logged_run):
-    """--rerun (and replay without --save) on a machine without a display waited forever for a viewer
-    that never came up; now exit 2 within seconds, saying what works there, nothing left."""
+    """--rerun (and replay without --save) on a machine without a display: exit 2 within seconds,
+    saying what works there, nothing left (not a wait forever for a viewer that never comes up)."""
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     for args in (["run", "uncompensated", "--rerun", "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
                  ["replay", str(logged_run[0] / "log.mcap")]):
@@ -354,8 +355,8 @@ def test_the_spawned_viewer_listens_on_loopback_unless_asked():
 
 
 def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
-    """A display that is set but unusable: the viewer listens for a moment, then exits; rigsim used to
-    stream into it (and wait). Now exit 2 with the viewer's own reason, nothing left, no process."""
+    """A display that is set but unusable: the viewer listens for a moment, then exits; rigsim does not
+    stream into it (and wait): exit 2 with the viewer's own reason, nothing left, no process."""
     env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="")
     t0 = time.time()
     res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--rerun",
@@ -369,7 +370,7 @@ def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
 
 
 def test_the_log_holds_the_rig_in_3d_with_foxglove_schemas(logged_run):
-    """Foxglove's 3D panel was empty (no foxglove.* schema). The log now holds foxglove.SceneUpdate (the
+    """Foxglove's 3D panel shows the rig: the log holds foxglove.SceneUpdate (the
     bodies' geometry, once) and foxglove.FrameTransforms (every body's pose at 30 frames/s): read with
     the official mcap reader and the schemas stored in the file; each pose is checked against MuJoCo's
     kinematics of the logged joint positions, and every channel numbers its messages from 0."""
@@ -444,8 +445,8 @@ def test_rerun_reads_the_foxglove_transforms_of_the_log_as_its_own(logged_run):
 
 
 def test_inspect_and_replay_refuse_what_is_not_a_log(cli, logged_run, tmp_path):
-    """`inspect` of any file said "INCOMPLETE ... the run did not finish" and exit 0, of a folder it was
-    a traceback, as was a corrupted chunk (CRCValidationError): now each is said for what it is."""
+    """`inspect` of a file that is not a log, of a folder and of a corrupted chunk (CRCValidationError)
+    says each for what it is: not "INCOMPLETE ... the run did not finish" with exit 0, not a traceback."""
     out, _ = logged_run
     (tmp_path / "notes.txt").write_text("not a log\n")
     (tmp_path / "empty.mcap").write_bytes(b"")
@@ -462,3 +463,21 @@ def test_inspect_and_replay_refuse_what_is_not_a_log(cli, logged_run, tmp_path):
     res = cli("inspect", str(tmp_path / "damaged.mcap"))
     assert res.returncode == 2 and "CORRUPTED (crc validation failed" in res.stderr and "Traceback" not in res.stderr
     assert "/ema1/rod" in res.stdout  # what came before the damaged chunk is shown
+
+
+def test_the_installed_mcap_is_one_the_bulk_writer_was_checked_against(tmp_path):
+    """rigsim.outputs.mcap_bulk writes into the mcap writer's private chunk builder: another mcap must
+    fail here, not fall back silently to the slow path."""
+    import importlib.metadata
+
+    from mcap.writer import Writer
+
+    from rigsim.outputs.mcap_bulk import MCAP_CHECKED, BulkMessages, Sequences
+
+    version = tuple(int(x) for x in importlib.metadata.version("mcap").split(".")[:2])
+    assert MCAP_CHECKED[0] <= version <= MCAP_CHECKED[1], f"mcap {version}: check mcap_bulk, then MCAP_CHECKED"
+    with open(tmp_path / "x.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        assert BulkMessages.attach(w, {}, Sequences()) is not None
+        w.finish()

@@ -61,12 +61,12 @@ def test_on_60_random_output_feedback_plants_it_satisfies_eq14_and_no_nearby_gai
             assert lq_output.cost(A, B, C, Q, R, X, res.K + dK) > res.cost * (1 - 1e-12), case
 
 
-# 12 cases: 6 solved, 6 refused, 7 s; 30 took 17-23 s (a refusal searches for up to 5 s); the slow tier runs 200
+# 12 cases, solved and refused alike, in the default tier (a refusal searches for up to 5 s); the slow tier runs 200
 @pytest.mark.parametrize("n_cases, seed", [(12, 5), pytest.param(200, 6, marks=pytest.mark.slow)])
 def test_arbitrary_random_plants_are_solved_or_refused_with_a_design_error(n_cases, seed):
     """Random unstable plants with fewer outputs than states, A's scale over five decades: many have no
     stabilising static output feedback. Each is either solved (Eq. 14 to 1e-8) or a DesignError that
-    says why; no other exception escapes (there were raw LinAlgErrors and overflows)."""
+    says why; no other exception escapes (no raw LinAlgError, no overflow)."""
     rng = np.random.default_rng(seed)
     solved = refused = 0
     with warnings.catch_warnings():
@@ -113,7 +113,7 @@ def test_stability_has_a_margin():
 
 def test_the_start_gain_search_stops_once_stable_instead_of_running_away():
     """A double integrator with a position and a speed output: more gain always moves the poles further
-    left, so minimising the spectral abscissa has no bound (it returned |K| ~ 1e7 before); the search
+    left, so minimising the spectral abscissa has no bound (a search that keeps going returns |K| ~ 1e7); the search
     stops at a modest margin and the iteration then converges to the LQR."""
     A = np.array([[0.0, 1.0], [0.0, 0.0]])
     B = np.array([[0.0], [1.0]])

@@ -106,7 +106,8 @@ def test_current_controlled_torque_step_at_speed_matches_motulator():
     g = design_gains(RIG)
     T = 1.0 / RIG.rates.ecu_rate_Hz
     assert T == DT
-    p = CASCADE_PARAMETERS.pack(**cascade_parameters(g, T, 1e3, 1e3, MOT.voltage_max_V, 0, d_axis=True))[0]
+    p = CASCADE_PARAMETERS.pack(**cascade_parameters(gains=g, ecu_period_s=T, speed_max_rad_s=1e3, current_max_A=1e3,
+                                                      voltage_max_V=MOT.voltage_max_V, d_axis=True))[0]
     st_rig, st_peer = CASCADE_STATE.zeros()[0], CASCADE_STATE.zeros()[0]
     rig_m = PmsmElectrical(MOT.resistance_ohm, MOT.inductance_q_H, MOT.torque_constant_V_s_per_rad, DT,
                            pole_pairs=MOT.pole_pairs, d_axis=True)

@@ -77,7 +77,7 @@ def _free_rotor_speed_error(step_s: float, mid_point: bool) -> float:
 
 
 def test_the_motor_mechanics_coupling_is_second_order_in_the_step():
-    """Holding the speed at the step's start lagged the back-EMF by half a step: 1.14 % at 100 µs,
+    """Holding the speed at the step's start lags the back-EMF by half a step: 1.14 % at 100 µs,
     0.11 % at 10 µs (first order). The loop's mid-point speed (back_emf_speed): 0.020 % and 0.0002 %."""
     held = [_free_rotor_speed_error(dt, mid_point=False) for dt in (1e-4, 1e-5)]
     mid = [_free_rotor_speed_error(dt, mid_point=True) for dt in (1e-4, 1e-5)]
@@ -132,7 +132,7 @@ def test_large_step_saturates_without_windup():
         w = s[f"{e}/motor/speed_rad_s"]
         assert np.max(np.abs(s[f"{e}/motor/current_demand_A"])) == pytest.approx(rig.ema.motor.current_max_A)
         assert np.max(np.abs(i)) < 1.1 * rig.ema.motor.current_max_A
-        assert np.max(np.abs(v)) == pytest.approx(rig.ema.motor.voltage_max_V)  # the voltage limit was hit
+        assert np.max(np.abs(v)) == pytest.approx(rig.ema.motor.voltage_max_V)  # the voltage limit is reached
         v_dq = np.hypot(v, s[f"{e}/motor/voltage_d_V"])  # the inverter's circle holds both axes
         assert np.max(v_dq) <= rig.ema.motor.voltage_max_V * (1 + 1e-12)
         assert np.max(np.abs(s[f"{e}/motor/voltage_d_V"])) > 10.0  # the d axis took its share at speed
@@ -158,7 +158,8 @@ def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(d
     rig = load_rig({"cascade": {"computation_delay_samples": delay}})
     T = 1.0 / rig.rates.ecu_rate_Hz
     g = design_gains(rig)
-    p = CASCADE_PARAMETERS.pack(**cascade_parameters(g, T, 1e3, 1e3, 1e6, rig.cascade.computation_delay_samples))[0]
+    p = CASCADE_PARAMETERS.pack(**cascade_parameters(gains=g, ecu_period_s=T, speed_max_rad_s=1e3, current_max_A=1e3, voltage_max_V=1e6,
+                                                      computation_delay_samples=rig.cascade.computation_delay_samples))[0]
     st = CASCADE_STATE.zeros()[0]
     m = PmsmElectrical(MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad, T)
     n = 60
@@ -225,8 +226,9 @@ def test_dead_time_is_four_thirds_of_the_phase_error_against_the_current():
     from rigsim.blocks.motor import PMSM_PARAMETERS, dead_time_error_dq_V, pmsm_parameters
 
     dv = MOTOR.bus_voltage_V * 1e-6 * 1e4  # 1 µs at 10 kHz: 2.7 V
-    p = PMSM_PARAMETERS.pack(**pmsm_parameters(MOTOR.resistance_ohm, MOTOR.inductance_q_H,
-                                               MOTOR.torque_constant_V_s_per_rad, 1e-4, MOTOR.pole_pairs, True,
+    p = PMSM_PARAMETERS.pack(**pmsm_parameters(resistance_ohm=MOTOR.resistance_ohm, inductance_q_H=MOTOR.inductance_q_H,
+                                               torque_constant_V_s_per_rad=MOTOR.torque_constant_V_s_per_rad,
+                                               step_s=1e-4, pole_pairs=MOTOR.pole_pairs, d_axis=True,
                                                dead_time_voltage_V=dv))[0]
     assert dead_time_error_dq_V(p, 5.0, 0.0, 0.0) == pytest.approx((-4.0 / 3.0 * dv, 0.0), abs=1e-12)
     assert dead_time_error_dq_V(p, -5.0, 0.0, 0.0) == pytest.approx((4.0 / 3.0 * dv, 0.0), abs=1e-12)
@@ -254,7 +256,8 @@ def test_saturation_lowers_the_torque_per_amp_and_speeds_up_the_current_beyond_t
     R, L, kt = MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad
     from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters, pmsm_step
 
-    p = PMSM_PARAMETERS.pack(**pmsm_parameters(R, L, kt, 1e-5, MOTOR.pole_pairs, True, saturation_knee_A=20.0,
+    p = PMSM_PARAMETERS.pack(**pmsm_parameters(resistance_ohm=R, inductance_q_H=L, torque_constant_V_s_per_rad=kt, step_s=1e-5,
+                                               pole_pairs=MOTOR.pole_pairs, d_axis=True, saturation_knee_A=20.0,
                                                saturation_span_A=10.0, flux_drop_at_max=0.1,
                                                inductance_drop_at_max=0.2))[0]
     st = PMSM_STATE.zeros()[0]

@@ -16,14 +16,14 @@ from rigsim.simulation.scenario import shipped_scenarios
 
 
 # the staged scenarios whose figures are those of another (the same figure functions): run without in the
-# default tier, to keep it short (each GRNN stage's figures cost ~1 s even for 50 ms of data); the slow
+# default tier, to keep it short (each GRNN stage's figures take long even for 50 ms of data); the slow
 # tier runs them with their figures (test_staged_scenarios_draw_their_figures_through_the_cli)
 FIGURES_ELSEWHERE = {"artificial_backlash", "friction_reversal", "grnn_speed_input", "imperfections_compensated",
                      "triplex"}
 
 
 # the default tier runs the uncompensated scenario through the CLI (its staged and controlled cousins run
-# in-process in test_regression and test_grnn); the slow tier runs every shipped one (4-20 s each)
+# in-process in test_regression and test_grnn); the slow tier runs every shipped one (seconds to tens of seconds each)
 @pytest.mark.parametrize("name", [n if n == "uncompensated" else pytest.param(n, marks=pytest.mark.slow)
                                   for n in shipped_scenarios()])
 def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
@@ -95,7 +95,7 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
     msg = " ".join(res.stderr.split())
     state = re.search(r"diverged at t = [0-9.]+ s: (ema\d/[a-z_/]+) = ", msg)
     assert state, msg  # the time, then the state that left its bound
-    # the folder is kept up to the divergence, clearly marked (it was deleted with the log)
+    # the folder is kept up to the divergence, clearly marked (not deleted with the log)
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "diverged" and state.group(1) in m["error"] and 0 < m["duration_s"] < 0.5
     from rigsim.outputs.mcaplog import read_log
@@ -125,7 +125,7 @@ def test_list_and_params_commands(cli):
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert max(len(ln) for ln in lines) <= 80  # fits a terminal of 80 columns
-    assert "simulated [s]" in res.stdout  # the unit (rich markup ate "[s]")
+    assert "simulated [s]" in res.stdout  # the unit (rich markup would eat "[s]")
     rows = {ln.split()[0]: ln.split()[1:3] for ln in lines if len(ln.split()) > 2 and ln.split()[1] in
             ("scenario", "staged", "sweep")}
     assert rows["uncompensated"] == ["scenario", "2"] and rows["learning_trajectory"] == ["staged", "150"]
@@ -181,13 +181,14 @@ def test_extends_merges_tables_and_refuses_cycles(tmp_path):
 
 
 def test_help_shows_choices_flags_and_brackets_as_written(cli):
-    """rich markup ate '[[controllers.custom]]' and flags showed a '<bool>' metavar (``--force true`` fails)."""
+    """'[[controllers.custom]]' survives rich markup, and flags show no '<bool>' metavar (``--force true``
+    fails)."""
     run_help = cli("run", "--help").stdout
     assert "[[controllers.custom]]" in run_help and "<bool>" not in run_help
     assert "--engine <local|ray>" in cli("sweep", "--help").stdout
     bad = cli("sweep", "x", "--out", "y", "--engine", "foo")
     assert bad.returncode == 2 and "'foo' is not one of 'local', 'ray'" in bad.stderr
-    # -h as well as --help, on every command (it was --help only: "No such option: -h")
+    # -h as well as --help, on every command (not "No such option: -h")
     for cmd in ([], ["run"], ["export"], ["sweep"]):
         short = cli(*cmd, "-h")
         assert short.returncode == 0 and short.stdout == cli(*cmd, "--help").stdout, cmd
@@ -195,8 +196,8 @@ def test_help_shows_choices_flags_and_brackets_as_written(cli):
 
 
 def test_a_stage_that_diverges_keeps_the_stages_before_and_itself_marked(cli, tmp_path):
-    """A staged run whose second stage diverged kept nothing (the whole folder was discarded): now the
-    first stage is kept whole, the diverged stage up to the divergence, and the top-level status says it."""
+    """A staged run whose second stage diverges keeps what ran, not nothing: the first stage is
+    kept whole, the diverged stage up to the divergence, and the top-level status says it."""
     sc = tmp_path / "staged.toml"
     sc.write_text('extends = "uncompensated"\nname = "staged_divergence"\nduration_s = 0.05\n'
                   '[[stages]]\nname = "fine"\n'

@@ -120,8 +120,8 @@ method = "latin_hypercube"
 
 @pytest.mark.parametrize("n,d,seed", [(1, 1, 0), (10, 2, 5), (50, 4, 2026), (7, 9, 123)])
 def test_the_latin_hypercube_is_scipys_bit_for_bit(n, d, seed):
-    """rigsim.apps.sweep.latin_hypercube against scipy.stats.qmc.LatinHypercube, the sampler it replaced
-    (scipy.stats' import was most of `rigsim list`), and the normal quantile against norm.ppf."""
+    """rigsim.apps.sweep.latin_hypercube against scipy.stats.qmc.LatinHypercube, whose points it gives
+    without scipy.stats' slow import (`rigsim list` would pay it), and the normal quantile against norm.ppf."""
     from scipy.stats import norm, qmc
 
     from rigsim.apps.sweep import Distribution, latin_hypercube
@@ -151,9 +151,10 @@ def test_bad_sweep_files_name_the_field_or_the_point(cli, tmp_path):
     assert not (tmp_path / "y").exists()
 
 
-@pytest.mark.slow  # five CLI processes (15 s); the default tier's sweep tests refuse bad sweep files
+@pytest.mark.slow  # five CLI processes (tens of seconds); the default tier's sweep tests refuse bad sweep files
 def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(tmp_path):
-    """Only the name and the size were compared: a sweep with other settings overwrote all results."""
+    """More than the name and the size are compared: a sweep with other settings is refused, not let
+    overwrite all results."""
     res = run_cli("sweep", str(_write(tmp_path)), "--out", str(tmp_path / "s"), "--workers", "1", "--no-figures")
     assert res.returncode == 0, res.stderr
     before = (tmp_path / "s" / "results.csv").read_text()
@@ -175,7 +176,7 @@ def test_a_sweep_is_refused_in_a_folder_of_another_sweep_or_a_run(tmp_path):
                                           ("force_fight_rms_n", "did you mean 'force_fight_rms_N'"),
                                           ("phase_margin_deg", "only with controllers.feedback.enabled")])
 def test_a_metric_the_runs_do_not_report_is_refused_before_anything_runs(cli, tmp_path, metric, says):
-    """It was a silent column of NaN (and a summary figure of it)."""
+    """Refused, not a silent column of NaN (and a summary figure of it)."""
     text = SWEEP.replace('metrics = ["force_fight_rms_N", "force_fight_max_abs_N"]', f'metrics = ["{metric}"]')
     res = cli("sweep", str(_write(tmp_path, text, "m.toml")), "--out", str(tmp_path / "m"))
     assert res.returncode == 2 and "field 'metrics'" in res.stderr and says in res.stderr, res.stderr
@@ -185,7 +186,7 @@ def test_a_metric_the_runs_do_not_report_is_refused_before_anything_runs(cli, tm
         assert load_sweep(_write(tmp_path, ok, "m2.toml")).spec.metrics == [metric]
 
 
-@pytest.mark.slow  # 10 s of Ray start-up
+@pytest.mark.slow  # seconds of Ray start-up
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
 def test_ray_engine_gives_the_same_table_as_the_local_one(tmp_path):
     path = _write(tmp_path)
@@ -197,7 +198,7 @@ def test_ray_engine_gives_the_same_table_as_the_local_one(tmp_path):
 
 
 def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(tmp_path):
-    """`--address 127.0.0.1:1` hung in Ray's own retries (killed after 10 min); a port that answers but
+    """`--address 127.0.0.1:1` would hang in Ray's own retries (for minutes, no end in sight); a port that answers but
     is no Ray head (here a web server) would too. Both are refused before Ray is asked, with or without
     the cluster extra installed, and nothing is written."""
     import http.server
@@ -249,15 +250,15 @@ def _session_processes(sid: int) -> list[str]:
 @pytest.mark.slow  # two long points must be running when the sweep is killed
 @pytest.mark.skipif(not Path("/proc").exists(), reason="reads /proc")
 def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
-    """Its forkserver, workers and resource tracker ran on, busy, 90 s later; now they die with it."""
+    """Its forkserver, workers and resource tracker die with it: none runs on, busy."""
     import signal
     import subprocess
     import sys
     import time
 
-    from rigsim.simulation.simulator import load_kernels
+    from rigsim.simulation.shipped import load_kernels
 
-    # the forkserver loads (after a change: compiles, 20-60 s on a busy 2-core machine) these loops before
+    # the forkserver loads (after a change: compiles, a long wait on a busy machine) these loops before
     # it forks any worker: compiled here first, so the wait below is for the workers, not for a compile
     load_kernels()
     long = SWEEP.replace("set = { duration_s = 0.1 }", "set = { duration_s = 300.0 }").split("[[points]]")[0]
@@ -266,8 +267,8 @@ def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
-        # sweep, resource tracker, forkserver, 2 workers: 6 s on an idle 2-core machine; CI failed once at
-        # 60 s with the workers not yet forked (the other test worker busy): a bound to give up at, not a speed
+        # sweep, resource tracker, forkserver, 2 workers: seconds on an idle machine, far longer with the other
+        # test worker busy: a bound to give up at, not a speed
         while len(_session_processes(proc.pid)) < 4 and time.time() - t0 < 300:
             time.sleep(0.2)
         time.sleep(2.0)

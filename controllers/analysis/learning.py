@@ -178,7 +178,7 @@ def time_to_identify_s(progress: dict) -> float:
 # ---------------------------------------------------------------- figures
 
 def weights_figure(result, path):
-    """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle could not be
+    """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle cannot be
     told apart), and the final weights on the network's input grid (force × stroke; with a third input,
     its middle slice, which is said)."""
     from rigsim.outputs.figures import TITLE_SIZE, save
@@ -396,7 +396,7 @@ def inputs_figure(result, path):
 
 def write_figures(result, folder) -> list:
     """The GRNN's figures; a frozen network (``learning = false``: a playback) has no weights figure and
-    no learning progress (constant weights, a flat error: a third of a playback stage's figure time)."""
+    no learning progress (constant weights, a flat error: a large share of a playback stage's figure time)."""
     learning = result.scenario.controllers.grnn.learning
     paths = [weights_figure(result, folder / "grnn_weights.png") if learning else None,
              inputs_figure(result, folder / "grnn_inputs.png"),

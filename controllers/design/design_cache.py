@@ -22,10 +22,11 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
-import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Callable
+
+from rigsim.base.files import atomic_write
 
 _PACKAGES = ("numpy", "scipy", "control")
 
@@ -71,9 +72,7 @@ def record(kind: str, inputs: tuple[str, ...], compute: Callable[[], dict]) -> d
         if path is not None:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".tmp-{os.getpid()}")
-                tmp.write_text(json.dumps(rec))
-                os.replace(tmp, path)  # atomic: sweep workers may write the same record at once
+                atomic_write(path, json.dumps(rec))  # sweep workers may write the same record at once
             except OSError:
                 pass
     return rec

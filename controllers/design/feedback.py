@@ -51,8 +51,8 @@ def extended_plant(G: control.StateSpace) -> control.StateSpace:
 
 def step_state_peaks(A: np.ndarray, b: np.ndarray, t_end_s: float, n_steps: int) -> np.ndarray:
     """max over k of |x_i(k·T)|, T = t_end_s/n_steps, k = 0..n_steps, for the unit-step response of
-    dx/dt = A x + b u from rest: what ``control.step_response`` on that grid gives (tested), in ~3 ms
-    instead of ~0.2 s, which every run with a controller paid twice.
+    dx/dt = A x + b u from rest: what ``control.step_response`` on that grid gives (tested), in a small
+    fraction of its time (it is on the path of every design a controlled run makes).
 
     Exact sampling (ZOH of a constant input): x[k+1] = Φ x[k] + γ. With B samples per block,
     x[k+B] = Φ^B x[k] + x[B], so the response advances a whole block per matrix product."""

@@ -184,7 +184,7 @@ def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None,
     gain exists, or the iteration stalls short of the optimum.
 
     Converged when the stationarity residual |K̄ - K|/|K| < ``tol``, or when it has stopped improving
-    for 20 iterations at a level rounding explains (< 1e-6, with the cost no longer changing beyond
+    for 20 iterations at a level rounding explains (< 1e-6, with the cost flat to within
     rounding): the Lyapunov solves of an ill-conditioned plant hold the residual there.
     """
     try:

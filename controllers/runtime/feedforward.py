@@ -176,7 +176,7 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     idx = st.hist_index
     hist_u[idx] = u_applied_m
     # element loops, not slice copies: for a slice copy numba compiles its shape-mismatch message
-    # (string formatting), 3-9 s of a first run's compile
+    # (string formatting), seconds of a first run's compile
     for i in range(a_now.shape[0]):
         hist_a[idx, i] = a_now[i]
     idx = (idx + 1) % hist_u.shape[0]
@@ -370,7 +370,7 @@ class GrnnFeedforward(CompiledController):
         """−NN(F, x, ...) of every coordinate at these inputs (its correct kernel on scratch arrays: what it
         writes, the estimate and the activations, it writes again at the first tick)."""
         u = np.zeros(self.theta.shape[0])
-        # executed as Python (once a run): compiled on its own it added ~2 s to a first run's compile
+        # executed as Python (once a run): compiled on its own it would add seconds to a first run's compile
         getattr(grnn_correct, "py_func", grnn_correct)(self.data, inputs, ema_inputs, u, np.zeros(ema_inputs.shape[0]))
         return u
 
@@ -411,7 +411,7 @@ class GrnnFeedforward(CompiledController):
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:
     """The error model, from memory, from its record on disk (:mod:`.design_cache`: a run then does not
-    import python-control, 1.7-2.3 s) or computed."""
+    import python-control, seconds of imports) or computed."""
     return _error_model_cached(rig.model_dump_json(), float(disturbance_m))
 
 

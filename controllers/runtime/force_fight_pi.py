@@ -138,7 +138,7 @@ class ForceFightPI(CompiledController):
 
     def analyse(self, result) -> tuple[dict, dict]:
         """The design figures and margins (:func:`validation.feedback_analysis`), and how hard the
-        correction limit was used: its largest |Δx*| as a fraction of the limit and the fraction of the
+        run used the correction limit: its largest |Δx*| as a fraction of the limit and the fraction of the
         log samples at the limit (coordinate 1)."""
         from rigsim.model.trajectory import Chirp
 
@@ -159,7 +159,7 @@ class ForceFightPI(CompiledController):
         from rigsim.outputs.figures import feedback as feedback_figure
 
         out = [feedback_figure(result, folder / "feedback.png")]
-        if "H" in data:  # a chirp's measured response: only then the loop model (python-control, 1-2 s)
+        if "H" in data:  # a chirp's measured response: only then the loop model (python-control, a slow import)
             from rigsim.controllers.analysis.validation import frequency_response_figure
 
             out.append(frequency_response_figure(result, data, folder / "frequency_response.png"))

@@ -126,7 +126,6 @@ def run_cmd(
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
     from rigsim.simulation.scenario import load_scenario
 
-    tmp = None
     _add_controller_path(controller_path)
     _figure_output(figure_format, figure_dpi)
     try:
@@ -136,9 +135,8 @@ def run_cmd(
 
             if spawns_viewer(rerun_save, rerun_addr, rerun):
                 require_display()
-        # the simulator (MuJoCo, numba: 1.2 s of imports) only once the scenario is valid: bad input is
-        # refused in about 1 s instead of 2.3 s
-        from rigsim.outputs import runfolder
+        # the simulator (MuJoCo, numba: the slow imports) only once the scenario is valid: bad input is
+        # refused without paying for them
         from rigsim.simulation.simulator import Simulator
 
         if out is None:
@@ -150,14 +148,7 @@ def run_cmd(
         else:
             sim = Simulator(sc)
             _duration_notice(sim)
-            tmp = runfolder.prepare(out, force, notify=_notice)
-            sinks = _sinks(sim, tmp / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
-            with _progress(sc, sim) as bar:
-                task = bar.add_task(sc.name, total=sc.duration_s)
-                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
-            runfolder.write(result, tmp, figures=figures)
-            runfolder.commit(tmp, out)
-            tmp = None
+            result = _run_single(sim, out, force, figures, rerun, rerun_addr, rerun_save, rerun_bind)
             lines = [_summary(sc.name, result.metrics)]
             if result.status == "interrupted":
                 for line in lines:
@@ -165,31 +156,11 @@ def run_cmd(
                 console.print(f"[yellow]interrupted at t = {result.metrics['duration_s']:.3f} s[/]: run folder "
                               f"{out} kept, status 'interrupted' in metrics.json and log.mcap")
                 raise typer.Exit(errors.EXIT_INTERRUPTED)
-    except errors.DivergenceError as exc:
-        if tmp is not None and getattr(exc, "result", None) is not None:
-            try:  # keep what ran, clearly marked: the log and signals up to the divergence, status "diverged"
-                runfolder.write(exc.result, tmp, figures=figures)
-                runfolder.commit(tmp, out)
-                tmp = None
-                console.print(f"[red]diverged[/]: run folder {out} kept up to the divergence, status 'diverged' in "
-                              "metrics.json and log.mcap")
-            except OSError as write_error:  # say why nothing is kept, then the divergence itself
-                console.print(f"[red]diverged[/]: the run folder {out} could not be written "
-                              f"({write_error.strerror or write_error}); nothing kept")
-        if tmp is not None:
-            runfolder.discard(tmp)
-        _fail(exc)
     except errors.RigsimError as exc:
-        if tmp is not None:
-            runfolder.discard(tmp)
         _fail(exc)
-    except OSError as exc:  # a full disk, a read-only folder: say it, leave nothing half-written
-        if tmp is not None:
-            runfolder.discard(tmp)
+    except OSError as exc:  # a full disk, a read-only folder: said; nothing half-written is left
         _fail(errors.OutputError.from_os_error(exc, f"the run folder {out}"))
     except KeyboardInterrupt:
-        if tmp is not None:
-            runfolder.discard(tmp)
         console.print("[yellow]interrupted[/]")
         raise typer.Exit(errors.EXIT_INTERRUPTED)
     for line in lines:
@@ -197,9 +168,36 @@ def run_cmd(
     typer.echo(f"-> {out}")
 
 
+def _run_single(sim, out: Path, force: bool, figures: bool, rerun, rerun_addr, rerun_save, rerun_bind):
+    """One scenario into one run folder (:func:`rigsim.outputs.runfolder.lifecycle`); a diverged run is
+    kept up to the divergence, marked "diverged"."""
+    from rigsim.outputs import runfolder
+
+    sc = sim.scenario
+    with runfolder.lifecycle(out, force, notify=_notice) as folder:
+        sinks = _sinks(sim, folder.path / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
+        try:
+            with _progress(sc, sim) as bar:
+                task = bar.add_task(sc.name, total=sc.duration_s)
+                result = sim.run(progress=lambda t, w: bar.update(task, completed=min(t, sc.duration_s)), sinks=sinks)
+        except errors.DivergenceError as exc:
+            if getattr(exc, "result", None) is not None:
+                try:  # keep what ran, clearly marked: the log and signals up to the divergence, status "diverged"
+                    runfolder.write(exc.result, folder.path, figures=figures)
+                    folder.keep()
+                    console.print(f"[red]diverged[/]: run folder {out} kept up to the divergence, status 'diverged' "
+                                  "in metrics.json and log.mcap")
+                except OSError as write_error:  # say why nothing is kept, then the divergence itself
+                    console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                                  f"({write_error.strerror or write_error}); nothing kept")
+            raise
+        runfolder.write(result, folder.path, figures=figures)
+    return result
+
+
 def _duration_notice(sim, what: str = "") -> None:
-    """Say before a long run (or stage) how long it will take (4-7 µs a physics step on a 2-core machine with
-    the drivetrain friction on, README Performance)."""
+    """Say before a long run (or stage) how long it will take, at an assumed 4-7 µs a physics step with the
+    drivetrain friction on (bench/step_cost.py measures a machine's own cost; README Performance)."""
     lo, hi = sim.n_steps * 4e-6 / 60, sim.n_steps * 7e-6 / 60
     if lo > 10:
         _notice(f"{what}{sim.n_steps:.3g} physics steps of {sim.dt:g} s: about {lo:.0f}-{hi:.0f} min of wall time "
@@ -215,8 +213,8 @@ def _compile_notice(scenario, sim=None) -> None:
         from rigsim.engine.kernel_cache import why_not_used
 
         why = why_not_used() or "it holds the shipped controller sets only"
-        console.print(f"compiling the rig loop (numba; once per controller set and change of its code: 9-14 s on "
-                      f"2 cores; the compiled loop shipped with rigsim is not used: {why})")
+        console.print(f"compiling the rig loop (numba; once per controller set and change of its code: a few seconds"
+                      f"; the compiled loop shipped with rigsim is not used: {why})")
 
 
 def _progress(scenario, sim=None) -> Progress:
@@ -257,44 +255,39 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
     from rigsim.outputs import runfolder
     from rigsim.simulation.stages import run_stages
 
-    tmp = runfolder.prepare(out, force, notify=_notice)
+    writer = None  # closed before a discarded folder goes: no figure child left drawing into it
+    with runfolder.lifecycle(out, force, notify=_notice, on_error=lambda: writer and writer.close()) as folder:
+        tmp = folder.path
 
-    def sinks_for(i, name, sim):
-        _duration_notice(sim, f"stage {name}: ")
-        (tmp / name).mkdir(exist_ok=True)
-        save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
-        return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}", rerun_bind)
+        def sinks_for(i, name, sim):
+            _duration_notice(sim, f"stage {name}: ")
+            (tmp / name).mkdir(exist_ok=True)
+            save = rerun_save.with_name(f"{rerun_save.stem}-{name}{rerun_save.suffix}") if rerun_save else None
+            return _sinks(sim, tmp / name / "log.mcap", rerun, rerun_addr, save, f"{sc.name}/{name}", rerun_bind)
 
-    # each stage's data files as it ends, its figures drawn while the next stage simulates
-    writer = runfolder.StageWriter(sc, tmp, figures=figures)
-    try:
-        with _progress(sc.stage_scenario(0)) as bar:
-            tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
-                     for i, st in enumerate(sc.stages)]
-            results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
-                                 sinks_for=sinks_for, on_stage=writer.stage_done)
-        writer.finish(results)
-        runfolder.commit(tmp, out)
-    except errors.DivergenceError as exc:
-        # keep what ran, clearly marked: the stages before, the diverged stage up to the divergence
-        kept = getattr(exc, "stage_results", None)
+        # each stage's data files as it ends, its figures drawn while the next stage simulates
+        writer = runfolder.StageWriter(sc, tmp, figures=figures)
         try:
-            if not kept:
-                raise OSError("no stage ran")
-            writer.finish(kept)
-            runfolder.commit(tmp, out)
-            console.print(f"[red]diverged[/] in stage {exc.stage}: run folder {out} kept with the stages run so far, "
-                          "status 'diverged' in metrics.json and the stage's log.mcap")
-        except OSError as write_error:
-            writer.close()
-            runfolder.discard(tmp)
-            console.print(f"[red]diverged[/]: the run folder {out} could not be written "
-                          f"({write_error.strerror or write_error}); nothing kept")
-        raise
-    except BaseException:
-        writer.close()  # no figure thread left drawing into a folder that goes
-        runfolder.discard(tmp)
-        raise
+            with _progress(sc.stage_scenario(0)) as bar:
+                tasks = [bar.add_task(f"{sc.name}/{st.name}", total=sc.stage_scenario(i).duration_s)
+                         for i, st in enumerate(sc.stages)]
+                results = run_stages(sc, progress=lambda i, n, t, w: bar.update(tasks[i], completed=t),
+                                     sinks_for=sinks_for, on_stage=writer.stage_done)
+        except errors.DivergenceError as exc:
+            # keep what ran, clearly marked: the stages before, the diverged stage up to the divergence
+            kept = getattr(exc, "stage_results", None)
+            try:
+                if not kept:
+                    raise OSError("no stage ran")
+                writer.finish(kept)
+                folder.keep()
+                console.print(f"[red]diverged[/] in stage {exc.stage}: run folder {out} kept with the stages run so "
+                              "far, status 'diverged' in metrics.json and the stage's log.mcap")
+            except OSError as write_error:
+                console.print(f"[red]diverged[/]: the run folder {out} could not be written "
+                              f"({write_error.strerror or write_error}); nothing kept")
+            raise
+        writer.finish(results)
     lines = [_summary(r.scenario.name, r.metrics) for _, r in results]
     if results and results[-1][1].status == "interrupted":
         for line in lines:
@@ -534,7 +527,6 @@ def design_cmd(
     from rigsim.model.params import load_rig
     from rigsim.simulation.scenario import FeedbackSettings, load_scenario
 
-    tmp = None
     try:
         if scenario:
             sc = load_scenario(scenario, set_ or [])
@@ -547,14 +539,10 @@ def design_cmd(
         typer.echo(design.text())
         design.check()
         if out is not None:
-            tmp = runfolder.prepare(out, force, notify=_notice)
-            design.write(tmp)
-            runfolder.commit(tmp, out)
-            tmp = None
+            with runfolder.lifecycle(out, force, notify=_notice) as folder:
+                design.write(folder.path)
             typer.echo(f"-> {out}")
     except errors.RigsimError as exc:
-        if tmp is not None:
-            runfolder.discard(tmp)
         _fail(exc)
 
 

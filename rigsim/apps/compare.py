@@ -20,8 +20,9 @@
    attachment stiffness for which the model's *change* T_σ/T_1 best explains the measured response
    relative to the simulated one, min Σ |ln(H_meas/H_sim) − ln(T_σ/T_1)|² over the band. Fitting the
    ratio cancels what the linear model leaves out and the simulation has (dry friction, saturation,
-   sampling): fitted to the absolute response (with the load-cell path), the model alone calls the
-   nominal simulated rig σ = 0.74; the ratio fit finds a σ = 0.7 rig at 0.69 (tests/test_compare.py).
+   sampling): fitted to the absolute response (with the load-cell path), the model alone misjudges even
+   the nominal simulated rig's σ; the ratio fit finds a σ = 0.7 rig within 2 % and the nominal one at 1
+   within 1 % (tests/test_compare.py).
    Figure ``compare_frf.png``.
 
 Everything is written into one folder (``comparison.json``, figures), whole or not at all.

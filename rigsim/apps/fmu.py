@@ -40,9 +40,9 @@ def keep_module_globals(g: dict) -> None:
     """Called at the top level of the FMU's script. pythonfmu's runtime (0.7: ``findClass`` in
     PySlaveInstance.cpp) executes the script in its module's globals and then releases that dict once
     though it only borrowed it (``PyModule_GetDict``), at every instantiation: a script without functions of
-    its own (ours) had the dict freed at once, and the host crashed at the next garbage collection or the
-    second instance (seen under fmpy). Each execution of the script takes one reference here, never
-    released: it balances the one the runtime drops."""
+    its own (ours) would have the dict freed at once, and the host would crash at the next garbage
+    collection or the second instance (under fmpy, for one). Each execution of the script takes one
+    reference here, never released: it balances the one the runtime drops."""
     _MODULE_GLOBALS_KEPT.append(g)
 
 

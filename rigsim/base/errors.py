@@ -33,7 +33,7 @@ class DivergenceError(RigsimError, RuntimeError):
 
     Attributes
     ----------
-    time_s: simulated time at which the divergence was detected.
+    time_s: simulated time at which the divergence is detected.
     state: name of the offending state (joint, signal).
     value: its value.
     """

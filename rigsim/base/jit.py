@@ -46,11 +46,11 @@ def sources_digest(files) -> str:
 
 kernel = numba.njit(cache=True, error_model="numpy")
 # for the loop's per-tick and per-step pieces and the built-in controllers' kernels: inlined by numba
-# into the span function rather than called (they take tuples of many arrays); measured 0.13-0.15 us a
-# physics step faster on the full rig
+# into the span function rather than called (they take tuples of many arrays); inlined, a physics step
+# of the full rig is measurably faster (bench/step_cost.py measures it)
 inline_kernel = numba.njit(cache=True, error_model="numpy", inline="always")
 # the generated span function (rigsim.engine.loopgen): it touches no Python object, so it releases the GIL and
 # other threads (a Rerun stream's, a user's driver) run beside it. The staged run's figures are drawn in
-# forked processes, not threads: a figure thread still doubled the next stage's simulation (GIL hand-offs
-# between spans; rigsim.outputs.runfolder.StageWriter)
+# forked processes, not threads: a figure thread would still slow the next stage's simulation markedly
+# (GIL hand-offs between spans; rigsim.outputs.runfolder.StageWriter)
 loop_kernel = numba.njit(cache=True, error_model="numpy", nogil=True)

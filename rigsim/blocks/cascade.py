@@ -74,7 +74,7 @@ CASCADE_STATE = Record("cascade state", {
 })
 
 
-def cascade_parameters(gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
+def cascade_parameters(*, gains: CascadeGains, ecu_period_s: float, speed_max_rad_s: float, current_max_A: float,
                        voltage_max_V: float, computation_delay_samples: int = 0, d_axis: bool = False) -> dict:
     """The fields of :data:`CASCADE_PARAMETERS`."""
     return dict(computation_delay=int(computation_delay_samples), d_axis=int(d_axis),

@@ -64,7 +64,7 @@ PMSM_STATE = Record("pmsm state", {
 })
 
 
-def pmsm_parameters(resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
+def pmsm_parameters(*, resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
                     step_s: float, pole_pairs: int = 4, d_axis: bool = False, cogging_torque_N_m: float = 0.0,
                     cogging_periods: int = 24, cogging_phase_rad: float = 0.0, dead_time_voltage_V: float = 0.0,
                     saturation_knee_A: float = 1e9, saturation_span_A: float = 1.0, flux_drop_at_max: float = 0.0,
@@ -188,8 +188,9 @@ class PmsmElectrical:
 
     def __init__(self, resistance_ohm: float, inductance_q_H: float, torque_constant_V_s_per_rad: float,
                  step_s: float, pole_pairs: int = 4, d_axis: bool = False):
-        self.params = PMSM_PARAMETERS.pack(**pmsm_parameters(resistance_ohm, inductance_q_H,
-                                                             torque_constant_V_s_per_rad, step_s, pole_pairs, d_axis))
+        self.params = PMSM_PARAMETERS.pack(**pmsm_parameters(
+            resistance_ohm=resistance_ohm, inductance_q_H=inductance_q_H,
+            torque_constant_V_s_per_rad=torque_constant_V_s_per_rad, step_s=step_s, pole_pairs=pole_pairs, d_axis=d_axis))
         self.state = PMSM_STATE.zeros()
 
     def step(self, voltage_q_V: float, speed_rad_s: float, voltage_d_V: float = 0.0) -> float:

@@ -300,7 +300,8 @@ def advance_tick(rk, mj, views, rig, emas, loads, noise, log, io):
             if st.row < rig_p.n_log:
                 log_row(views, rig, emas, loads, log, io)
         st.log_countdown -= 1
-        # every step, so that the reported time is the step that left a bound (0.05-0.1 µs a step)
+        # every step, so that the reported time is the step that left a bound (a small cost a step;
+        # bench/step_cost.py measures the loop)
         check_divergence(views, rig, emas)
         if st.diverged or st.step >= rig_p.n_steps:
             return True

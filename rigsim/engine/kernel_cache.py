@@ -48,6 +48,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from rigsim.base.files import atomic_copy
 from rigsim.base import jit  # before numba: it sets the CPU numba compiles for (rigsim.base.jit)
 
 import numba  # noqa: E402  (isort: skip)
@@ -130,9 +131,15 @@ def kernel_files() -> tuple[Path, ...]:
         f for d in _controller_folders().values() for f in sorted(d.glob("*.py")))
 
 
-def sources_digest() -> str:
-    """The digest the caches are valid for: every kernel module and the span modules' template."""
-    return jit.sources_digest((*kernel_files(), PACKAGE / "engine" / "loopgen.py"))
+def sources_digest(tree: Path | None = None) -> str:
+    """The digest the caches are valid for: every kernel module and the span modules' template, of this
+    install or of the same files in ``tree`` (a copy laid out as an install: what a build compiled)."""
+    files = (*kernel_files(), PACKAGE / "engine" / "loopgen.py")
+    if tree is not None:
+        folders = {folder.resolve(): key for key, folder in kernel_folders().items()}
+        folders[PACKAGE / "engine"] = "engine"
+        files = tuple(tree / "rigsim" / folders[f.resolve().parent] / f.name for f in files)
+    return jit.sources_digest(files)
 
 
 def drop_stale_caches(files: tuple[Path, ...] | None = None, stamp: Path = STAMP) -> bool:
@@ -221,9 +228,7 @@ def _index_version(path: Path):
 
 
 def _copy(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(f"{dst.name}.tmp-{os.getpid()}")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)  # atomic: sweep workers may install the same file at once
+    atomic_copy(src, dst)  # sweep workers may install the same file at once
 
 
 _WHAT = {"numba": "numba", "python": "Python", "machine": "machine", "system": "system", "cpu": "CPU"}
@@ -323,7 +328,8 @@ def build(out: Path = SHIPPED) -> dict:
                 shutil.copyfile(f, staged / folder / f.name)
                 files[f"{folder}/{f.name}"] = _sha256(f)
         built_with = {**_this_process(), "cpu": "generic"}
-        manifest = {"built_with": built_with, "sources": sources_digest(), "files": files}
+        # the digest of the copy compiled (the live tree may change while the build runs)
+        manifest = {"built_with": built_with, "sources": sources_digest(tree), "files": files}
         (staged / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
         if out.exists():
             shutil.rmtree(out)

@@ -132,8 +132,8 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
         z0[ids[i].rod_qpos] = x
         z0[ids[i].motor_qpos] = x / drive[i].ratio_m_per_rad
     # MuJoCo's own Levenberg-Marquardt (mujoco.minimize, finite-difference Jacobian), not scipy's MINPACK
-    # one: importing scipy.optimize was 0.29 s of a short run's 1.1 s fixed cost; the two agree to 1e-12
-    # of the scales on every shipped scenario (checked when it was swapped). Its residual takes columns.
+    # one: importing scipy.optimize is a large share of a short run's fixed cost (tests/test_equilibrium.py
+    # checks the solution against the static closed forms). Its residual takes columns.
     x, trace = minimize.least_squares(
         z0, lambda zs: np.stack([residual(zs[:, k]) for k in range(zs.shape[1])], axis=1),
         x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
@@ -167,7 +167,7 @@ def solve_holding(solve_fixed, measured, z_ref: np.ndarray, span_m: float, tol_N
     load the links carry nothing over a band of u and the force fight does not move there, so a
     gradient sees nothing; z_j is monotone in u_j, which bracketing needs and no more. ``span_m``: the
     first bracket's half width."""
-    from scipy.optimize import brentq  # here: only this fallback needs it (its import is 0.3 s)
+    from scipy.optimize import brentq  # here: only this fallback needs it (its import is slow)
 
     u = np.zeros(len(z_ref))
     for _ in range(sweeps):

@@ -148,8 +148,8 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
         _add_ema(spec, e)
     y_of = ema_y_positions_m(len(ema_names))
     spec.option.timestep = physics_step_s if physics_step_s is not None else rig.rates.physics_step_s
-    # MuJoCo's friction loss is a soft constraint that creeps under a held load (13 mm/s at half the level
-    # on a 4 kg slide); its noslip post-solver holds it exactly (tests/test_friction.py)
+    # MuJoCo's friction loss is a soft constraint that creeps under a held load (visibly, at a load well
+    # inside the level); its noslip post-solver holds it exactly (tests/test_friction.py)
     spec.option.noslip_iterations = NOSLIP_ITERATIONS if rig.ema.drivetrain.friction else 0
     l = rig.surface.lever_arm_m
     link = rig.surface.link_length_m

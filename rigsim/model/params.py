@@ -191,7 +191,7 @@ class Cascade(Strict):
     speed_bandwidth_Hz: PositiveFloat
     speed_integral_ratio: PositiveFloat = Field(description="speed crossover / PI zero frequency")
     position_bandwidth_Hz: PositiveFloat
-    computation_delay_samples: int = Field(  # a strict int (Literal[0, 1] took true for 1)
+    computation_delay_samples: int = Field(  # a strict int (Literal[0, 1] takes true for 1)
         0, ge=0, le=1, strict=True, description="ECU periods between sampling the currents and applying the voltage computed from them")
 
 
@@ -275,8 +275,8 @@ def _default_rig_data() -> dict[str, Any]:
 
 
 def default_rig_dict() -> dict[str, Any]:
-    """The default rig's parameters as a fresh nested dict (the file parsed once per process: a sweep's
-    validation parsed it twice per point, 80 % of loading one)."""
+    """The default rig's parameters as a fresh nested dict (the file parsed once per process: parsing it at
+    every validation would dominate a sweep's loading of its points)."""
     return copy.deepcopy(_default_rig_data())
 
 

@@ -22,12 +22,12 @@ then renamed).
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from rigsim.base.files import whole
 from rigsim.base.errors import OutputError, ScenarioError
 
 FORMATS = ("mat", "h5", "csv", "parquet")
@@ -162,15 +162,10 @@ def export(folder: Path, fmt: str = "mat", out: Path | None = None) -> list[Path
         else:
             Path(out).mkdir(parents=True, exist_ok=True)
             path = Path(out) / f"{sub.name}.{fmt}"
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
         try:
-            _WRITERS[fmt](load(sub), tmp)
-            os.replace(tmp, path)
+            with whole(path) as tmp:
+                _WRITERS[fmt](load(sub), tmp)
         except OSError as exc:
-            tmp.unlink(missing_ok=True)
             raise OutputError(f"export: cannot write {path}: {exc.strerror or exc}") from None
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
         written.append(path)
     return written

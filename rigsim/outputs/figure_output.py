@@ -1,5 +1,5 @@
 """Where and how figures are written — the format and resolution every figure uses — without importing
-matplotlib (a run with --no-figures does not pay its 0.3 s import)."""
+matplotlib (a run with --no-figures does not pay its slow import)."""
 
 from __future__ import annotations
 

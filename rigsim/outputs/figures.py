@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rigsim.model.names import ema_number  # noqa: E402
-from rigsim.simulation.simulator import RunResult  # noqa: E402
+from rigsim.simulation.result import RunResult  # noqa: E402
 
 
 ENVELOPE_BINS = 2000  # a 9-inch axis at 200 dpi is ~1800 pixels wide: 2 extremes a pixel or more
@@ -33,7 +33,8 @@ def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
     """Write ``fig`` to ``path`` with the chosen format's suffix and the figures' dpi, and close it;
     returns the path written."""
     # laid out at the output's dpi: savefig then finds every text's extent in the canvas's renderer cache
-    # (laid out at 100 dpi and drawn at 200, each text was measured twice: 20 % of the figure time)
+    # (laid out at one dpi and drawn at another, each text would be measured twice: a good share of the
+    # figure time)
     fig.set_dpi(OUTPUT["dpi"])
     if tight_layout:
         fig.tight_layout()
@@ -46,7 +47,7 @@ def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
 def envelope(t: np.ndarray, y: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, np.ndarray]:
     """The samples a line plot of (t, y) needs: each of ``bins`` equal runs keeps its minimum and its
     maximum, in time order, so peaks and the band of a noisy signal look as with every sample. A
-    90 s run at 1 kHz draws 4000 points instead of 90000 (its figures took 7 s; now ~1 s)."""
+    90 s run at 1 kHz draws 4000 points instead of 90000, which keeps its figures quick to draw."""
     n = len(y)
     m = n // bins
     if m < 4:
@@ -192,7 +193,7 @@ def motors(result: RunResult, path: Path) -> Path:
 
 
 def feedback(result: RunResult, path: Path) -> Path:
-    """What the feedback found against what was injected: Δx* against the true mismatch."""
+    """What the feedback finds against the injected mismatch: Δx* against the true mismatch."""
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     _plot(a1, t, s["feedback/correction_m"] * 1e6, color="C2", lw=1.0, label="correction Δx* applied by the PI")
@@ -279,7 +280,7 @@ def quantity(key: str, values=()) -> tuple[str, float]:
 
 def colour_norm(values):
     """Log colours when the values are positive and span more than a factor of 20 (one unstable row of
-    2.8 kN hid the 77–256 N the rest of the grid holds), linear otherwise."""
+    kilonewtons would hide the tens to hundreds of newtons the rest of a grid holds), linear otherwise."""
     from matplotlib.colors import LogNorm, Normalize
 
     v = np.asarray([x for x in values if np.isfinite(x)], float)

@@ -10,8 +10,9 @@ import json
 import math
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 import tomli_w
@@ -19,7 +20,7 @@ import tomli_w
 from rigsim.base.errors import ScenarioError
 
 if TYPE_CHECKING:  # annotations only: importing runfolder (the design command, sweeps) loads no simulator
-    from rigsim.simulation.simulator import RunResult
+    from rigsim.simulation.result import RunResult
 
 
 def _clean(obj):
@@ -182,11 +183,11 @@ def write_data(result: RunResult, tmp: Path) -> None:
     (tmp / "model.xml").write_text(result.mjcf_xml)
     # one name per signal, as everywhere (``ema1/rod/position_m``); every column at the log rate, so that
     # ``pandas.DataFrame(dict(np.load(...)))`` works; the controllers' series on their own time bases apart
-    # uncompressed: float signals with noise compress by 13 % (30.1 against 34.6 MB for the learning stage)
-    # at 1.06 s of zlib against 0.02 s (bench/end_to_end.py: "data files")
+    # uncompressed: float signals with noise compress only a little, for many times the write time
+    # (bench/end_to_end.py: "data files" measures it)
     np.savez(tmp / "signals.npz", **result.signals)
     # what every column is (unit, description, block, rate): the exports' attributes, tools reading the npz
-    from rigsim.simulation.simulator import signal_catalogue
+    from rigsim.simulation.result import signal_catalogue
 
     (tmp / "signals.json").write_text(json.dumps(
         signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
@@ -269,6 +270,46 @@ def commit(tmp: Path, out: Path) -> Path:
     return out
 
 
+class RunFolder:
+    """A run folder being written: ``path`` (the temporary folder beside the target) and ``out`` (the
+    target). :meth:`keep` marks a partial result worth committing although the run ends in an error (a
+    diverged run, up to the divergence)."""
+
+    def __init__(self, path: Path, out: Path):
+        self.path, self.out, self.kept = path, Path(out), False
+
+    def keep(self) -> None:
+        self.kept = True
+
+
+@contextmanager
+def lifecycle(out: Path, force: bool, notify=lambda msg: None, on_error=lambda: None) -> Iterator[RunFolder]:
+    """The one life of a run folder: prepared (:func:`prepare`), written by the body, committed (renamed
+    into place) when the body ends, or when it ends in an exception after :meth:`RunFolder.keep`;
+    discarded on any other exception, Ctrl-C included (``on_error`` first: stop whatever still writes
+    into it). The exception goes on to the caller."""
+    folder = RunFolder(prepare(out, force, notify=notify), out)
+    try:
+        yield folder
+    except BaseException:
+        if folder.kept:
+            try:
+                commit(folder.path, folder.out)
+            except OSError:
+                on_error()
+                discard(folder.path)
+                raise
+        else:
+            on_error()
+            discard(folder.path)
+        raise
+    try:
+        commit(folder.path, folder.out)
+    except BaseException:
+        discard(folder.path)
+        raise
+
+
 def _out_of(tmp: Path) -> Path:
     return tmp.parent / tmp.name[1:].rsplit(".partial-", 1)[0]
 
@@ -300,8 +341,8 @@ def _figures_child(result: RunResult, folder: Path, jobs=None) -> None:
 
 class StageWriter:
     """A staged run's folder, written stage by stage: each stage's data files as it ends, its figures in
-    a forked child process while the next stages simulate (a thread shared the GIL and doubled the next
-    stage's simulation time, 1.66 → 3.40 s), then, in :meth:`finish`, the top-level figures while the
+    a forked child process while the next stages simulate (a thread would share the GIL and slow the
+    next stage's simulation markedly), then, in :meth:`finish`, the top-level figures while the
     children finish, each stage's metrics (after its figures: the marker of a complete stage folder) and
     the top level. Off Linux the figures are drawn in line."""
 

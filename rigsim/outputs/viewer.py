@@ -24,8 +24,9 @@ import numpy as np
 from rigsim.engine.signals import channel_of, signal_of
 
 from rigsim.outputs.scene import HOUSING_EXAGGERATION, RigScene
-# simulated time buffered before a send: Rerun's Python cost is per send_columns call (~0.1 ms, one
-# per signal), and the simulator runs 5-10x faster than real time, so 1 s is ~0.1-0.2 s of wall time
+# simulated time buffered before a send: Rerun's Python cost is per send_columns call (one per signal),
+# and the simulator runs faster than real time, so sends one simulated second apart come a fraction of
+# a second of wall time apart
 SEND_EVERY_S = 1.0
 SURFACE_BOX_M = (0.4, 0.3, 0.2)  # the (force, stroke, mismatch) surface drawn in a box of this size
 SURFACE_GRID = (25, 17)
@@ -262,8 +263,8 @@ def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float
     """Start a Rerun viewer (or reuse one already listening on ``port``) and return its proxy URL.
 
     It waits until the viewer listens, and gives up with a clear error if the process ends first (no
-    usable display, a missing GPU driver) or never listens: a stream to a viewer that never came up waited
-    forever before."""
+    usable display, a missing GPU driver) or never listens: a stream to a viewer that never comes up would
+    wait forever."""
     import subprocess
     import tempfile
     import time
@@ -273,8 +274,8 @@ def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if _listening("127.0.0.1", port):
         return url
-    # its own session: the viewer outlives rigsim (as Rerun's detached spawn does) and Ctrl-C in the
-    # terminal stops rigsim, not the window the user is looking at
+    # detached (start_new_session: setsid): the viewer outlives rigsim (as Rerun's detached spawn does)
+    # and Ctrl-C in the terminal stops rigsim, not the window the user is looking at
     err_file = tempfile.TemporaryFile()  # a file, not a pipe: a pipe nobody reads would stall the viewer
     proc = subprocess.Popen(viewer_command(port, bind), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=err_file, start_new_session=True)

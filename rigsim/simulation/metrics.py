@@ -4,8 +4,8 @@ Force-fight figures use the true force fight ΔF = F_1 - F_2 in the load paths (
 truth), over the whole run; ``*_measured_*`` use what the rig computer sees through its load cells.
 With N EMAs, EMA k's force fight is its force against the mean of the others', z_k = F_k - mean_{j≠k} F_j
 (``emaK_force_fight_rms_N``; for two EMAs z_1 = -z_2 = ΔF), ``force_fight/true_N`` is z_1, and
-``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of ΔF, as
-before).
+``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of ΔF
+itself).
 """
 
 from __future__ import annotations

@@ -137,7 +137,7 @@ class Stage(Strict):
 class Scenario(Strict):
     """One simulated experiment on the rig."""
 
-    _origins: dict[str, str] = PrivateAttr(default_factory=dict)  # dotted field -> where it was set (messages)
+    _origins: dict[str, str] = PrivateAttr(default_factory=dict)  # dotted field -> where it is set (messages)
 
     name: str
     description: str = ""
@@ -224,7 +224,7 @@ class Scenario(Strict):
 def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, str] | None = None,
                    model: type[BaseModel] | None = None) -> str:
     """The errors of a validation, one ``field 'a.b': message`` each; with ``origins`` (dotted key -> where
-    it was set: a file, ``--set key=value``) each is prefixed by where its value came from, and with
+    it is set: a file, ``--set key=value``) each is prefixed by where its value came from, and with
     ``model`` an unknown field gets the closest known names ("did you mean")."""
     parts = []
     for err in exc.errors():
@@ -247,7 +247,7 @@ def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, st
 
 
 def origin_of(field: str, origins: dict[str, str]) -> str:
-    """Where the value of a dotted field came from: the longest of its prefixes that was set somewhere
+    """Where the value of a dotted field came from: the longest of its prefixes that is set somewhere
     (``--set rig.rates={...}`` sets every field below it), else the scenario itself (``origins[""]``)."""
     below = sorted({o for k, o in origins.items() if k.startswith(field + ".") and o.startswith("--set")})
     if below:  # a field set in parts, some from the command line: those are the likelier culprits
@@ -319,7 +319,7 @@ def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",
                        origins: dict[str, str] | None = None) -> Scenario:
-    """A validated scenario; ``origins``: where each field was set (:func:`origin_of`), for the messages
+    """A validated scenario; ``origins``: where each field is set (:func:`origin_of`), for the messages
     (then each error names its own source instead of ``source``)."""
     try:
         sc = Scenario.model_validate(data)
@@ -335,7 +335,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",
 
 def _record_origins(data: dict, origin: str, origins: dict[str, str], prefix: str = "", replace: bool = False) -> None:
     """Record ``origin`` for every key of ``data`` (dotted, below ``prefix``). A value that is not a table,
-    or any value when ``replace`` (an override replaces a table whole), drops what was recorded below it;
+    or any value when ``replace`` (an override replaces a table whole), drops what is recorded below it;
     a file's table merges key by key into its base's."""
     for k, v in data.items():
         key = f"{prefix}{k}"
@@ -359,7 +359,7 @@ def _overridden(data: dict[str, Any], overrides: list[str], origins: dict[str, s
 def read_scenario_dict(path: str | Path, _seen: tuple = (), origins: dict[str, str] | None = None) -> dict[str, Any]:
     """The raw table of a scenario file. ``extends = "other"`` (a shipped name, or a path relative to
     this file) starts from that scenario: tables merge key by key, other values (and lists, such as
-    stages) replace the base's. ``origins``, when given, receives the file each key was set in."""
+    stages) replace the base's. ``origins``, when given, receives the file each key is set in."""
     path = resolve_scenario_path(path)
     try:
         with open(path, "rb") as f:

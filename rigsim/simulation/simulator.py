@@ -19,32 +19,33 @@ API for external drivers (an FMU, a gymnasium environment): the same loop, n rig
 from __future__ import annotations
 
 import math
-import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Callable
 
 import mujoco
 import numpy as np
 
-from rigsim.engine import core, kernel_cache, loopgen
-from rigsim.model import equilibrium, names, truth
-from rigsim.base import jit
-from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters
-from rigsim.model.tuning import design_gains
-from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
 from rigsim.base.errors import DivergenceError, ScenarioError
+from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE
+from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
 from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
-from rigsim.model.mjcf import EmaBuild, RigIds, build_spec
-from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE, pmsm_parameters
-from rigsim.model.params import RigParameters
+from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE
 from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
-from rigsim.simulation.scenario import EmaImperfections, Scenario
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
+from rigsim.engine import core, kernel_cache, loopgen
 from rigsim.engine.signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
+from rigsim.model import equilibrium, names, truth
+from rigsim.model.mjcf import RigIds, build_spec
+from rigsim.model.tuning import design_gains
+from rigsim.simulation import derivation
+from rigsim.simulation.derivation import ema_build
+from rigsim.simulation.log_store import (LOG_IN_MEMORY_MAX_BYTES, LOG_IN_MEMORY_MAX_FRACTION, _available_memory_bytes,
+                                        _mapped_zeros, log_directory)
+from rigsim.simulation.result import RunResult, signal_catalogue
+from rigsim.simulation.scenario import Scenario
 
 NOISE_BLOCK_RIG_TICKS = 1000
 
@@ -56,96 +57,6 @@ def _ratio(period_s: float, step_s: float, what: str, scenario: Scenario | None 
         message = f"period {period_s:.6g} s is not an integer multiple of {of} {step_s:.6g} s"
         raise scenario.field_error(what, message) if scenario is not None else ScenarioError(f"{what}: {message}")
     return k
-
-
-LOG_IN_MEMORY_MAX_BYTES = 2 * 2**30   # a longer log (and its result) lives in files mapped from disk ...
-LOG_IN_MEMORY_MAX_FRACTION = 0.25      # ... as does one above this share of the available memory
-
-
-def log_directory() -> Path:
-    """Where a long run maps its log from: ``$RIGSIM_LOG_DIR``, else the temporary folder ($TMPDIR)."""
-    import tempfile
-
-    return Path(os.environ.get("RIGSIM_LOG_DIR") or tempfile.gettempdir())
-
-
-def _mapped_zeros(dtype, shape: tuple, directory: Path) -> np.ndarray:
-    """Zeros of ``dtype`` and ``shape`` in a file mapped into memory: the OS pages them out, so a long run
-    does not need its whole log in RAM. The file is unlinked at once (the mapping keeps its space until
-    the array is dropped; a killed run leaves nothing) and its blocks reserved up front, so that a full disk
-    is an error here and not a SIGBUS mid-run."""
-    import mmap
-    import tempfile
-
-    dtype = np.dtype(dtype)
-    n = int(np.prod(shape))
-    if n == 0:
-        return np.zeros(shape, dtype)
-    fd, path = tempfile.mkstemp(prefix="rigsim-log-", suffix=".bin", dir=directory)
-    try:
-        os.unlink(path)
-        os.posix_fallocate(fd, 0, n * dtype.itemsize)
-        buf = mmap.mmap(fd, n * dtype.itemsize)
-    finally:
-        os.close(fd)
-    return np.frombuffer(buf, dtype=dtype, count=n).reshape(shape)
-
-
-def is_mapped(a: np.ndarray) -> bool:
-    """Whether an array's memory is a file mapping (:func:`_mapped_zeros`)."""
-    import mmap
-
-    while a is not None and not isinstance(a, mmap.mmap):
-        a = getattr(a, "base", None) if isinstance(a, np.ndarray) else getattr(a, "obj", None)
-    return a is not None
-
-
-def _available_memory_bytes() -> float | None:
-    """MemAvailable of /proc/meminfo (Linux), else the physical memory, else None (unknown: no check)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return float(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
-    nominal = EmaBuild.nominal(rig)
-    return EmaBuild(
-        structure_stiffness_N_per_m=nominal.structure_stiffness_N_per_m * imp.structure_stiffness_scale,
-        surface_stiffness_N_per_m=nominal.surface_stiffness_N_per_m * imp.surface_stiffness_scale,
-        gearbox_stiffness_N_per_m=nominal.gearbox_stiffness_N_per_m * imp.gearbox_stiffness_scale,
-        rotor_inertia_kg_m2=nominal.rotor_inertia_kg_m2 * imp.rotor_inertia_scale,
-        structure_clearance_m=imp.structure_clearance_m,
-        surface_clearance_m=imp.surface_clearance_m,
-    )
-
-
-@dataclass
-class RunResult:
-    """Everything a run produced. ``signals`` maps each signal name to its samples at the log rate."""
-
-    scenario: Scenario
-    rig: RigParameters
-    signals: dict[str, np.ndarray]
-    metrics: dict[str, float | str]
-    status: str
-    wall_time_s: float
-    mjcf_xml: str
-    builds: dict[str, EmaBuild] = field(default_factory=dict)
-    analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
-    arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
-    grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
-    controllers: list = field(default_factory=list)  # the controllers that ran (rigsim.simulation.controller)
-
-    @property
-    def time_s(self) -> np.ndarray:
-        return self.signals["time_s"]
 
 
 TRUTH_NAMES = tuple(s.name for s in TRUTH_SIGNALS)
@@ -170,6 +81,7 @@ class _Loop:
     rngs: tuple
     noise: tuple = ()
     span: object = None
+    python_span: object = None  # the Python twin of span, for a set with a plain Python controller
     bad_qacc: object = None  # MuJoCo's warning counter of a reset after a bad acceleration
 
     @property
@@ -316,47 +228,18 @@ class Simulator:
     def _ema_records(self) -> tuple:
         """Each block's records of every EMA (one row per EMA), built by keyword from the rig and the imperfections."""
         rig, m, dt, sc = self.rig, self.model, self.dt, self.scenario
-        mot, sens, dr = rig.ema.motor, rig.sensors, rig.ema.drivetrain
         gains = design_gains(rig)
         sens_rows, drive_rows, mot_rows, casc_rows, id_rows = [], [], [], [], []
         for e in self.ema_names:
             imp, ids = self.imperfections[e], self.ids.emas[e]
             low, high = m.tendon_lengthspring[ids.link_tendon]
-            sens_rows.append(dict(
-                lvdt_gain=1.0 + imp.lvdt_gain_error, lvdt_offset_m=imp.lvdt_offset_m,
-                lvdt_resolution_m=sens.lvdt_resolution_m if sc.sensors.quantization else 0.0,
-                position_from_resolver=int(sens.position_feedback == "resolver"),
-                resolver_resolution_rad=sens.resolver_resolution_rad if sc.sensors.quantization else 0.0,
-                ratio_m_per_rad=dr.ratio_m_per_rad, load_cell_gain=1.0 + imp.load_cell_gain_error,
-                load_cell_offset_N=imp.load_cell_offset_N,
-                load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * dt)))
-            drive_rows.append(dict(
-                ratio_m_per_rad=dr.ratio_m_per_rad, gearbox_stiffness_N_per_m=m.tendon_stiffness[ids.gearbox_tendon],
-                lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
-                lead_wavenumber_rad_per_m=2.0 * math.pi / dr.screw_lead_m,
+            sens_rows.append(derivation.sensor_row(rig, imp, dt, quantization=sc.sensors.quantization))
+            drive_rows.append(derivation.drivetrain_row(
+                rig, imp, gearbox_stiffness_N_per_m=m.tendon_stiffness[ids.gearbox_tendon],
                 link_stiffness_N_per_m=m.tendon_stiffness[ids.link_tendon],
-                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high,
-                friction_on=int(dr.friction and imp.friction_scale > 0.0),
-                coulomb_torque_N_m=dr.coulomb_torque_N_m * imp.friction_scale,
-                drive_loss=(1.0 / dr.driving_efficiency - 1.0) * imp.friction_scale,
-                back_loss=(1.0 - dr.backdriving_efficiency) * imp.friction_scale,
-                stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s))
-            mot_rows.append(pmsm_parameters(mot.resistance_ohm * imp.resistance_scale,
-                                            mot.inductance_q_H * imp.inductance_scale,
-                                            mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, dt,
-                                            pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
-                                            cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale,
-                                            cogging_periods=mot.cogging_periods_per_rev,
-                                            cogging_phase_rad=imp.cogging_phase_rad,
-                                            dead_time_voltage_V=mot.bus_voltage_V * mot.dead_time_s * mot.pwm_frequency_Hz,
-                                            saturation_knee_A=mot.saturation_knee_A,
-                                            saturation_span_A=max(mot.current_max_A - mot.saturation_knee_A, 1e-9),
-                                            flux_drop_at_max=min(mot.torque_constant_drop_at_max * imp.saturation_scale, 0.9),
-                                            inductance_drop_at_max=min(mot.inductance_drop_at_max * imp.saturation_scale,
-                                                                       0.9)))
-            casc_rows.append(cascade_parameters(gains.scaled(imp.control_gain_scale), self.ecu_div * dt,
-                                                rig.ema.motor_speed_max_rad_s, mot.current_max_A, mot.voltage_max_V,
-                                                rig.cascade.computation_delay_samples, d_axis=mot.d_axis))
+                link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high))
+            mot_rows.append(derivation.motor_row(rig, imp, dt))
+            casc_rows.append(derivation.cascade_row(rig, imp, gains, ecu_period_s=self.ecu_div * dt))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
                                 link_tendon=ids.link_tendon, gearbox_tendon=ids.gearbox_tendon))
@@ -407,7 +290,6 @@ class Simulator:
         rig_st = core.RIG_STATE.zeros()
         rig_st[0].measured_tick = -1
         rig_st[0].log_countdown = self.log_div - 1  # the first row after step log_div, at t = log_div * dt
-        sens = rig.sensors
         ctl = self.controllers
         compiled = all(c.compiled for c in ctl)  # else the loop hands over to Python every rig tick
         loop = _Loop(
@@ -423,8 +305,7 @@ class Simulator:
             controllers=tuple(c.data for c in ctl) if compiled else (),
             controller_logs=tuple(self._zeros(c.log_record, n_log) for c in ctl),
             # noise in (sensor, EMA) order per tick: LVDT and load cell at the rig rate, speed and current at the ECU rate
-            rig_sigma=np.array([sens.lvdt_noise_m, sens.load_cell_noise_N]),
-            ecu_sigma=np.array([sens.resolver_speed_noise_rad_s, sens.current_noise_A, sens.current_noise_A]),
+            rig_sigma=derivation.noise_sigmas(RIG_NOISE, rig), ecu_sigma=derivation.noise_sigmas(ECU_NOISE, rig),
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
         if compiled:
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
@@ -502,29 +383,16 @@ class Simulator:
         return self._python_span(loop, rk0, rk1)
 
     def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
-        """The same ticks with the controllers called from Python (a plain Python controller in the set)."""
-        args = (loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log, loop.io)
-        io = loop.io
-        inputs = io.rig_inputs[0]
-        for rk in range(rk0, rk1):
-            core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, io)
-            core.start_corrections(io)
-            for ctl in self.controllers:
-                ctl.correct(inputs, io.ema_inputs, io.u, io.c)
-            for ctl in self.controllers:
-                ctl.update(inputs, io.ema_inputs, io.u, io.c)
-            row0 = loop.counter("row")
-            done = core.advance_tick(rk, *args)
-            for row in range(row0, loop.counter("row")):
-                for ctl, buf in zip(self.controllers, loop.controller_logs):
-                    ctl.log(buf[row])
-            if done:
-                return rk + 1
-        return rk1
+        """The same ticks with the controllers called from Python (a plain Python controller in the set):
+        the span function of the same template, run by Python (:func:`rigsim.engine.loopgen.python_span`)."""
+        if loop.python_span is None:
+            loop.python_span = loopgen.python_span(tuple(self.controllers))
+        return loop.python_span(rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
+                                loop.io, tuple(self.controllers), loop.controller_logs)
 
     # ------------------------------------------------------------------ the stepping API
     def loop_cached(self) -> bool:
-        """Whether this run's compiled loop is on disk (False: the first span compiles it, 9-14 s); True
+        """Whether this run's compiled loop is on disk (False: the first span compiles it, seconds); True
         also when a controller runs as Python (no compiled loop). Unlike :func:`loop_cached` it knows
         user controllers' kernels: they are built."""
         if not all(c.compiled for c in self.controllers):
@@ -775,24 +643,8 @@ class Simulator:
         return result
 
 
-def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:
-    """The signals of a run with these EMAs and controllers: name, unit, description, rate, block (the
-    run folder's ``signals.json``, ``rigsim signals``, the exports' units)."""
-    from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS
-
-    def row(prefix, s):
-        return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=log_rate_Hz)
-
-    rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in ema_names for s in EMA_SIGNALS]
-            + [row(f"{c.name}/", s) for c in controllers for s in c.signals]
-            + [row("", s) for s in TRUTH_SIGNALS])
-    rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
-             for c in controllers for s in c.series]
-    return rows
-
-
 def loop_cached(scenario: Scenario) -> bool:
-    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, 9-14 s),
+    """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, seconds),
     without building the run (a sweep's notice); True with user controllers, unknown before they are
     built (:meth:`Simulator.loop_cached` knows)."""
     from rigsim.simulation.registry import scenario_kernels

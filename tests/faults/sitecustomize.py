@@ -2,6 +2,7 @@
 import errno
 import os
 import pathlib
+import re
 
 _names = set(filter(None, os.environ.get("RIGSIM_FAULT_ENOSPC", "").split(",")))
 if _names:
@@ -23,7 +24,8 @@ if _names:
         return _savez(file, *a, **k)
 
     def write_text(self, *a, **k):
-        if self.name in _names or self.name.removesuffix(".partial") in _names:
+        # a file written whole goes through a temporary .NAME.partial-PID beside it (rigsim.base.files)
+        if self.name in _names or re.sub(r"^\.(.*)\.partial-\d+$", r"\1", self.name) in _names:
             raise OSError(errno.ENOSPC, "No space left on device", str(self))
         return _write_text(self, *a, **k)
 

@@ -1,0 +1,102 @@
+"""Each block's parameter record of one EMA, derived from the rig and that EMA's imperfections.
+
+Pure functions, one per block, built by keyword (the field names of the blocks' records): the
+simulator packs their rows, and each is tested alone against the parameters it reads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rigsim.blocks.cascade import CascadeGains, cascade_parameters
+from rigsim.blocks.motor import pmsm_parameters
+from rigsim.model.imperfections import EmaImperfections
+from rigsim.model.mjcf import EmaBuild
+from rigsim.model.params import RigParameters
+
+
+def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
+    """The MJCF build of one EMA: the nominal stiffnesses and inertia scaled, its clearances."""
+    nominal = EmaBuild.nominal(rig)
+    return EmaBuild(
+        structure_stiffness_N_per_m=nominal.structure_stiffness_N_per_m * imp.structure_stiffness_scale,
+        surface_stiffness_N_per_m=nominal.surface_stiffness_N_per_m * imp.surface_stiffness_scale,
+        gearbox_stiffness_N_per_m=nominal.gearbox_stiffness_N_per_m * imp.gearbox_stiffness_scale,
+        rotor_inertia_kg_m2=nominal.rotor_inertia_kg_m2 * imp.rotor_inertia_scale,
+        structure_clearance_m=imp.structure_clearance_m,
+        surface_clearance_m=imp.surface_clearance_m,
+    )
+
+
+def sensor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float, quantization: bool) -> dict:
+    """The sensors' parameters (:data:`rigsim.blocks.sensors.SENSOR_PARAMETERS`): LVDT and load-cell gain
+    and offset errors, resolutions when quantised, the load cell's first-order filter per physics step."""
+    sens, dr = rig.sensors, rig.ema.drivetrain
+    return dict(
+        lvdt_gain=1.0 + imp.lvdt_gain_error, lvdt_offset_m=imp.lvdt_offset_m,
+        lvdt_resolution_m=sens.lvdt_resolution_m if quantization else 0.0,
+        position_from_resolver=int(sens.position_feedback == "resolver"),
+        resolver_resolution_rad=sens.resolver_resolution_rad if quantization else 0.0,
+        ratio_m_per_rad=dr.ratio_m_per_rad, load_cell_gain=1.0 + imp.load_cell_gain_error,
+        load_cell_offset_N=imp.load_cell_offset_N,
+        load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * physics_step_s))
+
+
+def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffness_N_per_m: float,
+                   link_stiffness_N_per_m: float, link_damping_N_s_per_m: float, link_low_m: float,
+                   link_high_m: float) -> dict:
+    """The drivetrain's parameters (:data:`rigsim.blocks.drivetrain.DRIVETRAIN_PARAMETERS`): the stiffnesses
+    and the dead band as the compiled model has them, the lead error, dry friction scaled by the EMA's
+    friction factor (its Coulomb drag and its efficiency losses 1/η_d − 1, 1 − η_b)."""
+    dr = rig.ema.drivetrain
+    return dict(
+        ratio_m_per_rad=dr.ratio_m_per_rad, gearbox_stiffness_N_per_m=gearbox_stiffness_N_per_m,
+        lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
+        lead_wavenumber_rad_per_m=2.0 * math.pi / dr.screw_lead_m,
+        link_stiffness_N_per_m=link_stiffness_N_per_m, link_damping_N_s_per_m=link_damping_N_s_per_m,
+        link_low_m=link_low_m, link_high_m=link_high_m,
+        friction_on=int(dr.friction and imp.friction_scale > 0.0),
+        coulomb_torque_N_m=dr.coulomb_torque_N_m * imp.friction_scale,
+        drive_loss=(1.0 / dr.driving_efficiency - 1.0) * imp.friction_scale,
+        back_loss=(1.0 - dr.backdriving_efficiency) * imp.friction_scale,
+        stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s)
+
+
+def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float) -> np.void:
+    """The PMSM's parameters (:func:`rigsim.blocks.motor.pmsm_parameters`): R, L_q and k_t scaled by the
+    EMA's factors, cogging, the inverter's dead-time voltage, saturation at the current limit."""
+    mot = rig.ema.motor
+    return pmsm_parameters(
+        resistance_ohm=mot.resistance_ohm * imp.resistance_scale, inductance_q_H=mot.inductance_q_H * imp.inductance_scale,
+        torque_constant_V_s_per_rad=mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, step_s=physics_step_s,
+        pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
+        cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale, cogging_periods=mot.cogging_periods_per_rev,
+        cogging_phase_rad=imp.cogging_phase_rad,
+        dead_time_voltage_V=mot.bus_voltage_V * mot.dead_time_s * mot.pwm_frequency_Hz,
+        saturation_knee_A=mot.saturation_knee_A, saturation_span_A=max(mot.current_max_A - mot.saturation_knee_A, 1e-9),
+        flux_drop_at_max=min(mot.torque_constant_drop_at_max * imp.saturation_scale, 0.9),
+        inductance_drop_at_max=min(mot.inductance_drop_at_max * imp.saturation_scale, 0.9))
+
+
+def cascade_row(rig: RigParameters, imp: EmaImperfections, gains: CascadeGains, ecu_period_s: float) -> np.void:
+    """The cascade's parameters (:func:`rigsim.blocks.cascade.cascade_parameters`): the nominal gains
+    scaled by the EMA's tuning mismatch, the ECU period, the speed, current and voltage limits."""
+    mot = rig.ema.motor
+    return cascade_parameters(gains=gains.scaled(imp.control_gain_scale), ecu_period_s=ecu_period_s,
+                              speed_max_rad_s=rig.ema.motor_speed_max_rad_s, current_max_A=mot.current_max_A,
+                              voltage_max_V=mot.voltage_max_V,
+                              computation_delay_samples=rig.cascade.computation_delay_samples, d_axis=mot.d_axis)
+
+
+# each noise channel's standard deviation, by the channel names of rigsim.blocks.sensors
+_NOISE_SIGMA = {"lvdt_m": lambda s: s.lvdt_noise_m, "load_cell_N": lambda s: s.load_cell_noise_N,
+                "resolver_speed_rad_s": lambda s: s.resolver_speed_noise_rad_s,
+                "current_A": lambda s: s.current_noise_A, "current_d_A": lambda s: s.current_noise_A}
+
+
+def noise_sigmas(channels: tuple[str, ...], rig: RigParameters) -> np.ndarray:
+    """The standard deviations of the noise ``channels`` (:data:`rigsim.blocks.sensors.RIG_NOISE`,
+    :data:`~rigsim.blocks.sensors.ECU_NOISE`), in their order."""
+    return np.array([_NOISE_SIGMA[c](rig.sensors) for c in channels])
