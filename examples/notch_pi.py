@@ -31,7 +31,7 @@ from collections import namedtuple
 
 import numpy as np
 
-from rigsim.simulation.controller import CompiledController, PythonController, RigContext
+from rigsim.simulation.controller import CompiledController, Kernels, PythonController, RigContext
 from rigsim.base.errors import ScenarioError
 from rigsim.base.jit import kernel
 from rigsim.blocks.pi import clamped_pi_step
@@ -115,7 +115,7 @@ def _records(ctx: RigContext, settings: dict):
 class NotchPI(CompiledController):
     name = "notch_pi"
     signals = SIGNALS
-    kernels = (notch_pi_correct, notch_pi_update, notch_pi_log)
+    kernels = Kernels(correct=notch_pi_correct, update=notch_pi_update, log=notch_pi_log)
 
     def __init__(self, ctx: RigContext, settings: dict):
         self.data = _records(ctx, settings)

@@ -310,7 +310,8 @@ def test_an_lvdt_offset_beyond_the_stroke_is_refused():
     with pytest.raises(ScenarioError, match=r"^--set imperfections.ema1.lvdt_offset_m=1.0: field "
                                             r"'imperfections.ema1.lvdt_offset_m': 1 m is beyond the stroke"):
         load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1.0"])
-    assert load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1e-3"])  # 1 mm: a gross error, a run
+    # 1 mm: a gross error, but a run, and the value given is the value run
+    assert load_scenario("uncompensated", ["imperfections.ema1.lvdt_offset_m=1e-3"]).imperfections.ema1.lvdt_offset_m == 1e-3
 
 
 def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
@@ -318,7 +319,8 @@ def test_a_load_cell_offset_beyond_the_stall_force_is_refused():
     with pytest.raises(ScenarioError, match=r"^--set imperfections.ema2.load_cell_offset_N=1e6: field "
                                             r"'imperfections.ema2.load_cell_offset_N': 1e\+06 N is beyond the EMA's stall"):
         load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=1e6"])
-    assert load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=5000.0"])  # gross, but a run
+    # gross, but a run, with the value given
+    assert load_scenario("uncompensated", ["imperfections.ema2.load_cell_offset_N=5000.0"]).imperfections.ema2.load_cell_offset_N == 5000.0
 
 
 def test_a_diverged_run_whose_folder_cannot_be_written_says_why(tmp_path):

@@ -254,3 +254,27 @@ def test_auto_log_storage_follows_the_size_and_a_full_log_disk_is_refused(tmp_pa
     monkeypatch.setenv("RIGSIM_LOG_DIR", str(tmp_path / "missing"))
     with pytest.raises(ScenarioError, match="log folder .*missing.* cannot be used"):
         Simulator(load_scenario("uncompensated", ["duration_s=1.0"]), log_storage="disk")
+
+
+def test_log_row_writes_every_field_of_every_log_record():
+    """A signal added to rigsim.engine.signals but left unwritten by core.log_row would log its initial
+    value silently: every field of the rig's and each EMA's log row is written (a NaN placed there first
+    does not survive)."""
+    from rigsim.engine import core
+    from rigsim.engine.signals import EMA_LOG, RIG_LOG
+
+    sim = Simulator(load_scenario("triplex", ["duration_s=0.01"]))
+    sim.reset()
+    loop = sim._loop
+    st = loop.state
+    row = int(st.row)
+    for name in RIG_LOG.fields:
+        loop.log.rig[name][row] = np.nan
+    for name in EMA_LOG.fields:
+        loop.log.emas[name][row, :] = np.nan
+    getattr(core.log_row, "py_func", core.log_row)(loop.views, loop.rig, loop.emas, loop.loads, loop.log, loop.io)
+    assert int(st.row) == row + 1
+    unwritten = [f"rig {n}" for n in RIG_LOG.fields if not np.isfinite(loop.log.rig[n][row])]
+    unwritten += [f"{e} {n}" for n in EMA_LOG.fields for k, e in enumerate(sim.ema_names)
+                  if not np.isfinite(loop.log.emas[n][row, k])]
+    assert not unwritten, unwritten

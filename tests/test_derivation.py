@@ -16,6 +16,8 @@ from rigsim.model.params import load_rig
 from rigsim.model.tuning import design_gains
 from rigsim.simulation import derivation
 
+pytestmark = pytest.mark.blocks  # the block tier: kernels and models against closed forms, no simulation
+
 RIG = load_rig()
 IMP = EmaImperfections(lvdt_offset_m=2e-5, lvdt_gain_error=0.01, load_cell_offset_N=30.0, load_cell_gain_error=-0.02,
                        resistance_scale=1.1, inductance_scale=0.9, torque_constant_scale=1.05, friction_scale=1.5,

@@ -11,6 +11,8 @@ import pytest
 from rigsim.controllers.design import lq_output
 from rigsim.controllers.design.lq_output import DesignError
 
+pytestmark = pytest.mark.blocks  # the block tier: kernels and models against closed forms, no simulation
+
 
 def _spd(rng, n, floor=0.1):
     G = rng.normal(size=(n, n))

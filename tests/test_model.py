@@ -11,6 +11,8 @@ from rigsim.blocks.drivetrain import link_force_N
 from rigsim.model.mjcf import MJCF_TEMPLATE, EmaBuild, RigIds, build_model
 from rigsim.model.params import load_rig
 
+pytestmark = pytest.mark.blocks  # the block tier: kernels and models against closed forms, no simulation
+
 
 def _by_name(model, objtype, count):
     return {mujoco.mj_id2name(model, objtype, i): i for i in range(count)}

@@ -22,6 +22,8 @@ from rigsim.model.tuning import design_gains  # noqa: E402
 from rigsim.blocks.motor import PmsmElectrical  # noqa: E402
 from rigsim.model.params import load_rig  # noqa: E402
 
+pytestmark = pytest.mark.blocks  # the block tier: kernels and models against closed forms, no simulation
+
 RIG = load_rig()
 MOT = RIG.ema.motor
 DT = 1e-4

@@ -8,6 +8,8 @@ from pydantic import ValidationError
 from rigsim.blocks import beam
 from rigsim.model.params import load_rig
 
+pytestmark = pytest.mark.blocks  # the block tier: kernels and models against closed forms, no simulation
+
 
 def test_beam_formula_matches_192EI_over_l3():
     E, l, w, d = 210e9, 0.3, 0.1, 0.02

@@ -14,6 +14,7 @@ from rigsim.model.trajectory import Constant, Step
 MOTOR = load_rig().ema.motor
 
 
+@pytest.mark.blocks
 def test_locked_rotor_current_rises_with_time_constant_L_over_R():
     dt = 1e-4
     m = PmsmElectrical(MOTOR.resistance_ohm, MOTOR.inductance_q_H, MOTOR.torque_constant_V_s_per_rad, dt)
@@ -29,6 +30,7 @@ def test_locked_rotor_current_rises_with_time_constant_L_over_R():
     assert torque == pytest.approx(1.5 * MOTOR.torque_constant_V_s_per_rad * V / MOTOR.resistance_ohm, rel=1e-6)
 
 
+@pytest.mark.blocks
 def test_free_rotor_at_constant_voltage_reaches_no_load_speed():
     """Rotor alone in MuJoCo, driven by the PMSM at constant V_q: speed -> V_q / k_t (Eq. 2 at rest)."""
     J = MOTOR.rotor_inertia_kg_m2
@@ -76,6 +78,7 @@ def _free_rotor_speed_error(step_s: float, mid_point: bool) -> float:
     return err / (V / kt)
 
 
+@pytest.mark.blocks
 def test_the_motor_mechanics_coupling_is_second_order_in_the_step():
     """Holding the speed at the step's start lags the back-EMF by half a step: 1.14 % at 100 µs,
     0.11 % at 10 µs (first order). The loop's mid-point speed (back_emf_speed): 0.020 % and 0.0002 %."""
@@ -144,6 +147,7 @@ def test_large_step_saturates_without_windup():
         assert x[-1] == pytest.approx(step, rel=1e-3)
 
 
+@pytest.mark.blocks
 @pytest.mark.parametrize("delay", [0, 1])
 def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(delay):
     """A 10 A current-demand step, rotor locked: the PMSM (exact over each step) under the ECU's PI current
@@ -249,6 +253,7 @@ def test_dead_time_is_four_thirds_of_the_phase_error_against_the_current():
     assert v_shift == pytest.approx(4.0 / 3.0 * dv, rel=0.05)
 
 
+@pytest.mark.blocks
 def test_saturation_lowers_the_torque_per_amp_and_speeds_up_the_current_beyond_the_knee():
     """Locked rotor, a voltage step to 12 V (30 A steady): beyond the 20 A knee k_t falls linearly to
     −10 % at 30 A and L to −20 %. The steady torque is 1.5·k_t·0.9·30 A (closed form), and where the

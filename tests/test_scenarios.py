@@ -109,9 +109,13 @@ def test_diverging_simulation_exits_3_naming_time_and_state(cli, tmp_path):
 # refusing to overwrite a run folder without --force: test_bad_input.test_force_replaces_only_a_folder_rigsim_made
 
 
-def test_determinism_same_seed_same_metrics():
+def test_determinism_same_seed_same_signals_and_metrics():
+    """The same scenario and seed give the same run to the last bit: every signal sample, every metric."""
     sc = load_scenario("uncompensated", ["duration_s=0.3"])
     a, b = run(sc), run(sc)
+    assert a.signals.keys() == b.signals.keys() and len(a.signals) > 20
+    for name, samples in a.signals.items():
+        np.testing.assert_array_equal(samples, b.signals[name], err_msg=name)
     for key, value in a.metrics.items():
         if key not in ("wall_time_s", "real_time_factor"):
             both_nan = isinstance(value, float) and math.isnan(value) and math.isnan(b.metrics[key])

@@ -57,7 +57,7 @@ from rigsim.simulation.scenario import GrnnSettings
 from rigsim.engine.signals import Signal
 
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
-from rigsim.simulation.controller import CompiledController
+from rigsim.simulation.controller import CompiledController, Kernels
 
 
 @dataclass(frozen=True)
@@ -165,13 +165,20 @@ def ff_estimate(theta, a_now):
     return est
 
 
+# the observer matrix M's columns: x̂ (M_XHAT), the filtered activations ζ_1..ζ_N (from M_ZETA), then
+# H·(ΘᵀÂ), the augmented error's term (M_ZETA + N)
+M_XHAT, M_ZETA = 0, 1
+
+
 @kernel
 def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_u, hist_a, a_now, st, p):
     """One tick: record the applied input, take the gradient step on the observer error, advance
     the observer and the filtered activations (see the module docstring). ``st``, ``p``: rows of
     :data:`FF_STATE`, :data:`FF_PARAMETERS`."""
-    nx, ncol = M.shape  # columns: x̂, ζ_1..ζ_N, H·(ΘᵀÂ)
+    nx, ncol = M.shape
     N = theta.shape[0]
+    cell = nx - 1  # the row of the load-cell filter state: what C selects
+    aug = M_ZETA + N  # the column of H·(ΘᵀÂ), after ζ_1..ζ_N
     # the inputs that produced what the load cells show now: d ticks ago
     idx = st.hist_index
     hist_u[idx] = u_applied_m
@@ -182,21 +189,21 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
     idx = (idx + 1) % hist_u.shape[0]
     st.hist_index = idx
     u_d = hist_u[idx]
-    e = y_meas_N - M[nx - 1, 0]  # C selects the load-cell filter state
+    e = y_meas_N - M[cell, M_XHAT]
     st.error_N = e
     if p.learning != 0:
         # filtered activations ζ = H·Â: the observer-matrix row of the load-cell state
         zz = 0.0
         for i in range(N):
-            zz += M[nx - 1, 1 + i] * M[nx - 1, 1 + i]
+            zz += M[cell, M_ZETA + i] * M[cell, M_ZETA + i]
         err = e
         if p.augmented != 0:  # ε = e + H·(ΘᵀÂ) - Θᵀζ
-            err += M[nx - 1, N + 1]
+            err += M[cell, aug]
             for i in range(N):
-                err -= theta[i] * M[nx - 1, 1 + i]
+                err -= theta[i] * M[cell, M_ZETA + i]
         g = p.eta_T * err / (p.eps + zz)
         for i in range(N):
-            theta[i] += M[nx - 1, 1 + i] * g
+            theta[i] += M[cell, M_ZETA + i] * g
         lim, leak = p.limit_m, p.leak_T
         for i in range(N):
             if leak != 0.0:
@@ -216,11 +223,11 @@ def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_
             for j in range(ncol):
                 work[r, j] += phi * M[c, j]
         g = Gamma[r]
-        work[r, 0] += g * nn
-        for j in range(1, N + 1):
-            work[r, j] += g * hist_a[idx, j - 1]
-        work[r, N + 1] += g * (nn - u_d)
-        work[r, 0] += L[r] * y_meas_N
+        work[r, M_XHAT] += g * nn
+        for i in range(N):
+            work[r, M_ZETA + i] += g * hist_a[idx, i]
+        work[r, aug] += g * (nn - u_d)
+        work[r, M_XHAT] += L[r] * y_meas_N
     for r in range(nx):
         for j in range(ncol):
             M[r, j] = work[r, j]
@@ -294,7 +301,7 @@ class GrnnFeedforward(CompiledController):
                       "feedforward"),
                Signal("observer_error_N", "N", "e = y - C x̂ of the learning observer (coordinate 1)",
                       "feedforward"))
-    kernels = (grnn_correct, grnn_update, grnn_log)
+    kernels = Kernels(correct=grnn_correct, update=grnn_update, log=grnn_log)
     metrics = (  # what analyse() adds to metrics.json (controllers.learning.learning_metrics)
         Signal("identification_error_rms_m", "m", "final network against the true mismatch at the visited points",
                "feedforward"),

@@ -26,7 +26,7 @@ from rigsim.base.records import Record
 from rigsim.blocks.rig_computer import measured_coordinate_N
 from rigsim.engine.signals import Signal
 
-from rigsim.simulation.controller import CompiledController, RigContext
+from rigsim.simulation.controller import CompiledController, Kernels, RigContext
 
 PI_PARAMETERS = Record("force-fight PI parameters", {
     "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit (the integrator clamps there)",
@@ -70,7 +70,7 @@ class ForceFightPI(CompiledController):
     integrating = True
     signals = (Signal("correction_m", "m", "Δx* of the PI feedback (coordinate 1)", "feedback"),
                Signal("integral_N_s", "N·s", "∫(ΔF* − ΔF) of the PI feedback (coordinate 1)", "feedback"))
-    kernels = (pi_correct, pi_update, pi_log)
+    kernels = Kernels(correct=pi_correct, update=pi_update, log=pi_log)
     metrics = (  # what analyse() adds to metrics.json
         Signal("feedback_kp_m_per_N", "m/N", "K_P of the PI", "feedback"),
         Signal("feedback_ki_m_per_N_s", "m/(N·s)", "K_I of the PI", "feedback"),

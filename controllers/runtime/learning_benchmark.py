@@ -11,12 +11,13 @@ hardest case for a law that ignores it).
 
 What it gives (:func:`run_benchmark`): the identification error of the network against m at the
 visited points over time, against the least-squares floor (the best any weights of this network
-reach on the same points), and |Θ| over time — the numbers the README's learning-law table shows.
+reach on the same points), and |Θ| over time.
 """
 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,11 +50,29 @@ class BenchmarkResult:
         return self.finite and bool(np.all(np.isfinite(self.theta_max_abs_m)))
 
 
+# the benchmark loop's arguments, by name: the operating path and the true mismatch along it, the lag
+# H(s) as its ZOH pole and gain, the learning law's arrays (as the rig loop's feedforward has them), the
+# network, and where the activations and Θ's snapshots go
+BenchmarkPath = namedtuple("BenchmarkPath", "F x m noise")
+BenchmarkLag = namedtuple("BenchmarkLag", "a gamma")
+BenchmarkLearner = namedtuple("BenchmarkLearner", "theta theta0 M work Phi Gamma L hist_u hist_a a_now state params")
+BenchmarkNet = namedtuple("BenchmarkNet", "q ranges exponents grid inv_2sigma2 scratch")
+BenchmarkOut = namedtuple("BenchmarkOut", "activations every snapshots")
+
+
 @kernel
-def _run_ticks(F, x, m, noise, a, gamma, theta, theta0, M, work, Phi, Gam, Lv, hist_u, hist_a, a_now, st, p,
-               q, ranges, exponents, grid, inv2s2, scratch, A, every, snapshots):
-    """Every tick of the benchmark (see the module docstring); Θ into ``snapshots`` every ``every`` ticks.
-    Returns the ticks run (fewer when |Θ| passed a metre: diverged)."""
+def _run_ticks(path, lag, learner, net, out):
+    """Every tick of the benchmark (see the module docstring); Θ into ``out.snapshots`` every
+    ``out.every`` ticks. Returns the ticks run (fewer when |Θ| passed a metre: diverged). The arguments
+    are the named tuples :data:`BenchmarkPath`, :data:`BenchmarkLag`, :data:`BenchmarkLearner`,
+    :data:`BenchmarkNet`, :data:`BenchmarkOut`."""
+    F, x, m, noise = path.F, path.x, path.m, path.noise
+    a, gamma = lag.a, lag.gamma
+    theta, theta0, M, work, Phi, Gam, Lv = (learner.theta, learner.theta0, learner.M, learner.work, learner.Phi,
+                                            learner.Gamma, learner.L)
+    hist_u, hist_a, a_now, st, p = learner.hist_u, learner.hist_a, learner.a_now, learner.state, learner.params
+    q, ranges, exponents, grid, inv2s2, scratch = net.q, net.ranges, net.exponents, net.grid, net.inv_2sigma2, net.scratch
+    A, every, snapshots = out.activations, out.every, out.snapshots
     plant = 0.0
     for k in range(F.shape[0]):
         q[0], q[1] = F[k], x[k]
@@ -98,11 +117,14 @@ def run_benchmark(learning_rate_per_s: float, law: str = "augmented", *, duratio
     every = int(round(report_every_s * rate_Hz))
     A, snaps = np.zeros((n, N)), np.zeros((n // every, N))
     theta = np.zeros(N)
-    done = _run_ticks(F, x, m, noise_N * rng.standard_normal(n), a, gamma, theta, np.zeros(N),
-                      np.zeros((1, N + 2)), np.zeros((1, N + 2)), np.array([[a - L]]), np.array([gamma]),
-                      np.array([L]), np.zeros(1), np.zeros((1, N)), np.zeros(N), FF_STATE.zeros(1)[0], p,
-                      np.zeros(2), net.ranges, net.exponents, net.grid, net.inv_2sigma2, np.zeros((2, 7)), A,
-                      every, snaps)
+    done = _run_ticks(
+        BenchmarkPath(F=F, x=x, m=m, noise=noise_N * rng.standard_normal(n)), BenchmarkLag(a=a, gamma=gamma),
+        BenchmarkLearner(theta=theta, theta0=np.zeros(N), M=np.zeros((1, N + 2)), work=np.zeros((1, N + 2)),
+                         Phi=np.array([[a - L]]), Gamma=np.array([gamma]), L=np.array([L]), hist_u=np.zeros(1),
+                         hist_a=np.zeros((1, N)), a_now=np.zeros(N), state=FF_STATE.zeros(1)[0], params=p),
+        BenchmarkNet(q=np.zeros(2), ranges=net.ranges, exponents=net.exponents, grid=net.grid,
+                     inv_2sigma2=net.inv_2sigma2, scratch=np.zeros((2, 7))),
+        BenchmarkOut(activations=A, every=every, snapshots=snaps))
     n_rep = done // every
     window = int(rate_Hz)  # the last second's points, with the weights of the report point
     errors = np.array([np.sqrt(np.mean((A[max(0, (r + 1) * every - window):(r + 1) * every] @ snaps[r]

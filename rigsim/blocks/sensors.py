@@ -68,6 +68,12 @@ def load_cell_filter_step(st, p, force_N):
 
 
 @kernel
+def load_cell_reading_N(p, force_N):
+    """The load cell's calibration [N]: (1 + gain error)·F + offset, of a force ``force_N``."""
+    return p.load_cell_gain * force_N + p.load_cell_offset_N
+
+
+@kernel
 def load_cell_sample_N(st, p, noise_N):
     """The load cell's reading at a rig tick [N], before the bus latency."""
-    return p.load_cell_gain * st.load_cell_filtered_N + p.load_cell_offset_N + noise_N
+    return load_cell_reading_N(p, st.load_cell_filtered_N) + noise_N

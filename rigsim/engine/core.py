@@ -84,9 +84,13 @@ EMA_PLANT = Record("EMA values of the current tick and step", {
     "previous_speed_rad_s": "motor speed at the start of the previous physics step",
     "force_N": "link force after the step (compression +)",
 })
-# divergence codes -> the state named in the error (with the EMA)
-DIVERGED_STATES = {1: "rod/position_m", 2: "housing/position_m", 3: "motor/current_q_A", 4: "force_N",
-                   5: "surface/deflection_rad (not finite)", 6: "motor/speed_rad_s (not finite)"}
+# the divergence codes (0: none), by name, and the state each names in the error (with the EMA)
+(DIVERGED_ROD, DIVERGED_HOUSING, DIVERGED_CURRENT, DIVERGED_FORCE, DIVERGED_DEFLECTION,
+ DIVERGED_SPEED) = range(1, 7)
+DIVERGED_STATES = {DIVERGED_ROD: "rod/position_m", DIVERGED_HOUSING: "housing/position_m",
+                   DIVERGED_CURRENT: "motor/current_q_A", DIVERGED_FORCE: "force_N",
+                   DIVERGED_DEFLECTION: "surface/deflection_rad (not finite)",
+                   DIVERGED_SPEED: "motor/speed_rad_s (not finite)"}
 
 
 @lru_cache(maxsize=1)
@@ -258,13 +262,13 @@ def check_divergence(views, rig, emas):
     rig_p, st = rig.params[0], rig.state[0]
     ids, mot_st, plant = emas.ids, emas.pmsm_state, emas.plant
     n = ids.shape[0]
-    for code in range(1, 5):
+    for code in range(DIVERGED_ROD, DIVERGED_FORCE + 1):  # the bounded states, in this order
         for i in range(n):
-            if code == 1:
+            if code == DIVERGED_ROD:
                 v, bound = qpos[ids[i].rod_qpos], rig_p.stroke_bound_m
-            elif code == 2:
+            elif code == DIVERGED_HOUSING:
                 v, bound = qpos[ids[i].housing_qpos], rig_p.housing_bound_m
-            elif code == 3:
+            elif code == DIVERGED_CURRENT:
                 v, bound = mot_st[i].current_q_A, rig_p.current_bound_A
             else:
                 v, bound = plant[i].force_N, rig_p.force_bound_N
@@ -277,11 +281,13 @@ def check_divergence(views, rig, emas):
         total += qvel[ids[i].motor_dof]
     if not np.isfinite(total):
         if not np.isfinite(qpos[rig_p.hinge_qpos]):
-            st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 5, -1, qpos[rig_p.hinge_qpos], np.nan
+            st.diverged, st.diverged_ema = DIVERGED_DEFLECTION, -1
+            st.divergence_value, st.divergence_bound = qpos[rig_p.hinge_qpos], np.nan
             return
         for i in range(n):
             if not np.isfinite(qvel[ids[i].motor_dof]):
-                st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = 6, i, qvel[ids[i].motor_dof], np.nan
+                st.diverged, st.diverged_ema = DIVERGED_SPEED, i
+                st.divergence_value, st.divergence_bound = qvel[ids[i].motor_dof], np.nan
                 return
 
 

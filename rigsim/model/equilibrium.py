@@ -33,7 +33,8 @@ import mujoco
 import numpy as np
 from mujoco import minimize
 
-from rigsim.blocks.drivetrain import lead_error_m
+from rigsim.blocks.drivetrain import lead_error_m, link_force_N
+from rigsim.blocks.sensors import load_cell_reading_N
 from rigsim.blocks.motor import current_for_torque_A
 from rigsim.base.errors import ScenarioError
 
@@ -85,7 +86,6 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
     k_link, low, high = col(drive, "link_stiffness_N_per_m"), col(drive, "link_low_m"), col(drive, "link_high_m")
     resolver = col(sens, "position_from_resolver").astype(bool)
     lvdt_g, lvdt_o = col(sens, "lvdt_gain"), col(sens, "lvdt_offset_m")
-    cell_g, cell_o = col(sens, "load_cell_gain"), col(sens, "load_cell_offset_N")
     load_ctrl, load_adr = col(loads_p, "ctrl"), col(loads_p, "moment_address")
     load_share, load_max = col(loads_p, "share"), col(loads_p, "force_max_N")
     fixed_u = None if free_u else np.asarray(correction_m, float)
@@ -112,16 +112,16 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
         mujoco.mj_mulM(model, d, f, d.qacc)  # the net generalised force
         return f
 
-    def link_forces():
+    def link_forces():  # at rest: the dead-band spring of each link, the loop's own law
         length = d.ten_length[link_t]
-        return np.where(length > high, k_link * (high - length), np.where(length < low, k_link * (low - length), 0.0))
+        return np.array([_link_force(length[i], 0.0, k_link[i], 0.0, low[i], high[i]) for i in range(n)])
 
     def residual(z):
         r = forces(z) * scale
         meas = np.where(resolver, r_m * z[mot_q], lvdt_g * z[rod_q] + lvdt_o)
         out = [r, (meas - position_refs_m - D @ correction(z)) / stroke_m]
         if free_u:
-            out.append((S @ (cell_g * link_forces() + cell_o) - z_ref) / force_scale_N)
+            out.append((S @ _load_cells(sens, link_forces()) - z_ref) / force_scale_N)
         return np.concatenate(out)
 
     # the kinematic guess: rods at their measured references, nuts on the nominal screw, unloaded springs
@@ -148,10 +148,19 @@ def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m
                        load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(x), float))
 
 
+# the blocks' laws run as Python here (a few EMAs per residual; no compile for the solver's arguments)
+_link_force = getattr(link_force_N, "py_func", link_force_N)
+_load_cell = getattr(load_cell_reading_N, "py_func", load_cell_reading_N)
+
+
+def _load_cells(sens, force_N) -> np.ndarray:
+    return np.array([_load_cell(sens[i], force_N[i]) for i in range(len(force_N))], float)
+
+
 def load_cells_N(eq: Equilibrium, emas) -> np.ndarray:
-    """Each load cell's reading at the equilibrium [N]: (1 + gain error)·F + offset, without noise."""
-    sens = emas.sensors
-    return np.asarray(sens["load_cell_gain"]) * eq.link_force_N + np.asarray(sens["load_cell_offset_N"])
+    """Each load cell's reading at the equilibrium [N]: its calibration of the link force, without noise
+    (:func:`rigsim.blocks.sensors.load_cell_reading_N`)."""
+    return _load_cells(emas.sensors, eq.link_force_N)
 
 
 def measured_force_fight_N(eq: Equilibrium, emas, S: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ from rigsim.model.params import RigParameters
 EMA_STATES = ("int_speed_error_rad", "int_current_error_A_s", "current_q_A", "motor_angle_rad",
               "motor_speed_rad_s", "rod_position_m", "rod_speed_m_s", "housing_position_m", "housing_speed_m_s")
 ROD_POSITION = EMA_STATES.index("rod_position_m")
+EMA_LINEAR_INPUTS = ("position_ref_m", "surface_deflection_rad", "surface_rate_rad_s")  # x*_rod, δ, δ'
 
 
 def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
@@ -48,13 +49,17 @@ def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
     mh, mr = e.housing_mass_kg, e.rod_mass_kg
     kpc, kic, kps, kis, kpp = (gains.current_p_V_per_A, gains.current_i_V_per_A_s, gains.speed_p_A_s_per_rad,
                                gains.speed_i_A_per_rad, gains.position_p_rad_per_m_s)
-    n, nu = 9, 3  # inputs: x*_rod, δ, δ'
-    iS, iC, iI, iP, iW, iX, iV, iH, iHV = range(9)
+    n, nu = len(EMA_STATES), len(EMA_LINEAR_INPUTS)
+    state, inp = {s: k for k, s in enumerate(EMA_STATES)}, {u: k for k, u in enumerate(EMA_LINEAR_INPUTS)}
+    iS, iC, iI = state["int_speed_error_rad"], state["int_current_error_A_s"], state["current_q_A"]
+    iP, iW, iX, iV = state["motor_angle_rad"], state["motor_speed_rad_s"], state["rod_position_m"], state["rod_speed_m_s"]
+    iH, iHV = state["housing_position_m"], state["housing_speed_m_s"]
+    uX, uD, uDV = inp["position_ref_m"], inp["surface_deflection_rad"], inp["surface_rate_rad_s"]
     # linear forms as (row over states, row over inputs)
     def z():
         return np.zeros(n), np.zeros(nu)
 
-    e_s = z(); e_s[0][iW] = -1.0; e_s[1][0] = kpp
+    e_s = z(); e_s[0][iW] = -1.0; e_s[1][uX] = kpp
     if rig.sensors.position_feedback == "resolver":
         e_s[0][iP] = -kpp * r  # the loop sees the nut travel r*phi, not the rod
     else:
@@ -63,7 +68,7 @@ def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
     e_c = (i_ref[0] - np.eye(n)[iI], i_ref[1])
     v = (kpc * e_c[0] + kic * np.eye(n)[iC], kpc * e_c[1])
     f_gb = z(); f_gb[0][iP] = kgb * r; f_gb[0][iX] = -kgb; f_gb[0][iW] = dgb * r; f_gb[0][iV] = -dgb
-    f = z(); f[0][iH] = ks; f[0][iX] = ks; f[0][iHV] = ds; f[0][iV] = ds; f[1][1] = -ks * l; f[1][2] = -ds * l
+    f = z(); f[0][iH] = ks; f[0][iX] = ks; f[0][iHV] = ds; f[0][iV] = ds; f[1][uD] = -ks * l; f[1][uDV] = -ds * l
 
     A, B = np.zeros((n, n)), np.zeros((n, nu))
     A[iS], B[iS] = e_s
@@ -92,8 +97,9 @@ def ema_model(rig: RigParameters, build: EmaBuild | None = None, gains: CascadeG
     """Single EMA with its cascade: inputs (x*_rod [m], δ [rad]), outputs (F [N], x_rod [m])."""
     build = build or EmaBuild.nominal(rig)
     A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), build)
-    Cx = np.zeros((1, 9)); Cx[0, ROD_POSITION] = 1.0
-    return control.ss(A, B[:, :2], np.vstack([C, Cx]), np.vstack([D[:, :2], np.zeros((1, 2))]),
+    Cx = np.zeros((1, len(EMA_STATES))); Cx[0, ROD_POSITION] = 1.0
+    cols = [EMA_LINEAR_INPUTS.index("position_ref_m"), EMA_LINEAR_INPUTS.index("surface_deflection_rad")]
+    return control.ss(A, B[:, cols], np.vstack([C, Cx]), np.vstack([D[:, cols], np.zeros((1, 2))]),
                       inputs=["position_ref_m", "deflection_rad"], outputs=["force_N", "rod_position_m"],
                       states=list(EMA_STATES), name="ema")
 
@@ -101,7 +107,8 @@ def ema_model(rig: RigParameters, build: EmaBuild | None = None, gains: CascadeG
 def difference_model(rig: RigParameters, gains: CascadeGains | None = None) -> control.StateSpace:
     """The 9-state difference model of Eq. 9 with Δδ = 0: input Δx*_rod [m], output ΔF [N]."""
     A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), EmaBuild.nominal(rig))
-    return control.ss(A, B[:, :1], C, D[:, :1], inputs=["position_difference_m"], outputs=["force_fight_N"],
+    cols = [EMA_LINEAR_INPUTS.index("position_ref_m")]
+    return control.ss(A, B[:, cols], C, D[:, cols], inputs=["position_difference_m"], outputs=["force_fight_N"],
                       states=[f"d_{s}" for s in EMA_STATES], name="difference")
 
 
@@ -114,27 +121,28 @@ def rig_model(rig: RigParameters, builds: dict[str, EmaBuild] | None = None,
     builds = builds or {e: EmaBuild.nominal(rig) for e in emas}
     l, Js, bs = rig.surface.lever_arm_m, rig.surface.inertia_kg_m2, rig.surface.hinge_damping_N_m_s_per_rad
     mats = [_ema_matrices(rig, gains, builds[e]) for e in emas]
-    N = len(emas)
-    n = 9 * N + 2
+    N, ne = len(emas), len(EMA_STATES)
+    uX, uD, uDV = (EMA_LINEAR_INPUTS.index(u) for u in ("position_ref_m", "surface_deflection_rad", "surface_rate_rad_s"))
+    n = ne * N + 2
     A, B = np.zeros((n, n)), np.zeros((n, N + 1))
-    iD, iDV = 9 * N, 9 * N + 1
+    iD, iDV = ne * N, ne * N + 1
     Cf = np.zeros((N, n)); Df = np.zeros((N, N + 1))
     for k, (Ae, Be, Ce, De) in enumerate(mats):
-        s = slice(9 * k, 9 * k + 9)
+        s = slice(ne * k, ne * (k + 1))
         A[s, s] = Ae
-        A[s, iD] = Be[:, 1]
-        A[s, iDV] = Be[:, 2]
-        B[s, k] = Be[:, 0]
+        A[s, iD] = Be[:, uD]
+        A[s, iDV] = Be[:, uDV]
+        B[s, k] = Be[:, uX]
         Cf[k, s] = Ce[0]
-        Cf[k, iD] = De[0, 1]
-        Cf[k, iDV] = De[0, 2]
+        Cf[k, iD] = De[0, uD]
+        Cf[k, iDV] = De[0, uDV]
     A[iD, iDV] = 1.0
     A[iDV] = l * Cf.sum(axis=0) / Js
     A[iDV, iDV] -= bs / Js
     B[iDV, N] = 1.0 / Js
     Cx = np.zeros((N, n))
     for k in range(N):
-        Cx[k, 9 * k + ROD_POSITION] = 1.0
+        Cx[k, ne * k + ROD_POSITION] = 1.0
     Cd = np.zeros((1, n)); Cd[0, iD] = 1.0
     C = np.vstack([Cf, Cx, Cd])
     D = np.vstack([Df, np.zeros((N + 1, N + 1))])

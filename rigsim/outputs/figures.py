@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rigsim.model.names import ema_number  # noqa: E402
+from rigsim.simulation.metrics import rms  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
 
 
@@ -297,8 +298,7 @@ def stages_force_fight(results, path: Path) -> Path | None:
         return None
     scenario = results[0][1].scenario.name.split("/")[0]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.6, 1.0]})
-    rms = [float(np.sqrt(np.mean(r.signals["force_fight/true_N"] ** 2))) if len(r.time_s) else np.nan
-           for _, r in results]
+    rms_N = [rms(r.signals["force_fight/true_N"]) for _, r in results]  # NaN for a stage without samples
     # over time, the stages that ran the same trajectory as the last (the comparison: playback against
     # the feedback alone); a longer learning stage would flatten them
     last = results[-1][1].scenario.duration_s
@@ -306,12 +306,12 @@ def stages_force_fight(results, path: Path) -> Path | None:
     for k in (same if len(same) >= 2 else range(len(results))):
         name, r = results[k]
         _plot(a1, r.time_s, r.signals["force_fight/true_N"], color=f"C{k % 10}", lw=0.8, alpha=0.9,
-              label=f"{name}: RMS {rms[k]:.0f} N")
+              label=f"{name}: RMS {rms_N[k]:.0f} N")
     a1.set_xlabel("time in the stage [s]")
     a1.set_ylabel("true force fight ΔF [N]")
     a1.legend(**LEGEND)
     a1.grid(True, alpha=0.3)
-    a2.bar(range(len(results)), rms, color=[f"C{k % 10}" for k in range(len(results))])
+    a2.bar(range(len(results)), rms_N, color=[f"C{k % 10}" for k in range(len(results))])
     a2.set_xticks(range(len(results)), [n for n, _ in results], rotation=20, ha="right")
     a2.set_ylabel("RMS of ΔF [N]")
     a2.grid(True, axis="y", alpha=0.3)

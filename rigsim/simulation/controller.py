@@ -22,7 +22,7 @@ afterwards (metrics, figures).
 
 Two ways to write one:
 
-- **compiled** (:class:`CompiledController`): ``kernels = (correct, update, log)``, numba kernels
+- **compiled** (:class:`CompiledController`): ``kernels = Kernels(correct=..., update=..., log=...)``, numba kernels
   (:func:`rigsim.base.jit.kernel`) defined at module level of an importable module, each taking the
   controller's ``data`` (a tuple of numpy arrays and records: its state and parameters) as first
   argument. They are compiled into the rig loop (:mod:`rigsim.engine.loopgen`): full speed.
@@ -45,7 +45,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -138,10 +138,18 @@ class Controller:
         return []
 
 
+class Kernels(NamedTuple):
+    """A compiled controller's three kernels, by role (a plain 3-tuple in this order is accepted too)."""
+
+    correct: Any
+    update: Any
+    log: Any
+
+
 class CompiledController(Controller):
-    """A controller whose ``kernels = (correct, update, log)`` are compiled into the rig loop.
-    Each kernel takes ``data`` first: ``correct(data, inputs, ema_inputs, u, c)``, likewise ``update``,
-    ``log(data, row)``."""
+    """A controller whose ``kernels = Kernels(correct=..., update=..., log=...)`` are compiled into the
+    rig loop. Each kernel takes ``data`` first: ``correct(data, inputs, ema_inputs, u, c)``, likewise
+    ``update``, ``log(data, row)``."""
 
     compiled = True
     kernels: tuple = ()
@@ -149,13 +157,13 @@ class CompiledController(Controller):
 
     # the loop's Python path calls the same kernels (a mix with plain Python controllers)
     def correct(self, inputs, ema_inputs, u, c) -> None:
-        self.kernels[0](self.data, inputs, ema_inputs, u, c)
+        Kernels(*self.kernels).correct(self.data, inputs, ema_inputs, u, c)
 
     def update(self, inputs, ema_inputs, u, c) -> None:
-        self.kernels[1](self.data, inputs, ema_inputs, u, c)
+        Kernels(*self.kernels).update(self.data, inputs, ema_inputs, u, c)
 
     def log(self, row) -> None:
-        self.kernels[2](self.data, row)
+        Kernels(*self.kernels).log(self.data, row)
 
 
 class PythonController(Controller):
