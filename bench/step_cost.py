@@ -18,6 +18,8 @@ Usage: python bench/step_cost.py [--duration S] [--repeat N] [--profile]
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import tempfile
 import time
 from pathlib import Path
@@ -102,12 +104,53 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--repeat", type=int, default=3, help="alternate bare and closed loop this many times")
     ap.add_argument("--profile", action="store_true", help="cProfile the full configuration (slows it down)")
+    ap.add_argument("--record", type=Path, help="also write the output, stamped with the command, date, machine "
+                                                "and versions, to this file (docs/bench/step_cost.txt)")
     args = ap.parse_args()
     rigsim.run(rigsim.load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.01"]))  # load the kernels
-    for name in CONFIGS:
-        measure(name, args.duration, args.repeat)
-    if args.profile:
-        measure("full", args.duration, 1, profile=True)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(Tee(sys.stdout, out)):
+        for name in CONFIGS:
+            measure(name, args.duration, args.repeat)
+        if args.profile:
+            measure("full", args.duration, 1, profile=True)
+    if args.record:
+        args.record.write_text(stamp(" ".join(["python", "bench/step_cost.py", *sys.argv[1:]])) + out.getvalue())
+
+
+class Tee:
+    """Writes to every stream it is given."""
+
+    def __init__(self, *streams):
+        self.streams = streams
+
+    def write(self, text):
+        for s in self.streams:
+            s.write(text)
+
+    def flush(self):
+        for s in self.streams:
+            s.flush()
+
+
+def stamp(command: str) -> str:
+    """The header of a recorded bench output: the command, the UTC date, the machine, the versions."""
+    import datetime
+    import importlib.metadata
+    import os
+    import platform
+    import subprocess
+
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else "?"
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parent).stdout.strip() or "?"
+    versions = " ".join(f"{n} {importlib.metadata.version(n)}" for n in ("numba", "mujoco"))
+    return (f"# command: {command}\n"
+            f"# date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%dT%H:%M:%SZ')}\n"
+            f"# machine: {cpu}, {os.cpu_count()} cores (nproc), {platform.machine()} {platform.system()}\n"
+            f"# python: Python {platform.python_version()} {versions}\n"
+            f"# rigsim: {rigsim.__version__} at {rev}\n")
 
 
 if __name__ == "__main__":

@@ -99,3 +99,23 @@ def test_compare_finds_a_softer_attachment_in_measured_chirp_data(cli, tmp_path)
     res = cli("compare", str(nominal), str(tmp_path / "rig_softer.csv"), *maps, "--out", str(tmp_path / "cmp_softer"))
     assert res.returncode == 2 and "exists" in res.stderr
     assert math.isfinite(found["softer"])
+
+
+def test_compare_force_replaces_only_a_folder_rigsim_made_and_never_the_run(tmp_path):
+    """--out with --force: a user's folder is refused and left as it is, the run being compared too."""
+    from rigsim.apps.compare import Measured, write
+
+    mine = tmp_path / "thesis"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text("{}")
+    measured = Measured(source="m.csv", time_s=np.arange(3.0), signals={})
+    with pytest.raises(ScenarioError, match="rigsim did not make"):
+        write(run, measured, mine, force=True)
+    assert (mine / "thesis.tex").read_text() == "mine"
+    for out in (run, tmp_path):
+        with pytest.raises(ScenarioError, match="holds the run being compared"):
+            write(run, measured, out, force=True)
+    assert (run / "metrics.json").read_text() == "{}"

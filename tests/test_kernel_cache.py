@@ -220,3 +220,17 @@ def test_any_rigsim_module_imported_first_compiles_for_the_generic_cpu(module):
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "generic"
+
+
+def test_the_install_keeps_numba_within_the_checked_versions():
+    """pyproject.toml's numba bound and NUMBA_CHECKED say the same: an install cannot bring a numba whose
+    cache internals nobody checked."""
+    import re
+    import tomllib
+
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    spec = next(d for d in deps if d.startswith("numba"))
+    low, high = re.fullmatch(r"numba>=(\d+)\.(\d+),<(\d+)\.(\d+)", spec.replace(" ", "")).groups() and \
+        [tuple(map(int, g)) for g in re.findall(r"(\d+)\.(\d+)", spec)]
+    assert low == kernel_cache.NUMBA_CHECKED[0]
+    assert high == (kernel_cache.NUMBA_CHECKED[1][0], kernel_cache.NUMBA_CHECKED[1][1] + 1)

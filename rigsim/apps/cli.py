@@ -468,7 +468,7 @@ def compare_cmd(
             known = tuple(z.files)
         data = load_measured(measured, parse_map(map_ or []), known)
         dest = out or run.parent / f"{run.name}-vs-{measured.stem}"
-        res = write(run, data, dest, attachment=fit, figures=figures, force=force)
+        res = write(run, data, dest, attachment=fit, figures=figures, force=force, notify=_notice)
     except errors.RigsimError as exc:
         _fail(exc)
     except OSError as exc:

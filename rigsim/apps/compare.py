@@ -33,7 +33,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -352,29 +351,23 @@ def frf_figure(data: dict, out: dict, path: Path, title: str) -> None:
 
 
 def write(run_folder: Path, measured: Measured, out_dir: Path, attachment: str = "surface",
-          figures: bool = True, force: bool = False) -> dict:
-    """The comparison into ``out_dir`` (comparison.json, figures), whole or not at all."""
-    from rigsim.outputs.runfolder import strict_json_values
+          figures: bool = True, force: bool = False, notify=lambda message: None) -> dict:
+    """The comparison into ``out_dir`` (comparison.json, figures), whole or not at all, through the run
+    folders' one lifecycle (:func:`rigsim.outputs.runfolder.lifecycle`): ``force`` replaces only a folder
+    rigsim made, and never the run being compared."""
+    from rigsim.outputs.runfolder import lifecycle, strict_json_values
 
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not force:
-        raise ScenarioError(f"{out_dir} exists: choose another --out or add --force")
-    result, data = compare(run_folder, measured, attachment)
-    tmp = out_dir.with_name(f".{out_dir.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    out_dir, run_folder = Path(out_dir), Path(run_folder)
+    if run_folder.resolve().is_relative_to(out_dir.resolve()):
+        raise ScenarioError(f"--out {out_dir}: holds the run being compared ({run_folder}); choose another folder")
+    with lifecycle(out_dir, force, notify=notify) as folder:  # the target is checked before the work
+        result, data = compare(run_folder, measured, attachment)
         if figures:
-            title = f"{Path(run_folder).name} against {Path(measured.source).name}"
-            signals_figure(data, result, tmp / "compare_signals.png", f"{title}: signals, aligned (lag "
+            title = f"{run_folder.name} against {Path(measured.source).name}"
+            signals_figure(data, result, folder.path / "compare_signals.png", f"{title}: signals, aligned (lag "
                            f"{result['lag_s'] * 1e3:.1f} ms)")
             if "frequency_response" in result:
-                frf_figure(data, result, tmp / "compare_frf.png", f"{title}: force-fight frequency response")
-        (tmp / "comparison.json").write_text(json.dumps(strict_json_values(result), indent=2, allow_nan=False) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                frf_figure(data, result, folder.path / "compare_frf.png", f"{title}: force-fight frequency response")
+        (folder.path / "comparison.json").write_text(json.dumps(strict_json_values(result), indent=2,
+                                                                allow_nan=False) + "\n")
     return result

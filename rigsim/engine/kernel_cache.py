@@ -191,6 +191,15 @@ def _cache_dir_for(py_file: Path) -> Path:
     raise RuntimeError(f"numba has no cache folder for {py_file}")
 
 
+def index_present(dispatcher) -> bool:
+    """Whether numba's cache index of a compiled function exists on disk (its dispatcher's index path:
+    not a public API, so any surprise counts as present, and a changed numba only costs a notice)."""
+    try:
+        return Path(dispatcher._cache._cache_file._index_path).exists()
+    except AttributeError:
+        return True
+
+
 def _destinations() -> dict[str, Path]:
     """Where each shipped folder goes: the kernel folders by numba's locators, the span modules' by
     :func:`cache_dir` (numba's own folder there, too)."""

@@ -114,12 +114,8 @@ def span_function(kernels: tuple[tuple, ...]):
 
 def cache_present(kernels: tuple[tuple, ...]) -> bool:
     """Whether the span function for these controllers is compiled on disk (False: the next run
-    compiles it, a wait of seconds). Reads numba's cache index path (not a public API): any surprise counts as
-    present, so a changed numba only costs the notice."""
-    try:
-        return Path(span_function(kernels)._cache._cache_file._index_path).exists()
-    except AttributeError:
-        return True
+    compiles it, a wait of seconds)."""
+    return kernel_cache.index_present(span_function(kernels))
 
 
 # what loading a numba cache raises when it is written under another import name of the module
