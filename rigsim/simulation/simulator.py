@@ -41,9 +41,12 @@ from rigsim.model import equilibrium, names, truth
 from rigsim.model.mjcf import RigIds, build_spec
 from rigsim.model.tuning import design_gains
 from rigsim.simulation import derivation
+from rigsim.simulation.controller import RigContext
 from rigsim.simulation.derivation import ema_build
 from rigsim.simulation.log_store import (LOG_IN_MEMORY_MAX_BYTES, LOG_IN_MEMORY_MAX_FRACTION, _available_memory_bytes,
                                         _mapped_zeros, log_directory)
+from rigsim.simulation.metrics import compute_metrics
+from rigsim.simulation.registry import memory_estimates, scenario_controllers, scenario_kernels
 from rigsim.simulation.result import RunResult, signal_catalogue
 from rigsim.simulation.scenario import Scenario
 
@@ -138,9 +141,6 @@ class Simulator:
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
-        from rigsim.simulation.registry import scenario_controllers
-        from rigsim.simulation.controller import RigContext
-
         S, D = force_fight_coordinates(self.n_ema, scenario.controllers.feedback.split_ema1)
         self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
                                   latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
@@ -165,8 +165,6 @@ class Simulator:
         n_log = self.n_steps // self.log_div
         row = RIG_LOG.zeros(1).dtype.itemsize + self.n_ema * EMA_LOG.zeros(1).dtype.itemsize + 8 * 16
         out = {"references": 4.0 * self.n_rig * (8 * (self.n_ema + 3)), "log and result": 2.0 * n_log * row}
-        from rigsim.simulation.registry import memory_estimates
-
         out.update(memory_estimates(sc, self.n_ema))
         return out
 
@@ -631,8 +629,6 @@ class Simulator:
         wall = time.perf_counter() - self._t_wall0
         if progress is not None:
             progress(self.n_steps * self.dt, wall)
-        from rigsim.simulation.metrics import compute_metrics
-
         metrics = compute_metrics(signals, self.scenario, wall, status)
         result = RunResult(self.scenario, self.rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds,
                            arrays=self._arrays(), grnn=self.grnn, controllers=list(self.controllers))
@@ -647,8 +643,6 @@ def loop_cached(scenario: Scenario) -> bool:
     """Whether the scenario's compiled loop is on disk (False: the next run compiles it first, seconds),
     without building the run (a sweep's notice); True with user controllers, unknown before they are
     built (:meth:`Simulator.loop_cached` knows)."""
-    from rigsim.simulation.registry import scenario_kernels
-
     kernels = scenario_kernels(scenario)
     return True if kernels is None else loopgen.cache_present(kernels)
 
