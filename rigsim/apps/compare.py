@@ -192,8 +192,6 @@ def fit_stiffness_scale(f, H_meas, H_sim, band, rig, design, attachment: str = "
 
 def compare(run_folder: Path, measured: Measured, attachment: str = "surface") -> tuple[dict, dict]:
     """(comparison numbers, data for the figures) of a run folder against measured data."""
-    from rigsim.model.frequency_response import MIN_COHERENCE, h1_estimate, measured_bandwidth_Hz
-
     from rigsim.outputs.export import load
     from rigsim.simulation.scenario import scenario_from_dict
 
@@ -232,46 +230,57 @@ def compare(run_folder: Path, measured: Measured, attachment: str = "surface") -
     ref = sc.controllers.force_fight_reference
     y = next((n for n in ("force_fight/measured_N", "force_fight/true_N") if n in common), None)
     if getattr(ref, "kind", "") == "chirp" and "force_fight/reference_N" in common and y is not None:
-        fs = sc.log_rate_Hz
-        win = (tt >= ref.start_s) & (tt <= ref.start_s + ref.duration_s)
-        if np.count_nonzero(win) < 8 * fs:
-            raise ScenarioError(f"{measured.source}: the aligned data cover {np.count_nonzero(win) / fs:.3g} s of the "
-                                "chirp; its frequency response needs at least 8 s")
-        u = "force_fight/reference_N"
-        f, Hs, cs = h1_estimate(data["sim"][u][win], data["sim"][y][win], fs)
-        _, Hm, cm = h1_estimate(aligned[u][win], aligned[y][win], fs)
-        f_lo, f_hi = sorted((ref.start_frequency_Hz, ref.end_frequency_Hz))
-        band = (f >= max(FIT_BAND_HZ[0], 2 * f_lo)) & (f <= min(FIT_BAND_HZ[1], f_hi)) & (np.minimum(cs, cm) >= MIN_COHERENCE)
-        if np.count_nonzero(band) < 10:
-            raise ScenarioError(f"{measured.source}: fewer than 10 frequencies of the chirp with coherence >= "
-                                f"{MIN_COHERENCE} on both sides: no frequency response to compare")
-        from rigsim.base.plugins import entry_point
-        from rigsim.model.params import RigParameters
-
-        design = entry_point("rigsim.designs", "feedback_model")
-
-        rig = RigParameters.model_validate(tomllib.loads(run["rig_toml"]))
-        d = design(rig, sc.controllers.feedback)  # once: the LQ design is the costly part
-        loop = d.loop(rig)
-        sigma = fit_stiffness_scale(f, Hm, Hs, band, rig, d, attachment)
-        loop_fit = d.loop(rig, plant=_linear_plant(rig, attachment, sigma))
-        T, T_fit = (_model_response(lp, f, y, rig.rates.bus_latency_s) for lp in (loop, loop_fit))
-        dev_ms = 20 * np.log10(np.abs(Hm[band]) / np.abs(Hs[band]))
-        dev_mm = 20 * np.log10(np.abs(Hm[band]) / np.abs(T[band]))
-        out["frequency_response"] = {
-            "output": y, "band_Hz": [float(f[band][0]), float(f[band][-1])], "frequencies": int(np.count_nonzero(band)),
-            "bandwidth_3db_measured_Hz": measured_bandwidth_Hz(f, Hm, cm, f_lo, f_hi),
-            "bandwidth_3db_simulated_Hz": measured_bandwidth_Hz(f, Hs, cs, f_lo, f_hi),
-            "bandwidth_3db_model_Hz": _model_bandwidth_Hz(loop, f_lo, f_hi, y, rig.rates.bus_latency_s),
-            "max_deviation_measured_vs_simulated_dB": float(np.max(np.abs(dev_ms))),
-            "max_deviation_measured_vs_model_dB": float(np.max(np.abs(dev_mm))),
-            "fit": {"parameter": f"{attachment}_attachment stiffness scale (both EMAs)", "scale": sigma,
-                    "stiffness_N_per_m": getattr(rig, f"{attachment}_attachment").stiffness * sigma,
-                    "nominal_stiffness_N_per_m": getattr(rig, f"{attachment}_attachment").stiffness},
-        }
-        data.update(f=f, Hs=Hs, Hm=Hm, band=band, T=T, T_fit=T_fit, sigma=sigma,
-                    attachment=attachment)
+        frf, frf_data = _chirp_comparison(run, sc, data, aligned, tt, y, measured, attachment)
+        out["frequency_response"] = frf
+        data.update(frf_data)
     return out, data
+
+
+def _chirp_comparison(run: dict, sc, data: dict, aligned: dict, tt: np.ndarray, y: str, measured: Measured,
+                      attachment: str) -> tuple[dict, dict]:
+    """A chirp's part of :func:`compare`: the measured and simulated frequency responses of ``y`` over the
+    force-fight reference, the loop model's, their bandwidths, and the attachment stiffness fit."""
+    import tomllib
+
+    from rigsim.base.plugins import entry_point
+    from rigsim.model.frequency_response import MIN_COHERENCE, h1_estimate, measured_bandwidth_Hz  # scipy.signal
+    from rigsim.model.params import RigParameters
+
+    ref = sc.controllers.force_fight_reference
+    fs = sc.log_rate_Hz
+    win = (tt >= ref.start_s) & (tt <= ref.start_s + ref.duration_s)
+    if np.count_nonzero(win) < 8 * fs:
+        raise ScenarioError(f"{measured.source}: the aligned data cover {np.count_nonzero(win) / fs:.3g} s of the "
+                            "chirp; its frequency response needs at least 8 s")
+    u = "force_fight/reference_N"
+    f, Hs, cs = h1_estimate(data["sim"][u][win], data["sim"][y][win], fs)
+    _, Hm, cm = h1_estimate(aligned[u][win], aligned[y][win], fs)
+    f_lo, f_hi = sorted((ref.start_frequency_Hz, ref.end_frequency_Hz))
+    band = (f >= max(FIT_BAND_HZ[0], 2 * f_lo)) & (f <= min(FIT_BAND_HZ[1], f_hi)) & (np.minimum(cs, cm) >= MIN_COHERENCE)
+    if np.count_nonzero(band) < 10:
+        raise ScenarioError(f"{measured.source}: fewer than 10 frequencies of the chirp with coherence >= "
+                            f"{MIN_COHERENCE} on both sides: no frequency response to compare")
+    design = entry_point("rigsim.designs", "feedback_model")
+    rig = RigParameters.model_validate(tomllib.loads(run["rig_toml"]))
+    d = design(rig, sc.controllers.feedback)  # once: the LQ design is the costly part
+    loop = d.loop(rig)
+    sigma = fit_stiffness_scale(f, Hm, Hs, band, rig, d, attachment)
+    loop_fit = d.loop(rig, plant=_linear_plant(rig, attachment, sigma))
+    T, T_fit = (_model_response(lp, f, y, rig.rates.bus_latency_s) for lp in (loop, loop_fit))
+    dev_ms = 20 * np.log10(np.abs(Hm[band]) / np.abs(Hs[band]))
+    dev_mm = 20 * np.log10(np.abs(Hm[band]) / np.abs(T[band]))
+    frf = {
+        "output": y, "band_Hz": [float(f[band][0]), float(f[band][-1])], "frequencies": int(np.count_nonzero(band)),
+        "bandwidth_3db_measured_Hz": measured_bandwidth_Hz(f, Hm, cm, f_lo, f_hi),
+        "bandwidth_3db_simulated_Hz": measured_bandwidth_Hz(f, Hs, cs, f_lo, f_hi),
+        "bandwidth_3db_model_Hz": _model_bandwidth_Hz(loop, f_lo, f_hi, y, rig.rates.bus_latency_s),
+        "max_deviation_measured_vs_simulated_dB": float(np.max(np.abs(dev_ms))),
+        "max_deviation_measured_vs_model_dB": float(np.max(np.abs(dev_mm))),
+        "fit": {"parameter": f"{attachment}_attachment stiffness scale (both EMAs)", "scale": sigma,
+                "stiffness_N_per_m": getattr(rig, f"{attachment}_attachment").stiffness * sigma,
+                "nominal_stiffness_N_per_m": getattr(rig, f"{attachment}_attachment").stiffness},
+    }
+    return frf, dict(f=f, Hs=Hs, Hm=Hm, band=band, T=T, T_fit=T_fit, sigma=sigma, attachment=attachment)
 
 
 def _linear_plant(rig, attachment: str, sigma: float):

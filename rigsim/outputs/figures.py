@@ -319,6 +319,15 @@ def stages_force_fight(results, path: Path) -> Path | None:
     return save(fig, path)
 
 
+def _num(v) -> bool:
+    """A finite number (not a switch): what a sweep's table can plot."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _unstable(row: dict) -> bool:
+    return row.get("feedback_stable") is False
+
+
 def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path,
                   name: str = "sweep") -> list[Path]:
     """Each metric against each varied parameter — in a two-parameter grid one line per value of the
@@ -328,41 +337,36 @@ def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid:
     paths = []
     ok = [r for r in rows if r["status"] == "completed"]
     bad = [r for r in rows if r["status"] != "completed"]
-    unstable = lambda r: r.get("feedback_stable") is False  # noqa: E731
-
-    def num(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-
     for m in metrics:
-        m_label, m_scale = quantity(m, [r[m] for r in ok if num(r.get(m))])
+        m_label, m_scale = quantity(m, [r[m] for r in ok if _num(r.get(m))])
         fig, axes = plt.subplots(1, len(varied), figsize=(4.8 * len(varied), 4.0), squeeze=False)
         for ax, k in zip(axes[0], varied):
-            k_label, k_scale = quantity(k, [r[k] for r in rows if num(r.get(k))])
+            k_label, k_scale = quantity(k, [r[k] for r in rows if _num(r.get(k))])
             others = [o for o in varied if o != k]
             groups = {}
             for r in ok:
-                if num(r.get(k)) and num(r.get(m)):
+                if _num(r.get(k)) and _num(r.get(m)):
                     groups.setdefault(tuple(r[o] for o in others) if len(others) == 1 else (), []).append(r)
             for j, (g, rs) in enumerate(sorted(groups.items(), key=lambda kv: kv[0])):
                 rs = sorted(rs, key=lambda r: r[k])
                 if g:
-                    o_label, o_scale = quantity(others[0], [r[others[0]] for r in rows if num(r.get(others[0]))])
+                    o_label, o_scale = quantity(others[0], [r[others[0]] for r in rows if _num(r.get(others[0]))])
                     lab = f"{o_label.rsplit(' [', 1)[0]} {g[0] * o_scale:.3g}{' ' + o_label.rsplit('[', 1)[1][:-1] if '[' in o_label else ''}"
                 else:
                     lab = None
                 xs = [r[k] * k_scale for r in rs]
                 ys = [r[m] * m_scale for r in rs]
                 ax.plot(xs, ys, "o-" if g else "o", ms=4, lw=0.9, color=f"C{j % 10}", label=lab)
-                bx = [r[k] * k_scale for r in rs if unstable(r)]
-                by = [r[m] * m_scale for r in rs if unstable(r)]
+                bx = [r[k] * k_scale for r in rs if _unstable(r)]
+                by = [r[m] * m_scale for r in rs if _unstable(r)]
                 if bx:
                     ax.plot(bx, by, "x", color="r", ms=9, mew=2, label="unstable design" if j == 0 else None)
             for r in bad:
-                if num(r.get(k)):
+                if _num(r.get(k)):
                     ax.axvline(r[k] * k_scale, color="r", alpha=0.3, lw=0.8)
             ax.set_xlabel(k_label)
             ax.set_ylabel(m_label)
-            vals = [r[m] for r in ok if num(r.get(m))]
+            vals = [r[m] for r in ok if _num(r.get(m))]
             if vals and min(vals) > 0 and max(vals) / min(vals) > 20:
                 ax.set_yscale("log")
             ax.grid(True, which="both", alpha=0.3)
@@ -372,28 +376,32 @@ def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid:
                      fontsize=TITLE_SIZE)
         paths.append(save(fig, folder / f"summary_{m}.png"))
     if len(grid) == 2:
-        (k1, v1), (k2, v2) = grid.items()
-        l1, s1 = quantity(k1, v1)
-        l2, s2 = quantity(k2, v2)
-        for m in metrics:
-            Z = np.full((len(v2), len(v1)), np.nan)
-            U = np.zeros((len(v2), len(v1)), bool)
-            for r in ok:
-                if r[k1] in v1 and r[k2] in v2:
-                    Z[v2.index(r[k2]), v1.index(r[k1])] = r[m] if num(r.get(m)) else np.nan
-                    U[v2.index(r[k2]), v1.index(r[k1])] = unstable(r)
-            m_label, m_scale = quantity(m, Z[np.isfinite(Z)].ravel())
-            fig, ax = plt.subplots(figsize=(6.8, 5))
-            norm = colour_norm((Z * m_scale).ravel())
-            im = ax.imshow(Z * m_scale, origin="lower", aspect="auto", cmap="viridis", norm=norm)
-            ax.set_xticks(range(len(v1)), [f"{v * s1:.3g}" for v in v1])
-            ax.set_yticks(range(len(v2)), [f"{v * s2:.3g}" for v in v2])
-            ax.set_xlabel(l1)
-            ax.set_ylabel(l2)
-            for (a, b), z in np.ndenumerate(Z):
-                txt = "failed" if np.isnan(z) else f"{z * m_scale:.3g}" + ("\nunstable" if U[a, b] else "")
-                ax.text(b, a, txt, ha="center", va="center", fontsize=7, color="r" if U[a, b] else "w")
-            fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
-            ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
-            paths.append(save(fig, folder / f"heatmap_{m}.png"))
+        paths += [_sweep_heatmap(ok, grid, m, name, folder) for m in metrics]
     return paths
+
+
+def _sweep_heatmap(ok: list[dict], grid: dict, m: str, name: str, folder: Path) -> Path:
+    """The heat map of metric ``m`` over a two-parameter grid (:func:`sweep_figures`)."""
+    (k1, v1), (k2, v2) = grid.items()
+    l1, s1 = quantity(k1, v1)
+    l2, s2 = quantity(k2, v2)
+    Z = np.full((len(v2), len(v1)), np.nan)
+    U = np.zeros((len(v2), len(v1)), bool)
+    for r in ok:
+        if r[k1] in v1 and r[k2] in v2:
+            Z[v2.index(r[k2]), v1.index(r[k1])] = r[m] if _num(r.get(m)) else np.nan
+            U[v2.index(r[k2]), v1.index(r[k1])] = _unstable(r)
+    m_label, m_scale = quantity(m, Z[np.isfinite(Z)].ravel())
+    fig, ax = plt.subplots(figsize=(6.8, 5))
+    norm = colour_norm((Z * m_scale).ravel())
+    im = ax.imshow(Z * m_scale, origin="lower", aspect="auto", cmap="viridis", norm=norm)
+    ax.set_xticks(range(len(v1)), [f"{v * s1:.3g}" for v in v1])
+    ax.set_yticks(range(len(v2)), [f"{v * s2:.3g}" for v in v2])
+    ax.set_xlabel(l1)
+    ax.set_ylabel(l2)
+    for (a, b), z in np.ndenumerate(Z):
+        txt = "failed" if np.isnan(z) else f"{z * m_scale:.3g}" + ("\nunstable" if U[a, b] else "")
+        ax.text(b, a, txt, ha="center", va="center", fontsize=7, color="r" if U[a, b] else "w")
+    fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
+    ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
+    return save(fig, folder / f"heatmap_{m}.png")

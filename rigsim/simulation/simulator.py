@@ -22,6 +22,7 @@ import math
 import signal
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
 
@@ -98,6 +99,27 @@ class _Loop:
 
     def __post_init__(self):
         self._plain_state = np.asarray(self.rig.state)
+
+
+@contextmanager
+def _stop_on_signals():
+    """Ctrl-C (and SIGTERM, as a batch system or `kill` sends it) sets the flag it yields, which the run
+    checks between spans, so that it never lands inside a block being written to the sinks; a second one
+    interrupts at once. Signal handlers can be set in the main thread only: elsewhere the flag stays off."""
+    stop = [False]
+
+    def on_interrupt(signum, frame):
+        if stop[0]:
+            raise KeyboardInterrupt
+        stop[0] = True
+
+    main = threading.current_thread() is threading.main_thread()
+    old_handlers = ({s: signal.signal(s, on_interrupt) for s in (signal.SIGINT, signal.SIGTERM)} if main else {})
+    try:
+        yield stop
+    finally:
+        for s, handler in old_handlers.items():
+            signal.signal(s, handler)
 
 
 class Simulator:
@@ -495,64 +517,53 @@ class Simulator:
         and ``close(status)``
         when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
         factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
-        t_start = time.perf_counter()
-        self._start()  # the first span measures tick 0 itself
+        self._load_loop()
         loop = self._loop
-        self._noise_for(loop, 0)
-        # an empty span loads (or, after a change, compiles) the loop: a once-per-process cost the
-        # wall time and real-time factor leave out
-        t_load = time.perf_counter()
-        self._span(loop, 0, 0)
-        self._t_wall0 = t_start + (time.perf_counter() - t_load)
         sinks = list(sinks or [])
         flush_rows = max(1, int(round(FLUSH_EVERY_S * self.scenario.log_rate_Hz)))
         self._flushed = {"rows": 0}  # what the sinks have: log rows, and samples of each series by name
         progress_every = max(1, self.n_rig // 100)
         next_progress = 0
         status = "completed"
-        # Ctrl-C (and SIGTERM, as a batch system or `kill` sends it) sets a flag the loop checks between
-        # spans, so that it never lands inside a block being written to the sinks (a second one
-        # interrupts at once)
-        stop = [False]
-
-        def on_interrupt(signum, frame):
-            if stop[0]:
-                raise KeyboardInterrupt
-            stop[0] = True
-
-        main = threading.current_thread() is threading.main_thread()
-        old_handlers = ({s: signal.signal(s, on_interrupt) for s in (signal.SIGINT, signal.SIGTERM)} if main else {})
-        try:
-            while not self.done:
-                if stop[0]:
-                    raise KeyboardInterrupt
-                self._run_ticks(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
-                if progress is not None and self._tick >= next_progress:
-                    progress(loop.counter("step") * self.dt, time.perf_counter() - self._t_wall0)
-                    next_progress = self._tick + progress_every
-                if sinks and loop.counter("row") - self._flushed["rows"] >= flush_rows:
-                    self._emit(sinks)
-        except KeyboardInterrupt:
-            status = "interrupted"  # finish the record cleanly; the caller reports the interruption
-        except DivergenceError as exc:
-            self._emit(sinks)
-            # what ran up to the divergence, for the caller to keep (a run folder marked diverged)
+        with _stop_on_signals() as stop:  # restored after the run's own handling of its end
             try:
-                exc.result = self.finish("diverged")
-                exc.result.metrics["error"] = str(exc)
-            except Exception:  # noqa: BLE001 - an analysis that cannot cope with the blown-up signals
-                exc.result = None
-            for s in sinks:
-                s.close("diverged", {"error": str(exc)})
-            raise
-        finally:
-            for s, handler in old_handlers.items():
-                signal.signal(s, handler)
+                while not self.done:
+                    if stop[0]:
+                        raise KeyboardInterrupt
+                    self._run_ticks(core.CHUNK_RIG_TICKS - self._tick % core.CHUNK_RIG_TICKS)
+                    if progress is not None and self._tick >= next_progress:
+                        progress(loop.counter("step") * self.dt, time.perf_counter() - self._t_wall0)
+                        next_progress = self._tick + progress_every
+                    if sinks and loop.counter("row") - self._flushed["rows"] >= flush_rows:
+                        self._emit(sinks)
+            except KeyboardInterrupt:
+                status = "interrupted"  # finish the record cleanly; the caller reports the interruption
+            except DivergenceError as exc:
+                self._emit(sinks)
+                # what ran up to the divergence, for the caller to keep (a run folder marked diverged)
+                try:
+                    exc.result = self.finish("diverged")
+                    exc.result.metrics["error"] = str(exc)
+                except Exception:  # noqa: BLE001 - an analysis that cannot cope with the blown-up signals
+                    exc.result = None
+                for s in sinks:
+                    s.close("diverged", {"error": str(exc)})
+                raise
         self._emit(sinks)
         result = self.finish(status, progress)
         for s in sinks:
             s.close(status, result.metrics)
         return result
+
+    def _load_loop(self) -> None:
+        """Start the run and load (or, after a change, compile) the loop by an empty span: a
+        once-per-process cost the wall time and real-time factor leave out."""
+        t_start = time.perf_counter()
+        self._start()  # the first span measures tick 0 itself
+        self._noise_for(self._loop, 0)
+        t_load = time.perf_counter()
+        self._span(self._loop, 0, 0)
+        self._t_wall0 = t_start + (time.perf_counter() - t_load)
 
     def _parts(self, r0: int, r1: int) -> list[np.ndarray]:
         """Log rows r0:r1 of every log record as (rows, its signals) views, in :attr:`signal_names` order:
