@@ -198,19 +198,11 @@ _TRUNCATION_ERRORS = _truncation_errors()
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the MCAP specification's leading (and trailing) magic
 
 
-def read_log(path: str | Path) -> dict:
-    """Everything in a log, decoded with the file's own protobuf schemas; works on unfinished files.
-
-    Returns {"topics": {topic: {"log_time_ns": array, field: array, ...}} (rigsim's own channels),
-    "other_topics": {topic: {"schema", "log_time_ns", "sequence", "messages"}} (the Foxglove scene:
-    decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
-    """
-    from mcap.records import Attachment, Channel, Message, Metadata, Schema
-    from mcap.stream_reader import CRCValidationError, StreamReader
-
+def _check_is_mcap(path: Path) -> None:
+    """Refuse, as bad input, what is not an MCAP file (finished or not): a folder, an unreadable or empty
+    file, another format."""
     from rigsim.base.errors import ScenarioError
 
-    path = Path(path)
     if path.is_dir():
         raise ScenarioError(f"{path}: a folder, not a log (a run folder's log is {path / 'log.mcap'})")
     try:
@@ -221,6 +213,28 @@ def read_log(path: str | Path) -> dict:
     if head != MCAP_MAGIC:  # not an unfinished log: bad input, said as such
         raise ScenarioError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes"
                             f"{'; it is empty' if not head else ''})")
+
+
+def _message_class(schema):
+    """The protobuf message class of an MCAP schema, built from the FileDescriptorSet the file holds."""
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+def read_log(path: str | Path) -> dict:
+    """Everything in a log, decoded with the file's own protobuf schemas; works on unfinished files.
+
+    Returns {"topics": {topic: {"log_time_ns": array, field: array, ...}} (rigsim's own channels),
+    "other_topics": {topic: {"schema", "log_time_ns", "sequence", "messages"}} (the Foxglove scene:
+    decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
+    """
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    path = Path(path)
+    _check_is_mcap(path)
     schemas, channels, classes = {}, {}, {}
     data: dict[str, dict[str, list]] = {}
     other: dict[str, dict] = {}
@@ -237,12 +251,7 @@ def read_log(path: str | Path) -> dict:
                 elif isinstance(record, Message):
                     ch = channels[record.channel_id]
                     if ch.id not in classes:
-                        sch = schemas[ch.schema_id]
-                        fds = descriptor_pb2.FileDescriptorSet.FromString(sch.data)
-                        pool = descriptor_pool.DescriptorPool()
-                        for fd in fds.file:
-                            pool.Add(fd)
-                        classes[ch.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(sch.name))
+                        classes[ch.id] = _message_class(schemas[ch.schema_id])
                     msg = classes[ch.id].FromString(record.data)
                     if not schemas[ch.schema_id].name.startswith(PACKAGE + "."):  # foxglove.*: whole messages
                         o = other.setdefault(ch.topic, {"schema": schemas[ch.schema_id].name, "log_time_ns": [],
