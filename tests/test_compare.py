@@ -119,3 +119,25 @@ def test_compare_force_replaces_only_a_folder_rigsim_made_and_never_the_run(tmp_
         with pytest.raises(ScenarioError, match="holds the run being compared"):
             write(run, measured, out, force=True)
     assert (run / "metrics.json").read_text() == "{}"
+
+
+def test_a_run_without_force_fight_excitation_aligns_on_a_varying_signal(cli, tmp_path):
+    """uncompensated has ΔF* = 0 throughout: the comparison aligns on the first preferred signal that
+    varies (the measured force fight), and a run against its own export matches at zero lag."""
+    from rigsim.apps.compare import compare
+    from rigsim.outputs.export import export
+
+    run = tmp_path / "u"
+    assert cli("run", "uncompensated", "--set", "duration_s=0.3", "--out", str(run), "--no-figures").returncode == 0
+    (csv_path,) = export(run, "csv")
+    measured = load_measured(csv_path, {}, known=("time_s", "force_fight/measured_N", "force_fight/reference_N"))
+    assert np.ptp(measured.signals["force_fight/reference_N"]) == 0 and len(measured.time_s) > 100
+    out, _ = compare(run, measured)
+    assert out["aligned_on"] == "force_fight/measured_N" and abs(out["lag_s"]) < 1e-6
+    # the sub-sample lag refinement leaves a lag under a microsecond; re-sampling the step-wise load-cell
+    # signal there moves it by a few 1e-5 of its RMS
+    assert out["signals"]["force_fight/measured_N"]["rms_difference_relative"] < 1e-3
+    flat = Measured(source="flat.csv", time_s=measured.time_s,
+                    signals={"force_fight/reference_N": measured.signals["force_fight/reference_N"]})
+    with pytest.raises(ScenarioError, match="flat.csv: no signal both sides have varies"):
+        compare(run, flat)

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -228,3 +229,28 @@ def test_a_user_controllers_series_reaches_the_log_and_the_catalogue(tmp_path):
     assert len(probe.t) == 120 and np.abs(probe.v).max() > 100  # 0.6 s at 200 Hz, a real force fight
     np.testing.assert_array_equal(got["log_time_ns"], np.round(np.array(probe.t) * 1e9))
     np.testing.assert_array_equal(np.asarray(got[field])[:, 0], np.array(probe.v)[:, 0])
+
+
+@pytest.mark.slow
+def test_a_loop_cached_under_a_package_name_runs_where_the_package_is_not_importable(tmp_path):
+    """The README's custom-controller command after the same controller ran as ``examples.notch_pi``: the
+    span's numba index then names types of ``examples.notch_pi``, which a process that cannot import
+    ``examples`` cannot unpickle. The span's cache is dropped and it compiles afresh, and the command works."""
+    proj = tmp_path / "proj"
+    (proj / "examples").mkdir(parents=True)
+    (proj / "examples" / "__init__.py").write_text("")
+    (proj / "examples" / "notch_pi.py").write_text((REPO / "examples" / "notch_pi.py").read_text())
+    env = dict(os.environ, RIGSIM_CACHE_DIR=str(tmp_path / "loops"))
+    base = ["run", "imperfections", "--set", "duration_s=0.01", "--no-figures", "--force"]
+    runs = [  # (command, cwd): python -m puts the cwd on sys.path, so examples is importable there
+        ([sys.executable, "-m", "rigsim.apps.cli", *base, "--out", str(tmp_path / "a"),
+          "--set", _custom("examples.notch_pi:factory")], proj),
+        ([sys.executable, "-m", "rigsim.apps.cli", *base, "--out", str(tmp_path / "b"), "--controller-path",
+          "examples", "--set", _custom("notch_pi:factory")], proj),
+        ([str(Path(sys.executable).with_name("rigsim")), *base, "--out", str(tmp_path / "c"), "--controller-path",
+          str(proj / "examples"), "--set", _custom("notch_pi:factory")], tmp_path),
+    ]
+    for cmd, cwd in runs:
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, timeout=600)
+        assert res.returncode == 0, (cmd[-1], res.stderr[-3000:])
+        assert "Traceback" not in res.stderr

@@ -283,3 +283,14 @@ def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     finally:
         for line in _session_processes(proc.pid):  # whatever is left, so that the test run does not leak it
             os.kill(int(line.split()[0]), signal.SIGKILL)
+
+
+def test_a_sweeps_bad_set_is_said_with_the_set_and_a_scenario_field_points_to_set():
+    from rigsim.base.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match=r"^--set duration_s=0.3: field 'duration_s': unknown field .*--set "
+                                            r"set\.duration_s="):
+        load_sweep("backlash_delay", ["duration_s=0.3"])
+    with pytest.raises(ScenarioError, match=r"^--set metrics=3: field 'metrics'"):
+        load_sweep("backlash_delay", ["metrics=3"])
+    assert load_sweep("backlash_delay", ["set.duration_s=0.3"]).spec.set["duration_s"] == 0.3

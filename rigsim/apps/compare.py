@@ -206,7 +206,12 @@ def compare(run_folder: Path, measured: Measured, attachment: str = "surface") -
     if not common:
         raise ScenarioError(f"{measured.source}: no column matches a signal of the run (map them: --map "
                             f"SIGNAL=COLUMN; the run's signals: rigsim signals, or {run_folder}/signals.json)")
-    align_on = next((n for n in ALIGN_PREFERENCE if n in common), common[0])
+    # the first preferred signal that varies on both sides (a constant one has no lag to find)
+    varies = [n for n in common if np.ptp(sim[n]) > 0 and np.ptp(measured.signals[n]) > 0]
+    if not varies:
+        raise ScenarioError(f"{measured.source}: no signal both sides have varies (compared: {', '.join(common)}): "
+                            "nothing to align the data on; map a varying signal (a position reference, a load cell)")
+    align_on = next((n for n in ALIGN_PREFERENCE if n in varies), varies[0])
     lag = estimate_lag_s(t, sim[align_on], measured.time_s, measured.signals[align_on])
     tm = measured.time_s - lag
     over = (t >= tm[0]) & (t <= tm[-1])

@@ -191,6 +191,16 @@ def _cache_dir_for(py_file: Path) -> Path:
     raise RuntimeError(f"numba has no cache folder for {py_file}")
 
 
+def drop_cache_of(py_file: Path) -> None:
+    """Delete numba's cache files (index and data) of the kernels of ``py_file``, wherever numba keeps them."""
+    try:
+        folder = _cache_dir_for(py_file)
+    except RuntimeError:
+        return
+    for cached in folder.glob(f"{py_file.stem}.*.nb[ic]"):
+        cached.unlink(missing_ok=True)
+
+
 def index_present(dispatcher) -> bool:
     """Whether numba's cache index of a compiled function exists on disk (its dispatcher's index path:
     not a public API, so any surprise counts as present, and a changed numba only costs a notice)."""

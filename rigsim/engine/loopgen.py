@@ -129,7 +129,8 @@ def first_call(span, args: tuple, functions) -> int:
     the kernel is compiled for (a controller's named tuples) by import name: a controller module
     imported once as ``notch_pi`` (``--controller-path examples``) and later as ``examples.notch_pi``
     finds the other name's cache and fails to load it. Then the caches of the controllers' own files
-    are dropped and the span compiles afresh (once; the next run under the other name compiles again)."""
+    and the span's own caches are dropped and the span compiles afresh (once; the next run under the other
+    name compiles again)."""
     try:
         return span(*args)
     except _STALE_CACHE_ERRORS:
@@ -139,6 +140,8 @@ def first_call(span, args: tuple, functions) -> int:
         f = Path(inspect.getfile(getattr(fn, "py_func", fn)))
         if f.resolve().is_relative_to(kernel_cache.PACKAGE):
             continue  # rigsim's own kernels are only ever imported under one name
-        for cached in (f.parent / "__pycache__").glob(f"{f.stem}.*.nb[ic]"):
-            cached.unlink(missing_ok=True)
+        kernel_cache.drop_cache_of(f)
+    # and the span module's own cache: its index holds the signatures compiled into it, and unpickling
+    # one that names the other import name fails the same way
+    kernel_cache.drop_cache_of(Path(inspect.getfile(getattr(span, "py_func", span))))
     return span(*args)

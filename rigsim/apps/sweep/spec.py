@@ -16,7 +16,7 @@ from pydantic import Strict as StrictType
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
-from rigsim.simulation.scenario import SCENARIO_DIR, _format_errors, apply_overrides, read_scenario_dict, resolve_paths, scenario_from_dict
+from rigsim.simulation.scenario import SCENARIO_DIR, Scenario, _format_errors, _overridden, apply_overrides, read_scenario_dict, resolve_paths, scenario_from_dict
 
 DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
 
@@ -187,11 +187,17 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    data = apply_overrides(data, overrides or [])
+    origins = {"": str(path)}  # each error is said with where its value came from: the file or a --set
+    data = _overridden(data, overrides or [], origins)
     try:
         spec = SweepFile.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(f"{path}: {_format_errors(exc)}") from None
+        hint = ""
+        unknown = [str(e["loc"][0]) for e in exc.errors() if e["type"] == "extra_forbidden" and e["loc"]]
+        scenario_fields = [u for u in unknown if u in Scenario.model_fields]
+        if scenario_fields:  # a field of the base scenario set at the sweep's top level
+            hint = f" ({scenario_fields[0]} is a field of the base scenario: set it under set, --set set.{scenario_fields[0]}=...)"
+        raise ScenarioError(_format_errors(exc, origins=origins, model=SweepFile) + hint) from None
     base = Path(spec.base)
     base_path = path.parent / base if (path.parent / base).exists() else base
     origins = {"": str(base_path)}
