@@ -60,6 +60,39 @@ def git_revision() -> str:
         return "unknown"
 
 
+def _log_schemas(signal_names: list[str], series: tuple[str, ...]):
+    """The log's channels and their protobuf schemas, built from the signal names: (topic -> [(column,
+    field)], the FileDescriptorProto, schema name -> its fields). Channels of the same shape share a
+    schema; a controller's series is a channel of one repeated double."""
+    groups: dict[str, list[tuple[int, str]]] = {}
+    for k, name in enumerate(signal_names):
+        if name == "time_s":
+            continue
+        topic, field = channel_of(name)
+        groups.setdefault(topic, []).append((k, field))
+    fdp = descriptor_pb2.FileDescriptorProto(name="rigsim_log.proto", package=PACKAGE, syntax="proto3")
+    seen: dict[str, list[str]] = {}
+    for topic, cols in groups.items():
+        mname = _message_name(topic)
+        fields = [f for _, f in cols]
+        if mname in seen:
+            if seen[mname] != fields:
+                raise RuntimeError(f"channels sharing schema {mname} differ in fields")
+            continue
+        seen[mname] = fields
+        msg = fdp.message_type.add(name=mname)
+        for i, f in enumerate(fields):
+            msg.field.add(name=f, number=i + 1, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
+    for name in series:  # one message of one repeated double a sample
+        topic, field = channel_of(name)
+        if topic in groups or _message_name(topic) in seen:
+            raise ValueError(f"series {name!r}: its channel {topic} is a signal channel already; name the "
+                             "series apart from the controller's signals (e.g. grnn/weights_m beside feedforward/...)")
+        msg = fdp.message_type.add(name=_message_name(topic))
+        msg.field.add(name=field, number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
+    return groups, fdp, seen
+
+
 class McapLog:
     """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_series`,
     :meth:`close` (status)."""
@@ -74,32 +107,7 @@ class McapLog:
         from rigsim import __version__
 
         self.writer.start(profile="", library=f"rigsim {__version__}")
-        groups: dict[str, list[tuple[int, str]]] = {}
-        for k, name in enumerate(signal_names):
-            if name == "time_s":
-                continue
-            topic, field = channel_of(name)
-            groups.setdefault(topic, []).append((k, field))
-        fdp = descriptor_pb2.FileDescriptorProto(name="rigsim_log.proto", package=PACKAGE, syntax="proto3")
-        seen: dict[str, list[str]] = {}
-        for topic, cols in groups.items():
-            mname = _message_name(topic)
-            fields = [f for _, f in cols]
-            if mname in seen:
-                if seen[mname] != fields:
-                    raise RuntimeError(f"channels sharing schema {mname} differ in fields")
-                continue
-            seen[mname] = fields
-            msg = fdp.message_type.add(name=mname)
-            for i, f in enumerate(fields):
-                msg.field.add(name=f, number=i + 1, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
-        for name in series:  # one message of one repeated double a sample
-            topic, field = channel_of(name)
-            if topic in groups or _message_name(topic) in seen:
-                raise ValueError(f"series {name!r}: its channel {topic} is a signal channel already; name the "
-                                 "series apart from the controller's signals (e.g. grnn/weights_m beside feedforward/...)")
-            msg = fdp.message_type.add(name=_message_name(topic))
-            msg.field.add(name=field, number=1, type=_F.TYPE_DOUBLE, label=_F.LABEL_REPEATED)
+        groups, fdp, seen = _log_schemas(signal_names, series)
         fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
         schema_ids = {m: self.writer.register_schema(f"{PACKAGE}.{m}", "protobuf", fds) for m in seen}
         self._channels = []  # (channel id, the signal columns of its fields)
