@@ -250,5 +250,3 @@ class DesignCommand:
                 "weights": list(report.design.weights)}
         (folder / "design.json").write_text(json.dumps(strict_json_values(data), indent=2, allow_nan=False) + "\n")
 
-
-design_command = DesignCommand

@@ -21,7 +21,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from rigsim.base import errors
-from rigsim.base.plugins import entry_point
+from rigsim.base.plugins import DESIGN_GROUP, entry_point
 from rigsim.outputs.export import FORMATS
 from rigsim.outputs.figure_output import FIGURE_FORMATS
 
@@ -535,7 +535,7 @@ def design_cmd(
             if set_:
                 raise errors.ScenarioError("--set needs a scenario to override")
             rig, settings = load_rig(), FeedbackSettings(enabled=True)
-        design = entry_point("rigsim.designs", "feedback")(rig, settings)
+        design = entry_point(DESIGN_GROUP, "feedback")(rig, settings)
         typer.echo(design.text())
         design.check()
         if out is not None:

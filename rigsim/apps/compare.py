@@ -247,7 +247,7 @@ def _chirp_comparison(run: dict, sc, data: dict, aligned: dict, tt: np.ndarray, 
     force-fight reference, the loop model's, their bandwidths, and the attachment stiffness fit."""
     import tomllib
 
-    from rigsim.base.plugins import entry_point
+    from rigsim.base.plugins import DESIGN_GROUP, entry_point
     from rigsim.model.frequency_response import MIN_COHERENCE, h1_estimate, measured_bandwidth_Hz  # scipy.signal
     from rigsim.model.params import RigParameters
 
@@ -265,7 +265,7 @@ def _chirp_comparison(run: dict, sc, data: dict, aligned: dict, tt: np.ndarray, 
     if np.count_nonzero(band) < 10:
         raise ScenarioError(f"{measured.source}: fewer than 10 frequencies of the chirp with coherence >= "
                             f"{MIN_COHERENCE} on both sides: no frequency response to compare")
-    design = entry_point("rigsim.designs", "feedback_model")
+    design = entry_point(DESIGN_GROUP, "feedback_model")
     rig = RigParameters.model_validate(tomllib.loads(run["rig_toml"]))
     d = design(rig, sc.controllers.feedback)  # once: the LQ design is the costly part
     loop = d.loop(rig)

@@ -152,11 +152,11 @@ class {cls}(RigSlave):
 def build(scenario, out) -> Path:
     """Build the FMU of a (resolved) scenario into ``out`` (a .fmu path); returns its path."""
     import re
-    import shutil
     import tempfile
 
     from rigsim import __version__
     from rigsim.base.errors import ScenarioError
+    from rigsim.base.files import atomic_copy
     from rigsim.outputs.runfolder import to_toml
 
     try:
@@ -178,7 +178,5 @@ def build(scenario, out) -> Path:
                                         toml=to_toml(scenario.to_dict())))
         built = FmuBuilder.build_FMU(script, dest=tmp)
         out.parent.mkdir(parents=True, exist_ok=True)
-        part = out.with_name(f".{out.name}.partial")
-        shutil.copyfile(built, part)
-        part.replace(out)  # whole or not at all
+        atomic_copy(built, out)  # whole or not at all
     return out

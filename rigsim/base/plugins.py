@@ -6,6 +6,9 @@ import importlib.metadata
 
 from rigsim.base.errors import ScenarioError
 
+CONTROLLER_GROUP = "rigsim.controllers"  # the controllers a scenario's [controllers.<name>] table runs
+DESIGN_GROUP = "rigsim.designs"          # the design tools: what `rigsim design` runs, the loop model compare fits
+
 
 def entry_points(group: str) -> dict[str, importlib.metadata.EntryPoint]:
     """The entry points of ``group`` by name (nothing imported)."""

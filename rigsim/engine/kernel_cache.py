@@ -52,7 +52,7 @@ from rigsim.base.files import atomic_copy
 from rigsim.base import jit  # before numba: it sets the CPU numba compiles for (rigsim.base.jit)
 
 import numba  # noqa: E402  (isort: skip)
-from rigsim.base.plugins import entry_points
+from rigsim.base.plugins import CONTROLLER_GROUP, entry_points
 
 # numba versions whose private cache API (``CacheImpl._locator_classes``, a locator's
 # ``get_cache_path``, a dispatcher's ``_cache._cache_file._index_path``) this module is checked against
@@ -65,7 +65,6 @@ STAMP = PACKAGE / "__pycache__" / "kernel-sources.sha256"
 RIGSIM_KERNEL_FILES = ("base/jit.py", "base/records.py", "blocks/pi.py", "blocks/motor.py", "blocks/cascade.py",
                        "blocks/sensors.py", "blocks/drivetrain.py", "blocks/load_control.py",
                        "blocks/rig_computer.py", "engine/core.py")
-CONTROLLER_GROUP = "rigsim.controllers"
 # the build's child process: rigsim from the clean copy, then every loop a shipped scenario needs
 _BUILD_SCRIPT = """
 import sys
@@ -143,17 +142,16 @@ def sources_digest(tree: Path | None = None) -> str:
 
 
 def drop_stale_caches(files: tuple[Path, ...] | None = None, stamp: Path = STAMP) -> bool:
-    """Delete the numba caches (``__pycache__/<module>.*.nbi|nbc``) of ``files`` (default: the kernel
-    modules, :func:`kernel_files`) and the span modules when their sources changed since the digest in
-    ``stamp``; returns whether it did. An unwritable tree is left as it is."""
+    """Delete numba's caches of ``files`` (default: the kernel modules, :func:`kernel_files`) and the span
+    modules with theirs when their sources changed since the digest in ``stamp``; returns whether it did.
+    An unwritable tree is left as it is."""
     digest = sources_digest() if files is None else jit.sources_digest(files)
     files = kernel_files() if files is None else files
     try:
         if stamp.exists() and stamp.read_text().strip() == digest:
             return False
         for f in files:
-            for cached in list((f.parent / "__pycache__").glob(f"{f.stem}.*.nb[ic]")):
-                cached.unlink(missing_ok=True)
+            drop_cache_of(f)
         stamp.parent.mkdir(parents=True, exist_ok=True)
         stamp.write_text(digest + "\n")
     except OSError:
@@ -162,7 +160,7 @@ def drop_stale_caches(files: tuple[Path, ...] | None = None, stamp: Path = STAMP
         loops = cache_dir()
     except RuntimeError:
         return True
-    for old in (*loops.glob("rigsim_loop_*"), *(loops / "__pycache__").glob("rigsim_loop_*")):
+    for old in (*loops.glob("rigsim_loop_*"), *_loops_cache_dir(loops).glob("rigsim_loop_*")):
         old.unlink(missing_ok=True)
     return True
 
@@ -214,16 +212,20 @@ def _destinations() -> dict[str, Path]:
     """Where each shipped folder goes: the kernel folders by numba's locators, the span modules' by
     :func:`cache_dir` (numba's own folder there, too)."""
     out = {key: _cache_dir_for(next(folder.glob("*.py"))) for key, folder in kernel_folders().items()}
-    # the span modules may not exist yet (no file for numba's locators to ask about): numba keeps their
-    # cache in __pycache__ beside them (cache_dir() is writable) unless NUMBA_CACHE_DIR says otherwise
-    loops = cache_dir()
-    out["loops"] = loops / "__pycache__"
+    out["loops"] = _loops_cache_dir(cache_dir())
+    return out
+
+
+def _loops_cache_dir(loops: Path) -> Path:
+    """Where numba keeps the span modules' caches. They may not exist yet (no file for numba's locators to
+    ask about): numba keeps them in ``__pycache__`` beside the modules (``loops`` is writable) unless
+    ``NUMBA_CACHE_DIR`` says otherwise."""
     if numba.config.CACHE_DIR:
         from numba.core.caching import UserProvidedCacheLocator
 
-        sub = UserProvidedCacheLocator.get_suitable_cache_subpath(str(loops / "rigsim_loop.py"))
-        out["loops"] = Path(numba.config.CACHE_DIR) / sub
-    return out
+        return Path(numba.config.CACHE_DIR) / UserProvidedCacheLocator.get_suitable_cache_subpath(
+            str(loops / "rigsim_loop.py"))
+    return loops / "__pycache__"
 
 
 def _this_process() -> dict[str, str]:

@@ -292,20 +292,21 @@ def lifecycle(out: Path, force: bool, notify=lambda msg: None, on_error=lambda: 
     try:
         yield folder
     except BaseException:
-        if folder.kept:
-            try:
-                commit(folder.path, folder.out)
-            except OSError:
-                on_error()
-                discard(folder.path)
-                raise
-        else:
+        if not folder.kept:
             on_error()
             discard(folder.path)
+            raise
+        _commit_or_discard(folder, on_error)
         raise
+    _commit_or_discard(folder, on_error)
+
+
+def _commit_or_discard(folder: RunFolder, on_error) -> None:
+    """Rename the folder into place; if that fails, leave nothing (``on_error`` first) and say why."""
     try:
         commit(folder.path, folder.out)
     except BaseException:
+        on_error()
         discard(folder.path)
         raise
 

@@ -18,28 +18,25 @@ import importlib.metadata
 from functools import lru_cache
 
 from rigsim.base.errors import ScenarioError
-from rigsim.base.plugins import entry_point, entry_points
+from rigsim.base.plugins import CONTROLLER_GROUP, entry_point, entry_points
 from rigsim.simulation.controller import Controller, RigContext, check_controller, load_object
-
-GROUP = "rigsim.controllers"
+from rigsim.simulation.scenario import ControllerSettings
 
 
 @lru_cache(maxsize=None)
 def registered() -> dict[str, importlib.metadata.EntryPoint]:
     """The registered controllers by name (nothing imported yet)."""
-    return entry_points(GROUP)
+    return entry_points(CONTROLLER_GROUP)
 
 
 @lru_cache(maxsize=None)
 def controller_class(name: str) -> type:
     """The class registered as ``name`` (imported on first use)."""
-    return entry_point(GROUP, name)
+    return entry_point(CONTROLLER_GROUP, name)
 
 
 def switchable() -> list[str]:
     """The scenario's controller tables that a registered controller runs (``controllers.<name>.enabled``)."""
-    from rigsim.simulation.scenario import ControllerSettings
-
     return [n for n in ControllerSettings.model_fields if n in registered()]
 
 

@@ -43,7 +43,6 @@ from rigsim.model.mjcf import RigIds, build_spec
 from rigsim.model.tuning import design_gains
 from rigsim.simulation import derivation
 from rigsim.simulation.controller import RigContext
-from rigsim.simulation.derivation import ema_build
 from rigsim.simulation.log_store import (LOG_IN_MEMORY_MAX_BYTES, LOG_IN_MEMORY_MAX_FRACTION, _available_memory_bytes,
                                         _mapped_zeros, log_directory)
 from rigsim.simulation.metrics import compute_metrics
@@ -158,7 +157,7 @@ class Simulator:
         self.n_ema = len(self.ema_names)
         self._check_memory()
         self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
-        self.builds = {e: ema_build(rig, self.imperfections[e]) for e in self.ema_names}
+        self.builds = {e: derivation.ema_build(rig, self.imperfections[e]) for e in self.ema_names}
         self.spec = build_spec(rig, self.builds, physics_step_s=dt)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
@@ -329,6 +328,8 @@ class Simulator:
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
         if compiled:
             loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
+        else:
+            loop.python_span = loopgen.python_span(tuple(ctl))
         loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         return loop
 
@@ -405,8 +406,6 @@ class Simulator:
     def _python_span(self, loop: _Loop, rk0: int, rk1: int) -> int:
         """The same ticks with the controllers called from Python (a plain Python controller in the set):
         the span function of the same template, run by Python (:func:`rigsim.engine.loopgen.python_span`)."""
-        if loop.python_span is None:
-            loop.python_span = loopgen.python_span(tuple(self.controllers))
         return loop.python_span(rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
                                 loop.io, tuple(self.controllers), loop.controller_logs)
 
