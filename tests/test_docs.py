@@ -14,15 +14,14 @@ from pathlib import Path
 
 import pytest
 
+from history_words import HISTORY_PATTERNS
+
 REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"
 README = REPO / "README.md"
 README_MAX_LINES = 260
 
-# wording that tells a history instead of what is true now (CHANGELOG.md is the place for history)
-HISTORY = [re.compile(p, re.IGNORECASE) for p in (
-    r"\bsession\b", r"\bissue\s*#?\d+", r"\bwas\b", r"\bwere\b", r"\bno longer\b", r"\bused to\b",
-    r"\bpreviously\b", r"tried and not kept")]
+HISTORY = [re.compile(p, re.IGNORECASE) for p in HISTORY_PATTERNS]
 
 # result numbers stated in prose: they belong in a checked table or a generated page
 UNCHECKED_RESULT = re.compile(r"\d[\d.,]*\s*k?N RMS|\d[\d.,]*\s*µs a (?:physics )?step|\d+ tests\b|"

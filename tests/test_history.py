@@ -8,10 +8,11 @@ import re
 import tokenize
 from pathlib import Path
 
+from history_words import HISTORY_PATTERNS
+
 REPO = Path(__file__).resolve().parent.parent
 ROOTS = ("rigsim", "controllers")
-HISTORY = re.compile(r"\bsession\b|\bissue\s*#?\d+|\bwas\b|\bwere\b|\bno longer\b|\bused to\b|\bpreviously\b"
-                     r"|tried and not kept", re.IGNORECASE)
+HISTORY = re.compile("|".join(HISTORY_PATTERNS), re.IGNORECASE)
 
 
 def _sources() -> list[Path]:

@@ -24,11 +24,6 @@ def test_the_import_contracts_hold(tmp_path):
     assert "3 kept, 0 broken" in res.stdout
 
 
-# heavy optional dependencies, imported where they are needed (each import says why in a comment)
-LAZY_ALLOWED = {"matplotlib", "control", "ray", "h5py", "pythonfmu", "scipy", "rerun", "pyarrow", "mcap",
-                "mcap_protobuf", "foxglove_schemas_protobuf", "google", "numba", "mujoco"}
-
-
 def _function_imports(path: Path):
     tree = ast.parse(path.read_text())
     for fn in ast.walk(tree):
