@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -155,15 +156,19 @@ class CompiledController(Controller):
     kernels: tuple = ()
     data: tuple = ()
 
+    @cached_property
+    def _kernels(self) -> Kernels:
+        return Kernels(*self.kernels)  # by role, once (a plain 3-tuple is accepted)
+
     # the loop's Python path calls the same kernels (a mix with plain Python controllers)
     def correct(self, inputs, ema_inputs, u, c) -> None:
-        Kernels(*self.kernels).correct(self.data, inputs, ema_inputs, u, c)
+        self._kernels.correct(self.data, inputs, ema_inputs, u, c)
 
     def update(self, inputs, ema_inputs, u, c) -> None:
-        Kernels(*self.kernels).update(self.data, inputs, ema_inputs, u, c)
+        self._kernels.update(self.data, inputs, ema_inputs, u, c)
 
     def log(self, row) -> None:
-        Kernels(*self.kernels).log(self.data, row)
+        self._kernels.log(self.data, row)
 
 
 class PythonController(Controller):

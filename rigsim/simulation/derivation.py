@@ -64,7 +64,7 @@ def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffne
         stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s)
 
 
-def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float) -> np.void:
+def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float) -> dict:
     """The PMSM's parameters (:func:`rigsim.blocks.motor.pmsm_parameters`): R, L_q and k_t scaled by the
     EMA's factors, cogging, the inverter's dead-time voltage, saturation at the current limit."""
     mot = rig.ema.motor
@@ -80,7 +80,7 @@ def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float) 
         inductance_drop_at_max=min(mot.inductance_drop_at_max * imp.saturation_scale, 0.9))
 
 
-def cascade_row(rig: RigParameters, imp: EmaImperfections, gains: CascadeGains, ecu_period_s: float) -> np.void:
+def cascade_row(rig: RigParameters, imp: EmaImperfections, gains: CascadeGains, ecu_period_s: float) -> dict:
     """The cascade's parameters (:func:`rigsim.blocks.cascade.cascade_parameters`): the nominal gains
     scaled by the EMA's tuning mismatch, the ECU period, the speed, current and voltage limits."""
     mot = rig.ema.motor
