@@ -47,6 +47,7 @@ from rigsim.outputs.mcaplog import open_run_log
 from rigsim.simulation.scenario import load_scenario
 from rigsim.simulation.shipped import load_kernels
 from rigsim.simulation.simulator import Simulator
+from rigsim.simulation.stages import handed_over
 t["imports"] = time.perf_counter()
 load_kernels()
 t["kernels"] = time.perf_counter()
@@ -54,10 +55,10 @@ sc = load_scenario(sys.argv[1])
 out = Path(tempfile.mkdtemp())
 sim_s = build = data_s = figs_s = 0.0
 stages = [sc.stage_scenario(i) for i in range(len(sc.stages))] if sc.stages else [sc]
-weights = None
+handover = {}
 for i, s in enumerate(stages):
     a = time.perf_counter()
-    sim = Simulator(s, initial_weights_m=weights if (sc.stages and sc.stages[i].weights == "previous") else None)
+    sim = Simulator(s, handover=handover if (sc.stages and sc.stages[i].weights == "previous") else None)
     b = time.perf_counter()
     sub = out / str(i); sub.mkdir()
     r = sim.run(sinks=[open_run_log(sub / "log.mcap", sim)])
@@ -67,8 +68,7 @@ for i, s in enumerate(stages):
     from rigsim.outputs import figures as fig
     fig.write_all(r, sub)  # the rig's and the controllers' figures
     e = time.perf_counter()
-    if "grnn/final_weights_m" in r.arrays:
-        weights = r.arrays["grnn/final_weights_m"].copy()
+    handover.update(handed_over(r))
     build += b - a; sim_s += c - b; data_s += d - c; figs_s += e - d
     print(json.dumps({"stage": s.name, "simulated_s": r.metrics["duration_s"], "wall_s": r.metrics["wall_time_s"]}),
           file=sys.stderr)

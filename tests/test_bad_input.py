@@ -11,7 +11,8 @@ import pytest
 from conftest import run_cli, run_cli_in_process
 from rigsim.base.errors import ScenarioError
 from rigsim.model.params import default_rig_dict
-from rigsim.simulation.scenario import EmaImperfections, FeedbackSettings, GrnnSettings, SensorOptions, load_scenario
+from rigsim.controllers.settings import FeedbackSettings, GrnnSettings
+from rigsim.simulation.scenario import ControllerSettings, EmaImperfections, SensorOptions, load_scenario
 
 
 def _leaves(d: dict, prefix: str):
@@ -26,7 +27,7 @@ def _numeric_fields() -> list[str]:
     fields = ["duration_s", "seed", "log_rate_Hz"]
     fields += [k for k, v in _leaves(default_rig_dict(), "rig.") if isinstance(v, (int, float)) and not isinstance(v, bool)]
     for model, prefix in ((EmaImperfections, "imperfections.ema1."), (FeedbackSettings, "controllers.feedback."),
-                          (GrnnSettings, "controllers.grnn.")):
+                          (GrnnSettings, "controllers.grnn."), (ControllerSettings, "controllers.")):
         for name, info in model.model_fields.items():
             if info.annotation in (float, int) or "float" in str(info.annotation) or "int" in str(info.annotation):
                 if "bool" not in str(info.annotation) and "list" not in str(info.annotation):
@@ -221,7 +222,7 @@ def test_a_weights_file_is_found_from_the_scenario_and_copied_into_the_run_folde
     "w.json" beside it runs from anywhere, and a run folder's scenario.toml reproduces the run elsewhere."""
     from rigsim import run
 
-    net = run(load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.3"])).grnn
+    net = run(load_scenario("learning_trajectory", ["stages=[]", "duration_s=0.3"])).controller("feedforward").net
     (tmp_path / "a").mkdir()
     net.save(tmp_path / "a" / "w.json")
     (tmp_path / "a" / "s.toml").write_text('extends = "learning_trajectory"\nname = "from_w"\nduration_s = 0.2\n'

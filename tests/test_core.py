@@ -27,7 +27,7 @@ import numpy as np
 from rigsim import load_scenario, run
 r = run(load_scenario("imperfections_compensated", json.loads(sys.argv[1])))
 np.savez(sys.argv[2], **{k.replace("/", "|"): v for k, v in r.signals.items()},
-         theta=r.grnn.theta, weights=r.arrays["grnn/weights_m"])
+         theta=r.controller("feedforward").net.theta, weights=r.arrays["grnn/weights_m"])
 """
 
 
@@ -43,10 +43,10 @@ def test_compiled_loop_equals_its_python_execution(tmp_path):
     ref = np.load(out)
     res = run(load_scenario("imperfections_compensated", EVERY_BRANCH))
     assert len(res.signals["time_s"]) == 600
-    assert np.abs(res.grnn.theta).max() > 0  # the network learnt
+    assert np.abs(res.controller("feedforward").net.theta).max() > 0  # the network learnt
     for name, v in res.signals.items():
         np.testing.assert_array_equal(v, ref[name.replace("/", "|")], err_msg=name)
-    np.testing.assert_array_equal(res.grnn.theta, ref["theta"])
+    np.testing.assert_array_equal(res.controller("feedforward").net.theta, ref["theta"])
     np.testing.assert_array_equal(res.arrays["grnn/weights_m"], ref["weights"])
 
 

@@ -111,9 +111,9 @@ def test_a_trained_network_without_feedback_starts_with_its_correction_in_the_eq
     sc = load_scenario("learning_trajectory", ["duration_s=0.05", "stages=[]", "sensors.noise=false",
                                                "controllers.feedback.enabled=false",
                                                "controllers.grnn.learning=false"])
-    n = Simulator(sc).grnn.n_neurons
+    n = Simulator(sc).controllers[-1].net.n_neurons
     w = np.full(n, 20e-6)  # a trained network: 20 µm everywhere
-    r = Simulator(sc, initial_weights_m=w).run()
+    r = Simulator(sc, handover={"feedforward": w}).run()
     ref = Simulator(sc).run()
     x = lambda res: res.signals["ema1/rod/position_m"] - res.signals["ema2/rod/position_m"]
     dx = x(r) - x(ref)

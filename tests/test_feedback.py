@@ -19,7 +19,7 @@ from rigsim import load_rig, load_scenario, run
 from rigsim.model.tuning import design_gains
 from rigsim.base.errors import ScenarioError
 from rigsim.model.linear import difference_model
-from rigsim.simulation.scenario import FeedbackSettings
+from rigsim.controllers.settings import FeedbackSettings
 
 RIG = load_rig()
 SETTINGS = FeedbackSettings(enabled=True)

@@ -191,11 +191,11 @@ def test_weights_stay_bounded_with_ten_times_the_learning_rate():
 def test_stages_chain_the_weights_and_playback_freezes_them():
     sc = load_scenario("learning_trajectory", ["duration_s=1.5"])
     results = dict(run_stages(sc))
-    learned = results["learn"].grnn.theta
+    learned = results["learn"].controller("feedforward").net.theta
     W = results["playback"].arrays["grnn/weights_m"]
     assert np.max(np.abs(learned)) > 0
     assert np.array_equal(W[0], learned) and np.array_equal(W[-1], learned)
-    assert results["feedback_only"].grnn is None
+    assert results["feedback_only"].controller("feedforward") is None
 
 
 def test_staged_run_through_the_cli(cli, tmp_path):

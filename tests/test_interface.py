@@ -254,3 +254,65 @@ def test_a_loop_cached_under_a_package_name_runs_where_the_package_is_not_import
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, timeout=600)
         assert res.returncode == 0, (cmd[-1], res.stderr[-3000:])
         assert "Traceback" not in res.stderr
+
+
+_PLUGIN_SETTINGS = '''
+from typing import ClassVar
+from pydantic import PositiveFloat
+from rigsim.simulation.controller import SettingsTable
+
+class PiSettings(SettingsTable):
+    controller: ClassVar[str] = "mypi.controller:RegisteredPI"
+    correction_limit_m: PositiveFloat = 5e-4
+'''
+_PLUGIN_CONTROLLER = '''
+from python_pi import PythonPI
+from rigsim.controllers.design.feedback import design
+
+class RegisteredPI(PythonPI):
+    name = "my_pi"
+
+    @classmethod
+    def from_settings(cls, ctx, table):
+        d = design(ctx.rig, ctx.scenario.controllers.feedback)
+        return cls(d.kp_m_per_N, d.ki_m_per_N_s, ctx.rig_period_s, table.correction_limit_m, ctx.S)
+'''
+_PLUGIN_CHECK = '''
+import sys
+from rigsim import load_scenario, run
+from rigsim.base.errors import ScenarioError
+try:
+    load_scenario("imperfections", ["controllers.my_pi.corection_limit_m=1e-4"])
+except ScenarioError as exc:
+    print("refused:", exc)
+sc = load_scenario("imperfections", ["duration_s=0.3", "controllers.my_pi.enabled=true"])
+print("validated without importing the controller:", "mypi.controller" not in sys.modules)
+r, off = run(sc), run(load_scenario("imperfections", ["duration_s=0.3"]))
+print("rms:", r.metrics["force_fight_rms_N"], off.metrics["force_fight_rms_N"])
+print("signal:", "my_pi/correction_m" in r.signals)
+'''
+
+
+def test_an_installed_packages_controller_runs_from_its_own_scenario_table(tmp_path):
+    """A package registers a controller as rigsim registers its own: an entry point of the group
+    ``rigsim.controllers`` naming its table's model, which names the class. Its table is validated like
+    rigsim's (a misspelt field: exit 2 with the near name) before its module loads, and it runs."""
+    pkg = tmp_path / "mypi"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "settings.py").write_text(_PLUGIN_SETTINGS)
+    (pkg / "controller.py").write_text(_PLUGIN_CONTROLLER)
+    dist = tmp_path / "mypi-0.1.dist-info"  # what pip writes for an installed distribution
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mypi\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[rigsim.controllers]\nmy_pi = mypi.settings:PiSettings\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO / "examples")]))
+    res = subprocess.run([sys.executable, "-c", _PLUGIN_CHECK], capture_output=True, text=True, cwd=tmp_path,
+                         env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = dict(line.split(": ", 1) for line in res.stdout.splitlines())
+    assert "field 'controllers.my_pi.corection_limit_m': unknown field (did you mean 'correction_limit_m'?)" in out["refused"]
+    assert out["validated without importing the controller"] == "True"
+    assert out["signal"] == "True"
+    on, off = map(float, out["rms"].split())
+    assert on < 0.2 * off, (on, off)  # the registered PI compensates the injected mismatch

@@ -238,7 +238,7 @@ def test_replay_to_rrd_verifies_and_matches_the_mcap(logged_run, tmp_path):
         assert abs(poses.get(f"/rig/{body}", 0) - frames) <= 1, body
     assert abs(_rrd_rows(rrd, "Arrows3D:vectors").get("/rig/forces/ema1", 0) - frames) <= 1
     assert "/rig/ema1_housing/ema1_housing_body" in _rrd_rows(rrd, "Cylinders3D:")
-    assert "/grnn/surface/true" in _rrd_rows(rrd, "LineStrips3D:")
+    assert "/mismatch/surface/true" in _rrd_rows(rrd, "LineStrips3D:")
 
 
 def test_live_stream_to_a_recording_file(tmp_path):

@@ -20,6 +20,11 @@ EVAL_STEP_S = 0.01  # operating points sampled every 10 ms for the identificatio
 LAST_FRACTION = 0.1  # "end of learning": the last 10 % of the run
 
 
+def network(result):
+    """The network the run's GRNN feedforward learnt (its final weights); None: no GRNN ran."""
+    return getattr(result.controller("feedforward"), "net", None)
+
+
 def _mean_over_emas(result, signal: str) -> np.ndarray:
     return sum(result.signals[f"{e}/{signal}"] for e in result.builds) / len(result.builds)
 
@@ -27,13 +32,13 @@ def _mean_over_emas(result, signal: str) -> np.ndarray:
 def coordinate1_weights(result) -> np.ndarray:
     """The logged weights of force-fight coordinate 1's network (the logged rows hold every
     coordinate's network in turn: one for two EMAs)."""
-    return result.arrays["grnn/weights_m"][:, :result.grnn.n_neurons]
+    return result.arrays["grnn/weights_m"][:, :network(result).n_neurons]
 
 
 def network_inputs(result) -> np.ndarray:
     """(n, d) operating points as the network saw them (means over the EMAs), from the logged signals."""
     cols = []
-    for inp in result.grnn.inputs:
+    for inp in network(result).inputs:
         if inp.name == "force":
             cols.append(_mean_over_emas(result, "load_cell/force_N"))
         elif inp.name == "stroke":  # the position the loops use: LVDT or resolver (rig.sensors.position_feedback)
@@ -49,7 +54,7 @@ def true_mismatch(result, stroke_m, force_N) -> np.ndarray:
 
 
 def _input_index(result, name: str) -> int | None:
-    names = [i.name for i in result.grnn.inputs]
+    names = [i.name for i in network(result).inputs]
     return names.index(name) if name in names else None
 
 
@@ -62,7 +67,7 @@ def backlash_step(result, theta: np.ndarray | None = None) -> tuple[float, float
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
     if kf is None:
         return math.nan, math.nan, math.nan
-    net = result.grnn
+    net = network(result)
     centres = net.centres_physical()[kf]
     f_s = float(np.min(centres[centres > 0]))
     q = network_inputs(result)
@@ -89,7 +94,7 @@ def learning_metrics(result) -> dict:
     every = max(1, int(round(EVAL_STEP_S * result.scenario.log_rate_Hz)))
     q = network_inputs(result)[::every]
     m_true = s["truth/mismatch_m"][::every]
-    m_id = result.grnn.output(q)
+    m_id = network(result).output(q)
     err = m_id - m_true
     last = t >= t[-1] * (1 - LAST_FRACTION)
     fb_rms = _rms(s["feedback/correction_m"][last]) if "feedback/correction_m" in s else 0.0
@@ -104,7 +109,7 @@ def learning_metrics(result) -> dict:
     # convergence: how much the identified surface still moved over the visited points in the last 10 %
     if len(wt) > 1:
         k0 = int(np.searchsorted(wt, wt[-1] * (1 - LAST_FRACTION)))
-        moved = result.grnn.output(q, W[k0]) - m_id
+        moved = network(result).output(q, W[k0]) - m_id
         surface_change = _rms(moved) / _rms(m_true) if _rms(m_true) > 0 else math.nan
     else:
         surface_change = math.nan
@@ -148,7 +153,7 @@ def learning_progress(result) -> dict[str, np.ndarray]:
     pick = np.unique(np.linspace(0, len(wt) - 1, min(PROGRESS_SAMPLES, len(wt))).round().astype(int))
     Wp, tp = W[pick], wt[pick]
     every = max(1, int(round(EVAL_STEP_S * result.scenario.log_rate_Hz)))
-    A = result.grnn.activations(network_inputs(result)[::every])
+    A = network(result).activations(network_inputs(result)[::every])
     err = A @ Wp.T - s["truth/mismatch_m"][::every][:, None]
     ident_step, _, _ = backlash_step(result, Wp)
     fb = s.get("feedback/correction_m", np.zeros_like(t))
@@ -185,7 +190,7 @@ def weights_figure(result, path):
     import matplotlib.pyplot as plt
 
     W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
-    net = result.grnn
+    net = network(result)
     n = net.n_centres
     lim = max(float(np.max(np.abs(W))) * 1e6, 1e-3)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [1.6, 1.0]})
@@ -235,7 +240,7 @@ def surface_figure(result, path):
     from rigsim.outputs.figures import TITLE_SIZE, save
     import matplotlib.pyplot as plt
 
-    net = result.grnn
+    net = network(result)
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
     if kf is None or kx is None:
         return None
@@ -367,7 +372,7 @@ def inputs_figure(result, path):
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
     if kf is None or kx is None:
         return None
-    net, q, t = result.grnn, network_inputs(result), result.time_s
+    net, q, t = network(result), network_inputs(result), result.time_s
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.4), gridspec_kw={"width_ratios": [1.7, 1.0]})
     a1.plot(*envelope(t, q[:, kf] / 1e3), color="C3", lw=0.9, label="load: mean load-cell force")
     a1.set_xlabel("time [s]")
@@ -415,19 +420,19 @@ def stages_figure(results, path):
     fig, ax = plt.subplots(figsize=(9, 5))
     drawn = False
     for k, (name, r) in enumerate(results):
-        if r.grnn is None or _input_index(r, "force") is None:
+        if network(r) is None or _input_index(r, "force") is None:
             continue
         kf, kx = _input_index(r, "force"), _input_index(r, "stroke")
         q = network_inputs(r)
         F = np.linspace(q[:, kf].min(), q[:, kf].max(), 400)
         x = float(np.median(q[:, kx])) if kx is not None else 0.0
-        pts = np.zeros((len(F), len(r.grnn.inputs)))
+        pts = np.zeros((len(F), len(network(r).inputs)))
         pts[:, kf] = F
         if kx is not None:
             pts[:, kx] = x
         color = f"C{k % 10}"
         clearances = "/".join(f"{(b.surface_clearance_m + b.structure_clearance_m) * 1e6:.0f}" for b in r.builds.values())
-        ax.plot(F / 1e3, r.grnn.output(pts) * 1e6, color=color, label=f"{name}: identified (clearance {clearances} µm)")
+        ax.plot(F / 1e3, network(r).output(pts) * 1e6, color=color, label=f"{name}: identified (clearance {clearances} µm)")
         ax.plot(F / 1e3, true_mismatch(r, np.full_like(F, x), F) * 1e6, "--", color=color, lw=0.9)
         drawn = True
     if not drawn:

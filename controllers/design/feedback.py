@@ -29,7 +29,7 @@ import numpy as np
 
 from rigsim.model.linear import difference_model
 from rigsim.model.params import RigParameters
-from rigsim.simulation.scenario import FeedbackSettings
+from rigsim.controllers.settings import FeedbackSettings
 
 from rigsim.controllers.design import lq_output
 from rigsim.controllers.design.robustness import Loop, Margins

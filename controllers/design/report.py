@@ -17,7 +17,7 @@ import numpy as np
 from rigsim.model.tuning import design_gains
 from rigsim.model.linear import difference_model, rig_model
 from rigsim.model.params import RigParameters, load_rig
-from rigsim.simulation.scenario import FeedbackSettings
+from rigsim.controllers.settings import FeedbackSettings
 
 from rigsim.controllers.design.feedback import FeedbackDesign, design, design_metrics, margin_warnings
 from rigsim.controllers.design.robustness import DEFAULT_GRID_HZ, Loop, Margins, bandwidth_3db_Hz, margins

@@ -44,6 +44,7 @@ import math
 from collections import namedtuple
 from dataclasses import asdict, dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -53,11 +54,13 @@ from rigsim.model.params import RigParameters
 from rigsim.blocks.pi import clip
 from rigsim.base.records import Record
 from rigsim.blocks.rig_computer import measured_coordinate_N
-from rigsim.simulation.scenario import GrnnSettings
 from rigsim.engine.signals import Signal
 
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
-from rigsim.simulation.controller import CompiledController, Kernels
+from rigsim.simulation.controller import CompiledController, Kernels, MismatchMap
+
+from rigsim.controllers.settings import GrnnSettings
+
 
 
 @dataclass(frozen=True)
@@ -325,6 +328,7 @@ class GrnnFeedforward(CompiledController):
 
     def __init__(self, net: Grnn, em: ErrorModel, settings: GrnnSettings, latency_ticks: int, S: np.ndarray,
                  ratio_m_per_rad: float, rig_rate_Hz: float, n_rig_ticks: int, initial_weights_m=None):
+        """``initial_weights_m``: Θ of every force-fight coordinate (a previous stage's); None: the network's."""
         n_c, n_ema = S.shape
         N, nx = net.n_neurons, len(em.Gamma)
         theta = np.zeros((n_c, N))
@@ -368,7 +372,7 @@ class GrnnFeedforward(CompiledController):
         net = build_network(settings)
         em = cached_error_model(ctx.rig, settings.observer_disturbance_m)
         return cls(net, em, settings, ctx.latency_ticks, ctx.S, ctx.rig.ema.drivetrain.ratio_m_per_rad,
-                   ctx.rig.rates.rig_rate_Hz, ctx.n_rig_ticks, ctx.initial_weights_m)
+                   ctx.rig.rates.rig_rate_Hz, ctx.n_rig_ticks, ctx.handover.get(cls.name))
 
     estimate_m = property(lambda self: float(self.state[0].estimate_m))  # NN at the current operating point
     error_N = property(lambda self: float(self.state[0].error_N))  # observer output error e
@@ -396,6 +400,30 @@ class GrnnFeedforward(CompiledController):
     def arrays(self) -> dict[str, np.ndarray]:
         t, w = self.series_samples("grnn/weights_m")
         return {"grnn/weights_time_s": t.copy(), "grnn/weights_m": w.copy(), "grnn/final_weights_m": self.theta.copy()}
+
+    def handover(self) -> np.ndarray:
+        """Θ of every coordinate as the run ended: the next stage's network starts from it."""
+        return self.theta.copy()
+
+    def save(self, folder: Path) -> list[Path]:
+        """``grnn_weights.json``: coordinate 1's network (``controllers.grnn.initial_weights`` of a later run)."""
+        path = Path(folder) / "grnn_weights.json"
+        self.net.save(path)
+        return [path]
+
+    def mismatch_map(self) -> MismatchMap:
+        """The network's output over (stroke, force), the other inputs at 0: the identified mismatch."""
+        net = self.net
+        ranges = {i.name: i.range for i in net.inputs}
+
+        def evaluate(theta, stroke_m, force_N):
+            pts = np.zeros(np.shape(stroke_m) + (len(net.inputs),))
+            for k, inp in enumerate(net.inputs):
+                pts[..., k] = {"force": force_N, "stroke": stroke_m}.get(inp.name, 0.0)
+            return net.output(pts, theta)
+
+        return MismatchMap(series="grnn/weights_m", n_parameters=net.n_neurons, evaluate=evaluate,
+                           force_range_N=ranges.get("force", 12000.0), stroke_range_m=ranges.get("stroke", 0.05))
 
     def analyse(self, result) -> tuple[dict, dict]:
         from rigsim.controllers.analysis.learning import learning_metrics

@@ -8,7 +8,7 @@ EMAs ΔF = F_1 − F_2, :mod:`rigsim.blocks.rig_computer`), every rig tick:
 with clamping anti-windup (the integrator holds while u_j is saturated and e_j drives it further out);
 z*_1 = ΔF* (the scenario's force-fight reference), the other z*_j = 0. u goes to the rig computer in the
 force-fight coordinates, which puts +½u on EMA 1's and −½u on EMA 2's reference for two EMAs
-(``split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`rigsim.controllers.design.feedback`):
+(``controllers.split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`rigsim.controllers.design.feedback`):
 the coordinates decouple with the same plant G for any number of EMAs, so one design serves all.
 
 Signals: ``feedback/correction_m`` (u_1), ``feedback/integral_N_s`` (∫e_1).
@@ -25,7 +25,6 @@ from rigsim.blocks.pi import clamped_pi_step
 from rigsim.base.records import Record
 from rigsim.blocks.rig_computer import measured_coordinate_N
 from rigsim.engine.signals import Signal
-
 from rigsim.simulation.controller import CompiledController, Kernels, RigContext
 
 PI_PARAMETERS = Record("force-fight PI parameters", {

@@ -29,6 +29,7 @@ app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=No
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
                   help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
 console = Console(stderr=True)
+DESIGN = "feedback"  # what ``rigsim design`` runs: the design registered under this name, on that controller table
 
 
 class Engine(str, Enum):
@@ -524,18 +525,17 @@ def design_cmd(
     """Design the force-fight PI (LQ output regulator, Eq. 11-14); print gains, poles, bandwidth, margins."""
     _figure_output(figure_format, figure_dpi)
     from rigsim.outputs import runfolder
-    from rigsim.model.params import load_rig
-    from rigsim.simulation.scenario import FeedbackSettings, load_scenario
+    from rigsim.simulation.scenario import default_scenario, load_scenario
 
     try:
         if scenario:
             sc = load_scenario(scenario, set_ or [])
-            rig, settings = sc.rig_parameters(), sc.controllers.feedback
+        elif set_:
+            raise errors.ScenarioError("--set needs a scenario to override")
         else:
-            if set_:
-                raise errors.ScenarioError("--set needs a scenario to override")
-            rig, settings = load_rig(), FeedbackSettings(enabled=True)
-        design = entry_point(DESIGN_GROUP, "feedback")(rig, settings)
+            sc = default_scenario()
+        # the design registered as DESIGN, of the controller table of the same name
+        design = entry_point(DESIGN_GROUP, DESIGN)(sc.rig_parameters(), sc.controllers.tables()[DESIGN])
         typer.echo(design.text())
         design.check()
         if out is not None:

@@ -158,6 +158,7 @@ def build(scenario, out) -> Path:
     from rigsim.base.errors import ScenarioError
     from rigsim.base.files import atomic_copy
     from rigsim.outputs.runfolder import to_toml
+    from rigsim.simulation.scenario import path_fields
 
     try:
         from pythonfmu import FmuBuilder
@@ -167,8 +168,12 @@ def build(scenario, out) -> Path:
     if scenario.stages:
         raise ScenarioError(f"{scenario.name}: a staged scenario is several runs; an FMU is one (build one of "
                             "its stages: rigsim fmu SCENARIO --set stages=[] --set ...)")
-    if scenario.controllers.grnn.initial_weights:
-        raise ScenarioError(f"{scenario.name}: controllers.grnn.initial_weights names a file the FMU would not carry")
+    for dotted in path_fields():
+        value = scenario.to_dict()
+        for part in dotted.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
+        if value:
+            raise ScenarioError(f"{scenario.name}: {dotted} names a file the FMU would not carry")
     if out.suffix != ".fmu":
         raise ScenarioError(f"--out {out}: an FMU file name ends in .fmu")
     cls = "Rigsim" + "".join(w.capitalize() for w in re.split(r"[^A-Za-z0-9]+", scenario.name) if w) or "RigsimRig"

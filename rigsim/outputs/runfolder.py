@@ -154,17 +154,31 @@ def prepare(out: Path, force: bool, notify=lambda msg: None) -> Path:
 
 
 def self_contained(scenario_dict: dict, folder: Path) -> dict:
-    """The scenario as the run folder's ``scenario.toml`` holds it: every file it names (GRNN initial
-    weights) copied into the folder and named relative to it, so the folder reproduces the run from
-    anywhere (``rigsim run FOLDER/scenario.toml``)."""
+    """The scenario as the run folder's ``scenario.toml`` holds it: every file it names (the path fields
+    of the controllers' tables, :func:`~rigsim.simulation.scenario.path_fields`: GRNN initial weights)
+    copied into the folder and named relative to it, so the folder reproduces the run from anywhere
+    (``rigsim run FOLDER/scenario.toml``). A copy is named after its field (``initial_weights.json``),
+    prefixed by its table when two fields share a name."""
     import copy
 
+    from rigsim.simulation.scenario import path_fields
+
     data = copy.deepcopy(scenario_dict)
-    grnn = data.get("controllers", {}).get("grnn", {})
-    src = grnn.get("initial_weights")
-    if src:
-        shutil.copyfile(src, folder / "initial_weights.json")
-        grnn["initial_weights"] = "initial_weights.json"
+    taken: set[str] = set()
+    for dotted in path_fields():
+        *head, last = dotted.split(".")
+        node = data
+        for part in head:
+            node = node.get(part, {}) if isinstance(node, dict) else {}
+        src = node.get(last) if isinstance(node, dict) else None
+        if not src:
+            continue
+        name = last + Path(src).suffix
+        if name in taken:
+            name = f"{head[-1]}_{name}"
+        taken.add(name)
+        shutil.copyfile(src, folder / name)
+        node[last] = name
     return data
 
 
@@ -177,7 +191,8 @@ def write(result: RunResult, tmp: Path, figures: bool = True) -> None:
 
 
 def write_data(result: RunResult, tmp: Path) -> None:
-    """Scenario, parameters, MJCF, signals, catalogue, series, GRNN weights: all but figures and metrics."""
+    """Scenario, parameters, MJCF, signals, catalogue, series, what the controllers learnt (GRNN weights):
+    all but figures and metrics."""
     (tmp / "scenario.toml").write_text(to_toml(self_contained(result.scenario.to_dict(), tmp)))
     (tmp / "rig.toml").write_text(to_toml(result.rig.model_dump(mode="json")))
     (tmp / "model.xml").write_text(result.mjcf_xml)
@@ -193,8 +208,8 @@ def write_data(result: RunResult, tmp: Path) -> None:
         signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
     if result.arrays:
         np.savez(tmp / "series.npz", **result.arrays)
-    if result.grnn is not None:
-        result.grnn.save(tmp / "grnn_weights.json")
+    for ctl in result.controllers:
+        ctl.save(tmp)
 
 
 def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:

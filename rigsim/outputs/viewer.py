@@ -10,8 +10,11 @@ What is sent (timeline ``sim_time``, simulated seconds; everything in blocks wit
   newton, red in compression, blue in tension.
 - ``/series/<signal>``: every logged signal as a time series (positions, speeds, currents, voltages,
   load-cell and true forces, force fight, references, corrections, true mismatch).
-- ``/series/grnn/weights_m/<i>``: the GRNN weights (a controller's series: ``/series/<name>/<i>``); ``/grnn/surface``: the identified mismatch surface over
-  (force, stroke) as a line grid, at each weights sample, beside the true one (static).
+- ``/series/<name>/<i>``: a controller's series (the GRNN weights: ``/series/grnn/weights_m/<i>``).
+- ``/mismatch/surface``: with a controller that learns the position mismatch
+  (:class:`~rigsim.simulation.controller.MismatchMap`, the GRNN), its identified surface over (force,
+  stroke) as a line grid at each sample of its series (``identified``), beside the mismatch the
+  scenario injected (``true``, static): how well the learning finds the injected mismatch.
 - A default blueprint arranging them.
 """
 
@@ -63,13 +66,15 @@ class RerunSink:
     """A sink of :meth:`rigsim.simulation.simulator.Simulator.run` (and of :func:`replay`) writing into a Rerun recording."""
 
     def __init__(self, rec, model_xml: str, signal_names: list[str], exaggeration: float = HOUSING_EXAGGERATION,
-                 grnn=None, truth_fn=None, force_range_N: float = 12000.0, stroke_range_m: float = 0.05):
+                 mismatch=None, truth_fn=None):
+        """``mismatch``: a controller's :class:`~rigsim.simulation.controller.MismatchMap`, drawn with
+        ``truth_fn(stroke_m, force_N)``, the injected mismatch [m] (both or neither)."""
         import rerun as rr
 
         self.rr, self.rec = rr, rec
         self.names = list(signal_names)
         self.scene = RigScene(model_xml, exaggeration)
-        self.grnn = grnn
+        self.mismatch = mismatch if truth_fn is not None else None
         self._last_frame_t = -math.inf
         self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_series: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -82,9 +87,8 @@ class RerunSink:
             if name != "time_s":
                 label, rgb = series_style(name)
                 rec.log(f"/series/{name}", rr.SeriesLines(names=[label], colors=[rgb]), static=True)
-        if grnn is not None and truth_fn is not None:
-            self._surface_scale = (force_range_N, stroke_range_m)
-            self._log_surface("/grnn/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)
+        if self.mismatch is not None:
+            self._log_surface("/mismatch/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)
 
     # ------------------------------------------------------------ geometry
     def _log_geom(self, g) -> None:
@@ -157,23 +161,14 @@ class RerunSink:
         idx = [rr.TimeColumn("sim_time", duration=t)]
         for i in range(W.shape[1]):  # the series' one name, a value an entity
             rec.send_columns(f"/series/{name}/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
-        if name == "grnn/weights_m" and self.grnn is not None and hasattr(self, "_surface_scale") and W.shape[1] == self.grnn.n_neurons:
+        m = self.mismatch
+        if m is not None and name == m.series and W.shape[1] == m.n_parameters:
             rec.set_time("sim_time", duration=float(t[-1]))
-            self._log_surface("/grnn/surface/identified", lambda x, f: self._net_output(W[-1], x, f), [40, 160, 90])
-
-    def _net_output(self, theta, stroke, force):
-        net = self.grnn
-        pts = np.zeros(stroke.shape + (len(net.inputs),))
-        for k, inp in enumerate(net.inputs):
-            if inp.name == "force":
-                pts[..., k] = force
-            elif inp.name == "stroke":
-                pts[..., k] = stroke
-        return net.output(pts, theta)
+            self._log_surface("/mismatch/surface/identified", lambda x, f: m.evaluate(W[-1], x, f), [40, 160, 90])
 
     def _log_surface(self, path, fn, color, static=False):
         """A (force, stroke) -> mismatch surface as a line grid in a box of SURFACE_BOX_M, 100 µm full scale."""
-        F_r, x_r = self._surface_scale
+        F_r, x_r = self.mismatch.force_range_N, self.mismatch.stroke_range_m
         F = np.linspace(-F_r, F_r, SURFACE_GRID[0])
         X = np.linspace(-0.8 * x_r, 0.8 * x_r, SURFACE_GRID[1])
         FF, XX = np.meshgrid(F, X)
@@ -197,7 +192,10 @@ class RerunSink:
             print(f"rigsim: warning: the Rerun stream was not delivered: {exc}", file=sys.stderr)
 
 
-def blueprint(with_grnn: bool, emas=("ema1", "ema2")):
+def blueprint(signal_names, mismatch=None, emas=("ema1", "ema2")):
+    """The default layout: the rig, the force fight, forces, positions, currents, the controllers'
+    corrections beside the true mismatch and, with a :class:`~rigsim.simulation.controller.MismatchMap`
+    ``mismatch``, its series and the identified surface against the true one."""
     import rerun.blueprint as rrb
 
     def each(*signals):
@@ -209,13 +207,15 @@ def blueprint(with_grnn: bool, emas=("ema1", "ema2")):
         rrb.TimeSeriesView(name="rod positions", contents=each("rod/position_m", "position_ref_m")),
         rrb.TimeSeriesView(name="motor currents", contents=each("motor/current_q_A")),
         rrb.TimeSeriesView(name="corrections vs true mismatch",
-                           contents=["/series/feedback/correction_m", "/series/feedforward/correction_m",
-                                     "/series/feedforward/identified_mismatch_m", "/series/truth/mismatch_m"]),
+                           contents=[f"/series/{n}" for n in signal_names
+                                     if n.endswith(("/correction_m", "/identified_mismatch_m"))]
+                           + ["/series/truth/mismatch_m"]),
     ]
     left = [rrb.Spatial3DView(name=f"rig (housing motion x{HOUSING_EXAGGERATION:g})", origin="/rig")]
-    if with_grnn:
-        series.append(rrb.TimeSeriesView(name="GRNN weights", origin="/series/grnn/weights_m"))
-        left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)", origin="/grnn/surface"))
+    if mismatch is not None:
+        series.append(rrb.TimeSeriesView(name=mismatch.series, origin=f"/series/{mismatch.series}"))
+        left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)",
+                                      origin="/mismatch/surface"))
     left.append(rrb.TextDocumentView(origin="/run/status", name="run"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*series), column_shares=[2, 3]),
                          collapse_panels=False)
@@ -324,26 +324,14 @@ def require_display() -> None:
 def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> RerunSink:
     from rigsim.model import truth
 
+    mismatch = sim.mismatch_map()
     truth_fn = None
-    if sim.grnn is not None:
+    if mismatch is not None:
         imps = sim.imperfections
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds, sim.rig)  # noqa: E731
-    rng = _ranges(sim.grnn)
-    sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, grnn=sim.grnn, truth_fn=truth_fn,
-                     **rng)
-    rec.send_blueprint(blueprint(sim.grnn is not None, sim.ema_names))
+    sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, mismatch=mismatch, truth_fn=truth_fn)
+    rec.send_blueprint(blueprint(sim.log_signals, sink.mismatch, sim.ema_names))
     return sink
-
-
-def _ranges(net) -> dict:
-    out = {}
-    if net is not None:
-        for inp in net.inputs:
-            if inp.name == "force":
-                out["force_range_N"] = inp.range
-            elif inp.name == "stroke":
-                out["stroke_range_m"] = inp.range
-    return out
 
 
 def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bool = True,
@@ -365,18 +353,20 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     topics = {tp: cols for tp, cols in log["topics"].items() if tp not in series}
     n = min(len(topics[t]["log_time_ns"]) for t in topics)
     t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
-    # the signal names, the GRNN and the truth, from the resolved scenario stored in the log
-    grnn, truth_fn, imps_builds = None, None, None
+    # a learnt mismatch map and the truth, from the resolved scenario stored in the log
+    mismatch, truth_fn, imps_builds = None, None, None
     meta = log["metadata"].get("rigsim", {})
     if "scenario_toml" in meta:
         try:
             sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
             sim = Simulator(sc)
-            if sc.controllers.grnn.enabled and "grnn/weights_m" in series.values():
-                grnn = sim.grnn
+            mismatch = sim.mismatch_map()
+            if mismatch is not None and mismatch.series in series.values():
                 imps_builds = (sim.imperfections, sim.builds, sim.rig)
-        except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the GRNN surface
-            grnn = None
+            else:
+                mismatch = None
+        except (RigsimError, ValueError, KeyError):  # an old or foreign scenario: signals without the surface
+            mismatch = None
     # topic + field is the signal's name (mcaplog): no table needed, a foreign field is named the same way
     names = ["time_s"] + [signal_of(tp, f) for tp in topics for f in topics[tp] if f != "log_time_ns"]
     rows = np.column_stack([t] + [topics[tp][f][:n] for tp in topics for f in topics[tp] if f != "log_time_ns"])
@@ -386,9 +376,9 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1], imps_builds[2])  # noqa: E731
     name = str(log_path)
     rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr, bind=bind)
-    sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, grnn=grnn,
-                     truth_fn=truth_fn, **_ranges(grnn))
-    rec.send_blueprint(blueprint(grnn is not None, sink.emas))
+    sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, mismatch=mismatch,
+                     truth_fn=truth_fn)
+    rec.send_blueprint(blueprint(names, sink.mismatch, sink.emas))
     step = max(1, int(block_s / max(t[1] - t[0], 1e-9))) if n > 1 else 1
     for a in range(0, n, step):
         sink.write_block(t[a:a + step], rows[a:a + step])

@@ -36,23 +36,44 @@ force fight on its reference, asks every other controller for its correction at 
 (:meth:`Controller.static_correction`, default none) and gives the rest to the first integrating
 controller (:meth:`Controller.hold`). Without one the rig starts at the uncompensated equilibrium.
 
-A scenario names a user controller by an importable ``module:object`` (``[[controllers.custom]]``),
-a factory called as ``object(context, settings)`` that returns a :class:`Controller`.
+A registered controller owns its scenario table ``[controllers.<name>]``: the entry point ``<name>``
+of the group ``rigsim.controllers`` names a :class:`SettingsTable` subclass, which names the controller
+class (:mod:`rigsim.simulation.registry`). A scenario names a user controller by an importable ``module:object``
+(``[[controllers.custom]]``), a factory called as ``object(context, settings)`` that returns a
+:class:`Controller`.
+
+What a controller learns is its own: it hands it over to the same controller of a staged scenario's
+next stage (:meth:`Controller.handover`, :attr:`RigContext.handover`), writes it into the run folder
+(:meth:`Controller.save`) and, when it learns the rig's position mismatch over stroke and force, shows
+it against the injected truth in the viewer (:meth:`Controller.mismatch_map`).
 """
 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, ClassVar, NamedTuple
 
 import numpy as np
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.records import Record
+from rigsim.base.schema import Strict
 from rigsim.engine.signals import Signal
+
+
+class SettingsTable(Strict):
+    """The base of a registered controller's scenario table ``[controllers.<name>]``: switched on by
+    ``enabled``. ``controller`` names the class it builds (``module:Class``, imported only to run it);
+    ``path_fields`` the fields that name a file (resolved against the scenario file that sets them,
+    copied into a run's folder)."""
+
+    controller: ClassVar[str] = ""
+    path_fields: ClassVar[tuple[str, ...]] = ()
+
+    enabled: bool = False
 
 
 @dataclass(frozen=True)
@@ -67,11 +88,27 @@ class RigContext:
     n_rig_ticks: int           # rig ticks of the run
     S: np.ndarray              # force-fight coordinates z = S·F (N−1 × N)
     D: np.ndarray              # distribution of u to the EMAs (N × N−1)
-    initial_weights_m: np.ndarray | None = None  # a previous stage's GRNN weights (staged scenarios)
+    # what the previous stage's controllers handed over (staged scenarios), by controller name
+    handover: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_coordinates(self) -> int:
         return self.S.shape[0]
+
+
+@dataclass(frozen=True)
+class MismatchMap:
+    """A controller's learnt map of the position mismatch over (rod stroke [m], rod force [N]) of
+    force-fight coordinate 1, drawn by the viewer against the mismatch the scenario injected.
+
+    ``evaluate(parameters, stroke_m, force_N)``: the map [m] at these points (arrays of one shape) with
+    the parameters of the last sample of series ``series`` (``n_parameters`` values a sample)."""
+
+    series: str
+    n_parameters: int
+    force_range_N: float
+    stroke_range_m: float
+    evaluate: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 class Controller:
@@ -113,6 +150,10 @@ class Controller:
         """(time_s (n,), values (n, width)) of series ``name`` recorded so far."""
         raise KeyError(name)
 
+    def mismatch_map(self) -> MismatchMap | None:
+        """Its learnt map of the position mismatch, for the viewer; None: it learns none."""
+        return None
+
     @classmethod
     def memory_estimate_bytes(cls, settings, scenario, n_ema: int) -> dict[str, float]:
         """What it will hold over a run of ``scenario`` with these settings, by part [bytes], estimated
@@ -123,6 +164,15 @@ class Controller:
     def arrays(self) -> dict[str, np.ndarray]:
         """Lower-rate series it recorded (e.g. weights), by name."""
         return {}
+
+    def handover(self) -> Any:
+        """What it learnt, for the controller of the same name in a staged scenario's next stage (which
+        finds it in :attr:`RigContext.handover`); None: nothing."""
+        return None
+
+    def save(self, folder: Path) -> list[Path]:
+        """Write what it learnt into the run folder ``folder`` (files a later run can start from)."""
+        return []
 
     def analyse(self, result) -> tuple[dict, dict]:
         """(metrics added to metrics.json, data for its figures)."""

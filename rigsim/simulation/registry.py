@@ -1,12 +1,15 @@
 """The controllers a scenario asks for, found the way a user's installed package provides its own.
 
-Controller classes are registered under the entry-point group ``rigsim.controllers`` (rigsim's own in
-its ``pyproject.toml``: ``feedback``, the force-fight PI, and ``grnn``, the GRNN feedforward). A
-registered name that is also a table of the scenario's ``[controllers]`` with ``enabled = true`` builds
-that class, in the order of the scenario schema's tables; then every ``[[controllers.custom]]`` entry in
-the order given. A custom entry names a factory by an importable ``module:object``; it is called as
-``factory(context, settings)`` with the :class:`~rigsim.simulation.controller.RigContext` and the
-entry's ``settings`` table, and must return a :class:`~rigsim.simulation.controller.Controller`.
+An entry point ``<name>`` of the group ``rigsim.controllers`` names the model of the scenario table
+``[controllers.<name>]``: a :class:`~rigsim.simulation.controller.SettingsTable` subclass, whose
+``controller`` names the class it builds (``module:Class``). rigsim registers its own in its
+``pyproject.toml``: ``feedback``, the force-fight PI, and ``grnn``, the GRNN feedforward. A scenario is
+validated with the tables alone (the controller modules, and numba, load only to run). A table with
+``enabled = true`` builds its class, ``from_settings(context, table)``. The registered controllers run
+in the order of their names, then every ``[[controllers.custom]]`` entry in the order given. A custom
+entry names a factory by an importable ``module:object``; it is called as ``factory(context,
+settings)`` with the :class:`~rigsim.simulation.controller.RigContext` and the entry's ``settings``
+table, and must return a :class:`~rigsim.simulation.controller.Controller`.
 
 A registered class provides ``from_settings(context, settings)``, ``kernels`` (a compiled controller's)
 and ``metrics`` (the names its analysis adds to ``metrics.json``).
@@ -19,8 +22,7 @@ from functools import lru_cache
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.plugins import CONTROLLER_GROUP, entry_point, entry_points
-from rigsim.simulation.controller import Controller, RigContext, check_controller, load_object
-from rigsim.simulation.scenario import ControllerSettings
+from rigsim.simulation.controller import Controller, RigContext, SettingsTable, check_controller, load_object
 
 
 @lru_cache(maxsize=None)
@@ -30,20 +32,35 @@ def registered() -> dict[str, importlib.metadata.EntryPoint]:
 
 
 @lru_cache(maxsize=None)
+def settings_model(name: str) -> type[SettingsTable]:
+    """The model of the scenario table ``[controllers.<name>]`` (imported on first use)."""
+    model = entry_point(CONTROLLER_GROUP, name)
+    if not (isinstance(model, type) and issubclass(model, SettingsTable) and model.controller):
+        raise ScenarioError(f"the entry point {name} = {registered()[name].value!r} of {CONTROLLER_GROUP} is not a "
+                            "rigsim.simulation.controller.SettingsTable subclass naming its controller class")
+    return model
+
+
+@lru_cache(maxsize=None)
 def controller_class(name: str) -> type:
-    """The class registered as ``name`` (imported on first use)."""
-    return entry_point(CONTROLLER_GROUP, name)
+    """The class the table ``[controllers.<name>]`` builds (imported on first use)."""
+    return load_object(settings_model(name).controller, f"the controller of [controllers.{name}]")
 
 
 def switchable() -> list[str]:
-    """The scenario's controller tables that a registered controller runs (``controllers.<name>.enabled``)."""
-    return [n for n in ControllerSettings.model_fields if n in registered()]
+    """The registered controllers' names in loop order: the scenario tables ``controllers.<name>``."""
+    return sorted(registered())
+
+
+def path_fields() -> list[str]:
+    """The dotted scenario fields of every registered controller's table that name a file."""
+    return [f"controllers.{n}.{f}" for n in switchable() for f in settings_model(n).path_fields]
 
 
 def _enabled(scenario) -> list[tuple[type, object]]:
     """(class, settings) of the registered controllers the scenario enables, in loop order."""
-    sc = scenario.controllers
-    return [(controller_class(n), getattr(sc, n)) for n in switchable() if getattr(sc, n).enabled]
+    tables = scenario.controllers.tables()
+    return [(controller_class(n), tables[n]) for n in switchable() if tables[n].enabled]
 
 
 def switch_metrics() -> list[tuple[str, tuple[str, ...]]]:

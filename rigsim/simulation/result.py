@@ -27,12 +27,15 @@ class RunResult:
     builds: dict[str, EmaBuild] = field(default_factory=dict)
     analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
-    grnn: object | None = None  # the trained network (controllers.grnn.Grnn) when the feedforward ran
     controllers: list = field(default_factory=list)  # the controllers that ran (rigsim.simulation.controller)
 
     @property
     def time_s(self) -> np.ndarray:
         return self.signals["time_s"]
+
+    def controller(self, name: str):
+        """The controller named ``name`` (its signals' prefix) that ran; None: none of that name ran."""
+        return next((c for c in self.controllers if c.name == name), None)
 
 
 def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:

@@ -14,14 +14,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import (BaseModel, Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, PrivateAttr,
-                      ValidationError, model_validator)
+from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PrivateAttr, ValidationError,
+                      model_validator)
+from pydantic_core import PydanticCustomError
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
 from rigsim.model.imperfections import EmaImperfections, Imperfections
 from rigsim.model.params import RigParameters, load_rig
 from rigsim.model.trajectory import Constant, Trajectory
+from rigsim.simulation import registry
 
 REPO_ROOT = Path(__file__).resolve().parents[2]  # a source tree's root (the Ray workers' PYTHONPATH)
 SCENARIO_DIR = Path(str(resources.files("rigsim.scenarios")))  # the shipped scenarios; sweeps in its sweeps/
@@ -30,80 +32,6 @@ SCENARIO_DIR = Path(str(resources.files("rigsim.scenarios")))  # the shipped sce
 class SensorOptions(Strict):
     noise: bool = Field(True, description="random sensor noise on (seeded from the scenario seed)")
     quantization: bool = True
-
-
-class FeedbackSettings(Strict):
-    """The force-fight PI feedback (Chapter 3.1): LQ output-regulator weights of Eq. 13 or explicit gains.
-
-    Weights (SI): ρ1 on ΔF² [1/N²] (dynamic force fight), ρ2 on (∫ΔF)² [1/(N*s)²] (static force fight),
-    ρ3 on Δx*² [1/m²] (robustness, control effort). Explicit gains, when both are given, replace the
-    design. The correction Δx* goes +split_ema1*Δx* to EMA 1's and -(1-split_ema1)*Δx* to EMA 2's
-    position reference (0.5: the mean position, hence the surface, is left alone).
-    """
-
-    enabled: bool = False
-    rho_dynamic_per_N2: PositiveFloat = 1.0e-6
-    rho_static_per_N2_s2: PositiveFloat = 1.0e-4
-    rho_effort_per_m2: PositiveFloat = 1.0e7
-    proportional_gain_m_per_N: PositiveFloat | None = None
-    integral_gain_m_per_N_s: PositiveFloat | None = None
-    correction_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="|Δx*| limit [m]; integrator clamps there")
-    split_ema1: float = Field(0.5, ge=0.0, le=1.0)
-    # the loop as run (bus latency, half a rig period, load-cell filter) below these margins is a warning
-    # (console, metrics.json); the rule of thumb of the README: 6 dB and 45 deg
-    min_gain_margin_dB: float = Field(6.0, ge=0.0, le=60.0)
-    min_phase_margin_deg: float = Field(45.0, ge=0.0, le=90.0)
-    # a design unstable at the rig's latency is refused (exit 2) unless this is true (to study the instability)
-    allow_unstable: bool = False
-
-    @model_validator(mode="after")
-    def _gains_paired(self) -> "FeedbackSettings":
-        if (self.proportional_gain_m_per_N is None) != (self.integral_gain_m_per_N_s is None):
-            raise ValueError("give both proportional_gain_m_per_N and integral_gain_m_per_N_s, or neither")
-        return self
-
-
-class GrnnInputSettings(Strict):
-    """One network input: ``force`` = mean load-cell force [N] (compression +), ``stroke`` = mean of the
-    rod positions the position loops measure (LVDT, or r * resolver angle) [m], ``speed`` = mean rod speed from the resolvers [m/s]. ``range``: |q| mapped to [-1, 1];
-    ``centre_exponent`` p > 1 concentrates the centres around 0 (at range*sign(s)|s|^p, s even in [-1, 1])."""
-
-    name: Literal["force", "stroke", "speed"]
-    range: PositiveFloat
-    centre_exponent: float = Field(1.0, ge=1.0, le=4.0)
-
-
-def _default_grnn_inputs() -> list[GrnnInputSettings]:
-    # force range: 12 kN covers the default load (T_h up to 2.4 kN*m is 10 kN per EMA at l = 0.12 m);
-    # exponent 2 puts the centres at 0, +-1.33, +-5.33, +-12 kN: steep backlash around F = 0.
-    return [GrnnInputSettings(name="force", range=12000.0, centre_exponent=2.0),
-            GrnnInputSettings(name="stroke", range=0.05)]
-
-
-class GrnnSettings(Strict):
-    """The GRNN feedforward (Chapter 3.2) and its online learning (Fig. 7, Eq. 15)."""
-
-    enabled: bool = False
-    learning: bool = Field(True, description="online learning on; off plays back the initial weights frozen")
-    learning_rate_per_s: PositiveFloat = Field(4.0, le=1000.0, description="η [1/s]")
-    learning_law: Literal["augmented", "filtered"] = Field(
-        "augmented", description="augmented error (stable at any η·T < 2) or the plain error e on the filtered activations")
-    inputs: list[GrnnInputSettings] = Field(default_factory=_default_grnn_inputs, min_length=1, max_length=3)
-    centres_per_input: int = Field(7, ge=2, le=15)
-    width: PositiveFloat = Field(0.6, le=5.0, description="Gaussian σ as a fraction of the centre spacing")
-    weight_limit_m: PositiveFloat = Field(5.0e-4, le=0.01, description="projection bound |Θ_i| [m]")
-    leakage_per_s: NonNegativeFloat = Field(0.0, description="pull toward the initial weights [1/s]")
-    initial_weights: str | None = Field(None, description="JSON weights file (rigsim-grnn-1), relative to the file "
-                                                          "that names it (--set: to the working directory)")
-    observer_disturbance_m: PositiveFloat = Field(1.0e-6, description="Kalman design of L_ff: input disturbance per rig tick [m]")
-    weights_log_rate_Hz: PositiveFloat = Field(20.0, description="rate of the logged weight trajectories [Hz]")
-
-    @model_validator(mode="after")
-    def _distinct_inputs(self) -> "GrnnSettings":
-        names = [i.name for i in self.inputs]
-        if len(set(names)) != len(names):
-            raise ValueError(f"inputs: each input at most once (got {names})")
-        return self
 
 
 class CustomController(Strict):
@@ -115,11 +43,48 @@ class CustomController(Strict):
 
 
 class ControllerSettings(Strict):
-    feedback: FeedbackSettings = FeedbackSettings()
-    grnn: GrnnSettings = GrnnSettings()
-    custom: list[CustomController] = Field(default_factory=list, description="user controllers after the built-in ones")
+    """``[controllers]``: the force-fight controllers and what the rig computer does with their corrections.
+
+    Beside the fields below, one table per registered controller (:mod:`rigsim.simulation.registry`),
+    ``[controllers.<name>]``, validated by that controller's own settings model; a registered controller
+    the scenario does not mention has its defaults (off). ``tables()`` gives them all, by name."""
+
+    model_config = ConfigDict(extra="allow")  # the registered controllers' tables; validated below
+
+    custom: list[CustomController] = Field(default_factory=list, description="user controllers after the registered ones")
     force_fight_reference: Trajectory = Field(default_factory=Constant,
                                               description="ΔF* = F_1 - F_2 demanded of the feedback [N]")
+    split_ema1: float = Field(0.5, ge=0.0, le=1.0, description=(
+        "share of a force-fight correction Δx* on EMA 1's position reference (+split·Δx*; EMA 2's: "
+        "-(1-split)·Δx*); 0.5 leaves the mean position, hence the surface, alone. Two EMAs only"))
+
+    @model_validator(mode="after")
+    def _tables_valid(self) -> "ControllerSettings":
+        given, known = dict(self.__pydantic_extra__ or {}), registry.switchable()
+        errors: list = [{"type": PydanticCustomError("unknown_controller", "no controller is registered as "
+                                                     "'{name}' (registered: {known}; a user's own controller: "
+                                                     "[[controllers.custom]])", {"name": k, "known": ", ".join(known)}),
+                         "loc": (k,), "input": v} for k, v in given.items() if k not in known]
+        tables = {}
+        for name in known:
+            try:
+                tables[name] = registry.settings_model(name).model_validate(given.get(name, {}))
+            except ValidationError as exc:
+                errors += [{**e, "loc": (name, *e["loc"])} for e in exc.errors()]
+        if errors:
+            raise ValidationError.from_exception_data(type(self).__name__, errors)
+        self.__pydantic_extra__.clear()
+        self.__pydantic_extra__.update(tables)  # in loop order
+        return self
+
+    def tables(self) -> dict[str, Strict]:
+        """Every registered controller's validated table, by name, in loop order."""
+        return dict(self.__pydantic_extra__)
+
+    @classmethod
+    def table_model(cls, name: str) -> type[BaseModel] | None:
+        """The model of table ``name`` (None: no registered controller of that name)."""
+        return registry.settings_model(name) if name in registry.switchable() else None
 
 
 class Stage(Strict):
@@ -155,7 +120,7 @@ class Scenario(Strict):
         description="Δx*_rod [m] added as +Δ/2 to EMA 1's and -Δ/2 to EMA 2's position reference (open-loop test input)")
     imperfections: Imperfections = Imperfections()
     sensors: SensorOptions = SensorOptions()
-    controllers: ControllerSettings = ControllerSettings()
+    controllers: ControllerSettings = Field(default_factory=ControllerSettings)
     stages: list[Stage] = Field(default_factory=list, description="run the scenario as a sequence of stages")
 
     @model_validator(mode="after")
@@ -177,10 +142,12 @@ class Scenario(Strict):
             if abs(off) >= rig.ema.stroke_limit_m:  # the loop would drive the rod into its end stop
                 raise ValueError(f"field 'imperfections.{e}.lvdt_offset_m': {off:g} m is beyond the stroke "
                                  f"(rig.ema.stroke_limit_m = {rig.ema.stroke_limit_m:g} m)")
-        if rig.ema_count < 2 and (self.controllers.feedback.enabled or self.controllers.grnn.enabled):
-            raise ValueError("field 'controllers': force-fight compensation needs at least two EMAs (rig.ema_count)")
-        if rig.ema_count != 2 and self.controllers.feedback.split_ema1 != 0.5:
-            raise ValueError("field 'controllers.feedback.split_ema1': an uneven split is defined for two EMAs only")
+        on = [n for n, t in self.controllers.tables().items() if t.enabled]
+        if rig.ema_count < 2 and on:
+            raise ValueError(f"field 'controllers.{on[0]}.enabled': force-fight compensation needs at least two "
+                             "EMAs (rig.ema_count)")
+        if rig.ema_count != 2 and self.controllers.split_ema1 != 0.5:
+            raise ValueError("field 'controllers.split_ema1': an uneven split is defined for two EMAs only")
         return self
 
     @model_validator(mode="after")
@@ -268,6 +235,10 @@ def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
     node: Any = model
     for part in loc[:-1]:
         fields = getattr(node, "model_fields", None)
+        table = getattr(node, "table_model", None)
+        if fields is not None and part not in fields and table is not None and table(part) is not None:
+            node = table(part)  # a registered controller's table
+            continue
         if fields is None or part not in fields:
             if isinstance(node, type) and issubclass(node, BaseModel) and part in _UNION_TAGS:
                 continue
@@ -411,14 +382,16 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     return scenario_from_dict(data, source=str(path), origins=origins)
 
 
-# fields that hold a path, resolved against the file that set them (an override: the working directory)
-PATH_FIELDS = ("controllers.grnn.initial_weights",)
+def path_fields() -> list[str]:
+    """The dotted fields that name a file: the registered controllers' ``path_fields``."""
+    return registry.path_fields()
 
 
 def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, Any]:
-    """``data`` with every path field (:data:`PATH_FIELDS`) made absolute: relative to the scenario file
-    that set it, so that a scenario runs the same from any working directory."""
-    for field in PATH_FIELDS:
+    """``data`` with every path field (:func:`path_fields`) made absolute: relative to the scenario file
+    that set it (an override: to the working directory), so that a scenario runs the same from any
+    working directory."""
+    for field in path_fields():
         *head, last = field.split(".")
         node = data
         for part in head:

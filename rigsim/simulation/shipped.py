@@ -3,16 +3,19 @@ shipped compiled-loop cache must hold (:mod:`rigsim.engine.kernel_cache`)."""
 
 from __future__ import annotations
 
+from rigsim.simulation.registry import switchable
 from rigsim.simulation.scenario import load_scenario, shipped_scenarios
 from rigsim.simulation.simulator import Simulator
 
 
 def load_kernels() -> None:
     """Load (after a change: compile) the compiled loops of the shipped controller sets now, by 1 ms
-    runs: the sweep workers' forkserver calls it, so that every worker starts with them in memory."""
-    for sets in ([], ["controllers.feedback.enabled=true"],
-                 ["controllers.feedback.enabled=true", "controllers.grnn.enabled=true"]):
-        Simulator(load_scenario("uncompensated", ["duration_s=0.001", *sets])).run()
+    runs: the sweep workers' forkserver calls it, so that every worker starts with them in memory. The
+    sets: none, then the registered controllers switched on one more at a time, in loop order (the PI,
+    then the PI with the GRNN)."""
+    on = [f"controllers.{n}.enabled=true" for n in switchable()]
+    for k in range(len(on) + 1):
+        Simulator(load_scenario("uncompensated", ["duration_s=0.001", *on[:k]])).run()
 
 
 def run_shipped_loops(every_scenario: bool = True) -> None:

@@ -126,9 +126,10 @@ class Simulator:
     outside: :meth:`reset`, then :meth:`advance` n rig ticks at a time, then :meth:`finish`."""
 
     def __init__(self, scenario: Scenario, physics_step_s: float | None = None,
-                 initial_weights_m: np.ndarray | None = None, controllers: list | None = None,
+                 handover: dict | None = None, controllers: list | None = None,
                  log_storage: str = "auto"):
-        """``controllers``: extra controllers (:mod:`rigsim.simulation.controller`) after the scenario's own.
+        """``handover``: what a previous stage's controllers handed over, by controller name
+        (:meth:`~rigsim.simulation.controller.Controller.handover`). ``controllers``: extra controllers (:mod:`rigsim.simulation.controller`) after the scenario's own.
         ``log_storage``: where the log rows and the result's signals live: ``"memory"``, ``"disk"`` (files
         mapped from :func:`log_directory`), or ``"auto"``: disk when they would take more than
         ``LOG_IN_MEMORY_MAX_BYTES`` or ``LOG_IN_MEMORY_MAX_FRACTION`` of the available memory."""
@@ -162,13 +163,11 @@ class Simulator:
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
-        S, D = force_fight_coordinates(self.n_ema, scenario.controllers.feedback.split_ema1)
+        S, D = force_fight_coordinates(self.n_ema, scenario.controllers.split_ema1)
         self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
                                   latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
-                                  initial_weights_m=initial_weights_m)
+                                  handover=dict(handover or {}))
         self.controllers = scenario_controllers(self.context) + list(controllers or [])
-        # the learnt network of a learning controller (its weights in place), for the viewer and the run folder
-        self.grnn = next((c.net for c in self.controllers if getattr(c, "net", None) is not None), None)
         names_ = [c.name for c in self.controllers]
         if len(set(names_)) != len(names_):
             raise ScenarioError(f"controllers: two controllers share a name ({names_}): their signals would clash")
@@ -176,6 +175,11 @@ class Simulator:
                              + tuple(n for c in self.controllers for n in c.signal_names()))
         self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
         self._loop: _Loop | None = None
+
+    def mismatch_map(self):
+        """The first controller's learnt map of the position mismatch
+        (:class:`~rigsim.simulation.controller.MismatchMap`, for the viewer); None: none learns one."""
+        return next((m for m in (c.mismatch_map() for c in self.controllers) if m is not None), None)
 
     def memory_estimate_bytes(self) -> dict[str, float]:
         """What a run holds in memory, by part [bytes]: the references over every rig tick (with the
@@ -641,7 +645,7 @@ class Simulator:
             progress(self.n_steps * self.dt, wall)
         metrics = compute_metrics(signals, self.scenario, wall, status)
         result = RunResult(self.scenario, self.rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds,
-                           arrays=self._arrays(), grnn=self.grnn, controllers=list(self.controllers))
+                           arrays=self._arrays(), controllers=list(self.controllers))
         for ctl in self.controllers:
             extra, data = ctl.analyse(result)
             metrics.update(extra)
@@ -658,9 +662,10 @@ def loop_cached(scenario: Scenario) -> bool:
 
 
 def run(scenario: Scenario, progress: Callable[[float, float], None] | None = None,
-        physics_step_s: float | None = None, initial_weights_m: np.ndarray | None = None) -> RunResult:
+        physics_step_s: float | None = None, handover: dict | None = None) -> RunResult:
     """Run ``scenario`` on its rig; the library entry point used by the CLI, the tests and the sweeps.
 
-    ``initial_weights_m``: GRNN weights to start from (a previous stage's), instead of the scenario's.
+    ``handover``: what the controllers start from, by controller name, instead of the scenario's (a
+    previous stage's :meth:`~rigsim.simulation.controller.Controller.handover`: the GRNN's weights).
     """
-    return Simulator(scenario, physics_step_s=physics_step_s, initial_weights_m=initial_weights_m).run(progress)
+    return Simulator(scenario, physics_step_s=physics_step_s, handover=handover).run(progress)
