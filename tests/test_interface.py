@@ -316,3 +316,18 @@ def test_an_installed_packages_controller_runs_from_its_own_scenario_table(tmp_p
     assert out["signal"] == "True"
     on, off = map(float, out["rms"].split())
     assert on < 0.2 * off, (on, off)  # the registered PI compensates the injected mismatch
+
+
+def test_the_run_summary_is_built_from_the_controllers_metrics():
+    """The CLI's summary line names no controller: the registered ones add their clauses (the GRNN its
+    identification error), and every ``*_warnings`` metric, a user controller's too, is printed."""
+    from rigsim.apps.cli import _summary
+    from rigsim.simulation.metrics import unstable
+
+    m = {"force_fight_rms_N": 12.0, "force_fight_max_abs_N": 30.0, "duration_s": 1.0, "wall_time_s": 0.5,
+         "real_time_factor": 2.0, "identification_error_rms_m": 2.5e-6, "identification_error_relative": 0.125,
+         "my_pi_warnings": ["gain margin 3 dB is below the minimum"], "my_pi_stable": False}
+    text = _summary("run", m)
+    assert "GRNN identification error 2.50 µm (12.5 %)" in text
+    assert "\n  warning: gain margin 3 dB is below the minimum" in text
+    assert unstable(m) and not unstable({"feedback_stable": True, "my_pi_stable": None})

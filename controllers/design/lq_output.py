@@ -187,39 +187,18 @@ def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None,
     for 20 iterations at a level rounding explains (< 1e-6, with the cost flat to within
     rounding): the Lyapunov solves of an ill-conditioned plant hold the residual there.
     """
-    try:
-        A, B, C = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C))
-        n, m, p = A.shape[0], B.shape[1], C.shape[0]
-        Q = np.atleast_2d(np.asarray(Q, float))
-        R = np.atleast_2d(np.asarray(R, float))
-        X = np.eye(n) if X is None else np.atleast_2d(np.asarray(X, float))
-        Sx = np.diag(np.ones(n) if state_scale is None else np.asarray(state_scale, float))
-        Su = np.diag(np.ones(m) if input_scale is None else np.asarray(input_scale, float))
-        Sy = np.diag(np.ones(p) if output_scale is None else np.asarray(output_scale, float))
-    except (TypeError, ValueError) as exc:
-        raise DesignError(f"LQ output regulator: the problem's matrices are not numeric: {exc}") from None
-    _check_problem(A, B, C, Q, R, X)
-    for name, S in (("state_scale", Sx), ("input_scale", Su), ("output_scale", Sy)):
-        d = np.diag(S)
-        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
-            raise DesignError(f"LQ output regulator: {name} must be positive and finite")
-    Sx_inv, Sy_inv = np.linalg.inv(Sx), np.linalg.inv(Sy)
-    # x = Sx z, u = Su v, y = Sy w  ->  K_z = Su⁻¹ K Sy
-    Az, Bz, Cz = Sx_inv @ A @ Sx, Sx_inv @ B @ Su, Sy_inv @ C @ Sx
-    Qz, Rz, Xz = Sx @ Q @ Sx, Su @ R @ Su, Sx_inv @ X @ Sx_inv
-    to_z = lambda K: np.linalg.solve(Su, K) @ Sy  # noqa: E731
-    to_phys = lambda Kz: Su @ Kz @ Sy_inv  # noqa: E731
-
-    Kz = stabilising_gain(Az, Bz, Cz, None if K0 is None else to_z(np.atleast_2d(K0)), Qz, Rz, Xz)
+    pb = _scaled_problem(A, B, C, Q, R, X, state_scale, input_scale, output_scale)
+    Az, Bz, Cz, Qz, Rz, Xz = pb.Az, pb.Bz, pb.Cz, pb.Qz, pb.Rz, pb.Xz
+    m, p = Bz.shape[1], Cz.shape[0]
+    Kz = stabilising_gain(Az, Bz, Cz, None if K0 is None else pb.to_z(np.atleast_2d(K0)), Qz, Rz, Xz)
     P, L, J, Kbar = _evaluate(Az, Bz, Cz, Qz, Rz, Xz, Kz)
     if not np.isfinite(J):
         raise DesignError("LQ output regulator: the cost of the stabilising start gain cannot be evaluated "
                           "(its closed loop is too close to instability for the Lyapunov solves)")
     # quasi-Newton on vec(K): the first direction is Moerder-Calise's ΔK = K̄ - K (H0 below), later
     # ones BFGS-corrected; every direction is a descent direction (H stays positive definite).
-    grad = lambda K, Kb, L: 2.0 * Rz @ (K - Kb) @ (Cz @ L @ Cz.T)  # noqa: E731  ∂J/∂K
     H = 0.5 * np.kron(np.linalg.inv(Rz), np.linalg.inv(Cz @ L @ Cz.T))
-    g = grad(Kz, Kbar, L).ravel()
+    g = pb.grad(Kz, Kbar, L).ravel()
     best_res, since_best, J_hist = np.inf, 0, []
     it = 0
     for it in range(1, max_iter + 1):
@@ -239,30 +218,11 @@ def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None,
             H = 0.5 * np.kron(np.linalg.inv(Rz), np.linalg.inv(Cz @ L @ Cz.T))
             d = -(H @ g)
             slope = float(g @ d)
-        alpha = 1.0
-        while True:
-            Kt = Kz + alpha * d.reshape(m, p)
-            if is_stable(Az - Bz @ Kt @ Cz):
-                Pt, Lt, Jt, Kbart = _evaluate(Az, Bz, Cz, Qz, Rz, Xz, Kt)
-                if Jt <= J + 1e-4 * alpha * slope:
-                    break
-                # Close to the optimum the cost decrease (second order in the step) drowns in the
-                # rounding of J (~1e-10 relative); the directional derivative is first order and
-                # still resolves: accept a step that does not overshoot the 1-D minimum.
-                if (np.isfinite(Jt) and Jt <= J * (1.0 + 1e-9)
-                        and abs(float(grad(Kt, Kbart, Lt).ravel() @ d)) <= 0.5 * abs(slope)):
-                    break
-            alpha *= 0.5
-            if alpha < 1e-14:
-                res = residuals(Az, Bz, Cz, Qz, Rz, Xz, Kz, P, L)
-                if res[2] < 1e-6:
-                    break  # at the rounding floor: no step resolves below it
-                raise DesignError(f"LQ output regulator: the iteration stalled at step {it} (no step along the "
-                                  f"descent direction lowers the cost J = {J:.6g}); residuals of Eq. 14: "
-                                  f"{res[0]:.2e}, {res[1]:.2e}, {res[2]:.2e}")
-        if alpha < 1e-14:
-            break
-        gt = grad(Kt, Kbart, Lt).ravel()
+        step = _line_search(pb, Kz, J, d.reshape(m, p), slope, it, P, L)
+        if step is None:
+            break  # at the rounding floor: no step resolves below it
+        Kt, Pt, Lt, Jt, Kbart = step
+        gt = pb.grad(Kt, Kbart, Lt).ravel()
         s_, y_ = (Kt - Kz).ravel(), gt - g
         sy = float(s_ @ y_)
         if sy > 1e-300:  # curvature condition: keep H positive definite
@@ -275,12 +235,94 @@ def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None,
         raise DesignError(f"LQ output regulator: not converged after {max_iter} iterations; relative residuals "
                           f"of Eq. 14: {res[0]:.2e}, {res[1]:.2e}, {res[2]:.2e} (tolerance {tol:.1e})")
     res = residuals(Az, Bz, Cz, Qz, Rz, Xz, Kz, P, L)
-    K = to_phys(Kz)
-    P_phys = Sx_inv @ P @ Sx_inv
-    L_phys = Sx @ L @ Sx
-    poles = np.linalg.eigvals(A - B @ K @ C)
-    return OutputRegulatorResult(K=K, P=P_phys, L=L_phys, cost=float(np.trace(P_phys @ X)), residuals=res,
+    K = pb.to_phys(Kz)
+    P_phys = pb.Sx_inv @ P @ pb.Sx_inv
+    L_phys = pb.Sx @ L @ pb.Sx
+    poles = np.linalg.eigvals(pb.A - pb.B @ K @ pb.C)
+    return OutputRegulatorResult(K=K, P=P_phys, L=L_phys, cost=float(np.trace(P_phys @ pb.X)), residuals=res,
                                  iterations=it, closed_loop_poles=poles[np.argsort(poles.real)])
+
+
+@dataclass(frozen=True)
+class _Scaled:
+    """The problem in the scaled coordinates x = Sx z, u = Su v, y = Sy w (K_z = Su⁻¹ K Sy), with the
+    physical one it came from."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    X: np.ndarray
+    Sx: np.ndarray
+    Su: np.ndarray
+    Sy: np.ndarray
+    Sx_inv: np.ndarray
+    Sy_inv: np.ndarray
+    Az: np.ndarray
+    Bz: np.ndarray
+    Cz: np.ndarray
+    Qz: np.ndarray
+    Rz: np.ndarray
+    Xz: np.ndarray
+
+    def to_z(self, K):
+        return np.linalg.solve(self.Su, K) @ self.Sy
+
+    def to_phys(self, Kz):
+        return self.Su @ Kz @ self.Sy_inv
+
+    def grad(self, K, Kb, L):
+        """∂J/∂K at K (K̄ and L of K)."""
+        return 2.0 * self.Rz @ (K - Kb) @ (self.Cz @ L @ self.Cz.T)
+
+
+def _scaled_problem(A, B, C, Q, R, X, state_scale, input_scale, output_scale) -> _Scaled:
+    """The checked problem and its scaled form (:class:`DesignError` when it is malformed)."""
+    try:
+        A, B, C = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C))
+        n, m, p = A.shape[0], B.shape[1], C.shape[0]
+        Q = np.atleast_2d(np.asarray(Q, float))
+        R = np.atleast_2d(np.asarray(R, float))
+        X = np.eye(n) if X is None else np.atleast_2d(np.asarray(X, float))
+        Sx = np.diag(np.ones(n) if state_scale is None else np.asarray(state_scale, float))
+        Su = np.diag(np.ones(m) if input_scale is None else np.asarray(input_scale, float))
+        Sy = np.diag(np.ones(p) if output_scale is None else np.asarray(output_scale, float))
+    except (TypeError, ValueError) as exc:
+        raise DesignError(f"LQ output regulator: the problem's matrices are not numeric: {exc}") from None
+    _check_problem(A, B, C, Q, R, X)
+    for name, S in (("state_scale", Sx), ("input_scale", Su), ("output_scale", Sy)):
+        d = np.diag(S)
+        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
+            raise DesignError(f"LQ output regulator: {name} must be positive and finite")
+    Sx_inv, Sy_inv = np.linalg.inv(Sx), np.linalg.inv(Sy)
+    return _Scaled(A=A, B=B, C=C, X=X, Sx=Sx, Su=Su, Sy=Sy, Sx_inv=Sx_inv, Sy_inv=Sy_inv,
+                   Az=Sx_inv @ A @ Sx, Bz=Sx_inv @ B @ Su, Cz=Sy_inv @ C @ Sx,
+                   Qz=Sx @ Q @ Sx, Rz=Su @ R @ Su, Xz=Sx_inv @ X @ Sx_inv)
+
+
+def _line_search(pb: _Scaled, Kz, J: float, dK, slope: float, it: int, P, L):
+    """(K, P, L, J, K̄) of the first step along ``dK`` (halved from 1) that keeps the loop stable and
+    lowers the cost enough (Armijo), or None at the rounding floor; :class:`DesignError` when it stalls."""
+    alpha = 1.0
+    while True:
+        Kt = Kz + alpha * dK
+        if is_stable(pb.Az - pb.Bz @ Kt @ pb.Cz):
+            Pt, Lt, Jt, Kbart = _evaluate(pb.Az, pb.Bz, pb.Cz, pb.Qz, pb.Rz, pb.Xz, Kt)
+            if Jt <= J + 1e-4 * alpha * slope:
+                return Kt, Pt, Lt, Jt, Kbart
+            # Close to the optimum the cost decrease (second order in the step) drowns in the
+            # rounding of J (~1e-10 relative); the directional derivative is first order and
+            # still resolves: accept a step that does not overshoot the 1-D minimum.
+            if (np.isfinite(Jt) and Jt <= J * (1.0 + 1e-9)
+                    and abs(float(pb.grad(Kt, Kbart, Lt).ravel() @ dK.ravel())) <= 0.5 * abs(slope)):
+                return Kt, Pt, Lt, Jt, Kbart
+        alpha *= 0.5
+        if alpha < 1e-14:
+            res = residuals(pb.Az, pb.Bz, pb.Cz, pb.Qz, pb.Rz, pb.Xz, Kz, P, L)
+            if res[2] < 1e-6:
+                return None
+            raise DesignError(f"LQ output regulator: the iteration stalled at step {it} (no step along the "
+                              f"descent direction lowers the cost J = {J:.6g}); residuals of Eq. 14: "
+                              f"{res[0]:.2e}, {res[1]:.2e}, {res[2]:.2e}")
 
 
 def cost(A, B, C, Q, R, X, K) -> float:

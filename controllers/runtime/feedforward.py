@@ -386,6 +386,13 @@ class GrnnFeedforward(CompiledController):
         return u
 
     @classmethod
+    def summary(cls, metrics: dict) -> list[str]:
+        if "identification_error_relative" not in metrics:
+            return []
+        return [f"GRNN identification error {metrics['identification_error_rms_m'] * 1e6:.2f} µm "
+                f"({metrics['identification_error_relative'] * 100:.1f} %)"]
+
+    @classmethod
     def memory_estimate_bytes(cls, settings, scenario, n_ema):
         # the weight trajectory, and the result's copy of it
         n_w = scenario.duration_s * settings.weights_log_rate_Hz + 1

@@ -155,9 +155,9 @@ class ForceFightPI(CompiledController):
         return metrics, data
 
     def figures(self, result, data, folder):
-        from rigsim.outputs.figures import feedback as feedback_figure
+        from rigsim.controllers.analysis.correction import correction_figure
 
-        out = [feedback_figure(result, folder / "feedback.png")]
+        out = [correction_figure(result, self.name, folder / "feedback.png")]
         if "H" in data:  # a chirp's measured response: only then the loop model (python-control, a slow import)
             from rigsim.controllers.analysis.validation import frequency_response_figure
 

@@ -228,10 +228,11 @@ def _progress(scenario, sim=None) -> Progress:
 def _summary(name: str, m: dict) -> str:
     line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
             f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
-    if "identification_error_relative" in m:
-        line += (f"; GRNN identification error {m['identification_error_rms_m'] * 1e6:.2f} µm "
-                 f"({m['identification_error_relative'] * 100:.1f} %)")
-    for w in m.get("feedback_margin_warnings", ()):  # an unsafe design is said where the result is
+    from rigsim.simulation.metrics import warnings_of
+    from rigsim.simulation.registry import summary_clauses
+
+    line += "".join(f"; {c}" for c in summary_clauses(m))
+    for w in warnings_of(m):  # an unsafe design is said where the result is
         line += f"\n  warning: {w}"
     return line
 

@@ -28,6 +28,7 @@ imperfections make (Eq. 10) — the controllers' own transient.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -50,102 +51,137 @@ class Equilibrium:
     correction_m: np.ndarray    # the controllers' correction u held (force-fight coordinates) [m]
 
 
-def solve(model: mujoco.MjModel, hinge_dof: int, emas, loads_p, position_refs_m: np.ndarray, hinge_moment_N_m: float,
-          lead_error_on: bool, force_scale_N: float, stroke_m: float, lever_m: float, D: np.ndarray, S: np.ndarray,
-          correction_m: np.ndarray | None = None, force_fight_ref_N: float = 0.0) -> Equilibrium:
-    """The static state under the references ``position_refs_m`` (per EMA) and ``hinge_moment_N_m``.
-    ``emas``: the loop's per-EMA records (:data:`rigsim.engine.core.Emas`); ``force_scale_N``, ``stroke_m`` and
-    ``lever_m`` scale the residuals (the stall force, the stroke, the hinge lever)."""
+@dataclass(frozen=True)
+class StaticProblem:
+    """What the static state is solved for (SI units): the rig's model and its loop's records, the
+    references of t = 0, and the scales of the residuals."""
+
+    model: mujoco.MjModel
+    hinge_dof: int
+    emas: Any                   # the loop's per-EMA records (rigsim.engine.core.Emas)
+    loads: Any                  # the load cylinders' parameter records
+    position_refs_m: np.ndarray  # per EMA
+    hinge_moment_N_m: float
+    lead_error_on: bool         # the ball screws' lead error applied (as the loop applies it)
+    force_scale_N: float        # residual scales: the stall force,
+    stroke_m: float             # the stroke,
+    lever_m: float              # the hinge lever
+    D: np.ndarray               # the distribution of the correction u to the EMAs (N × N−1)
+    S: np.ndarray               # the force-fight coordinates z = S·F (N−1 × N)
+    force_fight_ref_N: float = 0.0
+
+
+def solve(problem: StaticProblem, correction_m: np.ndarray | None = None) -> Equilibrium:
+    """The static state of ``problem``; ``correction_m``: the controllers' correction u held (force-fight
+    coordinates), None: solved for, so that the load cells' force fight is on its reference."""
+    model = problem.model
     d = mujoco.MjData(model)
     friction = model.dof_frictionloss.copy()
     model.dof_frictionloss[:] = 0.0  # solved without dry friction (any held state inside it is one too)
     try:
-        return _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on,
-                      force_scale_N, stroke_m, lever_m, D, S, correction_m, force_fight_ref_N)
+        return _solve(problem, d, correction_m)
     finally:
         model.dof_frictionloss[:] = friction
 
 
-def _solve(model, d, hinge_dof, emas, loads_p, position_refs_m, hinge_moment_N_m, lead_error_on, force_scale_N,
-           stroke_m, lever_m, D, S, correction_m, force_fight_ref_N) -> Equilibrium:
-    ids, sens, drive = emas.ids, emas.sensors, emas.drivetrain
-    n, nq = ids.shape[0], model.nq
-    n_c = S.shape[0]
-    free_u = correction_m is None
-    f = np.zeros(model.nv)
-    z_ref = np.zeros(n_c)
-    if n_c:
-        z_ref[0] = force_fight_ref_N
-    # plain arrays of the records' fields (the residual runs thousands of times)
-    col = lambda rec, name: np.array(rec[name])  # noqa: E731
-    rod_q, mot_q, rod_v, mot_v = col(ids, "rod_qpos"), col(ids, "motor_qpos"), col(ids, "rod_dof"), col(ids, "motor_dof")
-    mot_ctrl, link_t = col(ids, "motor_ctrl"), col(ids, "link_tendon")
-    r_m = col(drive, "ratio_m_per_rad")
-    k_gb, eps, amp, wave = (col(drive, k) for k in ("gearbox_stiffness_N_per_m", "lead_error_per_m",
-                                                     "lead_error_periodic_m", "lead_wavenumber_rad_per_m"))
-    k_link, low, high = col(drive, "link_stiffness_N_per_m"), col(drive, "link_low_m"), col(drive, "link_high_m")
-    resolver = col(sens, "position_from_resolver").astype(bool)
-    lvdt_g, lvdt_o = col(sens, "lvdt_gain"), col(sens, "lvdt_offset_m")
-    load_ctrl, load_adr = col(loads_p, "ctrl"), col(loads_p, "moment_address")
-    load_share, load_max = col(loads_p, "share"), col(loads_p, "force_max_N")
-    fixed_u = None if free_u else np.asarray(correction_m, float)
-    scale = np.ones(model.nv) / force_scale_N
-    scale[mot_v] /= r_m  # N·m at the motor -> N at the rod
-    scale[hinge_dof] /= lever_m  # hinge moment -> a force at the horn
+class _Residual:
+    """The scaled residuals of the static state z = (qpos, motor torques[, u]): the force balances, the
+    position loops' conditions and, with u free, the force fight on its reference."""
 
-    def correction(z):
-        return z[nq + n:] if free_u else fixed_u
+    def __init__(self, pb: StaticProblem, d: mujoco.MjData, correction_m: np.ndarray | None):
+        ids, drive, loads_p = pb.emas.ids, pb.emas.drivetrain, pb.loads
+        self.pb, self.d, self.sens = pb, d, pb.emas.sensors
+        self.n, self.nq, self.n_c = ids.shape[0], pb.model.nq, pb.S.shape[0]
+        self.free_u = correction_m is None
+        self.fixed_u = None if self.free_u else np.asarray(correction_m, float)
+        self.f = np.zeros(pb.model.nv)
+        self.z_ref = np.zeros(self.n_c)
+        if self.n_c:
+            self.z_ref[0] = pb.force_fight_ref_N
+        # plain arrays of the records' fields (the residual runs thousands of times)
+        col = lambda rec, name: np.array(rec[name])  # noqa: E731
+        self.rod_q, self.mot_q = col(ids, "rod_qpos"), col(ids, "motor_qpos")
+        self.rod_v, self.mot_v = col(ids, "rod_dof"), col(ids, "motor_dof")
+        self.mot_ctrl, self.link_t = col(ids, "motor_ctrl"), col(ids, "link_tendon")
+        self.r_m = col(drive, "ratio_m_per_rad")
+        self.k_gb, self.eps, self.amp, self.wave = (col(drive, k) for k in (
+            "gearbox_stiffness_N_per_m", "lead_error_per_m", "lead_error_periodic_m", "lead_wavenumber_rad_per_m"))
+        self.k_link, self.low, self.high = (col(drive, k) for k in ("link_stiffness_N_per_m", "link_low_m", "link_high_m"))
+        self.resolver = col(self.sens, "position_from_resolver").astype(bool)
+        self.lvdt_g, self.lvdt_o = col(self.sens, "lvdt_gain"), col(self.sens, "lvdt_offset_m")
+        self.load_ctrl, self.load_adr = col(loads_p, "ctrl"), col(loads_p, "moment_address")
+        self.load_share, self.load_max = col(loads_p, "share"), col(loads_p, "force_max_N")
+        self.scale = np.ones(pb.model.nv) / pb.force_scale_N
+        self.scale[self.mot_v] /= self.r_m  # N·m at the motor -> N at the rod
+        self.scale[pb.hinge_dof] /= pb.lever_m  # hinge moment -> a force at the horn
 
-    def forces(z):
+    def correction(self, z):
+        return z[self.nq + self.n:] if self.free_u else self.fixed_u
+
+    def forces(self, z):
+        pb, d, nq, n = self.pb, self.d, self.nq, self.n
         d.qpos[:] = z[:nq]
         d.qvel[:] = 0.0
-        mujoco.mj_fwdPosition(model, d)  # the moment arms at this pose
+        mujoco.mj_fwdPosition(pb.model, d)  # the moment arms at this pose
         d.ctrl[:] = 0.0
-        d.ctrl[load_ctrl] = np.clip(load_share * hinge_moment_N_m / d.actuator_moment[load_adr], -load_max, load_max)
-        d.ctrl[mot_ctrl] = z[nq:nq + n]
+        d.ctrl[self.load_ctrl] = np.clip(self.load_share * pb.hinge_moment_N_m / d.actuator_moment[self.load_adr],
+                                         -self.load_max, self.load_max)
+        d.ctrl[self.mot_ctrl] = z[nq:nq + n]
         d.qfrc_applied[:] = 0.0
-        if lead_error_on:
-            g = k_gb * lead_error_m(r_m * z[mot_q], eps, amp, wave)
-            d.qfrc_applied[rod_v] = g
-            d.qfrc_applied[mot_v] = -r_m * g
-        mujoco.mj_forward(model, d)
-        mujoco.mj_mulM(model, d, f, d.qacc)  # the net generalised force
-        return f
+        if pb.lead_error_on:
+            g = self.k_gb * lead_error_m(self.r_m * z[self.mot_q], self.eps, self.amp, self.wave)
+            d.qfrc_applied[self.rod_v] = g
+            d.qfrc_applied[self.mot_v] = -self.r_m * g
+        mujoco.mj_forward(pb.model, d)
+        mujoco.mj_mulM(pb.model, d, self.f, d.qacc)  # the net generalised force
+        return self.f
 
-    def link_forces():  # at rest: the dead-band spring of each link, the loop's own law
-        length = d.ten_length[link_t]
-        return np.array([_link_force(length[i], 0.0, k_link[i], 0.0, low[i], high[i]) for i in range(n)])
+    def link_forces(self):  # at rest: the dead-band spring of each link, the loop's own law
+        length = self.d.ten_length[self.link_t]
+        return np.array([_link_force(length[i], 0.0, self.k_link[i], 0.0, self.low[i], self.high[i])
+                         for i in range(self.n)])
 
-    def residual(z):
-        r = forces(z) * scale
-        meas = np.where(resolver, r_m * z[mot_q], lvdt_g * z[rod_q] + lvdt_o)
-        out = [r, (meas - position_refs_m - D @ correction(z)) / stroke_m]
-        if free_u:
-            out.append((S @ _load_cells(sens, link_forces()) - z_ref) / force_scale_N)
+    def __call__(self, z):
+        pb = self.pb
+        r = self.forces(z) * self.scale
+        meas = np.where(self.resolver, self.r_m * z[self.mot_q], self.lvdt_g * z[self.rod_q] + self.lvdt_o)
+        out = [r, (meas - pb.position_refs_m - pb.D @ self.correction(z)) / pb.stroke_m]
+        if self.free_u:
+            out.append((pb.S @ _load_cells(self.sens, self.link_forces()) - self.z_ref) / pb.force_scale_N)
         return np.concatenate(out)
 
-    # the kinematic guess: rods at their measured references, nuts on the nominal screw, unloaded springs
-    z0 = np.zeros(nq + n + (n_c if free_u else 0))
+
+def _kinematic_guess(pb: StaticProblem, n_free_u: int) -> np.ndarray:
+    """Rods at their measured references, nuts on the nominal screw, springs unloaded, u = 0."""
+    ids, sens, drive = pb.emas.ids, pb.emas.sensors, pb.emas.drivetrain
+    n, nq = ids.shape[0], pb.model.nq
+    z0 = np.zeros(nq + n + n_free_u)
     for i in range(n):
         s = sens[i]
-        x = position_refs_m[i] if s.position_from_resolver else (position_refs_m[i] - s.lvdt_offset_m) / s.lvdt_gain
+        x = pb.position_refs_m[i] if s.position_from_resolver else (pb.position_refs_m[i] - s.lvdt_offset_m) / s.lvdt_gain
         z0[ids[i].rod_qpos] = x
         z0[ids[i].motor_qpos] = x / drive[i].ratio_m_per_rad
+    return z0
+
+
+def _solve(pb: StaticProblem, d: mujoco.MjData, correction_m: np.ndarray | None) -> Equilibrium:
+    residual = _Residual(pb, d, correction_m)
+    n, nq, n_u = residual.n, residual.nq, (residual.n_c if residual.free_u else 0)
     # MuJoCo's own Levenberg-Marquardt (mujoco.minimize, finite-difference Jacobian), not scipy's MINPACK
     # one: importing scipy.optimize is a large share of a short run's fixed cost (tests/test_equilibrium.py
     # checks the solution against the static closed forms). Its residual takes columns.
     x, trace = minimize.least_squares(
-        z0, lambda zs: np.stack([residual(zs[:, k]) for k in range(zs.shape[1])], axis=1),
-        x_scale=np.concatenate([np.full(nq, stroke_m), np.full(n, force_scale_N * 1e-3),
-                                np.full(n_c if free_u else 0, stroke_m * 1e-3)]),
+        _kinematic_guess(pb, n_u), lambda zs: np.stack([residual(zs[:, k]) for k in range(zs.shape[1])], axis=1),
+        x_scale=np.concatenate([np.full(nq, pb.stroke_m), np.full(n, pb.force_scale_N * 1e-3),
+                                np.full(n_u, pb.stroke_m * 1e-3)]),
         xtol=1e-15, gtol=1e-15, max_iter=200, verbose=minimize.Verbosity.SILENT)
     left = residual(x)  # scaled: 1e-6 is 0.045 N of a 45 kN stall force, 52 nm of a 52 mm stroke; leaves d there
     if not np.all(np.isfinite(left)) or np.max(np.abs(left)) > 1e-6:
         raise ScenarioError(f"start = \"equilibrium\": no static equilibrium under the references and hinge moment "
                             f"of t = 0 (scaled residual {np.max(np.abs(left)):.3g} left after {len(trace)} "
                             "Levenberg-Marquardt iterations); start = \"rest\" starts from the unloaded rig")
-    return Equilibrium(qpos=x[:nq].copy(), motor_torque_N_m=x[nq:nq + n].copy(), link_force_N=link_forces(),
-                       load_force_N=d.ctrl[loads_p.ctrl].copy(), correction_m=np.array(correction(x), float))
+    return Equilibrium(qpos=x[:nq].copy(), motor_torque_N_m=x[nq:nq + n].copy(), link_force_N=residual.link_forces(),
+                       load_force_N=d.ctrl[pb.loads.ctrl].copy(), correction_m=np.array(residual.correction(x), float))
 
 
 # the blocks' laws run as Python here (a few EMAs per residual; no compile for the solver's arguments)

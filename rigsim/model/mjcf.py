@@ -151,66 +151,75 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
     # MuJoCo's friction loss is a soft constraint that creeps under a held load (visibly, at a load well
     # inside the level); its noslip post-solver holds it exactly (tests/test_friction.py)
     spec.option.noslip_iterations = NOSLIP_ITERATIONS if rig.ema.drivetrain.friction else 0
-    l = rig.surface.lever_arm_m
-    link = rig.surface.link_length_m
-    ema_p = rig.ema
-
     surface = spec.body(names.SURFACE_BODY)
     js = rig.surface.inertia_kg_m2
     surface.mass = rig.surface.mass_kg
     surface.inertia = [js / 2.0, js, js / 2.0]  # thin disk about y: I_y = J_s, I_x = I_z = J_s/2
     spec.joint(names.SURFACE_HINGE).damping[0] = rig.surface.hinge_damping_N_m_s_per_rad
-
     for ema in ema_names:
-        b = emas[ema]
-        y = y_of[ema]
-        spec.site(names.horn_pin(ema)).pos = [0.0, y, l]
-        spec.geom(f"{ema}_horn").fromto = [0.0, y, 0.0, 0.0, y, l]
-        housing = spec.body(names.housing_body(ema))
-        rod = spec.body(names.rod_body(ema))
-        # rod end at x = -link at zero stroke; housing offset keeps the template's rod length
-        housing.pos = [-link - rod.pos[0], y, l]
-        housing.mass = ema_p.housing_mass_kg - ema_p.rotor_mass_kg
-        rotor = spec.body(names.rotor_body(ema))
-        rotor.mass = ema_p.rotor_mass_kg
-        rotor.inertia = [b.rotor_inertia_kg_m2, b.rotor_inertia_kg_m2 / 2.0, b.rotor_inertia_kg_m2 / 2.0]
-        rod.mass = ema_p.rod_mass_kg
-        spec.joint(names.rod_slide(ema)).range = [-ema_p.stroke_limit_m, ema_p.stroke_limit_m]
-        spec.joint(names.motor_joint(ema)).damping[0] = ema_p.motor.viscous_friction_N_m_s_per_rad
-        # the drivetrain's dry friction at rest (the rig loop sets its level every step from the load)
-        spec.joint(names.motor_joint(ema)).frictionloss = (ema_p.drivetrain.coulomb_torque_N_m
-                                                           if ema_p.drivetrain.friction else 0.0)
-
-        t = spec.tendon(names.structure_spring(ema))
-        t.stiffness[0] = b.structure_stiffness_N_per_m
-        t.damping[0] = rig.structure_attachment.damping_N_s_per_m
-        t.springlength = [-b.structure_clearance_m / 2.0, b.structure_clearance_m / 2.0]
-
-        # MjsWrap.coef is read-only: the gearbox tendon is rebuilt with the ratio r as coefficient
-        old = spec.tendon(names.gearbox(ema))
-        rgba, width = list(old.rgba), old.width
-        spec.delete(old)
-        t = spec.add_tendon(name=names.gearbox(ema))
-        t.wrap_joint(names.motor_joint(ema), ema_p.drivetrain.ratio_m_per_rad)
-        t.wrap_joint(names.rod_slide(ema), -1.0)
-        t.rgba, t.width = rgba, width
-        t.stiffness[0] = b.gearbox_stiffness_N_per_m
-        t.damping[0] = ema_p.drivetrain.damping_N_s_per_m
-        t.springlength = [0.0, 0.0]
-
-        t = spec.tendon(names.surface_link(ema))
-        t.stiffness[0] = b.surface_stiffness_N_per_m
-        t.damping[0] = rig.surface_attachment.damping_N_s_per_m
-        t.springlength = [link - b.surface_clearance_m / 2.0, link + b.surface_clearance_m / 2.0]
+        _write_ema_bodies(spec, rig, ema, emas[ema], y_of[ema])
+        _write_ema_springs(spec, rig, ema, emas[ema])
+    _write_loads(spec, rig)
+    return spec
 
 
+def _write_ema_bodies(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaBuild, y: float) -> None:
+    """EMA ``ema``'s horn, housing, rotor and rod at lateral position ``y`` [m]: masses, inertias, stroke,
+    the motor's viscous and dry friction."""
+    l, link, ema_p = rig.surface.lever_arm_m, rig.surface.link_length_m, rig.ema
+    spec.site(names.horn_pin(ema)).pos = [0.0, y, l]
+    spec.geom(f"{ema}_horn").fromto = [0.0, y, 0.0, 0.0, y, l]
+    housing = spec.body(names.housing_body(ema))
+    rod = spec.body(names.rod_body(ema))
+    # rod end at x = -link at zero stroke; housing offset keeps the template's rod length
+    housing.pos = [-link - rod.pos[0], y, l]
+    housing.mass = ema_p.housing_mass_kg - ema_p.rotor_mass_kg
+    rotor = spec.body(names.rotor_body(ema))
+    rotor.mass = ema_p.rotor_mass_kg
+    rotor.inertia = [b.rotor_inertia_kg_m2, b.rotor_inertia_kg_m2 / 2.0, b.rotor_inertia_kg_m2 / 2.0]
+    rod.mass = ema_p.rod_mass_kg
+    spec.joint(names.rod_slide(ema)).range = [-ema_p.stroke_limit_m, ema_p.stroke_limit_m]
+    spec.joint(names.motor_joint(ema)).damping[0] = ema_p.motor.viscous_friction_N_m_s_per_rad
+    # the drivetrain's dry friction at rest (the rig loop sets its level every step from the load)
+    spec.joint(names.motor_joint(ema)).frictionloss = (ema_p.drivetrain.coulomb_torque_N_m
+                                                       if ema_p.drivetrain.friction else 0.0)
+
+
+def _write_ema_springs(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaBuild) -> None:
+    """EMA ``ema``'s three springs as tendons: the structure attachment, the gearbox (motor angle to rod
+    through the ratio r) and the surface link, each with its stiffness, damping and clearance dead band."""
+    link, ema_p = rig.surface.link_length_m, rig.ema
+    t = spec.tendon(names.structure_spring(ema))
+    t.stiffness[0] = b.structure_stiffness_N_per_m
+    t.damping[0] = rig.structure_attachment.damping_N_s_per_m
+    t.springlength = [-b.structure_clearance_m / 2.0, b.structure_clearance_m / 2.0]
+
+    # MjsWrap.coef is read-only: the gearbox tendon is rebuilt with the ratio r as coefficient
+    old = spec.tendon(names.gearbox(ema))
+    rgba, width = list(old.rgba), old.width
+    spec.delete(old)
+    t = spec.add_tendon(name=names.gearbox(ema))
+    t.wrap_joint(names.motor_joint(ema), ema_p.drivetrain.ratio_m_per_rad)
+    t.wrap_joint(names.rod_slide(ema), -1.0)
+    t.rgba, t.width = rgba, width
+    t.stiffness[0] = b.gearbox_stiffness_N_per_m
+    t.damping[0] = ema_p.drivetrain.damping_N_s_per_m
+    t.springlength = [0.0, 0.0]
+
+    t = spec.tendon(names.surface_link(ema))
+    t.stiffness[0] = b.surface_stiffness_N_per_m
+    t.damping[0] = rig.surface_attachment.damping_N_s_per_m
+    t.springlength = [link - b.surface_clearance_m / 2.0, link + b.surface_clearance_m / 2.0]
+
+
+def _write_loads(spec: mujoco.MjSpec, rig: RigParameters) -> None:
+    """The two hydraulic load cylinders' crank levers and connecting rods."""
     ll = rig.load.lever_arm_m
     for load, y in zip(names.LOADS, (-0.1, 0.1)):
         spec.site(names.crank_pin(load)).pos = [0.0, y, -ll]
         spec.geom(f"{load}_lever").fromto = [0.0, y, 0.0, 0.0, y, -ll]
         spec.site(names.cylinder_base(load)).pos = [-rig.load.connecting_rod_m, y, -ll]
         spec.actuator(names.load_actuator(load)).cranklength = rig.load.connecting_rod_m
-    return spec
 
 
 def build_model(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,

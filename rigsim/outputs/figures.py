@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rigsim.model.names import ema_number  # noqa: E402
-from rigsim.simulation.metrics import rms  # noqa: E402
+from rigsim.simulation.metrics import rms, unstable  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
 
 
@@ -62,7 +62,7 @@ def envelope(t: np.ndarray, y: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[n
     return t[idx], y[idx]
 
 
-def _plot(ax, t, y, *args, **kwargs):
+def plot_line(ax, t, y, *args, **kwargs):
     return ax.plot(*envelope(np.asarray(t), np.asarray(y)), *args, **kwargs)
 
 
@@ -84,12 +84,12 @@ def _ema_label(e: str) -> str:
     return f"EMA {e[3:]}"
 
 
-def _title(fig_or_ax, result: RunResult, what: str) -> None:
+def run_title(fig_or_ax, result: RunResult, what: str) -> None:
     """'<scenario>: <what the figure shows>' (the same form on every figure)."""
     fig_or_ax.set_title(f"{result.scenario.name}: {what}", fontsize=TITLE_SIZE)
 
 
-def _robust_max(*ys) -> float:
+def robust_max(*ys) -> float:
     """The scale of the signals: the 99.9th percentile of |y| (a start transient or one spike does not set it)."""
     v = np.concatenate([np.abs(np.asarray(y, float)) for y in ys if len(y)])
     return float(np.percentile(v, 99.9)) if v.size else 1.0
@@ -101,33 +101,33 @@ def force_fight(result: RunResult, path: Path) -> Path:
     compensated run: ±4 kN of prediction would flatten a ±50 N result)."""
     s, t = result.signals, result.time_s
     true, meas, static = s["force_fight/true_N"], s["force_fight/measured_N"], s["truth/static_force_fight_N"]
-    scale = _robust_max(true, meas)
-    separate = _robust_max(static) > 3.0 * scale
+    scale = robust_max(true, meas)
+    separate = robust_max(static) > 3.0 * scale
     fig, axes = plt.subplots(3 if separate else 2, 1, figsize=(9, 8 if separate else 6), sharex=True)
     a1, a2 = axes[0], axes[1]
     for k, e in enumerate(result.builds):
-        _plot(a1, t, s[f"{e}/force_N"] / 1e3, label=_ema_label(e), **_ema_kw(k))
+        plot_line(a1, t, s[f"{e}/force_N"] / 1e3, label=_ema_label(e), **_ema_kw(k))
     a1.set_ylabel("actuator force [kN]\n(compression +)")
     a1.legend(**LEGEND)
     two = len(result.builds) == 2
-    _plot(a2, t, meas, label="measured (load cells, through the bus)", **MEASURED)
-    _plot(a2, t, true, color="C3", lw=1.0, label="true (in the load paths)")
+    plot_line(a2, t, meas, label="measured (load cells, through the bus)", **MEASURED)
+    plot_line(a2, t, true, color="C3", lw=1.0, label="true (in the load paths)")
     if separate:
         a2.set_ylim(-1.25 * scale, 1.25 * scale)
         a3 = axes[2]
-        _plot(a3, t, static / 1e3, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
-        _plot(a3, t, true / 1e3, color="C3", lw=1.0, label="true")
+        plot_line(a3, t, static / 1e3, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
+        plot_line(a3, t, true / 1e3, color="C3", lw=1.0, label="true")
         a3.set_ylabel("force fight [kN]")
         a3.legend(**LEGEND)
     else:
-        _plot(a2, t, static, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
+        plot_line(a2, t, static, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
     a2.set_ylabel(("force fight F1 − F2 [N]" if two else "force fight F1 − mean of the others [N]"))
     a2.legend(**LEGEND)
     axes[-1].set_xlabel("time [s]")
     for a in axes:
         a.grid(True, alpha=0.3)
     m = result.metrics
-    _title(a1, result, f"actuator forces and force fight (RMS {m['force_fight_rms_N']:.1f} N, "
+    run_title(a1, result, f"actuator forces and force fight (RMS {m['force_fight_rms_N']:.1f} N, "
                        f"peak {m['force_fight_max_abs_N']:.1f} N)")
     return save(fig, path)
 
@@ -135,38 +135,38 @@ def force_fight(result: RunResult, path: Path) -> Path:
 def positions(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    _plot(a1, t, s["ema1/position_ref_m"] * 1e3, **REFERENCE, label="reference (EMA 1, with its corrections)")
+    plot_line(a1, t, s["ema1/position_ref_m"] * 1e3, **REFERENCE, label="reference (EMA 1, with its corrections)")
     for k, e in enumerate(result.builds):
-        _plot(a1, t, s[f"{e}/rod/position_m"] * 1e3, label=f"{_ema_label(e)} rod", **_ema_kw(k))
+        plot_line(a1, t, s[f"{e}/rod/position_m"] * 1e3, label=f"{_ema_label(e)} rod", **_ema_kw(k))
     a1.set_ylabel("rod position [mm]")
     a1.legend(**LEGEND)
     # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
     # where they differ, the force fight is dynamic (tracking-lag differences from parameter mismatch)
     k_s = result.rig.series_stiffness_N_per_m
-    _plot(a2, t, s["force_fight/true_N"] / k_s * 1e6, color="C3", lw=1.0,
+    plot_line(a2, t, s["force_fight/true_N"] / k_s * 1e6, color="C3", lw=1.0,
           label="force fight / series stiffness (Eq. 10)")
-    _plot(a2, t, s["truth/mismatch_m"] * 1e6, **REFERENCE, label="injected static mismatch (truth)")
+    plot_line(a2, t, s["truth/mismatch_m"] * 1e6, **REFERENCE, label="injected static mismatch (truth)")
     a2.set_ylabel("output mismatch [µm]")
     a2.legend(**LEGEND)
-    _plot(a3, t, np.degrees(s["surface/deflection_rad"]), color="0.2", lw=1.0, label="aileron deflection")
+    plot_line(a3, t, np.degrees(s["surface/deflection_rad"]), color="0.2", lw=1.0, label="aileron deflection")
     a3.set_ylabel("deflection [deg]")
     a3.set_xlabel("time [s]")
     for a in (a1, a2, a3):
         a.grid(True, alpha=0.3)
-    _title(a1, result, "rod positions, the mismatch they make and the surface")
+    run_title(a1, result, "rod positions, the mismatch they make and the surface")
     return save(fig, path)
 
 
 def hinge_moment(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, ax = plt.subplots(figsize=(9, 4))
-    _plot(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, **REFERENCE, label="demanded")
-    _plot(ax, t, s["surface/hinge_moment_N_m"] / 1e3, color="C4", lw=1.1, label="applied by the load cylinders")
+    plot_line(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, **REFERENCE, label="demanded")
+    plot_line(ax, t, s["surface/hinge_moment_N_m"] / 1e3, color="C4", lw=1.1, label="applied by the load cylinders")
     ax.set_ylabel("hinge moment [kN·m]")
     ax.set_xlabel("time [s]")
     ax.legend(**LEGEND)
     ax.grid(True, alpha=0.3)
-    _title(ax, result, "hinge moment of the hydraulic load actuators")
+    run_title(ax, result, "hinge moment of the hydraulic load actuators")
     return save(fig, path)
 
 
@@ -175,11 +175,11 @@ def motors(result: RunResult, path: Path) -> Path:
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for k, e in enumerate(result.builds):
         kw = _ema_kw(k)
-        _plot(a1, t, s[f"{e}/motor/current_q_A"], label=f"{_ema_label(e)} I_q", **kw)
+        plot_line(a1, t, s[f"{e}/motor/current_q_A"], label=f"{_ema_label(e)} I_q", **kw)
         if np.any(s.get(f"{e}/motor/current_d_A", np.zeros(1))):
-            _plot(a1, t, s[f"{e}/motor/current_d_A"], label=f"{_ema_label(e)} I_d", **{**kw, "lw": 0.6, "alpha": 0.6})
-        _plot(a2, t, s[f"{e}/motor/speed_rad_s"], label=_ema_label(e), **kw)
-        _plot(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{_ema_label(e)} V_q", **kw)
+            plot_line(a1, t, s[f"{e}/motor/current_d_A"], label=f"{_ema_label(e)} I_d", **{**kw, "lw": 0.6, "alpha": 0.6})
+        plot_line(a2, t, s[f"{e}/motor/speed_rad_s"], label=_ema_label(e), **kw)
+        plot_line(a3, t, s[f"{e}/motor/voltage_q_V"], label=f"{_ema_label(e)} V_q", **kw)
     a1.set_ylabel("current [A]")
     a2.set_ylabel("motor speed [rad/s]")
     a3.set_ylabel("voltage [V]")
@@ -189,31 +189,7 @@ def motors(result: RunResult, path: Path) -> Path:
     for a in (a1, a2, a3):
         a.legend(**LEGEND)
         a.grid(True, alpha=0.3)
-    _title(a1, result, "motor currents, speeds and voltages")
-    return save(fig, path)
-
-
-def feedback(result: RunResult, path: Path) -> Path:
-    """What the feedback finds against the injected mismatch: Δx* against the true mismatch."""
-    s, t = result.signals, result.time_s
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    _plot(a1, t, s["feedback/correction_m"] * 1e6, color="C2", lw=1.0, label="correction Δx* applied by the PI")
-    _plot(a1, t, -s["truth/mismatch_m"] * 1e6, **REFERENCE, label="− injected static mismatch (nulls the static ΔF)")
-    a1.set_ylabel("position [µm]")
-    a1.legend(**LEGEND)
-    _plot(a2, t, s["force_fight/reference_N"], **REFERENCE, label="demanded ΔF*")
-    _plot(a2, t, s["force_fight/measured_N"], label="measured (load cells)", **MEASURED)
-    _plot(a2, t, s["force_fight/true_N"], color="C3", lw=1.0, label="true")
-    scale = _robust_max(s["force_fight/true_N"], s["force_fight/reference_N"])
-    a2.set_ylim(-1.25 * scale, 1.25 * scale)
-    a2.set_ylabel("force fight [N]")
-    a2.set_xlabel("time [s]")
-    a2.legend(**LEGEND)
-    for a in (a1, a2):
-        a.grid(True, alpha=0.3)
-    # no cause in the title: the correction departs from the static mismatch for dynamic mismatch
-    # (imperfections), the chirp's ΔF*, and load-cell errors alike
-    _title(a1, result, "the PI's correction against the injected static mismatch, and the force fight")
+    run_title(a1, result, "motor currents, speeds and voltages")
     return save(fig, path)
 
 
@@ -305,7 +281,7 @@ def stages_force_fight(results, path: Path) -> Path | None:
     same = [k for k, (_, r) in enumerate(results) if abs(r.scenario.duration_s - last) < 1e-9]
     for k in (same if len(same) >= 2 else range(len(results))):
         name, r = results[k]
-        _plot(a1, r.time_s, r.signals["force_fight/true_N"], color=f"C{k % 10}", lw=0.8, alpha=0.9,
+        plot_line(a1, r.time_s, r.signals["force_fight/true_N"], color=f"C{k % 10}", lw=0.8, alpha=0.9,
               label=f"{name}: RMS {rms_N[k]:.0f} N")
     a1.set_xlabel("time in the stage [s]")
     a1.set_ylabel("true force fight ΔF [N]")
@@ -325,13 +301,13 @@ def _num(v) -> bool:
 
 
 def _unstable(row: dict) -> bool:
-    return row.get("feedback_stable") is False
+    return unstable(row)
 
 
 def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path,
                   name: str = "sweep") -> list[Path]:
     """Each metric against each varied parameter — in a two-parameter grid one line per value of the
-    other parameter — with unstable designs (``feedback_stable`` false) as red crosses and failed points as
+    other parameter — with unstable designs (a ``*_stable`` metric false, as ``feedback_stable``) as red crosses and failed points as
     red lines; and a heat map per metric when the sweep is a two-parameter grid (log colours when its
     range spans more than 20×). Labels in words with engineering units, titles "sweep: what"."""
     paths = []

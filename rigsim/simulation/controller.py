@@ -125,7 +125,10 @@ class Controller:
     integrating: bool = False  # it integrates the force-fight error: at a static equilibrium it holds ΔF = ΔF*
     signals: tuple[Signal, ...] = ()
     series: tuple[Signal, ...] = ()
-    metrics: tuple[Signal, ...] = ()  # what analyse() adds to metrics.json (the metric catalogue, sweeps)
+    # what analyse() adds to metrics.json (the metric catalogue, sweeps): numbers (null: not computed), but
+    # a name ending in _stable is a boolean (false: the loop is unstable, marked in sweeps) and one ending
+    # in _warnings a list of messages (printed as warnings under the run's summary)
+    metrics: tuple[Signal, ...] = ()
     compiled: bool = False
 
     @property
@@ -153,6 +156,12 @@ class Controller:
     def mismatch_map(self) -> MismatchMap | None:
         """Its learnt map of the position mismatch, for the viewer; None: it learns none."""
         return None
+
+    @classmethod
+    def summary(cls, metrics: dict) -> list[str]:
+        """Clauses it adds to the one-line summary of a run from the run's metrics (a registered
+        controller's, after the force fight): what a user reads first."""
+        return []
 
     @classmethod
     def memory_estimate_bytes(cls, settings, scenario, n_ema: int) -> dict[str, float]:

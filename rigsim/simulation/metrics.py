@@ -133,7 +133,7 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
     return out
 
 
-def builtin_controller_metrics() -> list[tuple[str, tuple[Signal, ...]]]:
+def registered_controller_metrics() -> list[tuple[str, tuple[Signal, ...]]]:
     """(the switch that turns a registered controller on, the metrics its analysis adds)."""
     from rigsim.simulation.registry import switch_metrics
 
@@ -164,19 +164,32 @@ def metric_catalogue(scenario: Scenario) -> list[Signal]:
                     for e in emas(n)]
         else:
             out.append(m)
-    for switch, metrics in builtin_controller_metrics():
+    for switch, metrics in registered_controller_metrics():
         if switch_on(scenario, switch):
             out += list(metrics)
     return out
 
 
 # metrics.json's values that are not numbers (every other metric is a number, or null when it cannot be
-# computed: no samples, no force-sign change, an unstable loop's bandwidth)
-_JSON_TYPES = {
-    "status": {"type": "string", "enum": ["completed", "interrupted", "diverged"]},
-    "feedback_stable": {"type": "boolean"},
-    "feedback_margin_warnings": {"type": "array", "items": {"type": "string"}},
-}
+# computed: no samples, no force-sign change, an unstable loop's bandwidth); a controller's by the ending
+# of its name (rigsim.simulation.controller.Controller.metrics)
+_JSON_TYPES = {"status": {"type": "string", "enum": ["completed", "interrupted", "diverged"]}}
+_JSON_TYPES_BY_ENDING = {"_stable": {"type": "boolean"}, "_warnings": {"type": "array", "items": {"type": "string"}}}
+
+
+def _json_type(name: str) -> dict:
+    by_ending = next((t for end, t in _JSON_TYPES_BY_ENDING.items() if name.endswith(end)), None)
+    return _JSON_TYPES.get(name) or by_ending or {"type": ["number", "null"]}
+
+
+def warnings_of(metrics: dict) -> list[str]:
+    """Every message of the metrics named ``*_warnings`` (an unsafe design, said where the result is)."""
+    return [w for k, v in metrics.items() if k.endswith("_warnings") and isinstance(v, (list, tuple)) for w in v]
+
+
+def unstable(metrics: dict) -> bool:
+    """A metric named ``*_stable`` is false: a controller's loop is unstable (marked so in sweeps)."""
+    return any(v is False for k, v in metrics.items() if k.endswith("_stable"))
 _EXTRA = {  # written by the run folder, not computed by a block
     "not_computed": ({"type": "array", "items": {"type": "string"}}, "the metrics that are null, by name"),
     "error": ({"type": "string"}, "the divergence (status diverged): time, state, value"),
@@ -188,7 +201,7 @@ SCHEMA_URI = "https://json-schema.org/draft/2020-12/schema"
 def _run_schema(scenario: Scenario) -> dict:
     props = {}
     for m in metric_catalogue(scenario):
-        p = dict(_JSON_TYPES.get(m.name, {"type": ["number", "null"]}))
+        p = dict(_json_type(m.name))
         p["description"] = m.description + (f" [{m.unit}]" if m.unit and m.unit != "-" else "")
         p["x-unit"], p["x-block"] = m.unit, m.block
         props[m.name] = p

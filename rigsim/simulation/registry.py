@@ -68,6 +68,11 @@ def switch_metrics() -> list[tuple[str, tuple[str, ...]]]:
     return [(f"controllers.{n}.enabled", tuple(controller_class(n).metrics)) for n in switchable()]
 
 
+def summary_clauses(metrics: dict) -> list[str]:
+    """What the registered controllers add to a run's one-line summary, from its metrics."""
+    return [c for n in switchable() for c in controller_class(n).summary(metrics)]
+
+
 def memory_estimates(scenario, n_ema: int) -> dict[str, float]:
     """What the scenario's registered controllers will hold over its run, by part [bytes]."""
     out = {}

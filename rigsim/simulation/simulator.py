@@ -344,11 +344,14 @@ class Simulator:
         rig, ctx = self.rig, self.context
         ref_N, moment = float(refs0.force_fight_N), float(refs0.hinge_moment_N_m)
 
+        problem = equilibrium.StaticProblem(
+            model=self.model, hinge_dof=self.ids.hinge_dof, emas=emas, loads=loads.params,
+            position_refs_m=position_refs_m, hinge_moment_N_m=moment, lead_error_on=lead_on,
+            force_scale_N=rig.ema.stall_force_N, stroke_m=rig.ema.stroke_limit_m, lever_m=rig.surface.lever_arm_m,
+            D=ctx.D, S=ctx.S, force_fight_ref_N=ref_N)
+
         def solve(u):
-            return equilibrium.solve(self.model, self.ids.hinge_dof, emas, loads.params, position_refs_m, moment,
-                                     lead_on, force_scale_N=rig.ema.stall_force_N, stroke_m=rig.ema.stroke_limit_m,
-                                     lever_m=rig.surface.lever_arm_m, D=ctx.D, S=ctx.S, correction_m=u,
-                                     force_fight_ref_N=ref_N)
+            return equilibrium.solve(problem, correction_m=u)
 
         def static_u(eq):
             equilibrium.inputs_into(eq, emas, position_refs_m, moment, ref_N, io.rig_inputs, io.ema_inputs)

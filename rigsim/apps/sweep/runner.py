@@ -111,8 +111,8 @@ class SweepRunner:
             row["status"] = res["status"]
             for m in self.sweep.spec.metrics:
                 row[m] = res.get("metrics", {}).get(m, math.nan)
-            # marks a design unstable at the rig's latency in the figures (null: the feedback is off)
-            row["feedback_stable"] = res.get("metrics", {}).get("feedback_stable")
+            # a controller's loop stable or not (``*_stable``, null when it is off): the figures mark unstable points
+            row.update({k: v for k, v in res.get("metrics", {}).items() if k.endswith("_stable")})
             row["wall_time_s"] = res.get("wall_time_s", math.nan)
             row["error"] = res.get("error", "")
             row["retried"] = res.get("retried", "")

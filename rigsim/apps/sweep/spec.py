@@ -127,13 +127,13 @@ def _check_metrics(names: list[str], scenario, where: str) -> None:
     not otherwise known pass."""
     import difflib
 
-    from rigsim.simulation.metrics import METRICS, builtin_controller_metrics, metric_catalogue
+    from rigsim.simulation.metrics import METRICS, registered_controller_metrics, metric_catalogue
 
     known = [m.name for m in metric_catalogue(scenario)]
     for name in names:
         if name in known or scenario.controllers.custom:
             continue
-        for switch, metrics in builtin_controller_metrics():
+        for switch, metrics in registered_controller_metrics():
             if name in {m.name for m in metrics}:
                 raise ScenarioError(f"{where}: {name!r} is reported only with {switch} = true")
         near = difflib.get_close_matches(name, list(dict.fromkeys(known + [m.name for m in METRICS])), n=2, cutoff=0.6)
