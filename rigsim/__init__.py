@@ -18,7 +18,7 @@ def __getattr__(name: str):
     # the simulator (with numba, MuJoCo and the compiled loop) loads on first use: the CLI starts
     # without it, and the controllers import rigsim's parameter and scenario modules cheaply
     if name in ("RunResult", "Simulator", "run"):
-        from rigsim.simulation import simulator as sim
+        from rigsim.simulation import simulator as sim  # the library API, loaded on first use (import rigsim stays cheap)
 
         return getattr(sim, name)
     raise AttributeError(f"module 'rigsim' has no attribute {name!r}")

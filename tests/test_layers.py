@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rigsim.engine import kernel_cache
 
 REPO = Path(__file__).resolve().parent.parent
@@ -42,6 +44,58 @@ def test_the_block_and_model_tiers_import_nothing_inside_functions():
              for p in sorted((REPO / "rigsim" / d).glob("*.py")) for m, n in _function_imports(p)
              if m.split(".")[0] == "rigsim"]
     assert not found, found
+
+
+HEAVY = ("matplotlib", "scipy", "control", "ray", "h5py", "pyarrow", "rerun", "mcap", "foxglove_schemas_protobuf",
+         "numba", "mujoco", "zstandard", "pythonfmu")
+
+
+def _lazy_imports():
+    """(module imported, 'file:line module', the line says why) of every import inside a function."""
+    files = [p for d in ("rigsim", "controllers") for p in sorted((REPO / d).rglob("*.py"))
+             if "__pycache__" not in p.parts and p != REPO / "rigsim" / "__init__.py"]  # its lazy API: the library
+    for p in files:
+        lines = p.read_text().splitlines()
+        for module, n in _function_imports(p):
+            said = "#" in lines[n - 1] or "#" in " ".join(lines[n - 1:n + 3]).split(")")[0]
+            yield module, f"{p.relative_to(REPO).as_posix()}:{n} {module}", said
+
+
+def test_an_import_inside_a_function_says_why_and_is_of_a_heavy_dependency():
+    """A function imports only what would make its module heavy to import (MuJoCo, numba, matplotlib,
+    python-control, scipy, Ray, the exports' and logs' libraries, pythonfmu) or a rigsim module that does
+    (checked in the slow tier); the line says which, in a comment. The rest is at the module's top."""
+    found = list(_lazy_imports())
+    assert not [w for _, w, said in found if not said]
+    assert not [w for m, w, _ in found if m.split(".")[0] not in HEAVY + ("rigsim",)]
+
+
+@pytest.mark.slow  # a fresh interpreter per rigsim module imported lazily (about 20 s)
+def test_a_rigsim_module_imported_inside_a_function_is_heavy():
+    """A rigsim module imported inside a function loads a heavy dependency at its own top (else it belongs
+    at the top of the module that imports it)."""
+    code = ("import importlib, json, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)\n"
+            f"print(json.dumps([h for h in {HEAVY!r} if h in sys.modules]))")
+
+    def heavy(module: str) -> bool:  # in a fresh interpreter: what importing it loads
+        res = subprocess.run([sys.executable, "-c", code, module], capture_output=True, text=True, timeout=120)
+        return res.returncode == 0 and res.stdout.strip() != "[]"
+
+    targets = {(m, w) for m, w, _ in _lazy_imports() if m.split(".")[0] == "rigsim"}
+    verdict = {m: heavy(m) for m in {m for m, _ in targets}}
+    # ``from rigsim.outputs import figures``: the package is light, the module it names is what counts
+    light = [w for m, w in sorted(targets) if not verdict[m] and not _names_a_heavy_module(w, heavy)]
+    assert not light, light
+
+
+def _names_a_heavy_module(where: str, heavy) -> bool:
+    path, rest = where.split(":", 1)
+    n = int(rest.split()[0])
+    node = next(nd for nd in ast.walk(ast.parse((REPO / path).read_text()))
+                if isinstance(nd, ast.ImportFrom) and nd.lineno == n)
+    return any(heavy(f"{node.module}.{a.name}") for a in node.names
+               if (REPO / "rigsim" / Path(*node.module.split(".")[1:]) / f"{a.name}.py").exists()
+               or (REPO / Path(*node.module.split(".")[1:]) / f"{a.name}.py").exists())
 
 
 def test_every_package_of_the_tree_is_in_the_wheel():

@@ -14,7 +14,7 @@ def correction_figure(result, name: str, path: Path) -> Path:
     the force fight (demanded, measured, true)."""
     import matplotlib.pyplot as plt  # matplotlib: only when a figure is drawn
 
-    from rigsim.outputs.figures import LEGEND, MEASURED, REFERENCE, plot_line, robust_max, run_title, save
+    from rigsim.outputs.figures import LEGEND, MEASURED, REFERENCE, plot_line, robust_max, run_title, save  # MuJoCo, matplotlib: loaded only where needed
 
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)

@@ -186,8 +186,8 @@ def weights_figure(result, path):
     """Fig. 12: every weight over time as an image (neuron × time: 49 lines on a 10-colour cycle cannot be
     told apart), and the final weights on the network's input grid (force × stroke; with a third input,
     its middle slice, which is said)."""
-    from rigsim.outputs.figures import TITLE_SIZE, save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import TITLE_SIZE, save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     W, wt = coordinate1_weights(result), result.arrays["grnn/weights_time_s"]
     net = network(result)
@@ -228,7 +228,7 @@ def weights_figure(result, path):
 
 def _nice_levels(lim: float, n: int = 12) -> np.ndarray:
     """Symmetric contour levels at round values covering ±lim (ticks 20, 40, ... rather than 26.67)."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # matplotlib: loaded only where needed
 
     return MaxNLocator(nbins=n, symmetric=True, steps=[1, 2, 2.5, 5, 10]).tick_values(-lim, lim)
 
@@ -237,8 +237,8 @@ def surface_figure(result, path):
     """Fig. 13 with Fig. 6: the identified mismatch over force and stroke beside the true one, and their
     difference with the operating points visited; the neuron centres over the input space (+), all in
     one diverging colour map at round levels."""
-    from rigsim.outputs.figures import TITLE_SIZE, save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import TITLE_SIZE, save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     net = network(result)
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
@@ -290,8 +290,8 @@ def transitions_figure(result, path):
     """Fig. 14: feedback and feedforward corrections and the force fight around the last force-sign change
     (the tensile/compressive transition, where the backlash acts), or over the last 10 % of the run
     when the force keeps its sign."""
-    from rigsim.outputs.figures import LEGEND, REFERENCE, TITLE_SIZE, save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import LEGEND, REFERENCE, TITLE_SIZE, save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     s, t = result.signals, result.time_s
     f = _mean_over_emas(result, "force_N")
@@ -328,8 +328,8 @@ def transitions_figure(result, path):
 def progress_figure(result, path):
     """The learning against time: identification error (with the 90 % time), the identified backlash
     step against the true one, and the hand-over from the feedback to the feedforward."""
-    from rigsim.outputs.figures import LEGEND, TITLE_SIZE, save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import LEGEND, TITLE_SIZE, save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     p = learning_progress(result)
     if not p:
@@ -366,8 +366,8 @@ def inputs_figure(result, path):
     """Fig. 11 with Fig. 6: the load and the stroke the network learns over, against time (two axes), and
     the operating point's path over the (force, stroke) plane with the neuron centres: what the
     trajectory covers, and where the network has no data."""
-    from rigsim.outputs.figures import TITLE_SIZE, envelope, save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import TITLE_SIZE, envelope, save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     kf, kx = _input_index(result, "force"), _input_index(result, "stroke")
     if kf is None or kx is None:
@@ -414,8 +414,8 @@ def write_figures(result, folder) -> list:
 def stages_figure(results, path):
     """Fig. 15: the identified mismatch against force (at the median visited stroke) of every stage
     with a GRNN, with the true curves dashed in the same colour."""
-    from rigsim.outputs.figures import save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     fig, ax = plt.subplots(figsize=(9, 5))
     drawn = False

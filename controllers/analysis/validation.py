@@ -16,7 +16,6 @@ import numpy as np
 
 from rigsim.model.frequency_response import H1_SEGMENT_S, MIN_COHERENCE, h1_estimate, measured_bandwidth_Hz  # noqa: F401
 from rigsim.model.trajectory import Chirp
-
 from rigsim.controllers.design.feedback import run_outcome
 
 def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
@@ -47,8 +46,8 @@ def feedback_analysis(result, settings=None) -> tuple[dict, dict]:
 
 def frequency_response_figure(result, data: dict, path):
     """Fig. 10: measured |ΔF/ΔF*| with coherence over the closed-loop model."""
-    from rigsim.outputs.figures import save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     f, H, coh, loop = data["f"], data["H"], data["coh"], data["loop"]
     f_lo, f_hi = data["f_range"]

@@ -33,7 +33,7 @@ _PACKAGES = ("numpy", "scipy", "control")
 
 @lru_cache(maxsize=1)
 def _sources_digest() -> str:
-    from rigsim.base import jit
+    from rigsim.base import jit  # numba, scipy: loaded only where needed
 
     controllers = Path(__file__).resolve().parents[1]
     h = hashlib.sha256(jit.sources_digest(f for pkg in (jit.PACKAGE_DIR, controllers)
@@ -48,7 +48,7 @@ def _sources_digest() -> str:
 
 def record_path(kind: str, inputs: tuple[str, ...]) -> Path | None:
     """Where the record of ``kind`` for ``inputs`` lives (None: no writable cache folder)."""
-    from rigsim.engine.kernel_cache import cache_dir
+    from rigsim.engine.kernel_cache import cache_dir  # numba, scipy: loaded only where needed
 
     key = hashlib.sha256("\n".join((_sources_digest(), *inputs)).encode()).hexdigest()[:24]
     try:
@@ -88,8 +88,8 @@ def _feedback_inputs(rig, settings) -> tuple[str, str]:
 
 
 def _compute(rig, settings) -> dict:
-    from rigsim.controllers.design.feedback import run_outcome
-    from rigsim.controllers.design.lq_output import DesignError
+    from rigsim.controllers.design.feedback import run_outcome  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
+    from rigsim.controllers.design.lq_output import DesignError  # scipy: loaded only where needed
 
     try:
         d, _, metrics = run_outcome(rig, settings)
@@ -104,7 +104,7 @@ def run_design(rig, settings) -> dict:
     loop is refused (the same message as computed)."""
     rec = record("feedback", _feedback_inputs(rig, settings), lambda: _compute(rig, settings))
     if rec.get("error"):
-        from rigsim.controllers.design.lq_output import DesignError
+        from rigsim.controllers.design.lq_output import DesignError  # scipy: loaded only where needed
 
         raise DesignError(rec["error"])
     return rec

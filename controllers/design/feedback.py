@@ -30,7 +30,6 @@ import numpy as np
 from rigsim.model.linear import difference_model
 from rigsim.model.params import RigParameters
 from rigsim.controllers.settings import FeedbackSettings
-
 from rigsim.controllers.design import lq_output
 from rigsim.controllers.design.robustness import Loop, Margins
 
@@ -56,7 +55,7 @@ def step_state_peaks(A: np.ndarray, b: np.ndarray, t_end_s: float, n_steps: int)
 
     Exact sampling (ZOH of a constant input): x[k+1] = Φ x[k] + γ. With B samples per block,
     x[k+B] = Φ^B x[k] + x[B], so the response advances a whole block per matrix product."""
-    from scipy.linalg import expm
+    from scipy.linalg import expm  # scipy: loaded only where needed
 
     n = len(b)
     M = np.zeros((n + 1, n + 1))
@@ -152,7 +151,7 @@ def check_design(rig: RigParameters, settings: FeedbackSettings) -> tuple[Margin
 
 @lru_cache(maxsize=64)
 def _check_cached(rig_json: str, settings_json: str) -> tuple[Margins, tuple[str, ...]]:
-    from rigsim.controllers.design.robustness import margins
+    from rigsim.controllers.design.robustness import margins  # matplotlib, python-control, scipy: loaded only where needed
 
     rig = RigParameters.model_validate(json.loads(rig_json))
     st = FeedbackSettings.model_validate(json.loads(settings_json))
@@ -171,7 +170,7 @@ def _check_cached(rig_json: str, settings_json: str) -> tuple[Margins, tuple[str
 def run_outcome(rig: RigParameters, settings: FeedbackSettings) -> tuple[FeedbackDesign, Loop, dict]:
     """What a run reports of its design: the design, its loop as run and the design metrics (a
     :class:`~.lq_output.DesignError` when the design fails or the loop is refused)."""
-    from rigsim.controllers.design.robustness import bandwidth_3db_Hz
+    from rigsim.controllers.design.robustness import bandwidth_3db_Hz  # matplotlib, python-control, scipy: loaded only where needed
 
     d = design(rig, settings)
     loop = d.loop(rig)

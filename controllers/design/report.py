@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+import json
 
 import control
 import numpy as np
@@ -18,9 +19,9 @@ from rigsim.model.tuning import design_gains
 from rigsim.model.linear import difference_model, rig_model
 from rigsim.model.params import RigParameters, load_rig
 from rigsim.controllers.settings import FeedbackSettings
-
 from rigsim.controllers.design.feedback import FeedbackDesign, design, design_metrics, margin_warnings
 from rigsim.controllers.design.robustness import DEFAULT_GRID_HZ, Loop, Margins, bandwidth_3db_Hz, margins
+from rigsim.outputs.runfolder import strict_json_values
 
 NYQUIST_DELAYS_S = (0.0, 1.0e-3, 2.0e-3, 4.0e-3, 6.0e-3)
 TABLE_DELAYS_S = (0.0, 0.5e-3, 1.0e-3, 2.0e-3, 3.0e-3, 4.0e-3)
@@ -63,7 +64,7 @@ def _override(rig: RigParameters, paths: tuple[str, ...], factor: float) -> RigP
 def differential_channel(rig: RigParameters, gains=None) -> control.StateSpace:
     """z_1/u_1 of the coupled rig model (force-fight coordinate 1, ΔF/Δx* split ±1/2 for two EMAs):
     the surface free, not held as in Eq. 9."""
-    from rigsim.blocks.rig_computer import force_fight_coordinates
+    from rigsim.blocks.rig_computer import force_fight_coordinates  # numba, scipy: loaded only where needed
 
     sys = rig_model(rig, gains=gains)
     A, B, C = (np.asarray(M, float) for M in (sys.A, sys.B, sys.C))
@@ -161,11 +162,11 @@ def build_report(rig: RigParameters | None = None, settings: FeedbackSettings | 
 
 def write_figures(report: DesignReport, out: Path) -> list[Path]:
     """nyquist.png (Fig. 4), closed_loop_bode.png; returns the paths written."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded only where needed
 
     matplotlib.use("Agg")
-    from rigsim.outputs.figures import save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     out = Path(out)
     paths = []
@@ -229,7 +230,7 @@ class DesignCommand:
 
     def check(self) -> None:
         """Raise :class:`DesignError` for a loop unstable at the rig's bus latency (unless allowed)."""
-        from rigsim.controllers.design.lq_output import DesignError
+        from rigsim.controllers.design.lq_output import DesignError  # scipy: loaded only where needed
 
         if not self.report.margins.stable and not self.settings.allow_unstable:
             raise DesignError("the designed force-fight loop is unstable at the rig's bus latency (above); "
@@ -237,10 +238,6 @@ class DesignCommand:
 
     def write(self, folder: Path) -> None:
         """design.txt, design.json and the figures into ``folder``."""
-        import json
-
-        from rigsim.outputs.runfolder import strict_json_values
-
         report = self.report
         (folder / "design.txt").write_text(report.text() + "\n")
         write_figures(report, folder)

@@ -55,11 +55,10 @@ from rigsim.blocks.pi import clip
 from rigsim.base.records import Record
 from rigsim.blocks.rig_computer import measured_coordinate_N
 from rigsim.engine.signals import Signal
-
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
 from rigsim.simulation.controller import CompiledController, Kernels, MismatchMap
-
 from rigsim.controllers.settings import GrnnSettings
+from rigsim.controllers.design.design_cache import record
 
 
 
@@ -83,11 +82,11 @@ class ErrorModel:
 
 def error_model(rig: RigParameters, disturbance_m: float, n_freq: int = 4000) -> ErrorModel:
     # the design tools (python-control, scipy.linalg) load here, not with the runtime kernels
-    from scipy.linalg import expm, solve_discrete_are
+    from scipy.linalg import expm, solve_discrete_are  # scipy: loaded only where needed
 
-    from rigsim.model.linear import difference_model
+    from rigsim.model.linear import difference_model  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
 
-    from rigsim.controllers.design.feedback import characteristic_scales
+    from rigsim.controllers.design.feedback import characteristic_scales  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
 
     G = difference_model(rig)
     A, B, C = (np.asarray(M, float) for M in (G.A, G.B, G.C))
@@ -433,19 +432,19 @@ class GrnnFeedforward(CompiledController):
                            force_range_N=ranges.get("force", 12000.0), stroke_range_m=ranges.get("stroke", 0.05))
 
     def analyse(self, result) -> tuple[dict, dict]:
-        from rigsim.controllers.analysis.learning import learning_metrics
+        from rigsim.controllers.analysis.learning import learning_metrics  # MuJoCo, numba, scipy: loaded only where needed
 
         return learning_metrics(result), {}
 
     def figures(self, result, data, folder):
-        from rigsim.controllers.analysis.learning import write_figures
+        from rigsim.controllers.analysis.learning import write_figures  # MuJoCo, numba, scipy: loaded only where needed
 
         return write_figures(result, folder)
 
     @classmethod
     def stage_figures(cls, results, folder):
         """Fig. 15 over the stages: the identified mismatch of every stage with a GRNN."""
-        from rigsim.controllers.analysis.learning import stages_figure
+        from rigsim.controllers.analysis.learning import stages_figure  # MuJoCo, numba, scipy: loaded only where needed
 
         out = stages_figure(results, folder / "stages_identified.png")
         return [out] if out else []
@@ -467,8 +466,6 @@ def error_model_inputs(rig_json: str, disturbance_m: float) -> tuple[str, str]:
 
 @lru_cache(maxsize=32)
 def _error_model_cached(rig_json: str, disturbance_m: float) -> ErrorModel:
-    from rigsim.controllers.design.design_cache import record
-
     def compute() -> dict:
         em = error_model(RigParameters.model_validate(json.loads(rig_json)), disturbance_m)
         return {k: (v.tolist() if k in _ERROR_MODEL_ARRAYS else v) for k, v in asdict(em).items()}

@@ -26,6 +26,9 @@ from rigsim.base.records import Record
 from rigsim.blocks.rig_computer import measured_coordinate_N
 from rigsim.engine.signals import Signal
 from rigsim.simulation.controller import CompiledController, Kernels, RigContext
+from rigsim.controllers.analysis.correction import correction_figure
+from rigsim.controllers.design.design_cache import run_design
+from rigsim.model.trajectory import Chirp
 
 PI_PARAMETERS = Record("force-fight PI parameters", {
     "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit (the integrator clamps there)",
@@ -104,8 +107,6 @@ class ForceFightPI(CompiledController):
         """The PI of the scenario's ``controllers.feedback`` on the rig (LQ design, or explicit gains); a loop
         unstable at the rig's latency is refused here, before the run (:mod:`.design_cache`: a design made
         before is read back without importing python-control)."""
-        from rigsim.controllers.design.design_cache import run_design
-
         d = run_design(ctx.rig, settings)
         pi = cls(d["kp_m_per_N"], d["ki_m_per_N_s"], ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
         pi.design_metrics = d["metrics"]
@@ -113,7 +114,7 @@ class ForceFightPI(CompiledController):
 
     def tick(self, reference_N: float, measured_N: float) -> float:
         """One step for two EMAs outside the loop: ΔF* and the measured ΔF [N] in, Δx* [m] out."""
-        from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS
+        from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS  # numba, scipy: loaded only where needed
 
         inputs = RIG_INPUTS.zeros()
         inputs[0].force_fight_ref_N = reference_N
@@ -139,10 +140,8 @@ class ForceFightPI(CompiledController):
         """The design figures and margins (:func:`validation.feedback_analysis`), and how hard the
         run used the correction limit: its largest |Δx*| as a fraction of the limit and the fraction of the
         log samples at the limit (coordinate 1)."""
-        from rigsim.model.trajectory import Chirp
-
         if isinstance(result.scenario.controllers.force_fight_reference, Chirp) or self.design_metrics is None:
-            from rigsim.controllers.analysis.validation import feedback_analysis
+            from rigsim.controllers.analysis.validation import feedback_analysis  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
 
             metrics, data = feedback_analysis(result, self.settings)  # the measured response against the loop
         else:
@@ -155,11 +154,9 @@ class ForceFightPI(CompiledController):
         return metrics, data
 
     def figures(self, result, data, folder):
-        from rigsim.controllers.analysis.correction import correction_figure
-
         out = [correction_figure(result, self.name, folder / "feedback.png")]
         if "H" in data:  # a chirp's measured response: only then the loop model (python-control, a slow import)
-            from rigsim.controllers.analysis.validation import frequency_response_figure
+            from rigsim.controllers.analysis.validation import frequency_response_figure  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
 
             out.append(frequency_response_figure(result, data, folder / "frequency_response.png"))
         return out

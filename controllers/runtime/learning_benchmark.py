@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from rigsim.base.jit import kernel
-
 from rigsim.controllers.runtime.feedforward import FF_PARAMETERS, FF_STATE, ff_learn
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
 

@@ -12,6 +12,8 @@ import time
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
+import json
+import os
 
 import typer
 from rich import box
@@ -19,11 +21,20 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.markup import escape
 from rich.table import Table
+import numpy as np
 
 from rigsim.base import errors
 from rigsim.base.plugins import DESIGN_GROUP, entry_point
-from rigsim.outputs.export import FORMATS
-from rigsim.outputs.figure_output import FIGURE_FORMATS
+from rigsim.outputs.export import FORMATS, export
+from rigsim.outputs.figure_output import FIGURE_FORMATS, set_output
+from rigsim import __version__
+from rigsim.apps.compare import load_measured, parse_map, write
+from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep, shipped_sweeps
+from rigsim.blocks import beam
+from rigsim.outputs import runfolder
+from rigsim.simulation.metrics import metric_catalogue, metrics_schema, warnings_of
+from rigsim.simulation.registry import summary_clauses
+from rigsim.simulation.scenario import default_scenario, load_scenario, scenario_from_dict, shipped_scenarios
 
 app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
@@ -44,8 +55,6 @@ out_console = Console()
 
 def _version(value: bool) -> None:
     if value:
-        from rigsim import __version__
-
         typer.echo(f"rigsim {__version__}")
         raise typer.Exit()
 
@@ -69,16 +78,12 @@ FigureDpiOpt = Annotated[int, typer.Option("--figure-dpi", min=50, max=1200, hel
 def _figure_output(fmt, dpi: int) -> None:
     """Every figure this command writes in that format (rigsim.outputs.figure_output.set_output; the figure children
     of a staged run inherit it)."""
-    from rigsim.outputs.figure_output import set_output
-
     set_output(fmt.value, dpi)
 
 
 def _add_controller_path(paths) -> None:
     """Folders a scenario's user controllers import from: first on sys.path, and on PYTHONPATH for the
     sweep workers started after this."""
-    import os
-
     for p in reversed([str(Path(p).resolve()) for p in paths or []]):
         if not Path(p).is_dir():
             _fail(errors.ScenarioError(f"--controller-path {p}: not a folder"))
@@ -97,14 +102,10 @@ def _fail(exc: errors.RigsimError) -> None:
 
 def _complete_scenarios(incomplete: str) -> list[str]:
     """Shell completion: the shipped scenarios (a path completes as a file: the script's -o default)."""
-    from rigsim.simulation.scenario import shipped_scenarios
-
     return [n for n in shipped_scenarios() if n.startswith(incomplete)]
 
 
 def _complete_sweeps(incomplete: str) -> list[str]:
-    from rigsim.apps.sweep import shipped_sweeps
-
     return [n for n in shipped_sweeps() if n.startswith(incomplete)]
 
 
@@ -125,20 +126,18 @@ def run_cmd(
     controller_path: ControllerPath = None,
 ) -> None:
     """Run a scenario and write one run folder (scenario, parameters, MJCF, log.mcap, signals, metrics, figures)."""
-    from rigsim.simulation.scenario import load_scenario
-
     _add_controller_path(controller_path)
     _figure_output(figure_format, figure_dpi)
     try:
         sc = load_scenario(scenario, set_ or [])
         if rerun:  # a spawned viewer without a display: refused now, not after the model build
-            from rigsim.outputs.viewer import require_display, spawns_viewer
+            from rigsim.outputs.viewer import require_display, spawns_viewer  # MuJoCo: loaded only where needed
 
             if spawns_viewer(rerun_save, rerun_addr, rerun):
                 require_display()
         # the simulator (MuJoCo, numba: the slow imports) only once the scenario is valid: bad input is
         # refused without paying for them
-        from rigsim.simulation.simulator import Simulator
+        from rigsim.simulation.simulator import Simulator  # MuJoCo, numba, scipy: loaded only where needed
 
         if out is None:
             # the scenario's name, made a safe folder name (it may hold '/', '..')
@@ -172,8 +171,6 @@ def run_cmd(
 def _run_single(sim, out: Path, force: bool, figures: bool, rerun, rerun_addr, rerun_save, rerun_bind):
     """One scenario into one run folder (:func:`rigsim.outputs.runfolder.lifecycle`); a diverged run is
     kept up to the divergence, marked "diverged"."""
-    from rigsim.outputs import runfolder
-
     sc = sim.scenario
     with runfolder.lifecycle(out, force, notify=_notice) as folder:
         sinks = _sinks(sim, folder.path / "log.mcap", rerun, rerun_addr, rerun_save, sc.name, rerun_bind)
@@ -208,10 +205,10 @@ def _duration_notice(sim, what: str = "") -> None:
 def _compile_notice(scenario, sim=None) -> None:
     """Said before a run whose compiled loop is not on disk; ``sim``: the built run, which also knows
     user controllers' kernels (a scenario alone does not)."""
-    from rigsim.simulation.simulator import loop_cached
+    from rigsim.simulation.simulator import loop_cached  # MuJoCo, numba, scipy: loaded only where needed
 
     if not (sim.loop_cached() if sim is not None else loop_cached(scenario)):
-        from rigsim.engine.kernel_cache import why_not_used
+        from rigsim.engine.kernel_cache import why_not_used  # numba, scipy: loaded only where needed
 
         why = why_not_used() or "it holds the shipped controller sets only"
         console.print(f"compiling the rig loop (numba; once per controller set and change of its code: a few seconds"
@@ -228,8 +225,6 @@ def _progress(scenario, sim=None) -> Progress:
 def _summary(name: str, m: dict) -> str:
     line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
             f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
-    from rigsim.simulation.metrics import warnings_of
-    from rigsim.simulation.registry import summary_clauses
 
     line += "".join(f"; {c}" for c in summary_clauses(m))
     for w in warnings_of(m):  # an unsafe design is said where the result is
@@ -238,11 +233,11 @@ def _summary(name: str, m: dict) -> str:
 
 
 def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str, bind: str = "127.0.0.1") -> list:
-    from rigsim.outputs.mcaplog import open_run_log
+    from rigsim.outputs.mcaplog import open_run_log  # mcap: loaded only where needed
 
     sinks = [open_run_log(log_path, sim)]
     if rerun or rerun_addr or rerun_save:
-        from rigsim.outputs.viewer import open_recording, sink_for_simulator
+        from rigsim.outputs.viewer import open_recording, sink_for_simulator  # MuJoCo: loaded only where needed
 
         rec = open_recording(rec_name, save=str(rerun_save) if rerun_save else None, addr=rerun_addr, spawn=rerun,
                              bind=bind)
@@ -254,8 +249,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
                 rerun_bind="127.0.0.1") -> list[str]:
     """A staged scenario: every stage in one run folder (written to a temporary name, renamed at the end).
     Each stage has its own log.mcap and, when asked, its own Rerun recording (FILE-STAGE.rrd)."""
-    from rigsim.outputs import runfolder
-    from rigsim.simulation.stages import run_stages
+    from rigsim.simulation.stages import run_stages  # MuJoCo, numba, scipy: loaded only where needed
 
     writer = None  # closed before a discarded folder goes: no figure child left drawing into it
     with runfolder.lifecycle(out, force, notify=_notice, on_error=lambda: writer and writer.close()) as folder:
@@ -316,8 +310,6 @@ def sweep_cmd(
     controller_path: ControllerPath = None,
 ) -> None:
     """Run every point of a sweep headless and write one table (results.csv, results.parquet)."""
-    from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep
-
     _add_controller_path(controller_path)
     _figure_output(figure_format, figure_dpi)
     try:
@@ -325,7 +317,6 @@ def sweep_cmd(
         runner = SweepRunner(sw, out)
         executor = LocalExecutor(workers) if engine is Engine.local else RayExecutor(address, workers)
         if len(sw):  # the workers' server (or each Ray worker) compiles before the first point
-            from rigsim.simulation.scenario import scenario_from_dict
 
             _compile_notice(scenario_from_dict(sw.scenarios[0]))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
@@ -369,7 +360,7 @@ def replay_cmd(
     bind: Annotated[str, typer.Option("--bind", help="address the spawned viewer listens on (0.0.0.0: every interface)")] = "127.0.0.1",
 ) -> None:
     """Replay a logged run into the Rerun viewer (3D rig, time series, GRNN weights and surface)."""
-    from rigsim.outputs.viewer import replay, require_display, spawns_viewer
+    from rigsim.outputs.viewer import replay, require_display, spawns_viewer  # MuJoCo: loaded only where needed
 
     if not log.exists():
         _fail(errors.ScenarioError(f"{log}: no such file"))
@@ -388,7 +379,7 @@ def replay_cmd(
 @app.command("inspect")
 def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished or cut short (killed run)")]) -> None:
     """Read a log.mcap (recovering a killed run's up to its last flush): status, channels, sample counts."""
-    from rigsim.outputs.mcaplog import read_log
+    from rigsim.outputs.mcaplog import read_log  # mcap: loaded only where needed
 
     if not log.exists():
         _fail(errors.ScenarioError(f"{log}: no such file"))
@@ -431,8 +422,6 @@ def export_cmd(
 ) -> None:
     """A run's signals with their units and descriptions, its series, scenario, rig and metrics, as a
     MATLAB .mat, HDF5, CSV or Parquet file."""
-    from rigsim.outputs.export import export
-
     try:
         for path in export(run, format_.value, out):
             typer.echo(f"-> {path}")
@@ -457,14 +446,11 @@ def compare_cmd(
 ) -> None:
     """Compare a run with measured rig data: align in time, overlay, differences; for a chirp the measured
     frequency response beside the simulated one and the model, and the attachment stiffness it implies."""
-    from rigsim.apps.compare import load_measured, parse_map, write
-
     _figure_output(figure_format, figure_dpi)
     try:
         if not (run / "signals.npz").is_file():
             raise errors.ScenarioError(f"{run}: not a run folder with signals.npz (for a staged run, give one "
                                        "stage's folder)")
-        import numpy as np
 
         with np.load(run / "signals.npz") as z:
             known = tuple(z.files)
@@ -499,8 +485,7 @@ def fmu_cmd(
 ) -> None:
     """Export the rig of a scenario as an FMI 2.0 co-simulation FMU (pythonfmu): per-EMA position-reference
     corrections in; load cells, positions and force fight out."""
-    from rigsim.apps.fmu import build
-    from rigsim.simulation.scenario import load_scenario
+    from rigsim.apps.fmu import build  # pythonfmu, an optional extra: loaded only for this command
 
     try:
         if out.exists() and not force:
@@ -525,8 +510,6 @@ def design_cmd(
 ) -> None:
     """Design the force-fight PI (LQ output regulator, Eq. 11-14); print gains, poles, bandwidth, margins."""
     _figure_output(figure_format, figure_dpi)
-    from rigsim.outputs import runfolder
-    from rigsim.simulation.scenario import default_scenario, load_scenario
 
     try:
         if scenario:
@@ -550,9 +533,6 @@ def design_cmd(
 @app.command("list")
 def list_cmd() -> None:
     """List the shipped scenarios and sweeps (run them by name: rigsim run NAME, rigsim sweep NAME)."""
-    from rigsim.simulation.scenario import load_scenario, shipped_scenarios
-    from rigsim.apps.sweep import load_sweep, shipped_sweeps
-
     # the name and size columns never wrap; the description takes what is left of the terminal
     table = Table("name", "kind", escape("simulated [s]"), "description", box=box.SIMPLE_HEAD, pad_edge=False)
     table.columns[0].no_wrap = table.columns[1].no_wrap = table.columns[2].no_wrap = True
@@ -581,8 +561,7 @@ def signals_cmd(
     controller_path: ControllerPath = None,
 ) -> None:
     """The signal catalogue of a run, from the one signal table: name, unit, rate, block, description."""
-    from rigsim.simulation.scenario import load_scenario
-    from rigsim.simulation.simulator import Simulator
+    from rigsim.simulation.simulator import Simulator  # MuJoCo, numba, scipy: loaded only where needed
 
     _add_controller_path(controller_path)
     try:
@@ -608,11 +587,6 @@ def metrics_cmd(
                                                                     "(each run folder holds it: metrics.schema.json)")] = False,
 ) -> None:
     """The metrics a run of the scenario writes to metrics.json: name, unit, who computes it, description."""
-    import json
-
-    from rigsim.simulation.metrics import metric_catalogue, metrics_schema
-    from rigsim.simulation.scenario import load_scenario
-
     try:
         sc = load_scenario(scenario, set_ or [])
         if json_schema:
@@ -635,15 +609,12 @@ def params_cmd(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
 ) -> None:
     """Print the resolved rig parameter set with units and derived quantities."""
-    from rigsim.blocks import beam
-    from rigsim.model.tuning import design_gains
-    from rigsim.simulation.scenario import load_scenario
+    from rigsim.model.tuning import design_gains  # numba, scipy: loaded only where needed
 
     try:
         if scenario:
             rig = load_scenario(scenario, set_ or []).rig_parameters()
         else:  # the default rig, with the --set of rig.* fields (nothing else means anything here)
-            from rigsim.simulation.scenario import default_scenario
 
             others = [s for s in set_ or [] if not s.strip().startswith("rig.")]
             if others:

@@ -35,10 +35,17 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+import csv
+import tomllib
 
 import numpy as np
 
 from rigsim.base.errors import ScenarioError
+from rigsim.base.plugins import DESIGN_GROUP, entry_point
+from rigsim.model.params import RigParameters
+from rigsim.outputs.export import load
+from rigsim.outputs.runfolder import lifecycle, strict_json_values
+from rigsim.simulation.scenario import scenario_from_dict
 
 ALIGN_PREFERENCE = ("force_fight/reference_N", "force_fight/measured_N", "ema1/position_ref_m",
                     "ema1/load_cell/force_N", "surface/hinge_moment_N_m")
@@ -69,8 +76,6 @@ def parse_map(items: list[str]) -> dict[str, str]:
 
 
 def _csv_columns(path: Path) -> dict[str, np.ndarray]:
-    import csv
-
     try:
         with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.reader(f))
@@ -89,7 +94,7 @@ def _csv_columns(path: Path) -> dict[str, np.ndarray]:
 
 
 def _mat_columns(path: Path) -> dict[str, np.ndarray]:
-    import scipy.io
+    import scipy.io  # scipy: loaded only where needed
 
     try:
         mat = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
@@ -143,7 +148,7 @@ def estimate_lag_s(t: np.ndarray, sim: np.ndarray, t_meas: np.ndarray, meas: np.
                    max_lag_s: float = MAX_LAG_S) -> float:
     """The time by which the measured signal lags the simulated one [s] (measured(t + lag) ≈ sim(t)),
     from the peak of their cross-correlation on the run's uniform time base, refined by a parabola."""
-    from scipy import signal
+    from scipy import signal  # scipy: loaded only where needed
 
     dt = float(np.median(np.diff(t)))
     grid = np.arange(t_meas[0], t_meas[-1], dt)
@@ -175,7 +180,7 @@ def fit_stiffness_scale(f, H_meas, H_sim, band, rig, design, attachment: str = "
     """σ minimising Σ |ln(H_meas/H_sim) − ln(T_σ/T_1)|² over ``band`` (module docstring): the closed
     loop of ``design`` (the feedback designed for the nominal rig: the gains that ran), its plant with the
     attachment stiffness × σ."""
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize_scalar  # scipy: loaded only where needed
 
     w = 2 * math.pi * f[band]
     T1 = design.loop(rig).closed_loop(w)
@@ -192,11 +197,6 @@ def fit_stiffness_scale(f, H_meas, H_sim, band, rig, design, attachment: str = "
 
 def compare(run_folder: Path, measured: Measured, attachment: str = "surface") -> tuple[dict, dict]:
     """(comparison numbers, data for the figures) of a run folder against measured data."""
-    from rigsim.outputs.export import load
-    from rigsim.simulation.scenario import scenario_from_dict
-
-    import tomllib
-
     if attachment not in FIT_ATTACHMENTS:
         raise ScenarioError(f"--fit {attachment!r}: one of {', '.join(FIT_ATTACHMENTS)}")
     run = load(run_folder)
@@ -245,11 +245,7 @@ def _chirp_comparison(run: dict, sc, data: dict, aligned: dict, tt: np.ndarray, 
                       attachment: str) -> tuple[dict, dict]:
     """A chirp's part of :func:`compare`: the measured and simulated frequency responses of ``y`` over the
     force-fight reference, the loop model's, their bandwidths, and the attachment stiffness fit."""
-    import tomllib
-
-    from rigsim.base.plugins import DESIGN_GROUP, entry_point
     from rigsim.model.frequency_response import MIN_COHERENCE, h1_estimate, measured_bandwidth_Hz  # scipy.signal
-    from rigsim.model.params import RigParameters
 
     ref = sc.controllers.force_fight_reference
     fs = sc.log_rate_Hz
@@ -289,7 +285,7 @@ def _chirp_comparison(run: dict, sc, data: dict, aligned: dict, tt: np.ndarray, 
 
 
 def _linear_plant(rig, attachment: str, sigma: float):
-    from rigsim.model.linear import difference_model
+    from rigsim.model.linear import difference_model  # MuJoCo, numba, matplotlib, python-control, scipy: loaded only where needed
 
     return difference_model(_scaled_rig(rig, attachment, sigma))
 
@@ -315,8 +311,8 @@ def _model_bandwidth_Hz(loop, f_lo: float, f_hi: float, output: str, bus_latency
 
 
 def signals_figure(data: dict, out: dict, path: Path, title: str) -> None:
-    from rigsim.outputs.figures import save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     names = list(data["sim"])[:6]
     fig, axes = plt.subplots(len(names), 2, figsize=(11, 2.2 * len(names) + 0.8), squeeze=False,
@@ -339,8 +335,8 @@ def signals_figure(data: dict, out: dict, path: Path, title: str) -> None:
 
 
 def frf_figure(data: dict, out: dict, path: Path, title: str) -> None:
-    from rigsim.outputs.figures import save
-    import matplotlib.pyplot as plt
+    from rigsim.outputs.figures import save  # MuJoCo, matplotlib: loaded only where needed
+    import matplotlib.pyplot as plt  # matplotlib: loaded only where needed
 
     f, band = data["f"], data["band"]
     fr = out["frequency_response"]
@@ -369,8 +365,6 @@ def write(run_folder: Path, measured: Measured, out_dir: Path, attachment: str =
     """The comparison into ``out_dir`` (comparison.json, figures), whole or not at all, through the run
     folders' one lifecycle (:func:`rigsim.outputs.runfolder.lifecycle`): ``force`` replaces only a folder
     rigsim made, and never the run being compared."""
-    from rigsim.outputs.runfolder import lifecycle, strict_json_values
-
     out_dir, run_folder = Path(out_dir), Path(run_folder)
     if run_folder.resolve().is_relative_to(out_dir.resolve()):
         raise ScenarioError(f"--out {out_dir}: holds the run being compared ({run_folder}); choose another folder")

@@ -25,8 +25,17 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
+import re
+import tempfile
 
 import numpy as np
+
+from rigsim import __version__
+from rigsim.base.errors import RigsimError, ScenarioError
+from rigsim.base.files import atomic_copy
+from rigsim.outputs.runfolder import to_toml
+from rigsim.simulation.scenario import path_fields, scenario_from_dict
+
 
 try:
     from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
@@ -60,7 +69,6 @@ class RigSlave(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        from rigsim.simulation.scenario import scenario_from_dict
 
         self._scenario = scenario_from_dict(tomllib.loads(self.scenario_toml), source="the FMU's scenario")
         self.n_ema = self._scenario.rig_parameters().ema_count
@@ -89,8 +97,7 @@ class RigSlave(Fmi2Slave):
         self._stop_time = stop_time
 
     def exit_initialization_mode(self):
-        from rigsim.simulation.scenario import scenario_from_dict
-        from rigsim.simulation.simulator import Simulator
+        from rigsim.simulation.simulator import Simulator  # MuJoCo, numba, scipy: loaded only where needed
 
         data = self._scenario.to_dict()
         data["seed"] = int(self.seed)
@@ -119,8 +126,6 @@ class RigSlave(Fmi2Slave):
         self.hinge_moment_ref_N_m = float(inputs["hinge_moment_ref_N_m"])
 
     def do_step(self, current_time, step_size):
-        from rigsim.base.errors import RigsimError
-
         n = step_size / self._rig_period_s
         k = int(round(n))
         if k < 1 or abs(n - k) > 1e-6 * max(1.0, n):
@@ -151,17 +156,8 @@ class {cls}(RigSlave):
 
 def build(scenario, out) -> Path:
     """Build the FMU of a (resolved) scenario into ``out`` (a .fmu path); returns its path."""
-    import re
-    import tempfile
-
-    from rigsim import __version__
-    from rigsim.base.errors import ScenarioError
-    from rigsim.base.files import atomic_copy
-    from rigsim.outputs.runfolder import to_toml
-    from rigsim.simulation.scenario import path_fields
-
     try:
-        from pythonfmu import FmuBuilder
+        from pythonfmu import FmuBuilder  # pythonfmu: loaded only where needed
     except ImportError:
         raise ScenarioError("rigsim fmu needs pythonfmu: pip install 'rigsim[fmu]'") from None
     out = Path(out)

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import errno
+
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -61,8 +63,6 @@ class OutputError(RigsimError, OSError):
     @staticmethod
     def reason(exc: OSError) -> str:
         """'no space left on the device (FILE)', or the system's words for another failure."""
-        import errno
-
         why = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
         return why + (f" ({exc.filename})" if getattr(exc, "filename", None) else "")
 

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
+import sys
+
 
 def die_with_parent() -> None:
     """Make the kernel kill this process (SIGKILL) when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``).
@@ -11,13 +16,8 @@ def die_with_parent() -> None:
     (the pool's initializer) call this, so the sweep's death takes the server and the server's the
     workers; the resource tracker then sees its last writer gone and exits. Elsewhere a no-op (the
     process is then left to the operating system's job control)."""
-    import sys
-
     if not sys.platform.startswith("linux"):
         return
-    import ctypes
-    import os
-    import signal
 
     try:
         libc = ctypes.CDLL(None, use_errno=True)

@@ -47,11 +47,13 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+import pickle
 
 from rigsim.base.files import atomic_copy
 from rigsim.base import jit  # before numba: it sets the CPU numba compiles for (rigsim.base.jit)
 
 import numba  # noqa: E402  (isort: skip)
+
 from rigsim.base.plugins import CONTROLLER_GROUP, entry_points
 
 # numba versions whose private cache API (``CacheImpl._locator_classes``, a locator's
@@ -180,7 +182,7 @@ def ensure_ready() -> None:
 
 def _cache_dir_for(py_file: Path) -> Path:
     """The folder numba keeps the cache of ``py_file``'s kernels in, asked of numba's own locators."""
-    from numba.core.caching import CacheImpl
+    from numba.core.caching import CacheImpl  # numba: loaded only where needed
 
     for cls in CacheImpl._locator_classes:
         locator = cls.from_function(_cache_dir_for, str(py_file))
@@ -221,7 +223,7 @@ def _loops_cache_dir(loops: Path) -> Path:
     ask about): numba keeps them in ``__pycache__`` beside the modules (``loops`` is writable) unless
     ``NUMBA_CACHE_DIR`` says otherwise."""
     if numba.config.CACHE_DIR:
-        from numba.core.caching import UserProvidedCacheLocator
+        from numba.core.caching import UserProvidedCacheLocator  # numba: loaded only where needed
 
         return Path(numba.config.CACHE_DIR) / UserProvidedCacheLocator.get_suitable_cache_subpath(
             str(loops / "rigsim_loop.py"))
@@ -239,8 +241,6 @@ def _sha256(path: Path) -> str:
 
 def _index_version(path: Path):
     """The numba version that wrote an index file (its first pickle), None when unreadable."""
-    import pickle
-
     try:
         with open(path, "rb") as f:
             return pickle.load(f)

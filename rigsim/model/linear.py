@@ -157,7 +157,7 @@ def _pbh_min_singular(A: np.ndarray, M: np.ndarray, right: bool) -> float:
     The Popov-Belevitch-Hautus test; robust where the Kalman rank test fails on badly scaled states
     (amperes, radians and micrometres in one model). A balanced realisation is used.
     """
-    from scipy.linalg import matrix_balance
+    from scipy.linalg import matrix_balance  # scipy: loaded only where needed
 
     Ab, T = matrix_balance(A, permute=False)
     Tinv = np.linalg.inv(T)

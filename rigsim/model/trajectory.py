@@ -10,7 +10,9 @@ from __future__ import annotations
 from typing import Annotated, Literal, Union
 
 import numpy as np
+
 from rigsim.base.schema import Strict
+
 from pydantic import Field, NonNegativeFloat, PositiveFloat, model_validator
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+import tomllib
 
 import numpy as np
 
@@ -36,8 +37,6 @@ _IDENT = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")  # a MATLAB field name
 
 def run_folders(folder: Path) -> list[Path]:
     """The folder itself for a single run; its stage folders for a staged one (in their order)."""
-    import tomllib
-
     folder = Path(folder)
     if (folder / "signals.npz").exists():
         return [folder]
@@ -95,7 +94,7 @@ def _write_mat(run: dict, path: Path) -> None:
 
 
 def _savemat(f, run: dict) -> None:
-    from scipy.io import savemat
+    from scipy.io import savemat  # scipy: loaded only where needed
 
     names = list(run["signals"]) + list(run["series"])
     savemat(f, {
@@ -109,7 +108,7 @@ def _savemat(f, run: dict) -> None:
 
 def _write_h5(run: dict, path: Path) -> None:
     try:
-        import h5py
+        import h5py  # h5py: loaded only where needed
     except ImportError:
         raise ScenarioError("export --format h5 needs h5py: pip install 'rigsim[export]'") from None
     with h5py.File(path, "w") as f:
@@ -134,8 +133,8 @@ def _write_csv(run: dict, path: Path) -> None:
 
 
 def _write_parquet(run: dict, path: Path) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    import pyarrow as pa  # pyarrow: loaded only where needed
+    import pyarrow.parquet as pq  # pyarrow: loaded only where needed
 
     cols = _columns(run)
     fields = [pa.field(n, pa.float64(), metadata={"unit": _unit(run, n)[0], "description": _unit(run, n)[1]})

@@ -258,7 +258,7 @@ def quantity(key: str, values=()) -> tuple[str, float]:
 def colour_norm(values):
     """Log colours when the values are positive and span more than a factor of 20 (one unstable row of
     kilonewtons would hide the tens to hundreds of newtons the rest of a grid holds), linear otherwise."""
-    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.colors import LogNorm, Normalize  # matplotlib: loaded only where needed
 
     v = np.asarray([x for x in values if np.isfinite(x)], float)
     if len(v) and v.min() > 0 and v.max() / v.min() > 20:

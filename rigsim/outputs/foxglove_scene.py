@@ -56,10 +56,10 @@ class FoxgloveScene:
     """
 
     def __init__(self, writer, model_xml: str, signal_names: list[str], sequences: Sequences):
-        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # the Foxglove schemas: loaded only where needed
 
-        from rigsim.outputs.scene import RigScene
+        from rigsim.outputs.scene import RigScene  # MuJoCo: loaded only where needed
 
         self.writer, self.scene = writer, RigScene(model_xml)
         self.col = {n: k for k, n in enumerate(signal_names)}
@@ -77,13 +77,13 @@ class FoxgloveScene:
         self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=self.sequences.take(channel))
 
     def _bodies_message(self):
-        import mujoco
-        from foxglove_schemas_protobuf.Color_pb2 import Color
-        from foxglove_schemas_protobuf.Pose_pb2 import Pose
-        from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
-        from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-        from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+        import mujoco  # MuJoCo: loaded only where needed
+        from foxglove_schemas_protobuf.Color_pb2 import Color  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.Pose_pb2 import Pose  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.Vector3_pb2 import Vector3  # the Foxglove schemas: loaded only where needed
 
         entities = {}
         for g in self.scene.geoms():
@@ -111,8 +111,8 @@ class FoxgloveScene:
     def _templates(self):
         """One FrameTransforms and one SceneUpdate message, built once and refilled every frame: setting
         a field of an existing protobuf message costs far less than building the message."""
-        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # the Foxglove schemas: loaded only where needed
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # the Foxglove schemas: loaded only where needed
 
         sc = self.scene
         tf = FrameTransforms()

@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import subprocess
 from pathlib import Path
+import struct
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -40,6 +41,9 @@ from mcap.writer import CompressionType, Writer
 from rigsim.engine.signals import channel_of
 from rigsim.outputs.foxglove_scene import FoxgloveScene
 from rigsim.outputs.mcap_bulk import BulkMessages, Sequences, encode_doubles, message_template
+from rigsim import __version__
+from rigsim.base.errors import ScenarioError
+from rigsim.outputs.runfolder import to_toml
 
 PACKAGE = "rigsim"
 _F = descriptor_pb2.FieldDescriptorProto
@@ -104,7 +108,6 @@ class McapLog:
         self.path = Path(path)
         self._f = open(self.path, "wb")
         self.writer = Writer(self._f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-        from rigsim import __version__
 
         self.writer.start(profile="", library=f"rigsim {__version__}")
         groups, fdp, seen = _log_schemas(signal_names, series)
@@ -189,12 +192,10 @@ class McapLog:
 
 
 def _truncation_errors() -> tuple:
-    import struct
-
-    from mcap.exceptions import McapError
+    from mcap.exceptions import McapError  # mcap: loaded only where needed
     errs = [McapError, EOFError, struct.error]
     try:
-        import zstandard
+        import zstandard  # zstandard: loaded only where needed
 
         errs.append(zstandard.ZstdError)
     except ImportError:  # pragma: no cover
@@ -209,8 +210,6 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"  # the MCAP specification's leading (and trailing)
 def _check_is_mcap(path: Path) -> None:
     """Refuse, as bad input, what is not an MCAP file (finished or not): a folder, an unreadable or empty
     file, another format."""
-    from rigsim.base.errors import ScenarioError
-
     if path.is_dir():
         raise ScenarioError(f"{path}: a folder, not a log (a run folder's log is {path / 'log.mcap'})")
     try:
@@ -238,8 +237,8 @@ def read_log(path: str | Path) -> dict:
     "other_topics": {topic: {"schema", "log_time_ns", "sequence", "messages"}} (the Foxglove scene:
     decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
     """
-    from mcap.records import Attachment, Channel, Message, Metadata, Schema
-    from mcap.stream_reader import CRCValidationError, StreamReader
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema  # mcap: loaded only where needed
+    from mcap.stream_reader import CRCValidationError, StreamReader  # mcap: loaded only where needed
 
     path = Path(path)
     _check_is_mcap(path)
@@ -289,9 +288,6 @@ def read_log(path: str | Path) -> dict:
 
 def open_run_log(path: Path, sim) -> McapLog:
     """The log of a :class:`rigsim.simulation.simulator.Simulator`'s run, with its metadata and MJCF attached."""
-
-    from rigsim import __version__
-    from rigsim.outputs.runfolder import to_toml
 
     sc = sim.scenario
     meta = {

@@ -13,11 +13,18 @@ import shutil
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
+import copy
+import multiprocessing as mp
+import sys
+import traceback
 
 import numpy as np
 import tomli_w
 
 from rigsim.base.errors import ScenarioError
+from rigsim.base.processes import die_with_parent
+from rigsim.simulation.metrics import metrics_schema
+from rigsim.simulation.scenario import path_fields
 
 if TYPE_CHECKING:  # annotations only: importing runfolder (the design command, sweeps) loads no simulator
     from rigsim.simulation.result import RunResult
@@ -159,10 +166,6 @@ def self_contained(scenario_dict: dict, folder: Path) -> dict:
     copied into the folder and named relative to it, so the folder reproduces the run from anywhere
     (``rigsim run FOLDER/scenario.toml``). A copy is named after its field (``initial_weights.json``),
     prefixed by its table when two fields share a name."""
-    import copy
-
-    from rigsim.simulation.scenario import path_fields
-
     data = copy.deepcopy(scenario_dict)
     taken: set[str] = set()
     for dotted in path_fields():
@@ -202,7 +205,7 @@ def write_data(result: RunResult, tmp: Path) -> None:
     # (bench/end_to_end.py: "data files" measures it)
     np.savez(tmp / "signals.npz", **result.signals)
     # what every column is (unit, description, block, rate): the exports' attributes, tools reading the npz
-    from rigsim.simulation.result import signal_catalogue
+    from rigsim.simulation.result import signal_catalogue  # MuJoCo: loaded only where needed
 
     (tmp / "signals.json").write_text(json.dumps(
         signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
@@ -216,7 +219,7 @@ def write_figures(result: RunResult, tmp: Path, parallel: bool = True) -> None:
     """Every figure of a run, drawn by two processes at once on Linux (fork; two cores: about half
     the wait): the controllers' (or, without controllers, every other rig figure) in a forked child, the
     rest here. ``parallel`` false: all here (a stage's figure child)."""
-    from rigsim.outputs import figures as fig
+    from rigsim.outputs import figures as fig  # MuJoCo, matplotlib: loaded only where needed
 
     rig = list(fig.ALL.items())
     if result.controllers:  # (".": the controllers' figures take the folder, not a file name)
@@ -258,9 +261,6 @@ def _joined(children) -> list[str]:
 def _fork_context():
     """Linux's fork (copy-on-write: the result is not pickled); elsewhere None, figures drawn in line
     (macOS offers fork, but its system frameworks are not fork-safe)."""
-    import multiprocessing as mp
-    import sys
-
     return mp.get_context("fork") if sys.platform.startswith("linux") else None
 
 
@@ -271,8 +271,6 @@ def write_metrics(result: RunResult, tmp: Path) -> None:
 
 
 def _write_schema(scenario, folder: Path) -> None:
-    from rigsim.simulation.metrics import metrics_schema
-
     (folder / "metrics.schema.json").write_text(json.dumps(metrics_schema(scenario), indent=1) + "\n")
 
 
@@ -338,11 +336,6 @@ def discard(tmp: Path) -> None:
 def _figures_child(result: RunResult, folder: Path, jobs=None) -> None:
     """A forked child drawing figures (``jobs``: (file name, function) pairs; None: a stage's all): it
     dies with the run (no orphan), and says what failed."""
-    import os
-    import traceback
-
-    from rigsim.base.processes import die_with_parent
-
     die_with_parent()
     try:
         if jobs is None:  # a stage's: all of them, here (a child of a child would be one process too many)
@@ -386,11 +379,11 @@ class StageWriter:
             raise OSError(f"the figures of stage {', '.join(failed)} failed (the traceback above)")
 
     def finish(self, results) -> dict:
-        from rigsim.simulation.stages import stage_metrics
+        from rigsim.simulation.stages import stage_metrics  # MuJoCo, numba, scipy: loaded only where needed
 
         try:
             if self.figures:  # drawn here while the last stages' children finish
-                from rigsim.outputs.figures import stages_force_fight
+                from rigsim.outputs.figures import stages_force_fight  # MuJoCo, matplotlib: loaded only where needed
 
                 classes = {type(c): None for _, r in results for c in r.controllers}
                 for cls in classes:

@@ -21,12 +21,22 @@ What is sent (timeline ``sim_time``, simulated seconds; everything in blocks wit
 from __future__ import annotations
 
 import math
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
 
 import numpy as np
 
-from rigsim.engine.signals import channel_of, signal_of
-
+from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS, channel_of, signal_of
 from rigsim.outputs.scene import HOUSING_EXAGGERATION, RigScene
+from rigsim.base.errors import RigsimError, ScenarioError
+from rigsim.model.names import ema_number
+from rigsim.simulation.scenario import scenario_from_dict
 # simulated time buffered before a send: Rerun's Python cost is per send_columns call (one per signal),
 # and the simulator runs faster than real time, so sends one simulated second apart come a fraction of
 # a second of wall time apart
@@ -49,9 +59,6 @@ def series_style(name: str) -> tuple[str, tuple[int, int, int]]:
     """A series' legend in words with its unit, from the signal table (``EMA 1 rod position x_rod
     relative to the housing [m]``), and its colour: the EMA's, or grey for rig-wide signals. A name the
     table does not hold (a controller's signal) is its own label."""
-    from rigsim.model.names import ema_number
-    from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS
-
     head, _, rest = name.partition("/")
     k = ema_number(head)
     if k is not None:
@@ -69,7 +76,7 @@ class RerunSink:
                  mismatch=None, truth_fn=None):
         """``mismatch``: a controller's :class:`~rigsim.simulation.controller.MismatchMap`, drawn with
         ``truth_fn(stroke_m, force_N)``, the injected mismatch [m] (both or neither)."""
-        import rerun as rr
+        import rerun as rr  # rerun-sdk: loaded only where needed
 
         self.rr, self.rec = rr, rec
         self.names = list(signal_names)
@@ -179,15 +186,12 @@ class RerunSink:
         self.rec.log(path, self.rr.LineStrips3D(strips, colors=[color]), static=static)
 
     def close(self, status: str, metrics: dict | None = None) -> None:
-        import json
-
         self._send_pending()
         text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
         self.rec.log("/run/status", self.rr.TextDocument(text), static=True)
         try:  # a viewer that went away must not hang or fail the run: the log on disk is the record
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except Exception as exc:  # rerun raises its own error types here
-            import sys
 
             print(f"rigsim: warning: the Rerun stream was not delivered: {exc}", file=sys.stderr)
 
@@ -196,7 +200,7 @@ def blueprint(signal_names, mismatch=None, emas=("ema1", "ema2")):
     """The default layout: the rig, the force fight, forces, positions, currents, the controllers'
     corrections beside the true mismatch and, with a :class:`~rigsim.simulation.controller.MismatchMap`
     ``mismatch``, its series and the identified surface against the true one."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # rerun-sdk: loaded only where needed
 
     def each(*signals):
         return [f"/series/{e}/{s}" for s in signals for e in emas]
@@ -225,7 +229,7 @@ def open_recording(name: str, save: str | None = None, addr: str | None = None, 
                    bind: str = "127.0.0.1"):
     """A Rerun recording stream to a file (headless), a running viewer at ``addr``, or a spawned viewer
     listening on ``bind`` (loopback unless the user asks for more)."""
-    import rerun as rr
+    import rerun as rr  # rerun-sdk: loaded only where needed
 
     rec = rr.RecordingStream("rigsim-" + "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in name))
     if save:
@@ -245,15 +249,11 @@ VIEWER_PORT = 9876  # Rerun's own default, so a viewer the user started by hand 
 def viewer_command(port: int = VIEWER_PORT, bind: str = "127.0.0.1", memory_limit: str = "75%") -> list[str]:
     """The command that starts a Rerun viewer for rigsim. Rerun's own spawn listens on 0.0.0.0 (every
     interface); a simulator's viewer is for this machine, so it binds to loopback unless told otherwise."""
-    import sys
-
     return [sys.executable, "-m", "rerun_cli", "--port", str(port), "--bind", bind, "--memory-limit", memory_limit,
             "--hide-welcome-screen"]
 
 
 def _listening(host: str, port: int) -> bool:
-    import socket
-
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.2)
         return s.connect_ex((host, port)) == 0
@@ -265,12 +265,6 @@ def spawn_viewer(port: int = VIEWER_PORT, bind: str = "127.0.0.1", wait_s: float
     It waits until the viewer listens, and gives up with a clear error if the process ends first (no
     usable display, a missing GPU driver) or never listens: a stream to a viewer that never comes up would
     wait forever."""
-    import subprocess
-    import tempfile
-    import time
-
-    from rigsim.base.errors import ScenarioError
-
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if _listening("127.0.0.1", port):
         return url
@@ -310,11 +304,6 @@ def spawns_viewer(save: str | None, addr: str | None, spawn: bool) -> bool:
 def require_display() -> None:
     """A spawned viewer needs a display; without one (a headless Linux server, CI) it never comes up and
     the stream waits for it forever: refuse at once, saying what works there."""
-    import os
-    import sys
-
-    from rigsim.base.errors import ScenarioError
-
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise ScenarioError("no display for a Rerun viewer (DISPLAY and WAYLAND_DISPLAY are unset): record into a "
                             "file with --rerun-save FILE.rrd (rigsim replay: --save FILE.rrd) and open it where there "
@@ -322,7 +311,7 @@ def require_display() -> None:
 
 
 def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> RerunSink:
-    from rigsim.model import truth
+    from rigsim.model import truth  # MuJoCo, numba, scipy: loaded only where needed
 
     mismatch = sim.mismatch_map()
     truth_fn = None
@@ -337,12 +326,8 @@ def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> 
 def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bool = True,
            exaggeration: float = HOUSING_EXAGGERATION, block_s: float = 5.0, bind: str = "127.0.0.1") -> dict:
     """Send a logged run (``log.mcap``) to Rerun; returns {entity path: samples sent} of the series."""
-    import tomllib
-
-    from rigsim.base.errors import RigsimError
-    from rigsim.outputs.mcaplog import read_log
-    from rigsim.simulation.scenario import scenario_from_dict
-    from rigsim.simulation.simulator import Simulator
+    from rigsim.outputs.mcaplog import read_log  # mcap: loaded only where needed
+    from rigsim.simulation.simulator import Simulator  # MuJoCo, numba, scipy: loaded only where needed
 
     log = read_log(log_path)
     if "model.xml" not in log["attachments"] or "/ema1" not in log["topics"]:
@@ -371,7 +356,7 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     names = ["time_s"] + [signal_of(tp, f) for tp in topics for f in topics[tp] if f != "log_time_ns"]
     rows = np.column_stack([t] + [topics[tp][f][:n] for tp in topics for f in topics[tp] if f != "log_time_ns"])
     if imps_builds is not None:
-        from rigsim.model import truth
+        from rigsim.model import truth  # MuJoCo, numba, scipy: loaded only where needed
 
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps_builds[0], imps_builds[1], imps_builds[2])  # noqa: E731
     name = str(log_path)

@@ -23,7 +23,6 @@ def _mapped_zeros(dtype, shape: tuple, directory: Path) -> np.ndarray:
     does not need its whole log in RAM. The file is unlinked at once (the mapping keeps its space until
     the array is dropped; a killed run leaves nothing) and its blocks reserved up front, so that a full disk
     is an error here and not a SIGBUS mid-run."""
-    import mmap
     dtype = np.dtype(dtype)
     n = int(np.prod(shape))
     if n == 0:

@@ -14,6 +14,8 @@ import numpy as np
 
 from rigsim.simulation.scenario import Scenario
 from rigsim.engine.signals import Signal
+from rigsim.model.names import emas
+from rigsim.simulation.registry import switch_metrics
 
 # the metrics every run reports (metrics.json; emaK: one per EMA): name, unit, description, who computes it
 METRICS = (
@@ -135,8 +137,6 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
 
 def registered_controller_metrics() -> list[tuple[str, tuple[Signal, ...]]]:
     """(the switch that turns a registered controller on, the metrics its analysis adds)."""
-    from rigsim.simulation.registry import switch_metrics
-
     return switch_metrics()
 
 
@@ -152,8 +152,6 @@ def metric_catalogue(scenario: Scenario) -> list[Signal]:
     """Every metric a run of ``scenario`` reports: the run's own (:data:`METRICS`, per EMA expanded) and
     those of its registered controllers (their ``metrics``); a user controller's are its own business
     (its ``metrics`` attribute, when it declares one)."""
-    from rigsim.model.names import emas
-
     n = scenario.rig_parameters().ema_count
     out = []
     for m in METRICS:

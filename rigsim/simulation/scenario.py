@@ -13,6 +13,9 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
+import copy
+import difflib
+import typing
 
 from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PrivateAttr, ValidationError,
                       model_validator)
@@ -229,9 +232,6 @@ def origin_of(field: str, origins: dict[str, str]) -> str:
 
 def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
     """The known field names closest to the unknown last part of ``loc`` in the model it belongs to."""
-    import difflib
-    import typing
-
     node: Any = model
     for part in loc[:-1]:
         fields = getattr(node, "model_fields", None)
@@ -272,8 +272,6 @@ def parse_override(item: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
     """Overrides: ``key=value`` strings (the CLI's --set) or (key path, value) pairs."""
-    import copy
-
     data = copy.deepcopy(data)
     for item in overrides:
         path, value = parse_override(item) if isinstance(item, str) else item

@@ -25,6 +25,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
+import shutil
 
 import mujoco
 import numpy as np
@@ -211,8 +212,6 @@ class Simulator:
                 "duration_s, lower log_rate_Hz, or split the run into stages")
         self.log_dir = None
         if to_disk:
-            import shutil
-
             self.log_dir = log_directory()
             try:
                 free = shutil.disk_usage(self.log_dir).free

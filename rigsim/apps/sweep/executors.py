@@ -7,6 +7,8 @@ import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable
+import multiprocessing as mp
+import socket
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.processes import die_with_parent
@@ -34,8 +36,6 @@ class LocalExecutor:
             self._pool.shutdown(wait=False, cancel_futures=True)
 
     def _new_pool(self):
-        import multiprocessing as mp
-
         # forkserver: workers fork from a clean server process that has imported the simulator and
         # loaded its compiled loop once (fast start, no threads inherited from the CLI's progress
         # bar); spawn where there is no fork
@@ -96,8 +96,6 @@ RAY_PROBE_TIMEOUT_S = 5.0
 def probe_cluster_address(address: str, timeout_s: float = RAY_PROBE_TIMEOUT_S) -> None:
     """Refuse a Ray address where nothing answers before handing it to Ray: ``ray.init`` retries a closed
     port for longer than a user waits (minutes, with no end in sight). ``auto``/``local`` are Ray's to resolve."""
-    import socket
-
     if address in ("auto", "local"):
         return
     host, _, port = address.split("://", 1)[-1].rstrip("/").rpartition(":")
@@ -134,7 +132,7 @@ class RayExecutor:
         if self.address:
             probe_cluster_address(self.address)
         try:
-            import ray
+            import ray  # Ray: loaded only where needed
         except ImportError:
             raise ScenarioError("--engine ray needs the cluster extra: pip install -e '.[cluster]'") from None
         self.ray = ray

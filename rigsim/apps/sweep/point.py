@@ -7,12 +7,12 @@ import time
 import numpy as np
 
 from rigsim.simulation.scenario import scenario_from_dict
+from rigsim.base.errors import DivergenceError, RigsimError
 
 
 def run_point(scenario: dict) -> dict:
     """Run one resolved scenario headless; never raises for a simulation failure (it is a result)."""
-    from rigsim.base.errors import DivergenceError, RigsimError
-    from rigsim.simulation.simulator import run
+    from rigsim.simulation.simulator import run  # MuJoCo, numba, scipy: loaded only where needed
 
     t0 = time.perf_counter()
     try:

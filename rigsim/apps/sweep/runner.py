@@ -8,10 +8,12 @@ import math
 import time
 from pathlib import Path
 from typing import Callable
+import csv
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.files import atomic_write, whole
 from rigsim.apps.sweep.spec import Sweep
+from rigsim.outputs.runfolder import MARKER, to_toml
 
 
 class SweepRunner:
@@ -38,8 +40,6 @@ class SweepRunner:
 
     def prepare(self) -> list[int]:
         """Create the folder (or check that it holds this same sweep); returns the points still to run."""
-
-        from rigsim.outputs.runfolder import MARKER, to_toml
 
         marker = self.out / "sweep.json"
         ident = {"name": self.sweep.spec.name, "points": len(self.sweep), "digest": self.sweep.digest()}
@@ -120,23 +120,21 @@ class SweepRunner:
         return rows
 
     def write_table(self) -> list[dict]:
-        import csv
-
         rows = self.rows()
         cols = list(rows[0]) if rows else []
         with whole(self.out / "results.csv") as tmp, open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols)
             w.writeheader()
             w.writerows(rows)
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+        import pyarrow as pa  # pyarrow: loaded only where needed
+        import pyarrow.parquet as pq  # pyarrow: loaded only where needed
 
         with whole(self.out / "results.parquet") as tmp:
             pq.write_table(pa.Table.from_pylist(rows), tmp)
         return rows
 
     def write_figures(self, rows: list[dict]) -> list[Path]:
-        from rigsim.outputs.figures import sweep_figures
+        from rigsim.outputs.figures import sweep_figures  # MuJoCo, matplotlib: loaded only where needed
 
         return sweep_figures(rows, self.sweep.varied, self.sweep.spec.metrics, self.sweep.spec.grid, self.out,
                              name=self.sweep.spec.name)

@@ -9,6 +9,7 @@ import json
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
+import difflib
 
 import numpy as np
 from pydantic import Field, PositiveInt, ValidationError, model_validator
@@ -17,6 +18,7 @@ from pydantic import Strict as StrictType
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
 from rigsim.simulation.scenario import SCENARIO_DIR, Scenario, _format_errors, _overridden, apply_overrides, read_scenario_dict, resolve_paths, scenario_from_dict
+from rigsim.simulation.metrics import METRICS, registered_controller_metrics, metric_catalogue
 
 DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
 
@@ -125,10 +127,6 @@ def _check_metrics(names: list[str], scenario, where: str) -> None:
     """Every metric asked for is one a run of ``scenario`` reports (a name it does not report would be a
     column of NaN); a user controller's metrics cannot be known before it runs, so with one the names
     not otherwise known pass."""
-    import difflib
-
-    from rigsim.simulation.metrics import METRICS, registered_controller_metrics, metric_catalogue
-
     known = [m.name for m in metric_catalogue(scenario)]
     for name in names:
         if name in known or scenario.controllers.custom:
