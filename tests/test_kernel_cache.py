@@ -234,3 +234,16 @@ def test_the_install_keeps_numba_within_the_checked_versions():
         [tuple(map(int, g)) for g in re.findall(r"(\d+)\.(\d+)", spec)]
     assert low == kernel_cache.NUMBA_CHECKED[0]
     assert high == (kernel_cache.NUMBA_CHECKED[1][0], kernel_cache.NUMBA_CHECKED[1][1] + 1)
+
+
+def test_the_stale_cache_guard_watches_every_registered_controllers_kernels():
+    """The entry points name the controllers' scenario tables; the guard follows each table to its
+    controller class's module and watches every file beside it (a controller kernel's edit recompiles)."""
+    from rigsim.base.plugins import CONTROLLER_GROUP, entry_points
+
+    folders = kernel_cache.kernel_folders()
+    assert folders["controllers/runtime"].name == "runtime", folders
+    files = {p.name for p in kernel_cache.kernel_files()}
+    for ep in entry_points(CONTROLLER_GROUP).values():
+        module = ep.load().controller.partition(":")[0]
+        assert module.rpartition(".")[2] + ".py" in files, module

@@ -108,11 +108,12 @@ def numba_supported(version: str = numba.__version__) -> bool:
 
 def _controller_folders() -> dict[str, Path]:
     """The folder of each registered controller's module, by its package path below ``rigsim``
-    (``controllers/runtime``), found without importing the controllers."""
+    (``controllers/runtime``), found without importing the controllers: an entry point names a scenario
+    table's model (light), which names its controller class by ``module:Class``."""
     out = {}
     for ep in entry_points(CONTROLLER_GROUP).values():
-        module = ep.value.partition(":")[0].strip()
-        spec = importlib.util.find_spec(module)
+        module = str(getattr(ep.load(), "controller", "")).partition(":")[0].strip()
+        spec = importlib.util.find_spec(module) if module else None
         if spec is not None and spec.origin:
             out[module.rpartition(".")[0].removeprefix("rigsim.").replace(".", "/")] = Path(spec.origin).resolve().parent
     return dict(sorted(out.items()))
