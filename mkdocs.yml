@@ -70,6 +70,7 @@ nav:
       - Ground truth and linear models: guide/truth_linear.md
       - Force-fight feedback: guide/feedback.md
       - GRNN feedforward: guide/grnn.md
+      - Faults, monitors and redundancy: guide/faults.md
   - How a physics step flows: physics_step.md
   - Layout: layout.md
   - Performance: performance.md

@@ -8,7 +8,8 @@ Two configurations, each measured in this process next to a bare mj_step loop of
   friction loss with its noslip solver): what that physics costs;
 - ``pi_compiled`` / ``pi_python``: the plant with the force-fight PI, built in (compiled into the loop)
   and as a user's plain Python class (``examples/python_pi.py``; the loop hands over to Python every
-  rig tick): what the hand-over costs.
+  rig tick): what the hand-over costs;
+- ``plant_monitored``: the plant with the rig computer's monitors running (none fires): what they cost.
 Prints the cost per step, the ratios to bare mj_step (a Python loop of mj_step, and mj_step's own C
 loop ``nstep``) and the real-time factor. The compiled kernels are loaded (or compiled) by a short
 warm-up run first: that is a once-per-process cost, not a per-step one.
@@ -47,6 +48,8 @@ CONFIGS = {
     # the same PI, built in (compiled into the loop) and as a user's plain Python class (examples/python_pi.py)
     "pi_compiled": ("uncompensated", ["controllers.feedback.enabled=true"]),
     "pi_python": ("uncompensated", ['controllers.custom=[{object="examples.python_pi:factory"}]']),
+    # the rig computer's monitors on (none fires): what watching the rig costs a step
+    "plant_monitored": ("uncompensated", ["monitors.enabled=true"]),
 }
 
 

@@ -3,6 +3,7 @@
     python tests/golden.py                 # run the default tier, print the differences to the file
     python tests/golden.py --update        # ... and write them (review the diff of tests/golden/metrics.toml)
     python tests/golden.py --tier slow     # the full-length versions (minutes)
+    python tests/golden.py --update --case jam --case ecu_loss   # only these cases
 
 Each value in ``tests/golden/metrics.toml`` carries its tolerance and the reason for it, so a
 deliberate physics change is a reviewed diff of that file, never a silently widened tolerance.
@@ -30,6 +31,14 @@ TOLERANCES = {
                                             "last-bit difference grows before it averages out"),
     "identified_backlash_step_m": (1e-2, "from the learned weights, as identification_error_relative"),
     "handover_ratio_last10pct": (1e-2, "from the learned weights, as identification_error_relative"),
+    "fault_detection_latency_s": (1e-2, "a threshold crossing is quantised to the rig tick (0.5 ms): kept only for "
+                                        "a latency of seconds, where a tick is below 1e-3 of it"),
+    "fault_force_fight_max_abs_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
+    "force_fight_max_abs_before_passivation_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
+    "passivated_ema_force_max_abs_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
+    "surface_deviation_max_abs_rad": (5e-3, "a single sample, as force_fight_max_abs_N"),
+    "false_alarms": (1e-2, "a count whose golden value is 0: compared exactly (any alarm on the healthy baseline "
+                           "is a regression)"),
 }
 
 
@@ -57,6 +66,14 @@ DEFAULT = {
     "triplex": Case("triplex", ("duration_s=2.0",), stages=True),
     "friction_reversal": Case("friction_reversal", ("duration_s=4.0", "stages=[]", "controllers.feedback.enabled=true"),
                               ("force_fight_rms_N", "force_fight_rms_reversals_N")),
+    "monitored": Case("monitored", ("duration_s=3.0",), ("false_alarms", "force_fight_rms_N")),
+    # detection latencies of tens of milliseconds are a few rig ticks: tests/test_faults.py checks them
+    # against the confirmation time; the golden file holds what the fault did
+    "jam": Case("jam", ("duration_s=3.0",), ("force_fight_max_abs_before_passivation_N", "passivated_ema_force_max_abs_N")),
+    "ecu_loss": Case("ecu_loss", ("duration_s=3.0",), ("fault_force_fight_max_abs_N", "surface_deviation_max_abs_rad")),
+    "lvdt_drift": Case("lvdt_drift", (), ("fault_detection_latency_s", "force_fight_max_abs_before_passivation_N")),
+    "load_cell_failure": Case("load_cell_failure", ("duration_s=3.0",), ("fault_force_fight_max_abs_N",
+                                                                         "force_fight_rms_N")),
 }
 # the full-length versions: the slow tier
 SLOW = {
@@ -70,6 +87,10 @@ SLOW = {
     "triplex": Case("triplex", (), stages=True),
     "friction_reversal": Case("friction_reversal", (), ("force_fight_rms_N", "force_fight_rms_reversals_N"),
                               stages=True),
+    "monitored": Case("monitored", (), ("false_alarms", "force_fight_rms_N")),
+    "jam": Case("jam", (), ("passivated_ema_force_max_abs_N",)),
+    "ecu_loss": Case("ecu_loss", (), ("fault_force_fight_max_abs_N", "surface_deviation_max_abs_rad")),
+    "load_cell_failure": Case("load_cell_failure", (), ("force_fight_rms_N",)),
 }
 TIERS = {"default": DEFAULT, "slow": SLOW}
 
@@ -108,6 +129,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tier", choices=["default", "slow", "all"], default="default")
     ap.add_argument("--update", action="store_true", help="write the new values into tests/golden/metrics.toml")
+    ap.add_argument("--case", action="append", default=None, help="only this case (repeatable; default: all)")
     args = ap.parse_args()
     import tomli_w
 
@@ -117,6 +139,8 @@ def main() -> int:
     print(f"{'tier/case/metric':58s} {'golden':>14s} {'now':>14s} {'rel. change':>11s}  ok")
     for tier in tiers:
         for name, case in TIERS[tier].items():
+            if args.case and name not in args.case:
+                continue
             for key, value in measure(case).items():
                 rel, why = tolerance(key)
                 entry = golden.setdefault(tier, {}).setdefault(name, {}).get(key)

@@ -247,3 +247,16 @@ def test_the_stale_cache_guard_watches_every_registered_controllers_kernels():
     for ep in entry_points(CONTROLLER_GROUP).values():
         module = ep.load().controller.partition(":")[0]
         assert module.rpartition(".")[2] + ".py" in files, module
+
+
+def test_the_stale_cache_guard_watches_every_module_the_rig_loop_compiles_in():
+    """Every rigsim module rigsim.engine.core imports is compiled into the loop (its kernels, its
+    records' layouts): an edit of one not in RIGSIM_KERNEL_FILES would leave a stale loop cached."""
+    import ast
+
+    from rigsim.engine import core
+
+    tree = ast.parse(Path(core.__file__).read_text())
+    imported = {n.module for n in tree.body if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("rigsim.")}
+    files = {m.removeprefix("rigsim.").replace(".", "/") + ".py" for m in imported} | {"engine/core.py"}
+    assert files <= set(kernel_cache.RIGSIM_KERNEL_FILES), files - set(kernel_cache.RIGSIM_KERNEL_FILES)

@@ -456,12 +456,18 @@ def test_inspect_and_replay_refuse_what_is_not_a_log(cli, logged_run, tmp_path):
                        (["replay", str(out), "--save", str(tmp_path / "r.rrd")], "a folder, not a log")):
         res = cli(*args)
         assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+    from mcap.reader import make_reader
+
+    with open(out / "log.mcap", "rb") as f:  # the middle of a chunk past the first: its records' bytes
+        chunks = make_reader(f).get_summary().chunk_indexes
+    chunk = chunks[len(chunks) // 2]
+    assert len(chunks) > 1
     data = bytearray((out / "log.mcap").read_bytes())
-    mid = len(data) // 2
+    mid = chunk.chunk_start_offset + chunk.chunk_length // 2
     data[mid:mid + 64] = bytes(b ^ 0xFF for b in data[mid:mid + 64])
     (tmp_path / "damaged.mcap").write_bytes(bytes(data))
     res = cli("inspect", str(tmp_path / "damaged.mcap"))
-    assert res.returncode == 2 and "CORRUPTED (crc validation failed" in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 2 and "CORRUPTED (" in res.stderr and "Traceback" not in res.stderr, res.stderr
     assert "/ema1/rod" in res.stdout  # what came before the damaged chunk is shown
 
 

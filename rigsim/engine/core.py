@@ -35,8 +35,11 @@ import numpy as np
 
 from rigsim.blocks.cascade import ecu_tick, position_tick
 from rigsim.blocks.drivetrain import friction_torque_N_m, lead_error_m, link_force_N
+from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, activate_faults, load_cell_with_fault_N,
+                                  lvdt_with_fault_m, motor_mode)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
+from rigsim.blocks.monitors import ema_monitors, force_fight_monitor, load_cell_monitor, lvdt_resolver_gap_m, passivate
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
 from rigsim.blocks.sensors import NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step, load_cell_sample_N, lvdt_reading_m, measured_position_m
@@ -45,12 +48,14 @@ CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides 
 
 # the groups of arrays the kernels take, by name (numba compiles a named field to a fixed slot)
 Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
-Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss")  # MuJoCo's
-Rig = namedtuple("Rig", "params state S D position_refs references")
-Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_state cascade cascade_state plant")
+Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss "
+                   "tendon_stiffness tendon_damping")  # MuJoCo's (the last three: mjModel's, changed by faults)
+Rig = namedtuple("Rig", "params state S D position_refs references faults monitor_params monitor_state")
+Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_state cascade "
+                  "cascade_state plant faults monitors")  # pmsm_damped: the motor in damping mode (R + R_d)
 Loads = namedtuple("Loads", "params state")
 Noise = namedtuple("Noise", "rig ecu first_tick")  # (tick, sensor, EMA) blocks and the block's first rig tick
-Log = namedtuple("Log", "rig emas")  # the rig-wide and the per-EMA log rows
+Log = namedtuple("Log", "rig emas health_rig health_emas")  # the rig-wide and per-EMA log rows (health: 0 rows when off)
 Io = namedtuple("Io", "rig_inputs ema_inputs u c external")  # what the controllers read and write
 
 RIG_PARAMETERS = Record("rig loop parameters", {
@@ -116,25 +121,69 @@ def measure_tick(rk, views, rig, emas, noise, io):
     rig_in, ema_in = io.rig_inputs[0], io.ema_inputs
     if st.measured_tick == rk:
         return
+    t = rk * rig_p.rig_period_s
+    faults = emas.faults
+    if rig.faults.shape[0]:
+        activate_faults(rig.faults, faults, t)
+        cut_links(views, emas)
     b = rk - noise_rk0
     idx = st.latency_index
     nxt = (idx + 1) % lat_buf.shape[1]
     for i in range(ids.shape[0]):
         m = ema_in[i]
         m.position_ref_m = pos_refs[i, rk]
-        m.lvdt_position_m = lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos], rig_noise[b, NOISE_LVDT, i])
+        m.lvdt_position_m = lvdt_with_fault_m(faults[i], lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos],
+                                                                         rig_noise[b, NOISE_LVDT, i]),
+                                              m.lvdt_position_m, t)
         m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m, qpos[ids[i].motor_qpos])
-        sens_st[i].load_cell_sampled_N = load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i])
+        sens_st[i].load_cell_sampled_N = load_cell_with_fault_N(
+            faults[i], load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i]),
+            sens_st[i].load_cell_sampled_N)
         lat_buf[i, idx] = sens_st[i].load_cell_sampled_N
         m.load_cell_force_N = lat_buf[i, nxt]
         m.motor_speed_rad_s = qvel[ids[i].motor_dof]
         m.motor_current_q_A = mot_st[i].current_q_A
     st.latency_index = nxt
     rig_in.tick = rk
-    rig_in.time_s = rk * rig_p.rig_period_s
+    rig_in.time_s = t
     rig_in.force_fight_ref_N = refs[rk].force_fight_N
     rig_in.hinge_moment_ref_N_m = refs[rk].hinge_moment_N_m
     st.measured_tick = rk
+    if rig.monitor_params[0].enabled:
+        monitor_tick(views, rig, emas, io, t)
+
+
+@inline_kernel
+def cut_links(views, emas):
+    """A disconnect fault just applied: its surface link carries nothing from now on (MuJoCo's tendon
+    and the loop's link law)."""
+    for i in range(emas.ids.shape[0]):
+        f = emas.faults[i]
+        if f.disconnected and not f.link_cut:
+            t = emas.ids[i].link_tendon
+            views.tendon_stiffness[t], views.tendon_damping[t] = 0.0, 0.0
+            d = emas.drivetrain[i]
+            d.link_stiffness_N_per_m, d.link_damping_N_s_per_m = 0.0, 0.0
+            f.link_cut = 1
+
+
+@inline_kernel
+def monitor_tick(views, rig, emas, io, t):
+    """The rig computer's monitors on this tick's inputs, and their actions (:mod:`rigsim.blocks.monitors`)."""
+    mp, mst, ema_in = rig.monitor_params[0], rig.monitor_state[0], io.ema_inputs
+    ids, sens_p, drive_p, faults = emas.ids, emas.sensors, emas.drivetrain, emas.faults
+    first = force_fight_monitor(mp, mst, rig.S, ema_in, t)
+    for i in range(ids.shape[0]):
+        m = ema_in[i]
+        gap = lvdt_resolver_gap_m(m.lvdt_position_m, views.qpos[ids[i].motor_qpos], sens_p[i].ratio_m_per_rad,
+                                  m.load_cell_force_N, drive_p[i].gearbox_stiffness_N_per_m)
+        if ema_monitors(mp, emas.monitors[i], m, emas.plant[i].position_cmd_m, gap, first, faults[i].passivated, t):
+            if passivate(i, faults, mp.passivation_mode):
+                faults[i].passivated_s = t
+                mst.compensation_off = 1
+        motor_force = emas.pmsm[i].torque_per_amp_N_m_per_A * m.motor_current_q_A / sens_p[i].ratio_m_per_rad
+        if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t):
+            mst.compensation_off = 1
 
 
 @inline_kernel
@@ -153,11 +202,15 @@ def command_positions(rig, emas, io):
     D = rig.D
     casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
     ema_in, u, c = io.ema_inputs, io.u, io.c
+    compensating = rig.monitor_state[0].compensation_off == 0
     for i in range(ema_in.shape[0]):
         x = ema_in[i].position_ref_m
-        for j in range(u.shape[0]):
-            x += D[i, j] * u[j]
-        x += c[i]
+        if compensating:
+            for j in range(u.shape[0]):
+                x += D[i, j] * u[j]
+            x += c[i]
+        else:  # the monitors stopped the force-fight compensation: only the stepping API's own correction
+            x += io.external[i]
         plant[i].position_cmd_m = x
         position_tick(casc_st[i], casc_p[i], x, ema_in[i].position_meas_m)
 
@@ -180,25 +233,38 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         w = qvel[ema.motor_dof]
         pl.previous_speed_rad_s = pl.speed_rad_s
         pl.speed_rad_s = w
-        if ecu_due:
-            ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i], ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
-                     ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
-        # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
+        mode = motor_mode(emas.faults[i])
         mp = mot_p[i]
-        v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
-        if mp.dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
-            dv_d, dv_q = dead_time_error_dq_V(mp, ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
-            v_d, v_q = v_d + dv_d, v_q + dv_q
-        torque = pmsm_step(ms, mp, v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
+        if mode == MOTOR_DRIVEN:
+            if ecu_due:
+                ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i],
+                         ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
+                         ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
+            # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
+            v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
+            if mp.dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
+                dv_d, dv_q = dead_time_error_dq_V(mp, ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
+                v_d, v_q = v_d + dv_d, v_q + dv_q
+            torque = pmsm_step(ms, mp, v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
+        elif mode == MOTOR_SHORT:  # damping mode: the windings shorted through R_d, v = 0; the back-EMF current brakes
+            torque = pmsm_step(ms, emas.pmsm_damped[i], 0.0, 0.0, back_emf_speed(w, pl.previous_speed_rad_s))
+        else:  # windings open: no current flows
+            ms.current_d_A = ms.current_q_A = ms.mean_current_d_A = ms.mean_current_q_A = 0.0
+            ms.mean_current_sq_A2 = 0.0
+            torque = 0.0
         pl.torque_N_m = torque
         # the shaft gets the electromagnetic torque and the cogging torque at the step's start angle
         ctrl[ema.motor_ctrl] = (torque + cogging_torque_N_m(mp, qpos[ema.motor_qpos]) if mp.cogging_torque_N_m != 0.0
                                 else torque)
         d = drive_p[i]
-        # the drivetrain's dry friction level for this step (MuJoCo's friction loss holds or slips at it)
-        views.frictionloss[ema.motor_dof] = (friction_torque_N_m(d, torque, w, d.gearbox_stiffness_N_per_m
-                                                                 * ten_len[ema.gearbox_tendon])
-                                             if d.friction_on else 0.0)
+        # the drivetrain's dry friction level for this step (MuJoCo's friction loss holds or slips at it);
+        # a seized screw holds the shaft
+        if emas.faults[i].jammed:
+            views.frictionloss[ema.motor_dof] = JAM_TORQUE_N_M
+        else:
+            views.frictionloss[ema.motor_dof] = (friction_torque_N_m(d, torque, w, d.gearbox_stiffness_N_per_m
+                                                                     * ten_len[ema.gearbox_tendon])
+                                                 if d.friction_on else 0.0)
         if lead_on:  # the ball screw's lead error: the nut sits e(s) off the nominal screw
             g = d.gearbox_stiffness_N_per_m * lead_error_m(d.ratio_m_per_rad * qpos[ema.motor_qpos],
                                                            d.lead_error_per_m, d.lead_error_periodic_m,
@@ -252,7 +318,26 @@ def log_row(views, rig, emas, loads, log, io):
     r.force_fight_true_N = true_ff
     r.force_fight_measured_N = measured_ff
     r.force_fight_reference_N = rig_in.force_fight_ref_N
+    if log.health_rig.shape[0] > 0:
+        health_row(rig, emas, log, st.row)
     st.row += 1
+
+
+@inline_kernel
+def health_row(rig, emas, log, row):
+    """The rig's health signals of log row ``row`` (faults and monitors)."""
+    mst = rig.monitor_state[0]
+    h = log.health_rig[row]
+    h.monitor_force_fight_N = mst.ff_residual_N
+    h.monitor_compensation_on = 1.0 - mst.compensation_off
+    for i in range(emas.ids.shape[0]):
+        f, e, he = emas.faults[i], emas.monitors[i], log.health_emas[row, i]
+        he.fault_active = f.active
+        he.motor_mode = motor_mode(f)
+        he.monitor_passivated = f.passivated
+        he.monitor_tracking_residual_m = e.tracking_residual_m
+        he.monitor_lvdt_residual_m = e.lvdt_residual_m
+        he.monitor_load_cell_residual_N = e.lc_residual_N
 
 
 @inline_kernel

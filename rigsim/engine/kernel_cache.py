@@ -66,7 +66,7 @@ STAMP = PACKAGE / "__pycache__" / "kernel-sources.sha256"
 # rigsim's kernel modules, relative to the package (the controllers' are found by their entry points)
 RIGSIM_KERNEL_FILES = ("base/jit.py", "base/records.py", "blocks/pi.py", "blocks/motor.py", "blocks/cascade.py",
                        "blocks/sensors.py", "blocks/drivetrain.py", "blocks/load_control.py",
-                       "blocks/rig_computer.py", "engine/core.py")
+                       "blocks/rig_computer.py", "blocks/faults.py", "blocks/monitors.py", "engine/core.py")
 # the build's child process: rigsim from the clean copy, then every loop a shipped scenario needs
 _BUILD_SCRIPT = """
 import sys

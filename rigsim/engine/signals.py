@@ -66,8 +66,28 @@ TRUTH_SIGNALS = (
     Signal("truth/static_force_fight_N", "N", "the static force fight that mismatch causes (Eq. 10)", "truth"),
 )
 
+# the rig's health, logged when a scenario injects faults or runs monitors (rigsim.model.faults)
+HEALTH_RIG_SIGNALS = (
+    Signal("monitor/force_fight_N", "N", "the force-fight monitor's residual, max over the coordinates of |z_j|",
+           "monitors"),
+    Signal("monitor/compensation_on", "-", "1 while the force-fight compensation is applied, 0 once stopped",
+           "monitors"),
+)
+HEALTH_EMA_SIGNALS = (
+    Signal("fault/active", "-", "number of injected faults active on this EMA (the ground truth)", "truth"),
+    Signal("motor/mode", "-", "0: driven by its ECU, 1: windings open, 2: windings shorted", "faults"),
+    Signal("monitor/passivated", "-", "1 once the rig computer has passivated this EMA", "monitors"),
+    Signal("monitor/tracking_residual_m", "m", "measured position against the position-loop model", "monitors"),
+    Signal("monitor/lvdt_residual_m", "m", "LVDT against the rod position the resolver implies, from its start",
+           "monitors"),
+    Signal("monitor/load_cell_residual_N", "N", "load cell against the force the motor current implies, low-passed",
+           "monitors"),
+)
+
 RIG_LOG = Record("rig log row", {s.field: f"{s.description} [{s.unit}]" for s in RIG_SIGNALS})
 EMA_LOG = Record("EMA log row", {s.field: f"{s.description} [{s.unit}]" for s in EMA_SIGNALS})
+HEALTH_RIG_LOG = Record("rig health log row", {s.field: f"{s.description} [{s.unit}]" for s in HEALTH_RIG_SIGNALS})
+HEALTH_EMA_LOG = Record("EMA health log row", {s.field: f"{s.description} [{s.unit}]" for s in HEALTH_EMA_SIGNALS})
 
 
 def channel_of(name: str) -> tuple[str, str]:
@@ -83,7 +103,12 @@ def signal_of(topic: str, field: str) -> str:
     return f"{topic.strip('/')}/{field}" if topic.strip("/") else field
 
 
-def loop_signal_names(n_ema: int) -> tuple[str, ...]:
-    """The names of the loop's signals, in log order: rig-wide, then each EMA's."""
-    return (tuple(s.name for s in RIG_SIGNALS)
-            + tuple(f"{e}/{s.name}" for e in emas(n_ema) for s in EMA_SIGNALS))
+def loop_signal_names(n_ema: int, health: bool = False) -> tuple[str, ...]:
+    """The names of the loop's signals, in log order: rig-wide, then each EMA's; with ``health``, the
+    rig's health signals after them (rig-wide, then each EMA's)."""
+    out = (tuple(s.name for s in RIG_SIGNALS)
+           + tuple(f"{e}/{s.name}" for e in emas(n_ema) for s in EMA_SIGNALS))
+    if health:
+        out += (tuple(s.name for s in HEALTH_RIG_SIGNALS)
+                + tuple(f"{e}/{s.name}" for e in emas(n_ema) for s in HEALTH_EMA_SIGNALS))
+    return out

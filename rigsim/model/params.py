@@ -92,6 +92,9 @@ class Motor(Strict):
     torque_constant_drop_at_max: float = Field(0.0, ge=0.0, lt=0.5, description="k_t lost at current_max_A")
     inductance_drop_at_max: float = Field(0.0, ge=0.0, lt=0.8, description="L lost at current_max_A")
     dead_time_s: NonNegativeFloat = Field(0.0, le=1e-5, description="inverter dead time per switching edge (0: none)")
+    damping_resistance_ohm: NonNegativeFloat = Field(30.0, le=1.0e4, description=(
+        "resistor the windings are shorted through in damping mode (an ECU loss with windings = 'short', a "
+        "passivation with monitors.passivation = 'damping'); 0: a dead short"))
     pwm_frequency_Hz: PositiveFloat = Field(10000.0, description="inverter switching frequency (the ECU rate)")
     cogging_periods_per_rev: PositiveInt = Field(24, description="lcm(slots, poles): 24 for 12 slots, 8 poles")
     d_axis: bool = Field(True, description="the d axis with its PI (I_d* = 0), the ω·L cross-coupling and the "

@@ -193,13 +193,80 @@ def motors(result: RunResult, path: Path) -> Path:
     return save(fig, path)
 
 
+EVENT_STYLE = {"fault": dict(color="C3", ls="-"), "alarm": dict(color="C1", ls="--"),
+               "passivation": dict(color="C4", ls="-.")}
+
+
+def health(result: RunResult, path: Path) -> Path | None:
+    """A fault run at a glance: the faults' onsets, the monitors' residuals against their thresholds, the
+    alarms and passivations on one time axis; each EMA's motor mode and the compensation below; then the
+    force fight and the surface's deviation from the healthy twin. None for a run without faults or
+    monitors."""
+    s, t = result.signals, result.time_s
+    if "monitor/compensation_on" not in s:
+        return None
+    mon, emas_ = result.scenario.monitors, list(result.builds)
+    fig, (a1, a2, a3, a4) = plt.subplots(4, 1, figsize=(9, 10), sharex=True,
+                                         gridspec_kw={"height_ratios": [3, 1.2, 2, 2]})
+    plot_line(a1, t, s["monitor/force_fight_N"] / mon.force_fight.threshold_N, color="k", lw=0.9,
+              label="force fight max|z|")
+    for k, e in enumerate(emas_):
+        kw = _ema_kw(k)
+        lc = mon.load_cell.threshold_N + mon.load_cell.relative * np.abs(s[f"{e}/load_cell/force_N"])
+        for name, y, alpha in (("tracking", s[f"{e}/monitor/tracking_residual_m"] / mon.tracking.threshold_m, 1.0),
+                               ("LVDT/resolver", s[f"{e}/monitor/lvdt_residual_m"] / mon.lvdt_resolver.threshold_m, 0.7),
+                               ("load cell/current", s[f"{e}/monitor/load_cell_residual_N"] / lc, 0.45)):
+            plot_line(a1, t, np.abs(y), label=f"{_ema_label(e)} {name}", **{**kw, "alpha": alpha, "lw": 0.9})
+    a1.axhline(1.0, color="0.3", lw=1.2, ls=":", label="threshold")
+    a1.set_yscale("symlog", linthresh=0.1)
+    a1.set_ylim(bottom=0.0)
+    a1.set_ylabel("|residual| / threshold\n(alarm above 1 for the confirmation time)")
+    a1.legend(ncol=2, fontsize="x-small", loc="upper left")
+    for k, e in enumerate(emas_):
+        a2.step(t, s[f"{e}/motor/mode"] + 0.04 * k, where="post", label=f"{_ema_label(e)} motor", **_ema_kw(k))
+    a2.step(t, 2.5 * s["monitor/compensation_on"], where="post", color="k", lw=0.9, label="compensation on (2.5)")
+    a2.set_yticks([0, 1, 2, 2.5], ["driven", "open", "damping", "comp. on"])
+    a2.legend(ncol=3, fontsize="x-small", loc="center left")
+    plot_line(a3, t, s["force_fight/true_N"] / 1e3, color="C3", lw=1.0, label="true")
+    plot_line(a3, t, s["force_fight/measured_N"] / 1e3, label="measured (load cells)", **MEASURED)
+    twin = result.arrays.get("healthy_twin/force_fight/true_N")
+    if twin is not None:
+        plot_line(a3, t[:len(twin)], twin[:len(t)] / 1e3, **REFERENCE, label="healthy twin")
+    a3.set_ylabel("force fight F1 − F2 [kN]" if len(emas_) == 2 else "force fight z1 [kN]")
+    a3.legend(**LEGEND)
+    dev = result.arrays.get("healthy_twin/surface/deflection_rad")
+    if dev is not None:
+        n = min(len(t), len(dev))
+        plot_line(a4, t[:n], (s["surface/deflection_rad"][:n] - dev[:n]) * 1e3, color="C0", lw=1.0,
+                  label="δ − δ of the healthy twin")
+        a4.set_ylabel("surface deviation [mrad]")
+    else:
+        plot_line(a4, t, s["surface/deflection_rad"] * 1e3, color="C0", lw=1.0, label="δ")
+        a4.set_ylabel("surface deflection [mrad]")
+    a4.legend(**LEGEND)
+    a4.set_xlabel("time [s]")
+    for ev in result.events:
+        for a in (a1, a2, a3, a4):
+            a.axvline(ev["time_s"], lw=0.9, **EVENT_STYLE[ev["kind"]])
+    for kind, style in EVENT_STYLE.items():  # one legend entry per kind of event
+        if any(ev["kind"] == kind for ev in result.events):
+            a4.plot([], [], lw=0.9, label=kind, **style)
+    a4.legend(**LEGEND)
+    for a in (a1, a2, a3, a4):
+        a.grid(True, alpha=0.3)
+    run_title(a1, result, "faults (red), alarms (orange), passivations (purple): monitors' residuals, "
+                          "modes, force fight, surface")
+    return save(fig, path)
+
+
 ALL = {"force_fight.png": force_fight, "positions.png": positions, "hinge_moment.png": hinge_moment,
-       "motors.png": motors}
+       "motors.png": motors, "health.png": health}
 
 
 def write_all(result: RunResult, folder: Path) -> list[Path]:
     """The rig's figures, then each controller's own (:meth:`rigsim.simulation.controller.Controller.figures`)."""
-    return [fn(result, folder / name) for name, fn in ALL.items()] + controller_figures(result, folder)
+    paths = [fn(result, folder / name) for name, fn in ALL.items()] + controller_figures(result, folder)
+    return [p for p in paths if p is not None]
 
 
 def controller_figures(result: RunResult, folder: Path) -> list[Path]:

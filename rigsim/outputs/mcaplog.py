@@ -192,8 +192,18 @@ class McapLog:
 
 
 def _truncation_errors() -> tuple:
+    """What reading a file cut short raises (a killed writer: the last record incomplete)."""
     from mcap.exceptions import McapError  # mcap: loaded only where needed
-    errs = [McapError, EOFError, struct.error]
+
+    return (McapError, EOFError, struct.error)
+
+
+def _corruption_errors() -> tuple:
+    """What reading a damaged chunk raises: its CRC, or its compressed bytes (a complete chunk record
+    whose zstd stream does not decode is damage, not a cut: a cut leaves the record itself incomplete)."""
+    from mcap.stream_reader import CRCValidationError  # mcap: loaded only where needed
+
+    errs = [CRCValidationError]
     try:
         import zstandard  # zstandard: loaded only where needed
 
@@ -204,6 +214,7 @@ def _truncation_errors() -> tuple:
 
 
 _TRUNCATION_ERRORS = _truncation_errors()
+_CORRUPTION_ERRORS = _corruption_errors()
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the MCAP specification's leading (and trailing) magic
 
 
@@ -238,7 +249,7 @@ def read_log(path: str | Path) -> dict:
     decoded messages), "metadata": {...}, "attachments": {name: bytes}, "complete": bool}.
     """
     from mcap.records import Attachment, Channel, Message, Metadata, Schema  # mcap: loaded only where needed
-    from mcap.stream_reader import CRCValidationError, StreamReader  # mcap: loaded only where needed
+    from mcap.stream_reader import StreamReader  # mcap: loaded only where needed
 
     path = Path(path)
     _check_is_mcap(path)
@@ -277,10 +288,10 @@ def read_log(path: str | Path) -> dict:
                 elif isinstance(record, Attachment):
                     attachments[record.name] = bytes(record.data)
             complete = True
+        except _CORRUPTION_ERRORS as exc:  # a damaged file: what came before the bad chunk, said
+            corrupted = str(exc) if "crc" in str(exc).lower() else f"a chunk does not decompress: {exc}"
         except _TRUNCATION_ERRORS:  # a killed writer: keep every complete record before the cut
             pass
-        except CRCValidationError as exc:  # a damaged file: what came before the bad chunk, said
-            corrupted = str(exc)
     topics = {t: {k: np.asarray(v) for k, v in cols.items()} for t, cols in data.items()}
     return {"topics": topics, "metadata": metadata, "attachments": attachments, "other_topics": other,
             "complete": complete and "run_status" in metadata and corrupted is None, "corrupted": corrupted}

@@ -11,7 +11,10 @@ import math
 import numpy as np
 
 from rigsim.blocks.cascade import CascadeGains, cascade_parameters
+from rigsim.blocks.faults import KIND_CODES, MOTOR_OPEN, MOTOR_SHORT, SENSOR_MODES, WINDINGS
+from rigsim.blocks.monitors import tracking_alpha
 from rigsim.blocks.motor import pmsm_parameters
+from rigsim.model.faults import Monitors
 from rigsim.model.imperfections import EmaImperfections
 from rigsim.model.mjcf import EmaBuild
 from rigsim.model.params import RigParameters
@@ -64,12 +67,13 @@ def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffne
         stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s)
 
 
-def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float) -> dict:
+def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float, damping: bool = False) -> dict:
     """The PMSM's parameters (:func:`rigsim.blocks.motor.pmsm_parameters`): R, L_q and k_t scaled by the
-    EMA's factors, cogging, the inverter's dead-time voltage, saturation at the current limit."""
+    EMA's factors, cogging, the inverter's dead-time voltage, saturation at the current limit. ``damping``:
+    in damping mode, the windings' circuit closed through the damping resistor (R + R_d)."""
     mot = rig.ema.motor
     return pmsm_parameters(
-        resistance_ohm=mot.resistance_ohm * imp.resistance_scale, inductance_q_H=mot.inductance_q_H * imp.inductance_scale,
+        resistance_ohm=mot.resistance_ohm * imp.resistance_scale + (mot.damping_resistance_ohm if damping else 0.0), inductance_q_H=mot.inductance_q_H * imp.inductance_scale,
         torque_constant_V_s_per_rad=mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, step_s=physics_step_s,
         pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
         cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale, cogging_periods=mot.cogging_periods_per_rev,
@@ -100,3 +104,31 @@ def noise_sigmas(channels: tuple[str, ...], rig: RigParameters) -> np.ndarray:
     """The standard deviations of the noise ``channels`` (:data:`rigsim.blocks.sensors.RIG_NOISE`,
     :data:`~rigsim.blocks.sensors.ECU_NOISE`), in their order."""
     return np.array([_NOISE_SIGMA[c](rig.sensors) for c in channels])
+
+
+def fault_event_rows(faults) -> list[dict]:
+    """The rows of :data:`rigsim.blocks.faults.FAULT_EVENTS` of a scenario's faults, in its order."""
+    rows = []
+    for f in faults:
+        mode = (SENSOR_MODES[f.mode] if f.kind in ("lvdt", "load_cell")
+                else WINDINGS[f.windings] if f.kind == "ecu_loss" else 0)
+        rows.append(dict(kind=KIND_CODES[f.kind], ema=f.ema - 1, onset_s=f.onset_s, mode=mode,
+                         size=getattr(f, "size_m", getattr(f, "size_N", 0.0)), rate=getattr(f, "rate_m_per_s", 0.0),
+                         gain=getattr(f, "gain", 1.0), fired=0, fired_s=-1.0))
+    return rows
+
+
+def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_s: float, rig_period_s: float) -> dict:
+    """The row of :data:`rigsim.blocks.monitors.MONITOR_PARAMETERS` of ``[monitors]`` on this rig, with the
+    position loop's gain K_PP its tracking model follows."""
+    m = monitors
+    return dict(enabled=int(m.enabled), ff_on=int(m.force_fight.enabled), ff_threshold_N=m.force_fight.threshold_N,
+                ff_confirm_s=m.force_fight.confirmation_s, tracking_on=int(m.tracking.enabled),
+                tracking_threshold_m=m.tracking.threshold_m, tracking_confirm_s=m.tracking.confirmation_s,
+                tracking_alpha=tracking_alpha(position_gain_rad_per_m_s, rig.ema.drivetrain.ratio_m_per_rad,
+                                              rig_period_s),
+                lvdt_on=int(m.lvdt_resolver.enabled), lvdt_threshold_m=m.lvdt_resolver.threshold_m,
+                lvdt_confirm_s=m.lvdt_resolver.confirmation_s, lc_on=int(m.load_cell.enabled),
+                lc_threshold_N=m.load_cell.threshold_N, lc_relative=m.load_cell.relative,
+                lc_alpha=1.0 - math.exp(-rig_period_s / m.load_cell.filter_s), lc_confirm_s=m.load_cell.confirmation_s,
+                passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s)

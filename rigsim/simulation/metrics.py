@@ -14,6 +14,7 @@ import numpy as np
 
 from rigsim.simulation.scenario import Scenario
 from rigsim.engine.signals import Signal
+from rigsim.simulation.fault_metrics import FAULT_METRICS
 from rigsim.model.names import emas
 from rigsim.simulation.registry import switch_metrics
 
@@ -165,6 +166,8 @@ def metric_catalogue(scenario: Scenario) -> list[Signal]:
     for switch, metrics in registered_controller_metrics():
         if switch_on(scenario, switch):
             out += list(metrics)
+    if scenario.faults or scenario.monitors.enabled:
+        out += list(FAULT_METRICS)
     return out
 
 

@@ -28,6 +28,7 @@ class RunResult:
     analysis: dict = field(default_factory=dict)  # controller name -> its analysis data for figures (e.g. the H1 estimate)
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # lower-rate vector series (GRNN weights)
     controllers: list = field(default_factory=list)  # the controllers that ran (rigsim.simulation.controller)
+    events: list = field(default_factory=list)  # faults applied, alarms, passivations (rigsim.simulation.fault_metrics)
 
     @property
     def time_s(self) -> np.ndarray:

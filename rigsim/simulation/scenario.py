@@ -23,6 +23,7 @@ from pydantic_core import PydanticCustomError
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
+from rigsim.model.faults import Fault, Monitors
 from rigsim.model.imperfections import EmaImperfections, Imperfections
 from rigsim.model.params import RigParameters, load_rig
 from rigsim.model.trajectory import Constant, Trajectory
@@ -124,6 +125,8 @@ class Scenario(Strict):
     imperfections: Imperfections = Imperfections()
     sensors: SensorOptions = SensorOptions()
     controllers: ControllerSettings = Field(default_factory=ControllerSettings)
+    faults: list[Fault] = Field(default_factory=list, description="faults injected while the rig runs (rigsim.model.faults)")
+    monitors: Monitors = Monitors()
     stages: list[Stage] = Field(default_factory=list, description="run the scenario as a sequence of stages")
 
     @model_validator(mode="after")
@@ -145,6 +148,12 @@ class Scenario(Strict):
             if abs(off) >= rig.ema.stroke_limit_m:  # the loop would drive the rod into its end stop
                 raise ValueError(f"field 'imperfections.{e}.lvdt_offset_m': {off:g} m is beyond the stroke "
                                  f"(rig.ema.stroke_limit_m = {rig.ema.stroke_limit_m:g} m)")
+        for k, f in enumerate(self.faults):
+            if f.ema > rig.ema_count:
+                raise ValueError(f"field 'faults[{k}].ema': EMA {f.ema} of a rig of {rig.ema_count} EMAs (rig.ema_count)")
+            if f.onset_s >= self.duration_s:
+                raise ValueError(f"field 'faults[{k}].onset_s': {f.onset_s:g} s is not within the run "
+                                 f"(duration_s = {self.duration_s:g} s)")
         on = [n for n, t in self.controllers.tables().items() if t.enabled]
         if rig.ema_count < 2 and on:
             raise ValueError(f"field 'controllers.{on[0]}.enabled': force-fight compensation needs at least two "
@@ -252,7 +261,8 @@ def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
     return difflib.get_close_matches(loc[-1], list(fields), n=2, cutoff=0.6)
 
 
-_UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum"}
+_UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum", "jam", "disconnect", "ecu_loss", "lvdt",
+               "load_cell"}
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

@@ -33,19 +33,22 @@ import numpy as np
 from rigsim.base.errors import DivergenceError, ScenarioError
 from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE
 from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
+from rigsim.blocks.faults import EMA_FAULT_STATE, FAULT_EVENTS
 from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
+from rigsim.blocks.monitors import EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_STATE
 from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE
 from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
 from rigsim.engine import core, kernel_cache, loopgen
-from rigsim.engine.signals import EMA_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
+from rigsim.engine.signals import EMA_LOG, HEALTH_EMA_LOG, HEALTH_RIG_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
 from rigsim.model import equilibrium, names, truth
-from rigsim.model.mjcf import RigIds, build_spec
+from rigsim.model.mjcf import NOSLIP_ITERATIONS, RigIds, build_spec
 from rigsim.model.tuning import design_gains
 from rigsim.simulation import derivation
 from rigsim.simulation.controller import RigContext
 from rigsim.simulation.log_store import (LOG_IN_MEMORY_MAX_BYTES, LOG_IN_MEMORY_MAX_FRACTION, _available_memory_bytes,
                                         _mapped_zeros, log_directory)
+from rigsim.simulation.fault_metrics import events, fault_metrics
 from rigsim.simulation.metrics import compute_metrics
 from rigsim.simulation.registry import memory_estimates, scenario_controllers, scenario_kernels
 from rigsim.simulation.result import RunResult, signal_catalogue
@@ -122,6 +125,14 @@ def _stop_on_signals():
             signal.signal(s, handler)
 
 
+def _alarms_unset(state: np.ndarray) -> np.ndarray:
+    """A monitor state with every ``*_alarm_s`` at −1 (none yet)."""
+    for name in state.dtype.names:
+        if name.endswith("_alarm_s"):
+            state[name] = -1.0
+    return state
+
+
 class Simulator:
     """One run of a scenario. Build once (:meth:`__init__`), then :meth:`run` — or drive it from
     outside: :meth:`reset`, then :meth:`advance` n rig ticks at a time, then :meth:`finish`."""
@@ -169,10 +180,15 @@ class Simulator:
                                   latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
                                   handover=dict(handover or {}))
         self.controllers = scenario_controllers(self.context) + list(controllers or [])
+        self._extra_controllers, self._handover = bool(controllers), dict(handover or {})
         names_ = [c.name for c in self.controllers]
         if len(set(names_)) != len(names_):
             raise ScenarioError(f"controllers: two controllers share a name ({names_}): their signals would clash")
-        self.signal_names = (loop_signal_names(self.n_ema)
+        # the rig's health signals are logged when the scenario injects faults or runs monitors
+        self.health = bool(scenario.faults) or scenario.monitors.enabled
+        if any(f.kind == "jam" for f in scenario.faults):  # the seized screw is a friction hold: exact with no-slip
+            self.model.opt.noslip_iterations = max(self.model.opt.noslip_iterations, NOSLIP_ITERATIONS)
+        self.signal_names = (loop_signal_names(self.n_ema, self.health)
                              + tuple(n for c in self.controllers for n in c.signal_names()))
         self.log_signals = self.signal_names + TRUTH_NAMES  # the columns the sinks receive
         self._loop: _Loop | None = None
@@ -251,7 +267,7 @@ class Simulator:
         """Each block's records of every EMA (one row per EMA), built by keyword from the rig and the imperfections."""
         rig, m, dt, sc = self.rig, self.model, self.dt, self.scenario
         gains = design_gains(rig)
-        sens_rows, drive_rows, mot_rows, casc_rows, id_rows = [], [], [], [], []
+        sens_rows, drive_rows, mot_rows, damped_rows, casc_rows, id_rows = [], [], [], [], [], []
         for e in self.ema_names:
             imp, ids = self.imperfections[e], self.ids.emas[e]
             low, high = m.tendon_lengthspring[ids.link_tendon]
@@ -261,6 +277,7 @@ class Simulator:
                 link_stiffness_N_per_m=m.tendon_stiffness[ids.link_tendon],
                 link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high))
             mot_rows.append(derivation.motor_row(rig, imp, dt))
+            damped_rows.append(derivation.motor_row(rig, imp, dt, damping=True))
             casc_rows.append(derivation.cascade_row(rig, imp, gains, ecu_period_s=self.ecu_div * dt))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
@@ -271,8 +288,10 @@ class Simulator:
             sensor_state=SENSOR_STATE.zeros(n),
             latency=np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
             drivetrain=DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), pmsm=PMSM_PARAMETERS.pack_rows(mot_rows),
+            pmsm_damped=PMSM_PARAMETERS.pack_rows(damped_rows),
             pmsm_state=PMSM_STATE.zeros(n), cascade=CASCADE_PARAMETERS.pack_rows(casc_rows),
-            cascade_state=CASCADE_STATE.zeros(n), plant=core.EMA_PLANT.zeros(n))
+            cascade_state=CASCADE_STATE.zeros(n), plant=core.EMA_PLANT.zeros(n), faults=EMA_FAULT_STATE.zeros(n),
+            monitors=_alarms_unset(EMA_MONITOR_STATE.zeros(n)))
 
     def _load_records(self) -> tuple:
         rig, d, t_rig = self.rig, self.data, self.rig_div * self.dt
@@ -318,11 +337,18 @@ class Simulator:
             mj=core.Mj(step=core.mj_step_c(), model=m._address, data=d._address),
             views=core.Views(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, qfrc_applied=d.qfrc_applied,
                              ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment,
-                             frictionloss=m.dof_frictionloss),
+                             frictionloss=m.dof_frictionloss, tendon_stiffness=m.tendon_stiffness,
+                             tendon_damping=m.tendon_damping),
             rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
-                         position_refs=pos_refs, references=refs),
+                         position_refs=pos_refs, references=refs,
+                         faults=FAULT_EVENTS.pack_rows(derivation.fault_event_rows(sc.faults)),
+                         monitor_params=MONITOR_PARAMETERS.pack(**derivation.monitor_row(
+                             sc.monitors, rig, design_gains(rig).position_p_rad_per_m_s, t_rig)),
+                         monitor_state=_alarms_unset(MONITOR_STATE.zeros())),
             emas=emas, loads=loads,
-            log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema)),
+            log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema),
+                         health_rig=self._zeros(HEALTH_RIG_LOG, n_log if self.health else 0),
+                         health_emas=self._zeros(HEALTH_EMA_LOG, n_log if self.health else 0, self.n_ema)),
             io=io,
             controllers=tuple(c.data for c in ctl) if compiled else (),
             controller_logs=tuple(self._zeros(c.log_record, n_log) for c in ctl),
@@ -576,7 +602,8 @@ class Simulator:
         loop = self._loop
         n = r1 - r0
         # plain ndarrays: a recarray's every column view costs its Python __array_finalize__
-        bufs = [loop.log.rig, loop.log.emas] + [b for b in loop.controller_logs if b.dtype.names]
+        bufs = ([loop.log.rig, loop.log.emas] + ([loop.log.health_rig, loop.log.health_emas] if self.health else [])
+                + [b for b in loop.controller_logs if b.dtype.names])
         return [np.asarray(b[r0:r1]).view(np.float64).reshape(n, -1) for b in bufs]
 
     def _matrix(self, r0: int, r1: int) -> np.ndarray:
@@ -646,13 +673,39 @@ class Simulator:
         if progress is not None:
             progress(self.n_steps * self.dt, wall)
         metrics = compute_metrics(signals, self.scenario, wall, status)
+        evs, arrays = self.events(), self._arrays()
+        if self.health:
+            twin = self._healthy_twin_signals(status)
+            metrics.update(fault_metrics(signals, evs, twin))
+            if twin is not None:  # for the figures: what the rig did without its faults
+                arrays.update({f"healthy_twin/{n}": twin[n].copy()
+                               for n in ("time_s", "force_fight/true_N", "surface/deflection_rad")})
         result = RunResult(self.scenario, self.rig, signals, metrics, status, wall, self.spec.to_xml(), self.builds,
-                           arrays=self._arrays(), controllers=list(self.controllers))
+                           arrays=arrays, controllers=list(self.controllers), events=evs)
         for ctl in self.controllers:
             extra, data = ctl.analyse(result)
             metrics.update(extra)
             result.analysis[ctl.name] = data
         return result
+
+
+    def events(self) -> list[dict]:
+        """What happened so far: the faults applied, the monitors' alarms, the passivations, in time order
+        (:func:`rigsim.simulation.fault_metrics.events`)."""
+        loop = self._loop
+        if loop is None or not self.health:
+            return []
+        fired = [(int(ev.fired), float(ev.fired_s)) for ev in loop.rig.faults]
+        return events(loop.rig.monitor_state[0], fired, loop.emas.monitors, loop.emas.faults, self.scenario)
+
+    def _healthy_twin_signals(self, status: str) -> dict | None:
+        """The signals of this run's scenario without its faults (same seed: the same noise), for what the
+        faults alone changed; None without faults, after a run that did not complete, or with extra
+        controllers given to this simulator (their state cannot be copied)."""
+        if not self.scenario.faults or status != "completed" or self._extra_controllers:
+            return None
+        twin = self.scenario.model_copy(update={"faults": []})
+        return Simulator(twin, physics_step_s=self.dt, handover=self._handover).run().signals
 
 
 def loop_cached(scenario: Scenario) -> bool:

@@ -1,0 +1,153 @@
+"""The rig computer's monitors and its redundancy management, every rig tick, on what it measures.
+
+Each monitor compares a residual r with its threshold; r above it for the confirmation time latches
+its alarm (the time it confirmed, :data:`MONITOR_STATE`, :data:`EMA_MONITOR_STATE`; −1: none). With
+the tick counter ``n`` of consecutive ticks above, the alarm confirms when (n − 1)·T_rig reaches the
+confirmation time: a step fault's detection latency is the time to the first tick above the threshold
+plus the confirmation time (rounded up to ticks).
+
+- force fight (rig-wide): r = max_j |z_j|, z = S·F_lc the measured force-fight coordinates. Its
+  action stops the force-fight compensation (the controllers' corrections stop reaching the references).
+- position tracking (per EMA): r = x_meas − x_model, x_model a first-order model of the closed position
+  loop driven by the command the loop got, x_model += α·(x*_cmd − x_model), α = 1 − exp(−K_PP·r·T_rig)
+  (the P position loop's closed-loop pole, the speed and current loops taken as fast). Its action
+  passivates the EMA.
+- load cell against motor current (per EMA): r = LP(F_lc − F_m), F_m = 1.5·k_t·I_q / r the force the
+  current implies at the rod, LP a first-order low-pass (coefficient ``lc_alpha``); its threshold is
+  ``lc_threshold_N`` + ``lc_relative``·|F_lc| (friction and efficiency losses grow with the load). Its
+  action stops the force-fight compensation.
+- LVDT against resolver (per EMA): r = d − d_0, d = x_LVDT − (r·φ − F_lc/k_GB): the LVDT against the rod
+  position that the motor angle and the gearbox's compliance under the measured load imply; d_0 at
+  the first tick (the static offset the rig calibrates out). Its action passivates the EMA.
+
+Passivation: the rig computer switches the EMA's motor off (windings shorted through the damping resistor: a damper; or open: free,
+``monitors.passivation``), and the force-fight compensation stops. The last EMA still driven is never
+passivated (its alarm still latches). With monitors off (``enabled`` 0) nothing runs.
+"""
+
+from __future__ import annotations
+
+import math
+
+from rigsim.base.jit import kernel
+from rigsim.base.records import Record
+
+MONITOR_PARAMETERS = Record("monitor parameters", {
+    "enabled": "1: the monitors run", "ff_on": "1: the force-fight monitor runs", "ff_threshold_N": "its threshold",
+    "ff_confirm_s": "its confirmation time", "tracking_on": "1: the tracking monitor runs",
+    "tracking_threshold_m": "its threshold", "tracking_confirm_s": "its confirmation time",
+    "tracking_alpha": "1 - exp(-K_PP r T_rig): the position-loop model's step",
+    "lvdt_on": "1: the LVDT/resolver monitor runs", "lvdt_threshold_m": "its threshold",
+    "lvdt_confirm_s": "its confirmation time", "lc_on": "1: the load-cell/current monitor runs",
+    "lc_threshold_N": "its threshold", "lc_relative": "its threshold's share of |F_lc|",
+    "lc_alpha": "1 - exp(-T_rig/tau): its low-pass step", "lc_confirm_s": "its confirmation time",
+    "passivation_mode": "MOTOR_* of a passivated EMA",
+    "rig_period_s": "T_rig",
+}, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "passivation_mode"))
+MONITOR_STATE = Record("monitor state (rig-wide)", {
+    "ff_residual_N": "max_j |z_j| this tick", "ff_ticks": "consecutive ticks above the threshold",
+    "ff_alarm_s": "when the force-fight alarm confirmed (-1: none)",
+    "compensation_off": "1: the force-fight compensation is stopped", "started": "1: past the first tick",
+}, integers=("ff_ticks", "compensation_off", "started"))
+EMA_MONITOR_STATE = Record("EMA monitor state", {
+    "model_m": "the position-loop model's x", "tracking_residual_m": "x_meas - x_model",
+    "tracking_ticks": "consecutive ticks above", "tracking_alarm_s": "when confirmed (-1: none)",
+    "lvdt_d0_m": "d at the first tick", "lvdt_residual_m": "d - d_0", "lvdt_ticks": "consecutive ticks above",
+    "lvdt_alarm_s": "when confirmed (-1: none)", "lc_residual_N": "LP(F_lc - F_m)",
+    "lc_ticks": "consecutive ticks above", "lc_alarm_s": "when confirmed (-1: none)",
+}, integers=("tracking_ticks", "lvdt_ticks", "lc_ticks"))
+
+
+@kernel
+def confirm(residual, threshold, ticks, period_s, confirm_s):
+    """(ticks above the threshold, confirmed) after this tick's ``residual``."""
+    ticks = ticks + 1 if abs(residual) > threshold else 0
+    return ticks, ticks > 0 and (ticks - 1) * period_s >= confirm_s - 1e-12
+
+
+@kernel
+def lvdt_resolver_gap_m(lvdt_m, motor_angle_rad, ratio_m_per_rad, load_cell_N, gearbox_stiffness_N_per_m):
+    """d = x_LVDT − (r·φ − F/k_GB) [m]: the rod position the LVDT reads against the one the motor angle
+    and the gearbox's compliance under the load cell's force imply."""
+    return lvdt_m - (ratio_m_per_rad * motor_angle_rad - load_cell_N / gearbox_stiffness_N_per_m)
+
+
+@kernel
+def passivate(i, faults, mode):
+    """Passivate EMA ``i`` (its motor ``mode``: MOTOR_SHORT or MOTOR_OPEN) unless it is the last one
+    driven; True: done."""
+    driven = 0
+    for k in range(faults.shape[0]):
+        if not faults[k].passivated:
+            driven += 1
+    if faults[i].passivated or driven <= 1:
+        return False
+    faults[i].passivated, faults[i].passivation_mode = 1, mode
+    return True
+
+
+@kernel
+def force_fight_monitor(p, st, S, ema_inputs, time_s):
+    """The rig-wide monitor on the measured force-fight coordinates; returns True at the run's first
+    tick (the per-EMA monitors initialise their models then)."""
+    first = st.started == 0
+    st.started = 1
+    if p.ff_on:
+        level = 0.0
+        for j in range(S.shape[0]):
+            z = 0.0
+            for i in range(S.shape[1]):
+                z += S[j, i] * ema_inputs[i].load_cell_force_N
+            level = max(level, abs(z))
+        st.ff_residual_N = level
+        st.ff_ticks, ok = confirm(level, p.ff_threshold_N, st.ff_ticks, p.rig_period_s, p.ff_confirm_s)
+        if ok and st.ff_alarm_s < 0.0:
+            st.ff_alarm_s, st.compensation_off = time_s, 1
+    return first
+
+
+@kernel
+def load_cell_monitor(p, e, m, motor_force_N, time_s):
+    """One EMA's load cell against the force its motor current implies (``motor_force_N``); True when its
+    alarm confirmed this tick."""
+    e.lc_residual_N += p.lc_alpha * (m.load_cell_force_N - motor_force_N - e.lc_residual_N)
+    if not p.lc_on:
+        return False
+    threshold = p.lc_threshold_N + p.lc_relative * abs(m.load_cell_force_N)
+    e.lc_ticks, ok = confirm(e.lc_residual_N, threshold, e.lc_ticks, p.rig_period_s, p.lc_confirm_s)
+    if ok and e.lc_alarm_s < 0.0:
+        e.lc_alarm_s = time_s
+        return True
+    return False
+
+
+@kernel
+def ema_monitors(p, e, m, command_m, gap_m, first, passivated, time_s):
+    """One EMA's tracking and LVDT/resolver monitors (``e``: its :data:`EMA_MONITOR_STATE` row, ``m``: its
+    rig-computer inputs, ``command_m``: the position command its loop got over the last tick, ``gap_m``:
+    :func:`lvdt_resolver_gap_m`); True when an alarm confirmed this tick (a passivated EMA raises none)."""
+    if first:
+        e.model_m, e.lvdt_d0_m = m.position_meas_m, gap_m
+    else:
+        e.model_m += p.tracking_alpha * (command_m - e.model_m)
+    e.tracking_residual_m = m.position_meas_m - e.model_m
+    e.lvdt_residual_m = gap_m - e.lvdt_d0_m
+    if passivated:
+        return False
+    alarm = False
+    if p.tracking_on:
+        e.tracking_ticks, ok = confirm(e.tracking_residual_m, p.tracking_threshold_m, e.tracking_ticks,
+                                       p.rig_period_s, p.tracking_confirm_s)
+        if ok and e.tracking_alarm_s < 0.0:
+            e.tracking_alarm_s, alarm = time_s, True
+    if p.lvdt_on:
+        e.lvdt_ticks, ok = confirm(e.lvdt_residual_m, p.lvdt_threshold_m, e.lvdt_ticks, p.rig_period_s,
+                                   p.lvdt_confirm_s)
+        if ok and e.lvdt_alarm_s < 0.0:
+            e.lvdt_alarm_s, alarm = time_s, True
+    return alarm
+
+
+def tracking_alpha(position_gain_rad_per_m_s: float, ratio_m_per_rad: float, rig_period_s: float) -> float:
+    """α of the position-loop model: its pole K_PP·r [1/s] sampled at T_rig."""
+    return 1.0 - math.exp(-position_gain_rad_per_m_s * ratio_m_per_rad * rig_period_s)

@@ -1,0 +1,159 @@
+"""The faults a scenario injects into an EMA while it runs, and the rig computer's monitors that look for them.
+
+A fault is an event: an EMA, an onset time (applied at the first rig tick at or after it, 0.5 ms at
+2 kHz) and, for a sensor fault, a size and how it grows. Its model sits in the block it belongs to
+(:mod:`rigsim.blocks.faults`); the simulator knows each fault's true onset and size, so detection is
+measured against ground truth (:mod:`rigsim.simulation.fault_metrics`).
+
+- ``jam``: the ball screw seizes. The motor shaft, and the screw with it, stops turning (a dry-friction
+  level far beyond any torque the motor or the load can put on it, held by MuJoCo's no-slip solver);
+  the rod stays tied to the housing through the gearbox and screw stiffness k_GB.
+- ``disconnect``: the rod end breaks: the surface link carries nothing (its stiffness and damping 0).
+- ``ecu_loss``: the EMA's electronics stop driving the motor. ``windings = "open"``: no current, the
+  motor turns freely; ``"short"``: the windings short-circuited (v_d = v_q = 0), the motor brakes with
+  its back-EMF current (the damping mode of a standby actuator).
+- ``lvdt``: the LVDT's reading gets a ``bias`` (a step of ``size_m``), a ``drift`` (``rate_m_per_s``
+  from the onset, up to ``size_m`` when that is not 0) or sticks (``stuck``: it keeps its last value).
+- ``load_cell``: the load cell's sample gets a ``bias`` (``size_N``), a ``gain`` (times ``gain``), or
+  sticks (``stuck``).
+
+The monitors (:class:`Monitors`, ``[monitors]``) run in the rig computer every rig tick on what it
+measures; a confirmed alarm latches, and its action reconfigures the rig (:mod:`rigsim.blocks.monitors`).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
+
+from rigsim.base.schema import Strict
+
+
+class _Fault(Strict):
+    ema: PositiveInt = Field(le=4, description="the faulty EMA, 1 .. rig.ema_count")
+    onset_s: NonNegativeFloat = Field(description="when the fault appears [s]")
+
+
+class Jam(_Fault):
+    """The ball screw seizes: the motor shaft stops, the rod is held through k_GB."""
+
+    kind: Literal["jam"]
+
+
+class Disconnect(_Fault):
+    """The rod end breaks: the surface link carries nothing."""
+
+    kind: Literal["disconnect"]
+
+
+class EcuLoss(_Fault):
+    """Its ECU stops driving the motor: windings open (free) or short-circuited through the damping resistor (a damper)."""
+
+    kind: Literal["ecu_loss"]
+    windings: Literal["open", "short"] = "short"
+
+
+class LvdtFault(_Fault):
+    """The LVDT's reading: a bias step, a drift (rate, up to a size), or stuck at its last value."""
+
+    kind: Literal["lvdt"]
+    mode: Literal["bias", "drift", "stuck"]
+    size_m: float = Field(0.0, ge=-0.05, le=0.05, description="bias: the step; drift: where it stops (0: never)")
+    rate_m_per_s: float = Field(0.0, ge=-0.01, le=0.01, description="drift: how fast it grows [m/s]")
+
+    @model_validator(mode="after")
+    def _sized(self) -> "LvdtFault":
+        if self.mode == "bias" and self.size_m == 0.0:
+            raise ValueError("a bias needs size_m (not 0)")
+        if self.mode == "drift" and self.rate_m_per_s == 0.0:
+            raise ValueError("a drift needs rate_m_per_s (not 0)")
+        if self.mode == "drift" and self.size_m * self.rate_m_per_s < 0.0:
+            raise ValueError("a drift's size_m (where it stops) has the sign of its rate_m_per_s")
+        return self
+
+
+class LoadCellFault(_Fault):
+    """The load cell's sample: a bias, a gain, or stuck at its last value."""
+
+    kind: Literal["load_cell"]
+    mode: Literal["bias", "gain", "stuck"]
+    size_N: float = Field(0.0, ge=-1.0e6, le=1.0e6, description="bias: added to the reading [N]")
+    gain: float = Field(1.0, ge=-10.0, le=10.0, description="gain: the reading multiplied by it (0: reads zero)")
+
+    @model_validator(mode="after")
+    def _sized(self) -> "LoadCellFault":
+        if self.mode == "bias" and self.size_N == 0.0:
+            raise ValueError("a bias needs size_N (not 0)")
+        if self.mode == "gain" and self.gain == 1.0:
+            raise ValueError("a gain fault needs gain (not 1)")
+        return self
+
+
+Fault = Annotated[Union[Jam, Disconnect, EcuLoss, LvdtFault, LoadCellFault], Field(discriminator="kind")]
+FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "lvdt", "load_cell")
+
+
+class ForceFightMonitor(Strict):
+    """|z_j| (the measured force fight of each force-fight coordinate) above ``threshold_N`` for
+    ``confirmation_s``. Its action stops the force-fight compensation: a force fight the compensation
+    cannot null is a fault it must not chase (with two EMAs it cannot say which EMA is faulty)."""
+
+    enabled: bool = True
+    threshold_N: PositiveFloat = Field(8000.0, description=(
+        "about a fifth of the stall force: above the force fight of the shipped scenarios' healthy runs, "
+        "uncompensated imperfections included (tests/test_faults.py)"))
+    confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
+
+
+class TrackingMonitor(Strict):
+    """|x_meas − x_model| above ``threshold_m`` for ``confirmation_s``, per EMA: the measured position against
+    a first-order model of the closed position loop (pole K_PP·r, the P position loop's) driven by the
+    same command. Its action passivates the EMA."""
+
+    enabled: bool = True
+    threshold_m: PositiveFloat = Field(5.0e-4, description=(
+        "half a millimetre: the loop's lag against the first-order model stays far below it on the shipped "
+        "scenarios' healthy runs (tests/test_faults.py)"))
+    confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
+
+
+class LvdtResolverMonitor(Strict):
+    """|d − d_0| above ``threshold_m`` for ``confirmation_s``, per EMA: d = x_LVDT − (r·φ − F_lc/k_GB), the
+    LVDT against the rod position the resolver and the gearbox's compliance imply (d_0: at the run's
+    first tick, the calibration). Its action passivates the EMA."""
+
+    enabled: bool = True
+    threshold_m: PositiveFloat = Field(2.0e-4, description=(
+        "0.2 mm: above what the imperfections (gain errors, the compliance the load cells' errors leave) "
+        "give on the shipped scenarios' healthy runs (tests/test_faults.py)"))
+    confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
+
+
+class LoadCellMonitor(Strict):
+    """|r| above ``threshold_N`` + ``relative`` × |F_lc| for ``confirmation_s``, per EMA: r the load cell
+    against the force the motor current implies at the rod, F_m = 1.5·k_t·I_q / r, through a first-order
+    low-pass of ``filter_s`` (the rotor's inertia and the loops' dynamics out). Friction and the
+    efficiency losses make F_lc − F_m of the order of the load's tenth: the relative part covers them. Its
+    action stops the force-fight compensation: a controller must not chase a wrong reading."""
+
+    enabled: bool = True
+    threshold_N: PositiveFloat = Field(3500.0, description=(
+        "above the low-passed residual of the shipped scenarios' healthy runs, friction reversals included "
+        "(tests/test_faults.py runs them with the monitors on)"))
+    relative: NonNegativeFloat = Field(0.15, le=2.0, description="the share of |F_lc| added to the threshold")
+    filter_s: PositiveFloat = Field(0.05, le=5.0, description="time constant of the residual's low-pass [s]")
+    confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
+
+
+class Monitors(Strict):
+    """``[monitors]``: the rig computer's monitors and what a confirmed alarm does. ``enabled = false``
+    (the default): none run, and nothing of the run changes."""
+
+    enabled: bool = False
+    force_fight: ForceFightMonitor = ForceFightMonitor()
+    tracking: TrackingMonitor = TrackingMonitor()
+    lvdt_resolver: LvdtResolverMonitor = LvdtResolverMonitor()
+    load_cell: LoadCellMonitor = LoadCellMonitor()
+    passivation: Literal["damping", "free"] = Field("damping", description=(
+        "a passivated EMA's motor: windings short-circuited (a damper) or open (free)"))

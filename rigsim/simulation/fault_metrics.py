@@ -1,0 +1,118 @@
+"""What the faults did and how the monitors found them, against the ground truth the simulator holds.
+
+The run's events (:func:`events`: each fault's applied onset, each monitor's confirmed alarm, each
+passivation, the end of the force-fight compensation) come from the loop's records; the metrics
+(:data:`FAULT_METRICS`) measure detection against them: latency from the true onset, missed faults,
+false alarms (before any fault, or in a run without one), whether the passivated EMA is a faulty one.
+A run with faults also runs its healthy twin, the same scenario without its faults (same seed, so the
+same noise), and reports what the fault alone changed: the force fight (while both EMAs are driven:
+once one is passivated, the other carries the hinge load alone and F_1 − F_2 is load sharing, not a
+fight) and the surface deflection against the twin's, sample by sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigsim.engine.signals import Signal
+
+MONITORS = ("force_fight", "tracking", "lvdt_resolver", "load_cell")
+
+FAULT_METRICS = (
+    Signal("fault_onset_s", "s", "when the first fault was applied (null: no fault)", "truth"),
+    Signal("fault_detection_latency_s", "s", "first confirmed alarm after the onset, from the onset (null: none)",
+           "monitors"),
+    Signal("force_fight_monitor_latency_s", "s", "the force-fight monitor's alarm, from the onset (null: none)",
+           "monitors"),
+    Signal("tracking_monitor_latency_s", "s", "the first tracking alarm, from the onset (null: none)", "monitors"),
+    Signal("lvdt_resolver_monitor_latency_s", "s", "the first LVDT/resolver alarm, from the onset (null: none)",
+           "monitors"),
+    Signal("load_cell_monitor_latency_s", "s", "the first load-cell/current alarm, from the onset (null: none)",
+           "monitors"),
+    Signal("fault_missed", "", "1: a fault was applied and no monitor confirmed an alarm after it", "monitors"),
+    Signal("false_alarms", "", "alarms confirmed before any fault (a run without faults: all of them)", "monitors"),
+    Signal("passivation_latency_s", "s", "the first passivation, from the onset (null: none)", "monitors"),
+    Signal("passivated_faulty_ema", "", "1: the first EMA passivated is a faulty one, 0: a healthy one "
+           "(null: none passivated)", "monitors"),
+    Signal("force_fight_max_abs_after_onset_N", "N", "peak |ΔF| from the onset to the end", "metrics"),
+    Signal("force_fight_max_abs_before_passivation_N", "N", "peak |ΔF| from the onset to the first passivation "
+           "(or the end)", "metrics"),
+    Signal("fault_force_fight_max_abs_N", "N", "peak |ΔF − ΔF of the healthy twin| from the onset to the first "
+           "passivation (or the end): the force fight the fault alone causes while both EMAs are driven", "truth"),
+    Signal("passivated_ema_force_max_abs_N", "N", "peak |force| in the first passivated EMA's link after its "
+           "passivation (the damper's force; against a jam, the fight with the seized EMA)", "metrics"),
+    Signal("surface_deviation_max_abs_rad", "rad", "peak |δ − δ of the healthy twin| after the onset", "truth"),
+    Signal("surface_deviation_last10pct_rad", "rad", "mean |δ − δ of the healthy twin| over the last 10 % of the "
+           "run", "truth"),
+)
+
+
+def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario) -> list[dict]:
+    """The run's events in time order: ``{"time_s", "kind", "what", "ema" (1-based or None), "monitor"}``,
+    from the loop's records (fault events, monitor states, EMA fault states)."""
+    out = []
+    for f, (fired, t) in zip(scenario.faults, faults_fired):
+        if fired:
+            detail = getattr(f, "mode", getattr(f, "windings", ""))
+            out.append(dict(time_s=float(t), kind="fault", ema=f.ema, monitor=None,
+                            what=f"fault: {f.kind}{' ' + detail if detail else ''} on EMA {f.ema}"))
+    if rig_state.ff_alarm_s >= 0.0:
+        out.append(dict(time_s=float(rig_state.ff_alarm_s), kind="alarm", ema=None, monitor="force_fight",
+                        what="force-fight monitor: alarm; the force-fight compensation stops"))
+    for i, e in enumerate(ema_monitors):
+        for name, t, then in (("tracking", e.tracking_alarm_s, "passivate"),
+                              ("lvdt_resolver", e.lvdt_alarm_s, "passivate"),
+                              ("load_cell", e.lc_alarm_s, "the force-fight compensation stops")):
+            if t >= 0.0:
+                label = {"lvdt_resolver": "LVDT/resolver", "load_cell": "load-cell/current"}.get(name, name)
+                out.append(dict(time_s=float(t), kind="alarm", ema=i + 1, monitor=name,
+                                what=f"{label} monitor: alarm on EMA {i + 1} ({then})"))
+        if ema_faults[i].passivated:
+            out.append(dict(time_s=float(ema_faults[i].passivated_s), kind="passivation", ema=i + 1, monitor=None,
+                            what=f"EMA {i + 1} passivated ({'damping' if scenario.monitors.passivation == 'damping' else 'free'})"))
+    return sorted(out, key=lambda ev: (ev["time_s"], ev["kind"] != "fault"))
+
+
+def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = None) -> dict:
+    """The :data:`FAULT_METRICS` of a run from its signals and :func:`events` (``twin_signals``: its healthy
+    twin's, for what the fault alone changed)."""
+    faults = [e for e in evs if e["kind"] == "fault"]
+    alarms = [e for e in evs if e["kind"] == "alarm"]
+    passive = [e for e in evs if e["kind"] == "passivation"]
+    onset = faults[0]["time_s"] if faults else None
+    out: dict = {m.name: None for m in FAULT_METRICS}
+    out["false_alarms"] = sum(1 for a in alarms if onset is None or a["time_s"] < onset)
+    if onset is None:
+        return out
+    after = [a for a in alarms if a["time_s"] >= onset]
+    out["fault_onset_s"] = onset
+    out["fault_missed"] = 0 if after else 1
+    if after:
+        out["fault_detection_latency_s"] = after[0]["time_s"] - onset
+    for mon in MONITORS:
+        first = next((a for a in after if a["monitor"] == mon), None)
+        out[f"{mon}_monitor_latency_s"] = first["time_s"] - onset if first else None
+    faulty = {f["ema"] for f in faults}
+    t_pass = None
+    if passive:
+        t_pass = passive[0]["time_s"]
+        out["passivation_latency_s"] = t_pass - onset
+        out["passivated_faulty_ema"] = int(passive[0]["ema"] in faulty)
+    t, ff = signals["time_s"], signals["force_fight/true_N"]
+    if t_pass is not None and np.any(t >= t_pass):
+        out["passivated_ema_force_max_abs_N"] = float(np.max(np.abs(signals[f"ema{passive[0]['ema']}/force_N"][t >= t_pass])))
+    on = t >= onset
+    if np.any(on):
+        out["force_fight_max_abs_after_onset_N"] = float(np.max(np.abs(ff[on])))
+        before = on & (t <= (t_pass if t_pass is not None else np.inf))
+        out["force_fight_max_abs_before_passivation_N"] = float(np.max(np.abs(ff[before]))) if np.any(before) else None
+        if twin_signals is not None:
+            n = min(len(t), len(twin_signals["time_s"]))
+            on_n = on[:n]
+            dff = ff[:n] - twin_signals["force_fight/true_N"][:n]
+            dd = signals["surface/deflection_rad"][:n] - twin_signals["surface/deflection_rad"][:n]
+            out["fault_force_fight_max_abs_N"] = float(np.max(np.abs(dff[before[:n]]))) if np.any(before[:n]) else None
+            out["surface_deviation_max_abs_rad"] = float(np.max(np.abs(dd[on_n])))
+            last = slice(int(0.9 * n), n)
+            out["surface_deviation_last10pct_rad"] = float(np.mean(np.abs(dd[last])))
+    return out

@@ -1,0 +1,211 @@
+"""Faults, monitors and redundancy management, each against a closed form or an independent computation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import run_cli_in_process
+from rigsim import Simulator, load_scenario, run
+from rigsim.blocks.faults import MOTOR_OPEN, MOTOR_SHORT
+from rigsim.engine.signals import HEALTH_EMA_SIGNALS, HEALTH_RIG_SIGNALS
+from rigsim.simulation.scenario import default_scenario, shipped_scenarios
+
+QUIET = ("sensors.noise=false", "sensors.quantization=false")
+FAULT_SCENARIOS = ("jam", "ecu_loss", "lvdt_drift", "load_cell_failure")
+
+
+def _still(duration_s: float, *sets: str):
+    """The default rig, two nominal EMAs at rest (no references, no imperfections), no noise: a static
+    rig for the closed forms."""
+    return default_scenario([f"duration_s={duration_s}", *QUIET, *sets])
+
+
+def _at(r, name: str, t_s: float) -> float:
+    return float(r.signals[name][np.searchsorted(r.time_s, t_s)])
+
+
+def test_a_fault_that_does_not_fit_the_rig_or_its_part_is_refused_naming_the_field(tmp_path):
+    for sets, field in ((['faults=[{kind="jam", ema=3, onset_s=1.0}]'], "faults[0].ema"),
+                        (['faults=[{kind="jam", ema=1, onset_s=-1.0}]'], "faults.0.onset_s"),
+                        (['faults=[{kind="jam", ema=1, onset_s=5.0}]'], "faults[0].onset_s"),
+                        (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="bias"}]'], "faults.0"),
+                        (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="drift", rate_m_per_s=1e-4, size_m=-1e-3}]'],
+                         "faults.0"),
+                        (['faults=[{kind="seize", ema=1, onset_s=0.1}]'], "faults.0"),
+                        (["monitors.tracking.threshold_m=0"], "monitors.tracking.threshold_m")):
+        res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=1", *[a for s in sets for a in ("--set", s)],
+                                 "--out", str(tmp_path / "run"))
+        assert res.returncode == 2 and field in res.stderr, (sets, res.stderr)
+        assert not (tmp_path / "run").exists()
+
+
+def test_monitors_that_do_not_fire_leave_a_healthy_run_unchanged_bit_for_bit():
+    sets = ["duration_s=1.5", "controllers.feedback.enabled=true"]
+    plain = run(load_scenario("imperfections", sets))
+    watched = run(load_scenario("imperfections", sets + ["monitors.enabled=true"]))
+    assert watched.events == [] and watched.metrics["false_alarms"] == 0
+    health = {s.name for s in HEALTH_RIG_SIGNALS} | {f"{e}/{s.name}" for e in ("ema1", "ema2") for s in HEALTH_EMA_SIGNALS}
+    assert set(watched.signals) - set(plain.signals) == health and "monitor/force_fight_N" not in plain.signals
+    for name, values in plain.signals.items():
+        np.testing.assert_array_equal(watched.signals[name], values, err_msg=name)
+
+
+@pytest.mark.parametrize("name", [n for n in shipped_scenarios() if n not in FAULT_SCENARIOS])
+def test_no_monitor_raises_an_alarm_on_a_healthy_shipped_scenario(name):
+    """The default thresholds hold on every shipped scenario's healthy run (its first stage, 3 s)."""
+    sc = load_scenario(name, ["monitors.enabled=true"])
+    sc = sc.stage_scenario(0) if sc.stages else sc
+    r = run(sc.model_copy(update={"duration_s": min(sc.duration_s, 3.0)}))
+    assert r.events == [], r.events
+    assert r.metrics["false_alarms"] == 0
+
+
+def test_a_step_fault_is_detected_after_the_bus_latency_and_the_confirmation_time():
+    """A load-cell bias of 20 kN: the force-fight monitor's first tick above its threshold is the first
+    tick the biased sample reaches the rig computer (the bus latency after the fault's tick), and it
+    confirms the confirmation time later, to the tick."""
+    onset = 0.30013
+    r = run(_still(0.6, f'faults=[{{kind="load_cell", ema=1, onset_s={onset}, mode="bias", size_N=20000.0}}]',
+                   "monitors.enabled=true", "monitors.load_cell.enabled=false"))
+    T = 1.0 / r.rig.rates.rig_rate_Hz
+    latency_ticks = round(r.rig.rates.bus_latency_s / T)
+    applied = math.ceil(onset / T - 1e-9) * T
+    confirm = math.ceil(r.scenario.monitors.force_fight.confirmation_s / T - 1e-9) * T
+    assert r.metrics["fault_onset_s"] == pytest.approx(applied, abs=1e-12)
+    assert r.metrics["force_fight_monitor_latency_s"] == pytest.approx(latency_ticks * T + confirm, abs=1e-9)
+
+
+def test_a_jam_gives_the_force_fight_of_the_stiffness_chain():
+    """EMA 1 seized, EMA 2 moves its rod by Δx: the surface sits where the seized chain (attachment,
+    gearbox and screw, link in series: k_1) and the healthy one (attachment and link: k_2; its gearbox
+    is inside its position loop) balance, ΔF = F_1 − F_2 = ±2·Δx·k_1·k_2/(k_1 + k_2)."""
+    dx = 1e-4
+    sc = _still(1.6, 'faults=[{kind="jam", ema=1, onset_s=0.2}]',
+                f'position={{kind="step", time_s=0.5, after={dx}}}')
+    r = run(sc)
+    rig = r.rig
+    k_h, k_s, k_gb = rig.structure_attachment.stiffness, rig.surface_attachment.stiffness, rig.ema.drivetrain.stiffness_N_per_m
+    k1 = 1.0 / (1.0 / k_h + 1.0 / k_gb + 1.0 / k_s)
+    k2 = 1.0 / (1.0 / k_h + 1.0 / k_s)
+    expected = 2.0 * dx * k1 * k2 / (k1 + k2)
+    before = _at(r, "force_fight/true_N", 0.45)
+    assert abs(abs(_at(r, "force_fight/true_N", 1.5) - before) - expected) < 5e-3 * expected
+    # the seized rod gives only the gearbox and screw's compliance under its share of the fight
+    moved = abs(_at(r, "ema1/rod/position_m", 1.5) - _at(r, "ema1/rod/position_m", 0.45))
+    assert moved == pytest.approx(0.5 * expected / k_gb, rel=0.02)
+
+
+def test_a_disconnected_ema_carries_nothing_and_the_other_holds_the_hinge_moment():
+    """Statics without dry friction (with it, EMA 1's position loop hunts slowly under the doubled load):
+    F_1 = T_h / l once EMA 2's link is broken, T_h / (2 l) before."""
+    moment = 1000.0
+    r = run(_still(2.0, f"hinge_moment={{kind=\"constant\", value={moment}}}", "rig.ema.drivetrain.friction=false",
+                   'faults=[{kind="disconnect", ema=2, onset_s=0.3}]'))
+    after = r.time_s > 0.3 + 1e-9
+    assert np.all(r.signals["ema2/force_N"][after] == 0.0)
+    lever = r.rig.surface.lever_arm_m
+    assert abs(_at(r, "ema1/force_N", 0.25)) == pytest.approx(moment / lever / 2.0, rel=1e-3)
+    assert abs(_at(r, "ema1/force_N", 1.9)) == pytest.approx(moment / lever, rel=1e-3)
+
+
+def test_an_ecu_loss_with_open_windings_leaves_no_current_and_no_torque():
+    r = run(_still(0.5, 'faults=[{kind="ecu_loss", ema=2, onset_s=0.2, windings="open"}]'))
+    after = r.time_s > 0.2 + 1e-9
+    for name in ("ema2/motor/current_q_A", "ema2/motor/current_d_A", "ema2/motor/torque_N_m"):
+        assert np.all(r.signals[name][after] == 0.0), name
+    assert np.all(r.signals["ema2/motor/mode"][after] == MOTOR_OPEN)
+
+
+def test_the_damping_mode_torque_is_the_pmsm_short_circuit_torque_through_the_damping_resistor():
+    """In damping mode (v = 0, the windings closed through R_d) the steady current of Eq. 2-3 with the d
+    axis is i = −j·ω_e·ψ/(R + R_d + j·ω_e·L), so T = 1.5·k_t·i_q = −1.5·k_t·ω_e·ψ·R'/(R'² + (ω_e·L)²): the
+    logged torque against the logged speed (the electrical time constant L/R', 50 µs, is far below the
+    speed's)."""
+    r = run(load_scenario("ecu_loss", ["duration_s=4.0"]))
+    mot = r.rig.ema.motor
+    s = r.signals
+    on = (s["ema1/motor/mode"] == MOTOR_SHORT) & (np.abs(s["ema1/motor/speed_rad_s"]) > 20.0)
+    assert np.count_nonzero(on) > 500
+    w = s["ema1/motor/speed_rad_s"][on]
+    we, R = mot.pole_pairs * w, mot.resistance_ohm + mot.damping_resistance_ohm
+    k_t = mot.pole_pairs * mot.pm_flux_Wb
+    expected = -1.5 * k_t * we * mot.pm_flux_Wb * R / (R ** 2 + (we * mot.inductance_q_H) ** 2)
+    np.testing.assert_allclose(s["ema1/motor/torque_N_m"][on], expected, rtol=0.02, atol=1e-4)
+
+
+def test_an_lvdt_bias_gives_the_static_force_fight_of_eq_10():
+    """A bias b on EMA 1's LVDT is an offset from its onset: once settled, the force fight is the static
+    force fight Eq. 10 gives for an LVDT offset b (the ground truth the simulator computes in closed
+    form for that imperfection)."""
+    b = 2e-5
+    fault = run(_still(1.5, f'faults=[{{kind="lvdt", ema=1, onset_s=0.3, mode="bias", size_m={b}}}]'))
+    offset = run(_still(1.5, f"imperfections.ema1.lvdt_offset_m={b}"))
+    eq10 = _at(offset, "truth/static_force_fight_N", 1.4)
+    assert abs(eq10) > 500.0
+    assert _at(fault, "force_fight/true_N", 1.4) == pytest.approx(eq10, rel=0.01)
+    assert abs(_at(fault, "force_fight/true_N", 0.25)) < 0.01 * abs(eq10)  # nothing before the onset
+
+
+def test_a_stuck_lvdt_is_caught_by_the_lvdt_resolver_monitor_and_the_ema_passivated():
+    r = run(load_scenario("monitored", ["duration_s=4.0", 'faults=[{kind="lvdt", ema=1, onset_s=1.0, mode="stuck"}]']))
+    assert r.metrics["lvdt_resolver_monitor_latency_s"] is not None
+    assert r.metrics["passivated_faulty_ema"] == 1
+    stuck = r.signals["ema1/lvdt/position_m"][(r.time_s > 1.0 + 1e-9) & (r.time_s < 1.0 + r.metrics["passivation_latency_s"])]
+    assert np.ptp(stuck) == 0.0  # the reading kept its last value
+
+
+def test_the_last_ema_driven_is_never_passivated():
+    r = run(load_scenario("jam", ["duration_s=3.0"]))
+    passivated = [e["ema"] for e in r.events if e["kind"] == "passivation"]
+    alarmed = {e["ema"] for e in r.events if e["kind"] == "alarm" and e["ema"] is not None}
+    assert passivated == [1] and 2 in alarmed  # EMA 2 cannot track the locked surface, yet stays driven
+    assert np.all(r.signals["ema2/motor/mode"] == 0.0)
+
+
+def test_the_load_cell_monitor_stops_the_compensation_acting_on_a_wrong_reading():
+    watched = run(load_scenario("load_cell_failure", ["duration_s=3.0"]))
+    blind = run(load_scenario("load_cell_failure", ["duration_s=3.0", "monitors.enabled=false"]))
+    t_alarm = watched.metrics["fault_onset_s"] + watched.metrics["load_cell_monitor_latency_s"]
+    s = watched.signals
+    after = watched.time_s > t_alarm + 0.01
+    assert np.all(s["monitor/compensation_on"][after] == 0.0)
+    # the references carry no correction any more: both EMAs get the same position reference
+    np.testing.assert_array_equal(s["ema1/position_ref_m"][after], s["ema2/position_ref_m"][after])
+    late = watched.time_s > 2.5
+    assert np.sqrt(np.mean(s["force_fight/true_N"][late] ** 2)) < 0.5 * np.sqrt(
+        np.mean(blind.signals["force_fight/true_N"][late] ** 2))
+
+
+def test_a_fault_run_writes_its_events_figure_and_metrics(tmp_path):
+    import json
+
+    res = run_cli_in_process("run", "ecu_loss", "--set", "duration_s=3", "--out", str(tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["passivated_faulty_ema"] == 1 and m["fault_detection_latency_s"] > 0
+    assert (tmp_path / "run" / "health.png").stat().st_size > 10_000
+    series = np.load(tmp_path / "run" / "series.npz")
+    assert "healthy_twin/surface/deflection_rad" in series.files
+
+
+def test_the_healthy_twin_is_the_same_run_without_its_faults():
+    sc = load_scenario("ecu_loss", ["duration_s=2.5"])
+    r = Simulator(sc).run()
+    twin = run(sc.model_copy(update={"faults": []}))
+    np.testing.assert_array_equal(r.arrays["healthy_twin/surface/deflection_rad"], twin.signals["surface/deflection_rad"])
+    before = r.time_s < 2.0
+    np.testing.assert_array_equal(r.signals["force_fight/true_N"][before], twin.signals["force_fight/true_N"][before])
+
+
+def test_the_damping_mode_coefficients_the_documents_give():
+    """docs/guide/faults.md and rigsim/data/default_rig.toml give the rod damping of damping mode at low
+    speed, c = 1.5·k_t²/((R + R_d)·r²): about 5e4 N·s/m with the default 30 Ω, about 4e6 with a dead short."""
+    from rigsim.model.params import load_rig
+
+    rig = load_rig()
+    mot, r = rig.ema.motor, rig.ema.drivetrain.ratio_m_per_rad
+    k_t = mot.pole_pairs * mot.pm_flux_Wb
+    c = lambda extra: 1.5 * k_t ** 2 / ((mot.resistance_ohm + extra) * r ** 2)  # noqa: E731
+    assert c(mot.damping_resistance_ohm) == pytest.approx(5e4, rel=0.05)
+    assert c(0.0) == pytest.approx(4e6, rel=0.1)
