@@ -209,3 +209,28 @@ def test_the_damping_mode_coefficients_the_documents_give():
     c = lambda extra: 1.5 * k_t ** 2 / ((mot.resistance_ohm + extra) * r ** 2)  # noqa: E731
     assert c(mot.damping_resistance_ohm) == pytest.approx(5e4, rel=0.05)
     assert c(0.0) == pytest.approx(4e6, rel=0.1)
+
+
+def test_the_events_reach_the_log_foxglove_and_rerun_replay(tmp_path):
+    """The faults, alarms and passivations of a run: on the log's ``/events`` channel as foxglove.Log
+    messages at their simulated times (the official mcap reader, Foxglove's own schema), and, replayed,
+    on Rerun's ``/run/events`` text log (read back through Rerun's own reader)."""
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from mcap.reader import make_reader
+    import rerun.chunk as rrc
+
+    out = tmp_path / "run"
+    res = run_cli_in_process("run", "ecu_loss", "--set", "duration_s=2.5", "--no-figures", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    expected = run(load_scenario("ecu_loss", ["duration_s=2.5"])).events
+    with open(out / "log.mcap", "rb") as f:
+        logged = [(m.log_time, Log.FromString(m.data)) for _, _, m in make_reader(f).iter_messages(topics=["/events"])]
+    assert [(round(t * 1e-9, 9), m.name, m.message) for t, m in logged] == \
+        [(round(e["time_s"], 9), e["kind"], e["what"]) for e in expected]
+    assert [m.level for _, m in logged][0] == Log.ERROR  # the fault first
+    rrd = tmp_path / "replay.rrd"
+    res = run_cli_in_process("replay", str(out / "log.mcap"), "--save", str(rrd))
+    assert res.returncode == 0, res.stderr
+    texts = [c for c in rrc.RrdReader(rrd).stream() if c.entity_path == "/run/events"
+             and any(f.name.startswith("TextLog:text") for f in c.to_record_batch().schema)]
+    assert sum(c.num_rows for c in texts) == len(expected)

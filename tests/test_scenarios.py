@@ -29,7 +29,10 @@ FIGURES_ELSEWHERE = {"artificial_backlash", "friction_reversal", "grnn_speed_inp
 def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
     out = tmp_path / name
     figures = name not in FIGURES_ELSEWHERE
-    res = run_cli("run", name, "--out", str(out), "--set", "duration_s=0.05", *([] if figures else ["--no-figures"]))
+    # 50 ms, or past the last fault's onset by as much (a fault must apply within the run)
+    duration = max([0.0] + [f.onset_s for f in load_scenario(name).faults]) + 0.05
+    res = run_cli("run", name, "--out", str(out), "--set", f"duration_s={duration:g}",
+                  *([] if figures else ["--no-figures"]))
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed"
@@ -39,7 +42,7 @@ def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
     folders = [out / st.name for st in stages] if stages else [out]
     for folder in folders:
         m = json.loads((folder / "metrics.json").read_text())
-        assert m["duration_s"] == pytest.approx(0.05, abs=2e-3)
+        assert m["duration_s"] == pytest.approx(duration, abs=2e-3)
         # metrics.json holds exactly the documented metrics (rigsim metrics), the chirp's H1 ones only for a chirp
         documented = {d.name for d in metric_catalogue(load_scenario(folder / "scenario.toml"))}
         assert set(m) - {"not_computed"} <= documented, set(m) - documented
@@ -48,7 +51,7 @@ def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
                 ("force_fight.png", "positions.png", "hinge_moment.png") if figures else ()):
             assert (folder / f).exists(), f
         # the resolved scenario written to the folder runs again and is itself valid
-        assert load_scenario(folder / "scenario.toml").duration_s == pytest.approx(0.05)
+        assert load_scenario(folder / "scenario.toml").duration_s == pytest.approx(duration)
     if name == "learning_trajectory":  # Fig. 14's comparison of the stages, Fig. 11/6's inputs of the network
         assert (out / "stages_force_fight.png").exists() and (out / "learn" / "grnn_inputs.png").exists()
     assert not list(tmp_path.glob(".*partial*"))

@@ -226,7 +226,7 @@ def test_a_ray_address_where_no_head_answers_is_refused_in_seconds(tmp_path):
         web.server_close()
 
 
-@pytest.mark.parametrize("name", ["backlash_delay", "tolerances"])
+@pytest.mark.parametrize("name", ["backlash_delay", "tolerances", "monitor_thresholds"])
 def test_shipped_sweeps_load(name):
     sw = load_sweep(name)
     assert len(sw) >= 10 and os.path.basename(sw.source) == f"{name}.toml"
@@ -294,3 +294,60 @@ def test_a_sweeps_bad_set_is_said_with_the_set_and_a_scenario_field_points_to_se
     with pytest.raises(ScenarioError, match=r"^--set metrics=3: field 'metrics'"):
         load_sweep("backlash_delay", ["metrics=3"])
     assert load_sweep("backlash_delay", ["set.duration_s=0.3"]).spec.set["duration_s"] == 0.3
+
+
+ROC_SWEEP = f"""
+name = "roc_small"
+base = "{(Path(__file__).resolve().parent.parent / "scenarios" / "monitored.toml").as_posix()}"
+set = {{ duration_s = 3.0, "monitors.force_fight.enabled" = false, "monitors.tracking.enabled" = false, "monitors.load_cell.enabled" = false }}
+metrics = ["fault_missed", "false_alarms", "duration_s", "fault_detection_latency_s"]
+
+[grid]
+"monitors.lvdt_resolver.threshold_m" = [3e-5, 1e-4]
+faults = [[], [{{ kind = "lvdt", ema = 1, onset_s = 0.5, mode = "drift", rate_m_per_s = 5e-5 }}]]
+
+[roc]
+threshold = "monitors.lvdt_resolver.threshold_m"
+"""
+
+
+def test_the_roc_table_counts_detections_and_false_alarms_per_hour():
+    from rigsim.outputs.figures import roc_table
+
+    drift = [{"kind": "lvdt", "ema": 1, "mode": "drift", "rate_m_per_s": 5e-5}]
+    rows = [dict(status="completed", thr=t, faults=f, duration_s=1800.0, false_alarms=fa, fault_missed=miss,
+                 fault_detection_latency_s=lat)
+            for t, f, fa, miss, lat in ((1.0, [], 2, None, None), (1.0, [], 1, None, None),
+                                        (1.0, drift, 0, 0, 2.0), (1.0, drift, 0, 1, None),
+                                        (2.0, [], 0, None, None), (2.0, drift, 0, 1, None))]
+    rows.append(dict(rows[0], status="failed"))  # not counted
+    table = roc_table(rows, "thr", "faults")
+    assert [(r["threshold"], r["detection_rate"], r["false_alarms_per_hour"]) for r in table] == [(1.0, 0.5, 3.0),
+                                                                                                  (2.0, 0.0, 0.0)]
+    assert table[0]["fault"] == "lvdt drift 50 µm/s (EMA 1)" and table[0]["detection_latency_mean_s"] == 2.0
+
+
+def test_a_roc_section_names_varied_fields_and_the_metrics_it_needs(tmp_path):
+    from rigsim.base.errors import ScenarioError
+
+    for old, new, says in (('threshold = "monitors.lvdt_resolver.threshold_m"', 'threshold = "seed"', "roc.threshold"),
+                           ('"fault_missed", ', "", "roc: metrics must include fault_missed")):
+        with pytest.raises(ScenarioError, match=says):
+            load_sweep(_write(tmp_path, ROC_SWEEP.replace(old, new), "bad_roc.toml"))
+
+
+@pytest.mark.slow  # 4 points locally and on Ray (Ray's start-up: seconds)
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the cluster extra (ray) is not installed")
+def test_a_threshold_sweep_gives_its_roc_locally_and_on_ray(tmp_path):
+    path = _write(tmp_path, ROC_SWEEP, "roc_small.toml")
+    res = run_cli("sweep", str(path), "--out", str(tmp_path / "local"))
+    assert res.returncode == 0, res.stderr
+    res = run_cli("sweep", str(path), "--out", str(tmp_path / "ray"), "--engine", "ray", "--workers", "2",
+                  "--no-figures", timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert _table(tmp_path / "local") == _table(tmp_path / "ray")
+    with open(tmp_path / "local" / "roc.csv") as f:
+        roc = {float(r["threshold"]): r for r in csv.DictReader(f)}
+    assert float(roc[3e-5]["false_alarms_per_hour"]) > 0 and float(roc[3e-5]["detection_rate"]) == 1.0
+    assert float(roc[1e-4]["false_alarms_per_hour"]) == 0.0
+    assert (tmp_path / "local" / "roc.png").stat().st_size > 10_000

@@ -3,6 +3,8 @@ words whose units are the axes', one colour and line style per EMA in every figu
 
 from __future__ import annotations
 
+import csv
+import math
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from rigsim.base.files import whole  # noqa: E402
 from rigsim.model.names import ema_number  # noqa: E402
 from rigsim.simulation.metrics import rms, unstable  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
@@ -448,3 +451,79 @@ def _sweep_heatmap(ok: list[dict], grid: dict, m: str, name: str, folder: Path) 
     fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
     ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
     return save(fig, folder / f"heatmap_{m}.png")
+
+
+def _fault_label(value) -> str:
+    """A sweep's fault value in words: ``[]`` -> "healthy"; else each fault's kind, mode and size."""
+    if not value:
+        return "healthy"
+    parts = []
+    for f in value:
+        words = [f.get("kind", "?"), f.get("mode", f.get("windings", ""))]
+        if f.get("rate_m_per_s"):
+            words.append(f"{f['rate_m_per_s'] * 1e6:g} µm/s")
+        if f.get("size_m"):
+            words.append(f"{f['size_m'] * 1e6:g} µm")
+        if f.get("size_N"):
+            words.append(f"{f['size_N'] / 1e3:g} kN")
+        parts.append(" ".join(w for w in words if w) + f" (EMA {f.get('ema', '?')})")
+    return "; ".join(parts)
+
+
+def roc_table(rows: list[dict], threshold_key: str, fault_key: str) -> list[dict]:
+    """Per threshold and fault: the detection rate (completed runs whose fault some monitor confirmed),
+    the mean detection latency, and the false alarms per hour of simulated time on the healthy runs (the
+    ``fault_key`` value empty) at that threshold."""
+    ok = [r for r in rows if r["status"] == "completed"]
+    out = []
+    for thr in sorted({r[threshold_key] for r in ok}):
+        at = [r for r in ok if r[threshold_key] == thr]
+        healthy = [r for r in at if not r[fault_key]]
+        hours = sum(r["duration_s"] for r in healthy) / 3600.0
+        rate = sum(r["false_alarms"] for r in healthy) / hours if hours else math.nan
+        for label in dict.fromkeys(_fault_label(r[fault_key]) for r in at if r[fault_key]):
+            runs = [r for r in at if r[fault_key] and _fault_label(r[fault_key]) == label]
+            lat = [r["fault_detection_latency_s"] for r in runs if _num(r.get("fault_detection_latency_s"))]
+            out.append(dict(threshold=thr, fault=label, runs=len(runs), healthy_runs=len(healthy),
+                            detection_rate=sum(1 - r["fault_missed"] for r in runs) / len(runs),
+                            detection_latency_mean_s=float(np.mean(lat)) if lat else math.nan,
+                            false_alarms_per_hour=rate))
+    return out
+
+
+def roc_figure(rows: list[dict], threshold_key: str, fault_key: str, folder: Path, name: str = "sweep") -> Path:
+    """``roc.png``: each fault's detection rate against the false alarms per hour of the healthy runs, a
+    point per threshold (labelled); and ``roc.csv``, the table behind it (:func:`roc_table`)."""
+    table = roc_table(rows, threshold_key, fault_key)
+    with whole(folder / "roc.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]) if table else ["threshold"])
+        w.writeheader()
+        w.writerows(table)
+    t_label, t_scale = quantity(threshold_key, [r["threshold"] for r in table])
+    unit = t_label.rsplit("[", 1)[1][:-1] if "[" in t_label else ""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.8))
+    for j, label in enumerate(dict.fromkeys(r["fault"] for r in table)):
+        pts = [r for r in table if r["fault"] == label]
+        x = [r["false_alarms_per_hour"] for r in pts]
+        y = [100.0 * r["detection_rate"] for r in pts]
+        style = dict(marker="osD^v"[j % 5], ls=("-", "--", "-.", ":")[j % 4], ms=6 - j, lw=1.0, color=f"C{j}")
+        a1.plot(x, y, label=label, **style)
+        for r, xi, yi in zip(pts, x, y):
+            a1.annotate(f"{r['threshold'] * t_scale:.3g}", (xi, yi), textcoords="offset points",
+                        xytext=(5, 5 - 10 * j), fontsize="x-small", color=f"C{j}")
+        a2.plot([r["threshold"] * t_scale for r in pts], [r["detection_latency_mean_s"] for r in pts], label=label,
+                **style)
+    a1.set_xscale("symlog", linthresh=1.0)
+    a1.set_xlabel("false alarms per hour of simulated time (healthy runs)")
+    a1.set_ylabel("faults detected [%]")
+    a1.set_ylim(-5, 110)
+    a1.legend(**LEGEND)
+    a1.set_title(f"a point per threshold (labels: threshold [{unit}])", fontsize=TITLE_SIZE)
+    a2.set_xlabel(t_label)
+    a2.set_ylabel("mean detection latency from the onset [s]")
+    a2.set_title("detection latency against the threshold (missed: no point)", fontsize=TITLE_SIZE)
+    a2.legend(**LEGEND)
+    for a in (a1, a2):
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"{name}: a monitor's detection against its false alarms", fontsize=TITLE_SIZE + 1)
+    return save(fig, folder / "roc.png")

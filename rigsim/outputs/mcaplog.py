@@ -39,7 +39,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.writer import CompressionType, Writer
 
 from rigsim.engine.signals import channel_of
-from rigsim.outputs.foxglove_scene import FoxgloveScene
+from rigsim.outputs.foxglove_scene import FoxgloveScene, file_descriptor_set
 from rigsim.outputs.mcap_bulk import BulkMessages, Sequences, encode_doubles, message_template
 from rigsim import __version__
 from rigsim.base.errors import ScenarioError
@@ -132,6 +132,7 @@ class McapLog:
             self.writer.add_attachment(0, 0, name, "application/xml" if name.endswith(".xml") else "text/plain",
                                        text.encode())
         self.messages = 0
+        self._events_channel = None  # /events, registered with the first event
         self._sequences = Sequences()
         self._bulk = BulkMessages.attach(self.writer, self._channels, self._sequences)
         self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names, self._sequences)
@@ -174,6 +175,24 @@ class McapLog:
             self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn,
                                     sequence=self._sequences.take(cid))
         self.messages += len(values)
+
+    def write_events(self, events: list[dict]) -> None:
+        """The run's events (faults applied, alarms, passivations: :mod:`rigsim.simulation.fault_metrics`) on
+        ``/events`` as ``foxglove.Log`` messages at their simulated times (Foxglove's Log panel lists them;
+        ``name`` is the kind: fault, alarm, passivation)."""
+        from foxglove_schemas_protobuf.Log_pb2 import Log  # the Foxglove schemas: loaded only where needed
+
+        if self._events_channel is None:
+            sid = self.writer.register_schema("foxglove.Log", "protobuf", file_descriptor_set(Log))
+            self._events_channel = self.writer.register_channel("/events", "protobuf", sid)
+        level = {"fault": Log.ERROR, "alarm": Log.WARNING, "passivation": Log.INFO}
+        for ev in events:
+            tn = int(round(ev["time_s"] * 1e9))
+            msg = Log(level=level.get(ev["kind"], Log.INFO), message=ev["what"], name=ev["kind"])
+            msg.timestamp.FromNanoseconds(tn)
+            self.writer.add_message(self._events_channel, tn, msg.SerializeToString(), tn,
+                                    sequence=self._sequences.take(self._events_channel))
+        self.messages += len(events)
 
     def close(self, status: str, extra: dict | None = None) -> None:
         data = {"status": status}

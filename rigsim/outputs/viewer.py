@@ -185,6 +185,15 @@ class RerunSink:
         strips = [P[i] for i in range(P.shape[0])] + [P[:, j] for j in range(P.shape[1])]
         self.rec.log(path, self.rr.LineStrips3D(strips, colors=[color]), static=static)
 
+    def write_events(self, events: list[dict]) -> None:
+        """The run's events (faults applied, alarms, passivations) as a text log on ``/run/events`` at their
+        simulated times (a fault at level ERROR, an alarm WARN, a passivation INFO)."""
+        rr = self.rr
+        level = {"fault": "ERROR", "alarm": "WARN", "passivation": "INFO"}
+        for ev in events:
+            self.rec.set_time("sim_time", duration=float(ev["time_s"]))
+            self.rec.log("/run/events", rr.TextLog(ev["what"], level=level.get(ev["kind"], "INFO")))
+
     def close(self, status: str, metrics: dict | None = None) -> None:
         self._send_pending()
         text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
@@ -221,6 +230,8 @@ def blueprint(signal_names, mismatch=None, emas=("ema1", "ema2")):
         left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)",
                                       origin="/mismatch/surface"))
     left.append(rrb.TextDocumentView(origin="/run/status", name="run"))
+    if any(n.startswith("monitor/") for n in signal_names):  # a run with faults or monitors: its events
+        left.append(rrb.TextLogView(origin="/run/events", name="events: faults, alarms, passivations"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*series), column_shares=[2, 3]),
                          collapse_panels=False)
 
@@ -368,6 +379,11 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     for a in range(0, n, step):
         sink.write_block(t[a:a + step], rows[a:a + step])
     counts = {f"/series/{nm}": n for nm in names if nm != "time_s"}
+    events = log["other_topics"].get("/events")
+    if events is not None:  # the run's faults, alarms and passivations (McapLog.write_events)
+        sink.write_events([dict(time_s=t * 1e-9, kind=m.name, what=m.message)
+                           for t, m in zip(events["log_time_ns"], events["messages"])])
+        counts["/run/events"] = len(events["messages"])
     for tp, sname in series.items():
         st = log["topics"][tp]["log_time_ns"] * 1e-9
         V = np.asarray(log["topics"][tp][channel_of(sname)[1]], float)

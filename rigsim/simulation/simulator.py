@@ -635,7 +635,8 @@ class Simulator:
         return M, signals, truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)
 
     def _emit(self, sinks) -> None:
-        """Send the rows (with their ground truth) and the controllers' series samples not sent yet to every sink."""
+        """Send the rows (with their ground truth), the controllers' series samples and the events not sent
+        yet to every sink (the events to a sink with ``write_events``)."""
         if not sinks:
             return
         loop = self._loop
@@ -654,6 +655,13 @@ class Simulator:
                     for s in sinks:
                         s.write_series(series.name, t[k0:], v[k0:])
                 self._flushed[series.name] = len(t)
+        if self.health:  # the faults, alarms and passivations since the last block, to the sinks that take them
+            sent = self._flushed.setdefault("events", set())
+            new = [e for e in self.events() if (e["time_s"], e["what"]) not in sent]
+            for s in sinks:
+                if new and hasattr(s, "write_events"):
+                    s.write_events(new)
+            sent.update((e["time_s"], e["what"]) for e in new)
 
     def series_names(self) -> list[str]:
         """The controllers' series of this run (:attr:`Controller.series`)."""

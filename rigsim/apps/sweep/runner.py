@@ -136,5 +136,13 @@ class SweepRunner:
     def write_figures(self, rows: list[dict]) -> list[Path]:
         from rigsim.outputs.figures import sweep_figures  # MuJoCo, matplotlib: loaded only where needed
 
-        return sweep_figures(rows, self.sweep.varied, self.sweep.spec.metrics, self.sweep.spec.grid, self.out,
-                             name=self.sweep.spec.name)
+        fault = getattr(self.sweep.spec.roc, "fault", None)  # a list of faults: the ROC's curves, not an axis
+        paths = sweep_figures(rows, [k for k in self.sweep.varied if k != fault], self.sweep.spec.metrics,
+                              {k: v for k, v in self.sweep.spec.grid.items() if k != fault}, self.out,
+                              name=self.sweep.spec.name)
+        if self.sweep.spec.roc is not None:
+            from rigsim.outputs.figures import roc_figure  # MuJoCo, matplotlib: loaded only where needed
+
+            paths.append(roc_figure(rows, self.sweep.spec.roc.threshold, self.sweep.spec.roc.fault, self.out,
+                                    name=self.sweep.spec.name))
+        return paths

@@ -55,6 +55,18 @@ class RandomSection(Strict):
     parameters: dict[str, Distribution] = Field(min_length=1)
 
 
+ROC_METRICS = ("fault_missed", "false_alarms", "duration_s", "fault_detection_latency_s")
+
+
+class RocSection(Strict):
+    """``[roc]``: a monitor's detection against its false alarms, one point per value of ``threshold`` (a
+    varied field) and one curve per value of ``fault`` (a varied field, ``faults`` itself: an empty list is
+    the healthy run whose alarms are false): ``roc.png`` and ``roc.csv``."""
+
+    threshold: str
+    fault: str = "faults"
+
+
 class SweepFile(Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     description: str = ""
@@ -66,6 +78,7 @@ class SweepFile(Strict):
     grid: dict[str, list[Any]] = Field(default_factory=dict)
     random: RandomSection | None = None
     points: list[dict[str, Any]] = Field(default_factory=list)
+    roc: RocSection | None = None
 
     @model_validator(mode="after")
     def _has_points(self) -> "SweepFile":
@@ -74,6 +87,14 @@ class SweepFile(Strict):
         for k, v in self.grid.items():
             if not v:
                 raise ValueError(f"grid.{k}: empty list of values")
+        if self.roc is not None:
+            varied = set(self.grid) | {k for p in self.points for k in p}
+            for name in ("threshold", "fault"):
+                if getattr(self.roc, name) not in varied:
+                    raise ValueError(f"roc.{name}: {getattr(self.roc, name)!r} is not a varied field (grid or points)")
+            missing = [m for m in ROC_METRICS if m not in self.metrics]
+            if missing:
+                raise ValueError(f"roc: metrics must include {', '.join(missing)}")
         return self
 
 
