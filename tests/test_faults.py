@@ -170,8 +170,10 @@ def test_the_load_cell_monitor_stops_the_compensation_acting_on_a_wrong_reading(
     s = watched.signals
     after = watched.time_s > t_alarm + 0.01
     assert np.all(s["monitor/compensation_on"][after] == 0.0)
-    # the references carry no correction any more: both EMAs get the same position reference
-    np.testing.assert_array_equal(s["ema1/position_ref_m"][after], s["ema2/position_ref_m"][after])
+    # the correction fades out (monitors.compensation_fade_s): six time constants later both EMAs get the
+    # same position reference to a fraction of a micrometre
+    settled = watched.time_s > t_alarm + 6.0 * watched.scenario.monitors.compensation_fade_s
+    np.testing.assert_allclose(s["ema1/position_ref_m"][settled], s["ema2/position_ref_m"][settled], rtol=0, atol=5e-7)
     late = watched.time_s > 2.5
     assert np.sqrt(np.mean(s["force_fight/true_N"][late] ** 2)) < 0.5 * np.sqrt(
         np.mean(blind.signals["force_fight/true_N"][late] ** 2))
@@ -234,3 +236,38 @@ def test_the_events_reach_the_log_foxglove_and_rerun_replay(tmp_path):
     texts = [c for c in rrc.RrdReader(rrd).stream() if c.entity_path == "/run/events"
              and any(f.name.startswith("TextLog:text") for f in c.to_record_batch().schema)]
     assert sum(c.num_rows for c in texts) == len(expected)
+
+
+def test_a_flux_loss_takes_more_current_for_the_same_load_and_an_inter_turn_short_changes_the_windings():
+    """Demagnetisation to ψ' = s·ψ: the same static load needs I_q/s (T = 1.5·k_t·I_q, k_t ∝ ψ); without
+    friction the loads stay where they were. An inter-turn short (R and L scaled) holds the same current
+    at rest (the speed loop's integrator supplies the voltage)."""
+    moment, s = 1000.0, 0.8
+    base = ["rig.ema.drivetrain.friction=false", f'hinge_moment={{kind="constant", value={moment}}}']
+    r = run(_still(1.5, *base, f'faults=[{{kind="motor", ema=1, onset_s=0.5, flux_scale={s}}}]'))
+    before, after = _at(r, "ema1/motor/current_q_A", 0.45), _at(r, "ema1/motor/current_q_A", 1.4)
+    assert after == pytest.approx(before / s, rel=1e-3)
+    assert _at(r, "ema2/motor/current_q_A", 1.4) == pytest.approx(before, rel=1e-3)
+    assert _at(r, "ema1/force_N", 1.4) == pytest.approx(_at(r, "ema1/force_N", 0.45), rel=1e-3)
+    short = run(_still(1.5, *base, 'faults=[{kind="motor", ema=1, onset_s=0.5, resistance_scale=0.7, inductance_scale=0.6}]'))
+    assert _at(short, "ema1/motor/current_q_A", 1.4) == pytest.approx(before, rel=1e-3)
+    assert _at(short, "ema1/motor/voltage_q_V", 1.4) == pytest.approx(0.7 * _at(r, "ema2/motor/voltage_q_V", 1.4),
+                                                                    rel=0.02)
+
+
+def test_the_stopped_compensation_fades_out_without_a_step():
+    """Once the compensation stops, the correction last applied decays as exp(−t/τ) (τ =
+    monitors.compensation_fade_s): the EMAs' references, apart by the differential correction, come
+    together smoothly."""
+    sc = load_scenario("lvdt_drift", ["duration_s=6.0"])
+    r = run(sc)
+    s, t = r.signals, r.time_s
+    t_stop = next(e["time_s"] for e in r.events if e["kind"] == "passivation")
+    corr = s["ema1/position_ref_m"] - s["ema2/position_ref_m"]  # the common reference cancels
+    c0 = corr[np.searchsorted(t, t_stop + 0.002)]
+    tau = sc.monitors.compensation_fade_s
+    assert abs(c0) > 20e-6  # the PI held a correction against the drift
+    assert corr[np.searchsorted(t, t_stop + 0.002 + tau)] == pytest.approx(c0 * math.exp(-1.0), rel=0.02)
+    abrupt = run(load_scenario("lvdt_drift", ["duration_s=6.0", "monitors.compensation_fade_s=0"]))
+    jump = lambda res: np.max(np.abs(np.diff(res.signals["ema2/position_ref_m"][(t > t_stop - 0.01) & (t < t_stop + 0.01)])))  # noqa: E731
+    assert jump(r) < 0.2 * jump(abrupt)

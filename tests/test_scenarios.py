@@ -237,7 +237,7 @@ def test_shell_completion_offers_commands_scenarios_sweeps_and_options():
 
     assert complete("rigsim ru", 1) == ["run"]
     assert complete("rigsim run imp", 2) == ["imperfections", "imperfections_compensated"]
-    assert complete("rigsim sweep ", 2) == ["backlash_delay", "tolerances"]
+    assert complete("rigsim sweep ", 2) == ["backlash_delay", "monitor_thresholds", "tolerances"]
     assert "--rerun-bind" in complete("rigsim run chirp --rer", 3)
     assert "--install-completion" in run_cli("--help").stdout
 

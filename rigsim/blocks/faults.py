@@ -8,6 +8,8 @@ Each scenario fault is a row of :data:`FAULT_EVENTS`; at the first rig tick at o
 - the motor (``motor_mode``): driven by its ECU (0), windings open (1: no current, no torque) or
   short-circuited (2: v_d = v_q = 0, the PMSM's own back-EMF current brakes it, Eq. 2–3 with zero
   voltage), from an ECU loss or from the rig computer's passivation (:mod:`rigsim.blocks.monitors`);
+- the motor's own parameters (``motor_faulted``): from a motor fault's onset the loop steps the PMSM with
+  the EMA's faulty parameter row (flux, resistance, inductance scaled; built before the run);
 - the ball screw (``jammed``): the rig loop holds the motor shaft with a dry-friction level of
   :data:`JAM_TORQUE_N_M`, far beyond any torque the motor (its stall torque) or the load puts on it;
 - the surface link (``disconnected``): the loop sets its stiffness and damping to zero.
@@ -22,9 +24,9 @@ from rigsim.base.jit import kernel
 from rigsim.base.records import Record
 
 # codes of FAULT_EVENTS.kind and of the modes (0: none)
-KIND_JAM, KIND_DISCONNECT, KIND_ECU_LOSS, KIND_LVDT, KIND_LOAD_CELL = range(1, 6)
+KIND_JAM, KIND_DISCONNECT, KIND_ECU_LOSS, KIND_LVDT, KIND_LOAD_CELL, KIND_MOTOR = range(1, 7)
 KIND_CODES = {"jam": KIND_JAM, "disconnect": KIND_DISCONNECT, "ecu_loss": KIND_ECU_LOSS, "lvdt": KIND_LVDT,
-              "load_cell": KIND_LOAD_CELL}
+              "load_cell": KIND_LOAD_CELL, "motor": KIND_MOTOR}
 MOTOR_DRIVEN, MOTOR_OPEN, MOTOR_SHORT = range(3)
 SENSOR_BIAS, SENSOR_DRIFT, SENSOR_STUCK, SENSOR_GAIN = range(1, 5)
 SENSOR_MODES = {"bias": SENSOR_BIAS, "drift": SENSOR_DRIFT, "stuck": SENSOR_STUCK, "gain": SENSOR_GAIN}
@@ -41,13 +43,15 @@ FAULT_EVENTS = Record("fault events", {
 EMA_FAULT_STATE = Record("EMA fault state", {
     "active": "number of faults applied to this EMA", "jammed": "1: the ball screw is seized",
     "disconnected": "1: the surface link is broken", "link_cut": "1: the loop has cut the link",
+    "motor_faulted": "1: the PMSM runs on its faulty parameters",
     "fault_motor_mode": "MOTOR_* from a fault (ECU loss)", "passivated": "1: passivated by the rig computer",
     "passivated_s": "when it was passivated [s]",
     "passivation_mode": "MOTOR_* of the passivation", "lvdt_mode": "SENSOR_* of the LVDT",
     "lvdt_size_m": "bias, or the drift's limit (0: none)", "lvdt_rate_m_per_s": "drift rate",
     "lvdt_onset_s": "drift start", "load_cell_mode": "SENSOR_* of the load cell", "load_cell_size_N": "bias",
     "load_cell_gain": "gain",
-}, integers=("active", "jammed", "disconnected", "link_cut", "fault_motor_mode", "passivated", "passivation_mode",
+}, integers=("active", "jammed", "disconnected", "link_cut", "motor_faulted", "fault_motor_mode", "passivated",
+             "passivation_mode",
              "lvdt_mode", "load_cell_mode"))
 
 
@@ -67,6 +71,8 @@ def activate_faults(events, faults, time_s):
             f.disconnected = 1
         elif ev.kind == KIND_ECU_LOSS:
             f.fault_motor_mode = ev.mode
+        elif ev.kind == KIND_MOTOR:
+            f.motor_faulted = 1
         elif ev.kind == KIND_LVDT:
             f.lvdt_mode, f.lvdt_size_m, f.lvdt_rate_m_per_s, f.lvdt_onset_s = ev.mode, ev.size, ev.rate, time_s
         elif ev.kind == KIND_LOAD_CELL:

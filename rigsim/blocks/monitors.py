@@ -21,7 +21,9 @@ plus the confirmation time (rounded up to ticks).
   the first tick (the static offset the rig calibrates out). Its action passivates the EMA.
 
 Passivation: the rig computer switches the EMA's motor off (windings shorted through the damping resistor: a damper; or open: free,
-``monitors.passivation``), and the force-fight compensation stops. The last EMA still driven is never
+``monitors.passivation``), and the force-fight compensation stops: the controllers' corrections stop
+reaching the references, and the correction last applied fades out with the time constant
+``monitors.compensation_fade_s`` (no step in the healthy EMAs' references; 0: at once). The last EMA still driven is never
 passivated (its alarm still latches). With monitors off (``enabled`` 0) nothing runs.
 """
 
@@ -42,6 +44,7 @@ MONITOR_PARAMETERS = Record("monitor parameters", {
     "lc_threshold_N": "its threshold", "lc_relative": "its threshold's share of |F_lc|",
     "lc_alpha": "1 - exp(-T_rig/tau): its low-pass step", "lc_confirm_s": "its confirmation time",
     "passivation_mode": "MOTOR_* of a passivated EMA",
+    "correction_fade": "exp(-T_rig/tau): the stopped compensation's correction, kept a tick later",
     "rig_period_s": "T_rig",
 }, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "passivation_mode"))
 MONITOR_STATE = Record("monitor state (rig-wide)", {

@@ -51,8 +51,9 @@ Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bin
 Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss "
                    "tendon_stiffness tendon_damping")  # MuJoCo's (the last three: mjModel's, changed by faults)
 Rig = namedtuple("Rig", "params state S D position_refs references faults monitor_params monitor_state")
-Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_state cascade "
-                  "cascade_state plant faults monitors")  # pmsm_damped: the motor in damping mode (R + R_d)
+Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_faulted "
+                  "pmsm_faulted_damped pmsm_state cascade cascade_state plant faults monitors")
+# pmsm_damped: the motor in damping mode (R + R_d); *_faulted: with the EMA's motor fault (its own motor otherwise)
 Loads = namedtuple("Loads", "params state")
 Noise = namedtuple("Noise", "rig ecu first_tick")  # (tick, sensor, EMA) blocks and the block's first rig tick
 Log = namedtuple("Log", "rig emas health_rig health_emas")  # the rig-wide and per-EMA log rows (health: 0 rows when off)
@@ -88,6 +89,7 @@ EMA_PLANT = Record("EMA values of the current tick and step", {
     "speed_rad_s": "motor speed at the start of the physics step", "torque_N_m": "motor torque of the step",
     "previous_speed_rad_s": "motor speed at the start of the previous physics step",
     "force_N": "link force after the step (compression +)",
+    "correction_m": "the correction applied on top of the reference (fades out once the compensation stops)",
 })
 # the divergence codes (0: none), by name, and the state each names in the error (with the EMA)
 (DIVERGED_ROD, DIVERGED_HOUSING, DIVERGED_CURRENT, DIVERGED_FORCE, DIVERGED_DEFLECTION,
@@ -203,14 +205,17 @@ def command_positions(rig, emas, io):
     casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
     ema_in, u, c = io.ema_inputs, io.u, io.c
     compensating = rig.monitor_state[0].compensation_off == 0
+    fade = rig.monitor_params[0].correction_fade
     for i in range(ema_in.shape[0]):
         x = ema_in[i].position_ref_m
         if compensating:
             for j in range(u.shape[0]):
                 x += D[i, j] * u[j]
             x += c[i]
-        else:  # the monitors stopped the force-fight compensation: only the stepping API's own correction
-            x += io.external[i]
+            plant[i].correction_m = x - ema_in[i].position_ref_m
+        else:  # the monitors stopped the compensation: its last correction fades out, the stepping API's stays
+            plant[i].correction_m *= fade
+            x += plant[i].correction_m + io.external[i]
         plant[i].position_cmd_m = x
         position_tick(casc_st[i], casc_p[i], x, ema_in[i].position_meas_m)
 
@@ -234,7 +239,7 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         pl.previous_speed_rad_s = pl.speed_rad_s
         pl.speed_rad_s = w
         mode = motor_mode(emas.faults[i])
-        mp = mot_p[i]
+        mp = emas.pmsm_faulted[i] if emas.faults[i].motor_faulted else mot_p[i]
         if mode == MOTOR_DRIVEN:
             if ecu_due:
                 ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i],
@@ -247,7 +252,8 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
                 v_d, v_q = v_d + dv_d, v_q + dv_q
             torque = pmsm_step(ms, mp, v_d, v_q, back_emf_speed(w, pl.previous_speed_rad_s))
         elif mode == MOTOR_SHORT:  # damping mode: the windings shorted through R_d, v = 0; the back-EMF current brakes
-            torque = pmsm_step(ms, emas.pmsm_damped[i], 0.0, 0.0, back_emf_speed(w, pl.previous_speed_rad_s))
+            damped = emas.pmsm_faulted_damped[i] if emas.faults[i].motor_faulted else emas.pmsm_damped[i]
+            torque = pmsm_step(ms, damped, 0.0, 0.0, back_emf_speed(w, pl.previous_speed_rad_s))
         else:  # windings open: no current flows
             ms.current_d_A = ms.current_q_A = ms.mean_current_d_A = ms.mean_current_q_A = 0.0
             ms.mean_current_sq_A2 = 0.0

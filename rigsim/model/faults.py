@@ -12,6 +12,8 @@ measured against ground truth (:mod:`rigsim.simulation.fault_metrics`).
 - ``ecu_loss``: the EMA's electronics stop driving the motor. ``windings = "open"``: no current, the
   motor turns freely; ``"short"``: the windings short-circuited (v_d = v_q = 0), the motor brakes with
   its back-EMF current (the damping mode of a standby actuator).
+- ``motor``: the PMSM's magnets lose flux (``flux_scale`` on ψ_PM, hence k_t and the back-EMF) or an
+  inter-turn short changes its windings (``resistance_scale``, ``inductance_scale``), from the onset.
 - ``lvdt``: the LVDT's reading gets a ``bias`` (a step of ``size_m``), a ``drift`` (``rate_m_per_s``
   from the onset, up to ``size_m`` when that is not 0) or sticks (``stuck``: it keeps its last value).
 - ``load_cell``: the load cell's sample gets a ``bias`` (``size_N``), a ``gain`` (times ``gain``), or
@@ -54,6 +56,21 @@ class EcuLoss(_Fault):
     windings: Literal["open", "short"] = "short"
 
 
+class MotorFault(_Fault):
+    """The PMSM changes at the onset: flux lost (demagnetisation), windings shorted between turns."""
+
+    kind: Literal["motor"]
+    flux_scale: float = Field(1.0, gt=0.0, le=1.0, description="ψ_PM (k_t, back-EMF) times this")
+    resistance_scale: float = Field(1.0, gt=0.0, le=2.0, description="R times this (an inter-turn short: below 1)")
+    inductance_scale: float = Field(1.0, gt=0.0, le=2.0, description="L times this (an inter-turn short: below 1)")
+
+    @model_validator(mode="after")
+    def _sized(self) -> "MotorFault":
+        if (self.flux_scale, self.resistance_scale, self.inductance_scale) == (1.0, 1.0, 1.0):
+            raise ValueError("a motor fault changes flux_scale, resistance_scale or inductance_scale")
+        return self
+
+
 class LvdtFault(_Fault):
     """The LVDT's reading: a bias step, a drift (rate, up to a size), or stuck at its last value."""
 
@@ -90,8 +107,8 @@ class LoadCellFault(_Fault):
         return self
 
 
-Fault = Annotated[Union[Jam, Disconnect, EcuLoss, LvdtFault, LoadCellFault], Field(discriminator="kind")]
-FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "lvdt", "load_cell")
+Fault = Annotated[Union[Jam, Disconnect, EcuLoss, MotorFault, LvdtFault, LoadCellFault], Field(discriminator="kind")]
+FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "motor", "lvdt", "load_cell")
 
 
 class ForceFightMonitor(Strict):
@@ -157,3 +174,7 @@ class Monitors(Strict):
     load_cell: LoadCellMonitor = LoadCellMonitor()
     passivation: Literal["damping", "free"] = Field("damping", description=(
         "a passivated EMA's motor: windings short-circuited (a damper) or open (free)"))
+    compensation_fade_s: NonNegativeFloat = Field(0.1, le=10.0, description=(
+        "once the compensation stops, its last correction fades out with this time constant [s] (0: at once): "
+        "a tenth of a second, twice the position loop's time constant at 5 Hz, so the healthy EMAs' "
+        "references move without a step"))

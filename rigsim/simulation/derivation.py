@@ -67,14 +67,20 @@ def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffne
         stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s)
 
 
-def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float, damping: bool = False) -> dict:
+def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float, damping: bool = False,
+              fault=None) -> dict:
     """The PMSM's parameters (:func:`rigsim.blocks.motor.pmsm_parameters`): R, L_q and k_t scaled by the
     EMA's factors, cogging, the inverter's dead-time voltage, saturation at the current limit. ``damping``:
-    in damping mode, the windings' circuit closed through the damping resistor (R + R_d)."""
+    in damping mode, the windings' circuit closed through the damping resistor (R + R_d); ``fault``: a
+    :class:`rigsim.model.faults.MotorFault`'s scales on R, L and ψ_PM (k_t)."""
     mot = rig.ema.motor
+    r_f, l_f, k_f = ((fault.resistance_scale, fault.inductance_scale, fault.flux_scale) if fault is not None
+                     else (1.0, 1.0, 1.0))
     return pmsm_parameters(
-        resistance_ohm=mot.resistance_ohm * imp.resistance_scale + (mot.damping_resistance_ohm if damping else 0.0), inductance_q_H=mot.inductance_q_H * imp.inductance_scale,
-        torque_constant_V_s_per_rad=mot.torque_constant_V_s_per_rad * imp.torque_constant_scale, step_s=physics_step_s,
+        resistance_ohm=mot.resistance_ohm * imp.resistance_scale * r_f + (mot.damping_resistance_ohm if damping else 0.0),
+        inductance_q_H=mot.inductance_q_H * imp.inductance_scale * l_f,
+        torque_constant_V_s_per_rad=mot.torque_constant_V_s_per_rad * imp.torque_constant_scale * k_f,
+        step_s=physics_step_s,
         pole_pairs=mot.pole_pairs, d_axis=mot.d_axis,
         cogging_torque_N_m=mot.cogging_torque_N_m * imp.cogging_scale, cogging_periods=mot.cogging_periods_per_rev,
         cogging_phase_rad=imp.cogging_phase_rad,
@@ -131,4 +137,5 @@ def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_
                 lvdt_confirm_s=m.lvdt_resolver.confirmation_s, lc_on=int(m.load_cell.enabled),
                 lc_threshold_N=m.load_cell.threshold_N, lc_relative=m.load_cell.relative,
                 lc_alpha=1.0 - math.exp(-rig_period_s / m.load_cell.filter_s), lc_confirm_s=m.load_cell.confirmation_s,
-                passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s)
+                passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s,
+                correction_fade=math.exp(-rig_period_s / m.compensation_fade_s) if m.compensation_fade_s > 0 else 0.0)

@@ -23,7 +23,7 @@ from pydantic_core import PydanticCustomError
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
-from rigsim.model.faults import Fault, Monitors
+from rigsim.model.faults import FAULT_KINDS, Fault, Monitors
 from rigsim.model.imperfections import EmaImperfections, Imperfections
 from rigsim.model.params import RigParameters, load_rig
 from rigsim.model.trajectory import Constant, Trajectory
@@ -151,6 +151,8 @@ class Scenario(Strict):
         for k, f in enumerate(self.faults):
             if f.ema > rig.ema_count:
                 raise ValueError(f"field 'faults[{k}].ema': EMA {f.ema} of a rig of {rig.ema_count} EMAs (rig.ema_count)")
+            if f.kind == "motor" and sum(g.kind == "motor" and g.ema == f.ema for g in self.faults) > 1:
+                raise ValueError(f"field 'faults[{k}]': one motor fault per EMA (EMA {f.ema} has several)")
             if f.onset_s >= self.duration_s:
                 raise ValueError(f"field 'faults[{k}].onset_s': {f.onset_s:g} s is not within the run "
                                  f"(duration_s = {self.duration_s:g} s)")
@@ -207,7 +209,7 @@ def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, st
     ``model`` an unknown field gets the closest known names ("did you mean")."""
     parts = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
+        loc = ".".join(str(p) for k, p in enumerate(err["loc"]) if not _is_tag(err["loc"], k))
         if prefix:
             loc = f"{prefix}.{loc}" if loc else prefix
         msg = err["msg"].removeprefix("Value error, ")
@@ -261,8 +263,14 @@ def _near_fields(model: type[BaseModel], loc: list[str]) -> list[str]:
     return difflib.get_close_matches(loc[-1], list(fields), n=2, cutoff=0.6)
 
 
-_UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum", "jam", "disconnect", "ecu_loss", "lvdt",
-               "load_cell"}
+_UNION_TAGS = {"constant", "step", "piecewise_linear", "sine", "chirp", "sum"}  # the trajectories' kinds
+
+
+def _is_tag(loc: tuple, k: int) -> bool:
+    """Whether ``loc[k]`` is a tagged union's tag pydantic puts in an error's location: a trajectory's
+    kind, or a fault's kind right after its index in ``faults`` (not a field named alike: rig.ema.motor)."""
+    p = loc[k]
+    return isinstance(p, str) and (p in _UNION_TAGS or (p in FAULT_KINDS and k > 0 and isinstance(loc[k - 1], int)))
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:

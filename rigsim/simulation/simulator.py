@@ -268,6 +268,8 @@ class Simulator:
         rig, m, dt, sc = self.rig, self.model, self.dt, self.scenario
         gains = design_gains(rig)
         sens_rows, drive_rows, mot_rows, damped_rows, casc_rows, id_rows = [], [], [], [], [], []
+        faulted_rows, faulted_damped_rows = [], []
+        motor_faults = {f"ema{f.ema}": f for f in sc.faults if f.kind == "motor"}
         for e in self.ema_names:
             imp, ids = self.imperfections[e], self.ids.emas[e]
             low, high = m.tendon_lengthspring[ids.link_tendon]
@@ -278,6 +280,9 @@ class Simulator:
                 link_damping_N_s_per_m=m.tendon_damping[ids.link_tendon], link_low_m=low, link_high_m=high))
             mot_rows.append(derivation.motor_row(rig, imp, dt))
             damped_rows.append(derivation.motor_row(rig, imp, dt, damping=True))
+            fault = motor_faults.get(e)  # the motor this EMA runs on from its motor fault's onset
+            faulted_rows.append(derivation.motor_row(rig, imp, dt, fault=fault))
+            faulted_damped_rows.append(derivation.motor_row(rig, imp, dt, damping=True, fault=fault))
             casc_rows.append(derivation.cascade_row(rig, imp, gains, ecu_period_s=self.ecu_div * dt))
             id_rows.append(dict(rod_qpos=ids.rod_qpos, rod_dof=ids.rod_dof, housing_qpos=ids.housing_qpos,
                                 motor_qpos=ids.motor_qpos, motor_dof=ids.motor_dof, motor_ctrl=ids.motor_ctrl,
@@ -289,6 +294,8 @@ class Simulator:
             latency=np.zeros((n, self.latency_ticks + 1)),  # load cells through the bus latency (rig ticks)
             drivetrain=DRIVETRAIN_PARAMETERS.pack_rows(drive_rows), pmsm=PMSM_PARAMETERS.pack_rows(mot_rows),
             pmsm_damped=PMSM_PARAMETERS.pack_rows(damped_rows),
+            pmsm_faulted=PMSM_PARAMETERS.pack_rows(faulted_rows),
+            pmsm_faulted_damped=PMSM_PARAMETERS.pack_rows(faulted_damped_rows),
             pmsm_state=PMSM_STATE.zeros(n), cascade=CASCADE_PARAMETERS.pack_rows(casc_rows),
             cascade_state=CASCADE_STATE.zeros(n), plant=core.EMA_PLANT.zeros(n), faults=EMA_FAULT_STATE.zeros(n),
             monitors=_alarms_unset(EMA_MONITOR_STATE.zeros(n)))
