@@ -271,3 +271,25 @@ def test_the_stopped_compensation_fades_out_without_a_step():
     abrupt = run(load_scenario("lvdt_drift", ["duration_s=6.0", "monitors.compensation_fade_s=0"]))
     jump = lambda res: np.max(np.abs(np.diff(res.signals["ema2/position_ref_m"][(t > t_stop - 0.01) & (t < t_stop + 0.01)])))  # noqa: E731
     assert jump(r) < 0.2 * jump(abrupt)
+
+
+def test_the_controllers_see_the_monitors_decisions_and_the_grnn_stops_learning():
+    """After the monitors stop the compensation the rig computer's inputs say so (``compensation_on`` 0,
+    the passivated EMA's ``passivated`` 1), and the GRNN's weights stop moving."""
+    sc = load_scenario("lvdt_drift", ["duration_s=6.0", "controllers.grnn.enabled=true"])
+    sim = Simulator(sc)
+    sim.reset()
+    seen = []
+    while not sim.done:
+        inputs = sim.advance(50)
+        seen.append((inputs["time_s"], inputs["compensation_on"], int(inputs["passivated"][0]),
+                     int(inputs["passivated"][1])))
+    r = sim.finish()
+    t_stop = next(e["time_s"] for e in r.events if e["kind"] == "passivation")
+    assert all(c == 1 and p1 == 0 for t, c, p1, _ in seen if t < t_stop - 1e-9)
+    assert all(c == 0 and p1 == 1 and p2 == 0 for t, c, p1, p2 in seen if t > t_stop + 1e-9)
+    w_t, w = r.arrays["grnn/weights_time_s"], r.arrays["grnn/weights_m"]
+    frozen = w[w_t > t_stop + 0.01]
+    assert len(frozen) > 10 and np.ptp(frozen, axis=0).max() == 0.0
+    learning = w[(w_t > t_stop - 1.0) & (w_t < t_stop)]
+    assert np.ptp(learning, axis=0).max() > 0.0  # it learnt up to the stop

@@ -267,10 +267,12 @@ def grnn_correct(data, inputs, ema_inputs, u, c):
 
 @inline_kernel
 def grnn_update(data, inputs, ema_inputs, u, c):
-    """Observer and gradient step of every coordinate with the applied totals; the weights log."""
+    """Observer and gradient step of every coordinate with the applied totals; the weights log. Once the
+    monitors stop the compensation (``inputs.compensation_on`` 0) the network learns no more: its
+    inputs may be a faulty sensor's, and its output has stopped reaching the EMAs."""
     p, st, obs, theta, theta0, S = data.params[0], data.state, data.observer, data.theta, data.theta0, data.S
     w_t, w_buf, w_st = data.weights_time_s, data.weights_m, data.weights_log[0]
-    for j in range(theta.shape[0]):
+    for j in range(theta.shape[0] if inputs.compensation_on else 0):
         applied = 0.0
         for i in range(S.shape[1]):
             applied += S[j, i] * c[i]

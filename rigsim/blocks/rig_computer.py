@@ -31,7 +31,8 @@ RIG_INPUTS = Record("rig computer inputs", {
     "time_s": "time of the tick",
     "force_fight_ref_N": "ΔF*: the force fight demanded in coordinate 1 (F_1 - F_2 for two EMAs)",
     "hinge_moment_ref_N_m": "T_h demanded of the load control",
-}, integers=("tick",))
+    "compensation_on": "1 while the force-fight compensation is applied; 0 once the monitors stopped it",
+}, integers=("tick", "compensation_on"))
 EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "position_ref_m": "x*_ref: the EMA's position reference before any correction",
     "lvdt_position_m": "LVDT reading",
@@ -39,7 +40,8 @@ EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "load_cell_force_N": "load cell at the actuator output as the rig computer sees it (through the bus latency)",
     "motor_speed_rad_s": "resolver speed",
     "motor_current_q_A": "motor q-axis current",
-})
+    "passivated": "1 once the rig computer has passivated this EMA (rigsim.blocks.monitors)",
+}, integers=("passivated",))
 
 
 @kernel

@@ -153,6 +153,10 @@ def measure_tick(rk, views, rig, emas, noise, io):
     st.measured_tick = rk
     if rig.monitor_params[0].enabled:
         monitor_tick(views, rig, emas, io, t)
+    # what the monitors decided, for the controllers (a learning law stops learning on faulty data)
+    rig_in.compensation_on = 1 - rig.monitor_state[0].compensation_off
+    for i in range(ids.shape[0]):
+        ema_in[i].passivated = emas.faults[i].passivated
 
 
 @inline_kernel

@@ -253,6 +253,7 @@ def inputs_into(eq: Equilibrium, emas, position_refs_m: np.ndarray, hinge_moment
     cells = load_cells_N(eq, emas)
     r = rig_inputs[0]
     r.tick, r.time_s, r.force_fight_ref_N, r.hinge_moment_ref_N_m = 0, 0.0, force_fight_ref_N, hinge_moment_N_m
+    r.compensation_on = 1
     for i in range(ids.shape[0]):
         s, m = sens[i], ema_inputs[i]
         m.position_ref_m = position_refs_m[i]

@@ -14,9 +14,11 @@ sensors and calls each controller of the scenario, in order, twice:
 and, for every log sample during the tick, ``log(row)``: write its signals into ``row`` (a record with a
 field per signal of :attr:`Controller.signals`).
 
-``inputs`` is a :data:`~rigsim.blocks.rig_computer.RIG_INPUTS` record (tick, time, ΔF*, T_h*), ``ema_inputs``
-an array of :data:`~rigsim.blocks.rig_computer.EMA_INPUTS` records, one per EMA (LVDT, the position its loop
-measures, its load cell through the bus latency, motor speed and current). A controller owns its state
+``inputs`` is a :data:`~rigsim.blocks.rig_computer.RIG_INPUTS` record (tick, time, ΔF*, T_h*, and
+``compensation_on``: 0 once the rig computer's monitors stopped the compensation and corrections stop
+reaching the EMAs), ``ema_inputs`` an array of :data:`~rigsim.blocks.rig_computer.EMA_INPUTS` records,
+one per EMA (LVDT, the position its loop measures, its load cell through the bus latency, motor speed and
+current, ``passivated``). A controller owns its state
 and parameters; it is built from the rig and its settings (:class:`RigContext`) and analyses the run
 afterwards (metrics, figures).
 

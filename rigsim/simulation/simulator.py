@@ -477,12 +477,14 @@ class Simulator:
             core.measure_tick(rk, loop.views, loop.rig, loop.emas, loop.noise, loop.io)
 
     def inputs(self) -> dict:
-        """What the rig computer sees at the current tick: time, ΔF*, T_h* and per EMA its inputs
-        (:data:`rigsim.blocks.rig_computer.EMA_INPUTS`), as arrays over the EMAs."""
+        """What the rig computer sees at the current tick: time, ΔF*, T_h*, whether the force-fight
+        compensation is on, and per EMA its inputs (:data:`rigsim.blocks.rig_computer.EMA_INPUTS`, the
+        passivation among them), as arrays over the EMAs."""
         rig_in, ema_in = self._loop.io.rig_inputs[0], self._loop.io.ema_inputs
         out = {"time_s": float(rig_in.time_s), "tick": int(rig_in.tick),
                "force_fight_ref_N": float(rig_in.force_fight_ref_N),
-               "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m)}
+               "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m),
+               "compensation_on": int(rig_in.compensation_on)}
         out.update({f: ema_in[f].copy() for f in EMA_INPUTS.fields})
         return out
 
