@@ -179,8 +179,8 @@ def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
 
 
 def test_a_non_finite_state_is_named_with_its_ema():
-    """The states without a bound: a non-finite motor speed names the EMA and the speed (not
-    'surface/deflection_rad or motor/speed_rad_s'), a non-finite deflection the surface."""
+    """A non-finite motor speed names the EMA and the speed (not 'surface/deflection_rad or
+    motor/speed_rad_s'); a non-finite deflection, or one past its bound, the surface."""
     from rigsim.engine import core
 
     sim = Simulator(load_scenario("uncompensated", ["duration_s=0.01"]))
@@ -195,9 +195,12 @@ def test_a_non_finite_state_is_named_with_its_ema():
         sim._check(loop)
     st.diverged = 0
     sim.data.qvel[ema2.motor_dof] = 0.0
-    sim.data.qpos[sim.ids.hinge_qpos] = np.inf
-    core.check_divergence(loop.views, loop.rig, loop.emas)
-    assert core.DIVERGED_STATES[int(loop.state.diverged)] == "surface/deflection_rad (not finite)"
+    for value in (np.inf, 1.6):  # not finite, or past a quarter turn (the surface's bound, π/2)
+        loop.state.diverged = 0
+        sim.data.qpos[sim.ids.hinge_qpos] = value
+        core.check_divergence(loop.views, loop.rig, loop.emas)
+        assert core.DIVERGED_STATES[int(loop.state.diverged)] == "surface/deflection_rad"
+        assert float(loop.state.divergence_bound) == pytest.approx(np.pi / 2)
 
 
 def _anonymous_MiB() -> float:

@@ -29,6 +29,7 @@ def test_a_fault_that_does_not_fit_the_rig_or_its_part_is_refused_naming_the_fie
     for sets, field in ((['faults=[{kind="jam", ema=3, onset_s=1.0}]'], "faults[0].ema"),
                         (['faults=[{kind="jam", ema=1, onset_s=-1.0}]'], "faults.0.onset_s"),
                         (['faults=[{kind="jam", ema=1, onset_s=5.0}]'], "faults[0].onset_s"),
+                        (['faults=[{kind="jam", ema=1, onset_s=0.9999}]'], "faults[0].onset_s"),  # after the last tick
                         (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="bias"}]'], "faults.0"),
                         (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="drift", rate_m_per_s=1e-4, size_m=-1e-3}]'],
                          "faults.0"),
@@ -293,3 +294,25 @@ def test_the_controllers_see_the_monitors_decisions_and_the_grnn_stops_learning(
     assert len(frozen) > 10 and np.ptp(frozen, axis=0).max() == 0.0
     learning = w[(w_t > t_stop - 1.0) & (w_t < t_stop)]
     assert np.ptp(learning, axis=0).max() > 0.0  # it learnt up to the stop
+
+
+
+def test_a_surface_turned_past_a_quarter_turn_is_a_divergence_naming_the_deflection(tmp_path):
+    """Both rod ends broken: nothing holds the surface against the hinge moment; the run stops (exit 3)
+    naming the surface deflection and the time, not a completed run of a spinning surface."""
+    out = tmp_path / "run"
+    res = run_cli_in_process("run", "jam", "--no-figures", "--set", "duration_s=2", "--set",
+                             'faults=[{kind="disconnect", ema=1, onset_s=0.5}, {kind="disconnect", ema=2, onset_s=0.5}]',
+                             "--out", str(out))
+    assert res.returncode == 3 and "surface/deflection_rad" in res.stderr, res.stderr
+
+
+def test_the_health_signals_are_in_the_signal_catalogue(tmp_path):
+    res = run_cli_in_process("signals", "jam")
+    assert res.returncode == 0 and "monitor/force_fight_N" in res.stdout and "ema2/motor/mode" in res.stdout
+    res = run_cli_in_process("run", "jam", "--set", "duration_s=2.1", "--no-figures", "--out", str(tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    import json
+
+    names = {row["name"] for row in json.loads((tmp_path / "run" / "signals.json").read_text())}
+    assert set(np.load(tmp_path / "run" / "signals.npz").files) <= names

@@ -321,17 +321,33 @@ def test_the_roc_table_counts_detections_and_false_alarms_per_hour():
                                         (1.0, drift, 0, 0, 2.0), (1.0, drift, 0, 1, None),
                                         (2.0, [], 0, None, None), (2.0, drift, 0, 1, None))]
     rows.append(dict(rows[0], status="failed"))  # not counted
+    rows.append(dict(rows[2], fault_missed=None))  # a fault that never applied: not counted
     table = roc_table(rows, "thr", "faults")
     assert [(r["threshold"], r["detection_rate"], r["false_alarms_per_hour"]) for r in table] == [(1.0, 0.5, 3.0),
                                                                                                   (2.0, 0.0, 0.0)]
     assert table[0]["fault"] == "lvdt drift 50 µm/s (EMA 1)" and table[0]["detection_latency_mean_s"] == 2.0
+    # faults that differ in any field are two curves
+    gains = [dict(rows[2], faults=[{"kind": "load_cell", "ema": 1, "mode": "gain", "gain": g}]) for g in (0.0, 1.01)]
+    assert len({r["fault"] for r in roc_table(rows[:2] + gains, "thr", "faults")}) == 2
 
 
 def test_a_roc_section_names_varied_fields_and_the_metrics_it_needs(tmp_path):
     from rigsim.base.errors import ScenarioError
 
     for old, new, says in (('threshold = "monitors.lvdt_resolver.threshold_m"', 'threshold = "seed"', "roc.threshold"),
-                           ('"fault_missed", ', "", "roc: metrics must include fault_missed")):
+                           ('"fault_missed", ', "", "roc: metrics must include fault_missed"),
+                           ('threshold = "monitors.lvdt_resolver.threshold_m"',
+                            'threshold = "monitors.lvdt_resolver.threshold_m"\nfault = "monitors.lvdt_resolver.threshold_m"',
+                            "roc.fault: the values"),
+                           ('"monitors.lvdt_resolver.threshold_m" = [3e-5, 1e-4]',
+                            '"monitors.lvdt_resolver.threshold_m" = [3e-5, 1e-4]\n"monitors.passivation" = ["damping", "free"]',
+                            None)):
+        if says is None:  # a non-numeric threshold field
+            text = ROC_SWEEP.replace(old, new).replace('threshold = "monitors.lvdt_resolver.threshold_m"',
+                                                       'threshold = "monitors.passivation"')
+            with pytest.raises(ScenarioError, match="roc.threshold: the values"):
+                load_sweep(_write(tmp_path, text, "bad_roc.toml"))
+            continue
         with pytest.raises(ScenarioError, match=says):
             load_sweep(_write(tmp_path, ROC_SWEEP.replace(old, new), "bad_roc.toml"))
 

@@ -67,6 +67,7 @@ RIG_PARAMETERS = Record("rig loop parameters", {
     "hinge_qpos": "qpos index of the surface hinge", "lead_error_on": "1: apply the ball screws' lead error",
     "stroke_bound_m": "divergence: |x_rod| beyond this", "housing_bound_m": "divergence: |x_h| beyond this",
     "current_bound_A": "divergence: |I_q| beyond this", "force_bound_N": "divergence: |F| beyond this",
+    "deflection_bound_rad": "divergence: |δ| beyond this",
 }, integers=("ecu_div", "rig_div", "log_div", "ecu_per_rig", "n_steps", "n_log", "hinge_qpos", "lead_error_on"))
 RIG_STATE = Record("rig loop state", {
     "step": "physics steps done", "row": "log rows written", "log_countdown": "physics steps to the next log row",
@@ -96,7 +97,7 @@ EMA_PLANT = Record("EMA values of the current tick and step", {
  DIVERGED_SPEED) = range(1, 7)
 DIVERGED_STATES = {DIVERGED_ROD: "rod/position_m", DIVERGED_HOUSING: "housing/position_m",
                    DIVERGED_CURRENT: "motor/current_q_A", DIVERGED_FORCE: "force_N",
-                   DIVERGED_DEFLECTION: "surface/deflection_rad (not finite)",
+                   DIVERGED_DEFLECTION: "surface/deflection_rad",
                    DIVERGED_SPEED: "motor/speed_rad_s (not finite)"}
 
 
@@ -370,6 +371,10 @@ def check_divergence(views, rig, emas):
             if not abs(v) < bound:
                 st.diverged, st.diverged_ema, st.divergence_value, st.divergence_bound = code, i, v, bound
                 return
+    if not abs(qpos[rig_p.hinge_qpos]) < rig_p.deflection_bound_rad:  # not finite, or turned past its range
+        st.diverged, st.diverged_ema = DIVERGED_DEFLECTION, -1
+        st.divergence_value, st.divergence_bound = qpos[rig_p.hinge_qpos], rig_p.deflection_bound_rad
+        return
     # the states without a bound: one sum is the cheap test, then the culprit is named
     total = qpos[rig_p.hinge_qpos]
     for i in range(n):

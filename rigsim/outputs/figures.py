@@ -453,19 +453,22 @@ def _sweep_heatmap(ok: list[dict], grid: dict, m: str, name: str, folder: Path) 
     return save(fig, folder / f"heatmap_{m}.png")
 
 
+_FAULT_WORDS = {"rate_m_per_s": (1e6, "µm/s"), "size_m": (1e6, "µm"), "size_N": (1e-3, "kN"), "onset_s": (1.0, "s")}
+
+
 def _fault_label(value) -> str:
-    """A sweep's fault value in words: ``[]`` -> "healthy"; else each fault's kind, mode and size."""
+    """A sweep's fault value in words, every field of every fault (two faults differing in any field
+    are two curves): ``[]`` -> "healthy"."""
     if not value:
         return "healthy"
     parts = []
     for f in value:
-        words = [f.get("kind", "?"), f.get("mode", f.get("windings", ""))]
-        if f.get("rate_m_per_s"):
-            words.append(f"{f['rate_m_per_s'] * 1e6:g} µm/s")
-        if f.get("size_m"):
-            words.append(f"{f['size_m'] * 1e6:g} µm")
-        if f.get("size_N"):
-            words.append(f"{f['size_N'] / 1e3:g} kN")
+        words = [str(f.get("kind", "?")), str(f.get("mode", f.get("windings", "")))]
+        for key, v in sorted(f.items()):
+            if key in ("kind", "mode", "windings", "ema"):
+                continue
+            scale, unit = _FAULT_WORDS.get(key, (1.0, ""))
+            words.append(f"{v * scale:g} {unit}" if unit and isinstance(v, (int, float)) else f"{key} {v}")
         parts.append(" ".join(w for w in words if w) + f" (EMA {f.get('ema', '?')})")
     return "; ".join(parts)
 
@@ -481,8 +484,12 @@ def roc_table(rows: list[dict], threshold_key: str, fault_key: str) -> list[dict
         healthy = [r for r in at if not r[fault_key]]
         hours = sum(r["duration_s"] for r in healthy) / 3600.0
         rate = sum(r["false_alarms"] for r in healthy) / hours if hours else math.nan
+        # a run whose fault never applied has no fault_missed: it says nothing of detection
         for label in dict.fromkeys(_fault_label(r[fault_key]) for r in at if r[fault_key]):
-            runs = [r for r in at if r[fault_key] and _fault_label(r[fault_key]) == label]
+            runs = [r for r in at if r[fault_key] and _fault_label(r[fault_key]) == label
+                    and r.get("fault_missed") is not None]
+            if not runs:
+                continue
             lat = [r["fault_detection_latency_s"] for r in runs if _num(r.get("fault_detection_latency_s"))]
             out.append(dict(threshold=thr, fault=label, runs=len(runs), healthy_runs=len(healthy),
                             detection_rate=sum(1 - r["fault_missed"] for r in runs) / len(runs),

@@ -208,7 +208,8 @@ def write_data(result: RunResult, tmp: Path) -> None:
     from rigsim.simulation.result import signal_catalogue  # MuJoCo: loaded only where needed
 
     (tmp / "signals.json").write_text(json.dumps(
-        signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz), indent=1) + "\n")
+        signal_catalogue(list(result.builds), result.controllers, result.scenario.log_rate_Hz,
+                         health="monitor/compensation_on" in result.signals), indent=1) + "\n")
     if result.arrays:
         np.savez(tmp / "series.npz", **result.arrays)
     for ctl in result.controllers:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS
+from rigsim.engine.signals import EMA_SIGNALS, HEALTH_EMA_SIGNALS, HEALTH_RIG_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS
 from rigsim.model.mjcf import EmaBuild
 from rigsim.model.params import RigParameters
 from rigsim.simulation.scenario import Scenario
@@ -39,15 +39,18 @@ class RunResult:
         return next((c for c in self.controllers if c.name == name), None)
 
 
-def signal_catalogue(ema_names, controllers, log_rate_Hz: float) -> list[dict]:
-    """The signals of a run with these EMAs and controllers: name, unit, description, rate, block (the
-    run folder's ``signals.json``, ``rigsim signals``, the exports' units)."""
+def signal_catalogue(ema_names, controllers, log_rate_Hz: float, health: bool = False) -> list[dict]:
+    """The signals of a run with these EMAs and controllers (``health``: and the rig's health signals, a
+    run with faults or monitors): name, unit, description, rate, block (the run folder's ``signals.json``,
+    ``rigsim signals``, the exports' units)."""
     def row(prefix, s):
         return dict(name=prefix + s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=log_rate_Hz)
 
     rows = ([row("", s) for s in RIG_SIGNALS] + [row(f"{e}/", s) for e in ema_names for s in EMA_SIGNALS]
             + [row(f"{c.name}/", s) for c in controllers for s in c.signals]
             + [row("", s) for s in TRUTH_SIGNALS])
+    if health:
+        rows += [row("", s) for s in HEALTH_RIG_SIGNALS] + [row(f"{e}/", s) for e in ema_names for s in HEALTH_EMA_SIGNALS]
     rows += [dict(name=s.name, unit=s.unit, description=s.description, block=s.block, rate_Hz=s.rate_Hz)
              for c in controllers for s in c.series]
     return rows

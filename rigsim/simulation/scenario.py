@@ -8,6 +8,7 @@ and the log rate. Unknown keys and non-physical values are errors naming the fil
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from importlib import resources
@@ -153,9 +154,12 @@ class Scenario(Strict):
                 raise ValueError(f"field 'faults[{k}].ema': EMA {f.ema} of a rig of {rig.ema_count} EMAs (rig.ema_count)")
             if f.kind == "motor" and sum(g.kind == "motor" and g.ema == f.ema for g in self.faults) > 1:
                 raise ValueError(f"field 'faults[{k}]': one motor fault per EMA (EMA {f.ema} has several)")
-            if f.onset_s >= self.duration_s:
-                raise ValueError(f"field 'faults[{k}].onset_s': {f.onset_s:g} s is not within the run "
-                                 f"(duration_s = {self.duration_s:g} s)")
+            t_rig = 1.0 / rig.rates.rig_rate_Hz  # a fault applies at the first rig tick at or after its onset
+            applied = math.ceil(f.onset_s / t_rig - 1e-9) * t_rig
+            if applied > self.duration_s - t_rig + 1e-12:
+                raise ValueError(f"field 'faults[{k}].onset_s': {f.onset_s:g} s is not within the run: a fault applies "
+                                 f"at the first rig tick at or after its onset ({applied:g} s), and the last tick is "
+                                 f"at {self.duration_s - t_rig:g} s (duration_s, rig.rates.rig_rate_Hz)")
         on = [n for n, t in self.controllers.tables().items() if t.enabled]
         if rig.ema_count < 2 and on:
             raise ValueError(f"field 'controllers.{on[0]}.enabled': force-fight compensation needs at least two "

@@ -242,7 +242,7 @@ class Simulator:
 
     def signal_catalogue(self) -> list[dict]:
         """Every signal this run logs: name, unit, description, rate, the block that writes it."""
-        return signal_catalogue(self.ema_names, self.controllers, self.scenario.log_rate_Hz)
+        return signal_catalogue(self.ema_names, self.controllers, self.scenario.log_rate_Hz, health=self.health)
 
     # ------------------------------------------------------------------ building the loop
     def _references(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -334,7 +334,9 @@ class Simulator:
             hinge_qpos=self.ids.hinge_qpos, lead_error_on=int(lead_on),
             # divergence bounds: 10 mm in a 1e8 N/m attachment is 1 MN, not a physical state
             stroke_bound_m=1.5 * rig.ema.stroke_limit_m, housing_bound_m=0.01,
-            current_bound_A=10.0 * rig.ema.motor.current_max_A, force_bound_N=20.0 * rig.ema.stall_force_N)
+            current_bound_A=10.0 * rig.ema.motor.current_max_A, force_bound_N=20.0 * rig.ema.stall_force_N,
+            # a surface past a quarter turn is no aileron state (a control surface moves some tens of degrees)
+            deflection_bound_rad=0.5 * math.pi)
         rig_st = core.RIG_STATE.zeros()
         rig_st[0].measured_tick = -1
         rig_st[0].log_countdown = self.log_div - 1  # the first row after step log_div, at t = log_div * dt

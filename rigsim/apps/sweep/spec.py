@@ -92,6 +92,12 @@ class SweepFile(Strict):
             for name in ("threshold", "fault"):
                 if getattr(self.roc, name) not in varied:
                     raise ValueError(f"roc.{name}: {getattr(self.roc, name)!r} is not a varied field (grid or points)")
+            values = lambda key: self.grid.get(key, []) + [p[key] for p in self.points if key in p]  # noqa: E731
+            if not all(isinstance(v, list) for v in values(self.roc.fault)):
+                raise ValueError(f"roc.fault: the values of {self.roc.fault!r} must be lists of faults ([] for a "
+                                 "healthy run)")
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values(self.roc.threshold)):
+                raise ValueError(f"roc.threshold: the values of {self.roc.threshold!r} must be numbers (a threshold)")
             missing = [m for m in ROC_METRICS if m not in self.metrics]
             if missing:
                 raise ValueError(f"roc: metrics must include {', '.join(missing)}")
