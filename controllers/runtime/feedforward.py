@@ -152,6 +152,9 @@ WEIGHTS_LOG = Record("GRNN weights log state", {"n": "weight samples written"}, 
 # the feedforward's arrays, by name (the compiled kernels take them as one ``data``)
 GrnnNet = namedtuple("GrnnNet", "input_codes ranges exponents grid inv_2sigma2 scratch q")
 GrnnObserver = namedtuple("GrnnObserver", "Phi Gamma L M work hist_u a_now hist_a")
+# one force-fight coordinate's arrays of the learning law (ff_learn): its weights and their start, its
+# observer matrix M, the shared work array, Φ, Γ, L, its input history, the activations' history and now
+LearnArrays = namedtuple("LearnArrays", "theta theta0 M work Phi Gamma L hist_u hist_a a_now")
 GrnnData = namedtuple("GrnnData", "params state net observer theta theta0 S weights_time_s weights_m weights_log")
 # the network's possible inputs, as the loop computes them from the rig computer's inputs
 GRNN_INPUTS = ("force", "stroke", "speed")
@@ -173,10 +176,13 @@ M_XHAT, M_ZETA = 0, 1
 
 
 @kernel
-def ff_learn(y_meas_N, u_applied_m, theta, theta0, M, work, Phi, Gamma, L, hist_u, hist_a, a_now, st, p):
+def ff_learn(y_meas_N, u_applied_m, arrays, st, p):
     """One tick: record the applied input, take the gradient step on the observer error, advance
-    the observer and the filtered activations (see the module docstring). ``st``, ``p``: rows of
-    :data:`FF_STATE`, :data:`FF_PARAMETERS`."""
+    the observer and the filtered activations (see the module docstring). ``arrays``: one coordinate's
+    :data:`LearnArrays`; ``st``, ``p``: rows of :data:`FF_STATE`, :data:`FF_PARAMETERS`."""
+    theta, theta0, M, work, Phi, Gamma, L = (arrays.theta, arrays.theta0, arrays.M, arrays.work, arrays.Phi,
+                                            arrays.Gamma, arrays.L)
+    hist_u, hist_a, a_now = arrays.hist_u, arrays.hist_a, arrays.a_now
     nx, ncol = M.shape
     N = theta.shape[0]
     cell = nx - 1  # the row of the load-cell filter state: what C selects
@@ -276,8 +282,9 @@ def grnn_update(data, inputs, ema_inputs, u, c):
         applied = 0.0
         for i in range(S.shape[1]):
             applied += S[j, i] * c[i]
-        ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, theta[j], theta0[j], obs.M[j], obs.work,
-                 obs.Phi, obs.Gamma, obs.L, obs.hist_u[j], obs.hist_a, obs.a_now, st[j], p)
+        arrays = LearnArrays(theta=theta[j], theta0=theta0[j], M=obs.M[j], work=obs.work, Phi=obs.Phi,
+                             Gamma=obs.Gamma, L=obs.L, hist_u=obs.hist_u[j], hist_a=obs.hist_a, a_now=obs.a_now)
+        ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, arrays, st[j], p)
     if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
         w_t[w_st.n] = inputs.time_s
         for j in range(theta.shape[0]):  # element loops: see ff_learn

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rigsim.base.jit import kernel
-from rigsim.controllers.runtime.feedforward import FF_PARAMETERS, FF_STATE, ff_learn
+from rigsim.controllers.runtime.feedforward import FF_PARAMETERS, FF_STATE, LearnArrays, ff_learn
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
 
 FORCE_RANGE_N, STROKE_RANGE_M = 12000.0, 0.05  # the default network's ranges
@@ -70,6 +70,8 @@ def _run_ticks(path, lag, learner, net, out):
     theta, theta0, M, work, Phi, Gam, Lv = (learner.theta, learner.theta0, learner.M, learner.work, learner.Phi,
                                             learner.Gamma, learner.L)
     hist_u, hist_a, a_now, st, p = learner.hist_u, learner.hist_a, learner.a_now, learner.state, learner.params
+    arrays = LearnArrays(theta=theta, theta0=theta0, M=M, work=work, Phi=Phi, Gamma=Gam, L=Lv, hist_u=hist_u,
+                         hist_a=hist_a, a_now=a_now)
     q, ranges, exponents, grid, inv2s2, scratch = net.q, net.ranges, net.exponents, net.grid, net.inv_2sigma2, net.scratch
     A, every, snapshots = out.activations, out.every, out.snapshots
     plant = 0.0
@@ -81,7 +83,7 @@ def _run_ticks(path, lag, learner, net, out):
         for i in range(theta.shape[0]):
             est += theta[i] * a_now[i]
         u = -est
-        ff_learn(plant + noise[k], u, theta, theta0, M, work, Phi, Gam, Lv, hist_u, hist_a, a_now, st, p)
+        ff_learn(plant + noise[k], u, arrays, st, p)
         plant = a * plant + gamma * (u + m[k])
         if (k + 1) % every == 0:
             snapshots[(k + 1) // every - 1, :] = theta
