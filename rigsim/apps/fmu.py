@@ -34,7 +34,7 @@ from rigsim import __version__
 from rigsim.base.errors import RigsimError, ScenarioError
 from rigsim.base.files import atomic_copy
 from rigsim.outputs.runfolder import to_toml
-from rigsim.simulation.scenario import path_fields, scenario_from_dict
+from rigsim.simulation.scenario import path_field_slots, scenario_from_dict
 
 
 try:
@@ -164,11 +164,8 @@ def build(scenario, out) -> Path:
     if scenario.stages:
         raise ScenarioError(f"{scenario.name}: a staged scenario is several runs; an FMU is one (build one of "
                             "its stages: rigsim fmu SCENARIO --set stages=[] --set ...)")
-    for dotted in path_fields():
-        value = scenario.to_dict()
-        for part in dotted.split("."):
-            value = value.get(part) if isinstance(value, dict) else None
-        if value:
+    for dotted, node, key in path_field_slots(scenario.to_dict()):
+        if node[key]:
             raise ScenarioError(f"{scenario.name}: {dotted} names a file the FMU would not carry")
     if out.suffix != ".fmu":
         raise ScenarioError(f"--out {out}: an FMU file name ends in .fmu")

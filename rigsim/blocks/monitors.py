@@ -33,6 +33,7 @@ import math
 
 from rigsim.base.jit import kernel
 from rigsim.base.records import Record
+from rigsim.blocks.rig_computer import measured_coordinate_N
 
 MONITOR_PARAMETERS = Record("monitor parameters", {
     "enabled": "1: the monitors run", "ff_on": "1: the force-fight monitor runs", "ff_threshold_N": "its threshold",
@@ -98,10 +99,7 @@ def force_fight_monitor(p, st, S, ema_inputs, time_s):
     if p.ff_on:
         level = 0.0
         for j in range(S.shape[0]):
-            z = 0.0
-            for i in range(S.shape[1]):
-                z += S[j, i] * ema_inputs[i].load_cell_force_N
-            level = max(level, abs(z))
+            level = max(level, abs(measured_coordinate_N(S, j, ema_inputs)))
         st.ff_residual_N = level
         st.ff_ticks, ok = confirm(level, p.ff_threshold_N, st.ff_ticks, p.rig_period_s, p.ff_confirm_s)
         if ok and st.ff_alarm_s < 0.0:

@@ -24,7 +24,7 @@ import tomli_w
 from rigsim.base.errors import ScenarioError
 from rigsim.base.processes import die_with_parent
 from rigsim.simulation.metrics import metrics_schema
-from rigsim.simulation.scenario import path_fields
+from rigsim.simulation.scenario import path_field_slots
 
 if TYPE_CHECKING:  # annotations only: importing runfolder (the design command, sweeps) loads no simulator
     from rigsim.simulation.result import RunResult
@@ -168,17 +168,13 @@ def self_contained(scenario_dict: dict, folder: Path) -> dict:
     prefixed by its table when two fields share a name."""
     data = copy.deepcopy(scenario_dict)
     taken: set[str] = set()
-    for dotted in path_fields():
-        *head, last = dotted.split(".")
-        node = data
-        for part in head:
-            node = node.get(part, {}) if isinstance(node, dict) else {}
-        src = node.get(last) if isinstance(node, dict) else None
+    for dotted, node, last in path_field_slots(data):
+        src = node[last]
         if not src:
             continue
         name = last + Path(src).suffix
         if name in taken:
-            name = f"{head[-1]}_{name}"
+            name = f"{dotted.split('.')[-2]}_{name}"
         taken.add(name)
         shutil.copyfile(src, folder / name)
         node[last] = name

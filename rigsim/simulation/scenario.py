@@ -407,17 +407,23 @@ def path_fields() -> list[str]:
     return registry.path_fields()
 
 
-def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, Any]:
-    """``data`` with every path field (:func:`path_fields`) made absolute: relative to the scenario file
-    that set it (an override: to the working directory), so that a scenario runs the same from any
-    working directory."""
+def path_field_slots(data: dict[str, Any]):
+    """(dotted field, the table that holds it, its key) of every path field (:func:`path_fields`) that the
+    nested scenario table ``data`` sets to a string."""
     for field in path_fields():
         *head, last = field.split(".")
         node = data
         for part in head:
             node = node.get(part) if isinstance(node, dict) else None
-        if not isinstance(node, dict) or not isinstance(node.get(last), str):
-            continue
+        if isinstance(node, dict) and isinstance(node.get(last), str):
+            yield field, node, last
+
+
+def resolve_paths(data: dict[str, Any], origins: dict[str, str]) -> dict[str, Any]:
+    """``data`` with every path field (:func:`path_fields`) made absolute: relative to the scenario file
+    that set it (an override: to the working directory), so that a scenario runs the same from any
+    working directory."""
+    for field, node, last in path_field_slots(data):
         p = Path(node[last]).expanduser()
         origin = origin_of(field, origins)
         if not p.is_absolute() and not origin.startswith("--set") and Path(origin).exists():
