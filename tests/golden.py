@@ -36,6 +36,7 @@ TOLERANCES = {
     "fault_force_fight_max_abs_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
     "force_fight_max_abs_before_passivation_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
     "passivated_ema_force_max_abs_N": (5e-3, "a single sample, as force_fight_max_abs_N"),
+    "force_fight_rms_after_reconfiguration_N": (1e-3, "an RMS, as force_fight_rms_N"),
     "surface_deviation_max_abs_rad": (5e-3, "a single sample, as force_fight_max_abs_N"),
     "false_alarms": (1e-2, "a count whose golden value is 0: compared exactly (any alarm on the healthy baseline "
                            "is a regression)"),
@@ -74,6 +75,8 @@ DEFAULT = {
     "lvdt_drift": Case("lvdt_drift", (), ("fault_detection_latency_s", "force_fight_max_abs_before_passivation_N")),
     "load_cell_failure": Case("load_cell_failure", ("duration_s=3.0",), ("fault_force_fight_max_abs_N",
                                                                          "force_fight_rms_N")),
+    "triplex_fault": Case("triplex_fault", ("duration_s=3.0",), ("fault_force_fight_max_abs_N",
+                                                                 "force_fight_rms_after_reconfiguration_N")),
 }
 # the full-length versions: the slow tier
 SLOW = {
@@ -91,6 +94,7 @@ SLOW = {
     "jam": Case("jam", (), ("passivated_ema_force_max_abs_N",)),
     "ecu_loss": Case("ecu_loss", (), ("fault_force_fight_max_abs_N", "surface_deviation_max_abs_rad")),
     "load_cell_failure": Case("load_cell_failure", (), ("force_fight_rms_N",)),
+    "triplex_fault": Case("triplex_fault", (), ("force_fight_rms_after_reconfiguration_N", "force_fight_rms_N")),
 }
 TIERS = {"default": DEFAULT, "slow": SLOW}
 

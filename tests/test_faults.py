@@ -12,7 +12,7 @@ from rigsim.engine.signals import HEALTH_EMA_SIGNALS, HEALTH_RIG_SIGNALS
 from rigsim.simulation.scenario import default_scenario, shipped_scenarios
 
 QUIET = ("sensors.noise=false", "sensors.quantization=false")
-FAULT_SCENARIOS = ("jam", "ecu_loss", "lvdt_drift", "load_cell_failure")
+FAULT_SCENARIOS = ("jam", "ecu_loss", "lvdt_drift", "load_cell_failure", "triplex_fault")
 
 
 def _still(duration_s: float, *sets: str):
@@ -52,6 +52,7 @@ def test_monitors_that_do_not_fire_leave_a_healthy_run_unchanged_bit_for_bit():
         np.testing.assert_array_equal(watched.signals[name], values, err_msg=name)
 
 
+@pytest.mark.slow  # a run per shipped scenario; the default tier holds `monitored`'s false_alarms = 0 (golden)
 @pytest.mark.parametrize("name", [n for n in shipped_scenarios() if n not in FAULT_SCENARIOS])
 def test_no_monitor_raises_an_alarm_on_a_healthy_shipped_scenario(name):
     """The default thresholds hold on every shipped scenario's healthy run (its first stage, 3 s)."""

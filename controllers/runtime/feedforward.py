@@ -53,7 +53,7 @@ from rigsim.base.jit import inline_kernel, kernel
 from rigsim.model.params import RigParameters
 from rigsim.blocks.pi import clip
 from rigsim.base.records import Record
-from rigsim.blocks.rig_computer import measured_coordinate_N
+from rigsim.blocks.rig_computer import map_coordinates, measured_coordinate_N
 from rigsim.engine.signals import Signal
 from rigsim.controllers.runtime.grnn import Grnn, GrnnInput, activations_into
 from rigsim.simulation.controller import CompiledController, Kernels, MismatchMap
@@ -155,7 +155,8 @@ GrnnObserver = namedtuple("GrnnObserver", "Phi Gamma L M work hist_u a_now hist_
 # one force-fight coordinate's arrays of the learning law (ff_learn): its weights and their start, its
 # observer matrix M, the shared work array, Φ, Γ, L, its input history, the activations' history and now
 LearnArrays = namedtuple("LearnArrays", "theta theta0 M work Phi Gamma L hist_u hist_a a_now")
-GrnnData = namedtuple("GrnnData", "params state net observer theta theta0 S weights_time_s weights_m weights_log")
+GrnnData = namedtuple("GrnnData", "params state net observer theta theta0 S T scratch weights_time_s weights_m "
+                      "weights_log")  # S, T: the rig's, live (RigContext)
 # the network's possible inputs, as the loop computes them from the rig computer's inputs
 GRNN_INPUTS = ("force", "stroke", "speed")
 GRNN_FORCE, GRNN_STROKE, GRNN_SPEED = range(3)
@@ -243,25 +244,51 @@ def ff_learn(y_meas_N, u_applied_m, arrays, st, p):
 
 @kernel
 def network_inputs_into(q, inputs_code, p, ema_inputs):
-    """The network's inputs (means over the EMAs: load-cell force, measured position, rod speed) into q."""
+    """The network's inputs (means over the EMAs driven: load-cell force, measured position, rod speed)
+    into q. Over the driven EMAs only: once one is passivated the others share its load, and the
+    mismatch a driven EMA shows follows the load it carries."""
     n = ema_inputs.shape[0]
+    driven = 0
+    for i in range(n):
+        driven += 1 - ema_inputs[i].passivated
     for k in range(inputs_code.shape[0]):
         code = inputs_code[k]
         s = 0.0
         for i in range(n):
+            if ema_inputs[i].passivated:
+                continue
             if code == GRNN_FORCE:
                 s += ema_inputs[i].load_cell_force_N
             elif code == GRNN_STROKE:
                 s += ema_inputs[i].position_meas_m
             else:
                 s += ema_inputs[i].motor_speed_rad_s
-        q[k] = p.inv_n_ema * s if code != GRNN_SPEED else p.inv_n_ema * p.ratio_m_per_rad * s
+        scale = p.inv_n_ema if driven == n else 1.0 / max(driven, 1)
+        q[k] = scale * s if code != GRNN_SPEED else scale * p.ratio_m_per_rad * s
+
+
+@kernel
+def map_grnn_coordinates(T, theta, theta0, M, hist_u, w):
+    """At a reconfiguration: every per-coordinate quantity ← T·it (weights, their start, the observer's
+    x̂ and the augmented error's state, the input history); the filtered activations ζ are the same in
+    every coordinate (H·Â) and stay."""
+    for i in range(theta.shape[1]):
+        map_coordinates(T, theta[:, i], w)
+        map_coordinates(T, theta0[:, i], w)
+    for r in range(M.shape[1]):
+        map_coordinates(T, M[:, r, M_XHAT], w)
+        map_coordinates(T, M[:, r, M.shape[2] - 1], w)
+    for k in range(hist_u.shape[1]):
+        map_coordinates(T, hist_u[:, k], w)
 
 
 @inline_kernel
 def grnn_correct(data, inputs, ema_inputs, u, c):
     """u_j += -NN_j(F, x, ...) in every force-fight coordinate j."""
     p, st, net, theta, a_now = data.params[0], data.state, data.net, data.theta, data.observer.a_now
+    if inputs.reconfigured:
+        obs = data.observer
+        map_grnn_coordinates(data.T, theta, data.theta0, obs.M, obs.hist_u, data.scratch)
     network_inputs_into(net.q, net.input_codes, p, ema_inputs)
     activations_into(net.q, net.ranges, net.exponents, net.grid, net.inv_2sigma2[0], net.scratch, a_now)
     for j in range(theta.shape[0]):
@@ -335,8 +362,10 @@ class GrnnFeedforward(CompiledController):
     )
 
     def __init__(self, net: Grnn, em: ErrorModel, settings: GrnnSettings, latency_ticks: int, S: np.ndarray,
-                 ratio_m_per_rad: float, rig_rate_Hz: float, n_rig_ticks: int, initial_weights_m=None):
-        """``initial_weights_m``: Θ of every force-fight coordinate (a previous stage's); None: the network's."""
+                 ratio_m_per_rad: float, rig_rate_Hz: float, n_rig_ticks: int, initial_weights_m=None,
+                 T: np.ndarray | None = None):
+        """``initial_weights_m``: Θ of every force-fight coordinate (a previous stage's); None: the network's.
+        ``S``, ``T``: the rig's coordinates and reconfiguration map (kept, not copied: :class:`RigContext`)."""
         n_c, n_ema = S.shape
         N, nx = net.n_neurons, len(em.Gamma)
         theta = np.zeros((n_c, N))
@@ -372,7 +401,8 @@ class GrnnFeedforward(CompiledController):
         self.weights_time_s, self.weights_m = np.zeros(n_w), np.zeros((n_w, n_c, N))
         self.weights_log = WEIGHTS_LOG.zeros()
         self.data = GrnnData(params=self.params, state=self.state, net=net_arrays, observer=observer, theta=theta,
-                             theta0=theta.copy(), S=np.ascontiguousarray(S, float), weights_time_s=self.weights_time_s,
+                             theta0=theta.copy(), S=S, T=np.eye(n_c) if T is None else T, scratch=np.zeros(n_c),
+                             weights_time_s=self.weights_time_s,
                              weights_m=self.weights_m, weights_log=self.weights_log)
 
     @classmethod
@@ -380,7 +410,7 @@ class GrnnFeedforward(CompiledController):
         net = build_network(settings)
         em = cached_error_model(ctx.rig, settings.observer_disturbance_m)
         return cls(net, em, settings, ctx.latency_ticks, ctx.S, ctx.rig.ema.drivetrain.ratio_m_per_rad,
-                   ctx.rig.rates.rig_rate_Hz, ctx.n_rig_ticks, ctx.handover.get(cls.name))
+                   ctx.rig.rates.rig_rate_Hz, ctx.n_rig_ticks, ctx.handover.get(cls.name), ctx.T)
 
     estimate_m = property(lambda self: float(self.state[0].estimate_m))  # NN at the current operating point
     error_N = property(lambda self: float(self.state[0].error_N))  # observer output error e

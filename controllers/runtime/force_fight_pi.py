@@ -5,11 +5,17 @@ EMAs ΔF = F_1 − F_2, :mod:`rigsim.blocks.rig_computer`), every rig tick:
 
     e_j = z*_j − z_j (load cells through the bus latency),   u_j = K_P·e_j + K_I·∫e_j,   |u_j| ≤ limit
 
-with clamping anti-windup (the integrator holds while u_j is saturated and e_j drives it further out);
+with clamping anti-windup (the integrator holds while u_j is saturated and e_j drives it further out,
+and while the monitors have the compensation stopped: u does not reach the EMAs then);
 z*_1 = ΔF* (the scenario's force-fight reference), the other z*_j = 0. u goes to the rig computer in the
 force-fight coordinates, which puts +½u on EMA 1's and −½u on EMA 2's reference for two EMAs
 (``controllers.split_ema1``). The gains K_P, K_I come from the LQ output-regulator design (:mod:`rigsim.controllers.design.feedback`):
 the coordinates decouple with the same plant G for any number of EMAs, so one design serves all.
+
+When the rig computer switches to a reduced set's coordinates (``inputs.reconfigured``, three or more
+EMAs, one passivated) the integrals map with T (∫e_new = T·∫e_old, :class:`~rigsim.simulation.controller.RigContext`):
+the correction the driven EMAs' differences need carries over. The gains stay: the design model is one
+force-fight coordinate's, the same for every set.
 
 Signals: ``feedback/correction_m`` (u_1), ``feedback/integral_N_s`` (∫e_1).
 """
@@ -33,7 +39,7 @@ from rigsim.model.trajectory import Chirp
 PI_PARAMETERS = Record("force-fight PI parameters", {
     "kp_m_per_N": "K_P", "ki_m_per_N_s": "K_I", "period_s": "T_rig", "limit_m": "|u| limit (the integrator clamps there)",
 })
-PiData = namedtuple("PiData", "params state S")  # the kernels' ``data``
+PiData = namedtuple("PiData", "params state S T scratch")  # the kernels' ``data`` (S, T: the rig's, live)
 PI_STATE = Record("force-fight PI state", {
     "integral_N_s": "∫e: the integral of the force-fight error", "correction_m": "u: the last correction",
 })
@@ -43,11 +49,21 @@ PI_STATE = Record("force-fight PI state", {
 def pi_correct(data, inputs, ema_inputs, u, c):
     """u_j += PI(z*_j − z_j) in every force-fight coordinate."""
     p, st, S = data.params[0], data.state, data.S
+    if inputs.reconfigured:  # ∫e ← T·∫e
+        T, w = data.T, data.scratch
+        for a in range(S.shape[0]):
+            w[a] = 0.0
+            for b in range(S.shape[0]):
+                w[a] += T[a, b] * st[b].integral_N_s
+        for a in range(S.shape[0]):
+            st[a].integral_N_s = w[a]
+    # the integrator holds while the compensation is stopped (its output does not reach the EMAs)
+    period = p.period_s if inputs.compensation_on else 0.0
     for j in range(S.shape[0]):
         z = measured_coordinate_N(S, j, ema_inputs)
         ref = inputs.force_fight_ref_N if j == 0 else 0.0
         out, st[j].integral_N_s = clamped_pi_step(st[j].integral_N_s, p.kp_m_per_N, p.ki_m_per_N_s, ref - z,
-                                                  p.period_s, p.limit_m)
+                                                  period, p.limit_m)
         st[j].correction_m = out
         u[j] += out
 
@@ -93,12 +109,15 @@ class ForceFightPI(CompiledController):
     )
 
     def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float,
-                 S: np.ndarray | None = None, settings=None):
-        S = np.array([[1.0, -1.0]]) if S is None else np.ascontiguousarray(S, float)
+                 S: np.ndarray | None = None, settings=None, T: np.ndarray | None = None):
+        """``S``, ``T``: the rig's force-fight coordinates and reconfiguration map (:class:`RigContext`; kept,
+        not copied: the rig computer changes them in place); None: two EMAs, F_1 − F_2."""
+        S = np.array([[1.0, -1.0]]) if S is None else S
+        T = np.eye(S.shape[0]) if T is None else T
         self.params = PI_PARAMETERS.pack(kp_m_per_N=kp_m_per_N, ki_m_per_N_s=ki_m_per_N_s, period_s=period_s,
                                          limit_m=limit_m)
         self.state = PI_STATE.zeros(S.shape[0])
-        self.data = PiData(params=self.params, state=self.state, S=S)
+        self.data = PiData(params=self.params, state=self.state, S=S, T=T, scratch=np.zeros(S.shape[0]))
         self.settings = settings
         self.design_metrics = None  # the design's metrics, when built from_settings (analyse reports them)
 
@@ -108,7 +127,8 @@ class ForceFightPI(CompiledController):
         unstable at the rig's latency is refused here, before the run (:mod:`.design_cache`: a design made
         before is read back without importing python-control)."""
         d = run_design(ctx.rig, settings)
-        pi = cls(d["kp_m_per_N"], d["ki_m_per_N_s"], ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings)
+        pi = cls(d["kp_m_per_N"], d["ki_m_per_N_s"], ctx.rig_period_s, settings.correction_limit_m, ctx.S, settings,
+                 ctx.T)
         pi.design_metrics = d["metrics"]
         return pi
 
@@ -117,7 +137,7 @@ class ForceFightPI(CompiledController):
         from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS  # numba, scipy: loaded only where needed
 
         inputs = RIG_INPUTS.zeros()
-        inputs[0].force_fight_ref_N = reference_N
+        inputs[0].force_fight_ref_N, inputs[0].compensation_on = reference_N, 1
         ema = EMA_INPUTS.zeros(2)
         ema[0].load_cell_force_N = measured_N
         u = np.zeros(1)

@@ -46,12 +46,13 @@ EMA_FAULT_STATE = Record("EMA fault state", {
     "motor_faulted": "1: the PMSM runs on its faulty parameters",
     "fault_motor_mode": "MOTOR_* from a fault (ECU loss)", "passivated": "1: passivated by the rig computer",
     "passivated_s": "when it was passivated [s]",
+    "reconfigured": "1: its passivation switched the others to their reduced set's compensation",
     "passivation_mode": "MOTOR_* of the passivation", "lvdt_mode": "SENSOR_* of the LVDT",
     "lvdt_size_m": "bias, or the drift's limit (0: none)", "lvdt_rate_m_per_s": "drift rate",
     "lvdt_onset_s": "drift start", "load_cell_mode": "SENSOR_* of the load cell", "load_cell_size_N": "bias",
     "load_cell_gain": "gain",
 }, integers=("active", "jammed", "disconnected", "link_cut", "motor_faulted", "fault_motor_mode", "passivated",
-             "passivation_mode",
+             "reconfigured", "passivation_mode",
              "lvdt_mode", "load_cell_mode"))
 
 

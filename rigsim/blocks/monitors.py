@@ -21,10 +21,24 @@ plus the confirmation time (rounded up to ticks).
   the first tick (the static offset the rig calibrates out). Its action passivates the EMA.
 
 Passivation: the rig computer switches the EMA's motor off (windings shorted through the damping resistor: a damper; or open: free,
-``monitors.passivation``), and the force-fight compensation stops: the controllers' corrections stop
-reaching the references, and the correction last applied fades out with the time constant
-``monitors.compensation_fade_s`` (no step in the healthy EMAs' references; 0: at once). The last EMA still driven is never
-passivated (its alarm still latches). With monitors off (``enabled`` 0) nothing runs.
+``monitors.passivation``); the last EMA still driven is never passivated (its alarm still latches).
+The rest is re-planned (:func:`passivated`):
+
+- with two or more EMAs still driven (a rig of three or four), they go on in active/active mode with
+  the force-fight compensation of that set (``monitors.reduced_set_compensation``): the rig computer
+  switches to the set's coordinates (:func:`rigsim.blocks.rig_computer.reconfigure`, made before the
+  run), and the compensation, if the force-fight monitor or the passivated EMA's load-cell monitor
+  had stopped it, starts again (the passivation isolated the fault those alarms saw; the force-fight
+  monitor is re-armed on the new set). The commanded positions stay continuous: the difference between
+  the correction applied before and the new one is kept as an offset that fades out with
+  ``monitors.compensation_fade_s``;
+- with one left, the force-fight compensation stops: the controllers' corrections stop reaching the
+  references, and the correction last applied fades out with the time constant
+  ``monitors.compensation_fade_s`` (no step in the healthy EMA's reference; 0: at once).
+
+The compensation stops for as long as any of its reasons holds (``stop_reasons``, a bit mask: the
+force-fight alarm, a passivation that left one EMA, each EMA's load-cell alarm). With monitors off
+(``enabled`` 0) nothing runs.
 """
 
 from __future__ import annotations
@@ -33,7 +47,7 @@ import math
 
 from rigsim.base.jit import kernel
 from rigsim.base.records import Record
-from rigsim.blocks.rig_computer import measured_coordinate_N
+from rigsim.blocks.rig_computer import measured_coordinate_N, reconfigure
 
 MONITOR_PARAMETERS = Record("monitor parameters", {
     "enabled": "1: the monitors run", "ff_on": "1: the force-fight monitor runs", "ff_threshold_N": "its threshold",
@@ -45,14 +59,23 @@ MONITOR_PARAMETERS = Record("monitor parameters", {
     "lc_threshold_N": "its threshold", "lc_relative": "its threshold's share of |F_lc|",
     "lc_alpha": "1 - exp(-T_rig/tau): its low-pass step", "lc_confirm_s": "its confirmation time",
     "passivation_mode": "MOTOR_* of a passivated EMA",
+    "reduced_set_on": "1: two or more EMAs left driven go on with the compensation of their set",
     "correction_fade": "exp(-T_rig/tau): the stopped compensation's correction, kept a tick later",
     "rig_period_s": "T_rig",
-}, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "passivation_mode"))
+}, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "passivation_mode", "reduced_set_on"))
 MONITOR_STATE = Record("monitor state (rig-wide)", {
     "ff_residual_N": "max_j |z_j| this tick", "ff_ticks": "consecutive ticks above the threshold",
-    "ff_alarm_s": "when the force-fight alarm confirmed (-1: none)",
-    "compensation_off": "1: the force-fight compensation is stopped", "started": "1: past the first tick",
-}, integers=("ff_ticks", "compensation_off", "started"))
+    "ff_alarm_s": "when the force-fight alarm first confirmed (-1: none)",
+    "ff_latched": "1: the force-fight alarm holds (a reconfiguration re-arms it)",
+    "compensation_off": "1: the force-fight compensation is stopped (stop_reasons not 0)",
+    "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_LAST_EMA | 1 << (STOP_LOAD_CELL_BIT + i) (EMA i's load cell)",
+    "passivated_mask": "bit i: EMA i + 1 passivated", "reconfigured": "1: the coordinates changed this tick",
+    "started": "1: past the first tick",
+}, integers=("ff_ticks", "ff_latched", "compensation_off", "stop_reasons", "passivated_mask", "reconfigured",
+             "started"))
+# the bits of MONITOR_STATE.stop_reasons
+STOP_FORCE_FIGHT, STOP_LAST_EMA = 1, 2
+STOP_LOAD_CELL_BIT = 2  # EMA i's load-cell alarm: the bit 1 << (STOP_LOAD_CELL_BIT + i)
 EMA_MONITOR_STATE = Record("EMA monitor state", {
     "model_m": "the position-loop model's x", "tracking_residual_m": "x_meas - x_model",
     "tracking_ticks": "consecutive ticks above", "tracking_alarm_s": "when confirmed (-1: none)",
@@ -102,9 +125,41 @@ def force_fight_monitor(p, st, S, ema_inputs, time_s):
             level = max(level, abs(measured_coordinate_N(S, j, ema_inputs)))
         st.ff_residual_N = level
         st.ff_ticks, ok = confirm(level, p.ff_threshold_N, st.ff_ticks, p.rig_period_s, p.ff_confirm_s)
-        if ok and st.ff_alarm_s < 0.0:
-            st.ff_alarm_s, st.compensation_off = time_s, 1
+        if ok and not st.ff_latched:
+            st.ff_latched = 1
+            if st.ff_alarm_s < 0.0:
+                st.ff_alarm_s = time_s
+            stop_compensation(st, STOP_FORCE_FIGHT)
     return first
+
+
+@kernel
+def stop_compensation(st, reason):
+    """The force-fight compensation stops for ``reason`` (a STOP_* bit)."""
+    st.stop_reasons |= reason
+    st.compensation_off = 1
+
+
+@kernel
+def passivated(i, rig, faults):
+    """EMA ``i`` has just been passivated: re-plan the rest (see the module docstring). True: the
+    remaining EMAs go on with the compensation of their set."""
+    p, st = rig.monitor_params[0], rig.monitor_state[0]
+    st.passivated_mask |= 1 << i
+    driven = 0
+    for k in range(faults.shape[0]):
+        if not faults[k].passivated:
+            driven += 1
+    if driven < 2 or not p.reduced_set_on:
+        stop_compensation(st, STOP_LAST_EMA)
+        return False
+    reconfigure(st.passivated_mask, rig.S, rig.D, rig.S_sets, rig.D_sets, rig.T)
+    st.reconfigured, faults[i].reconfigured = 1, 1
+    # the passivation isolated what the force-fight alarm and this EMA's load-cell alarm saw
+    st.ff_latched, st.ff_ticks = 0, 0
+    st.stop_reasons &= ~(STOP_FORCE_FIGHT | (1 << (STOP_LOAD_CELL_BIT + i)))
+    st.compensation_off = 1 if st.stop_reasons != 0 else 0
+    return True
 
 
 @kernel

@@ -32,7 +32,8 @@ RIG_INPUTS = Record("rig computer inputs", {
     "force_fight_ref_N": "ΔF*: the force fight demanded in coordinate 1 (F_1 - F_2 for two EMAs)",
     "hinge_moment_ref_N_m": "T_h demanded of the load control",
     "compensation_on": "1 while the force-fight compensation is applied; 0 once the monitors stopped it",
-}, integers=("tick", "compensation_on"))
+    "reconfigured": "1 at the first tick of a reduced set's coordinates (S, D and the map T just changed)",
+}, integers=("tick", "compensation_on", "reconfigured"))
 EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "position_ref_m": "x*_ref: the EMA's position reference before any correction",
     "lvdt_position_m": "LVDT reading",
@@ -53,19 +54,68 @@ def measured_coordinate_N(S, j, ema_inputs):
     return z
 
 
-def force_fight_coordinates(n_ema: int, split_ema1: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def force_fight_coordinates(n_ema: int, split_ema1: float = 0.5,
+                            driven: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(S, D): S (N−1 × N) maps the EMA forces to the force-fight coordinates, D (N × N−1) maps
-    corrections in those coordinates to the EMAs (S·D = I; see the module docstring). Exact for N = 2."""
+    corrections in those coordinates to the EMAs (S·D = I; see the module docstring). Exact for N = 2.
+    ``driven`` (N booleans): the coordinates of that set only, M − 1 of them first, the other rows of S
+    and columns of D zero (fewer than two driven: all zero)."""
     n = n_ema
     if n < 2:
         return np.zeros((0, n)), np.zeros((n, 0))
     S = np.zeros((n - 1, n))
     D = np.zeros((n, n - 1))
-    for j in range(n - 1):
-        S[j, :] = -1.0 / (n - 1)
-        S[j, j] = 1.0
-        D[j, j] = (n - 1) / n
-        D[n - 1, j] = -(n - 1) / n
+    members = list(range(n)) if driven is None else [i for i in range(n) if driven[i]]
+    m = len(members)
+    if m < 2:
+        return S, D
+    for j in range(m - 1):
+        S[j, members] = -1.0 / (m - 1)
+        S[j, members[j]] = 1.0
+        D[members[j], j] = (m - 1) / m
+        D[members[-1], j] = -(m - 1) / m
     if n == 2:
         D[:, 0] = [split_ema1, -(1.0 - split_ema1)]
     return S, D
+
+
+def reduced_coordinates(n_ema: int, split_ema1: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(S_sets, D_sets): (S, D) of :func:`force_fight_coordinates` for every set of driven EMAs, indexed
+    by the bit mask of the passivated ones (bit i: EMA i + 1; 2^N of them, 16 at most)."""
+    n = max(n_ema, 1)
+    S_sets, D_sets = np.zeros((2 ** n, n - 1, n)), np.zeros((2 ** n, n, n - 1))
+    for mask in range(2 ** n):
+        S_sets[mask], D_sets[mask] = force_fight_coordinates(
+            n, split_ema1, driven=np.array([not (mask >> i) & 1 for i in range(n)]))
+    return S_sets, D_sets
+
+
+@kernel
+def reconfigure(mask, S, D, S_sets, D_sets, T):
+    """Switch to the coordinates of the set without the EMAs in ``mask`` (bit i: EMA i + 1 passivated):
+    T = S_new·D_old, then S, D = the set's (in place: the controllers hold the same arrays)."""
+    n_c, n = S.shape
+    for a in range(n_c):
+        for b in range(n_c):
+            acc = 0.0
+            for i in range(n):
+                acc += S_sets[mask, a, i] * D[i, b]
+            T[a, b] = acc
+    for a in range(n_c):
+        for i in range(n):
+            S[a, i] = S_sets[mask, a, i]
+            D[i, a] = D_sets[mask, i, a]
+
+
+@kernel
+def map_coordinates(T, values, scratch):
+    """values ← T·values in place (one value per force-fight coordinate; ``values`` may be a strided
+    view, ``scratch`` a work array of its length)."""
+    n = values.shape[0]
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += T[a, b] * values[b]
+        scratch[a] = acc
+    for a in range(n):
+        values[a] = scratch[a]

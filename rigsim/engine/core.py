@@ -39,7 +39,8 @@ from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, act
                                   lvdt_with_fault_m, motor_mode)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
-from rigsim.blocks.monitors import ema_monitors, force_fight_monitor, load_cell_monitor, lvdt_resolver_gap_m, passivate
+from rigsim.blocks.monitors import (STOP_LOAD_CELL_BIT, ema_monitors, force_fight_monitor, load_cell_monitor,
+                                   lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
 from rigsim.blocks.sensors import NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step, load_cell_sample_N, lvdt_reading_m, measured_position_m
@@ -50,7 +51,8 @@ CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides 
 Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
 Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss "
                    "tendon_stiffness tendon_damping")  # MuJoCo's (the last three: mjModel's, changed by faults)
-Rig = namedtuple("Rig", "params state S D position_refs references faults monitor_params monitor_state")
+Rig = namedtuple("Rig", "params state S D S_sets D_sets T position_refs references faults monitor_params "
+                 "monitor_state")  # S, D: the driven set's (rig_computer.reconfigure); T: its state map
 Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_faulted "
                   "pmsm_faulted_damped pmsm_state cascade cascade_state plant faults monitors")
 # pmsm_damped: the motor in damping mode (R + R_d); *_faulted: with the EMA's motor fault (its own motor otherwise)
@@ -91,6 +93,7 @@ EMA_PLANT = Record("EMA values of the current tick and step", {
     "previous_speed_rad_s": "motor speed at the start of the previous physics step",
     "force_N": "link force after the step (compression +)",
     "correction_m": "the correction applied on top of the reference (fades out once the compensation stops)",
+    "bump_m": "a reconfiguration's offset: the correction before it less the new one, fading out",
 })
 # the divergence codes (0: none), by name, and the state each names in the error (with the EMA)
 (DIVERGED_ROD, DIVERGED_HOUSING, DIVERGED_CURRENT, DIVERGED_FORCE, DIVERGED_DEFLECTION,
@@ -156,6 +159,8 @@ def measure_tick(rk, views, rig, emas, noise, io):
         monitor_tick(views, rig, emas, io, t)
     # what the monitors decided, for the controllers (a learning law stops learning on faulty data)
     rig_in.compensation_on = 1 - rig.monitor_state[0].compensation_off
+    rig_in.reconfigured = rig.monitor_state[0].reconfigured
+    rig.monitor_state[0].reconfigured = 0
     for i in range(ids.shape[0]):
         ema_in[i].passivated = emas.faults[i].passivated
 
@@ -187,10 +192,10 @@ def monitor_tick(views, rig, emas, io, t):
         if ema_monitors(mp, emas.monitors[i], m, emas.plant[i].position_cmd_m, gap, first, faults[i].passivated, t):
             if passivate(i, faults, mp.passivation_mode):
                 faults[i].passivated_s = t
-                mst.compensation_off = 1
+                passivated(i, rig, faults)
         motor_force = emas.pmsm[i].torque_per_amp_N_m_per_A * m.motor_current_q_A / sens_p[i].ratio_m_per_rad
-        if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t):
-            mst.compensation_off = 1
+        if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t) and not faults[i].passivated:
+            stop_compensation(mst, 1 << (STOP_LOAD_CELL_BIT + i))
 
 
 @inline_kernel
@@ -205,11 +210,14 @@ def start_corrections(io):
 
 @inline_kernel
 def command_positions(rig, emas, io):
-    """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop."""
+    """Each EMA's commanded position x*_i = x*_ref,i + Σ_j D_ij·u_j + c_i, into its position loop; at a
+    reconfiguration the step between the correction applied before and the new one is kept as an
+    offset that fades out (bumpless)."""
     D = rig.D
     casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
     ema_in, u, c = io.ema_inputs, io.u, io.c
     compensating = rig.monitor_state[0].compensation_off == 0
+    reconfigured = io.rig_inputs[0].reconfigured
     fade = rig.monitor_params[0].correction_fade
     for i in range(ema_in.shape[0]):
         x = ema_in[i].position_ref_m
@@ -217,7 +225,14 @@ def command_positions(rig, emas, io):
             for j in range(u.shape[0]):
                 x += D[i, j] * u[j]
             x += c[i]
-            plant[i].correction_m = x - ema_in[i].position_ref_m
+            pl = plant[i]
+            if reconfigured:
+                pl.bump_m = pl.correction_m - (x - ema_in[i].position_ref_m)
+            elif pl.bump_m != 0.0:
+                pl.bump_m *= fade
+            if pl.bump_m != 0.0:
+                x += pl.bump_m
+            pl.correction_m = x - ema_in[i].position_ref_m
         else:  # the monitors stopped the compensation: its last correction fades out, the stepping API's stays
             plant[i].correction_m *= fade
             x += plant[i].correction_m + io.external[i]

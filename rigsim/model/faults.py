@@ -174,6 +174,9 @@ class Monitors(Strict):
     load_cell: LoadCellMonitor = LoadCellMonitor()
     passivation: Literal["damping", "free"] = Field("damping", description=(
         "a passivated EMA's motor: windings short-circuited (a damper) or open (free)"))
+    reduced_set_compensation: bool = Field(True, description=(
+        "on a rig of three or four EMAs, once one is passivated the others go on in active/active mode with "
+        "the force-fight compensation of their set (false: the compensation stops, as with two)"))
     compensation_fade_s: NonNegativeFloat = Field(0.1, le=10.0, description=(
         "once the compensation stops, its last correction fades out with this time constant [s] (0: at once): "
         "a tenth of a second, twice the position loop's time constant at 5 Hz, so the healthy EMAs' "

@@ -197,7 +197,7 @@ def motors(result: RunResult, path: Path) -> Path:
 
 
 EVENT_STYLE = {"fault": dict(color="C3", ls="-"), "alarm": dict(color="C1", ls="--"),
-               "passivation": dict(color="C4", ls="-.")}
+               "passivation": dict(color="C4", ls="-."), "reconfiguration": dict(color="C2", ls=":")}
 
 
 def health(result: RunResult, path: Path) -> Path | None:
@@ -257,8 +257,8 @@ def health(result: RunResult, path: Path) -> Path | None:
     a4.legend(**LEGEND)
     for a in (a1, a2, a3, a4):
         a.grid(True, alpha=0.3)
-    run_title(a1, result, "faults (red), alarms (orange), passivations (purple): monitors' residuals, "
-                          "modes, force fight, surface")
+    run_title(a1, result, "monitors' residuals, modes, force fight, surface\nfaults (red), alarms (orange), "
+                          "passivations (purple), reconfigurations (green)")
     return save(fig, path)
 
 

@@ -15,8 +15,8 @@ and, for every log sample during the tick, ``log(row)``: write its signals into 
 field per signal of :attr:`Controller.signals`).
 
 ``inputs`` is a :data:`~rigsim.blocks.rig_computer.RIG_INPUTS` record (tick, time, ΔF*, T_h*, and
-``compensation_on``: 0 once the rig computer's monitors stopped the compensation and corrections stop
-reaching the EMAs), ``ema_inputs`` an array of :data:`~rigsim.blocks.rig_computer.EMA_INPUTS` records,
+``compensation_on``: 0 while the rig computer's monitors have the compensation stopped and corrections do not
+reach the EMAs; ``reconfigured``: 1 at the tick the coordinates change to a reduced set's), ``ema_inputs`` an array of :data:`~rigsim.blocks.rig_computer.EMA_INPUTS` records,
 one per EMA (LVDT, the position its loop measures, its load cell through the bus latency, motor speed and
 current, ``passivated``). A controller owns its state
 and parameters; it is built from the rig and its settings (:class:`RigContext`) and analyses the run
@@ -43,6 +43,13 @@ of the group ``rigsim.controllers`` names a :class:`SettingsTable` subclass, whi
 class (:mod:`rigsim.simulation.registry`). A scenario names a user controller by an importable ``module:object``
 (``[[controllers.custom]]``), a factory called as ``object(context, settings)`` that returns a
 :class:`Controller`.
+
+A controller reads S and D from :class:`RigContext` and keeps those arrays (not copies): on a rig of three
+or more EMAs the rig computer switches them in place once an EMA is passivated, to the coordinates of the
+EMAs still driven. At that tick (``inputs.reconfigured``) a controller with state per coordinate maps it
+with ``RigContext.T`` (z_new = T·z_old): the force-fight PI maps its integrals, the GRNN its weights and
+observer, so what they hold for the driven EMAs' differences carries over; the rig computer keeps the
+commanded positions continuous whatever a controller does.
 
 What a controller learns is its own: it hands it over to the same controller of a staged scenario's
 next stage (:meth:`Controller.handover`, :attr:`RigContext.handover`), writes it into the run folder
@@ -90,6 +97,10 @@ class RigContext:
     n_rig_ticks: int           # rig ticks of the run
     S: np.ndarray              # force-fight coordinates z = S·F (N−1 × N)
     D: np.ndarray              # distribution of u to the EMAs (N × N−1)
+    # z_new = T·z_old at a reconfiguration (N−1 × N−1). S, D and T are the loop's own arrays: once the
+    # monitors passivate an EMA of three or more, the rig computer switches S and D in place to the
+    # driven set's and sets T, and RIG_INPUTS.reconfigured is 1 for that tick (rigsim.blocks.rig_computer)
+    T: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     # what the previous stage's controllers handed over (staged scenarios), by controller name
     handover: dict[str, Any] = field(default_factory=dict)
 

@@ -138,4 +138,5 @@ def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_
                 lc_threshold_N=m.load_cell.threshold_N, lc_relative=m.load_cell.relative,
                 lc_alpha=1.0 - math.exp(-rig_period_s / m.load_cell.filter_s), lc_confirm_s=m.load_cell.confirmation_s,
                 passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s,
+                reduced_set_on=int(m.reduced_set_compensation),
                 correction_fade=math.exp(-rig_period_s / m.compensation_fade_s) if m.compensation_fade_s > 0 else 0.0)

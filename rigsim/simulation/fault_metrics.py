@@ -41,6 +41,8 @@ FAULT_METRICS = (
            "passivation (or the end): the force fight the fault alone causes while both EMAs are driven", "truth"),
     Signal("passivated_ema_force_max_abs_N", "N", "peak |force| in the first passivated EMA's link after its "
            "passivation (the damper's force; against a jam, the fight with the seized EMA)", "metrics"),
+    Signal("force_fight_rms_after_reconfiguration_N", "N", "RMS of z_1 of the EMAs still driven from the first "
+           "reconfiguration to the end: how well they go on together (null: none)", "metrics"),
     Signal("surface_deviation_max_abs_rad", "rad", "peak |δ − δ of the healthy twin| after the onset", "truth"),
     Signal("surface_deviation_last10pct_rad", "rad", "mean |δ − δ of the healthy twin| over the last 10 % of the "
            "run", "truth"),
@@ -70,7 +72,14 @@ def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario) -> list[
         if ema_faults[i].passivated:
             out.append(dict(time_s=float(ema_faults[i].passivated_s), kind="passivation", ema=i + 1, monitor=None,
                             what=f"EMA {i + 1} passivated ({'damping' if scenario.monitors.passivation == 'damping' else 'free'})"))
-    return sorted(out, key=lambda ev: (ev["time_s"], ev["kind"] != "fault"))
+        if ema_faults[i].reconfigured:
+            left = [k + 1 for k in range(len(ema_faults)) if not ema_faults[k].passivated
+                    or ema_faults[k].passivated_s > ema_faults[i].passivated_s]
+            out.append(dict(time_s=float(ema_faults[i].passivated_s), kind="reconfiguration", ema=i + 1,
+                            monitor=None, what=f"EMAs {', '.join(map(str, left))} go on with the force-fight "
+                                               f"compensation of their set"))
+    order = {"fault": 0, "alarm": 1, "passivation": 2, "reconfiguration": 3}
+    return sorted(out, key=lambda ev: (ev["time_s"], order[ev["kind"]]))
 
 
 def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = None) -> dict:
@@ -99,6 +108,9 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
         out["passivation_latency_s"] = t_pass - onset
         out["passivated_faulty_ema"] = int(passive[0]["ema"] in faulty)
     t, ff = signals["time_s"], signals["force_fight/true_N"]
+    t_re = next((e["time_s"] for e in evs if e["kind"] == "reconfiguration"), None)
+    if t_re is not None and np.any(t >= t_re):
+        out["force_fight_rms_after_reconfiguration_N"] = float(np.sqrt(np.mean(ff[t >= t_re] ** 2)))
     if t_pass is not None and np.any(t >= t_pass):
         out["passivated_ema_force_max_abs_N"] = float(np.max(np.abs(signals[f"ema{passive[0]['ema']}/force_N"][t >= t_pass])))
     on = t >= onset

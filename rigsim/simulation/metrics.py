@@ -3,9 +3,11 @@
 Force-fight figures use the true force fight ΔF = F_1 - F_2 in the load paths (the simulator's
 truth), over the whole run; ``*_measured_*`` use what the rig computer sees through its load cells.
 With N EMAs, EMA k's force fight is its force against the mean of the others', z_k = F_k - mean_{j≠k} F_j
-(``emaK_force_fight_rms_N``; for two EMAs z_1 = -z_2 = ΔF), ``force_fight/true_N`` is z_1, and
-``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of ΔF
-itself).
+(``emaK_force_fight_rms_N``; for two EMAs z_1 = -z_2 = ΔF), ``force_fight/true_N`` is z_1 of the EMAs
+driven, and ``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of
+ΔF itself). With three or more, once the monitors passivate an EMA the others' mean is over the EMAs
+still driven and the passivated one's force fight is 0 (:func:`driven_force_fights`); the run's force
+fight is then the worst EMA's sample by sample.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ METRICS = (
     Signal("true_mismatch_rms_m", "m", "RMS of the injected position mismatch along the run", "truth"),
     Signal("true_mismatch_max_abs_m", "m", "peak |injected mismatch|", "truth"),
     Signal("emaK_force_max_abs_N", "N", "peak |force| of EMA k", "metrics"),
-    Signal("emaK_force_fight_rms_N", "N", "RMS of EMA k's force against the mean of the others'", "metrics"),
+    Signal("emaK_force_fight_rms_N", "N", "RMS of EMA k's force against the mean of the others' (N > 2 with "
+           "EMAs passivated: the others still driven; a passivated EMA's is 0)", "metrics"),
 )
 
 # Force-sign transitions: samples whose mean actuator force is within this band around zero, where
@@ -96,6 +99,22 @@ def ema_names(signals: dict) -> list[str]:
                    and k.count("/") == 1}, key=lambda e: int(e[3:]))
 
 
+def driven_force_fights(forces: list, passivated: list, emas: list) -> dict | None:
+    """EMA k against the mean of the other EMAs still driven, sample by sample (three or more EMAs, some
+    passivated by the monitors): a passivated EMA fights no more (0 from its passivation), the others
+    share the load among themselves. None: every EMA driven throughout."""
+    driven = [1.0 - np.asarray(p, float) for p in passivated]
+    if all(np.all(d == 1.0) for d in driven):
+        return None
+    total = sum(f * d for f, d in zip(forces, driven))
+    count = sum(driven)
+    out = {}
+    for e, f, d in zip(emas, forces, driven):
+        others = np.maximum(count - d, 1.0)
+        out[e] = d * (f - (total - d * f) / others)
+    return out
+
+
 def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_time_s: float, status: str) -> dict:
     emas = ema_names(signals)
     n = len(emas)
@@ -106,7 +125,13 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
     total = sum(forces)
     # EMA k against the mean of the others
     per_ema = {e: f - (total - f) / (n - 1) for e, f in zip(emas, forces)} if n > 1 else {}
-    if n > 2:  # the worst EMA; two EMAs keep ΔF = F_1 - F_2 itself
+    driven = (driven_force_fights(forces, [signals[f"{e}/monitor/passivated"] for e in emas], emas)
+              if n > 2 and all(f"{e}/monitor/passivated" in signals for e in emas) else None)
+    if driven is not None:  # EMAs passivated: the worst driven EMA's, sample by sample
+        per_ema = driven
+        z = np.array(list(per_ema.values()))
+        ff = z[np.argmax(np.abs(z), axis=0), np.arange(z.shape[1])]
+    elif n > 2:  # the worst EMA; two EMAs keep ΔF = F_1 - F_2 itself
         ff = max(per_ema.values(), key=rms)
     duration = float(signals["time_s"][-1]) if len(signals["time_s"]) else 0.0
     rev = reversal_mask(signals["time_s"], sum(signals[f"{e}/rod/position_m"] for e in emas) / max(n, 1))

@@ -37,7 +37,7 @@ from rigsim.blocks.faults import EMA_FAULT_STATE, FAULT_EVENTS
 from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
 from rigsim.blocks.monitors import EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_STATE
 from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE
-from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates
+from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates, reduced_coordinates
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
 from rigsim.engine import core, kernel_cache, loopgen
 from rigsim.engine.signals import EMA_LOG, HEALTH_EMA_LOG, HEALTH_RIG_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
@@ -176,8 +176,12 @@ class Simulator:
         self.data = mujoco.MjData(self.model)
         self.ids = RigIds.resolve(self.model)
         S, D = force_fight_coordinates(self.n_ema, scenario.controllers.split_ema1)
+        # the reduced sets' coordinates, made before the run (the loop switches S, D in place)
+        self._S_sets, self._D_sets = reduced_coordinates(self.n_ema, scenario.controllers.split_ema1)
+        n_c = S.shape[0]
         self.context = RigContext(rig=rig, scenario=scenario, n_ema=self.n_ema, rig_period_s=self.rig_div * dt,
                                   latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
+                                  T=np.eye(n_c),
                                   handover=dict(handover or {}))
         self.controllers = scenario_controllers(self.context) + list(controllers or [])
         self._extra_controllers, self._handover = bool(controllers), dict(handover or {})
@@ -348,7 +352,7 @@ class Simulator:
                              ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment,
                              frictionloss=m.dof_frictionloss, tendon_stiffness=m.tendon_stiffness,
                              tendon_damping=m.tendon_damping),
-            rig=core.Rig(params=rig_p, state=rig_st, S=np.ascontiguousarray(ctx.S), D=np.ascontiguousarray(ctx.D),
+            rig=core.Rig(params=rig_p, state=rig_st, S=ctx.S, D=ctx.D, S_sets=self._S_sets, D_sets=self._D_sets, T=ctx.T,
                          position_refs=pos_refs, references=refs,
                          faults=FAULT_EVENTS.pack_rows(derivation.fault_event_rows(sc.faults)),
                          monitor_params=MONITOR_PARAMETERS.pack(**derivation.monitor_row(
