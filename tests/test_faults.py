@@ -8,6 +8,7 @@ import pytest
 from conftest import run_cli_in_process
 from rigsim import Simulator, load_scenario, run
 from rigsim.blocks.faults import MOTOR_OPEN, MOTOR_SHORT
+from rigsim.blocks.monitors import ALARM_LVDT_RESOLVER
 from rigsim.engine.signals import HEALTH_EMA_SIGNALS, HEALTH_RIG_SIGNALS
 from rigsim.simulation.scenario import default_scenario, shipped_scenarios
 
@@ -281,15 +282,20 @@ def test_the_controllers_see_the_monitors_decisions_and_the_grnn_stops_learning(
     sc = load_scenario("lvdt_drift", ["duration_s=6.0", "controllers.grnn.enabled=true"])
     sim = Simulator(sc)
     sim.reset()
-    seen = []
+    seen, modes = [], []
     while not sim.done:
         inputs = sim.advance(50)
         seen.append((inputs["time_s"], inputs["compensation_on"], int(inputs["passivated"][0]),
                      int(inputs["passivated"][1])))
+        modes.append((inputs["time_s"], tuple(inputs["motor_mode"]), tuple(inputs["alarms"])))
     r = sim.finish()
     t_stop = next(e["time_s"] for e in r.events if e["kind"] == "passivation")
     assert all(c == 1 and p1 == 0 for t, c, p1, _ in seen if t < t_stop - 1e-9)
     assert all(c == 0 and p1 == 1 and p2 == 0 for t, c, p1, p2 in seen if t > t_stop + 1e-9)
+    # each EMA's motor mode and latched alarms: EMA 1 shorted (damping) with its LVDT/resolver alarm after
+    assert all(m == (0, 0) and a == (0, 0) for t, m, a in modes if t < t_stop - 1e-9)
+    assert all(m == (MOTOR_SHORT, 0) and a[0] & ALARM_LVDT_RESOLVER and a[1] == 0
+               for t, m, a in modes if t > t_stop + 1e-9)
     w_t, w = r.arrays["grnn/weights_time_s"], r.arrays["grnn/weights_m"]
     frozen = w[w_t > t_stop + 0.01]
     assert len(frozen) > 10 and np.ptp(frozen, axis=0).max() == 0.0

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from functools import cached_property
 
-from pydantic import BaseModel, ConfigDict
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class Strict(BaseModel):
@@ -13,3 +15,10 @@ class Strict(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
                               ignored_types=(cached_property,))
+
+
+class UserObject(Strict):
+    """A user's importable ``module:object`` factory, called with the rig context and ``settings``."""
+
+    object: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_.]*$")
+    settings: dict[str, Any] = Field(default_factory=dict)

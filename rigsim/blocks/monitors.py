@@ -37,8 +37,13 @@ The rest is re-planned (:func:`passivated`):
   ``monitors.compensation_fade_s`` (no step in the healthy EMA's reference; 0: at once).
 
 The compensation stops for as long as any of its reasons holds (``stop_reasons``, a bit mask: the
-force-fight alarm, a passivation that left one EMA, each EMA's load-cell alarm). With monitors off
+force-fight alarm, a passivation that left one EMA, an alarm on each EMA's readings). With monitors off
 (``enabled`` 0) nothing runs.
+
+User monitors (``[[monitors.custom]]``) are controllers that correct nothing: they run with the
+controllers every rig tick and write requests into their rows of :data:`MONITOR_REQUESTS` (passivate
+an EMA, stop the compensation). The rig computer acts on a request at its next tick, as on its own
+monitors' alarms (:func:`act_on_requests`), and records when.
 """
 
 from __future__ import annotations
@@ -68,14 +73,23 @@ MONITOR_STATE = Record("monitor state (rig-wide)", {
     "ff_alarm_s": "when the force-fight alarm first confirmed (-1: none)",
     "ff_latched": "1: the force-fight alarm holds (a reconfiguration re-arms it)",
     "compensation_off": "1: the force-fight compensation is stopped (stop_reasons not 0)",
-    "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_LAST_EMA | 1 << (STOP_LOAD_CELL_BIT + i) (EMA i's load cell)",
+    "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_LAST_EMA | 1 << (STOP_EMA_BIT + i) (an alarm on EMA i's readings)",
     "passivated_mask": "bit i: EMA i + 1 passivated", "reconfigured": "1: the coordinates changed this tick",
     "started": "1: past the first tick",
 }, integers=("ff_ticks", "ff_latched", "compensation_off", "stop_reasons", "passivated_mask", "reconfigured",
              "started"))
 # the bits of MONITOR_STATE.stop_reasons
 STOP_FORCE_FIGHT, STOP_LAST_EMA = 1, 2
-STOP_LOAD_CELL_BIT = 2  # EMA i's load-cell alarm: the bit 1 << (STOP_LOAD_CELL_BIT + i)
+STOP_EMA_BIT = 2  # an alarm on EMA i's readings (its load-cell monitor, a user monitor): 1 << (STOP_EMA_BIT + i)
+# the bits of EMA_INPUTS.alarms: the EMA's latched alarms, as the controllers see them
+ALARM_TRACKING, ALARM_LVDT_RESOLVER, ALARM_LOAD_CELL = 1, 2, 4
+# what a user monitor asks of the rig computer: one row per EMA (rigsim.simulation.controller.RigContext.requests)
+MONITOR_REQUESTS = Record("a user monitor's requests", {
+    "passivate": "set to 1: passivate this EMA", "stop_compensation": "set to 1: stop the force-fight compensation "
+    "(this EMA's readings are not to be trusted)",
+    "passivate_s": "when the rig computer acted on the passivation request (-1: not asked)",
+    "stop_s": "when it acted on the stop request (-1: not asked)",
+}, integers=("passivate", "stop_compensation"))
 EMA_MONITOR_STATE = Record("EMA monitor state", {
     "model_m": "the position-loop model's x", "tracking_residual_m": "x_meas - x_model",
     "tracking_ticks": "consecutive ticks above", "tracking_alarm_s": "when confirmed (-1: none)",
@@ -115,11 +129,15 @@ def passivate(i, faults, mode):
 
 @kernel
 def force_fight_monitor(p, st, S, ema_inputs, time_s):
-    """The rig-wide monitor on the measured force-fight coordinates; returns True at the run's first
-    tick (the per-EMA monitors initialise their models then)."""
+    """The rig-wide monitor on the measured force-fight coordinates, while two or more EMAs are driven
+    (with one left, F_1 − F_2 is load sharing, not a fight); returns True at the run's first tick (the
+    per-EMA monitors initialise their models then)."""
     first = st.started == 0
     st.started = 1
-    if p.ff_on:
+    driven = 0
+    for i in range(ema_inputs.shape[0]):
+        driven += 1 - ema_inputs[i].passivated
+    if p.ff_on and driven >= 2:
         level = 0.0
         for j in range(S.shape[0]):
             level = max(level, abs(measured_coordinate_N(S, j, ema_inputs)))
@@ -131,6 +149,13 @@ def force_fight_monitor(p, st, S, ema_inputs, time_s):
                 st.ff_alarm_s = time_s
             stop_compensation(st, STOP_FORCE_FIGHT)
     return first
+
+
+@kernel
+def alarm_bits(e):
+    """EMA monitor state ``e``'s latched alarms as ALARM_* bits."""
+    return ((ALARM_TRACKING if e.tracking_alarm_s >= 0.0 else 0) | (ALARM_LVDT_RESOLVER if e.lvdt_alarm_s >= 0.0 else 0)
+            | (ALARM_LOAD_CELL if e.lc_alarm_s >= 0.0 else 0))
 
 
 @kernel
@@ -155,9 +180,9 @@ def passivated(i, rig, faults):
         return False
     reconfigure(st.passivated_mask, rig.S, rig.D, rig.S_sets, rig.D_sets, rig.T)
     st.reconfigured, faults[i].reconfigured = 1, 1
-    # the passivation isolated what the force-fight alarm and this EMA's load-cell alarm saw
+    # the passivation isolated what the force-fight alarm and the alarms on this EMA's readings saw
     st.ff_latched, st.ff_ticks = 0, 0
-    st.stop_reasons &= ~(STOP_FORCE_FIGHT | (1 << (STOP_LOAD_CELL_BIT + i)))
+    st.stop_reasons &= ~(STOP_FORCE_FIGHT | (1 << (STOP_EMA_BIT + i)))
     st.compensation_off = 1 if st.stop_reasons != 0 else 0
     return True
 
@@ -207,3 +232,22 @@ def ema_monitors(p, e, m, command_m, gap_m, first, passivated, time_s):
 def tracking_alpha(position_gain_rad_per_m_s: float, ratio_m_per_rad: float, rig_period_s: float) -> float:
     """α of the position-loop model: its pole K_PP·r [1/s] sampled at T_rig."""
     return 1.0 - math.exp(-position_gain_rad_per_m_s * ratio_m_per_rad * rig_period_s)
+
+
+@kernel
+def act_on_requests(rig, faults, time_s):
+    """The user monitors' requests (``rig.requests``: a row of :data:`MONITOR_REQUESTS` per monitor and EMA),
+    each acted on once: a stop as an alarm on that EMA's readings, a passivation as the built-in monitors'."""
+    req, mp, st = rig.requests, rig.monitor_params[0], rig.monitor_state[0]
+    for k in range(req.shape[0]):
+        for i in range(req.shape[1]):
+            r = req[k, i]
+            if r.stop_compensation and r.stop_s < 0.0:
+                r.stop_s = time_s
+                if not faults[i].passivated:
+                    stop_compensation(st, 1 << (STOP_EMA_BIT + i))
+            if r.passivate and r.passivate_s < 0.0:
+                r.passivate_s = time_s
+                if passivate(i, faults, mp.passivation_mode):
+                    faults[i].passivated_s = time_s
+                    passivated(i, rig, faults)

@@ -33,7 +33,8 @@ RIG_INPUTS = Record("rig computer inputs", {
     "hinge_moment_ref_N_m": "T_h demanded of the load control",
     "compensation_on": "1 while the force-fight compensation is applied; 0 once the monitors stopped it",
     "reconfigured": "1 at the first tick of a reduced set's coordinates (S, D and the map T just changed)",
-}, integers=("tick", "compensation_on", "reconfigured"))
+    "force_fight_alarm": "1 while the force-fight monitor's alarm holds (a reconfiguration re-arms it)",
+}, integers=("tick", "compensation_on", "reconfigured", "force_fight_alarm"))
 EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "position_ref_m": "x*_ref: the EMA's position reference before any correction",
     "lvdt_position_m": "LVDT reading",
@@ -42,7 +43,9 @@ EMA_INPUTS = Record("EMA inputs of the rig computer", {
     "motor_speed_rad_s": "resolver speed",
     "motor_current_q_A": "motor q-axis current",
     "passivated": "1 once the rig computer has passivated this EMA (rigsim.blocks.monitors)",
-}, integers=("passivated",))
+    "motor_mode": "how its motor is driven: 0 by its ECU, 1 windings open, 2 shorted (rigsim.blocks.faults)",
+    "alarms": "its monitors' latched alarms: 1 tracking, 2 LVDT/resolver, 4 load cell (rigsim.blocks.monitors)",
+}, integers=("passivated", "motor_mode", "alarms"))
 
 
 @kernel

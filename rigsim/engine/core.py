@@ -39,7 +39,7 @@ from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, act
                                   lvdt_with_fault_m, motor_mode)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
-from rigsim.blocks.monitors import (STOP_LOAD_CELL_BIT, ema_monitors, force_fight_monitor, load_cell_monitor,
+from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor, load_cell_monitor,
                                    lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
@@ -52,7 +52,8 @@ Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bin
 Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss "
                    "tendon_stiffness tendon_damping")  # MuJoCo's (the last three: mjModel's, changed by faults)
 Rig = namedtuple("Rig", "params state S D S_sets D_sets T position_refs references faults monitor_params "
-                 "monitor_state")  # S, D: the driven set's (rig_computer.reconfigure); T: its state map
+                 "monitor_state requests")  # S, D: the driven set's (rig_computer.reconfigure); T: its state
+# map; requests: the user monitors' (monitors.MONITOR_REQUESTS, one row per monitor and EMA)
 Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_faulted "
                   "pmsm_faulted_damped pmsm_state cascade cascade_state plant faults monitors")
 # pmsm_damped: the motor in damping mode (R + R_d); *_faulted: with the EMA's motor fault (its own motor otherwise)
@@ -160,9 +161,12 @@ def measure_tick(rk, views, rig, emas, noise, io):
     # what the monitors decided, for the controllers (a learning law stops learning on faulty data)
     rig_in.compensation_on = 1 - rig.monitor_state[0].compensation_off
     rig_in.reconfigured = rig.monitor_state[0].reconfigured
+    rig_in.force_fight_alarm = rig.monitor_state[0].ff_latched
     rig.monitor_state[0].reconfigured = 0
     for i in range(ids.shape[0]):
         ema_in[i].passivated = emas.faults[i].passivated
+        ema_in[i].motor_mode = motor_mode(emas.faults[i])
+        ema_in[i].alarms = alarm_bits(emas.monitors[i])
 
 
 @inline_kernel
@@ -195,7 +199,9 @@ def monitor_tick(views, rig, emas, io, t):
                 passivated(i, rig, faults)
         motor_force = emas.pmsm[i].torque_per_amp_N_m_per_A * m.motor_current_q_A / sens_p[i].ratio_m_per_rad
         if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t) and not faults[i].passivated:
-            stop_compensation(mst, 1 << (STOP_LOAD_CELL_BIT + i))
+            stop_compensation(mst, 1 << (STOP_EMA_BIT + i))
+    if rig.requests.shape[0]:
+        act_on_requests(rig, faults, t)
 
 
 @inline_kernel

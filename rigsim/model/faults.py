@@ -29,7 +29,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
 
-from rigsim.base.schema import Strict
+from rigsim.base.schema import Strict, UserObject
 
 
 class _Fault(Strict):
@@ -163,6 +163,12 @@ class LoadCellMonitor(Strict):
     confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
 
 
+class CustomMonitor(UserObject):
+    """A user's monitor: ``object`` names an importable ``module:object`` factory, called with the rig
+    context and ``settings``, that returns a controller which corrects nothing and writes its requests
+    (passivate an EMA, stop the compensation) into ``context.requests`` (:mod:`rigsim.blocks.monitors`)."""
+
+
 class Monitors(Strict):
     """``[monitors]``: the rig computer's monitors and what a confirmed alarm does. ``enabled = false``
     (the default): none run, and nothing of the run changes."""
@@ -172,6 +178,9 @@ class Monitors(Strict):
     tracking: TrackingMonitor = TrackingMonitor()
     lvdt_resolver: LvdtResolverMonitor = LvdtResolverMonitor()
     load_cell: LoadCellMonitor = LoadCellMonitor()
+    custom: list[CustomMonitor] = Field(default_factory=list, description=(
+        "user monitors, run with the controllers every rig tick; the rig computer acts on their requests "
+        "at its next tick"))
     passivation: Literal["damping", "free"] = Field("damping", description=(
         "a passivated EMA's motor: windings short-circuited (a damper) or open (free)"))
     reduced_set_compensation: bool = Field(True, description=(
@@ -181,3 +190,9 @@ class Monitors(Strict):
         "once the compensation stops, its last correction fades out with this time constant [s] (0: at once): "
         "a tenth of a second, twice the position loop's time constant at 5 Hz, so the healthy EMAs' "
         "references move without a step"))
+
+    @model_validator(mode="after")
+    def _custom_needs_enabled(self) -> "Monitors":
+        if self.custom and not self.enabled:
+            raise ValueError("user monitors (monitors.custom) run only with monitors.enabled = true")
+        return self

@@ -44,6 +44,11 @@ class (:mod:`rigsim.simulation.registry`). A scenario names a user controller by
 (``[[controllers.custom]]``), a factory called as ``object(context, settings)`` that returns a
 :class:`Controller`.
 
+A **monitor** of the user (``[[monitors.custom]]``, :mod:`rigsim.blocks.monitors`) is a controller that
+corrects nothing: built the same way, run first every tick, it writes its requests into
+``RigContext.requests`` (passivate an EMA, stop the compensation); the rig computer acts on them at its
+next tick.
+
 A controller reads S and D from :class:`RigContext` and keeps those arrays (not copies): on a rig of three
 or more EMAs the rig computer switches them in place once an EMA is passivated, to the coordinates of the
 EMAs still driven. At that tick (``inputs.reconfigured``) a controller with state per coordinate maps it
@@ -103,6 +108,9 @@ class RigContext:
     T: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     # what the previous stage's controllers handed over (staged scenarios), by controller name
     handover: dict[str, Any] = field(default_factory=dict)
+    # a user monitor's requests to the rig computer, one rigsim.blocks.monitors.MONITOR_REQUESTS row per
+    # EMA (set passivate or stop_compensation to 1; acted on at the next rig tick); empty for a controller
+    requests: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def n_coordinates(self) -> int:

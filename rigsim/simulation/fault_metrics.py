@@ -49,10 +49,17 @@ FAULT_METRICS = (
 )
 
 
-def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario) -> list[dict]:
+def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario, user=()) -> list[dict]:
     """The run's events in time order: ``{"time_s", "kind", "what", "ema" (1-based or None), "monitor"}``,
-    from the loop's records (fault events, monitor states, EMA fault states)."""
+    from the loop's records (fault events, monitor states, EMA fault states; ``user``: each user
+    monitor's name and request rows, its alarms when the rig computer acted on them)."""
     out = []
+    for name, rows in user:
+        for i, r in enumerate(rows):
+            for t, then in ((r.stop_s, "the force-fight compensation stops"), (r.passivate_s, "passivate")):
+                if t >= 0.0:
+                    out.append(dict(time_s=float(t), kind="alarm", ema=i + 1, monitor=name,
+                                    what=f"monitor {name}: alarm on EMA {i + 1} ({then})"))
     for f, (fired, t) in zip(scenario.faults, faults_fired):
         if fired:
             detail = getattr(f, "mode", getattr(f, "windings", ""))

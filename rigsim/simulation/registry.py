@@ -17,6 +17,8 @@ and ``metrics`` (the names its analysis adds to ``metrics.json``).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import importlib.metadata
 from functools import lru_cache
 
@@ -84,9 +86,22 @@ def memory_estimates(scenario, n_ema: int) -> dict[str, float]:
 def scenario_kernels(scenario) -> tuple | None:
     """The controllers' kernels the scenario's loop compiles, without building the controllers (for the
     compile notice); None with user controllers (unknown before they are built)."""
-    if scenario.controllers.custom:
+    if scenario.controllers.custom or scenario.monitors.custom:
         return None
     return tuple(tuple(cls.kernels) for cls, _ in _enabled(scenario))
+
+
+def scenario_monitors(ctx: RigContext, requests) -> list[Controller]:
+    """The scenario's user monitors (``[[monitors.custom]]``), built, each with its own rows of ``requests``
+    (one per monitor: :data:`rigsim.blocks.monitors.MONITOR_REQUESTS` rows, one per EMA) in its context."""
+    out: list[Controller] = []
+    for k, entry in enumerate(ctx.scenario.monitors.custom):
+        where = f"monitors.custom[{k}].object"
+        factory = load_object(entry.object, where)
+        if not callable(factory):
+            raise ScenarioError(f"{where}: {entry.object} is not callable")
+        out.append(check_controller(factory(replace(ctx, requests=requests[k]), dict(entry.settings)), where))
+    return out
 
 
 def scenario_controllers(ctx: RigContext) -> list[Controller]:

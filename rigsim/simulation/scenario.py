@@ -23,7 +23,7 @@ from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloa
 from pydantic_core import PydanticCustomError
 
 from rigsim.base.errors import ScenarioError
-from rigsim.base.schema import Strict
+from rigsim.base.schema import Strict, UserObject
 from rigsim.model.faults import FAULT_KINDS, Fault, Monitors
 from rigsim.model.imperfections import EmaImperfections, Imperfections
 from rigsim.model.params import RigParameters, load_rig
@@ -39,12 +39,9 @@ class SensorOptions(Strict):
     quantization: bool = True
 
 
-class CustomController(Strict):
+class CustomController(UserObject):
     """A user's force-fight controller (``rigsim.simulation.controller``): ``object`` names an importable
     ``module:object`` factory, called with the rig context and ``settings``."""
-
-    object: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_.]*$")
-    settings: dict[str, Any] = Field(default_factory=dict)
 
 
 class ControllerSettings(Strict):

@@ -35,7 +35,7 @@ from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE
 from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
 from rigsim.blocks.faults import EMA_FAULT_STATE, FAULT_EVENTS
 from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
-from rigsim.blocks.monitors import EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_STATE
+from rigsim.blocks.monitors import EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_REQUESTS, MONITOR_STATE
 from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE
 from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates, reduced_coordinates
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
@@ -50,7 +50,7 @@ from rigsim.simulation.log_store import (LOG_IN_MEMORY_MAX_BYTES, LOG_IN_MEMORY_
                                         _mapped_zeros, log_directory)
 from rigsim.simulation.fault_metrics import events, fault_metrics
 from rigsim.simulation.metrics import compute_metrics
-from rigsim.simulation.registry import memory_estimates, scenario_controllers, scenario_kernels
+from rigsim.simulation.registry import memory_estimates, scenario_controllers, scenario_kernels, scenario_monitors
 from rigsim.simulation.result import RunResult, signal_catalogue
 from rigsim.simulation.scenario import Scenario
 
@@ -183,7 +183,11 @@ class Simulator:
                                   latency_ticks=self.latency_ticks, n_rig_ticks=self.n_rig, S=S, D=D,
                                   T=np.eye(n_c),
                                   handover=dict(handover or {}))
-        self.controllers = scenario_controllers(self.context) + list(controllers or [])
+        # the user monitors' requests to the rig computer (a row per monitor and EMA; times -1: none yet)
+        self._requests = MONITOR_REQUESTS.zeros(len(scenario.monitors.custom), self.n_ema)
+        self._requests.passivate_s, self._requests.stop_s = -1.0, -1.0
+        self.monitors = scenario_monitors(self.context, self._requests)
+        self.controllers = self.monitors + scenario_controllers(self.context) + list(controllers or [])
         self._extra_controllers, self._handover = bool(controllers), dict(handover or {})
         names_ = [c.name for c in self.controllers]
         if len(set(names_)) != len(names_):
@@ -357,7 +361,7 @@ class Simulator:
                          faults=FAULT_EVENTS.pack_rows(derivation.fault_event_rows(sc.faults)),
                          monitor_params=MONITOR_PARAMETERS.pack(**derivation.monitor_row(
                              sc.monitors, rig, design_gains(rig).position_p_rad_per_m_s, t_rig)),
-                         monitor_state=_alarms_unset(MONITOR_STATE.zeros())),
+                         monitor_state=_alarms_unset(MONITOR_STATE.zeros()), requests=self._requests),
             emas=emas, loads=loads,
             log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema),
                          health_rig=self._zeros(HEALTH_RIG_LOG, n_log if self.health else 0),
@@ -484,13 +488,11 @@ class Simulator:
 
     def inputs(self) -> dict:
         """What the rig computer sees at the current tick: time, ΔF*, T_h*, whether the force-fight
-        compensation is on, and per EMA its inputs (:data:`rigsim.blocks.rig_computer.EMA_INPUTS`, the
-        passivation among them), as arrays over the EMAs."""
+        compensation is on, whether the coordinates just changed, the force-fight alarm, and per EMA its
+        inputs (:data:`rigsim.blocks.rig_computer.EMA_INPUTS`: passivation, motor mode and alarms among
+        them), as arrays over the EMAs."""
         rig_in, ema_in = self._loop.io.rig_inputs[0], self._loop.io.ema_inputs
-        out = {"time_s": float(rig_in.time_s), "tick": int(rig_in.tick),
-               "force_fight_ref_N": float(rig_in.force_fight_ref_N),
-               "hinge_moment_ref_N_m": float(rig_in.hinge_moment_ref_N_m),
-               "compensation_on": int(rig_in.compensation_on)}
+        out = {f: (float(rig_in[f]) if RIG_INPUTS.dtype[f].kind == "f" else int(rig_in[f])) for f in RIG_INPUTS.fields}
         out.update({f: ema_in[f].copy() for f in EMA_INPUTS.fields})
         return out
 
@@ -719,7 +721,8 @@ class Simulator:
         if loop is None or not self.health:
             return []
         fired = [(int(ev.fired), float(ev.fired_s)) for ev in loop.rig.faults]
-        return events(loop.rig.monitor_state[0], fired, loop.emas.monitors, loop.emas.faults, self.scenario)
+        return events(loop.rig.monitor_state[0], fired, loop.emas.monitors, loop.emas.faults, self.scenario,
+                      user=[(m.name, loop.rig.requests[k]) for k, m in enumerate(self.monitors)])
 
     def _healthy_twin_signals(self, status: str) -> dict | None:
         """The signals of this run's scenario without its faults (same seed: the same noise), for what the
