@@ -323,3 +323,71 @@ def test_the_health_signals_are_in_the_signal_catalogue(tmp_path):
 
     names = {row["name"] for row in json.loads((tmp_path / "run" / "signals.json").read_text())}
     assert set(np.load(tmp_path / "run" / "signals.npz").files) <= names
+
+
+def test_a_worn_rod_end_fights_as_the_clearance_built_into_the_model():
+    """Wear widens EMA 2's surface link dead band every rig tick (MuJoCo's tendon and the loop's link law):
+    once grown to its size c the static force fight under a constant hinge moment is the one of a rig
+    built with that clearance (mjcf's tendon spring length), for two sizes."""
+    load = ["hinge_moment={kind=\"constant\", value=2000.0}"]
+    plain = run(_still(1.6, *load))
+    for c in (1e-4, 5e-5):
+        wear = run(_still(1.6, *load, f'faults=[{{kind="wear", ema=2, onset_s=0.2, rate_m_per_s=1.7e-4, size_m={c}}}]'))
+        built = run(_still(1.6, *load, f"imperfections.ema2.surface_clearance_m={c}"))
+        ff_built = _at(built, "force_fight/true_N", 1.55)
+        assert abs(ff_built) > 1000.0 and abs(_at(plain, "force_fight/true_N", 1.55)) < 1e-3 * abs(ff_built)
+        assert _at(wear, "force_fight/true_N", 1.55) == pytest.approx(ff_built, rel=0.01)
+        assert abs(_at(wear, "force_fight/true_N", 0.15)) < 1e-3 * abs(ff_built)  # nothing before the onset
+
+
+def test_a_trigger_applies_the_fault_when_the_surface_or_the_load_gets_there():
+    sc = load_scenario("monitored", ["duration_s=3.0", "monitors.enabled=false",
+                                     'faults=[{kind="jam", ema=1, onset_s=0.2, trigger_deflection_rad=-0.05}, '
+                                     '{kind="load_cell", ema=2, onset_s=0.0, mode="zero", trigger_hinge_moment_N_m=500.0}]'])
+    r = run(sc)
+    t_rig = 1.0 / sc.rig_parameters().rates.rig_rate_Hz
+    onsets = {e["what"]: e["time_s"] for e in r.events if e["kind"] == "fault"}
+    t_jam, t_lc = onsets["fault: jam on EMA 1"], onsets["fault: load_cell zero on EMA 2"]
+    # the first rig tick at which the reference trajectories (evaluated independently) reach the levels
+    ticks = np.arange(0.0, 3.0, t_rig)
+    moment = sc.hinge_moment.evaluate(ticks)
+    assert t_lc == pytest.approx(ticks[np.argmax(moment >= 500.0)], abs=1e-9)
+    d = r.signals["surface/deflection_rad"]
+    assert np.all(d[r.time_s < t_jam - 1e-3] > -0.05) and np.interp(t_jam, r.time_s, d) == pytest.approx(-0.05, abs=2e-4)
+    assert np.all(r.signals["ema2/load_cell/force_N"][r.time_s > t_lc + 0.01] == 0.0)  # it reads zero since
+
+
+def test_a_timed_intermittent_sensor_fault_acts_only_in_its_on_parts():
+    sets = ["duration_s=2.0", "monitors.enabled=false"]
+    r = run(load_scenario("monitored", sets + ['faults=[{kind="load_cell", ema=2, onset_s=0.5, mode="bias", size_N=3000.0, '
+                                               'period_s=0.2, on_s=0.05, duration_s=1.0}]']))
+    t, active = r.time_s, r.signals["ema2/fault/active"]
+    since = t - 0.5
+    on = (since >= 0) & (since < 1.0 - 1e-9) & ((since + 1e-9) % 0.2 < 0.05 - 1e-9)
+    # the ground truth is on in the on parts (to the log sample at each edge) and off after the duration
+    edge = np.abs(((since + 0.1) % 0.2) - 0.1) < 1.5e-3
+    edge |= np.abs(((since - 0.05 + 0.1) % 0.2) - 0.1) < 1.5e-3
+    assert np.array_equal(active[~edge] > 0, on[~edge])
+    assert not active[t > 1.5 + 1e-3].any()
+    # and the reading the rig computer samples carries the bias exactly then
+    err = r.signals["ema2/load_cell/sampled_N"] - r.signals["ema2/force_N"]
+    assert np.mean(err[on & ~edge]) == pytest.approx(3000.0, abs=100.0)
+    assert abs(np.mean(err[~on & ~edge & (t > 0.5)])) < 100.0
+
+
+def test_a_noise_burst_is_white_noise_of_its_size_for_its_duration_only():
+    sigma = 1e-4
+    sets = ["duration_s=1.5", "monitors.enabled=false", "sensors.noise=false", "sensors.quantization=false"]
+    burst = run(load_scenario("monitored", sets + [f'faults=[{{kind="lvdt", ema=1, onset_s=0.5, mode="noise", '
+                                                   f'size_m={sigma}, duration_s=0.5}}]']))
+    twin = run(load_scenario("monitored", sets))
+    t = burst.time_s
+    dev = burst.signals["ema1/lvdt/position_m"] - twin.signals["ema1/lvdt/position_m"]
+    inside = (t > 0.5 + 1e-3) & (t < 1.0 - 1e-3)
+    # the reading's deviation is the burst plus the loop's reaction to it (small: the rod stays put)
+    assert np.std(dev[inside]) == pytest.approx(sigma, rel=0.1)
+    assert abs(np.corrcoef(dev[inside][1:], dev[inside][:-1])[0, 1]) < 0.2  # white at the rig rate
+    assert np.all(dev[t < 0.5 - 1e-3] == 0.0)
+    same = run(load_scenario("monitored", sets + [f'faults=[{{kind="lvdt", ema=1, onset_s=0.5, mode="noise", '
+                                                  f'size_m={sigma}, duration_s=0.5}}]']))
+    np.testing.assert_array_equal(same.signals["ema1/lvdt/position_m"], burst.signals["ema1/lvdt/position_m"])

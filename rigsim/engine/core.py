@@ -35,8 +35,9 @@ import numpy as np
 
 from rigsim.blocks.cascade import ecu_tick, position_tick
 from rigsim.blocks.drivetrain import friction_torque_N_m, lead_error_m, link_force_N
-from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, activate_faults, load_cell_with_fault_N,
-                                  lvdt_with_fault_m, motor_mode)
+from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, SENSOR_NOISE, activate_faults,
+                                  load_cell_with_fault_N, lvdt_with_fault_m, motor_mode, sensor_faults_off,
+                                  worn_clearance_m)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
 from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor, load_cell_monitor,
@@ -50,10 +51,12 @@ CHUNK_RIG_TICKS = 100  # rig ticks per call (50 ms simulated at 2 kHz): divides 
 # the groups of arrays the kernels take, by name (numba compiles a named field to a fixed slot)
 Mj = namedtuple("Mj", "step model data")  # mj_step and the addresses of the bindings' mjModel, mjData
 Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity actuator_moment frictionloss "
-                   "tendon_stiffness tendon_damping")  # MuJoCo's (the last three: mjModel's, changed by faults)
-Rig = namedtuple("Rig", "params state S D S_sets D_sets T position_refs references faults monitor_params "
-                 "monitor_state requests")  # S, D: the driven set's (rig_computer.reconfigure); T: its state
-# map; requests: the user monitors' (monitors.MONITOR_REQUESTS, one row per monitor and EMA)
+                   "tendon_stiffness tendon_damping tendon_lengthspring")  # MuJoCo's (the last four: mjModel's,
+# changed by faults)
+Rig = namedtuple("Rig", "params state S D S_sets D_sets T position_refs references faults fault_noise "
+                 "monitor_params monitor_state requests")  # S, D: the driven set's (rig_computer.reconfigure); T: its state
+# map; fault_noise: the noise bursts' standard normal samples (a row per burst, a column per rig tick);
+# requests: the user monitors' (monitors.MONITOR_REQUESTS, one row per monitor and EMA)
 Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_faulted "
                   "pmsm_faulted_damped pmsm_state cascade cascade_state plant faults monitors")
 # pmsm_damped: the motor in damping mode (R + R_d); *_faulted: with the EMA's motor fault (its own motor otherwise)
@@ -131,21 +134,22 @@ def measure_tick(rk, views, rig, emas, noise, io):
     t = rk * rig_p.rig_period_s
     faults = emas.faults
     if rig.faults.shape[0]:
-        activate_faults(rig.faults, faults, t)
-        cut_links(views, emas)
+        activate_faults(rig.faults, faults, t, qpos[rig_p.hinge_qpos], refs[rk].hinge_moment_N_m)
+        cut_links(views, emas, t)
     b = rk - noise_rk0
     idx = st.latency_index
     nxt = (idx + 1) % lat_buf.shape[1]
     for i in range(ids.shape[0]):
         m = ema_in[i]
         m.position_ref_m = pos_refs[i, rk]
+        burst = rig.fault_noise[faults[i].lvdt_noise_row, rk] if faults[i].lvdt_mode == SENSOR_NOISE else 0.0
         m.lvdt_position_m = lvdt_with_fault_m(faults[i], lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos],
                                                                          rig_noise[b, NOISE_LVDT, i]),
-                                              m.lvdt_position_m, t)
+                                              m.lvdt_position_m, t, burst)
         m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m, qpos[ids[i].motor_qpos])
         sens_st[i].load_cell_sampled_N = load_cell_with_fault_N(
             faults[i], load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i]),
-            sens_st[i].load_cell_sampled_N)
+            sens_st[i].load_cell_sampled_N, t)
         lat_buf[i, idx] = sens_st[i].load_cell_sampled_N
         m.load_cell_force_N = lat_buf[i, nxt]
         m.motor_speed_rad_s = qvel[ids[i].motor_dof]
@@ -170,11 +174,18 @@ def measure_tick(rk, views, rig, emas, noise, io):
 
 
 @inline_kernel
-def cut_links(views, emas):
-    """A disconnect fault just applied: its surface link carries nothing from now on (MuJoCo's tendon
-    and the loop's link law)."""
+def cut_links(views, emas, time_s):
+    """A disconnect fault just applied: its surface link carries nothing from now on; a wearing rod end:
+    its dead band widens (MuJoCo's tendon and the loop's link law alike)."""
     for i in range(emas.ids.shape[0]):
         f = emas.faults[i]
+        if f.wear_rate_m_per_s > 0.0:
+            d, t = emas.drivetrain[i], emas.ids[i].link_tendon
+            if time_s == f.wear_onset_s:  # its first tick: the band as built
+                f.wear_low_m, f.wear_high_m = d.link_low_m, d.link_high_m
+            half = 0.5 * worn_clearance_m(f, time_s)
+            d.link_low_m, d.link_high_m = f.wear_low_m - half, f.wear_high_m + half
+            views.tendon_lengthspring[t, 0], views.tendon_lengthspring[t, 1] = d.link_low_m, d.link_high_m
         if f.disconnected and not f.link_cut:
             t = emas.ids[i].link_tendon
             views.tendon_stiffness[t], views.tendon_damping[t] = 0.0, 0.0
@@ -364,7 +375,7 @@ def health_row(rig, emas, log, row):
     h.monitor_compensation_on = 1.0 - mst.compensation_off
     for i in range(emas.ids.shape[0]):
         f, e, he = emas.faults[i], emas.monitors[i], log.health_emas[row, i]
-        he.fault_active = f.active
+        he.fault_active = f.active - sensor_faults_off(f, log.rig[row].time_s)
         he.motor_mode = motor_mode(f)
         he.monitor_passivated = f.passivated
         he.monitor_tracking_residual_m = e.tracking_residual_m

@@ -15,9 +15,17 @@ measured against ground truth (:mod:`rigsim.simulation.fault_metrics`).
 - ``motor``: the PMSM's magnets lose flux (``flux_scale`` on ψ_PM, hence k_t and the back-EMF) or an
   inter-turn short changes its windings (``resistance_scale``, ``inductance_scale``), from the onset.
 - ``lvdt``: the LVDT's reading gets a ``bias`` (a step of ``size_m``), a ``drift`` (``rate_m_per_s``
-  from the onset, up to ``size_m`` when that is not 0) or sticks (``stuck``: it keeps its last value).
-- ``load_cell``: the load cell's sample gets a ``bias`` (``size_N``), a ``gain`` (times ``gain``), or
-  sticks (``stuck``).
+  from the onset, up to ``size_m`` when that is not 0), sticks (``stuck``: it keeps its last value) or
+  gets a noise burst (``noise``: white noise of standard deviation ``size_m``, drawn from the run's seed).
+- ``load_cell``: the load cell's sample gets a ``bias`` (``size_N``), a ``gain`` (times ``gain``), reads
+  ``zero`` or sticks (``stuck``).
+
+- ``wear``: the rod end's bearing wears: the surface attachment's clearance grows by ``rate_m_per_s``
+  from the onset, up to ``size_m`` more (the dead band of the link widens symmetrically, every rig tick).
+
+A sensor fault lasts ``duration_s`` (0: to the end) and may be intermittent (on for ``on_s`` of every
+``period_s``). Any fault may wait for a trigger after its onset: the surface deflection
+(``trigger_deflection_rad``) or the demanded hinge moment (``trigger_hinge_moment_N_m``) reaching a value.
 
 The monitors (:class:`Monitors`, ``[monitors]``) run in the rig computer every rig tick on what it
 measures; a confirmed alarm latches, and its action reconfigures the rig (:mod:`rigsim.blocks.monitors`).
@@ -34,7 +42,36 @@ from rigsim.base.schema import Strict, UserObject
 
 class _Fault(Strict):
     ema: PositiveInt = Field(le=4, description="the faulty EMA, 1 .. rig.ema_count")
-    onset_s: NonNegativeFloat = Field(description="when the fault appears [s]")
+    onset_s: NonNegativeFloat = Field(description="when the fault appears [s] (with a trigger: from when it may)")
+    trigger_deflection_rad: float | None = Field(None, ge=-1.0, le=1.0, description=(
+        "applies at the first rig tick at or after onset_s at which the surface deflection δ has reached "
+        "this value: δ >= it for a value >= 0, δ <= it for a negative one (None: at onset_s)"))
+    trigger_hinge_moment_N_m: float | None = Field(None, ge=-1.0e6, le=1.0e6, description=(
+        "applies at the first rig tick at or after onset_s at which the hinge moment demanded of the load "
+        "control has reached this value (as trigger_deflection_rad; None: at onset_s)"))
+
+    @model_validator(mode="after")
+    def _one_trigger(self):
+        if self.trigger_deflection_rad is not None and self.trigger_hinge_moment_N_m is not None:
+            raise ValueError("one trigger per fault: trigger_deflection_rad or trigger_hinge_moment_N_m")
+        return self
+
+
+class _SensorFault(_Fault):
+    """A sensor fault's course in time: from its onset for ``duration_s`` (0: to the end), on for
+    ``on_s`` of every ``period_s`` when ``period_s`` is not 0 (an intermittent fault: a loose connector)."""
+
+    duration_s: NonNegativeFloat = Field(0.0, description="how long it lasts [s] (0: to the end of the run)")
+    period_s: NonNegativeFloat = Field(0.0, description="intermittent: its period [s] (0: always on)")
+    on_s: NonNegativeFloat = Field(0.0, description="intermittent: how long it is on in each period [s]")
+
+    @model_validator(mode="after")
+    def _intermittent(self):
+        if self.period_s > 0.0 and not 0.0 < self.on_s < self.period_s:
+            raise ValueError("an intermittent fault is on for on_s of each period_s: 0 < on_s < period_s")
+        if self.period_s == 0.0 and self.on_s != 0.0:
+            raise ValueError("on_s needs period_s (an intermittent fault)")
+        return self
 
 
 class Jam(_Fault):
@@ -71,12 +108,14 @@ class MotorFault(_Fault):
         return self
 
 
-class LvdtFault(_Fault):
-    """The LVDT's reading: a bias step, a drift (rate, up to a size), or stuck at its last value."""
+class LvdtFault(_SensorFault):
+    """The LVDT's reading: a bias step, a drift (rate, up to a size), stuck at its last value, or a noise
+    burst (white noise of standard deviation ``size_m`` on every rig tick's reading, for ``duration_s``)."""
 
     kind: Literal["lvdt"]
-    mode: Literal["bias", "drift", "stuck"]
-    size_m: float = Field(0.0, ge=-0.05, le=0.05, description="bias: the step; drift: where it stops (0: never)")
+    mode: Literal["bias", "drift", "stuck", "noise"]
+    size_m: float = Field(0.0, ge=-0.05, le=0.05, description=(
+        "bias: the step; drift: where it stops (0: never); noise: the standard deviation"))
     rate_m_per_s: float = Field(0.0, ge=-0.01, le=0.01, description="drift: how fast it grows [m/s]")
 
     @model_validator(mode="after")
@@ -87,14 +126,19 @@ class LvdtFault(_Fault):
             raise ValueError("a drift needs rate_m_per_s (not 0)")
         if self.mode == "drift" and self.size_m * self.rate_m_per_s < 0.0:
             raise ValueError("a drift's size_m (where it stops) has the sign of its rate_m_per_s")
+        if self.mode == "noise" and self.size_m <= 0.0:
+            raise ValueError("a noise burst needs size_m, its standard deviation (above 0)")
+        if self.mode == "noise" and self.duration_s == 0.0:
+            raise ValueError("a noise burst needs duration_s (above 0)")
         return self
 
 
-class LoadCellFault(_Fault):
-    """The load cell's sample: a bias, a gain, or stuck at its last value."""
+class LoadCellFault(_SensorFault):
+    """The load cell's sample: a bias, a gain, zero (a broken bridge or cable: it reads 0), or stuck at
+    its last value."""
 
     kind: Literal["load_cell"]
-    mode: Literal["bias", "gain", "stuck"]
+    mode: Literal["bias", "gain", "zero", "stuck"]
     size_N: float = Field(0.0, ge=-1.0e6, le=1.0e6, description="bias: added to the reading [N]")
     gain: float = Field(1.0, ge=-10.0, le=10.0, description="gain: the reading multiplied by it (0: reads zero)")
 
@@ -107,8 +151,18 @@ class LoadCellFault(_Fault):
         return self
 
 
-Fault = Annotated[Union[Jam, Disconnect, EcuLoss, MotorFault, LvdtFault, LoadCellFault], Field(discriminator="kind")]
-FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "motor", "lvdt", "load_cell")
+class Wear(_Fault):
+    """The rod end's bearing wears: the surface attachment's clearance (its dead band's full width) grows
+    by ``rate_m_per_s`` from the onset, up to ``size_m`` beyond the clearance the rig is built with."""
+
+    kind: Literal["wear"]
+    rate_m_per_s: PositiveFloat = Field(le=1e-3, description="how fast the clearance grows [m/s]")
+    size_m: PositiveFloat = Field(le=5e-3, description="the clearance it adds at most [m]")
+
+
+Fault = Annotated[Union[Jam, Disconnect, EcuLoss, MotorFault, LvdtFault, LoadCellFault, Wear],
+                  Field(discriminator="kind")]
+FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "motor", "lvdt", "load_cell", "wear")
 
 
 class ForceFightMonitor(Strict):

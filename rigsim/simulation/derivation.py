@@ -11,7 +11,8 @@ import math
 import numpy as np
 
 from rigsim.blocks.cascade import CascadeGains, cascade_parameters
-from rigsim.blocks.faults import KIND_CODES, MOTOR_OPEN, MOTOR_SHORT, SENSOR_MODES, WINDINGS
+from rigsim.blocks.faults import (KIND_CODES, MOTOR_OPEN, MOTOR_SHORT, SENSOR_MODES, TRIGGER_DEFLECTION, TRIGGER_HINGE_MOMENT,
+                                  TRIGGER_TIME, WINDINGS)
 from rigsim.blocks.monitors import tracking_alpha
 from rigsim.blocks.motor import pmsm_parameters
 from rigsim.model.faults import Monitors
@@ -118,10 +119,27 @@ def fault_event_rows(faults) -> list[dict]:
     for f in faults:
         mode = (SENSOR_MODES[f.mode] if f.kind in ("lvdt", "load_cell")
                 else WINDINGS[f.windings] if f.kind == "ecu_loss" else 0)
+        trigger, level = TRIGGER_TIME, 0.0
+        if f.trigger_deflection_rad is not None:
+            trigger, level = TRIGGER_DEFLECTION, f.trigger_deflection_rad
+        elif f.trigger_hinge_moment_N_m is not None:
+            trigger, level = TRIGGER_HINGE_MOMENT, f.trigger_hinge_moment_N_m
+        noise = f.kind == "lvdt" and f.mode == "noise"
         rows.append(dict(kind=KIND_CODES[f.kind], ema=f.ema - 1, onset_s=f.onset_s, mode=mode,
                          size=getattr(f, "size_m", getattr(f, "size_N", 0.0)), rate=getattr(f, "rate_m_per_s", 0.0),
-                         gain=getattr(f, "gain", 1.0), fired=0, fired_s=-1.0))
+                         gain=getattr(f, "gain", 1.0), fired=0, fired_s=-1.0, trigger=trigger, trigger_level=level,
+                         duration_s=getattr(f, "duration_s", 0.0), period_s=getattr(f, "period_s", 0.0),
+                         on_s=getattr(f, "on_s", 0.0),
+                         noise_row=sum(1 for r in rows if r["noise_row"] >= 0) if noise else -1))
     return rows
+
+
+def fault_noise(faults, seed: int, n_rig_ticks: int) -> np.ndarray:
+    """The noise bursts' standard normal samples, a row per LVDT noise fault (in the scenario's order), a
+    column per rig tick: from the seed's third stream (the sensors' noise has the first two, unchanged)."""
+    n = sum(1 for f in faults if f.kind == "lvdt" and f.mode == "noise")
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+    return rng.standard_normal((n, n_rig_ticks)) if n else np.zeros((1, 1))
 
 
 def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_s: float, rig_period_s: float) -> dict:

@@ -355,10 +355,11 @@ class Simulator:
             views=core.Views(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, qfrc_applied=d.qfrc_applied,
                              ten_length=d.ten_length, ten_velocity=d.ten_velocity, actuator_moment=d.actuator_moment,
                              frictionloss=m.dof_frictionloss, tendon_stiffness=m.tendon_stiffness,
-                             tendon_damping=m.tendon_damping),
+                             tendon_damping=m.tendon_damping, tendon_lengthspring=m.tendon_lengthspring),
             rig=core.Rig(params=rig_p, state=rig_st, S=ctx.S, D=ctx.D, S_sets=self._S_sets, D_sets=self._D_sets, T=ctx.T,
                          position_refs=pos_refs, references=refs,
                          faults=FAULT_EVENTS.pack_rows(derivation.fault_event_rows(sc.faults)),
+                         fault_noise=derivation.fault_noise(sc.faults, sc.seed, self.n_rig),
                          monitor_params=MONITOR_PARAMETERS.pack(**derivation.monitor_row(
                              sc.monitors, rig, design_gains(rig).position_p_rad_per_m_s, t_rig)),
                          monitor_state=_alarms_unset(MONITOR_STATE.zeros()), requests=self._requests),
