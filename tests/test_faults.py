@@ -391,3 +391,39 @@ def test_a_noise_burst_is_white_noise_of_its_size_for_its_duration_only():
     same = run(load_scenario("monitored", sets + [f'faults=[{{kind="lvdt", ema=1, onset_s=0.5, mode="noise", '
                                                   f'size_m={sigma}, duration_s=0.5}}]']))
     np.testing.assert_array_equal(same.signals["ema1/lvdt/position_m"], burst.signals["ema1/lvdt/position_m"])
+
+
+def test_a_lost_resolver_freezes_the_angle_the_lvdt_resolver_monitor_compares():
+    """From the onset the monitor's residual d − d_0 grows by the LVDT's travel plus the load cell's change
+    over k_GB (d = x_LVDT − (r·φ − F_lc/k_GB) with φ frozen), and the rig computer reads a zero speed."""
+    # logged at the rig rate: the row at t holds the inputs the rig computer measured at t - T_rig
+    sc = load_scenario("monitored", ["duration_s=1.3", "log_rate_Hz=2000.0", 'faults=[{kind="resolver", ema=1, onset_s=1.0}]'])
+    sim = Simulator(sc)
+    sim.reset()
+    speeds = []
+    while not sim.done:
+        inputs = sim.advance(1)
+        speeds.append((inputs["time_s"], inputs["motor_speed_rad_s"][0], inputs["motor_speed_rad_s"][1]))
+    r = sim.finish()
+    k_gb = sim.builds["ema1"].gearbox_stiffness_N_per_m
+    t = r.time_s
+    t_pass = next(e["time_s"] for e in r.events if e["kind"] == "passivation")
+    assert next(e for e in r.events if e["kind"] == "alarm")["monitor"] == "lvdt_resolver"
+    k0 = np.searchsorted(t, 1.0 - 1e-9)  # the row at the onset: the last tick before it, and φ_0 (the state at 1.0)
+    window = (t > 1.0 + 1e-9) & (t < t_pass)
+    x, f = r.signals["ema1/lvdt/position_m"], r.signals["ema1/load_cell/force_N"]
+    phi = r.signals["ema1/motor/angle_rad"]
+    res = r.signals["ema1/monitor/lvdt_residual_m"]
+    ratio = sc.rig_parameters().ema.drivetrain.ratio_m_per_rad
+    # before the onset the residual follows the true angle (φ at row k0 - 1: that tick's); from it, the frozen φ_0
+    expected = res[k0] + (x[window] - x[k0]) + (f[window] - f[k0]) / k_gb - ratio * (phi[k0] - phi[k0 - 1])
+    assert np.max(np.abs(phi[window] - phi[k0])) * ratio > 1e-4  # the rotor moved: a live angle would differ
+    np.testing.assert_allclose(res[window], expected, atol=2e-6)
+    assert all(w1 == 0.0 and w2 != 0.0 for tt, w1, w2 in speeds if tt > 1.0 + 1e-9)
+    assert all(w1 != 0.0 for tt, w1, _ in speeds if 0.5 < tt < 1.0 - 1e-9)
+
+
+def test_a_resolver_loss_needs_the_d_axis(tmp_path):
+    res = run_cli_in_process("run", "monitored", "--set", "duration_s=0.5", "--set", "rig.ema.motor.d_axis=false",
+                             "--set", 'faults=[{kind="resolver", ema=1, onset_s=0.1}]', "--out", str(tmp_path / "run"))
+    assert res.returncode == 2 and "faults[0].kind" in res.stderr and "d_axis" in res.stderr, res.stderr

@@ -14,6 +14,9 @@ at which its trigger, if any, holds) :func:`activate_faults` switches it on in i
   the EMA's faulty parameter row (flux, resistance, inductance scaled; built before the run);
 - the ball screw (``jammed``): the rig loop holds the motor shaft with a dry-friction level of
   :data:`JAM_TORQUE_N_M`, far beyond any torque the motor (its stall torque) or the load puts on it;
+- the resolver (``resolver_lost``): its angle frozen at the onset's (:func:`resolver_angle_rad`) and its
+  speed 0, for the ECU and the rig computer; the ECU's voltages act on the rotor rotated by the frame
+  error Δ = P·(φ − φ_0), and it reads the currents rotated back (sequenced in :mod:`rigsim.engine.core`);
 - the surface link (``disconnected``): the loop sets its stiffness and damping to zero; (``wear_*``) its
   dead band widens every rig tick by the clearance the wear has added (:func:`worn_clearance_m`), in
   MuJoCo's tendon and in the loop's link law alike.
@@ -28,9 +31,9 @@ from rigsim.base.jit import kernel
 from rigsim.base.records import Record
 
 # codes of FAULT_EVENTS.kind and of the modes (0: none)
-KIND_JAM, KIND_DISCONNECT, KIND_ECU_LOSS, KIND_LVDT, KIND_LOAD_CELL, KIND_MOTOR, KIND_WEAR = range(1, 8)
+KIND_JAM, KIND_DISCONNECT, KIND_ECU_LOSS, KIND_LVDT, KIND_LOAD_CELL, KIND_MOTOR, KIND_WEAR, KIND_RESOLVER = range(1, 9)
 KIND_CODES = {"jam": KIND_JAM, "disconnect": KIND_DISCONNECT, "ecu_loss": KIND_ECU_LOSS, "lvdt": KIND_LVDT,
-              "load_cell": KIND_LOAD_CELL, "motor": KIND_MOTOR, "wear": KIND_WEAR}
+              "load_cell": KIND_LOAD_CELL, "motor": KIND_MOTOR, "wear": KIND_WEAR, "resolver": KIND_RESOLVER}
 MOTOR_DRIVEN, MOTOR_OPEN, MOTOR_SHORT = range(3)
 SENSOR_BIAS, SENSOR_DRIFT, SENSOR_STUCK, SENSOR_GAIN, SENSOR_NOISE, SENSOR_ZERO = range(1, 7)
 SENSOR_MODES = {"bias": SENSOR_BIAS, "drift": SENSOR_DRIFT, "stuck": SENSOR_STUCK, "gain": SENSOR_GAIN,
@@ -66,10 +69,11 @@ EMA_FAULT_STATE = Record("EMA fault state", {
     "load_cell_period_s": "intermittent period (0: always on)", "load_cell_on_s": "on in each period",
     "wear_rate_m_per_s": "the clearance's growth (0: no wear)", "wear_size_m": "the most it adds",
     "wear_onset_s": "its onset", "wear_low_m": "the link's dead band as built: lower end",
-    "wear_high_m": "upper end",
+    "wear_high_m": "upper end", "resolver_lost": "1: the resolver's signal is lost",
+    "resolver_onset_s": "when", "resolver_angle_rad": "the angle it froze at",
 }, integers=("active", "jammed", "disconnected", "link_cut", "motor_faulted", "fault_motor_mode", "passivated",
              "reconfigured", "passivation_mode",
-             "lvdt_mode", "lvdt_noise_row", "load_cell_mode"))
+             "lvdt_mode", "lvdt_noise_row", "load_cell_mode", "resolver_lost"))
 
 
 @kernel
@@ -105,6 +109,8 @@ def activate_faults(events, faults, time_s, deflection_rad, hinge_moment_N_m):
             f.lvdt_mode, f.lvdt_size_m, f.lvdt_rate_m_per_s, f.lvdt_onset_s = ev.mode, ev.size, ev.rate, time_s
             f.lvdt_duration_s, f.lvdt_period_s, f.lvdt_on_s = ev.duration_s, ev.period_s, ev.on_s
             f.lvdt_noise_row = ev.noise_row
+        elif ev.kind == KIND_RESOLVER:
+            f.resolver_lost, f.resolver_onset_s = 1, time_s
         elif ev.kind == KIND_WEAR:
             f.wear_rate_m_per_s, f.wear_size_m, f.wear_onset_s = ev.rate, ev.size, time_s
         elif ev.kind == KIND_LOAD_CELL:
@@ -189,3 +195,15 @@ def motor_mode(f):
 def worn_clearance_m(f, time_s):
     """The clearance a wear fault has added by ``time_s`` [m]: its rate from its onset, up to its size."""
     return min(f.wear_rate_m_per_s * (time_s - f.wear_onset_s), f.wear_size_m)
+
+
+@kernel
+def resolver_angle_rad(f, motor_angle_rad):
+    """The motor angle the resolver reports [rad]: frozen once lost."""
+    return f.resolver_angle_rad if f.resolver_lost else motor_angle_rad
+
+
+@kernel
+def resolver_speed_rad_s(f, motor_speed_rad_s):
+    """The motor speed the resolver reports [rad/s]: 0 once lost (its angle stays frozen)."""
+    return 0.0 if f.resolver_lost else motor_speed_rad_s

@@ -26,6 +26,7 @@ rig computer's inputs with the corrections (``u``, ``c``, the stepping API's ``e
 from __future__ import annotations
 
 import ctypes
+import math
 from collections import namedtuple
 from functools import lru_cache
 from pathlib import Path
@@ -36,8 +37,8 @@ import numpy as np
 from rigsim.blocks.cascade import ecu_tick, position_tick
 from rigsim.blocks.drivetrain import friction_torque_N_m, lead_error_m, link_force_N
 from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, SENSOR_NOISE, activate_faults,
-                                  load_cell_with_fault_N, lvdt_with_fault_m, motor_mode, sensor_faults_off,
-                                  worn_clearance_m)
+                                  load_cell_with_fault_N, lvdt_with_fault_m, motor_mode, resolver_angle_rad,
+                                  resolver_speed_rad_s, sensor_faults_off, worn_clearance_m)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
 from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor, load_cell_monitor,
@@ -146,13 +147,14 @@ def measure_tick(rk, views, rig, emas, noise, io):
         m.lvdt_position_m = lvdt_with_fault_m(faults[i], lvdt_reading_m(sens_p[i], qpos[ids[i].rod_qpos],
                                                                          rig_noise[b, NOISE_LVDT, i]),
                                               m.lvdt_position_m, t, burst)
-        m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m, qpos[ids[i].motor_qpos])
+        m.position_meas_m = measured_position_m(sens_p[i], m.lvdt_position_m,
+                                                resolver_angle_rad(faults[i], qpos[ids[i].motor_qpos]))
         sens_st[i].load_cell_sampled_N = load_cell_with_fault_N(
             faults[i], load_cell_sample_N(sens_st[i], sens_p[i], rig_noise[b, NOISE_LOAD_CELL, i]),
             sens_st[i].load_cell_sampled_N, t)
         lat_buf[i, idx] = sens_st[i].load_cell_sampled_N
         m.load_cell_force_N = lat_buf[i, nxt]
-        m.motor_speed_rad_s = qvel[ids[i].motor_dof]
+        m.motor_speed_rad_s = resolver_speed_rad_s(faults[i], qvel[ids[i].motor_dof])
         m.motor_current_q_A = mot_st[i].current_q_A
     st.latency_index = nxt
     rig_in.tick = rk
@@ -176,9 +178,12 @@ def measure_tick(rk, views, rig, emas, noise, io):
 @inline_kernel
 def cut_links(views, emas, time_s):
     """A disconnect fault just applied: its surface link carries nothing from now on; a wearing rod end:
-    its dead band widens (MuJoCo's tendon and the loop's link law alike)."""
+    its dead band widens (MuJoCo's tendon and the loop's link law alike); a lost resolver: its angle
+    freezes."""
     for i in range(emas.ids.shape[0]):
         f = emas.faults[i]
+        if f.resolver_lost and time_s == f.resolver_onset_s:  # its angle freezes where the rotor is
+            f.resolver_angle_rad = views.qpos[emas.ids[i].motor_qpos]
         if f.wear_rate_m_per_s > 0.0:
             d, t = emas.drivetrain[i], emas.ids[i].link_tendon
             if time_s == f.wear_onset_s:  # its first tick: the band as built
@@ -202,7 +207,8 @@ def monitor_tick(views, rig, emas, io, t):
     first = force_fight_monitor(mp, mst, rig.S, ema_in, t)
     for i in range(ids.shape[0]):
         m = ema_in[i]
-        gap = lvdt_resolver_gap_m(m.lvdt_position_m, views.qpos[ids[i].motor_qpos], sens_p[i].ratio_m_per_rad,
+        gap = lvdt_resolver_gap_m(m.lvdt_position_m, resolver_angle_rad(faults[i], views.qpos[ids[i].motor_qpos]),
+                                  sens_p[i].ratio_m_per_rad,
                                   m.load_cell_force_N, drive_p[i].gearbox_stiffness_N_per_m)
         if ema_monitors(mp, emas.monitors[i], m, emas.plant[i].position_cmd_m, gap, first, faults[i].passivated, t):
             if passivate(i, faults, mp.passivation_mode):
@@ -278,12 +284,24 @@ def physics_step(rk, j, mj, views, rig, emas, noise):
         mode = motor_mode(emas.faults[i])
         mp = emas.pmsm_faulted[i] if emas.faults[i].motor_faulted else mot_p[i]
         if mode == MOTOR_DRIVEN:
+            lost = emas.faults[i].resolver_lost
+            cd, sd = 1.0, 0.0
+            if lost:  # the ECU's frame sits Δ = P·(φ − φ_0) behind the rotor's
+                dl = mp.pole_pairs * (qpos[ema.motor_qpos] - emas.faults[i].resolver_angle_rad)
+                cd, sd = math.cos(dl), math.sin(dl)
             if ecu_due:
-                ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i],
-                         ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
-                         ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
+                if lost:  # the currents it reads rotated into its frame; its speed reading 0
+                    ecu_tick(cs, casc_p[i], 0.0,
+                             sd * ms.current_d_A + cd * ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
+                             cd * ms.current_d_A - sd * ms.current_q_A + ecu_noise[e, NOISE_CURRENT_D, i])
+                else:
+                    ecu_tick(cs, casc_p[i], w + ecu_noise[e, NOISE_SPEED, i],
+                             ms.current_q_A + ecu_noise[e, NOISE_CURRENT, i],
+                             ms.current_d_A + ecu_noise[e, NOISE_CURRENT_D, i])
             # the back-EMF at the step's mid-point speed (MuJoCo integrates the torque over the step after this)
             v_d, v_q = cs.voltage_d_V, cs.voltage_q_V
+            if lost:  # its voltages, on the rotor's axes
+                v_d, v_q = cd * v_d + sd * v_q, cd * v_q - sd * v_d
             if mp.dead_time_voltage_V != 0.0:  # what the inverter delivers of the commanded voltages
                 dv_d, dv_q = dead_time_error_dq_V(mp, ms.current_d_A, ms.current_q_A, qpos[ema.motor_qpos])
                 v_d, v_q = v_d + dv_d, v_q + dv_q

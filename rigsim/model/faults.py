@@ -20,6 +20,9 @@ measured against ground truth (:mod:`rigsim.simulation.fault_metrics`).
 - ``load_cell``: the load cell's sample gets a ``bias`` (``size_N``), a ``gain`` (times ``gain``), reads
   ``zero`` or sticks (``stuck``).
 
+- ``resolver``: the resolver's signal is lost: its angle freezes and its speed reads 0; the ECU commutates
+  on the frozen angle (a frame error P·(φ − φ_0) between the voltages it applies and the rotor's d, q
+  axes) and its speed loop sees a motor at rest.
 - ``wear``: the rod end's bearing wears: the surface attachment's clearance grows by ``rate_m_per_s``
   from the onset, up to ``size_m`` more (the dead band of the link widens symmetrically, every rig tick).
 
@@ -151,6 +154,15 @@ class LoadCellFault(_SensorFault):
         return self
 
 
+class ResolverLoss(_Fault):
+    """The resolver's signal is lost: its angle freezes at the onset's and its speed reads 0. The ECU
+    goes on commutating on the frozen angle (its voltages act, and it reads the currents, in a frame
+    P·(φ − φ_0) off the rotor's) and its speed loop sees a motor at rest; the rig computer reads the
+    frozen angle and the zero speed too."""
+
+    kind: Literal["resolver"]
+
+
 class Wear(_Fault):
     """The rod end's bearing wears: the surface attachment's clearance (its dead band's full width) grows
     by ``rate_m_per_s`` from the onset, up to ``size_m`` beyond the clearance the rig is built with."""
@@ -160,9 +172,9 @@ class Wear(_Fault):
     size_m: PositiveFloat = Field(le=5e-3, description="the clearance it adds at most [m]")
 
 
-Fault = Annotated[Union[Jam, Disconnect, EcuLoss, MotorFault, LvdtFault, LoadCellFault, Wear],
+Fault = Annotated[Union[Jam, Disconnect, EcuLoss, MotorFault, LvdtFault, LoadCellFault, ResolverLoss, Wear],
                   Field(discriminator="kind")]
-FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "motor", "lvdt", "load_cell", "wear")
+FAULT_KINDS = ("jam", "disconnect", "ecu_loss", "motor", "lvdt", "load_cell", "resolver", "wear")
 
 
 class ForceFightMonitor(Strict):

@@ -149,6 +149,9 @@ class Scenario(Strict):
         for k, f in enumerate(self.faults):
             if f.ema > rig.ema_count:
                 raise ValueError(f"field 'faults[{k}].ema': EMA {f.ema} of a rig of {rig.ema_count} EMAs (rig.ema_count)")
+            if f.kind == "resolver" and not rig.ema.motor.d_axis:
+                raise ValueError(f"field 'faults[{k}].kind': a resolver loss puts the ECU's frame off the rotor's, "
+                                 "which needs the motor's d axis (rig.ema.motor.d_axis = true)")
             if f.kind == "motor" and sum(g.kind == "motor" and g.ema == f.ema for g in self.faults) > 1:
                 raise ValueError(f"field 'faults[{k}]': one motor fault per EMA (EMA {f.ema} has several)")
             t_rig = 1.0 / rig.rates.rig_rate_Hz  # a fault applies at the first rig tick at or after its onset
