@@ -427,3 +427,47 @@ def test_a_resolver_loss_needs_the_d_axis(tmp_path):
     res = run_cli_in_process("run", "monitored", "--set", "duration_s=0.5", "--set", "rig.ema.motor.d_axis=false",
                              "--set", 'faults=[{kind="resolver", ema=1, onset_s=0.1}]', "--out", str(tmp_path / "run"))
     assert res.returncode == 2 and "faults[0].kind" in res.stderr and "d_axis" in res.stderr, res.stderr
+
+
+def test_the_3d_views_mark_the_faulty_and_the_passivated_ema(tmp_path):
+    """Foxglove's ``/rig/status`` (official mcap reader, Foxglove's schema) and Rerun's replay
+    (``/rig/status/emaN``, read back through Rerun's reader): EMA 1's marker green before the jam, amber
+    while it acts, grey once passivated; EMA 2's green throughout."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap.reader import make_reader
+    import rerun.chunk as rrc
+
+    from rigsim.outputs.scene import STATUS_COLORS, STATUS_FAULTY, STATUS_HEALTHY, STATUS_PASSIVATED
+
+    out = tmp_path / "run"
+    res = run_cli_in_process("run", "jam", "--set", "duration_s=2.3", "--no-figures", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    evs = run(load_scenario("jam", ["duration_s=2.3"])).events
+    t_on = next(e["time_s"] for e in evs if e["kind"] == "fault")
+    t_pass = next(e["time_s"] for e in evs if e["kind"] == "passivation")
+    seen = {"ema1": [], "ema2": []}
+    with open(out / "log.mcap", "rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=["/rig/status"]):
+            for ent in SceneUpdate.FromString(m.data).entities:
+                c = ent.spheres[0].color
+                seen[ent.id.split("/")[1]].append((m.log_time * 1e-9, (round(c.r, 3), round(c.g, 3), round(c.b, 3))))
+    color = {k: tuple(round(v, 3) for v in rgb) for k, rgb in STATUS_COLORS.items()}
+    frame = 1.0 / 30.0 + 2e-3  # a 3D frame's period and a log sample
+    assert all(c == color[STATUS_HEALTHY] for t, c in seen["ema2"])
+    assert all(c == color[STATUS_HEALTHY] for t, c in seen["ema1"] if t < t_on - 1e-9)
+    assert all(c == color[STATUS_FAULTY] for t, c in seen["ema1"] if t_on + 2e-3 < t < t_pass - 1e-9)
+    assert all(c == color[STATUS_PASSIVATED] for t, c in seen["ema1"] if t > t_pass + 2e-3)
+    assert any(t_pass + 2e-3 < t < t_pass + frame + 0.1 for t, _ in seen["ema1"])  # a frame after it
+    rrd = tmp_path / "replay.rrd"
+    res = run_cli_in_process("replay", str(out / "log.mcap"), "--save", str(rrd))
+    assert res.returncode == 0, res.stderr
+    colours = set()
+    for c in rrc.RrdReader(rrd).stream():
+        if c.entity_path == "/rig/status/ema1":
+            batch = c.to_record_batch()
+            for field in batch.schema:
+                if field.name.startswith("Points3D:colors"):
+                    colours.update(v for row in batch.column(field.name).to_pylist() if row for v in row)
+    packed = {k: int.from_bytes(bytes((np.array(rgb) * 255).astype(np.uint8).tolist() + [255]), "big")
+              for k, rgb in STATUS_COLORS.items()}
+    assert {packed[STATUS_HEALTHY], packed[STATUS_FAULTY], packed[STATUS_PASSIVATED]} <= colours, colours

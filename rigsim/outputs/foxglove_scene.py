@@ -52,14 +52,18 @@ class FoxgloveScene:
       pose in the ``world`` frame from MuJoCo's kinematics (housing motion × the exaggeration, as in
       the Rerun viewer);
     - ``/rig/forces`` (``foxglove.SceneUpdate``, same rate): the load in each surface link as an arrow
-      (red compression, blue tension; ``ARROW_M_PER_N``).
+      (red compression, blue tension; ``ARROW_M_PER_N``);
+    - ``/rig/status`` (``foxglove.SceneUpdate``, same rate, a run with faults or monitors): each EMA's
+      health as a sphere above its rod end (``scene.STATUS_COLORS``: healthy, a fault acting, passivated).
     """
 
     def __init__(self, writer, model_xml: str, signal_names: list[str], sequences: Sequences):
         from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # the Foxglove schemas: loaded only where needed
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # the Foxglove schemas: loaded only where needed
 
-        from rigsim.outputs.scene import RigScene  # MuJoCo: loaded only where needed
+        from rigsim.outputs.scene import STATUS_COLORS, STATUS_RADIUS_M, RigScene  # MuJoCo: loaded only where needed
+
+        self.status_colors, self.status_radius_m = STATUS_COLORS, STATUS_RADIUS_M
 
         self.writer, self.scene = writer, RigScene(model_xml)
         self.col = {n: k for k, n in enumerate(signal_names)}
@@ -70,8 +74,13 @@ class FoxgloveScene:
         self.ch_scene = writer.register_channel("/rig/scene", "protobuf", sid_sc)
         self.ch_tf = writer.register_channel("/rig/tf", "protobuf", sid_tf)
         self.ch_forces = writer.register_channel("/rig/forces", "protobuf", sid_sc)
+        self.ch_status = (writer.register_channel("/rig/status", "protobuf", sid_sc)
+                          if self.scene.has_status(self.col) else None)
         self._add(self.ch_scene, 0, self._bodies_message())
         self._tf, self._forces = self._templates()
+        self._status = SceneUpdate()
+        for e in self.scene.emas:
+            self._status.entities.add(frame_id=self.scene.bodies[0], id=f"status/{e}").spheres.add()
 
     def _add(self, channel: int, t_ns: int, message) -> None:
         self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=self.sequences.take(channel))
@@ -153,3 +162,14 @@ class FoxgloveScene:
                 a.shaft_length, a.head_length = 0.8 * n, 0.2 * n
                 a.color.r, a.color.g, a.color.b, a.color.a = (0.86, 0.2, 0.16, 1.0) if red else (0.16, 0.35, 0.86, 1.0)
             self._add(self.ch_forces, tn, forces)
+            if self.ch_status is not None:
+                for e, ent in zip(sc.emas, self._status.entities):
+                    ent.timestamp.seconds, ent.timestamp.nanos = sec, nanos
+                    sp = ent.spheres[0]
+                    p = P[f"status_pos/{e}"][j]
+                    sp.pose.position.x, sp.pose.position.y, sp.pose.position.z = float(p[0]), float(p[1]), float(p[2])
+                    sp.pose.orientation.w = 1.0
+                    sp.size.x = sp.size.y = sp.size.z = 2.0 * self.status_radius_m
+                    r, g, b = self.status_colors[int(P[f"status/{e}"][j])]
+                    sp.color.r, sp.color.g, sp.color.b, sp.color.a = r, g, b, 1.0
+                self._add(self.ch_status, tn, self._status)

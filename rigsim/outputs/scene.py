@@ -9,6 +9,10 @@ hinge angle, each EMA's rod position (and the motor angle it implies through the
 housing's displacement on its attachment spring multiplied by ``exaggeration`` (micrometres would not
 be visible at the rig's scale). The load in each surface link is an arrow at the rod end along the
 actuator axis, ``ARROW_M_PER_N`` long per newton, red in compression, blue in tension.
+
+A run with faults or monitors also marks each EMA's health (:data:`STATUS_COLORS`): a sphere above its
+rod end, green while healthy, amber while a fault acts on it (the simulator's ground truth), grey once
+the rig computer has passivated it.
 """
 
 from __future__ import annotations
@@ -24,6 +28,12 @@ HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0  # 3D poses per simulated second (video rate: the motion, not every sample)
 ARROW_M_PER_N = 1.0e-5  # 0.1 m per 10 kN
 WORLD_FRAME = "world"
+# an EMA's health marker: healthy, a fault acting (ground truth), passivated by the rig computer (0..1 RGB)
+STATUS_HEALTHY, STATUS_FAULTY, STATUS_PASSIVATED = range(3)
+STATUS_COLORS = {STATUS_HEALTHY: (0.16, 0.63, 0.35), STATUS_FAULTY: (0.95, 0.65, 0.0),
+                 STATUS_PASSIVATED: (0.5, 0.5, 0.5)}
+STATUS_RADIUS_M = 0.02
+STATUS_LIFT_M = 0.08  # the marker sits this far above the rod end (z up)
 
 _KINDS = {mujoco.mjtGeom.mjGEOM_BOX: "box", mujoco.mjtGeom.mjGEOM_CYLINDER: "cylinder",
           mujoco.mjtGeom.mjGEOM_CAPSULE: "capsule", mujoco.mjtGeom.mjGEOM_SPHERE: "sphere"}
@@ -105,7 +115,9 @@ class RigScene:
     def poses(self, signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Poses at each sample of ``signals`` (name -> 1D array of equal length): ``pos`` (n, bodies, 3)
         and ``quat_wxyz`` (n, bodies, 4) in the world frame, and per EMA ``arrow_origin/EMA``,
-        ``arrow_vector/EMA`` (n, 3) [m] and ``arrow_compression/EMA`` (n,) bool."""
+        ``arrow_vector/EMA`` (n, 3) [m] and ``arrow_compression/EMA`` (n,) bool; with the health signals
+        (``EMA/fault/active``, ``EMA/monitor/passivated``) ``status/EMA`` (n,) STATUS_* and
+        ``status_pos/EMA`` (n, 3) [m]."""
         m, d = self.model, self.data
         n = len(signals["surface/deflection_rad"])
         out = {"pos": np.zeros((n, m.nbody, 3)), "quat_wxyz": np.zeros((n, m.nbody, 4))}
@@ -128,4 +140,14 @@ class RigScene:
                 out[f"arrow_origin/{e}"][j] = d.site_xpos[self._rod_end[e]]
                 # compression pushes the rod back into its housing
                 out[f"arrow_vector/{e}"][j] = -axis * signals[f"{e}/force_N"][j] * ARROW_M_PER_N
+        for e in self.emas:
+            if self.has_status(signals):
+                passive = np.asarray(signals[f"{e}/monitor/passivated"]) > 0
+                faulty = np.asarray(signals[f"{e}/fault/active"]) > 0
+                out[f"status/{e}"] = np.where(passive, STATUS_PASSIVATED, np.where(faulty, STATUS_FAULTY, STATUS_HEALTHY))
+                out[f"status_pos/{e}"] = out[f"arrow_origin/{e}"] + np.array([0.0, 0.0, STATUS_LIFT_M])
         return out
+
+    def has_status(self, signals) -> bool:
+        """Whether the signals hold the EMAs' health (a run with faults or monitors)."""
+        return all(f"{e}/monitor/passivated" in signals and f"{e}/fault/active" in signals for e in self.emas)
