@@ -28,13 +28,13 @@ def _at(r, name: str, t_s: float) -> float:
 
 def test_a_fault_that_does_not_fit_the_rig_or_its_part_is_refused_naming_the_field(tmp_path):
     for sets, field in ((['faults=[{kind="jam", ema=3, onset_s=1.0}]'], "faults[0].ema"),
-                        (['faults=[{kind="jam", ema=1, onset_s=-1.0}]'], "faults.0.onset_s"),
+                        (['faults=[{kind="jam", ema=1, onset_s=-1.0}]'], "faults[0].onset_s"),
                         (['faults=[{kind="jam", ema=1, onset_s=5.0}]'], "faults[0].onset_s"),
                         (['faults=[{kind="jam", ema=1, onset_s=0.9999}]'], "faults[0].onset_s"),  # after the last tick
-                        (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="bias"}]'], "faults.0"),
+                        (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="bias"}]'], "faults[0]"),
                         (['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="drift", rate_m_per_s=1e-4, size_m=-1e-3}]'],
-                         "faults.0"),
-                        (['faults=[{kind="seize", ema=1, onset_s=0.1}]'], "faults.0"),
+                         "faults[0]"),
+                        (['faults=[{kind="seize", ema=1, onset_s=0.1}]'], "faults[0]"),
                         (["monitors.tracking.threshold_m=0"], "monitors.tracking.threshold_m")):
         res = run_cli_in_process("run", "uncompensated", "--set", "duration_s=1", *[a for s in sets for a in ("--set", s)],
                                  "--out", str(tmp_path / "run"))

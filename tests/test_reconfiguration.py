@@ -58,12 +58,24 @@ def test_the_coordinate_map_carries_the_forces_difference_part_into_the_new_set(
             if driven.sum() < 2:
                 break
             S_old = S.copy()
-            reconfigure(mask, S, D, S_sets, D_sets, T)
+            reconfigure(mask, S, D, S_sets, D_sets, T, 0)
             np.testing.assert_array_equal(S, S_sets[mask])
             np.testing.assert_array_equal(D, D_sets[mask])
             for _ in range(3):
                 F = rng.normal(scale=1e4, size=n)
                 np.testing.assert_allclose(S @ F, T @ (S_old @ F), rtol=1e-12, atol=1e-9)
+
+
+def test_two_switches_in_one_tick_map_the_state_once_from_the_set_before():
+    """Two EMAs of four passivated in the same tick: the composed map is S_final·D_0, as one switch."""
+    n = 4
+    S_sets, D_sets = reduced_coordinates(n)
+    S, D, T = S_sets[0].copy(), D_sets[0].copy(), np.zeros((n - 1, n - 1))
+    reconfigure(1 << 0, S, D, S_sets, D_sets, T, 0)
+    reconfigure((1 << 0) | (1 << 2), S, D, S_sets, D_sets, T, 1)
+    np.testing.assert_allclose(T, S_sets[0b101] @ D_sets[0], atol=1e-15)
+    F = np.random.default_rng(9).normal(scale=1e4, size=n)
+    np.testing.assert_allclose(S @ F, T @ (S_sets[0] @ F), rtol=1e-12)
 
 
 def test_the_design_for_a_reduced_set_is_the_design_for_n():
@@ -100,7 +112,7 @@ def test_the_pi_integrals_carry_the_driven_emas_correction_over_a_reconfiguratio
     u_old = np.zeros(n - 1)
     pi_correct(pi.data, inputs[0], ema, u_old, np.zeros(n))
     c_old = D @ u_old
-    reconfigure(1 << 2, S, D, S_sets, D_sets, T)  # EMA 3 passivated
+    reconfigure(1 << 2, S, D, S_sets, D_sets, T, 0)  # EMA 3 passivated
     inputs, ema = _inputs(n, passivated=(2,))
     inputs[0].reconfigured = 1
     u_new = np.zeros(n - 1)
@@ -131,7 +143,7 @@ def test_the_grnn_weights_carry_the_driven_emas_correction_over_a_reconfiguratio
     u_old = np.zeros(n - 1)
     run_correct(ff.data, inputs[0], ema, u_old, np.zeros(n))
     c_old = D @ u_old
-    reconfigure(1 << 0, S, D, S_sets, D_sets, T)  # EMA 1 passivated: it carries no load now
+    reconfigure(1 << 0, S, D, S_sets, D_sets, T, 0)  # EMA 1 passivated: it carries no load now
     inputs, _ = _inputs(n)
     ema[0].passivated, ema[0].load_cell_force_N = 1, 0.0
     inputs[0].reconfigured = 1
@@ -148,6 +160,9 @@ def test_the_force_fight_of_driven_emas_is_against_the_others_still_driven():
     np.testing.assert_allclose(out["a"], [10.0 - 2.5, 12.0 - 6.0])
     np.testing.assert_allclose(out["b"], [4.0 - 5.5, 6.0 - 12.0])
     np.testing.assert_allclose(out["c"], [1.0 - 7.0, 0.0])
+    # one EMA left driven fights nobody
+    alone = driven_force_fights([f1, f2, f3], [np.zeros(2), np.array([0.0, 1.0]), np.array([0.0, 1.0])], ["a", "b", "c"])
+    np.testing.assert_allclose(alone["a"], [10.0 - 2.5, 0.0])
     assert driven_force_fights([f1, f2, f3], [np.zeros(2)] * 3, ["a", "b", "c"]) is None
 
 
@@ -160,7 +175,12 @@ def test_a_triplex_goes_on_with_its_pairs_compensation_after_a_passivation_witho
     t_re = next(e["time_s"] for e in on.events if e["kind"] == "reconfiguration")
     t_pass = next(e["time_s"] for e in on.events if e["kind"] == "passivation")
     assert t_re == t_pass and on.metrics["passivated_faulty_ema"] == 1
-    assert not any(e["kind"] == "reconfiguration" for e in off.events)
+    # without the reduced set's compensation the pair still gets its set's coordinates (the monitors and
+    # the logs read the pair), the compensation stopped
+    assert [e["what"] for e in off.events if e["kind"] == "reconfiguration"] == [
+        "EMAs 1, 2 go on in their set's coordinates; the force-fight compensation stays stopped"]
+    assert [e["what"] for e in on.events if e["kind"] == "reconfiguration"] == [
+        "EMAs 1, 2 go on with the force-fight compensation of their set"]
     # the compensation goes on: on the health log and in what the pair fights
     assert np.all(on.signals["monitor/compensation_on"] == 1.0)
     assert off.signals["monitor/compensation_on"][-1] == 0.0

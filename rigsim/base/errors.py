@@ -30,6 +30,11 @@ class ScenarioError(RigsimError, ValueError):
     exit_code = EXIT_BAD_INPUT
 
 
+class UserCodeError(ScenarioError):
+    """A user's controller or monitor (``module:object`` in the scenario) failed: its factory raised, its
+    kernels do not compile, or it raised while the rig ran. The message names it and, mid-run, the time."""
+
+
 class DivergenceError(RigsimError, RuntimeError):
     """The simulation diverged: NaN, or a state beyond its physical bound.
 

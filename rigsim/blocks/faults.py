@@ -57,8 +57,9 @@ EMA_FAULT_STATE = Record("EMA fault state", {
     "disconnected": "1: the surface link is broken", "link_cut": "1: the loop has cut the link",
     "motor_faulted": "1: the PMSM runs on its faulty parameters",
     "fault_motor_mode": "MOTOR_* from a fault (ECU loss)", "passivated": "1: passivated by the rig computer",
-    "passivated_s": "when it was passivated [s]",
-    "reconfigured": "1: its passivation switched the others to their reduced set's compensation",
+    "passivated_s": "when it was passivated [s]", "passivation_order": "1 for the first EMA passivated, 2 ...",
+    "reconfigured": "its passivation switched the others to their set's coordinates: 1 with the compensation on, "
+                    "2 with it stopped (0: not switched)",
     "passivation_mode": "MOTOR_* of the passivation", "lvdt_mode": "SENSOR_* of the LVDT",
     "lvdt_size_m": "bias, or the drift's limit (0: none)", "lvdt_rate_m_per_s": "drift rate",
     "lvdt_onset_s": "its onset", "lvdt_duration_s": "its length (0: to the end)",
@@ -72,7 +73,7 @@ EMA_FAULT_STATE = Record("EMA fault state", {
     "wear_high_m": "upper end", "resolver_lost": "1: the resolver's signal is lost",
     "resolver_onset_s": "when", "resolver_angle_rad": "the angle it froze at",
 }, integers=("active", "jammed", "disconnected", "link_cut", "motor_faulted", "fault_motor_mode", "passivated",
-             "reconfigured", "passivation_mode",
+             "reconfigured", "passivation_order", "passivation_mode",
              "lvdt_mode", "lvdt_noise_row", "load_cell_mode", "resolver_lost"))
 
 

@@ -40,10 +40,11 @@ The compensation stops for as long as any of its reasons holds (``stop_reasons``
 force-fight alarm, a passivation that left one EMA, an alarm on each EMA's readings). With monitors off
 (``enabled`` 0) nothing runs.
 
-User monitors (``[[monitors.custom]]``) are controllers that correct nothing: they run with the
+User monitors (``[[monitors.custom]]``) are controllers that correct nothing: they run before the
 controllers every rig tick and write requests into their rows of :data:`MONITOR_REQUESTS` (passivate
-an EMA, stop the compensation). The rig computer acts on a request at its next tick, as on its own
-monitors' alarms (:func:`act_on_requests`), and records when.
+an EMA, stop the compensation). The rig computer takes a request at its next tick, as its own
+monitors' alarms (:func:`act_on_requests`), and records when and what it did in its own
+:data:`REQUEST_ACTIONS` rows.
 """
 
 from __future__ import annotations
@@ -73,13 +74,13 @@ MONITOR_STATE = Record("monitor state (rig-wide)", {
     "ff_alarm_s": "when the force-fight alarm first confirmed (-1: none)",
     "ff_latched": "1: the force-fight alarm holds (a reconfiguration re-arms it)",
     "compensation_off": "1: the force-fight compensation is stopped (stop_reasons not 0)",
-    "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_LAST_EMA | 1 << (STOP_EMA_BIT + i) (an alarm on EMA i's readings)",
+    "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_PASSIVATION | 1 << (STOP_EMA_BIT + i) (an alarm on EMA i's readings)",
     "passivated_mask": "bit i: EMA i + 1 passivated", "reconfigured": "1: the coordinates changed this tick",
     "started": "1: past the first tick",
 }, integers=("ff_ticks", "ff_latched", "compensation_off", "stop_reasons", "passivated_mask", "reconfigured",
              "started"))
 # the bits of MONITOR_STATE.stop_reasons
-STOP_FORCE_FIGHT, STOP_LAST_EMA = 1, 2
+STOP_FORCE_FIGHT, STOP_PASSIVATION = 1, 2  # a passivation that left one EMA (or reduced sets off)
 STOP_EMA_BIT = 2  # an alarm on EMA i's readings (its load-cell monitor, a user monitor): 1 << (STOP_EMA_BIT + i)
 # the bits of EMA_INPUTS.alarms: the EMA's latched alarms, as the controllers see them
 ALARM_TRACKING, ALARM_LVDT_RESOLVER, ALARM_LOAD_CELL = 1, 2, 4
@@ -87,9 +88,13 @@ ALARM_TRACKING, ALARM_LVDT_RESOLVER, ALARM_LOAD_CELL = 1, 2, 4
 MONITOR_REQUESTS = Record("a user monitor's requests", {
     "passivate": "set to 1: passivate this EMA", "stop_compensation": "set to 1: stop the force-fight compensation "
     "(this EMA's readings are not to be trusted)",
-    "passivate_s": "when the rig computer acted on the passivation request (-1: not asked)",
-    "stop_s": "when it acted on the stop request (-1: not asked)",
 }, integers=("passivate", "stop_compensation"))
+# what the rig computer did with each request (its own record, beside the monitor's): when, and how
+ACT_DONE, ACT_REFUSED, ACT_NO_EFFECT = 1, 2, 3  # done; refused (the last EMA driven); the EMA passivated already
+REQUEST_ACTIONS = Record("the rig computer's actions on a user monitor's requests", {
+    "passivate_s": "when it took the passivation request (-1: none)", "passivate_result": "ACT_*",
+    "stop_s": "when it took the stop request (-1: none)", "stop_result": "ACT_*",
+}, integers=("passivate_result", "stop_result"))
 EMA_MONITOR_STATE = Record("EMA monitor state", {
     "model_m": "the position-loop model's x", "tracking_residual_m": "x_meas - x_model",
     "tracking_ticks": "consecutive ticks above", "tracking_alarm_s": "when confirmed (-1: none)",
@@ -124,6 +129,7 @@ def passivate(i, faults, mode):
     if faults[i].passivated or driven <= 1:
         return False
     faults[i].passivated, faults[i].passivation_mode = 1, mode
+    faults[i].passivation_order = faults.shape[0] - driven + 1
     return True
 
 
@@ -175,16 +181,21 @@ def passivated(i, rig, faults):
     for k in range(faults.shape[0]):
         if not faults[k].passivated:
             driven += 1
-    if driven < 2 or not p.reduced_set_on:
-        stop_compensation(st, STOP_LAST_EMA)
+    if driven < 2:
+        stop_compensation(st, STOP_PASSIVATION)
         return False
-    reconfigure(st.passivated_mask, rig.S, rig.D, rig.S_sets, rig.D_sets, rig.T)
-    st.reconfigured, faults[i].reconfigured = 1, 1
-    # the passivation isolated what the force-fight alarm and the alarms on this EMA's readings saw
-    st.ff_latched, st.ff_ticks = 0, 0
-    st.stop_reasons &= ~(STOP_FORCE_FIGHT | (1 << (STOP_EMA_BIT + i)))
+    # two or more left: their set's coordinates (the monitors and the logs read them), composed with a
+    # switch earlier in this tick so that the controllers map their state once, from the last tick's set
+    reconfigure(st.passivated_mask, rig.S, rig.D, rig.S_sets, rig.D_sets, rig.T, st.reconfigured)
+    st.reconfigured = 1
+    st.ff_latched, st.ff_ticks = 0, 0  # re-armed on the new set
+    if p.reduced_set_on:  # the passivation isolated what the force-fight alarm and this EMA's readings' saw
+        st.stop_reasons &= ~(STOP_FORCE_FIGHT | (1 << (STOP_EMA_BIT + i)))
+    else:
+        st.stop_reasons |= STOP_PASSIVATION
     st.compensation_off = 1 if st.stop_reasons != 0 else 0
-    return True
+    faults[i].reconfigured = 1 if st.compensation_off == 0 else 2
+    return st.compensation_off == 0
 
 
 @kernel
@@ -237,17 +248,23 @@ def tracking_alpha(position_gain_rad_per_m_s: float, ratio_m_per_rad: float, rig
 @kernel
 def act_on_requests(rig, faults, time_s):
     """The user monitors' requests (``rig.requests``: a row of :data:`MONITOR_REQUESTS` per monitor and EMA),
-    each acted on once: a stop as an alarm on that EMA's readings, a passivation as the built-in monitors'."""
-    req, mp, st = rig.requests, rig.monitor_params[0], rig.monitor_state[0]
+    each taken once, the outcome in ``rig.request_actions``: a stop as an alarm on that EMA's readings, a
+    passivation as the built-in monitors' (refused for the last EMA driven)."""
+    req, act, mp, st = rig.requests, rig.request_actions, rig.monitor_params[0], rig.monitor_state[0]
     for k in range(req.shape[0]):
         for i in range(req.shape[1]):
-            r = req[k, i]
-            if r.stop_compensation and r.stop_s < 0.0:
-                r.stop_s = time_s
+            r, a = req[k, i], act[k, i]
+            if r.stop_compensation and a.stop_s < 0.0:
+                a.stop_s, a.stop_result = time_s, ACT_NO_EFFECT
                 if not faults[i].passivated:
                     stop_compensation(st, 1 << (STOP_EMA_BIT + i))
-            if r.passivate and r.passivate_s < 0.0:
-                r.passivate_s = time_s
-                if passivate(i, faults, mp.passivation_mode):
-                    faults[i].passivated_s = time_s
+                    a.stop_result = ACT_DONE
+            if r.passivate and a.passivate_s < 0.0:
+                a.passivate_s = time_s
+                if faults[i].passivated:
+                    a.passivate_result = ACT_NO_EFFECT
+                elif passivate(i, faults, mp.passivation_mode):
+                    faults[i].passivated_s, a.passivate_result = time_s, ACT_DONE
                     passivated(i, rig, faults)
+                else:
+                    a.passivate_result = ACT_REFUSED

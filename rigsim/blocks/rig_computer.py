@@ -94,16 +94,27 @@ def reduced_coordinates(n_ema: int, split_ema1: float = 0.5) -> tuple[np.ndarray
 
 
 @kernel
-def reconfigure(mask, S, D, S_sets, D_sets, T):
+def reconfigure(mask, S, D, S_sets, D_sets, T, compose):
     """Switch to the coordinates of the set without the EMAs in ``mask`` (bit i: EMA i + 1 passivated):
-    T = S_new·D_old, then S, D = the set's (in place: the controllers hold the same arrays)."""
+    T = S_new·D_old, then S, D = the set's (in place: the controllers hold the same arrays). ``compose``:
+    a switch earlier in the same tick, T = S_new·D_old·T (the controllers map once: S_new·D_mid·S_mid·D_0
+    = S_new·D_0, the new set being within the middle one)."""
     n_c, n = S.shape
+    M = np.zeros((n_c, n_c))
     for a in range(n_c):
         for b in range(n_c):
-            acc = 0.0
             for i in range(n):
-                acc += S_sets[mask, a, i] * D[i, b]
-            T[a, b] = acc
+                M[a, b] += S_sets[mask, a, i] * D[i, b]
+    if compose:
+        MT = np.zeros((n_c, n_c))
+        for a in range(n_c):
+            for b in range(n_c):
+                for c in range(n_c):
+                    MT[a, b] += M[a, c] * T[c, b]
+        M = MT
+    for a in range(n_c):
+        for b in range(n_c):
+            T[a, b] = M[a, b]
     for a in range(n_c):
         for i in range(n):
             S[a, i] = S_sets[mask, a, i]

@@ -55,9 +55,10 @@ Views = namedtuple("Views", "qpos qvel ctrl qfrc_applied ten_length ten_velocity
                    "tendon_stiffness tendon_damping tendon_lengthspring")  # MuJoCo's (the last four: mjModel's,
 # changed by faults)
 Rig = namedtuple("Rig", "params state S D S_sets D_sets T position_refs references faults fault_noise "
-                 "monitor_params monitor_state requests")  # S, D: the driven set's (rig_computer.reconfigure); T: its state
+                 "monitor_params monitor_state requests request_actions")  # S, D: the driven set's (rig_computer.reconfigure); T: its state
 # map; fault_noise: the noise bursts' standard normal samples (a row per burst, a column per rig tick);
-# requests: the user monitors' (monitors.MONITOR_REQUESTS, one row per monitor and EMA)
+# requests: the user monitors' (monitors.MONITOR_REQUESTS, one row per monitor and EMA), request_actions:
+# what the rig computer did with them (monitors.REQUEST_ACTIONS, alike)
 Emas = namedtuple("Emas", "ids sensors sensor_state latency drivetrain pmsm pmsm_damped pmsm_faulted "
                   "pmsm_faulted_damped pmsm_state cascade cascade_state plant faults monitors")
 # pmsm_damped: the motor in damping mode (R + R_d); *_faulted: with the EMA's motor fault (its own motor otherwise)

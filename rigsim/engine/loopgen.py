@@ -59,16 +59,22 @@ def _source_digest(functions) -> str:
     return h.hexdigest()[:16]
 
 
-def _calls(n: int) -> dict[str, str]:
-    """The controllers' calls of the span body, for ``n`` controllers in loop order."""
+def _calls(n: int, n_monitors: int = 0) -> dict[str, str]:
+    """The controllers' calls of the span body, for ``n`` controllers in loop order, the first
+    ``n_monitors`` of them user monitors: they run (correct, then update) before the others, and the
+    corrections are reset after them (a monitor corrects nothing, whatever it writes)."""
     call = "(controllers[{k}], io.rig_inputs[0], io.ema_inputs, io.u, io.c)"
-    return dict(correct="\n".join(f"        correct_{k}{call.format(k=k)}" for k in range(n)),
-                update="\n".join(f"        update_{k}{call.format(k=k)}" for k in range(n)),
+    monitors = [f"        correct_{k}{call.format(k=k)}\n        update_{k}{call.format(k=k)}" for k in range(n_monitors)]
+    correct = monitors + (["        start_corrections(io)"] if n_monitors else [])
+    correct += [f"        correct_{k}{call.format(k=k)}" for k in range(n_monitors, n)]
+    return dict(correct="\n".join(correct),
+                update="\n".join(f"        update_{k}{call.format(k=k)}" for k in range(n_monitors, n)),
                 log="\n".join(f"            log_{k}(controllers[{k}], controller_logs[{k}][row])" for k in range(n)))
 
 
-def source(kernels: tuple[tuple, ...]) -> str:
-    """The span module's text for controllers given as (correct, update, log) kernels."""
+def source(kernels: tuple[tuple, ...], n_monitors: int = 0) -> str:
+    """The span module's text for controllers given as (correct, update, log) kernels (the first
+    ``n_monitors``: user monitors, :func:`_calls`)."""
     imports, names = ["from rigsim.base.jit import loop_kernel"], []
     for k, fns in enumerate(kernels):
         for role, fn in zip(("correct", "update", "log"), fns):
@@ -78,15 +84,15 @@ def source(kernels: tuple[tuple, ...]) -> str:
             imports.append(f"from {py.__module__} import {py.__name__} as {role}_{k}")
         names.append(getattr(fns[0], "py_func", fns[0]).__module__)
     return _TEMPLATE.format(names=", ".join(names) or "(none)", imports="\n".join(imports), decorator="@loop_kernel",
-                            **_calls(len(kernels)))
+                            **_calls(len(kernels), n_monitors))
 
 
-def python_span(controllers: tuple):
+def python_span(controllers: tuple, n_monitors: int = 0):
     """The same span function run by Python, from the same template, calling each controller's
     ``correct``, ``update`` and ``log`` methods (a plain Python controller in the set); its
     ``controllers`` argument is then the controller objects themselves."""
     text = _TEMPLATE.format(names=", ".join(type(c).__name__ for c in controllers) or "(none)", imports="",
-                            decorator="", **_calls(len(controllers)))
+                            decorator="", **_calls(len(controllers), n_monitors))
     namespace = {}
     for k, c in enumerate(controllers):
         namespace.update({f"correct_{k}": type(c).correct, f"update_{k}": type(c).update, f"log_{k}": type(c).log})
@@ -95,10 +101,11 @@ def python_span(controllers: tuple):
 
 
 @lru_cache(maxsize=None)
-def span_function(kernels: tuple[tuple, ...]):
-    """The compiled span function for the controllers' (correct, update, log) kernels (in loop order)."""
+def span_function(kernels: tuple[tuple, ...], n_monitors: int = 0):
+    """The compiled span function for the controllers' (correct, update, log) kernels (in loop order; the
+    first ``n_monitors``: user monitors)."""
     kernel_cache.ensure_ready()
-    text = source(kernels)
+    text = source(kernels, n_monitors)
     digest = _source_digest([fn for fns in kernels for fn in fns])
     h = hashlib.sha256((digest + text).encode()).hexdigest()[:16]
     name = f"rigsim_loop_{h}"
@@ -112,10 +119,10 @@ def span_function(kernels: tuple[tuple, ...]):
     return module.span
 
 
-def cache_present(kernels: tuple[tuple, ...]) -> bool:
+def cache_present(kernels: tuple[tuple, ...], n_monitors: int = 0) -> bool:
     """Whether the span function for these controllers is compiled on disk (False: the next run
     compiles it, a wait of seconds)."""
-    return kernel_cache.index_present(span_function(kernels))
+    return kernel_cache.index_present(span_function(kernels, n_monitors))
 
 
 # what loading a numba cache raises when it is written under another import name of the module

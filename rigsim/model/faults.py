@@ -133,6 +133,10 @@ class LvdtFault(_SensorFault):
             raise ValueError("a noise burst needs size_m, its standard deviation (above 0)")
         if self.mode == "noise" and self.duration_s == 0.0:
             raise ValueError("a noise burst needs duration_s (above 0)")
+        if self.mode == "stuck" and self.size_m != 0.0:
+            raise ValueError("size_m does not apply to a stuck LVDT")
+        if self.mode != "drift" and self.rate_m_per_s != 0.0:
+            raise ValueError(f"rate_m_per_s applies to a drift, not to a {self.mode}")
         return self
 
 
@@ -151,6 +155,10 @@ class LoadCellFault(_SensorFault):
             raise ValueError("a bias needs size_N (not 0)")
         if self.mode == "gain" and self.gain == 1.0:
             raise ValueError("a gain fault needs gain (not 1)")
+        if self.mode != "bias" and self.size_N != 0.0:
+            raise ValueError(f"size_N applies to a bias, not to a load cell {self.mode}")
+        if self.mode != "gain" and self.gain != 1.0:
+            raise ValueError(f"gain applies to a gain fault, not to a load cell {self.mode}")
         return self
 
 

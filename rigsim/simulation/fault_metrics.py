@@ -49,17 +49,30 @@ FAULT_METRICS = (
 )
 
 
+def _user_alarms(user, ema_faults) -> list[dict]:
+    """The user monitors' requests as alarms, with what the rig computer did with each."""
+    from rigsim.blocks.monitors import ACT_DONE, ACT_REFUSED  # numba: loaded only where needed
+
+    out = []
+    for name, rows in user:
+        for i, a in enumerate(rows):
+            if a.stop_s >= 0.0:
+                then = "the force-fight compensation stops" if a.stop_result == ACT_DONE else "EMA passivated: no action"
+                out.append(dict(time_s=float(a.stop_s), kind="alarm", ema=i + 1, monitor=name,
+                                what=f"monitor {name}: alarm on EMA {i + 1} ({then})"))
+            if a.passivate_s >= 0.0:
+                then = {ACT_DONE: "passivate", ACT_REFUSED: "not passivated: the last EMA driven"}.get(
+                    int(a.passivate_result), "EMA passivated already")
+                out.append(dict(time_s=float(a.passivate_s), kind="alarm", ema=i + 1, monitor=name,
+                                what=f"monitor {name}: alarm on EMA {i + 1} ({then})"))
+    return out
+
+
 def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario, user=()) -> list[dict]:
     """The run's events in time order: ``{"time_s", "kind", "what", "ema" (1-based or None), "monitor"}``,
     from the loop's records (fault events, monitor states, EMA fault states; ``user``: each user
-    monitor's name and request rows, its alarms when the rig computer acted on them)."""
-    out = []
-    for name, rows in user:
-        for i, r in enumerate(rows):
-            for t, then in ((r.stop_s, "the force-fight compensation stops"), (r.passivate_s, "passivate")):
-                if t >= 0.0:
-                    out.append(dict(time_s=float(t), kind="alarm", ema=i + 1, monitor=name,
-                                    what=f"monitor {name}: alarm on EMA {i + 1} ({then})"))
+    monitor's name and its request actions); each alarm says what the rig computer did with it."""
+    out = _user_alarms(user, ema_faults)
     for f, (fired, t) in zip(scenario.faults, faults_fired):
         if fired:
             detail = getattr(f, "mode", getattr(f, "windings", ""))
@@ -69,24 +82,35 @@ def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario, user=())
         out.append(dict(time_s=float(rig_state.ff_alarm_s), kind="alarm", ema=None, monitor="force_fight",
                         what="force-fight monitor: alarm; the force-fight compensation stops"))
     for i, e in enumerate(ema_monitors):
-        for name, t, then in (("tracking", e.tracking_alarm_s, "passivate"),
-                              ("lvdt_resolver", e.lvdt_alarm_s, "passivate"),
-                              ("load_cell", e.lc_alarm_s, "the force-fight compensation stops")):
+        f = ema_faults[i]
+        passive_s = float(f.passivated_s) if f.passivated else np.inf
+        for name, t, passivates in (("tracking", e.tracking_alarm_s, True), ("lvdt_resolver", e.lvdt_alarm_s, True),
+                                    ("load_cell", e.lc_alarm_s, False)):
             if t >= 0.0:
                 label = {"lvdt_resolver": "LVDT/resolver", "load_cell": "load-cell/current"}.get(name, name)
+                if passivates:
+                    then = "passivate" if passive_s == t else "not passivated: the last EMA driven"
+                else:
+                    then = "the force-fight compensation stops" if t < passive_s else "EMA passivated: no action"
                 out.append(dict(time_s=float(t), kind="alarm", ema=i + 1, monitor=name,
                                 what=f"{label} monitor: alarm on EMA {i + 1} ({then})"))
-        if ema_faults[i].passivated:
-            out.append(dict(time_s=float(ema_faults[i].passivated_s), kind="passivation", ema=i + 1, monitor=None,
+        if f.passivated:
+            out.append(dict(time_s=passive_s, kind="passivation", ema=i + 1, monitor=None, order=int(f.passivation_order),
                             what=f"EMA {i + 1} passivated ({'damping' if scenario.monitors.passivation == 'damping' else 'free'})"))
-        if ema_faults[i].reconfigured:
-            left = [k + 1 for k in range(len(ema_faults)) if not ema_faults[k].passivated
-                    or ema_faults[k].passivated_s > ema_faults[i].passivated_s]
-            out.append(dict(time_s=float(ema_faults[i].passivated_s), kind="reconfiguration", ema=i + 1,
-                            monitor=None, what=f"EMAs {', '.join(map(str, left))} go on with the force-fight "
-                                               f"compensation of their set"))
-    order = {"fault": 0, "alarm": 1, "passivation": 2, "reconfiguration": 3}
-    return sorted(out, key=lambda ev: (ev["time_s"], order[ev["kind"]]))
+        if f.reconfigured:
+            left = [k + 1 for k, g in enumerate(ema_faults)
+                    if not g.passivated or g.passivation_order > f.passivation_order]
+            what = (f"EMAs {', '.join(map(str, left))} go on with the force-fight compensation of their set"
+                    if f.reconfigured == 1 else
+                    f"EMAs {', '.join(map(str, left))} go on in their set's coordinates; the force-fight "
+                    "compensation stays stopped")
+            out.append(dict(time_s=passive_s, kind="reconfiguration", ema=i + 1, monitor=None,
+                            order=int(f.passivation_order), what=what))
+    rank = {"fault": 0, "alarm": 1, "passivation": 2, "reconfiguration": 2}
+    out.sort(key=lambda ev: (ev["time_s"], rank[ev["kind"]], ev.get("order", 0), ev["kind"] == "reconfiguration"))
+    for ev in out:
+        ev.pop("order", None)
+    return out
 
 
 def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = None) -> dict:
@@ -98,6 +122,14 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
     onset = faults[0]["time_s"] if faults else None
     out: dict = {m.name: None for m in FAULT_METRICS}
     out["false_alarms"] = sum(1 for a in alarms if onset is None or a["time_s"] < onset)
+    t, ff = signals["time_s"], signals["force_fight/true_N"]
+    t_re = next((e["time_s"] for e in evs if e["kind"] == "reconfiguration"), None)
+    if t_re is not None:  # until a passivation leaves one EMA (its z_1 is load sharing then)
+        t_end = next((p["time_s"] for p in passive if p["time_s"] >= t_re and not any(
+            r["kind"] == "reconfiguration" and r["ema"] == p["ema"] for r in evs)), np.inf)
+        span = (t >= t_re) & (t < t_end)
+        if np.any(span):
+            out["force_fight_rms_after_reconfiguration_N"] = float(np.sqrt(np.mean(ff[span] ** 2)))
     if onset is None:
         return out
     after = [a for a in alarms if a["time_s"] >= onset]
@@ -114,10 +146,6 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
         t_pass = passive[0]["time_s"]
         out["passivation_latency_s"] = t_pass - onset
         out["passivated_faulty_ema"] = int(passive[0]["ema"] in faulty)
-    t, ff = signals["time_s"], signals["force_fight/true_N"]
-    t_re = next((e["time_s"] for e in evs if e["kind"] == "reconfiguration"), None)
-    if t_re is not None and np.any(t >= t_re):
-        out["force_fight_rms_after_reconfiguration_N"] = float(np.sqrt(np.mean(ff[t >= t_re] ** 2)))
     if t_pass is not None and np.any(t >= t_pass):
         out["passivated_ema_force_max_abs_N"] = float(np.max(np.abs(signals[f"ema{passive[0]['ema']}/force_N"][t >= t_pass])))
     on = t >= onset

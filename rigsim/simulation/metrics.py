@@ -102,7 +102,8 @@ def ema_names(signals: dict) -> list[str]:
 def driven_force_fights(forces: list, passivated: list, emas: list) -> dict | None:
     """EMA k against the mean of the other EMAs still driven, sample by sample (three or more EMAs, some
     passivated by the monitors): a passivated EMA fights no more (0 from its passivation), the others
-    share the load among themselves. None: every EMA driven throughout."""
+    share the load among themselves, and an EMA driven alone fights none (0). None: every EMA driven
+    throughout."""
     driven = [1.0 - np.asarray(p, float) for p in passivated]
     if all(np.all(d == 1.0) for d in driven):
         return None
@@ -110,8 +111,8 @@ def driven_force_fights(forces: list, passivated: list, emas: list) -> dict | No
     count = sum(driven)
     out = {}
     for e, f, d in zip(emas, forces, driven):
-        others = np.maximum(count - d, 1.0)
-        out[e] = d * (f - (total - d * f) / others)
+        others = count - d
+        out[e] = np.where((d > 0) & (others > 0), f - (total - d * f) / np.maximum(others, 1.0), 0.0)
     return out
 
 

@@ -22,7 +22,7 @@ from dataclasses import replace
 import importlib.metadata
 from functools import lru_cache
 
-from rigsim.base.errors import ScenarioError
+from rigsim.base.errors import ScenarioError, UserCodeError
 from rigsim.base.plugins import CONTROLLER_GROUP, entry_point, entry_points
 from rigsim.simulation.controller import Controller, RigContext, SettingsTable, check_controller, load_object
 
@@ -100,8 +100,18 @@ def scenario_monitors(ctx: RigContext, requests) -> list[Controller]:
         factory = load_object(entry.object, where)
         if not callable(factory):
             raise ScenarioError(f"{where}: {entry.object} is not callable")
-        out.append(check_controller(factory(replace(ctx, requests=requests[k]), dict(entry.settings)), where))
+        out.append(check_controller(_built(factory, replace(ctx, requests=requests[k]), entry, where), where))
     return out
+
+
+def _built(factory, ctx: RigContext, entry, where: str):
+    """``factory(ctx, settings)``, whatever it raises said as a scenario error naming ``where``."""
+    try:
+        return factory(ctx, dict(entry.settings))
+    except ScenarioError as exc:
+        raise UserCodeError(f"{where} ({entry.object}): {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a user's factory may raise anything: it is the scenario's code
+        raise UserCodeError(f"{where} ({entry.object}): the factory raised {type(exc).__name__}: {exc}") from exc
 
 
 def scenario_controllers(ctx: RigContext) -> list[Controller]:
@@ -113,5 +123,5 @@ def scenario_controllers(ctx: RigContext) -> list[Controller]:
         factory = load_object(entry.object, where)
         if not callable(factory):
             raise ScenarioError(f"{where}: {entry.object} is not callable")
-        out.append(check_controller(factory(ctx, dict(entry.settings)), where))
+        out.append(check_controller(_built(factory, ctx, entry, where), where))
     return out

@@ -213,7 +213,7 @@ def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, st
     ``model`` an unknown field gets the closest known names ("did you mean")."""
     parts = []
     for err in exc.errors():
-        loc = ".".join(str(p) for k, p in enumerate(err["loc"]) if not _is_tag(err["loc"], k))
+        loc = field_path([p for k, p in enumerate(err["loc"]) if not _is_tag(err["loc"], k)])
         if prefix:
             loc = f"{prefix}.{loc}" if loc else prefix
         msg = err["msg"].removeprefix("Value error, ")
@@ -231,15 +231,27 @@ def _format_errors(exc: ValidationError, prefix: str = "", origins: dict[str, st
     return "; ".join(parts)
 
 
+def field_path(loc) -> str:
+    """A field's name from its location parts: ``faults[0].ema`` (a list index in brackets)."""
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out
+
+
 def origin_of(field: str, origins: dict[str, str]) -> str:
-    """Where the value of a dotted field came from: the longest of its prefixes that is set somewhere
-    (``--set rig.rates={...}`` sets every field below it), else the scenario itself (``origins[""]``)."""
+    """Where the value of a field (``a.b``, ``faults[0].ema``) came from: the longest of its prefixes that
+    is set somewhere (``--set rig.rates={...}`` sets every field below it; ``--set faults=[...]`` every
+    fault), else the scenario itself (``origins[""]``)."""
     below = sorted({o for k, o in origins.items() if k.startswith(field + ".") and o.startswith("--set")})
     if below:  # a field set in parts, some from the command line: those are the likelier culprits
         return ", ".join(below)
-    parts = field.split(".")
-    for k in range(len(parts), 0, -1):
-        key = ".".join(parts[:k])
+    tokens = re.findall(r"\[\d+\]|[^.\[\]]+", field)
+    prefixes, key = [], ""
+    for tok in tokens:
+        key += tok if tok.startswith("[") or not key else "." + tok
+        prefixes.append(key)
+    for key in reversed(prefixes):
         if key in origins:
             return origins[key]
     return origins.get("", "<scenario>")

@@ -30,12 +30,13 @@ import shutil
 import mujoco
 import numpy as np
 
-from rigsim.base.errors import DivergenceError, ScenarioError
+from rigsim.base.errors import DivergenceError, RigsimError, ScenarioError, UserCodeError
 from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE
 from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS
 from rigsim.blocks.faults import EMA_FAULT_STATE, FAULT_EVENTS
 from rigsim.blocks.load_control import LOAD_PARAMETERS, LOAD_STATE
-from rigsim.blocks.monitors import EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_REQUESTS, MONITOR_STATE
+from rigsim.blocks.monitors import (EMA_MONITOR_STATE, MONITOR_PARAMETERS, MONITOR_REQUESTS, MONITOR_STATE,
+                                   REQUEST_ACTIONS)
 from rigsim.blocks.motor import PMSM_PARAMETERS, PMSM_STATE
 from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coordinates, reduced_coordinates
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
@@ -185,9 +186,17 @@ class Simulator:
                                   handover=dict(handover or {}))
         # the user monitors' requests to the rig computer (a row per monitor and EMA; times -1: none yet)
         self._requests = MONITOR_REQUESTS.zeros(len(scenario.monitors.custom), self.n_ema)
-        self._requests.passivate_s, self._requests.stop_s = -1.0, -1.0
+        self._request_actions = REQUEST_ACTIONS.zeros(len(scenario.monitors.custom), self.n_ema)
+        self._request_actions.passivate_s, self._request_actions.stop_s = -1.0, -1.0
         self.monitors = scenario_monitors(self.context, self._requests)
-        self.controllers = self.monitors + scenario_controllers(self.context) + list(controllers or [])
+        own = scenario_controllers(self.context)
+        self.controllers = self.monitors + own + list(controllers or [])
+        # the scenario's user code, by the field that names it (its errors are said as the scenario's)
+        custom = own[len(own) - len(scenario.controllers.custom):] if scenario.controllers.custom else []
+        self._user_code = ([(m, f"monitors.custom[{k}] ({scenario.monitors.custom[k].object})")
+                            for k, m in enumerate(self.monitors)]
+                           + [(c, f"controllers.custom[{k}] ({scenario.controllers.custom[k].object})")
+                              for k, c in enumerate(custom)])
         self._extra_controllers, self._handover = bool(controllers), dict(handover or {})
         names_ = [c.name for c in self.controllers]
         if len(set(names_)) != len(names_):
@@ -362,7 +371,8 @@ class Simulator:
                          fault_noise=derivation.fault_noise(sc.faults, sc.seed, self.n_rig),
                          monitor_params=MONITOR_PARAMETERS.pack(**derivation.monitor_row(
                              sc.monitors, rig, design_gains(rig).position_p_rad_per_m_s, t_rig)),
-                         monitor_state=_alarms_unset(MONITOR_STATE.zeros()), requests=self._requests),
+                         monitor_state=_alarms_unset(MONITOR_STATE.zeros()), requests=self._requests,
+                         request_actions=self._request_actions),
             emas=emas, loads=loads,
             log=core.Log(rig=self._zeros(RIG_LOG, n_log), emas=self._zeros(EMA_LOG, n_log, self.n_ema),
                          health_rig=self._zeros(HEALTH_RIG_LOG, n_log if self.health else 0),
@@ -374,9 +384,9 @@ class Simulator:
             rig_sigma=derivation.noise_sigmas(RIG_NOISE, rig), ecu_sigma=derivation.noise_sigmas(ECU_NOISE, rig),
             rngs=tuple(np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(2)))
         if compiled:
-            loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl))
+            loop.span = loopgen.span_function(tuple(tuple(c.kernels) for c in ctl), len(self.monitors))
         else:
-            loop.python_span = loopgen.python_span(tuple(ctl))
+            loop.python_span = loopgen.python_span(tuple(ctl), len(self.monitors))
         loop.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         return loop
 
@@ -444,7 +454,41 @@ class Simulator:
         loop.noise = core.Noise(rig=rig_noise, ecu=ecu_noise, first_tick=rk0)
 
     def _span(self, loop: _Loop, rk0: int, rk1: int) -> int:
-        """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick."""
+        """Rig ticks rk0 .. rk1-1 (inside one noise block); returns the next tick. What the scenario's user
+        code raises is said as a :class:`~rigsim.base.errors.UserCodeError` naming it and the time."""
+        try:
+            return self._span_of(loop, rk0, rk1)
+        except RigsimError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - only re-raised as the user's when it is theirs
+            culprit = self._user_culprit(exc)
+            if culprit is None:
+                raise
+            t = float(loop.io.rig_inputs[0].time_s)
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise UserCodeError(f"{culprit}: {type(exc).__name__} at t = {t:.4f} s"
+                                       + (f": {first}" if first else "")) from exc
+
+    def _user_culprit(self, exc: Exception) -> str | None:
+        """The user controller or monitor an exception comes from: the one whose method is in its
+        traceback, or, for a compile error of the loop, the compiled ones; None: rigsim's own."""
+        if not self._user_code:
+            return None
+        tb, selves = exc.__traceback__, {}
+        while tb is not None:
+            me = tb.tb_frame.f_locals.get("self")
+            for obj, where in self._user_code:
+                if me is obj:
+                    selves[where] = True
+            tb = tb.tb_next
+        if selves:
+            return next(iter(selves))
+        if type(exc).__module__.startswith("numba"):  # the loop with their kernels does not compile
+            compiled = [where for obj, where in self._user_code if obj.compiled]
+            return " or ".join(compiled) + ": its kernels do not compile in the rig loop" if compiled else None
+        return None
+
+    def _span_of(self, loop: _Loop, rk0: int, rk1: int) -> int:
         if loop.span is not None:
             args = (rk0, rk1, loop.mj, loop.views, loop.rig, loop.emas, loop.loads, loop.noise, loop.log,
                     loop.io, loop.controllers, loop.controller_logs)
@@ -466,7 +510,7 @@ class Simulator:
         user controllers' kernels: they are built."""
         if not all(c.compiled for c in self.controllers):
             return True
-        return loopgen.cache_present(tuple(tuple(c.kernels) for c in self.controllers))
+        return loopgen.cache_present(tuple(tuple(c.kernels) for c in self.controllers), len(self.monitors))
 
     def reset(self) -> dict:
         """Start the run (t = 0) and return the rig computer's inputs of the first tick (:meth:`inputs`)."""
@@ -723,7 +767,7 @@ class Simulator:
             return []
         fired = [(int(ev.fired), float(ev.fired_s)) for ev in loop.rig.faults]
         return events(loop.rig.monitor_state[0], fired, loop.emas.monitors, loop.emas.faults, self.scenario,
-                      user=[(m.name, loop.rig.requests[k]) for k, m in enumerate(self.monitors)])
+                      user=[(m.name, loop.rig.request_actions[k]) for k, m in enumerate(self.monitors)])
 
     def _healthy_twin_signals(self, status: str) -> dict | None:
         """The signals of this run's scenario without its faults (same seed: the same noise), for what the
