@@ -189,6 +189,9 @@ def test_a_fault_run_writes_its_events_figure_and_metrics(tmp_path):
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["passivated_faulty_ema"] == 1 and m["fault_detection_latency_s"] > 0
+    # the summary line says it, from the metrics
+    assert (f"fault at {m['fault_onset_s']:.3f} s detected after {m['fault_detection_latency_s'] * 1e3:.1f} ms, "
+            f"EMA passivated after {m['passivation_latency_s'] * 1e3:.1f} ms") in res.stdout, res.stdout
     assert (tmp_path / "run" / "health.png").stat().st_size > 10_000
     series = np.load(tmp_path / "run" / "series.npz")
     assert "healthy_twin/surface/deflection_rad" in series.files
@@ -471,3 +474,18 @@ def test_the_3d_views_mark_the_faulty_and_the_passivated_ema(tmp_path):
     packed = {k: int.from_bytes(bytes((np.array(rgb) * 255).astype(np.uint8).tolist() + [255]), "big")
               for k, rgb in STATUS_COLORS.items()}
     assert {packed[STATUS_HEALTHY], packed[STATUS_FAULTY], packed[STATUS_PASSIVATED]} <= colours, colours
+
+
+@pytest.mark.slow
+def test_the_correction_limit_contains_the_force_fight_a_wrong_reading_makes():
+    """The PI's authority bounds what a wrong load-cell reading can make it do: a limit the healthy run
+    does not reach leaves that run's force fight as it is and lowers the fault's peak force fight."""
+    sets = ["duration_s=4.0"]
+    wide = run(load_scenario("load_cell_failure", sets))
+    tight_sets = sets + ["controllers.feedback.correction_limit_m=1e-4"]
+    tight = run(load_scenario("load_cell_failure", tight_sets))
+    healthy = run(load_scenario("monitored", tight_sets))
+    healthy_wide = run(load_scenario("monitored", sets))
+    assert healthy.metrics["feedback_correction_max_of_limit"] < 0.9  # the healthy run stays within it
+    assert healthy.metrics["force_fight_rms_N"] == pytest.approx(healthy_wide.metrics["force_fight_rms_N"], rel=1e-6)
+    assert tight.metrics["fault_force_fight_max_abs_N"] < 0.8 * wide.metrics["fault_force_fight_max_abs_N"]

@@ -33,6 +33,7 @@ from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_swee
 from rigsim.blocks import beam
 from rigsim.outputs import runfolder
 from rigsim.simulation.metrics import metric_catalogue, metrics_schema, warnings_of
+from rigsim.simulation.fault_metrics import fault_summary
 from rigsim.simulation.registry import summary_clauses
 from rigsim.simulation.scenario import default_scenario, load_scenario, scenario_from_dict, shipped_scenarios
 
@@ -149,7 +150,7 @@ def run_cmd(
             sim = Simulator(sc)
             _duration_notice(sim)
             result = _run_single(sim, out, force, figures, rerun, rerun_addr, rerun_save, rerun_bind)
-            lines = [_summary(sc.name, result.metrics)]
+            lines = [_summary(sc.name, result.metrics, len(sc.faults))]
             if result.status == "interrupted":
                 for line in lines:
                     typer.echo(line)
@@ -222,11 +223,11 @@ def _progress(scenario, sim=None) -> Progress:
                     TimeElapsedColumn(), console=console, transient=False)
 
 
-def _summary(name: str, m: dict) -> str:
+def _summary(name: str, m: dict, n_faults: int = 0) -> str:
     line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
             f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
 
-    line += "".join(f"; {c}" for c in summary_clauses(m))
+    line += "".join(f"; {c}" for c in summary_clauses(m) + fault_summary(m, n_faults))
     for w in warnings_of(m):  # an unsafe design is said where the result is
         line += f"\n  warning: {w}"
     return line
@@ -284,7 +285,7 @@ def _run_stages(sc, out: Path, force: bool, figures: bool, rerun=False, rerun_ad
                               f"({write_error.strerror or write_error}); nothing kept")
             raise
         writer.finish(results)
-    lines = [_summary(r.scenario.name, r.metrics) for _, r in results]
+    lines = [_summary(r.scenario.name, r.metrics, len(r.scenario.faults)) for _, r in results]
     if results and results[-1][1].status == "interrupted":
         for line in lines:
             typer.echo(line)

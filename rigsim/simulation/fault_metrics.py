@@ -163,3 +163,24 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
             last = slice(int(0.9 * n), n)
             out["surface_deviation_last10pct_rad"] = float(np.mean(np.abs(dd[last])))
     return out
+
+
+def fault_summary(metrics: dict, n_faults: int) -> list[str]:
+    """What a run's one-line summary says of its faults and monitors (``n_faults``: the scenario's)."""
+    if "false_alarms" not in metrics:  # neither faults nor monitors
+        return []
+    out = []
+    onset = metrics.get("fault_onset_s")
+    if onset is not None:
+        lat, passive = metrics.get("fault_detection_latency_s"), metrics.get("passivation_latency_s")
+        clause = (f"fault at {onset:.3f} s detected after {lat * 1e3:.1f} ms" if lat is not None
+                  else f"fault at {onset:.3f} s missed by the monitors")
+        if passive is not None:
+            clause += f", EMA passivated after {passive * 1e3:.1f} ms"
+        out.append(clause)
+    elif n_faults:
+        out.append("no fault applied (its trigger did not come)")
+    alarms = metrics.get("false_alarms") or 0
+    if alarms:
+        out.append(f"{alarms} false alarm{'s' if alarms > 1 else ''}")
+    return out
