@@ -293,6 +293,7 @@ print("signal:", "my_pi/correction_m" in r.signals)
 '''
 
 
+@pytest.mark.slow  # pip-installs a package into the venv: an integration check
 def test_an_installed_packages_controller_runs_from_its_own_scenario_table(tmp_path):
     """A package registers a controller as rigsim registers its own: an entry point of the group
     ``rigsim.controllers`` naming its table's model, which names the class. Its table is validated like

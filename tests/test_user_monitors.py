@@ -25,7 +25,7 @@ def _monitor(**settings) -> str:
 def test_a_user_monitor_passivates_after_its_confirmation_and_one_rig_tick():
     """A stuck LVDT on a moving rod: the rate residual is above the threshold from the fault's first tick,
     so the alarm confirms ``confirmation_s`` later and the rig computer acts on it at the next tick."""
-    sc = load_scenario("lvdt_drift", BASE + STUCK + [_monitor(confirmation_s=0.01)])
+    sc = load_scenario("lvdt_drift", BASE + STUCK + [_monitor(confirmation_s=0.01, way="python")])
     r = run(sc)
     t_rig = 1.0 / sc.rig_parameters().rates.rig_rate_Hz
     alarms = [e for e in r.events if e["kind"] == "alarm"]

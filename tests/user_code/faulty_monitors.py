@@ -1,9 +1,6 @@
 """User monitors that misbehave, for the tests of the error barrier around user code."""
 
-from collections import namedtuple
-
-from rigsim.base.jit import kernel
-from rigsim.simulation.controller import CompiledController, Kernels, PythonController
+from rigsim.simulation.controller import PythonController
 
 
 class RaisesMidRun(PythonController):
@@ -25,33 +22,21 @@ def raising_factory(ctx, settings):
     return RaisesMidRun(ctx, settings)
 
 
-@kernel
-def corrects_correct(data, inputs, ema_inputs, u, c):
-    """A "monitor" that writes a correction: the rig loop discards it."""
-    c[0] += data[0]
-    if u.shape[0]:
-        u[0] += data[0]
+class Corrects(PythonController):
+    """A "monitor" that writes corrections: the rig loop discards them."""
 
-
-@kernel
-def nothing(data, inputs, ema_inputs, u, c):
-    c[0] += data[0]
-
-
-@kernel
-def no_log(data, row):
-    pass
-
-
-Data = namedtuple("Data", "size")
-
-
-class Corrects(CompiledController):
     name = "corrects"
-    kernels = Kernels(correct=corrects_correct, update=nothing, log=no_log)
 
     def __init__(self, ctx, settings):
-        self.data = (1e-3,)
+        pass
+
+    def correct(self, inputs, ema_inputs, u, c):
+        c[0] += 1e-3
+        if u.shape[0]:
+            u[0] += 1e-3
+
+    def update(self, inputs, ema_inputs, u, c):
+        c[0] += 1e-3
 
 
 def corrects_factory(ctx, settings):
