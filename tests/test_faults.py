@@ -148,6 +148,7 @@ def test_an_lvdt_bias_gives_the_static_force_fight_of_eq_10():
     assert abs(eq10) > 500.0
     assert _at(fault, "force_fight/true_N", 1.4) == pytest.approx(eq10, rel=0.01)
     assert abs(_at(fault, "force_fight/true_N", 0.25)) < 0.01 * abs(eq10)  # nothing before the onset
+    assert [e["what"] for e in fault.events if e["kind"] == "fault"] == ["fault: lvdt bias 0.02 mm on EMA 1"]
 
 
 def test_a_stuck_lvdt_is_caught_by_the_lvdt_resolver_monitor_and_the_ema_passivated():
@@ -189,6 +190,12 @@ def test_a_fault_run_writes_its_events_figure_and_metrics(tmp_path):
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["passivated_faulty_ema"] == 1 and m["fault_detection_latency_s"] > 0
+    # the load control's hinge-moment tracking after the onset, and what the fault alone did to it
+    sig = np.load(tmp_path / "run" / "signals.npz")
+    on = sig["time_s"] >= m["fault_onset_s"]
+    err = sig["surface/hinge_moment_N_m"] - sig["surface/hinge_moment_ref_N_m"]
+    assert m["hinge_moment_error_max_abs_after_onset_N_m"] == pytest.approx(np.max(np.abs(err[on])), rel=1e-12)
+    assert m["fault_hinge_moment_error_max_abs_N_m"] > 0.0
     # the summary line says it, from the metrics
     assert (f"fault at {m['fault_onset_s']:.3f} s detected after {m['fault_detection_latency_s'] * 1e3:.1f} ms, "
             f"EMA passivated after {m['passivation_latency_s'] * 1e3:.1f} ms") in res.stdout, res.stdout

@@ -43,10 +43,32 @@ FAULT_METRICS = (
            "passivation (the damper's force; against a jam, the fight with the seized EMA)", "metrics"),
     Signal("force_fight_rms_after_reconfiguration_N", "N", "RMS of z_1 of the EMAs still driven from the first "
            "reconfiguration to the end: how well they go on together (null: none)", "metrics"),
+    Signal("hinge_moment_error_max_abs_after_onset_N_m", "N·m", "peak |T_h − T_h*| of the load control from the "
+           "onset to the end", "metrics"),
+    Signal("fault_hinge_moment_error_max_abs_N_m", "N·m", "peak |(T_h − T_h*) − that of the healthy twin| after the "
+           "onset: what the fault alone did to the hinge-moment tracking", "truth"),
     Signal("surface_deviation_max_abs_rad", "rad", "peak |δ − δ of the healthy twin| after the onset", "truth"),
     Signal("surface_deviation_last10pct_rad", "rad", "mean |δ − δ of the healthy twin| over the last 10 % of the "
            "run", "truth"),
 )
+
+
+def fault_label(f) -> str:
+    """A fault in words with its size: ``lvdt bias 0.5 mm``, ``load_cell gain x0``, ``ecu_loss short``."""
+    mode = getattr(f, "mode", getattr(f, "windings", ""))
+    size = ""
+    if f.kind == "lvdt":
+        size = {"bias": f"{f.size_m * 1e3:g} mm", "noise": f"{f.size_m * 1e6:g} µm RMS",
+                "drift": f"{f.rate_m_per_s * 1e6:g} µm/s"}.get(f.mode, "")
+    elif f.kind == "load_cell":
+        size = {"bias": f"{f.size_N:g} N", "gain": f"x{f.gain:g}"}.get(f.mode, "")
+    elif f.kind == "wear":
+        size = f"{f.rate_m_per_s * 1e6:g} µm/s up to {f.size_m * 1e6:g} µm"
+    elif f.kind == "motor":
+        size = ", ".join(f"{k} x{getattr(f, k + '_scale'):g}" for k in ("flux", "resistance", "inductance")
+                         if getattr(f, k + "_scale") != 1.0)
+    intermittent = " (intermittent)" if getattr(f, "period_s", 0.0) else ""
+    return " ".join(p for p in (f.kind, mode, size) if p) + intermittent
 
 
 def _user_alarms(user, ema_faults) -> list[dict]:
@@ -75,9 +97,8 @@ def events(rig_state, faults_fired, ema_monitors, ema_faults, scenario, user=())
     out = _user_alarms(user, ema_faults)
     for f, (fired, t) in zip(scenario.faults, faults_fired):
         if fired:
-            detail = getattr(f, "mode", getattr(f, "windings", ""))
             out.append(dict(time_s=float(t), kind="fault", ema=f.ema, monitor=None,
-                            what=f"fault: {f.kind}{' ' + detail if detail else ''} on EMA {f.ema}"))
+                            what=f"fault: {fault_label(f)} on EMA {f.ema}"))
     if rig_state.ff_alarm_s >= 0.0:
         out.append(dict(time_s=float(rig_state.ff_alarm_s), kind="alarm", ema=None, monitor="force_fight",
                         what="force-fight monitor: alarm; the force-fight compensation stops"))
@@ -151,6 +172,8 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
     on = t >= onset
     if np.any(on):
         out["force_fight_max_abs_after_onset_N"] = float(np.max(np.abs(ff[on])))
+        err = signals["surface/hinge_moment_N_m"] - signals["surface/hinge_moment_ref_N_m"]
+        out["hinge_moment_error_max_abs_after_onset_N_m"] = float(np.max(np.abs(err[on])))
         before = on & (t <= (t_pass if t_pass is not None else np.inf))
         out["force_fight_max_abs_before_passivation_N"] = float(np.max(np.abs(ff[before]))) if np.any(before) else None
         if twin_signals is not None:
@@ -160,6 +183,9 @@ def fault_metrics(signals: dict, evs: list[dict], twin_signals: dict | None = No
             dd = signals["surface/deflection_rad"][:n] - twin_signals["surface/deflection_rad"][:n]
             out["fault_force_fight_max_abs_N"] = float(np.max(np.abs(dff[before[:n]]))) if np.any(before[:n]) else None
             out["surface_deviation_max_abs_rad"] = float(np.max(np.abs(dd[on_n])))
+            de = ((signals["surface/hinge_moment_N_m"][:n] - signals["surface/hinge_moment_ref_N_m"][:n])
+                  - (twin_signals["surface/hinge_moment_N_m"][:n] - twin_signals["surface/hinge_moment_ref_N_m"][:n]))
+            out["fault_hinge_moment_error_max_abs_N_m"] = float(np.max(np.abs(de[on_n])))
             last = slice(int(0.9 * n), n)
             out["surface_deviation_last10pct_rad"] = float(np.mean(np.abs(dd[last])))
     return out
