@@ -418,7 +418,9 @@ def test_a_lost_resolver_freezes_the_angle_the_lvdt_resolver_monitor_compares():
     k_gb = sim.builds["ema1"].gearbox_stiffness_N_per_m
     t = r.time_s
     t_pass = next(e["time_s"] for e in r.events if e["kind"] == "passivation")
-    assert next(e for e in r.events if e["kind"] == "alarm")["monitor"] == "lvdt_resolver"
+    # the LVDT/resolver monitor passivates (the load-cell monitor, whose drivetrain model reads the frozen
+    # speed, may stop the compensation first)
+    assert any(e["kind"] == "alarm" and e["monitor"] == "lvdt_resolver" and e["time_s"] == t_pass for e in r.events)
     k0 = np.searchsorted(t, 1.0 - 1e-9)  # the row at the onset: the last tick before it, and φ_0 (the state at 1.0)
     window = (t > 1.0 + 1e-9) & (t < t_pass)
     x, f = r.signals["ema1/lvdt/position_m"], r.signals["ema1/load_cell/force_N"]
@@ -496,3 +498,34 @@ def test_the_correction_limit_contains_the_force_fight_a_wrong_reading_makes():
     assert healthy.metrics["feedback_correction_max_of_limit"] < 0.9  # the healthy run stays within it
     assert healthy.metrics["force_fight_rms_N"] == pytest.approx(healthy_wide.metrics["force_fight_rms_N"], rel=1e-6)
     assert tight.metrics["fault_force_fight_max_abs_N"] < 0.8 * wide.metrics["fault_force_fight_max_abs_N"]
+
+
+def test_the_load_cell_monitors_drivetrain_model_inverts_the_friction_law_of_the_plant():
+    """Round trip: the motor torque the plant's friction law (rigsim.blocks.drivetrain) needs for a rod force
+    F at speed ω and acceleration ω̇, through the monitor's model, gives F back, driving and back-driven."""
+    from rigsim.blocks.drivetrain import DRIVETRAIN_PARAMETERS, friction_torque_N_m
+    from rigsim.blocks.monitors import MONITOR_PARAMETERS, drivetrain_force_N
+    from rigsim.simulation import derivation
+
+    sc = load_scenario("monitored")
+    rig = sc.rig_parameters()
+    row = derivation.monitor_row(sc.monitors, rig, 10.0, 5e-4)
+    p = MONITOR_PARAMETERS.pack(**row)[0]
+    dr = rig.ema.drivetrain
+    d = DRIVETRAIN_PARAMETERS.zeros()[0]
+    d.ratio_m_per_rad, d.coulomb_torque_N_m = dr.ratio_m_per_rad, dr.coulomb_torque_N_m
+    d.drive_loss, d.back_loss = 1.0 / dr.driving_efficiency - 1.0, 1.0 - dr.backdriving_efficiency
+    d.stiction_ratio, d.stiction_speed_rad_s = dr.stiction_ratio, dr.stiction_speed_rad_s
+    J, r = rig.ema.motor.rotor_inertia_kg_m2, dr.ratio_m_per_rad
+    rng = np.random.default_rng(4)
+    kinds = set()
+    for _ in range(400):
+        F, w, a = rng.uniform(-3e4, 3e4), rng.choice([-1, 1]) * rng.uniform(1.0, 300.0), rng.uniform(-5e3, 5e3)
+        s = np.sign(w)
+        for guess in (1.0, -1.0):  # the torque of a driving motor (τ·ω > 0) or of a back-driven one
+            tau = r * F + J * a + s * float(friction_torque_N_m(d, guess * s, w, F))
+            if (tau * w > 0) == (guess > 0):
+                break
+        kinds.add(tau * w > 0)
+        assert float(drivetrain_force_N(p, tau, w, a)) == pytest.approx(F, rel=1e-9, abs=1e-6)
+    assert kinds == {True, False}

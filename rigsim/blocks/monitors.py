@@ -12,10 +12,12 @@ plus the confirmation time (rounded up to ticks).
   loop driven by the command the loop got, x_model += α·(x*_cmd − x_model), α = 1 − exp(−K_PP·r·T_rig)
   (the P position loop's closed-loop pole, the speed and current loops taken as fast). Its action
   passivates the EMA.
-- load cell against motor current (per EMA): r = LP(F_lc − F_m), F_m = 1.5·k_t·I_q / r the force the
-  current implies at the rod, LP a first-order low-pass (coefficient ``lc_alpha``); its threshold is
-  ``lc_threshold_N`` + ``lc_relative``·|F_lc| (friction and efficiency losses grow with the load). Its
-  action stops the force-fight compensation.
+- load cell against motor current (per EMA): r = LP(F_lc − F_m), F_m the force the motor's torque
+  1.5·k_t·I_q implies at the rod through the nominal drivetrain model (:func:`drivetrain_force_N`: the
+  rotor's inertia J·ω̇ and the gear and screw friction inverted), LP a first-order low-pass (coefficient
+  ``lc_alpha``); its threshold is ``lc_threshold_N`` + ``lc_relative``·|F_lc| (what the model leaves:
+  the stiction band at reversals, the EMAs' own spread of friction and k_t). Its action stops the
+  force-fight compensation.
 - LVDT against resolver (per EMA): r = d − d_0, d = x_LVDT − (r·φ − F_lc/k_GB): the LVDT against the rod
   position that the motor angle and the gearbox's compliance under the measured load imply; d_0 at
   the first tick (the static offset the rig calibrates out). Its action passivates the EMA.
@@ -64,6 +66,9 @@ MONITOR_PARAMETERS = Record("monitor parameters", {
     "lvdt_confirm_s": "its confirmation time", "lc_on": "1: the load-cell/current monitor runs",
     "lc_threshold_N": "its threshold", "lc_relative": "its threshold's share of |F_lc|",
     "lc_alpha": "1 - exp(-T_rig/tau): its low-pass step", "lc_confirm_s": "its confirmation time",
+    "lc_ratio_m_per_rad": "r (nominal)", "lc_torque_per_amp_N_m_per_A": "1.5 k_t (nominal)", "lc_inertia_kg_m2": "J_m: the rotor's inertia (nominal)",
+    "lc_coulomb_N_m": "T_c (nominal)", "lc_drive_loss": "1/η_d - 1 (nominal)", "lc_back_loss": "1 - η_b (nominal)",
+    "lc_stiction_speed_rad_s": "below it the friction's direction is unknown",
     "passivation_mode": "MOTOR_* of a passivated EMA",
     "reduced_set_on": "1: two or more EMAs left driven go on with the compensation of their set",
     "correction_fade": "exp(-T_rig/tau): the stopped compensation's correction, kept a tick later",
@@ -101,6 +106,7 @@ EMA_MONITOR_STATE = Record("EMA monitor state", {
     "lvdt_d0_m": "d at the first tick", "lvdt_residual_m": "d - d_0", "lvdt_ticks": "consecutive ticks above",
     "lvdt_alarm_s": "when confirmed (-1: none)", "lc_residual_N": "LP(F_lc - F_m)",
     "lc_ticks": "consecutive ticks above", "lc_alarm_s": "when confirmed (-1: none)",
+    "lc_speed_rad_s": "the resolver speed of the last tick (for ω̇)",
 }, integers=("tracking_ticks", "lvdt_ticks", "lc_ticks"))
 
 
@@ -196,6 +202,23 @@ def passivated(i, rig, faults):
     st.compensation_off = 1 if st.stop_reasons != 0 else 0
     faults[i].reconfigured = 1 if st.compensation_off == 0 else 2
     return st.compensation_off == 0
+
+
+@kernel
+def drivetrain_force_N(p, torque_N_m, speed_rad_s, accel_rad_s2):
+    """F [N] the motor's torque implies at the rod through the nominal drivetrain: the rotor's inertia
+    out (τ_net = τ − J·ω̇), then the efficiency-based friction of :mod:`rigsim.blocks.drivetrain`
+    inverted: τ_net − s·T_c = r·F·(1 + λ) when F points along the motion s, r·F·(1 − λ) against it
+    (λ = 1/η_d − 1 driving, 1 − η_b back-driven). Below the stiction speed the friction's direction is
+    unknown: τ_net/r."""
+    r = p.lc_ratio_m_per_rad
+    tau = torque_N_m - p.lc_inertia_kg_m2 * accel_rad_s2
+    if abs(speed_rad_s) <= p.lc_stiction_speed_rad_s:
+        return tau / r
+    s = 1.0 if speed_rad_s > 0.0 else -1.0
+    lam = p.lc_drive_loss if torque_N_m * speed_rad_s > 0.0 else p.lc_back_loss
+    g = tau - s * p.lc_coulomb_N_m
+    return g / (r * (1.0 + lam)) if g * s > 0.0 else g / (r * (1.0 - lam))
 
 
 @kernel

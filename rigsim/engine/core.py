@@ -41,7 +41,7 @@ from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, SEN
                                   resolver_speed_rad_s, sensor_faults_off, worn_clearance_m)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
-from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor, load_cell_monitor,
+from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, drivetrain_force_N, ema_monitors, force_fight_monitor, load_cell_monitor,
                                    lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
@@ -215,7 +215,11 @@ def monitor_tick(views, rig, emas, io, t):
             if passivate(i, faults, mp.passivation_mode):
                 faults[i].passivated_s = t
                 passivated(i, rig, faults)
-        motor_force = emas.pmsm[i].torque_per_amp_N_m_per_A * m.motor_current_q_A / sens_p[i].ratio_m_per_rad
+        e = emas.monitors[i]
+        accel = 0.0 if first else (m.motor_speed_rad_s - e.lc_speed_rad_s) / mp.rig_period_s
+        e.lc_speed_rad_s = m.motor_speed_rad_s
+        motor_force = drivetrain_force_N(mp, mp.lc_torque_per_amp_N_m_per_A * m.motor_current_q_A,
+                                         m.motor_speed_rad_s, accel)
         if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t) and not faults[i].passivated:
             stop_compensation(mst, 1 << (STOP_EMA_BIT + i))
     if rig.requests.shape[0]:

@@ -223,18 +223,20 @@ class LvdtResolverMonitor(Strict):
 
 class LoadCellMonitor(Strict):
     """|r| above ``threshold_N`` + ``relative`` × |F_lc| for ``confirmation_s``, per EMA: r the load cell
-    against the force the motor current implies at the rod, F_m = 1.5·k_t·I_q / r, through a first-order
-    low-pass of ``filter_s`` (the rotor's inertia and the loops' dynamics out). Friction and the
-    efficiency losses make F_lc − F_m of the order of the load's tenth: the relative part covers them. Its
-    action stops the force-fight compensation: a controller must not chase a wrong reading."""
+    against the force the motor's torque 1.5·k_t·I_q implies at the rod through the nominal drivetrain
+    model (the rotor's inertia J·ω̇ out, the gear and screw friction inverted: Coulomb drag and the
+    driving and back-driving efficiencies), through a first-order low-pass of ``filter_s``. What the
+    model leaves is the stiction band at the reversals and the EMAs' own spread of friction and k_t: the
+    relative part covers the spread. Its action stops the force-fight compensation: a controller must not
+    chase a wrong reading."""
 
     enabled: bool = True
-    threshold_N: PositiveFloat = Field(3500.0, description=(
-        "above the low-passed residual of the shipped scenarios' healthy runs, friction reversals included "
-        "(tests/test_faults.py runs them with the monitors on)"))
-    relative: NonNegativeFloat = Field(0.15, le=2.0, description="the share of |F_lc| added to the threshold")
-    filter_s: PositiveFloat = Field(0.05, le=5.0, description="time constant of the residual's low-pass [s]")
-    confirmation_s: NonNegativeFloat = Field(0.02, le=10.0)
+    threshold_N: PositiveFloat = Field(1500.0, description=(
+        "above the low-passed residual of the shipped scenarios' healthy runs with the relative part, the "
+        "chirp's fast force-fight reference included (tests/test_faults.py runs them with the monitors on)"))
+    relative: NonNegativeFloat = Field(0.1, le=2.0, description="the share of |F_lc| added to the threshold")
+    filter_s: PositiveFloat = Field(0.02, le=5.0, description="time constant of the residual's low-pass [s]")
+    confirmation_s: NonNegativeFloat = Field(0.01, le=10.0)
 
 
 class CustomMonitor(UserObject):

@@ -145,7 +145,7 @@ def fault_noise(faults, seed: int, n_rig_ticks: int) -> np.ndarray:
 def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_s: float, rig_period_s: float) -> dict:
     """The row of :data:`rigsim.blocks.monitors.MONITOR_PARAMETERS` of ``[monitors]`` on this rig, with the
     position loop's gain K_PP its tracking model follows."""
-    m = monitors
+    m, dr = monitors, rig.ema.drivetrain
     return dict(enabled=int(m.enabled), ff_on=int(m.force_fight.enabled), ff_threshold_N=m.force_fight.threshold_N,
                 ff_confirm_s=m.force_fight.confirmation_s, tracking_on=int(m.tracking.enabled),
                 tracking_threshold_m=m.tracking.threshold_m, tracking_confirm_s=m.tracking.confirmation_s,
@@ -155,6 +155,13 @@ def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_
                 lvdt_confirm_s=m.lvdt_resolver.confirmation_s, lc_on=int(m.load_cell.enabled),
                 lc_threshold_N=m.load_cell.threshold_N, lc_relative=m.load_cell.relative,
                 lc_alpha=1.0 - math.exp(-rig_period_s / m.load_cell.filter_s), lc_confirm_s=m.load_cell.confirmation_s,
+                # the nominal drivetrain the load-cell monitor's model runs on (what the rig computer knows)
+                lc_ratio_m_per_rad=dr.ratio_m_per_rad, lc_inertia_kg_m2=rig.ema.motor.rotor_inertia_kg_m2,
+                lc_torque_per_amp_N_m_per_A=1.5 * rig.ema.motor.torque_constant_V_s_per_rad,
+                lc_coulomb_N_m=dr.coulomb_torque_N_m if dr.friction else 0.0,
+                lc_drive_loss=1.0 / dr.driving_efficiency - 1.0 if dr.friction else 0.0,
+                lc_back_loss=1.0 - dr.backdriving_efficiency if dr.friction else 0.0,
+                lc_stiction_speed_rad_s=dr.stiction_speed_rad_s,
                 passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s,
                 reduced_set_on=int(m.reduced_set_compensation),
                 correction_fade=math.exp(-rig_period_s / m.compensation_fade_s) if m.compensation_fade_s > 0 else 0.0)
