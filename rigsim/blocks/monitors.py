@@ -125,13 +125,20 @@ def lvdt_resolver_gap_m(lvdt_m, motor_angle_rad, ratio_m_per_rad, load_cell_N, g
 
 
 @kernel
-def passivate(i, faults, mode):
-    """Passivate EMA ``i`` (its motor ``mode``: MOTOR_SHORT or MOTOR_OPEN) unless it is the last one
-    driven; True: done."""
+def driven_count(faults):
+    """How many EMAs the rig computer still drives (not passivated)."""
     driven = 0
     for k in range(faults.shape[0]):
         if not faults[k].passivated:
             driven += 1
+    return driven
+
+
+@kernel
+def passivate(i, faults, mode):
+    """Passivate EMA ``i`` (its motor ``mode``: MOTOR_SHORT or MOTOR_OPEN) unless it is the last one
+    driven; True: done."""
+    driven = driven_count(faults)
     if faults[i].passivated or driven <= 1:
         return False
     faults[i].passivated, faults[i].passivation_mode = 1, mode
@@ -183,11 +190,7 @@ def passivated(i, rig, faults):
     remaining EMAs go on with the compensation of their set."""
     p, st = rig.monitor_params[0], rig.monitor_state[0]
     st.passivated_mask |= 1 << i
-    driven = 0
-    for k in range(faults.shape[0]):
-        if not faults[k].passivated:
-            driven += 1
-    if driven < 2:
+    if driven_count(faults) < 2:
         stop_compensation(st, STOP_PASSIVATION)
         return False
     # two or more left: their set's coordinates (the monitors and the logs read them), composed with a
@@ -222,9 +225,14 @@ def drivetrain_force_N(p, torque_N_m, speed_rad_s, accel_rad_s2):
 
 
 @kernel
-def load_cell_monitor(p, e, m, motor_force_N, time_s):
-    """One EMA's load cell against the force its motor current implies (``motor_force_N``); True when its
-    alarm confirmed this tick."""
+def load_cell_monitor(p, e, m, first, time_s):
+    """One EMA's load cell against the force its motor current implies through the drivetrain model
+    (:func:`drivetrain_force_N`, ω̇ from the resolver speed of the last tick; 0 at the run's ``first``
+    tick); True when its alarm confirmed this tick."""
+    accel = 0.0 if first else (m.motor_speed_rad_s - e.lc_speed_rad_s) / p.rig_period_s
+    e.lc_speed_rad_s = m.motor_speed_rad_s
+    motor_force_N = drivetrain_force_N(p, p.lc_torque_per_amp_N_m_per_A * m.motor_current_q_A, m.motor_speed_rad_s,
+                                       accel)
     e.lc_residual_N += p.lc_alpha * (m.load_cell_force_N - motor_force_N - e.lc_residual_N)
     if not p.lc_on:
         return False

@@ -41,8 +41,8 @@ from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, SEN
                                   resolver_speed_rad_s, sensor_faults_off, worn_clearance_m)
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
-from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, drivetrain_force_N, ema_monitors, force_fight_monitor, load_cell_monitor,
-                                   lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
+from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor,
+                                   load_cell_monitor, lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
 from rigsim.blocks.sensors import NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step, load_cell_sample_N, lvdt_reading_m, measured_position_m
@@ -137,7 +137,7 @@ def measure_tick(rk, views, rig, emas, noise, io):
     faults = emas.faults
     if rig.faults.shape[0]:
         activate_faults(rig.faults, faults, t, qpos[rig_p.hinge_qpos], refs[rk].hinge_moment_N_m)
-        cut_links(views, emas, t)
+        apply_fault_changes(views, emas, t)
     b = rk - noise_rk0
     idx = st.latency_index
     nxt = (idx + 1) % lat_buf.shape[1]
@@ -171,16 +171,16 @@ def measure_tick(rk, views, rig, emas, noise, io):
     rig_in.force_fight_alarm = rig.monitor_state[0].ff_latched
     rig.monitor_state[0].reconfigured = 0
     for i in range(ids.shape[0]):
-        ema_in[i].passivated = emas.faults[i].passivated
-        ema_in[i].motor_mode = motor_mode(emas.faults[i])
+        ema_in[i].passivated = faults[i].passivated
+        ema_in[i].motor_mode = motor_mode(faults[i])
         ema_in[i].alarms = alarm_bits(emas.monitors[i])
 
 
 @inline_kernel
-def cut_links(views, emas, time_s):
-    """A disconnect fault just applied: its surface link carries nothing from now on; a wearing rod end:
-    its dead band widens (MuJoCo's tendon and the loop's link law alike); a lost resolver: its angle
-    freezes."""
+def apply_fault_changes(views, emas, time_s):
+    """What the applied faults change in the model each rig tick: a broken rod end's surface link carries
+    nothing from then on; a wearing rod end's dead band widens (MuJoCo's tendon and the loop's link law
+    alike); a lost resolver's angle freezes at its onset."""
     for i in range(emas.ids.shape[0]):
         f = emas.faults[i]
         if f.resolver_lost and time_s == f.resolver_onset_s:  # its angle freezes where the rotor is
@@ -215,12 +215,7 @@ def monitor_tick(views, rig, emas, io, t):
             if passivate(i, faults, mp.passivation_mode):
                 faults[i].passivated_s = t
                 passivated(i, rig, faults)
-        e = emas.monitors[i]
-        accel = 0.0 if first else (m.motor_speed_rad_s - e.lc_speed_rad_s) / mp.rig_period_s
-        e.lc_speed_rad_s = m.motor_speed_rad_s
-        motor_force = drivetrain_force_N(mp, mp.lc_torque_per_amp_N_m_per_A * m.motor_current_q_A,
-                                         m.motor_speed_rad_s, accel)
-        if load_cell_monitor(mp, emas.monitors[i], m, motor_force, t) and not faults[i].passivated:
+        if load_cell_monitor(mp, emas.monitors[i], m, first, t) and not faults[i].passivated:
             stop_compensation(mst, 1 << (STOP_EMA_BIT + i))
     if rig.requests.shape[0]:
         act_on_requests(rig, faults, t)

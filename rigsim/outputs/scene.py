@@ -140,8 +140,8 @@ class RigScene:
                 out[f"arrow_origin/{e}"][j] = d.site_xpos[self._rod_end[e]]
                 # compression pushes the rod back into its housing
                 out[f"arrow_vector/{e}"][j] = -axis * signals[f"{e}/force_N"][j] * ARROW_M_PER_N
-        for e in self.emas:
-            if self.has_status(signals):
+        if self.has_status(signals):
+            for e in self.emas:
                 passive = np.asarray(signals[f"{e}/monitor/passivated"]) > 0
                 faulty = np.asarray(signals[f"{e}/fault/active"]) > 0
                 out[f"status/{e}"] = np.where(passive, STATUS_PASSIVATED, np.where(faulty, STATUS_FAULTY, STATUS_HEALTHY))

@@ -34,6 +34,9 @@ import numpy as np
 
 from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS, channel_of, signal_of
 from rigsim.outputs.scene import HOUSING_EXAGGERATION, STATUS_COLORS, STATUS_RADIUS_M, RigScene
+
+# the health markers' colours, indexed by scene.STATUS_* (8-bit RGB)
+STATUS_PALETTE = (np.array([STATUS_COLORS[k] for k in sorted(STATUS_COLORS)]) * 255).astype(np.uint8)
 from rigsim.base.errors import RigsimError, ScenarioError
 from rigsim.model.names import ema_number
 from rigsim.simulation.scenario import scenario_from_dict
@@ -163,10 +166,9 @@ class RerunSink:
                              columns=rr.Arrows3D.columns(origins=P[f"arrow_origin/{e}"],
                                                          vectors=P[f"arrow_vector/{e}"], colors=col))
             if f"status/{e}" in P:  # its health: green, amber while a fault acts, grey once passivated
-                palette = (np.array([STATUS_COLORS[k] for k in sorted(STATUS_COLORS)]) * 255).astype(np.uint8)
                 rec.send_columns(f"/rig/status/{e}", indexes=idx,
                                  columns=rr.Points3D.columns(positions=P[f"status_pos/{e}"],
-                                                             colors=palette[P[f"status/{e}"]],
+                                                             colors=STATUS_PALETTE[P[f"status/{e}"]],
                                                              radii=np.full(len(t), STATUS_RADIUS_M)))
 
     def _send_series(self, name: str, t: np.ndarray, W: np.ndarray) -> None:

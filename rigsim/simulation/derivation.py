@@ -48,6 +48,12 @@ def sensor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float,
         load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * physics_step_s))
 
 
+def friction_losses(dr) -> tuple[float, float, float]:
+    """The nominal drivetrain's dry friction: (Coulomb drag T_c [N·m], the driving loss 1/η_d − 1, the
+    back-driving loss 1 − η_b) of :mod:`rigsim.blocks.drivetrain`."""
+    return dr.coulomb_torque_N_m, 1.0 / dr.driving_efficiency - 1.0, 1.0 - dr.backdriving_efficiency
+
+
 def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffness_N_per_m: float,
                    link_stiffness_N_per_m: float, link_damping_N_s_per_m: float, link_low_m: float,
                    link_high_m: float) -> dict:
@@ -55,6 +61,7 @@ def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffne
     and the dead band as the compiled model has them, the lead error, dry friction scaled by the EMA's
     friction factor (its Coulomb drag and its efficiency losses 1/η_d − 1, 1 − η_b)."""
     dr = rig.ema.drivetrain
+    coulomb, drive, back = friction_losses(dr)
     return dict(
         ratio_m_per_rad=dr.ratio_m_per_rad, gearbox_stiffness_N_per_m=gearbox_stiffness_N_per_m,
         lead_error_per_m=imp.lead_error_per_m, lead_error_periodic_m=imp.lead_error_periodic_m,
@@ -62,9 +69,8 @@ def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffne
         link_stiffness_N_per_m=link_stiffness_N_per_m, link_damping_N_s_per_m=link_damping_N_s_per_m,
         link_low_m=link_low_m, link_high_m=link_high_m,
         friction_on=int(dr.friction and imp.friction_scale > 0.0),
-        coulomb_torque_N_m=dr.coulomb_torque_N_m * imp.friction_scale,
-        drive_loss=(1.0 / dr.driving_efficiency - 1.0) * imp.friction_scale,
-        back_loss=(1.0 - dr.backdriving_efficiency) * imp.friction_scale,
+        coulomb_torque_N_m=coulomb * imp.friction_scale, drive_loss=drive * imp.friction_scale,
+        back_loss=back * imp.friction_scale,
         stiction_ratio=dr.stiction_ratio, stiction_speed_rad_s=dr.stiction_speed_rad_s)
 
 
@@ -158,9 +164,8 @@ def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_
                 # the nominal drivetrain the load-cell monitor's model runs on (what the rig computer knows)
                 lc_ratio_m_per_rad=dr.ratio_m_per_rad, lc_inertia_kg_m2=rig.ema.motor.rotor_inertia_kg_m2,
                 lc_torque_per_amp_N_m_per_A=1.5 * rig.ema.motor.torque_constant_V_s_per_rad,
-                lc_coulomb_N_m=dr.coulomb_torque_N_m if dr.friction else 0.0,
-                lc_drive_loss=1.0 / dr.driving_efficiency - 1.0 if dr.friction else 0.0,
-                lc_back_loss=1.0 - dr.backdriving_efficiency if dr.friction else 0.0,
+                **dict(zip(("lc_coulomb_N_m", "lc_drive_loss", "lc_back_loss"),
+                           friction_losses(dr) if dr.friction else (0.0, 0.0, 0.0))),
                 lc_stiction_speed_rad_s=dr.stiction_speed_rad_s,
                 passivation_mode=MOTOR_SHORT if m.passivation == "damping" else MOTOR_OPEN, rig_period_s=rig_period_s,
                 reduced_set_on=int(m.reduced_set_compensation),
