@@ -62,6 +62,7 @@ def test_no_monitor_raises_an_alarm_on_a_healthy_shipped_scenario(name):
     r = run(sc.model_copy(update={"duration_s": min(sc.duration_s, 3.0)}))
     assert r.events == [], r.events
     assert r.metrics["false_alarms"] == 0
+    assert not np.any(r.signals["monitor/corrections_held"]), "a load-cell monitor held the corrections"
 
 
 def test_a_step_fault_is_detected_after_the_bus_latency_and_the_confirmation_time():
@@ -77,6 +78,23 @@ def test_a_step_fault_is_detected_after_the_bus_latency_and_the_confirmation_tim
     confirm = math.ceil(r.scenario.monitors.force_fight.confirmation_s / T - 1e-9) * T
     assert r.metrics["fault_onset_s"] == pytest.approx(applied, abs=1e-12)
     assert r.metrics["force_fight_monitor_latency_s"] == pytest.approx(latency_ticks * T + confirm, abs=1e-9)
+
+
+def test_a_gross_wrong_reading_is_caught_by_the_unfiltered_level_after_the_bus_latency_and_its_confirmation():
+    """A load-cell bias far above the gross threshold: the load-cell monitor's first tick above its
+    unfiltered level is the tick the biased sample reaches the rig computer, and it confirms the gross
+    confirmation time later, to the tick; the filtered level alone takes longer."""
+    onset = 0.30013
+    sets = (f'faults=[{{kind="load_cell", ema=1, onset_s={onset}, mode="bias", size_N=8000.0}}]',
+            "monitors.enabled=true", "monitors.force_fight.enabled=false")
+    r = run(_still(0.6, *sets))
+    T = 1.0 / r.rig.rates.rig_rate_Hz
+    lc = r.scenario.monitors.load_cell
+    confirm = math.ceil(lc.gross_confirmation_s / T - 1e-9) * T
+    assert r.metrics["load_cell_monitor_latency_s"] == pytest.approx(round(r.rig.rates.bus_latency_s / T) * T + confirm,
+                                                                     abs=1e-9)
+    filtered = run(_still(0.6, *sets, "monitors.load_cell.gross_threshold_N=1e6"))
+    assert filtered.metrics["load_cell_monitor_latency_s"] > r.metrics["load_cell_monitor_latency_s"] + lc.confirmation_s
 
 
 def test_a_jam_gives_the_force_fight_of_the_stiffness_chain():
@@ -148,7 +166,49 @@ def test_an_lvdt_bias_gives_the_static_force_fight_of_eq_10():
     assert abs(eq10) > 500.0
     assert _at(fault, "force_fight/true_N", 1.4) == pytest.approx(eq10, rel=0.01)
     assert abs(_at(fault, "force_fight/true_N", 0.25)) < 0.01 * abs(eq10)  # nothing before the onset
+    # the faulty run's own ground truth: the same closed form, from the fault's applied onset
+    truth = fault.signals["truth/fault/static_force_fight_N"]
+    assert np.all(truth[fault.time_s < 0.3 - 1e-9] == 0.0)
+    assert _at(fault, "truth/fault/static_force_fight_N", 1.4) == pytest.approx(eq10, rel=1e-9)
     assert [e["what"] for e in fault.events if e["kind"] == "fault"] == ["fault: lvdt bias 0.02 mm on EMA 1"]
+
+
+def test_the_truth_of_an_lvdt_drift_follows_its_growth_and_an_intermittent_fault_its_on_phases():
+    """A slow drift up to its size: the rig follows it quasi-statically, so the true force fight is the
+    closed form along the ramp and after it; an intermittent bias: the truth is the bias's in the on
+    phases and zero in the off phases, as the loop applies it."""
+    from rigsim.blocks.faults import sensor_fault_on
+    from rigsim.model.truth import sensor_fault_on_along
+
+    r = run(_still(1.6, 'faults=[{kind="lvdt", ema=2, onset_s=0.2, mode="drift", rate_m_per_s=2e-5, size_m=1e-5}]'))
+    truth = r.signals["truth/fault/static_force_fight_N"]
+    full = _at(r, "truth/fault/static_force_fight_N", 1.5)
+    assert abs(full) > 250.0
+    assert _at(r, "truth/fault/static_force_fight_N", 0.45) == pytest.approx(0.5 * full, rel=0.02)  # half way up
+    settled = r.time_s > 1.0
+    np.testing.assert_allclose(r.signals["force_fight/true_N"][settled], truth[settled], rtol=0.01)
+    # the array law against the loop's kernel, on an intermittent fault's times
+    f = load_scenario("uncompensated", ['faults=[{kind="lvdt", ema=1, onset_s=0.1, mode="bias", size_m=1e-5, '
+                                        'period_s=0.05, on_s=0.02, duration_s=0.33}]']).faults[0]
+    t = np.arange(0.0, 0.6, 2.5e-4)
+    law = getattr(sensor_fault_on, "py_func", sensor_fault_on)
+    expected = [tt >= 0.1 - 1e-12 and law(0.1, f.duration_s, f.period_s, f.on_s, tt) for tt in t]
+    np.testing.assert_array_equal(sensor_fault_on_along(f, 0.1, t), expected)
+
+
+def test_the_truth_of_a_load_cell_fault_is_where_an_integrating_compensation_settles():
+    """A load-cell gain G on EMA 1 under the PI (monitors off), the EMAs sharing a hinge load: the PI
+    nulls G·F_1 − F_2 with F_1 + F_2 the load, so F_1 − F_2 = (1 − G)/(1 + G)·(F_1 + F_2); the logged truth
+    gives it, and the rig settles on it."""
+    gain = 1.3
+    r = run(_still(2.5, 'hinge_moment={kind="constant", value=800.0}', "controllers.feedback.enabled=true",
+                   f'faults=[{{kind="load_cell", ema=1, onset_s=0.5, mode="gain", gain={gain}}}]'))
+    load = _at(r, "ema1/force_N", 2.4) + _at(r, "ema2/force_N", 2.4)
+    closed = (1.0 - gain) / (1.0 + gain) * load
+    assert abs(closed) > 100.0
+    assert _at(r, "truth/fault/compensated_force_fight_N", 2.4) == pytest.approx(closed, rel=1e-6)
+    assert _at(r, "force_fight/true_N", 2.4) == pytest.approx(closed, rel=0.02)
+    assert np.all(r.signals["truth/fault/compensated_force_fight_N"][r.time_s < 0.5 - 1e-9] == 0.0)
 
 
 def test_a_stuck_lvdt_is_caught_by_the_lvdt_resolver_monitor_and_the_ema_passivated():
@@ -168,10 +228,25 @@ def test_the_last_ema_driven_is_never_passivated():
 
 
 def test_the_load_cell_monitor_stops_the_compensation_acting_on_a_wrong_reading():
-    watched = run(load_scenario("load_cell_failure", ["duration_s=3.0"]))
+    """Without the monitors the PI nulls the measured force fight and makes a real one of the bias's size;
+    with them the corrections hold from the first tick the wrong sample arrives until the alarm confirms,
+    so the compensation stops before it has moved the references on it: the real force fight stays the
+    healthy twin's to a small fraction of the bias."""
+    watched = Simulator(load_scenario("load_cell_failure", ["duration_s=3.0"])).run()
     blind = run(load_scenario("load_cell_failure", ["duration_s=3.0", "monitors.enabled=false"]))
-    t_alarm = watched.metrics["fault_onset_s"] + watched.metrics["load_cell_monitor_latency_s"]
+    bias = watched.scenario.faults[0].size_N
+    onset, t_alarm = watched.metrics["fault_onset_s"], watched.metrics["fault_onset_s"] + watched.metrics["load_cell_monitor_latency_s"]
+    assert _at(blind, "truth/fault/compensated_force_fight_N", 2.9) == pytest.approx(-bias, rel=1e-9)  # two EMAs: -b
+    assert _at(blind, "force_fight/true_N", 2.9) == pytest.approx(-bias, rel=0.02)
     s = watched.signals
+    held = s["monitor/corrections_held"] > 0
+    assert np.any(held) and watched.time_s[held][0] > onset and watched.time_s[held][-1] <= t_alarm + 1e-9
+    np.testing.assert_array_equal(np.diff((s["ema1/position_ref_m"] - s["ema2/position_ref_m"])[held]), 0.0)
+    # in the PI's own rise time (the blind run's force fight reaches most of the bias in it)
+    window = (watched.time_s >= onset) & (watched.time_s < t_alarm + 0.01)
+    twin = watched.arrays["healthy_twin/force_fight/true_N"][window]
+    assert np.max(np.abs(blind.signals["force_fight/true_N"][window] - twin)) > 0.5 * bias
+    assert np.max(np.abs(s["force_fight/true_N"][window] - twin)) < 0.05 * bias
     after = watched.time_s > t_alarm + 0.01
     assert np.all(s["monitor/compensation_on"][after] == 0.0)
     # the correction fades out (monitors.compensation_fade_s): six time constants later both EMAs get the
@@ -487,9 +562,11 @@ def test_the_3d_views_mark_the_faulty_and_the_passivated_ema(tmp_path):
 
 @pytest.mark.slow
 def test_the_correction_limit_contains_the_force_fight_a_wrong_reading_makes():
-    """The PI's authority bounds what a wrong load-cell reading can make it do: a limit the healthy run
-    does not reach leaves that run's force fight as it is and lowers the fault's peak force fight."""
-    sets = ["duration_s=4.0"]
+    """The PI's authority bounds what a wrong load-cell reading can make it do before the filtered level
+    confirms (the gross level raised out of reach: a reading only the filtered level finds): a limit the
+    healthy run does not reach leaves that run's force fight as it is and lowers the fault's peak force
+    fight."""
+    sets = ["duration_s=4.0", "monitors.load_cell.gross_threshold_N=1e6"]
     wide = run(load_scenario("load_cell_failure", sets))
     tight_sets = sets + ["controllers.feedback.correction_limit_m=1e-4"]
     tight = run(load_scenario("load_cell_failure", tight_sets))

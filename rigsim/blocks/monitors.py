@@ -16,8 +16,16 @@ plus the confirmation time (rounded up to ticks).
   1.5·k_t·I_q implies at the rod through the nominal drivetrain model (:func:`drivetrain_force_N`: the
   rotor's inertia J·ω̇ and the gear and screw friction inverted), LP a first-order low-pass (coefficient
   ``lc_alpha``); its threshold is ``lc_threshold_N`` + ``lc_relative``·|F_lc| (what the model leaves:
-  the stiction band at reversals, the EMAs' own spread of friction and k_t). Its action stops the
-  force-fight compensation.
+  the stiction band at reversals, the EMAs' own spread of friction and k_t). A second, gross level
+  compares the unfiltered F_lc − F_m with ``lc_gross_threshold_N`` + ``lc_relative``·|F_lc| over the
+  short ``lc_gross_confirm_s``: a large wrong reading is caught within milliseconds, before the
+  force-fight feedback has turned it into a real force fight of its size, and a small one by the
+  filtered level (a threshold that falls with the time a residual lasts). Either level raises the
+  alarm; its action stops the force-fight compensation. While a level is above its threshold and not
+  yet confirmed (``lc_hold``), the rig computer holds every correction at the value it had before and
+  tells the controllers the compensation is off (:data:`MONITOR_STATE` ``holding``): the references do
+  not move on a suspect reading, so the compensation stops from the last trusted correction; a
+  suspicion that clears resumes the corrections through a fading offset (bumpless).
 - LVDT against resolver (per EMA): r = d − d_0, d = x_LVDT − (r·φ − F_lc/k_GB): the LVDT against the rod
   position that the motor angle and the gearbox's compliance under the measured load imply; d_0 at
   the first tick (the static offset the rig calibrates out). Its action passivates the EMA.
@@ -66,6 +74,8 @@ MONITOR_PARAMETERS = Record("monitor parameters", {
     "lvdt_confirm_s": "its confirmation time", "lc_on": "1: the load-cell/current monitor runs",
     "lc_threshold_N": "its threshold", "lc_relative": "its threshold's share of |F_lc|",
     "lc_alpha": "1 - exp(-T_rig/tau): its low-pass step", "lc_confirm_s": "its confirmation time",
+    "lc_gross_threshold_N": "its unfiltered level's threshold", "lc_gross_confirm_s": "that level's confirmation time",
+    "lc_hold": "1: while a level is above its threshold and not confirmed, the corrections hold",
     "lc_ratio_m_per_rad": "r (nominal)", "lc_torque_per_amp_N_m_per_A": "1.5 k_t (nominal)", "lc_inertia_kg_m2": "J_m: the rotor's inertia (nominal)",
     "lc_coulomb_N_m": "T_c (nominal)", "lc_drive_loss": "1/η_d - 1 (nominal)", "lc_back_loss": "1 - η_b (nominal)",
     "lc_stiction_speed_rad_s": "below it the friction's direction is unknown",
@@ -73,7 +83,7 @@ MONITOR_PARAMETERS = Record("monitor parameters", {
     "reduced_set_on": "1: two or more EMAs left driven go on with the compensation of their set",
     "correction_fade": "exp(-T_rig/tau): the stopped compensation's correction, kept a tick later",
     "rig_period_s": "T_rig",
-}, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "passivation_mode", "reduced_set_on"))
+}, integers=("enabled", "ff_on", "tracking_on", "lvdt_on", "lc_on", "lc_hold", "passivation_mode", "reduced_set_on"))
 MONITOR_STATE = Record("monitor state (rig-wide)", {
     "ff_residual_N": "max_j |z_j| this tick", "ff_ticks": "consecutive ticks above the threshold",
     "ff_alarm_s": "when the force-fight alarm first confirmed (-1: none)",
@@ -82,8 +92,10 @@ MONITOR_STATE = Record("monitor state (rig-wide)", {
     "stop_reasons": "why: STOP_FORCE_FIGHT | STOP_PASSIVATION | 1 << (STOP_EMA_BIT + i) (an alarm on EMA i's readings)",
     "passivated_mask": "bit i: EMA i + 1 passivated", "reconfigured": "1: the coordinates changed this tick",
     "started": "1: past the first tick",
+    "holding": "1: a load-cell monitor is confirming (a level above its threshold): the corrections hold",
+    "held": "holding at the last tick's command (its end resumes the corrections bumplessly)",
 }, integers=("ff_ticks", "ff_latched", "compensation_off", "stop_reasons", "passivated_mask", "reconfigured",
-             "started"))
+             "started", "holding", "held"))
 # the bits of MONITOR_STATE.stop_reasons
 STOP_FORCE_FIGHT, STOP_PASSIVATION = 1, 2  # a passivation that left one EMA (or reduced sets off)
 STOP_EMA_BIT = 2  # an alarm on EMA i's readings (its load-cell monitor, a user monitor): 1 << (STOP_EMA_BIT + i)
@@ -106,8 +118,9 @@ EMA_MONITOR_STATE = Record("EMA monitor state", {
     "lvdt_d0_m": "d at the first tick", "lvdt_residual_m": "d - d_0", "lvdt_ticks": "consecutive ticks above",
     "lvdt_alarm_s": "when confirmed (-1: none)", "lc_residual_N": "LP(F_lc - F_m)",
     "lc_ticks": "consecutive ticks above", "lc_alarm_s": "when confirmed (-1: none)",
+    "lc_raw_N": "F_lc - F_m (unfiltered)", "lc_gross_ticks": "consecutive ticks it is above its threshold",
     "lc_speed_rad_s": "the resolver speed of the last tick (for ω̇)",
-}, integers=("tracking_ticks", "lvdt_ticks", "lc_ticks"))
+}, integers=("tracking_ticks", "lvdt_ticks", "lc_ticks", "lc_gross_ticks"))
 
 
 @kernel
@@ -233,14 +246,30 @@ def load_cell_monitor(p, e, m, first, time_s):
     e.lc_speed_rad_s = m.motor_speed_rad_s
     motor_force_N = drivetrain_force_N(p, p.lc_torque_per_amp_N_m_per_A * m.motor_current_q_A, m.motor_speed_rad_s,
                                        accel)
-    e.lc_residual_N += p.lc_alpha * (m.load_cell_force_N - motor_force_N - e.lc_residual_N)
+    e.lc_raw_N = m.load_cell_force_N - motor_force_N
+    e.lc_residual_N += p.lc_alpha * (e.lc_raw_N - e.lc_residual_N)
     if not p.lc_on:
         return False
-    threshold = p.lc_threshold_N + p.lc_relative * abs(m.load_cell_force_N)
-    e.lc_ticks, ok = confirm(e.lc_residual_N, threshold, e.lc_ticks, p.rig_period_s, p.lc_confirm_s)
-    if ok and e.lc_alarm_s < 0.0:
+    relative = p.lc_relative * abs(m.load_cell_force_N)
+    e.lc_ticks, ok = confirm(e.lc_residual_N, p.lc_threshold_N + relative, e.lc_ticks, p.rig_period_s, p.lc_confirm_s)
+    e.lc_gross_ticks, gross = confirm(e.lc_raw_N, p.lc_gross_threshold_N + relative, e.lc_gross_ticks, p.rig_period_s,
+                                      p.lc_gross_confirm_s)
+    if (ok or gross) and e.lc_alarm_s < 0.0:
         e.lc_alarm_s = time_s
         return True
+    return False
+
+
+@kernel
+def load_cell_confirming(p, monitors, faults):
+    """True while a driven EMA's load-cell monitor has a level above its threshold and has not confirmed
+    its alarm (with ``lc_hold``): the rig computer holds the corrections meanwhile."""
+    if not (p.lc_on and p.lc_hold):
+        return False
+    for i in range(monitors.shape[0]):
+        e = monitors[i]
+        if not faults[i].passivated and e.lc_alarm_s < 0.0 and (e.lc_ticks > 0 or e.lc_gross_ticks > 0):
+            return True
     return False
 
 

@@ -42,7 +42,8 @@ from rigsim.blocks.faults import (JAM_TORQUE_N_M, MOTOR_DRIVEN, MOTOR_SHORT, SEN
 from rigsim.base.jit import inline_kernel
 from rigsim.blocks.load_control import applied_hinge_moment_N_m, load_tick
 from rigsim.blocks.monitors import (STOP_EMA_BIT, act_on_requests, alarm_bits, ema_monitors, force_fight_monitor,
-                                   load_cell_monitor, lvdt_resolver_gap_m, passivate, passivated, stop_compensation)
+                                   load_cell_confirming, load_cell_monitor, lvdt_resolver_gap_m, passivate, passivated,
+                                   stop_compensation)
 from rigsim.blocks.motor import back_emf_speed, cogging_torque_N_m, dead_time_error_dq_V, pmsm_step
 from rigsim.base.records import Record
 from rigsim.blocks.sensors import NOISE_CURRENT, NOISE_CURRENT_D, NOISE_LOAD_CELL, NOISE_LVDT, NOISE_SPEED, load_cell_filter_step, load_cell_sample_N, lvdt_reading_m, measured_position_m
@@ -166,7 +167,7 @@ def measure_tick(rk, views, rig, emas, noise, io):
     if rig.monitor_params[0].enabled:
         monitor_tick(views, rig, emas, io, t)
     # what the monitors decided, for the controllers (a learning law stops learning on faulty data)
-    rig_in.compensation_on = 1 - rig.monitor_state[0].compensation_off
+    rig_in.compensation_on = 1 - max(rig.monitor_state[0].compensation_off, rig.monitor_state[0].holding)
     rig_in.reconfigured = rig.monitor_state[0].reconfigured
     rig_in.force_fight_alarm = rig.monitor_state[0].ff_latched
     rig.monitor_state[0].reconfigured = 0
@@ -219,6 +220,7 @@ def monitor_tick(views, rig, emas, io, t):
             stop_compensation(mst, 1 << (STOP_EMA_BIT + i))
     if rig.requests.shape[0]:
         act_on_requests(rig, faults, t)
+    mst.holding = load_cell_confirming(mp, emas.monitors, faults)
 
 
 @inline_kernel
@@ -239,17 +241,23 @@ def command_positions(rig, emas, io):
     D = rig.D
     casc_p, casc_st, plant = emas.cascade, emas.cascade_state, emas.plant
     ema_in, u, c = io.ema_inputs, io.u, io.c
-    compensating = rig.monitor_state[0].compensation_off == 0
+    mst = rig.monitor_state[0]
+    compensating = mst.compensation_off == 0
+    holding = mst.holding == 1
+    resumed = mst.held == 1 and not holding  # a suspicion cleared: resume from the held corrections
+    mst.held = 1 if holding else 0
     reconfigured = io.rig_inputs[0].reconfigured
     fade = rig.monitor_params[0].correction_fade
     for i in range(ema_in.shape[0]):
         x = ema_in[i].position_ref_m
-        if compensating:
+        if compensating and holding:  # a load-cell monitor is confirming: the last correction holds
+            x += plant[i].correction_m
+        elif compensating:
             for j in range(u.shape[0]):
                 x += D[i, j] * u[j]
             x += c[i]
             pl = plant[i]
-            if reconfigured:
+            if reconfigured or resumed:
                 pl.bump_m = pl.correction_m - (x - ema_in[i].position_ref_m)
             elif pl.bump_m != 0.0:
                 pl.bump_m *= fade
@@ -391,6 +399,7 @@ def health_row(rig, emas, log, row):
     h = log.health_rig[row]
     h.monitor_force_fight_N = mst.ff_residual_N
     h.monitor_compensation_on = 1.0 - mst.compensation_off
+    h.monitor_corrections_held = mst.holding
     for i in range(emas.ids.shape[0]):
         f, e, he = emas.faults[i], emas.monitors[i], log.health_emas[row, i]
         he.fault_active = f.active - sensor_faults_off(f, log.rig[row].time_s)
@@ -399,6 +408,7 @@ def health_row(rig, emas, log, row):
         he.monitor_tracking_residual_m = e.tracking_residual_m
         he.monitor_lvdt_residual_m = e.lvdt_residual_m
         he.monitor_load_cell_residual_N = e.lc_residual_N
+        he.monitor_load_cell_raw_residual_N = e.lc_raw_N
 
 
 @inline_kernel

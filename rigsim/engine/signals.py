@@ -64,6 +64,10 @@ EMA_SIGNALS = (
 TRUTH_SIGNALS = (
     Signal("truth/mismatch_m", "m", "injected static position mismatch between the actuator outputs", "truth"),
     Signal("truth/static_force_fight_N", "N", "the static force fight that mismatch causes (Eq. 10)", "truth"),
+    Signal("truth/fault/static_force_fight_N", "N", "the static force fight the LVDT faults' offsets alone make, "
+           "uncompensated (Eq. 10)", "truth"),
+    Signal("truth/fault/compensated_force_fight_N", "N", "the force fight the load-cell faults alone make under an "
+           "integrating force-fight feedback", "truth"),
 )
 
 # the rig's health, logged when a scenario injects faults or runs monitors (rigsim.model.faults)
@@ -72,6 +76,7 @@ HEALTH_RIG_SIGNALS = (
            "monitors"),
     Signal("monitor/compensation_on", "-", "1 while the force-fight compensation is applied, 0 once stopped",
            "monitors"),
+    Signal("monitor/corrections_held", "-", "1 while a load-cell monitor confirms: the corrections hold", "monitors"),
 )
 HEALTH_EMA_SIGNALS = (
     Signal("fault/active", "-", "number of injected faults active on this EMA (the ground truth)", "truth"),
@@ -82,6 +87,8 @@ HEALTH_EMA_SIGNALS = (
            "monitors"),
     Signal("monitor/load_cell_residual_N", "N", "load cell against the force the motor current implies, low-passed",
            "monitors"),
+    Signal("monitor/load_cell_raw_residual_N", "N", "load cell against the force the motor current implies, "
+           "unfiltered (the gross level)", "monitors"),
 )
 
 RIG_LOG = Record("rig log row", {s.field: f"{s.description} [{s.unit}]" for s in RIG_SIGNALS})

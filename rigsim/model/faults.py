@@ -227,8 +227,11 @@ class LoadCellMonitor(Strict):
     model (the rotor's inertia J·ω̇ out, the gear and screw friction inverted: Coulomb drag and the
     driving and back-driving efficiencies), through a first-order low-pass of ``filter_s``. What the
     model leaves is the stiction band at the reversals and the EMAs' own spread of friction and k_t: the
-    relative part covers the spread. Its action stops the force-fight compensation: a controller must not
-    chase a wrong reading."""
+    relative part covers the spread. A gross level catches a large wrong reading at once: the
+    unfiltered residual above ``gross_threshold_N`` + ``relative`` × |F_lc| for ``gross_confirmation_s``
+    (the force-fight feedback turns a wrong reading into a real force fight of its size within its own
+    bandwidth, tens of milliseconds, faster than the filtered level confirms). Its action stops the
+    force-fight compensation: a controller must not chase a wrong reading."""
 
     enabled: bool = True
     threshold_N: PositiveFloat = Field(1500.0, description=(
@@ -237,6 +240,22 @@ class LoadCellMonitor(Strict):
     relative: NonNegativeFloat = Field(0.1, le=2.0, description="the share of |F_lc| added to the threshold")
     filter_s: PositiveFloat = Field(0.02, le=5.0, description="time constant of the residual's low-pass [s]")
     confirmation_s: NonNegativeFloat = Field(0.01, le=10.0)
+    gross_threshold_N: PositiveFloat = Field(3000.0, description=(
+        "the unfiltered level's threshold with the relative part: the shipped scenarios' healthy runs stay "
+        "below 1.8 kN of it unfiltered (tests/test_faults.py)"))
+    gross_confirmation_s: NonNegativeFloat = Field(0.002, le=10.0, description=(
+        "the unfiltered level's confirmation time [s]: a few rig ticks, against a single noisy sample"))
+
+    hold_while_confirming: bool = Field(True, description=(
+        "while either level is above its threshold and not yet confirmed, the rig computer holds the "
+        "corrections at their last value and tells the controllers the compensation is off: the "
+        "references do not move on a suspect reading"))
+
+    @model_validator(mode="after")
+    def _gross_above(self) -> "LoadCellMonitor":
+        if self.gross_threshold_N < self.threshold_N:
+            raise ValueError("gross_threshold_N is the level for large residuals: not below threshold_N")
+        return self
 
 
 class CustomMonitor(UserObject):

@@ -22,6 +22,21 @@ equal stiffness k), and a compensation that adds -Δx/2 to EMA 1's reference and
 removes it. For N EMAs the mismatch is taken in the rig computer's force-fight coordinate 1
 (:mod:`rigsim.blocks.rig_computer`): Δx = p_1 - mean of the others' p.
 
+What a sensor fault alone makes (:func:`fault_signals`), from its applied onset on, while every EMA is
+driven:
+
+- an LVDT ``bias`` or ``drift`` is an offset o_f(t) on the reading the position loop closes on: the
+  output moves by -o_f/(1 + g_i), and the uncompensated rig settles to the static force fight of those
+  shifts (:func:`static_force_fight_N`: Eq. 10, its N form). With the resolver as position feedback the
+  LVDT is outside the loop and makes none. A stuck LVDT opens the position loop (its EMA runs until a
+  monitor passivates it or its current limit holds it) and a noise burst has zero mean: no static
+  closed form, they add nothing;
+- a load cell's ``bias`` b or ``gain`` G (``zero``: G = 0) changes the reading the force-fight feedback
+  nulls: m_i = G_i·((1 + γ_i)·F_i + β_i) + b_i. An integrating feedback settles where every measured
+  coordinate is zero, S·m = 0, with the EMAs' forces summing to the load they carry (Σ F_i, logged), an
+  N×N linear system per sample; the fault's force fight is its coordinate 1 less that of the same
+  system without the fault. For two EMAs and a bias: -b. A stuck load cell has no static closed form.
+
 Static force distribution of N spring-attached EMAs (:func:`static_forces_N`): EMA i holds its output
 at q_i (its position at zero force: p_i(x*, 0) without the compliance term) through its loop stiffness
 k_i, the rigid surface's horn pins sit at s, so F_i = k_i·(q_i - s), and the surface's static balance
@@ -126,3 +141,74 @@ def mismatch_signals(signals: dict[str, np.ndarray], imps, builds, rig: RigParam
         "truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
         "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig),
     }
+
+
+def sensor_fault_on_along(f, fired_s: float, time_s: np.ndarray) -> np.ndarray:
+    """Where a sensor fault applied at ``fired_s`` acts along ``time_s``: the loop's law
+    (:func:`rigsim.blocks.faults.sensor_fault_on`) on arrays."""
+    since = time_s - fired_s
+    on = since >= -1e-12
+    if f.duration_s > 0.0:
+        on &= since < f.duration_s - 1e-12
+    if f.period_s > 0.0:
+        on &= np.mod(since, f.period_s) < f.on_s - 1e-12
+    return on
+
+
+def lvdt_fault_offset_m(f, fired_s: float, time_s: np.ndarray) -> np.ndarray:
+    """o_f(t) [m]: what an LVDT bias or drift applied at ``fired_s`` adds to the reading (0 for the other modes)."""
+    if f.mode not in ("bias", "drift"):
+        return np.zeros_like(time_s)
+    if f.mode == "bias":
+        value = np.full_like(time_s, f.size_m)
+    else:
+        value = f.rate_m_per_s * (time_s - fired_s)
+        if f.size_m != 0.0:
+            value = np.clip(value, -abs(f.size_m), abs(f.size_m))
+    return np.where(sensor_fault_on_along(f, fired_s, time_s), value, 0.0)
+
+
+def _compensated_coordinate_N(gain, offset_N, total_N):
+    """z_1 [N] where S·(gain∘F + offset) = 0 and Σ F = total, per sample (gain, offset: (N, n); total: (n,))."""
+    n_ema, n = gain.shape
+    S, _ = force_fight_coordinates(n_ema)
+    A = np.empty((n, n_ema, n_ema))
+    A[:, :-1, :] = S[None, :, :] * gain.T[:, None, :]
+    A[:, -1, :] = 1.0
+    rhs = np.concatenate([-(S @ offset_N).T, total_N[:, None]], axis=1)
+    forces = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+    return forces @ S[0]
+
+
+def fault_signals(time_s, signals: dict[str, np.ndarray], faults, fired, imps, builds,
+                  rig: RigParameters | None = None) -> dict[str, np.ndarray]:
+    """The force fight the sensor faults alone make, along a run (module docstring): ``faults`` the
+    scenario's, ``fired`` (applied, when [s]) for each."""
+    time_s = np.asarray(time_s, float)
+    names = list(builds)
+    n_ema = len(names)
+    shift = np.zeros((n_ema, len(time_s)))
+    lc_gain, lc_offset = np.ones((n_ema, len(time_s))), np.zeros((n_ema, len(time_s)))
+    lvdt_loop = rig is None or rig.sensors.position_feedback != "resolver"
+    for f, (applied, t0) in zip(faults, fired):
+        if not applied:
+            continue
+        i = f.ema - 1
+        if f.kind == "lvdt" and lvdt_loop:
+            shift[i] -= lvdt_fault_offset_m(f, t0, time_s) / (1.0 + imps[names[i]].lvdt_gain_error)
+        elif f.kind == "load_cell" and f.mode != "stuck":
+            on = sensor_fault_on_along(f, t0, time_s)
+            g = {"bias": 1.0, "gain": f.gain, "zero": 0.0}[f.mode]
+            lc_gain[i] = np.where(on, g, 1.0)
+            lc_offset[i] = np.where(on, f.size_N if f.mode == "bias" else 0.0, 0.0)
+    out = {"truth/fault/static_force_fight_N": static_force_fight_N(shift, builds, rig)}
+    if n_ema >= 2 and np.any((lc_gain != 1.0) | (lc_offset != 0.0)):
+        imp_gain = np.array([1.0 + imps[e].load_cell_gain_error for e in names])[:, None]
+        imp_offset = np.array([imps[e].load_cell_offset_N for e in names])[:, None]
+        total = sum(signals[f"{e}/force_N"] for e in names)
+        healthy = _compensated_coordinate_N(np.broadcast_to(imp_gain, lc_gain.shape), np.broadcast_to(imp_offset, lc_gain.shape), total)
+        out["truth/fault/compensated_force_fight_N"] = _compensated_coordinate_N(
+            lc_gain * imp_gain, lc_gain * imp_offset + lc_offset, total) - healthy
+    else:
+        out["truth/fault/compensated_force_fight_N"] = np.zeros(len(time_s))
+    return out

@@ -215,10 +215,12 @@ def health(result: RunResult, path: Path) -> Path | None:
               label="force fight max|z|")
     for k, e in enumerate(emas_):
         kw = _ema_kw(k)
-        lc = mon.load_cell.threshold_N + mon.load_cell.relative * np.abs(s[f"{e}/load_cell/force_N"])
+        relative = mon.load_cell.relative * np.abs(s[f"{e}/load_cell/force_N"])
+        lc, gross = mon.load_cell.threshold_N + relative, mon.load_cell.gross_threshold_N + relative
         for name, y, alpha in (("tracking", s[f"{e}/monitor/tracking_residual_m"] / mon.tracking.threshold_m, 1.0),
                                ("LVDT/resolver", s[f"{e}/monitor/lvdt_residual_m"] / mon.lvdt_resolver.threshold_m, 0.7),
-                               ("load cell/current", s[f"{e}/monitor/load_cell_residual_N"] / lc, 0.45)):
+                               ("load cell/current", s[f"{e}/monitor/load_cell_residual_N"] / lc, 0.45),
+                               ("load cell/current gross", s[f"{e}/monitor/load_cell_raw_residual_N"] / gross, 0.25)):
             plot_line(a1, t, np.abs(y), label=f"{_ema_label(e)} {name}", **{**kw, "alpha": alpha, "lw": 0.9})
     a1.axhline(1.0, color="0.3", lw=1.2, ls=":", label="threshold")
     a1.set_yscale("symlog", linthresh=0.1)

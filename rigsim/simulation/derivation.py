@@ -161,6 +161,8 @@ def monitor_row(monitors: Monitors, rig: RigParameters, position_gain_rad_per_m_
                 lvdt_confirm_s=m.lvdt_resolver.confirmation_s, lc_on=int(m.load_cell.enabled),
                 lc_threshold_N=m.load_cell.threshold_N, lc_relative=m.load_cell.relative,
                 lc_alpha=1.0 - math.exp(-rig_period_s / m.load_cell.filter_s), lc_confirm_s=m.load_cell.confirmation_s,
+                lc_gross_threshold_N=m.load_cell.gross_threshold_N, lc_gross_confirm_s=m.load_cell.gross_confirmation_s,
+                lc_hold=int(m.load_cell.hold_while_confirming),
                 # the nominal drivetrain the load-cell monitor's model runs on (what the rig computer knows)
                 lc_ratio_m_per_rad=dr.ratio_m_per_rad, lc_inertia_kg_m2=rig.ema.motor.rotor_inertia_kg_m2,
                 lc_torque_per_amp_N_m_per_A=1.5 * rig.ema.motor.torque_constant_V_s_per_rad,

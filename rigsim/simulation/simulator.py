@@ -688,13 +688,21 @@ class Simulator:
             store[k:k + part.shape[1]] = part.T
             k += part.shape[1]
         signals = {name: store[i] for i, name in enumerate(self.signal_names)}
-        return {**signals, **truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)}
+        return {**signals, **self._truth(signals)}
 
     def _block(self, r0: int, r1: int) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Log rows r0:r1: (the matrix, signal name -> its column, the ground truth along them)."""
         M = self._matrix(r0, r1)
         signals = {name: M[:, k] for k, name in enumerate(self.signal_names)}
-        return M, signals, truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig)
+        return M, signals, self._truth(signals)
+
+    def _truth(self, signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The ground truth along logged rows: the injected mismatch and what the faults applied so far
+        make (:mod:`rigsim.model.truth`)."""
+        fired = [(bool(ev.fired), float(ev.fired_s)) for ev in self._loop.rig.faults] if self.scenario.faults else []
+        return {**truth.mismatch_signals(signals, self.imperfections, self.builds, self.rig),
+                **truth.fault_signals(signals["time_s"], signals, self.scenario.faults, fired, self.imperfections,
+                                      self.builds, self.rig)}
 
     def _emit(self, sinks) -> None:
         """Send the rows (with their ground truth), the controllers' series samples and the events not sent
