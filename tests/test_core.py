@@ -178,6 +178,19 @@ def test_log_samples_are_stamped_at_their_time(log_rate_Hz):
     assert r.metrics["duration_s"] == pytest.approx(0.1, abs=1e-12)
 
 
+def test_every_plant_signal_of_a_row_is_the_state_after_its_physics_step():
+    """At 10 kHz (a row per physics step) MuJoCo's implicit step moves the angle by the end speed times
+    the step, so the speed a row logs is the angle's backward difference: stamped at its time like the
+    angle (a speed from the step's start is one step older)."""
+    r = run(load_scenario("uncompensated", ["duration_s=0.2", "log_rate_Hz=10000",
+                                            'position={kind="step", time_s=0.05, after=0.002}']))
+    dt = r.time_s[1] - r.time_s[0]
+    for e in ("ema1", "ema2"):
+        phi, w = r.signals[f"{e}/motor/angle_rad"], r.signals[f"{e}/motor/speed_rad_s"]
+        assert np.max(np.abs(w)) > 10.0
+        np.testing.assert_allclose(w[1:], np.diff(phi) / dt, rtol=0, atol=1e-9 * np.max(np.abs(w)) + 1e-9)
+
+
 def test_a_non_finite_state_is_named_with_its_ema():
     """A non-finite motor speed names the EMA and the speed (not 'surface/deflection_rad or
     motor/speed_rad_s'); a non-finite deflection, or one past its bound, the surface."""

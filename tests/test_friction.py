@@ -178,3 +178,88 @@ def test_the_reversal_mask_finds_the_reversals_and_not_a_hold():
     assert np.isclose(mask.sum() * 1e-3, 3 * 0.1, atol=3e-3)
     hold = np.where(t < 2, 0.01 * t, 0.02)  # a ramp then a hold: no reversal
     assert not reversal_mask(t, hold).any()
+
+
+def _friction_force(m, d, dof: int) -> float:
+    """The friction-loss constraint's torque on ``dof`` in MuJoCo's last step."""
+    rows = np.nonzero((d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+                      & (d.efc_id[:d.nefc] == dof))[0]
+    return float(d.efc_force[rows[0]]) if len(rows) else 0.0
+
+
+SLIDING_RAD_S = 1e-4  # above the no-slip pass's residual speed of a held rotor (~1e-6 rad/s)
+
+
+def _coulomb_violations(samples, dt_s: float):
+    """From (friction torque, speed at the step's start, at its end, level) samples of physics steps: how
+    many steps slide throughout (the speed's sign kept, above the held rotor's residual) with a torque
+    that is not the full level against the motion; how many of those put power in; and the energy the
+    friction puts in over the ratio of the energy it takes out. In MuJoCo's implicit step the position
+    moves by the end speed times the step, so f·ω_end·dt is the friction's work in the step."""
+    f, w0, w1, level = (np.array(c) for c in zip(*samples))
+    sliding = (w0 * w1 > 0.0) & (np.abs(w0) > SLIDING_RAD_S)
+    wrong = np.count_nonzero(np.abs(f[sliding] + level[sliding] * np.sign(w1[sliding])) > 1e-6 * level[sliding])
+    power = f * w1
+    created = float(np.sum(power[power > 0.0])) * dt_s
+    taken = float(-np.sum(power[power < 0.0])) * dt_s
+    return dict(wrong=wrong, pushing=int(np.count_nonzero(sliding & (power > 0.0))), created_over_taken=created / taken,
+                sliding=int(np.count_nonzero(sliding)))
+
+
+def test_the_friction_opposes_the_motion_at_its_full_level_on_every_physics_step_through_reversals():
+    """The rig's own model (every EMA's rotor), a torque reversing at 5 Hz with 4 times the friction level:
+    on every physics step that slides throughout, the rotor gets the Coulomb torque, the full level
+    against its motion, so the friction puts no power in; the steps that start from rest or cross zero
+    put in a few 1e-8 of what the friction takes out (MuJoCo's soft friction constraint at its default
+    time constant pushes along the motion for milliseconds after each reversal: 2 % of it)."""
+    from rigsim import Simulator
+
+    sim = Simulator(load_scenario("uncompensated", ["rig.ema_count=3"]))
+    m = sim.model
+    d = mujoco.MjData(m)
+    dofs = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{e}_motor")] for e in sim.ema_names]
+    level = m.dof_frictionloss[dofs[0]]
+    assert level > 0.0
+    samples, reversals = [], 0
+    for k in range(int(1.0 / m.opt.timestep)):
+        t = k * m.opt.timestep
+        for j, dof in enumerate(dofs):
+            d.qfrc_applied[dof] = 4.0 * level * np.sin(2.0 * np.pi * 5.0 * t + j)
+        w0 = d.qvel[dofs].copy()
+        mujoco.mj_step(m, d)
+        reversals += int(w0[0] * d.qvel[dofs[0]] < 0.0)
+        samples += [(_friction_force(m, d, dof), w0[j], d.qvel[dof], m.dof_frictionloss[dof])
+                    for j, dof in enumerate(dofs)]
+    v = _coulomb_violations(samples, m.opt.timestep)
+    assert reversals >= 9 and v["sliding"] > 0.8 * len(samples)
+    assert v["wrong"] == 0 and v["pushing"] == 0
+    # what is left is the implicit step's transition at rest or through zero: a few 1e-8 of the work
+    assert v["created_over_taken"] < 1e-6
+
+
+@pytest.mark.parametrize("duration_s", [pytest.param(2.2, id="first-reversals"),
+                                        pytest.param(None, id="whole-run", marks=pytest.mark.slow)])
+def test_the_rig_friction_is_coulomb_at_every_reversal_of_friction_reversal(duration_s):
+    """The closed-loop rig (the loop sets the friction level from the load every step): at each rig
+    tick's last physics step, every EMA, through every reversal of `friction_reversal`, a rotor sliding
+    throughout the step gets the full level against its motion and puts no power in."""
+    from rigsim import Simulator
+
+    sets = [f"duration_s={duration_s}"] if duration_s else []
+    sim = Simulator(load_scenario("friction_reversal", sets))
+    sim.reset()
+    m, d = sim.model, sim.data
+    dofs = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{e}_motor")] for e in sim.ema_names]
+    plant = sim._loop.emas.plant  # the loop's record: each rotor's speed at the start of its last step
+    samples, reversals, last = [], 0, np.zeros(len(dofs))
+    while not sim.done:
+        sim.advance(1)
+        w = d.qvel[dofs]
+        reversals += int(np.count_nonzero(w * last < 0.0))
+        last = np.where(np.abs(w) > SLIDING_RAD_S, w, last)
+        samples += [(_friction_force(m, d, dof), plant[j].speed_rad_s, d.qvel[dof], m.dof_frictionloss[dof])
+                    for j, dof in enumerate(dofs)]
+    v = _coulomb_violations(samples, m.opt.timestep)
+    assert reversals >= 2 * len(dofs)
+    assert v["wrong"] == 0 and v["pushing"] == 0
+    assert v["created_over_taken"] < 1e-6

@@ -43,7 +43,9 @@ def test_the_closed_form_static_distribution_is_eq10_for_two_equal_emas():
     imps = {"ema1": EmaImperfections(lvdt_offset_m=20e-6), "ema2": EmaImperfections()}
     f = truth.static_forces_N(0.0, 0.0, imps, builds, rig)
     assert f[0] - f[1] == pytest.approx(-rig.series_stiffness_N_per_m * 20e-6, rel=1e-12)  # Eq. 10
-    assert f.sum() == pytest.approx(0.0, abs=1e-9)
+    # no load: the links' moments balance, Σ F_i = 0 but for the hinge geometry's second order in the
+    # deflection the mismatch makes (10 µm over the lever arm)
+    assert abs(f.sum()) < 1e-6 * abs(f[0])
 
 
 def test_the_static_force_distribution_of_three_emas_matches_the_closed_form():
@@ -64,7 +66,39 @@ def test_the_static_force_distribution_of_three_emas_matches_the_closed_form():
     # the force fight (each against the mean of the others) within 0.5 % of its largest value
     z = lambda F: F - (F.sum() - F) / 2  # noqa: E731
     assert np.max(np.abs(z(sim_f) - z(f))) < 5e-3 * np.max(np.abs(z(f)))
-    assert f.sum() == pytest.approx(-900.0 / sim.rig.surface.lever_arm_m, rel=1e-12)
+    assert f.sum() == pytest.approx(-900.0 / sim.rig.surface.lever_arm_m, rel=1e-6)  # T_h/l at a small deflection
+
+
+ARMS = {1: [0.13], 2: [0.12, 0.11], 3: [0.125, 0.12, 0.113], 4: [0.12, 0.13, 0.11, 0.125]}
+
+
+@pytest.mark.parametrize("arms", [False, True], ids=["equal-arms", "unequal-arms"])
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_the_static_distribution_holds_over_the_whole_stroke_with_the_hinge_geometry(n, arms):
+    """N EMAs with unequal LVDT offsets and stiffnesses under a hinge moment, held at strokes across the
+    whole range: every EMA's force at rest equals the closed form with the hinge's geometry (the lever
+    arm l·cos δ and the links' tilt, rigsim.model.truth.static_forces_N) to 1e-6, where a constant lever
+    arm is off by percents at ±40 mm. Each EMA on its own lever arm too (rig.surface.ema_lever_arms_m:
+    the rig computer maps the stroke reference through the hinge's kinematics). Without dry friction,
+    which leaves the rest anywhere in its band."""
+    offsets = (20e-6, -10e-6, 15e-6, -25e-6)
+    sets = LINEAR + [f"rig.ema_count={n}", "duration_s=1.0"] + [
+        f"imperfections.ema{i + 1}.lvdt_offset_m={offsets[i]}" for i in range(n)]
+    sets += [f"rig.surface.ema_lever_arms_m={ARMS[n]}"] if arms else []
+    sets += ["imperfections.ema2.structure_stiffness_scale=1.2"] if n >= 2 else []
+    sets += ["imperfections.ema3.surface_clearance_m=40e-6"] if n >= 3 else []
+    for stroke in (-0.04, 0.02, 0.04):
+        sc = load_scenario("uncompensated", sets)
+        sc = sc.model_copy(update={"position": _const(stroke), "hinge_moment": _const(1000.0)})
+        res = run(sc)
+        late = res.time_s > 0.8
+        sim_f = np.array([np.mean(res.signals[f"ema{i + 1}/force_N"][late]) for i in range(n)])
+        sim = Simulator(sc)
+        f = truth.static_forces_N(stroke, 1000.0, sim.imperfections, sim.builds, sim.rig)
+        np.testing.assert_allclose(sim_f, f, rtol=1e-6, err_msg=f"stroke {stroke} m")
+        flat = -1000.0 / sim.rig.surface.lever_arm_m  # what a constant lever arm gives for the sum
+        if abs(stroke) == 0.04 and not arms:
+            assert abs(sim_f.sum() - flat) > 0.02 * abs(flat)
 
 
 def _const(v):
@@ -132,3 +166,59 @@ def test_one_ema_runs_and_compensation_needs_two():
         load_scenario("uncompensated", ["rig.ema_count=1", "controllers.feedback.enabled=true"])
     with pytest.raises(ScenarioError, match="imperfections.ema3.*2 EMAs"):
         load_scenario("uncompensated", ["imperfections.ema3.lvdt_offset_m=1e-5"])
+
+
+def test_the_static_distribution_on_the_resolver_loop_includes_the_gearbox_and_the_lead_error():
+    """The position loop on the resolver: the gearbox's give and the screw's lead error reach the output;
+    the closed form with the hinge geometry holds at 40 mm, a structure clearance included."""
+    sets = LINEAR + ["duration_s=1.0", "rig.sensors.position_feedback=resolver",
+                     "imperfections.ema1.lead_error_per_m=2e-4", "imperfections.ema2.structure_clearance_m=30e-6"]
+    sc = load_scenario("uncompensated", sets)
+    sc = sc.model_copy(update={"position": _const(0.04), "hinge_moment": _const(-1500.0)})
+    res = run(sc)
+    late = res.time_s > 0.8
+    sim_f = np.array([np.mean(res.signals[f"ema{i}/force_N"][late]) for i in (1, 2)])
+    sim = Simulator(sc)
+    f = truth.static_forces_N(0.04, -1500.0, sim.imperfections, sim.builds, sim.rig)
+    assert abs(f[0] - f[1]) > 100.0
+    np.testing.assert_allclose(sim_f, f, rtol=1e-6)
+
+
+def test_unequal_lever_arms_hold_the_deflection_without_a_force_fight_and_the_truth_follows():
+    """Two EMAs on lever arms 12 and 11 cm: the rig computer gives each the stroke of the same deflection
+    (rigsim.model.kinematics), so a nominal rig at 40 mm makes no force fight; an LVDT offset's force
+    fight is the truth's linearised closed form (the moments Σ g_i·F_i balance, g_i = ds_i/dδ) to 0.2 %,
+    where the equal-arm formula is off by percents."""
+    from rigsim.model import kinematics
+
+    base = LINEAR + ["duration_s=1.0", "rig.surface.ema_lever_arms_m=[0.12, 0.11]"]
+    sc = load_scenario("uncompensated", base + ["imperfections.ema1.lvdt_offset_m=0.0"])
+    r = run(sc.model_copy(update={"position": _const(0.04), "hinge_moment": _const(0.0)}))
+    rig = r.rig
+    d = kinematics.deflection_rad(0.04, rig.surface.lever_arm_m, rig.surface.link_length_m)
+    assert _last(r, "ema2/position_ref_m") == pytest.approx(kinematics.stroke_m(d, 0.11, rig.surface.link_length_m),
+                                                            rel=1e-12)
+    assert _last(r, "ema2/position_ref_m") != pytest.approx(0.04 * 0.11 / 0.12, rel=1e-4)  # not a linear map
+    assert abs(_last(r, "force_fight/true_N")) < 1.0
+    sc = load_scenario("uncompensated", base + ["imperfections.ema1.lvdt_offset_m=2e-5",
+                                                "imperfections.ema2.structure_stiffness_scale=1.3"])
+    for stroke in (0.0, -0.04, 0.04):
+        r = run(sc.model_copy(update={"position": _const(stroke), "hinge_moment": _const(0.0)}))
+        real = _last(r, "force_fight/true_N")
+        assert _last(r, "truth/static_force_fight_N") == pytest.approx(real, rel=2e-3)
+        k1, k2 = (truth.loop_stiffness_N_per_m(b, r.rig) for b in r.builds.values())
+        assert abs(-2e-5 * 2.0 / (1.0 / k1 + 1.0 / k2) - real) > 0.015 * abs(real)
+
+
+def _last(r, name: str) -> float:
+    return float(r.signals[name][-1])
+
+
+def test_lever_arms_that_do_not_fit_the_rig_are_refused_naming_the_field(tmp_path):
+    from conftest import run_cli_in_process
+
+    for arms, says in (("[0.12]", "lists 1 lever arms for 2 EMAs"), ("[0.12, 0.5]", "ema_lever_arms_m[1]")):
+        res = run_cli_in_process("run", "uncompensated", "--set", f"rig.surface.ema_lever_arms_m={arms}",
+                                 "--out", str(tmp_path / "run"))
+        assert res.returncode == 2 and "rig.surface.ema_lever_arms_m" in res.stderr and says in res.stderr, res.stderr
+        assert not (tmp_path / "run").exists()

@@ -370,7 +370,7 @@ def log_row(views, rig, emas, loads, log, io):
         e.position_meas_m = ema_in[i].position_meas_m
         e.housing_position_m = qpos[ids[i].housing_qpos]
         e.motor_angle_rad = qpos[ids[i].motor_qpos]
-        e.motor_speed_rad_s = plant[i].speed_rad_s
+        e.motor_speed_rad_s = views.qvel[ids[i].motor_dof]  # at the stamp: after the physics step
         e.motor_speed_demand_rad_s = casc_st[i].speed_demand_rad_s
         e.motor_current_q_A = mot_st[i].current_q_A
         e.motor_current_demand_A = casc_st[i].current_demand_A

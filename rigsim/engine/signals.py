@@ -44,11 +44,12 @@ RIG_SIGNALS = (
 EMA_SIGNALS = (
     Signal("position_ref_m", "m", "position reference x*_rod with the force-fight correction", "rig computer"),
     Signal("rod/position_m", "m", "rod position x_rod relative to the housing", "MuJoCo"),
-    Signal("lvdt/position_m", "m", "LVDT reading (offset, gain error, noise, resolution)", "sensors"),
+    Signal("lvdt/position_m", "m", "LVDT reading (offset, gain error, noise, resolution): the rig computer's "
+           "sample of the rig tick, held", "sensors"),
     Signal("position_meas_m", "m", "position the EMA's loop measures (LVDT, or r × resolver angle)", "sensors"),
     Signal("housing/position_m", "m", "housing displacement x_h in its structure attachment", "MuJoCo"),
     Signal("motor/angle_rad", "rad", "rotor angle φ", "MuJoCo"),
-    Signal("motor/speed_rad_s", "rad/s", "rotor speed φ'", "MuJoCo"),
+    Signal("motor/speed_rad_s", "rad/s", "rotor speed φ' at the sample's time (after the physics step)", "MuJoCo"),
     Signal("motor/speed_demand_rad_s", "rad/s", "speed demand of the position loop", "cascade"),
     Signal("motor/current_q_A", "A", "q-axis current I_q", "motor"),
     Signal("motor/current_demand_A", "A", "current demand of the speed loop", "cascade"),
@@ -57,8 +58,8 @@ EMA_SIGNALS = (
     Signal("motor/voltage_d_V", "V", "d-axis voltage V_d of the current loop", "cascade"),
     Signal("motor/torque_N_m", "N·m", "electromagnetic torque, mean over the physics step", "motor"),
     Signal("force_N", "N", "force in the surface link (compression +)", "drivetrain"),
-    Signal("load_cell/force_N", "N", "load-cell reading as the rig computer sees it (through the bus latency)",
-           "sensors"),
+    Signal("load_cell/force_N", "N", "load-cell reading as the rig computer sees it (through the bus latency), "
+           "held over the rig tick", "sensors"),
     Signal("load_cell/sampled_N", "N", "load-cell reading when sampled, before the bus latency", "sensors"),
 )
 TRUTH_SIGNALS = (

@@ -112,6 +112,7 @@ class EmaBuild:
     rotor_inertia_kg_m2: float
     structure_clearance_m: float = 0.0
     surface_clearance_m: float = 0.0
+    lever_arm_m: float | None = None  # its horn's lever arm [m] (None: the rig's surface.lever_arm_m)
 
     @classmethod
     def nominal(cls, rig: RigParameters) -> "EmaBuild":
@@ -163,10 +164,13 @@ def build_spec(rig: RigParameters, emas: dict[str, EmaBuild] | None = None,
     return spec
 
 
+FRICTION_TIME_CONSTANT_STEPS = 2.0  # the motor joints' friction-loss time constant, in physics steps
+
+
 def _write_ema_bodies(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaBuild, y: float) -> None:
     """EMA ``ema``'s horn, housing, rotor and rod at lateral position ``y`` [m]: masses, inertias, stroke,
     the motor's viscous and dry friction."""
-    l, link, ema_p = rig.surface.lever_arm_m, rig.surface.link_length_m, rig.ema
+    l, link, ema_p = b.lever_arm_m or rig.surface.lever_arm_m, rig.surface.link_length_m, rig.ema
     spec.site(names.horn_pin(ema)).pos = [0.0, y, l]
     spec.geom(f"{ema}_horn").fromto = [0.0, y, 0.0, 0.0, y, l]
     housing = spec.body(names.housing_body(ema))
@@ -183,6 +187,12 @@ def _write_ema_bodies(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaB
     # the drivetrain's dry friction at rest (the rig loop sets its level every step from the load)
     spec.joint(names.motor_joint(ema)).frictionloss = (ema_p.drivetrain.coulomb_torque_N_m
                                                        if ema_p.drivetrain.friction else 0.0)
+    # MuJoCo's friction loss is a soft constraint: with its default time constant (0.02 s) the no-slip
+    # pass brakes a sliding rotor at the reference deceleration -2ω/(d·τ) instead of stopping it, and
+    # for some milliseconds after a reversal the torque pushes along the motion (it creates energy).
+    # Two physics steps, the stiffest MuJoCo allows, make it Coulomb: the friction opposes the
+    # motion on every step (tests/test_friction.py)
+    spec.joint(names.motor_joint(ema)).solref_friction = [FRICTION_TIME_CONSTANT_STEPS * spec.option.timestep, 1.0]
 
 
 def _write_ema_springs(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaBuild) -> None:

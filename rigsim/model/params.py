@@ -71,6 +71,10 @@ class Attachment(Strict):
 class Surface(Strict):
     inertia_kg_m2: PositiveFloat = Field(description="J_s, aileron + disk inertia about the hinge")
     lever_arm_m: PositiveFloat = Field(description="l, hinge lever arm of the EMA horns")
+    ema_lever_arms_m: list[PositiveFloat] | None = Field(None, description=(
+        "each EMA's own horn lever arm [m], one per EMA, when an installation's differ (None: every EMA "
+        "at lever_arm_m). The rig computer knows them: it scales each EMA's stroke reference by its "
+        "lever arm over lever_arm_m, so that the scenario's position is the stroke at lever_arm_m"))
     hinge_damping_N_m_s_per_rad: NonNegativeFloat
     link_length_m: PositiveFloat
     mass_kg: PositiveFloat
@@ -247,11 +251,26 @@ class RigParameters(Strict):
     def _consistent(self) -> "RigParameters":
         if self.ema.stroke_limit_m >= self.surface.link_length_m:
             raise ValueError("ema.stroke_limit_m must be smaller than surface.link_length_m")
+        arms = self.surface.ema_lever_arms_m
+        if arms is not None:
+            if len(arms) != self.ema_count:
+                raise ValueError(f"surface.ema_lever_arms_m lists {len(arms)} lever arms for {self.ema_count} EMAs "
+                                 "(ema_count): one per EMA")
+            for i, a in enumerate(arms):
+                if not 0.5 * self.surface.lever_arm_m <= a <= 2.0 * self.surface.lever_arm_m:
+                    raise ValueError(f"surface.ema_lever_arms_m[{i}] = {a} m: within a factor 2 of "
+                                     f"surface.lever_arm_m ({self.surface.lever_arm_m} m), the arm the rig is designed on")
         back_emf_V = self.ema.motor.torque_constant_V_s_per_rad * self.ema.motor_speed_max_rad_s
         if back_emf_V >= self.ema.motor.voltage_max_V:
             raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V, beyond "
                              f"the voltage limit {self.ema.motor.voltage_max_V:.1f} V of ema.motor.bus_voltage_V")
         return self
+
+    @property
+    def lever_arms_m(self) -> tuple[float, ...]:
+        """Each EMA's horn lever arm [m] (``surface.ema_lever_arms_m``, or ``surface.lever_arm_m`` for all)."""
+        arms = self.surface.ema_lever_arms_m
+        return tuple(arms) if arms is not None else (self.surface.lever_arm_m,) * self.ema_count
 
     @property
     def series_stiffness_N_per_m(self) -> float:

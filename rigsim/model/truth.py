@@ -37,12 +37,16 @@ driven:
   N×N linear system per sample; the fault's force fight is its coordinate 1 less that of the same
   system without the fault. For two EMAs and a bias: -b. A stuck load cell has no static closed form.
 
-Static force distribution of N spring-attached EMAs (:func:`static_forces_N`): EMA i holds its output
-at q_i (its position at zero force: p_i(x*, 0) without the compliance term) through its loop stiffness
-k_i, the rigid surface's horn pins sit at s, so F_i = k_i·(q_i - s), and the surface's static balance
-Σ F_i = -T_h/l gives s = (Σ k_i·q_i + T_h/l) / Σ k_i. A clearance shifts q_i by -(c_i/2)·sign(F_i)
-(solved by fixed-point iteration on the signs). For N = 2, equal stiffness and T_h = 0:
-F_1 - F_2 = k·(q_1 - q_2), Eq. 10.
+Static force distribution of N spring-attached EMAs (:func:`static_forces_N`), with the hinge's
+geometry: EMA i's position loop holds its rod's stroke at q_i (p_i(x*, 0) without the compliance term);
+its rod end sits on the EMA's line at the lever arm's height, x_e = -L + q_i + u_i, u_i the give of what
+lies outside the loop (the structure attachment and its clearance; with the resolver loop the gearbox
+too) under the link's axial pull; the horn pin on the surface turned by δ at (l·sin δ, l·cos δ); the link
+a spring of rest length L, stiffness k_s,i and clearance between them. The surface rests at the δ where
+the links' moments balance T_h. Each EMA's state at a given δ is a monotone scalar root, δ one more:
+exact at any stroke (tested against MuJoCo to 1e-6 over ±40 mm, N = 1-4). Small deflections give the
+linear form F_i = k_i·(q_i - s), s = (Σ k_i·q_i + T_h/l) / Σ k_i from Σ F_i = -T_h/l, and for N = 2,
+equal stiffness and T_h = 0, F_1 - F_2 = k·(q_1 - q_2): Eq. 10 (:func:`static_force_fight_N`).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ from __future__ import annotations
 import numpy as np
 
 from rigsim.blocks import drivetrain
+from rigsim.model import kinematics
 from rigsim.model.mjcf import EmaBuild
 from rigsim.model.params import RigParameters
 from rigsim.blocks.rig_computer import force_fight_coordinates
@@ -101,46 +106,123 @@ def loop_stiffness_N_per_m(build: EmaBuild, rig: RigParameters | None = None) ->
     return k
 
 
+def _dead_band(stretch_m: float, clearance_m: float) -> float:
+    """A spring's deflection beyond its dead band of width ``clearance_m`` (centred on zero)."""
+    half = 0.5 * clearance_m
+    return stretch_m - half if stretch_m > half else stretch_m + half if stretch_m < -half else 0.0
+
+
+def _link_at(deflection_rad: float, stroke_m: float, build: EmaBuild, rig: RigParameters,
+             outside_compliance_m_per_N: float) -> tuple[float, float]:
+    """One EMA at rest against the surface held at ``deflection_rad``: (the link's tension [N], its
+    moment on the surface about the hinge [N*m]). The rod end sits at x_e = -L + stroke + u on the EMA's
+    line (z = l), u the housing's give (structure spring and its clearance; the gearbox too when it is
+    outside the position loop) under the link's axial pull; the horn pin at (l·sin δ, l·cos δ); the link
+    a spring of rest length L with its clearance. x_e solves x_e = -L + stroke + u(T·û_x) (monotone)."""
+    from scipy.optimize import brentq  # heavy to import: only the static closed form needs it
+
+    l, L = build.lever_arm_m or rig.surface.lever_arm_m, rig.surface.link_length_m
+    pin_x, pin_z = l * np.sin(deflection_rad), l * np.cos(deflection_rad)
+
+    def pull(x_e):
+        dx, dz = pin_x - x_e, pin_z - l
+        length = np.hypot(dx, dz)
+        tension = build.surface_stiffness_N_per_m * _dead_band(length - L, build.surface_clearance_m)
+        return tension, dx / length, dz / length
+
+    def gap(x_e):
+        tension, ux, _ = pull(x_e)
+        axial = tension * ux  # pulls the rod out and the housing along +x
+        give = axial * outside_compliance_m_per_N + 0.5 * build.structure_clearance_m * np.sign(axial)
+        return x_e - (-L + stroke_m + give)
+
+    x0 = -L + stroke_m
+    x_e = brentq(gap, x0 - 0.05, x0 + 0.05, xtol=1e-15, rtol=1e-15)
+    tension, ux, uz = pull(x_e)
+    return tension, -tension * (pin_z * ux - pin_x * uz)
+
+
 def static_forces_N(x_ref_m: float, hinge_moment_N_m: float, imps: dict[str, EmaImperfections],
-                    builds: dict[str, EmaBuild], rig: RigParameters, iterations: int = 8) -> np.ndarray:
-    """F_i [N] (compression +) of every EMA at rest under the reference x* and the hinge moment T_h:
-    the closed form of the module docstring."""
-    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds])
-    q0 = np.array([float(output_position_m(x_ref_m, 0.0, imps[e], builds[e], rig)) for e in builds])
-    c = np.array([builds[e].surface_clearance_m + builds[e].structure_clearance_m for e in builds])
-    load = hinge_moment_N_m / rig.surface.lever_arm_m
-    sign = np.zeros(len(k))
-    for _ in range(iterations):
-        q = q0 - 0.5 * c * sign
-        s = (np.sum(k * q) + load) / np.sum(k)
-        f = k * (q - s)
-        sign = np.sign(f)
-    return f
+                    builds: dict[str, EmaBuild], rig: RigParameters) -> np.ndarray:
+    """F_i [N] (the link force, compression +) of every EMA at rest under the reference x* and the hinge
+    moment T_h, with the hinge's geometry: each EMA holds its rod's stroke at its loop's target (p_i(x*, 0)
+    of the module docstring without the compliance term), the surface turns to the deflection δ at which
+    the links' moments balance T_h (:func:`_link_at` per EMA, a root in δ). Small deflections and equal
+    lever arms give F_i = k_i·(q_i - s) with Σ F_i = -T_h/l (module docstring)."""
+    from scipy.optimize import brentq  # heavy to import: only the static closed form needs it
+
+    l = rig.surface.lever_arm_m
+    resolver = rig.sensors.position_feedback == "resolver"
+    strokes, compliance, arms = [], [], []
+    for e, b in builds.items():
+        arms.append(b.lever_arm_m or l)
+        # the rig computer's reference for this EMA at its lever arm, its loop's stroke at zero force
+        x_i = float(kinematics.stroke_at_arm(x_ref_m, l, arms[-1], rig.surface.link_length_m))
+        strokes.append(float(output_position_m(x_i, 0.0, imps[e], b, rig)))
+        compliance.append(1.0 / b.structure_stiffness_N_per_m + (1.0 / b.gearbox_stiffness_N_per_m if resolver else 0.0))
+
+    def balance(delta):
+        return sum(_link_at(delta, s, b, rig, c)[1] for s, b, c in zip(strokes, builds.values(), compliance)) \
+            + hinge_moment_N_m
+
+    d0 = float(np.arcsin(np.clip(np.mean(np.array(strokes) / np.array(arms)), -0.99, 0.99)))
+    delta = brentq(balance, d0 - 0.05, d0 + 0.05, xtol=1e-15, rtol=1e-15)
+    return np.array([-_link_at(delta, s, b, rig, c)[0] for s, b, c in zip(strokes, builds.values(), compliance)])
 
 
-def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParameters | None = None):
+def _arms(builds, rig: RigParameters | None) -> np.ndarray | None:
+    """Each EMA's lever arm over the rig's, or None when they are all the rig's."""
+    if rig is None or all(b.lever_arm_m in (None, rig.surface.lever_arm_m) for b in builds.values()):
+        return None
+    return np.array([(b.lever_arm_m or rig.surface.lever_arm_m) / rig.surface.lever_arm_m for b in builds.values()])
+
+
+def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParameters | None = None,
+                         reference_m=None):
     """z_1 [N]: the force fight in coordinate 1 that outputs held at ``positions_m`` (one row per EMA)
-    make through the loop stiffnesses, with the load shared as the stiffnesses share it
-    (2·Δx/(1/k_1 + 1/k_2) for two EMAs: Eq. 10 with equal k)."""
+    make through the loop stiffnesses, the surface turning to where their moments balance
+    (2·Δx/(1/k_1 + 1/k_2) for two EMAs: Eq. 10 with equal k). With unequal lever arms, linearised at the
+    deflection δ_0 of ``reference_m`` (the stroke at the rig's lever arm): EMA i's pin holds its rod end
+    at s_i(δ_0) + g_i·ε (g_i = ds_i/dδ, :mod:`rigsim.model.kinematics`), F_i = k_i·(p_i - s_i(δ_0) - g_i·ε),
+    and the moments Σ g_i·F_i balance at ε = Σ k_i·g_i·(p_i - s_i(δ_0)) / Σ k_i·g_i²."""
     S, _ = force_fight_coordinates(len(builds))
     p = _stack(positions_m)
     if not len(S):
         return np.zeros(p.shape[1:])
-    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds]).reshape((-1,) + (1,) * (p.ndim - 1))
-    s = np.sum(k * p, axis=0) / np.sum(k)
-    return np.tensordot(S[0], k * (p - s), axes=1)
+    shape = (-1,) + (1,) * (p.ndim - 1)
+    k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds]).reshape(shape)
+    if _arms(builds, rig) is None:
+        s = np.sum(k * p, axis=0) / np.sum(k)
+        return np.tensordot(S[0], k * (p - s), axes=1)
+    l, L = rig.surface.lever_arm_m, rig.surface.link_length_m
+    d0 = kinematics.deflection_rad(np.zeros(p.shape[1:]) if reference_m is None else reference_m, l, L)
+    arms = [b.lever_arm_m or l for b in builds.values()]
+    held = _stack([kinematics.stroke_m(d0, a, L) for a in arms])
+    g = _stack([kinematics.stroke_slope_m_per_rad(d0, a, L) * np.ones(p.shape[1:]) for a in arms])
+    eps = np.sum(k * g * (p - held), axis=0) / np.sum(k * g * g, axis=0)
+    return np.tensordot(S[0], k * (p - held - g * eps), axes=1)
 
 
 def mismatch_signals(signals: dict[str, np.ndarray], imps, builds, rig: RigParameters | None = None) -> dict[str, np.ndarray]:
-    """Ground-truth signals along a run, from its logged references and forces."""
+    """Ground-truth signals along a run, from its logged references and forces (with unequal lever
+    arms the references and outputs taken at the rig's lever arm: :mod:`rigsim.model.kinematics`)."""
     n = len(builds)
     f_mean = sum(signals[f"{e}/force_N"] for e in builds) / n
-    x_ref = sum(signals[f"{e}/position_ref_m"] for e in builds) / n
-    positions = [output_position_m(x_ref, f_mean, imps[e], builds[e], rig) for e in builds]
-    return {
-        "truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
-        "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig),
-    }
+    if _arms(builds, rig) is None:
+        x_ref = sum(signals[f"{e}/position_ref_m"] for e in builds) / n
+        positions = [output_position_m(x_ref, f_mean, imps[e], builds[e], rig) for e in builds]
+        return {"truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
+                "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig)}
+    l, L = rig.surface.lever_arm_m, rig.surface.link_length_m
+    arm = {e: b.lever_arm_m or l for e, b in builds.items()}
+    x_ref = sum(kinematics.stroke_at_arm(signals[f"{e}/position_ref_m"], arm[e], l, L) for e in builds) / n
+    positions = [output_position_m(kinematics.stroke_at_arm(x_ref, l, arm[e], L), f_mean, imps[e], builds[e], rig)
+                 for e in builds]
+    S, _ = force_fight_coordinates(n)
+    at_rig_arm = [kinematics.stroke_at_arm(p, arm[e], l, L) for p, e in zip(positions, builds)]
+    mismatch = np.tensordot(S[0], _stack(at_rig_arm), axes=1) if len(S) else np.zeros_like(x_ref)
+    return {"truth/mismatch_m": mismatch,
+            "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig, reference_m=x_ref)}
 
 
 def sensor_fault_on_along(f, fired_s: float, time_s: np.ndarray) -> np.ndarray:

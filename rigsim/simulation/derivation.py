@@ -21,8 +21,9 @@ from rigsim.model.mjcf import EmaBuild
 from rigsim.model.params import RigParameters
 
 
-def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
-    """The MJCF build of one EMA: the nominal stiffnesses and inertia scaled, its clearances."""
+def ema_build(rig: RigParameters, imp: EmaImperfections, index: int = 0) -> EmaBuild:
+    """The MJCF build of EMA ``index`` (0-based): the nominal stiffnesses and inertia scaled, its
+    clearances, its lever arm."""
     nominal = EmaBuild.nominal(rig)
     return EmaBuild(
         structure_stiffness_N_per_m=nominal.structure_stiffness_N_per_m * imp.structure_stiffness_scale,
@@ -31,6 +32,7 @@ def ema_build(rig: RigParameters, imp: EmaImperfections) -> EmaBuild:
         rotor_inertia_kg_m2=nominal.rotor_inertia_kg_m2 * imp.rotor_inertia_scale,
         structure_clearance_m=imp.structure_clearance_m,
         surface_clearance_m=imp.surface_clearance_m,
+        lever_arm_m=rig.lever_arms_m[index],
     )
 
 

@@ -42,7 +42,7 @@ from rigsim.blocks.rig_computer import EMA_INPUTS, RIG_INPUTS, force_fight_coord
 from rigsim.blocks.sensors import ECU_NOISE, RIG_NOISE, SENSOR_PARAMETERS, SENSOR_STATE
 from rigsim.engine import core, kernel_cache, loopgen
 from rigsim.engine.signals import EMA_LOG, HEALTH_EMA_LOG, HEALTH_RIG_LOG, RIG_LOG, TRUTH_SIGNALS, loop_signal_names
-from rigsim.model import equilibrium, names, truth
+from rigsim.model import equilibrium, kinematics, names, truth
 from rigsim.model.mjcf import NOSLIP_ITERATIONS, RigIds, build_spec
 from rigsim.model.tuning import design_gains
 from rigsim.simulation import derivation
@@ -171,7 +171,7 @@ class Simulator:
         self.n_ema = len(self.ema_names)
         self._check_memory()
         self.imperfections = {e: scenario.imperfections.of(e) for e in self.ema_names}
-        self.builds = {e: derivation.ema_build(rig, self.imperfections[e]) for e in self.ema_names}
+        self.builds = {e: derivation.ema_build(rig, self.imperfections[e], i) for i, e in enumerate(self.ema_names)}
         self.spec = build_spec(rig, self.builds, physics_step_s=dt)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
@@ -270,6 +270,8 @@ class Simulator:
         for i, name in enumerate(self.ema_names):
             # the open-loop difference input goes +1/2 to EMA 1 and -1/2 to EMA 2 (the others: none)
             ref = pos_ref + half_diff if i == 0 else (pos_ref - half_diff if i == 1 else pos_ref.copy())
+            # the same deflection at its own lever arm (the rig computer knows the installation)
+            ref = kinematics.stroke_at_arm(ref, rig.surface.lever_arm_m, rig.lever_arms_m[i], rig.surface.link_length_m)
             k = int(np.argmax(np.abs(ref))) if len(ref) else 0
             if len(ref) and abs(ref[k]) > rig.ema.stroke_limit_m:
                 raise sc.field_error("position", f"{name}'s reference reaches {ref[k] * 1e3:.1f} mm at t = {t_grid[k]:.3f} s, "
