@@ -37,6 +37,17 @@ class FeedbackSettings(SettingsTable):
     min_phase_margin_deg: float = Field(45.0, ge=0.0, le=90.0)
     # a design unstable at the rig's latency is refused (exit 2) unless this is true (to study the instability)
     allow_unstable: bool = False
+    # the drivetrain's dry friction in the design model: its describing function at this operating point
+    # (rigsim.controllers.design.friction); the defaults are the chirp's, a 2 kN force-fight sweep under a
+    # 2 kN*m lifting moment (8.33 kN per EMA)
+    friction_in_design: bool = Field(False, description=(
+        "design the PI on the difference model with the dry friction's describing function at the "
+        "operating point below (false: on the frictionless model of Eq. 9; the margins with friction are "
+        "reported either way)"))
+    design_force_fight_amplitude_N: PositiveFloat = Field(2000.0, le=1.0e5, description=(
+        "the force-fight amplitude at which the dry friction is linearised [N]"))
+    design_rod_load_N: NonNegativeFloat = Field(8333.0, le=1.0e6, description=(
+        "the steady rod load per EMA at which it is linearised [N] (its level grows with the load)"))
 
     @model_validator(mode="after")
     def _gains_paired(self) -> "FeedbackSettings":

@@ -175,7 +175,32 @@ def run_outcome(rig: RigParameters, settings: FeedbackSettings) -> tuple[Feedbac
     d = design(rig, settings)
     loop = d.loop(rig)
     m, warnings = check_design(rig, settings)
-    return d, loop, design_metrics(d, rig, m, bandwidth_3db_Hz(loop), warnings)
+    metrics = design_metrics(d, rig, m, bandwidth_3db_Hz(loop), warnings)
+    metrics.update(friction_metrics(d, rig, settings))
+    return d, loop, metrics
+
+
+def friction_metrics(d: FeedbackDesign, rig: RigParameters, settings: FeedbackSettings) -> dict[str, float]:
+    """The design's loop with and without the dry friction's describing function at the settings'
+    operating point: the quasi-linear bandwidth and the margins of the plant with b_eq at it (NaN with
+    the friction off)."""
+    from rigsim.controllers.design.friction import friction_plant, friction_term_at_bandwidth  # python-control, scipy: loaded only where needed
+    from rigsim.controllers.design.robustness import margins  # python-control, scipy: loaded only where needed
+
+    without = margins(d.loop(rig, difference_model(rig)))
+    out = {"gain_margin_without_friction_dB": without.gain_margin_dB,
+           "phase_margin_without_friction_deg": without.phase_margin_deg}
+    nan = dict(bandwidth_3db_predicted_with_friction_Hz=math.nan, friction_viscous_equivalent_N_m_s_per_rad=math.nan,
+               gain_margin_with_friction_dB=math.nan, phase_margin_with_friction_deg=math.nan)
+    if not (rig.ema.drivetrain.friction and without.stable):
+        return {**out, **nan}
+    bw, b = friction_term_at_bandwidth(d.loop(rig, difference_model(rig)), rig, settings.design_force_fight_amplitude_N,
+                                       settings.design_rod_load_N)
+    if not math.isfinite(bw):
+        return {**out, **nan}
+    with_ = margins(d.loop(rig, friction_plant(rig, b)))
+    return {**out, "bandwidth_3db_predicted_with_friction_Hz": bw, "friction_viscous_equivalent_N_m_s_per_rad": b,
+            "gain_margin_with_friction_dB": with_.gain_margin_dB, "phase_margin_with_friction_deg": with_.phase_margin_deg}
 
 
 def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:
@@ -187,7 +212,26 @@ def design(rig: RigParameters, settings: FeedbackSettings) -> FeedbackDesign:
 def _design_cached(rig_json: str, settings_json: str) -> FeedbackDesign:
     rig = RigParameters.model_validate(json.loads(rig_json))
     st = FeedbackSettings.model_validate(json.loads(settings_json))
-    G = difference_model(rig)
+    d = _design_on(rig, st, difference_model(rig))
+    if not (st.friction_in_design and rig.ema.drivetrain.friction and d.designed):
+        return d
+    # the dry friction's describing function at the design's own bandwidth: design, take b_eq there,
+    # design on the plant with it, until b_eq settles (a few rounds: it moves little with the gains)
+    from rigsim.controllers.design.friction import friction_plant, friction_term_at_bandwidth  # python-control, scipy: loaded only where needed
+
+    b = 0.0
+    for _ in range(8):
+        _, b_new = friction_term_at_bandwidth(d.loop(rig, difference_model(rig)), rig,
+                                              st.design_force_fight_amplitude_N, st.design_rod_load_N)
+        if abs(b_new - b) <= 1e-3 * b_new:
+            break
+        b = b_new
+        d = _design_on(rig, st, friction_plant(rig, b))
+    return d
+
+
+def _design_on(rig: RigParameters, st: FeedbackSettings, G: control.StateSpace) -> FeedbackDesign:
+    """The LQ design (or the explicit gains) of ``st`` on the difference model ``G``."""
     Ge = extended_plant(G)
     A, B, C = (np.asarray(M, float) for M in (Ge.A, Ge.B, Ge.C))
     weights = (st.rho_dynamic_per_N2, st.rho_static_per_N2_s2, st.rho_effort_per_m2)

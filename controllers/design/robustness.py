@@ -51,14 +51,17 @@ class Loop:
             return np.ones_like(w, dtype=complex)
         return 1.0 / (1.0 + 1j * w / (2 * math.pi * self.load_cell_bandwidth_Hz))
 
+    def plant_response(self, w):
+        """G(jω) of the plant, Δx* [m] to ΔF [N]."""
+        return frequency_response(self.plant, w)
+
     def open_loop(self, w):
         w = np.atleast_1d(np.asarray(w, float))
-        return (self.controller(w) * frequency_response(self.plant, w) * self.sensor(w)
-                * np.exp(-1j * w * self.delay_s))
+        return self.controller(w) * self.plant_response(w) * self.sensor(w) * np.exp(-1j * w * self.delay_s)
 
     def closed_loop(self, w):
         w = np.atleast_1d(np.asarray(w, float))
-        return self.controller(w) * frequency_response(self.plant, w) / (1.0 + self.open_loop(w))
+        return self.controller(w) * self.plant_response(w) / (1.0 + self.open_loop(w))
 
 
 DEFAULT_GRID_HZ = np.logspace(-2, 4, 6001)

@@ -106,6 +106,18 @@ class ForceFightPI(CompiledController):
                "feedback"),
         Signal("frequency_response_max_deviation_dB", "dB", "largest |H1| - |model| below the bandwidth (a chirp)",
                "feedback"),
+        Signal("bandwidth_3db_predicted_with_friction_Hz", "Hz", "-3 dB bandwidth of the loop with the dry friction's "
+               "describing function (a chirp: at its amplitude and load; else controllers.feedback's operating point)",
+               "feedback"),
+        Signal("frequency_response_max_deviation_with_friction_dB", "dB", "largest |H1| - |model with friction| below "
+               "the measured bandwidth (a chirp, friction on)", "feedback"),
+        Signal("friction_viscous_equivalent_N_m_s_per_rad", "N·m·s/rad", "the dry friction's describing function "
+               "at that bandwidth, per motor", "feedback"),
+        Signal("gain_margin_with_friction_dB", "dB", "gain margin of the loop as run with that friction term", "feedback"),
+        Signal("phase_margin_with_friction_deg", "deg", "phase margin of the loop as run with that friction term",
+               "feedback"),
+        Signal("gain_margin_without_friction_dB", "dB", "gain margin on the frictionless model of Eq. 9", "feedback"),
+        Signal("phase_margin_without_friction_deg", "deg", "phase margin on the frictionless model of Eq. 9", "feedback"),
     )
 
     def __init__(self, kp_m_per_N: float, ki_m_per_N_s: float, period_s: float, limit_m: float,

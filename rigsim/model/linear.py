@@ -37,11 +37,29 @@ ROD_POSITION = EMA_STATES.index("rod_position_m")
 EMA_LINEAR_INPUTS = ("position_ref_m", "surface_deflection_rad", "surface_rate_rad_s")  # x*_rod, δ, δ'
 
 
-def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild):
-    """A (9x9), B for the inputs [x*_rod, δ, δ'], and C, D of the force F."""
+def friction_viscous_equivalent_N_m_s_per_rad(rig: RigParameters, speed_amplitude_rad_s, load_N: float):
+    """b_eq [N·m·s/rad]: the describing function of the drivetrain's dry friction at a sinusoidal rotor
+    speed of amplitude A_ω about a steady rod load F_0 (0 with the friction off). The friction opposes the
+    motion at T_d = T_c + (1/η_d - 1)·r·|F_0| while the motor drives the load and T_b = T_c + (1 - η_b)·r·|F_0|
+    while the load drives it, a half cycle each; the first harmonic of that square wave is a torque
+    2·(T_d + T_b)/π in phase with the speed, so b_eq = 2·(T_d + T_b)/(π·A_ω) (for T_d = T_b the Coulomb
+    describing function 4·T/(π·A_ω)). The rest (its mean (T_d - T_b)/2, its harmonics, the stiction
+    above the sliding level) is left out: the speed loop's integrator takes the mean."""
+    dr = rig.ema.drivetrain
+    if not dr.friction:
+        return np.zeros_like(np.asarray(speed_amplitude_rad_s, float))
+    rF = dr.ratio_m_per_rad * abs(load_N)
+    t_d = dr.coulomb_torque_N_m + (1.0 / dr.driving_efficiency - 1.0) * rF
+    t_b = dr.coulomb_torque_N_m + (1.0 - dr.backdriving_efficiency) * rF
+    return 2.0 * (t_d + t_b) / (np.pi * np.maximum(np.asarray(speed_amplitude_rad_s, float), 1e-9))
+
+
+def _ema_matrices(rig: RigParameters, gains: CascadeGains, build: EmaBuild, extra_viscous_N_m_s_per_rad: float = 0.0):
+    """A (9x9), B for the inputs [x*_rod, δ, δ'], and C, D of the force F; ``extra_viscous_N_m_s_per_rad``
+    adds to the motor's viscous friction (a describing function of the dry friction)."""
     mot, dr, e = rig.ema.motor, rig.ema.drivetrain, rig.ema
     R, L, kt = mot.resistance_ohm, mot.inductance_q_H, mot.torque_constant_V_s_per_rad
-    J, b = build.rotor_inertia_kg_m2, mot.viscous_friction_N_m_s_per_rad
+    J, b = build.rotor_inertia_kg_m2, mot.viscous_friction_N_m_s_per_rad + extra_viscous_N_m_s_per_rad
     r, kgb, dgb = dr.ratio_m_per_rad, build.gearbox_stiffness_N_per_m, dr.damping_N_s_per_m
     kh, dh = build.structure_stiffness_N_per_m, rig.structure_attachment.damping_N_s_per_m
     ks, ds = build.surface_stiffness_N_per_m, rig.surface_attachment.damping_N_s_per_m
@@ -104,11 +122,20 @@ def ema_model(rig: RigParameters, build: EmaBuild | None = None, gains: CascadeG
                       states=list(EMA_STATES), name="ema")
 
 
-def difference_model(rig: RigParameters, gains: CascadeGains | None = None) -> control.StateSpace:
-    """The 9-state difference model of Eq. 9 with Δδ = 0: input Δx*_rod [m], output ΔF [N]."""
-    A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), EmaBuild.nominal(rig))
+def difference_model(rig: RigParameters, gains: CascadeGains | None = None,
+                     extra_viscous_N_m_s_per_rad: float = 0.0, speed_output: bool = False) -> control.StateSpace:
+    """The 9-state difference model of Eq. 9 with Δδ = 0: input Δx*_rod [m], output ΔF [N] (with
+    ``speed_output`` also the rotors' speed difference Δω [rad/s]); ``extra_viscous_N_m_s_per_rad``: a
+    viscous term on each motor (:func:`friction_viscous_equivalent_N_m_s_per_rad`)."""
+    A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), EmaBuild.nominal(rig), extra_viscous_N_m_s_per_rad)
     cols = [EMA_LINEAR_INPUTS.index("position_ref_m")]
-    return control.ss(A, B[:, cols], C, D[:, cols], inputs=["position_difference_m"], outputs=["force_fight_N"],
+    outputs = ["force_fight_N"]
+    if speed_output:
+        Cw = np.zeros((1, len(EMA_STATES))); Cw[0, EMA_STATES.index("motor_speed_rad_s")] = 1.0
+        C, D, outputs = np.vstack([C, Cw]), np.vstack([D[:, cols], [[0.0]]]), outputs + ["speed_difference_rad_s"]
+        return control.ss(A, B[:, cols], C, D, inputs=["position_difference_m"], outputs=outputs,
+                          states=[f"d_{s}" for s in EMA_STATES], name="difference")
+    return control.ss(A, B[:, cols], C, D[:, cols], inputs=["position_difference_m"], outputs=outputs,
                       states=[f"d_{s}" for s in EMA_STATES], name="difference")
 
 
