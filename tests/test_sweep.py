@@ -272,8 +272,10 @@ def test_a_sweep_killed_with_sigkill_leaves_no_process_behind(tmp_path):
         while len(_session_processes(proc.pid)) < 4 and time.time() - t0 < 300:
             time.sleep(0.2)
         time.sleep(2.0)
+        # when workers are gone, what their points said (a point refused or failed ends its worker)
+        said = [p.read_text()[:300] for p in sorted((tmp_path / "s").glob("points/*/result.json"))]
         assert len(_session_processes(proc.pid)) >= 4, (f"after {time.time() - t0:.0f} s",
-                                                        _session_processes(proc.pid))
+                                                        _session_processes(proc.pid), said)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         t1 = time.time()
