@@ -46,7 +46,8 @@ def test_every_shipped_scenario_runs_through_the_cli(name, tmp_path):
         # metrics.json holds exactly the documented metrics (rigsim metrics), the chirp's H1 ones only for a chirp
         documented = {d.name for d in metric_catalogue(load_scenario(folder / "scenario.toml"))}
         assert set(m) - {"not_computed"} <= documented, set(m) - documented
-        assert documented - set(m) <= {"bandwidth_3db_measured_Hz", "frequency_response_max_deviation_dB"}
+        assert documented - set(m) <= {"bandwidth_3db_measured_Hz", "frequency_response_max_deviation_dB",
+                                       "frequency_response_max_deviation_with_friction_dB"}
         for f in ("scenario.toml", "rig.toml", "model.xml", "signals.npz") + (
                 ("force_fight.png", "positions.png", "hinge_moment.png") if figures else ()):
             assert (folder / f).exists(), f
