@@ -2,6 +2,7 @@
 output, a stationary point of Eq. 14 that is a local minimum elsewhere, and a DesignError (never another
 exception) where there is nothing to find."""
 
+import re
 import warnings
 
 import control
@@ -123,3 +124,84 @@ def test_the_start_gain_search_stops_once_stable_instead_of_running_away():
     assert lq_output.is_stable(A - B @ K0) and np.linalg.norm(K0) < 1e3
     res = lq_output.solve(A, B, np.eye(2), np.eye(2), [[1.0]], K0=[[-1.0, -1.0]])
     np.testing.assert_allclose(res.K, control.lqr(A, B, np.eye(2), [[1.0]])[0], rtol=1e-8)
+
+
+def _badly_scaled_case(rng, output_feedback):
+    """A random problem of the families above seen in bad units, x = T z, u = U v, y = V w (diagonal, entries
+    10^U(-4, 4)): the same problem, hence the same optimum, in other coordinates. X = T X0 T, X0 random
+    positive definite. With C = I the outputs are the states, V = T. Returns the problem and (T, U, V)."""
+    A0, B0, C0, Q0, R0 = _output_feedback_case(rng) if output_feedback else _full_state_case(rng)
+    n, m, p = A0.shape[0], B0.shape[1], C0.shape[0]
+    t, tu = 10 ** rng.uniform(-4, 4, n), 10 ** rng.uniform(-4, 4, m)
+    ty = 10 ** rng.uniform(-4, 4, p) if output_feedback else t
+    problem = dict(A=t[:, None] * A0 / t[None, :], B=t[:, None] * B0 / tu[None, :], C=ty[:, None] * C0 / t[None, :],
+                   Q=Q0 / np.outer(t, t), R=R0 / np.outer(tu, tu), X=_spd(rng, n) * np.outer(t, t))
+    return problem, (t, tu, ty)
+
+
+def test_badly_scaled_random_plants_are_solved_without_scales_as_with_their_true_ones():
+    """12 plants whose states, inputs and outputs span eight decades of units: the default scaling solves
+    each (given unit scales, i.e. none, the iteration stalls on 3 of them) at the optimum found with
+    the true magnitudes given, to 1e-7 in the well-scaled coordinates."""
+    rng = np.random.default_rng(31)
+    for case in range(12):
+        pb, (t, tu, ty) = _badly_scaled_case(rng, output_feedback=case % 2 == 1)
+        res = lq_output.solve(pb["A"], pb["B"], pb["C"], pb["Q"], pb["R"], X=pb["X"])
+        ref = lq_output.solve(pb["A"], pb["B"], pb["C"], pb["Q"], pb["R"], X=pb["X"], state_scale=t,
+                              input_scale=tu, output_scale=ty)
+        assert max(res.residuals) < 1e-8, (case, res.residuals)
+        W = ty[None, :] / tu[:, None]  # K in the well-scaled coordinates: every entry matters alike
+        rel = np.linalg.norm((res.K - ref.K) * W) / np.linalg.norm(ref.K * W)
+        assert rel < 1e-7, (case, rel)
+        assert res.cost == pytest.approx(ref.cost, rel=1e-9), case
+
+
+def test_default_scales_are_powers_of_two_and_a_given_scale_is_kept():
+    pb, (t, tu, ty) = _badly_scaled_case(np.random.default_rng(3), output_feedback=True)
+    for s in lq_output.default_scales(pb["A"], pb["B"], pb["C"], pb["R"]):
+        assert np.all(np.log2(s) == np.rint(np.log2(s)))
+    sx, su, sy = lq_output.default_scales(pb["A"], pb["B"], pb["C"], pb["R"], state_scale=t, output_scale=ty)
+    assert np.array_equal(sx, t) and np.array_equal(sy, ty)
+    np.testing.assert_array_equal(su, 2.0 ** np.rint(-0.5 * np.log2(np.diag(pb["R"]))))
+
+
+def test_positive_definiteness_does_not_depend_on_the_units():
+    """X = diag(1e-8, 1e8) is a covariance (eigenvalues 1e16 apart: a scale, not a near-singularity);
+    a singular X is refused in any units."""
+    A, B = np.array([[0.0, 1.0], [-1.0, -0.1]]), np.array([[0.0], [1.0]])
+    lq_output.solve(A, B, np.eye(2), np.eye(2), [[1.0]], X=np.diag([1e-8, 1e8]))
+    T = np.diag([1e-4, 1e4])
+    with pytest.raises(DesignError, match="X must be positive definite"):
+        lq_output.solve(A, B, np.eye(2), np.eye(2), [[1.0]], X=T @ np.ones((2, 2)) @ T)
+
+
+_REFUSAL = re.compile(r"spectral abscissa (\S+) 1/s, which had to be below (\S+) 1/s")
+
+
+def test_a_double_integrator_seen_through_its_position_is_refused_with_the_criterion_it_failed():
+    """u = -k·x1 on x1'' = u: the poles ±√(-k) are never both in the open left half-plane, so no static
+    output feedback stabilises. The refusal names the least abscissa found (0 up to rounding) and the
+    margin it had to be below, and the first is not below the second."""
+    A, B, C = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]]), np.array([[1.0, 0.0]])
+    for T in (np.eye(2), np.diag([1e-6, 1e3])):  # also in bad units
+        Ti = np.linalg.inv(T)
+        with pytest.raises(DesignError, match="no stabilising") as exc:
+            lq_output.solve(T @ A @ Ti, T @ B, C @ Ti, Ti @ np.eye(2) @ Ti, [[1.0]])
+        abscissa, bound = (float(v) for v in _REFUSAL.search(str(exc.value)).groups())
+        assert bound < 0 and abscissa >= bound and abs(abscissa) < 1e-6, str(exc.value)
+
+
+def test_a_refused_negative_abscissa_is_stated_against_the_margin_it_missed():
+    """A stable plant (poles -1 ± 1j 1/s) in units 1e10 apart: A's norm is 1e10 1/s, so is_stable's margin
+    1e-9·‖A - BKC‖₂ is 10 1/s, and the gains the search can reach have abscissae near -1 to -2 1/s. Searched
+    in these coordinates the start gain is refused, the message saying that its negative abscissa was not
+    below that margin; the solver's own scaling finds the optimum of the well-scaled problem."""
+    t = np.array([1.0, 1e10])
+    A0, B0, C0 = np.array([[-1.0, 1.0], [-1.0, -1.0]]), np.array([[0.0], [1.0]]), np.array([[0.0, 1.0]])
+    A, B, C = t[:, None] * A0 / t[None, :], t[:, None] * B0, C0 / t[None, :]  # y and u as in the good units
+    with pytest.raises(DesignError, match="no stabilising") as exc:
+        lq_output.stabilising_gain(A, B, C)
+    abscissa, bound = (float(v) for v in _REFUSAL.search(str(exc.value)).groups())
+    assert abscissa < 0 and abscissa >= bound, str(exc.value)
+    res = lq_output.solve(A, B, C, np.eye(2) / np.outer(t, t), [[1.0]], X=np.diag(t ** 2))
+    np.testing.assert_allclose(res.K, lq_output.solve(A0, B0, C0, np.eye(2), [[1.0]]).K, rtol=1e-9)

@@ -17,7 +17,8 @@ BFGS iteration whose initial inverse Hessian reproduces it; a backtracking (Armi
 A - BKC Hurwitz and J decreasing. With C = I the first step (α = 1) is Kleinman's Newton step for
 the Riccati equation. Converged when the stationarity residuals |K - K̄|/|K| < tol. The problem is solved in scaled coordinates (states, inputs and outputs divided by their
 characteristic magnitudes) so that newtons, metres and amperes in one matrix do not ruin the
-conditioning of the Lyapunov solves.
+conditioning of the Lyapunov solves; the magnitudes not given are computed from the plant
+(:func:`default_scales`).
 """
 
 from __future__ import annotations
@@ -114,7 +115,8 @@ def _state_feedback_start(A, B, C, Q, R, X) -> np.ndarray | None:
 def stabilising_gain(A, B, C, K0: np.ndarray | None = None, Q=None, R=None, X=None) -> np.ndarray:
     """A K with A - BKC Hurwitz (:func:`is_stable`): ``K0`` if it is one; else the full-state LQ gain
     fitted to the outputs (:func:`_state_feedback_start`; the answer itself when C = I) if it is one;
-    else a search that lowers the spectral abscissa until it is below -δ and stops there.
+    else a search that lowers the spectral abscissa plus the margin of :func:`is_stable` until it is below
+    -δ and stops there.
 
     Why stop at -δ: the abscissa of A - BKC has no lower bound in many plants (more gain, faster
     poles), and a search that keeps going returns a gain of 1e7 whose cost is 1e14, from which the
@@ -133,8 +135,11 @@ def stabilising_gain(A, B, C, K0: np.ndarray | None = None, Q=None, R=None, X=No
             return K
     delta = max(0.01 * float(np.max(np.abs(np.linalg.eigvals(A)))), 1e-6)
 
-    def f(k):  # floored: a simplex whose points are all below -δ has converged
-        return max(_spectral_abscissa(A - B @ k.reshape(m, p) @ C), -delta)
+    def f(k):
+        # the abscissa plus is_stable's margin, so that f < 0 is what is_stable accepts (the margin,
+        # 1e-9·‖A - BKC‖₂, can exceed δ); floored: a simplex all below -δ has converged
+        M = A - B @ k.reshape(m, p) @ C
+        return max(_spectral_abscissa(M) + _hurwitz_margin(M), -delta)
 
     starts = candidates + [np.zeros((m, p))]
     best = min((K.ravel() for K in starts), key=f)
@@ -145,10 +150,12 @@ def stabilising_gain(A, B, C, K0: np.ndarray | None = None, Q=None, R=None, X=No
             best = res.x
         if is_stable(A - B @ best.reshape(m, p) @ C):
             return best.reshape(m, p)
-    raise DesignError("LQ output regulator: no stabilising output-feedback gain found (the least spectral "
-                      f"abscissa of A - BKC found is {_spectral_abscissa(A - B @ best.reshape(m, p) @ C):.3g} 1/s, "
-                      "not < 0: an unstable mode is not reachable from u or not seen in y, or the outputs do not "
-                      "suffice for static feedback)")
+    M = A - B @ best.reshape(m, p) @ C
+    raise DesignError("LQ output regulator: no stabilising output-feedback gain found (the gain closest to "
+                      f"stable found has spectral abscissa {_spectral_abscissa(M):.3g} 1/s, which had to be "
+                      f"below {-_hurwitz_margin(M):.3g} 1/s, the stability margin 1e-9·‖A - BKC‖₂: an unstable "
+                      "mode is not reachable from u or not seen in y, or the outputs do not suffice for static "
+                      "feedback)")
 
 
 def _check_problem(A, B, C, Q, R, X) -> None:
@@ -165,11 +172,16 @@ def _check_problem(A, B, C, Q, R, X) -> None:
     for name, M, strict in (("Q", Q, False), ("R", R, True), ("X", X, True)):
         if not np.allclose(M, M.T, rtol=1e-10, atol=1e-300):
             raise DesignError(f"LQ output regulator: {name} is not symmetric")
-        lo = float(np.min(np.linalg.eigvalsh(0.5 * (M + M.T))))
-        scale = max(float(np.max(np.abs(M))), 1e-300)
+        # judged with unit diagonal (D^-½ M D^-½, D = diag M): X = diag(1e-8, 1e8) m² is a fine covariance, and
+        # the verdict must not depend on the units the solver's own diagonal scaling removes
+        d = np.diag(M)
+        w = np.where(d > 0, 1.0 / np.sqrt(np.where(d > 0, d, 1.0)), 1.0)
+        N = w[:, None] * (0.5 * (M + M.T)) * w[None, :]
+        lo = float(np.min(np.linalg.eigvalsh(N)))
+        scale = max(float(np.max(np.abs(N))), 1e-300)
         if lo < -1e-12 * scale or (strict and lo <= 1e-14 * scale):
             raise DesignError(f"LQ output regulator: {name} must be positive {'definite' if strict else 'semi-definite'} "
-                              f"(least eigenvalue {lo:.3g})")
+                              f"(least eigenvalue {lo:.3g} with its diagonal scaled to 1)")
     if np.linalg.matrix_rank(C) < p:
         raise DesignError(f"LQ output regulator: the {p} outputs are linearly dependent (rank of C "
                           f"{np.linalg.matrix_rank(C)})")
@@ -177,7 +189,9 @@ def _check_problem(A, B, C, Q, R, X) -> None:
 
 def solve(A, B, C, Q, R, X=None, K0=None, *, state_scale=None, input_scale=None, output_scale=None,
           tol: float = 1e-9, max_iter: int = 3000) -> OutputRegulatorResult:
-    """Solve Eq. 14 for u = -K y. ``*_scale``: characteristic magnitudes (default 1) used for conditioning.
+    """Solve Eq. 14 for u = -K y. ``*_scale``: characteristic magnitudes of the states, inputs and outputs
+    (physical units), used for conditioning only; those not given are :func:`default_scales`. K, P and L are
+    returned in physical units whatever the scaling.
 
     ``K0``: a starting gain (physical units); when it does not stabilise, one is searched for.
     Raises :class:`DesignError` (and no other exception) when the problem is malformed, no stabilising
@@ -275,6 +289,57 @@ class _Scaled:
         return 2.0 * self.Rz @ (K - Kb) @ (self.Cz @ L @ self.Cz.T)
 
 
+def default_scales(A, B, C, R, state_scale=None, input_scale=None, output_scale=None):
+    """(state, input, output scales): each the one given, or when None computed from the problem, in powers
+    of 2 (so that the scaled problem is the physical one exactly, without rounding):
+
+    - inputs: R_jj^-½ (each input in the units in which it costs 1);
+    - outputs: the norm of C's row in the scaled states;
+    - states: the balancing of the system matrix [A B; C 0] in those input and output units (Osborne's
+      iteration, as LAPACK's gebal does for A alone and SLICOT's TB01ID for the system matrix): each state's
+      row [A B] and column [A; C] of equal norm.
+
+    Why the system matrix and not A alone: a triangular A or a chain of integrators leaves states that A
+    does not tie to the others (a zero row or column: gebal leaves them as given), B and C do; and in these
+    input and output units the result does not depend on the units u and y are given in, only on the plant."""
+    n = A.shape[0]
+    state_scale, input_scale, output_scale = (None if s is None else np.asarray(s, float)
+                                              for s in (state_scale, input_scale, output_scale))
+    su = 2.0 ** np.rint(-0.5 * np.log2(np.diag(R))) if input_scale is None else input_scale
+
+    def outputs(sx):
+        if output_scale is not None:
+            return output_scale
+        return 2.0 ** np.rint(np.log2(np.linalg.norm(C * sx[None, :], axis=1)))
+
+    if state_scale is not None:
+        return state_scale, su, outputs(state_scale)
+    Aa = np.abs(A) * (1.0 - np.eye(n))  # a similarity leaves the diagonal alone
+    Ba = np.abs(B * su[None, :])
+    e = np.zeros(n)  # log2 of the state scales
+    for _ in range(10):  # the outputs' units follow the states': alternate (2-5 rounds on random plants)
+        sy = outputs(2.0 ** e)
+        Ca = np.abs(C / sy[:, None])
+        for _ in range(100):
+            changed = False
+            for i in range(n):
+                d = 2.0 ** e
+                r = np.hypot(np.linalg.norm(Aa[i] * d / d[i]), np.linalg.norm(Ba[i] / d[i]))
+                c = np.hypot(np.linalg.norm(Aa[:, i] * d[i] / d), np.linalg.norm(Ca[:, i] * d[i]))
+                if r == 0.0 or c == 0.0:
+                    continue  # nothing to balance against
+                f = np.rint(0.5 * np.log2(r / c))
+                if f != 0.0 and c * 2.0 ** f + r * 2.0 ** -f < 0.95 * (c + r):  # gebal's test: a 5 % gain, so it ends
+                    e[i] += f
+                    changed = True
+            if not changed:
+                break
+        if np.array_equal(outputs(2.0 ** e), sy):
+            break
+    sx = 2.0 ** e
+    return sx, su, outputs(sx)
+
+
 def _scaled_problem(A, B, C, Q, R, X, state_scale, input_scale, output_scale) -> _Scaled:
     """The checked problem and its scaled form (:class:`DesignError` when it is malformed)."""
     try:
@@ -283,16 +348,14 @@ def _scaled_problem(A, B, C, Q, R, X, state_scale, input_scale, output_scale) ->
         Q = np.atleast_2d(np.asarray(Q, float))
         R = np.atleast_2d(np.asarray(R, float))
         X = np.eye(n) if X is None else np.atleast_2d(np.asarray(X, float))
-        Sx = np.diag(np.ones(n) if state_scale is None else np.asarray(state_scale, float))
-        Su = np.diag(np.ones(m) if input_scale is None else np.asarray(input_scale, float))
-        Sy = np.diag(np.ones(p) if output_scale is None else np.asarray(output_scale, float))
+        given = [None if s is None else np.asarray(s, float).ravel() for s in (state_scale, input_scale, output_scale)]
     except (TypeError, ValueError) as exc:
         raise DesignError(f"LQ output regulator: the problem's matrices are not numeric: {exc}") from None
     _check_problem(A, B, C, Q, R, X)
-    for name, S in (("state_scale", Sx), ("input_scale", Su), ("output_scale", Sy)):
-        d = np.diag(S)
-        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
-            raise DesignError(f"LQ output regulator: {name} must be positive and finite")
+    for name, s, k in zip(("state_scale", "input_scale", "output_scale"), given, (n, m, p)):
+        if s is not None and not (s.shape == (k,) and np.all(np.isfinite(s)) and np.all(s > 0)):
+            raise DesignError(f"LQ output regulator: {name} must be {k} positive finite numbers")
+    Sx, Su, Sy = (np.diag(s) for s in default_scales(A, B, C, R, *given))
     Sx_inv, Sy_inv = np.linalg.inv(Sx), np.linalg.inv(Sy)
     return _Scaled(A=A, B=B, C=C, X=X, Sx=Sx, Su=Su, Sy=Sy, Sx_inv=Sx_inv, Sy_inv=Sy_inv,
                    Az=Sx_inv @ A @ Sx, Bz=Sx_inv @ B @ Su, Cz=Sy_inv @ C @ Sx,
