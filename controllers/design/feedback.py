@@ -187,14 +187,15 @@ def friction_metrics(d: FeedbackDesign, rig: RigParameters, settings: FeedbackSe
     from rigsim.controllers.design.friction import friction_plant, friction_term_at_bandwidth  # python-control, scipy: loaded only where needed
     from rigsim.controllers.design.robustness import margins  # python-control, scipy: loaded only where needed
 
-    without = margins(d.loop(rig, difference_model(rig)))
+    frictionless = d.loop(rig, difference_model(rig))
+    without = margins(frictionless)
     out = {"gain_margin_without_friction_dB": without.gain_margin_dB,
            "phase_margin_without_friction_deg": without.phase_margin_deg}
     nan = dict(bandwidth_3db_predicted_with_friction_Hz=math.nan, friction_viscous_equivalent_N_m_s_per_rad=math.nan,
                gain_margin_with_friction_dB=math.nan, phase_margin_with_friction_deg=math.nan)
     if not (rig.ema.drivetrain.friction and without.stable):
         return {**out, **nan}
-    bw, b = friction_term_at_bandwidth(d.loop(rig, difference_model(rig)), rig, settings.design_force_fight_amplitude_N,
+    bw, b = friction_term_at_bandwidth(frictionless, rig, settings.design_force_fight_amplitude_N,
                                        settings.design_rod_load_N)
     if not math.isfinite(bw):
         return {**out, **nan}

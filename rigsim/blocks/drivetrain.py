@@ -74,6 +74,12 @@ def link_force_N(length_m, velocity_m_s, stiffness_N_per_m, damping_N_s_per_m, l
     return spring - damping_N_s_per_m * velocity_m_s
 
 
+def friction_losses(dr) -> tuple[float, float, float]:
+    """A drivetrain's dry friction from its parameters (``rig.ema.drivetrain``): (Coulomb drag T_c [N·m],
+    the driving loss 1/η_d − 1, the back-driving loss 1 − η_b) of :func:`friction_torque_N_m`."""
+    return dr.coulomb_torque_N_m, 1.0 / dr.driving_efficiency - 1.0, 1.0 - dr.backdriving_efficiency
+
+
 @kernel
 def friction_torque_N_m(p, motor_torque_N_m, speed_rad_s, screw_force_N):
     """T_f [N·m]: the level of the drivetrain's dry friction at the motor (see the module docstring).

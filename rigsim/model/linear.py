@@ -27,6 +27,7 @@ import numpy as np
 
 from rigsim.model import names
 from rigsim.blocks.cascade import CascadeGains
+from rigsim.blocks.drivetrain import friction_losses
 from rigsim.model.tuning import design_gains
 from rigsim.model.mjcf import EmaBuild
 from rigsim.model.params import RigParameters
@@ -48,9 +49,9 @@ def friction_viscous_equivalent_N_m_s_per_rad(rig: RigParameters, speed_amplitud
     dr = rig.ema.drivetrain
     if not dr.friction:
         return np.zeros_like(np.asarray(speed_amplitude_rad_s, float))
+    coulomb, drive_loss, back_loss = friction_losses(dr)
     rF = dr.ratio_m_per_rad * abs(load_N)
-    t_d = dr.coulomb_torque_N_m + (1.0 / dr.driving_efficiency - 1.0) * rF
-    t_b = dr.coulomb_torque_N_m + (1.0 - dr.backdriving_efficiency) * rF
+    t_d, t_b = coulomb + drive_loss * rF, coulomb + back_loss * rF
     return 2.0 * (t_d + t_b) / (np.pi * np.maximum(np.asarray(speed_amplitude_rad_s, float), 1e-9))
 
 
@@ -129,13 +130,11 @@ def difference_model(rig: RigParameters, gains: CascadeGains | None = None,
     viscous term on each motor (:func:`friction_viscous_equivalent_N_m_s_per_rad`)."""
     A, B, C, D = _ema_matrices(rig, gains or design_gains(rig), EmaBuild.nominal(rig), extra_viscous_N_m_s_per_rad)
     cols = [EMA_LINEAR_INPUTS.index("position_ref_m")]
-    outputs = ["force_fight_N"]
+    D, outputs = D[:, cols], ["force_fight_N"]
     if speed_output:
         Cw = np.zeros((1, len(EMA_STATES))); Cw[0, EMA_STATES.index("motor_speed_rad_s")] = 1.0
-        C, D, outputs = np.vstack([C, Cw]), np.vstack([D[:, cols], [[0.0]]]), outputs + ["speed_difference_rad_s"]
-        return control.ss(A, B[:, cols], C, D, inputs=["position_difference_m"], outputs=outputs,
-                          states=[f"d_{s}" for s in EMA_STATES], name="difference")
-    return control.ss(A, B[:, cols], C, D[:, cols], inputs=["position_difference_m"], outputs=outputs,
+        C, D, outputs = np.vstack([C, Cw]), np.vstack([D, [[0.0]]]), outputs + ["speed_difference_rad_s"]
+    return control.ss(A, B[:, cols], C, D, inputs=["position_difference_m"], outputs=outputs,
                       states=[f"d_{s}" for s in EMA_STATES], name="difference")
 
 

@@ -123,6 +123,10 @@ class EmaBuild:
             rotor_inertia_kg_m2=rig.ema.motor.rotor_inertia_kg_m2,
         )
 
+    def lever_arm_on(self, rig: RigParameters) -> float:
+        """Its horn's lever arm [m] on ``rig`` (the rig's ``surface.lever_arm_m`` when it has none of its own)."""
+        return self.lever_arm_m or rig.surface.lever_arm_m
+
     @property
     def series_stiffness_N_per_m(self) -> float:
         ks, kh = self.surface_stiffness_N_per_m, self.structure_stiffness_N_per_m
@@ -170,7 +174,7 @@ FRICTION_TIME_CONSTANT_STEPS = 2.0  # the motor joints' friction-loss time const
 def _write_ema_bodies(spec: mujoco.MjSpec, rig: RigParameters, ema: str, b: EmaBuild, y: float) -> None:
     """EMA ``ema``'s horn, housing, rotor and rod at lateral position ``y`` [m]: masses, inertias, stroke,
     the motor's viscous and dry friction."""
-    l, link, ema_p = b.lever_arm_m or rig.surface.lever_arm_m, rig.surface.link_length_m, rig.ema
+    l, link, ema_p = b.lever_arm_on(rig), rig.surface.link_length_m, rig.ema
     spec.site(names.horn_pin(ema)).pos = [0.0, y, l]
     spec.geom(f"{ema}_horn").fromto = [0.0, y, 0.0, 0.0, y, l]
     housing = spec.body(names.housing_body(ema))

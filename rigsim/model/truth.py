@@ -121,7 +121,7 @@ def _link_at(deflection_rad: float, stroke_m: float, build: EmaBuild, rig: RigPa
     a spring of rest length L with its clearance. x_e solves x_e = -L + stroke + u(T·û_x) (monotone)."""
     from scipy.optimize import brentq  # heavy to import: only the static closed form needs it
 
-    l, L = build.lever_arm_m or rig.surface.lever_arm_m, rig.surface.link_length_m
+    l, L = build.lever_arm_on(rig), rig.surface.link_length_m
     pin_x, pin_z = l * np.sin(deflection_rad), l * np.cos(deflection_rad)
 
     def pull(x_e):
@@ -155,7 +155,7 @@ def static_forces_N(x_ref_m: float, hinge_moment_N_m: float, imps: dict[str, Ema
     resolver = rig.sensors.position_feedback == "resolver"
     strokes, compliance, arms = [], [], []
     for e, b in builds.items():
-        arms.append(b.lever_arm_m or l)
+        arms.append(b.lever_arm_on(rig))
         # the rig computer's reference for this EMA at its lever arm, its loop's stroke at zero force
         x_i = float(kinematics.stroke_at_arm(x_ref_m, l, arms[-1], rig.surface.link_length_m))
         strokes.append(float(output_position_m(x_i, 0.0, imps[e], b, rig)))
@@ -170,11 +170,9 @@ def static_forces_N(x_ref_m: float, hinge_moment_N_m: float, imps: dict[str, Ema
     return np.array([-_link_at(delta, s, b, rig, c)[0] for s, b, c in zip(strokes, builds.values(), compliance)])
 
 
-def _arms(builds, rig: RigParameters | None) -> np.ndarray | None:
-    """Each EMA's lever arm over the rig's, or None when they are all the rig's."""
-    if rig is None or all(b.lever_arm_m in (None, rig.surface.lever_arm_m) for b in builds.values()):
-        return None
-    return np.array([(b.lever_arm_m or rig.surface.lever_arm_m) / rig.surface.lever_arm_m for b in builds.values()])
+def _equal_arms(builds, rig: RigParameters | None) -> bool:
+    """Whether every EMA sits at the rig's lever arm."""
+    return rig is None or all(b.lever_arm_on(rig) == rig.surface.lever_arm_m for b in builds.values())
 
 
 def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParameters | None = None,
@@ -191,12 +189,12 @@ def static_force_fight_N(positions_m, builds: dict[str, EmaBuild], rig: RigParam
         return np.zeros(p.shape[1:])
     shape = (-1,) + (1,) * (p.ndim - 1)
     k = np.array([loop_stiffness_N_per_m(builds[e], rig) for e in builds]).reshape(shape)
-    if _arms(builds, rig) is None:
+    if _equal_arms(builds, rig):
         s = np.sum(k * p, axis=0) / np.sum(k)
         return np.tensordot(S[0], k * (p - s), axes=1)
     l, L = rig.surface.lever_arm_m, rig.surface.link_length_m
     d0 = kinematics.deflection_rad(np.zeros(p.shape[1:]) if reference_m is None else reference_m, l, L)
-    arms = [b.lever_arm_m or l for b in builds.values()]
+    arms = [b.lever_arm_on(rig) for b in builds.values()]
     held = _stack([kinematics.stroke_m(d0, a, L) for a in arms])
     g = _stack([kinematics.stroke_slope_m_per_rad(d0, a, L) * np.ones(p.shape[1:]) for a in arms])
     eps = np.sum(k * g * (p - held), axis=0) / np.sum(k * g * g, axis=0)
@@ -208,13 +206,13 @@ def mismatch_signals(signals: dict[str, np.ndarray], imps, builds, rig: RigParam
     arms the references and outputs taken at the rig's lever arm: :mod:`rigsim.model.kinematics`)."""
     n = len(builds)
     f_mean = sum(signals[f"{e}/force_N"] for e in builds) / n
-    if _arms(builds, rig) is None:
+    if _equal_arms(builds, rig):
         x_ref = sum(signals[f"{e}/position_ref_m"] for e in builds) / n
         positions = [output_position_m(x_ref, f_mean, imps[e], builds[e], rig) for e in builds]
         return {"truth/mismatch_m": mismatch_m(x_ref, f_mean, imps, builds, rig),
                 "truth/static_force_fight_N": static_force_fight_N(positions, builds, rig)}
     l, L = rig.surface.lever_arm_m, rig.surface.link_length_m
-    arm = {e: b.lever_arm_m or l for e, b in builds.items()}
+    arm = {e: b.lever_arm_on(rig) for e, b in builds.items()}
     x_ref = sum(kinematics.stroke_at_arm(signals[f"{e}/position_ref_m"], arm[e], l, L) for e in builds) / n
     positions = [output_position_m(kinematics.stroke_at_arm(x_ref, l, arm[e], L), f_mean, imps[e], builds[e], rig)
                  for e in builds]

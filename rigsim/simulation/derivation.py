@@ -13,6 +13,7 @@ import numpy as np
 from rigsim.blocks.cascade import CascadeGains, cascade_parameters
 from rigsim.blocks.faults import (KIND_CODES, MOTOR_OPEN, MOTOR_SHORT, SENSOR_MODES, TRIGGER_DEFLECTION, TRIGGER_HINGE_MOMENT,
                                   TRIGGER_TIME, WINDINGS)
+from rigsim.blocks.drivetrain import friction_losses
 from rigsim.blocks.monitors import tracking_alpha
 from rigsim.blocks.motor import pmsm_parameters
 from rigsim.model.faults import Monitors
@@ -48,12 +49,6 @@ def sensor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float,
         ratio_m_per_rad=dr.ratio_m_per_rad, load_cell_gain=1.0 + imp.load_cell_gain_error,
         load_cell_offset_N=imp.load_cell_offset_N,
         load_cell_alpha=1.0 - math.exp(-2.0 * math.pi * sens.load_cell_bandwidth_Hz * physics_step_s))
-
-
-def friction_losses(dr) -> tuple[float, float, float]:
-    """The nominal drivetrain's dry friction: (Coulomb drag T_c [N·m], the driving loss 1/η_d − 1, the
-    back-driving loss 1 − η_b) of :mod:`rigsim.blocks.drivetrain`."""
-    return dr.coulomb_torque_N_m, 1.0 / dr.driving_efficiency - 1.0, 1.0 - dr.backdriving_efficiency
 
 
 def drivetrain_row(rig: RigParameters, imp: EmaImperfections, *, gearbox_stiffness_N_per_m: float,
