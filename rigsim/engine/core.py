@@ -376,6 +376,7 @@ def log_row(views, rig, emas, loads, log, io):
         e.motor_current_demand_A = casc_st[i].current_demand_A
         e.motor_voltage_q_V = casc_st[i].voltage_q_V
         e.motor_current_d_A = mot_st[i].current_d_A
+        e.motor_current_d_demand_A = casc_st[i].current_d_demand_A
         e.motor_voltage_d_V = casc_st[i].voltage_d_V
         e.motor_torque_N_m = plant[i].torque_N_m
         e.force_N = plant[i].force_N

@@ -55,6 +55,8 @@ EMA_SIGNALS = (
     Signal("motor/current_demand_A", "A", "current demand of the speed loop", "cascade"),
     Signal("motor/voltage_q_V", "V", "q-axis voltage V_q of the current loop", "cascade"),
     Signal("motor/current_d_A", "A", "d-axis current I_d (0 without rig.ema.motor.d_axis)", "motor"),
+    Signal("motor/current_d_demand_A", "A", "d-axis current demand I_d* (0 without rig.cascade.field_weakening)",
+           "cascade"),
     Signal("motor/voltage_d_V", "V", "d-axis voltage V_d of the current loop", "cascade"),
     Signal("motor/torque_N_m", "N·m", "electromagnetic torque, mean over the physics step", "motor"),
     Signal("force_N", "N", "force in the surface link (compression +)", "drivetrain"),

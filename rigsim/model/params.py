@@ -200,6 +200,15 @@ class Cascade(Strict):
     position_bandwidth_Hz: PositiveFloat
     computation_delay_samples: int = Field(  # a strict int (Literal[0, 1] takes true for 1)
         0, ge=0, le=1, strict=True, description="ECU periods between sampling the currents and applying the voltage computed from them")
+    field_weakening: bool = Field(False, description=(
+        "I_d* < 0 above base speed (voltage feedback: the d-current demand integrates the margin of the unlimited "
+        "voltage demand to voltage_utilisation·V_dc/√3); needs ema.motor.d_axis"))
+    field_weakening_bandwidth_Hz: float = Field(100.0, gt=0.0, le=1000.0, description=(
+        "α_fw of the field-weakening loop: its gain is k_fw = α_fw/(ω_e,rated·L), ω_e,rated the motor's electrical "
+        "speed at ema.drivetrain.rod_speed_max_m_s"))
+    voltage_utilisation: float = Field(0.95, gt=0.5, le=1.0, description=(
+        "k_u: the share of V_dc/√3 the field weakening holds the voltage demand to (the rest is the current loops' "
+        "headroom)"))
 
 
 class Rates(Strict):
@@ -260,11 +269,31 @@ class RigParameters(Strict):
                 if not 0.5 * self.surface.lever_arm_m <= a <= 2.0 * self.surface.lever_arm_m:
                     raise ValueError(f"surface.ema_lever_arms_m[{i}] = {a} m: within a factor 2 of "
                                      f"surface.lever_arm_m ({self.surface.lever_arm_m} m), the arm the rig is designed on")
-        back_emf_V = self.ema.motor.torque_constant_V_s_per_rad * self.ema.motor_speed_max_rad_s
-        if back_emf_V >= self.ema.motor.voltage_max_V:
-            raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V, beyond "
-                             f"the voltage limit {self.ema.motor.voltage_max_V:.1f} V of ema.motor.bus_voltage_V")
+        mot = self.ema.motor
+        if self.cascade.field_weakening and not mot.d_axis:
+            raise ValueError("field 'cascade.field_weakening' acts on the d axis: it needs ema.motor.d_axis = true")
+        if self.cascade.field_weakening:  # the flux left at the deepest field weakening, at no load
+            flux_Wb = mot.pm_flux_Wb - mot.inductance_q_H * self.field_weakening_current_max_A
+            back_emf_V = mot.pole_pairs * flux_Wb * self.ema.motor_speed_max_rad_s
+            limit_V = self.cascade.voltage_utilisation * mot.voltage_max_V
+            if back_emf_V >= limit_V:
+                raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V with the "
+                                 f"deepest field weakening (I_d = -{self.field_weakening_current_max_A:.1f} A), beyond "
+                                 f"cascade.voltage_utilisation x V_dc/sqrt(3) = {limit_V:.1f} V")
+        else:
+            back_emf_V = mot.torque_constant_V_s_per_rad * self.ema.motor_speed_max_rad_s
+            if back_emf_V >= mot.voltage_max_V:
+                raise ValueError(f"ema.drivetrain.rod_speed_max_m_s needs a back-EMF of {back_emf_V:.1f} V, beyond "
+                                 f"the voltage limit {mot.voltage_max_V:.1f} V of ema.motor.bus_voltage_V "
+                                 "(cascade.field_weakening reaches beyond it)")
         return self
+
+    @property
+    def field_weakening_current_max_A(self) -> float:
+        """The deepest field weakening, |I_d*| [A]: the current limit, or ψ_PM/L where the stator flux reaches
+        zero first (beyond it a more negative I_d only adds loss: the surface-magnet machine's MTPV)."""
+        mot = self.ema.motor
+        return min(mot.current_max_A, mot.pm_flux_Wb / mot.inductance_q_H)
 
     @property
     def lever_arms_m(self) -> tuple[float, ...]:

@@ -97,11 +97,18 @@ def motor_row(rig: RigParameters, imp: EmaImperfections, physics_step_s: float, 
 def cascade_row(rig: RigParameters, imp: EmaImperfections, gains: CascadeGains, ecu_period_s: float) -> dict:
     """The cascade's parameters (:func:`rigsim.blocks.cascade.cascade_parameters`): the nominal gains
     scaled by the EMA's tuning mismatch, the ECU period, the speed, current and voltage limits."""
-    mot = rig.ema.motor
+    mot, c = rig.ema.motor, rig.cascade
+    # the field weakening's gain from the nominal L (what the ECU's software knows): k_fw = α_fw/(ω_e,rated·L)
+    fw_gain = (2.0 * math.pi * c.field_weakening_bandwidth_Hz
+               / (mot.pole_pairs * rig.ema.motor_speed_max_rad_s * mot.inductance_q_H)) if c.field_weakening else 0.0
     return cascade_parameters(gains=gains.scaled(imp.control_gain_scale), ecu_period_s=ecu_period_s,
                               speed_max_rad_s=rig.ema.motor_speed_max_rad_s, current_max_A=mot.current_max_A,
                               voltage_max_V=mot.voltage_max_V,
-                              computation_delay_samples=rig.cascade.computation_delay_samples, d_axis=mot.d_axis)
+                              computation_delay_samples=c.computation_delay_samples, d_axis=mot.d_axis,
+                              field_weakening_gain_A_per_V_s=fw_gain,
+                              field_weakening_voltage_V=c.voltage_utilisation * mot.voltage_max_V,
+                              field_weakening_current_max_A=rig.field_weakening_current_max_A,
+                              pole_pairs=mot.pole_pairs, flux_Wb=mot.pm_flux_Wb, inductance_H=mot.inductance_q_H)
 
 
 # each noise channel's standard deviation, by the channel names of rigsim.blocks.sensors
