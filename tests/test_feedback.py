@@ -193,16 +193,16 @@ def test_chirp_bandwidth_matches_the_linear_model():
 @pytest.mark.slow  # three CLI processes, two of them designs (tens of seconds); the default tier refuses the same
 # design in-process (test_an_unsafe_design_is_refused_from_its_record_with_the_same_message)
 def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli, tmp_path):
-    """ρ3 = 1e5 gives a PI with a phase margin of -1.5 deg at the rig's 1 ms latency: refused, not
+    """ρ3 = 2e4 gives a PI with a phase margin of -2.4 deg at the rig's 1 ms latency: refused, not
     run to "completed" in a limit cycle, and `rigsim design` prints no bandwidth for it."""
-    unsafe = ["--set", "controllers.feedback.rho_effort_per_m2=1e5"]
+    unsafe = ["--set", "controllers.feedback.rho_effort_per_m2=2e4"]
     res = cli("design", "uncompensated", *unsafe, "--out", str(tmp_path / "d"))
     assert res.returncode == 2 and "unstable" in res.stderr and "allow_unstable" in res.stderr
     assert "none (the loop is unstable)" in res.stdout and "WARNING: the force-fight loop is UNSTABLE" in res.stdout
     assert not (tmp_path / "d").exists()
     res = cli("run", "imperfections", *unsafe, "--set", "controllers.feedback.enabled=true", "--set", "duration_s=0.1",
               "--no-figures", "--out", str(tmp_path / "r"))
-    assert res.returncode == 2 and "controllers.feedback" in res.stderr and "phase margin -1.5 deg" in res.stderr
+    assert res.returncode == 2 and "controllers.feedback" in res.stderr and "phase margin -2.4 deg" in res.stderr
     assert not (tmp_path / "r").exists()
     # asked for explicitly, to study it: the report is written, with no bandwidth for the unstable loop
     res = cli("design", "uncompensated", *unsafe, "--set", "controllers.feedback.allow_unstable=true",
@@ -213,17 +213,17 @@ def test_a_design_unstable_at_the_rigs_latency_is_refused_by_design_and_run(cli,
 
 
 def test_margins_below_the_minimum_are_a_warning_in_the_metrics_and_on_the_console(cli, tmp_path):
-    """4 ms of bus latency: stable, but 2.75 dB and 22.3 deg, below the 6 dB / 45 deg rule."""
+    """4 ms of bus latency: stable, but 2.78 dB and 22.1 deg, below the 6 dB / 45 deg rule."""
     sets = ["duration_s=0.2", "controllers.feedback.enabled=true", "rig.rates.bus_latency_s=4e-3"]
     m = run(load_scenario("imperfections", sets)).metrics
     assert m["feedback_stable"] is True
-    assert [w.split(" is below")[0] for w in m["feedback_margin_warnings"]] == ["gain margin 2.75 dB",
-                                                                               "phase margin 22.3 deg"]
+    assert [w.split(" is below")[0] for w in m["feedback_margin_warnings"]] == ["gain margin 2.78 dB",
+                                                                               "phase margin 22.1 deg"]
     relaxed = run(load_scenario("imperfections", sets + ["controllers.feedback.min_gain_margin_dB=2",
                                                          "controllers.feedback.min_phase_margin_deg=20"])).metrics
     assert relaxed["feedback_margin_warnings"] == []
     res = cli("run", "imperfections", *[a for s in sets for a in ("--set", s)], "--no-figures", "--out", str(tmp_path / "r"))
-    assert res.returncode == 0 and "warning: phase margin 22.3 deg is below the minimum" in res.stdout, res.stdout
+    assert res.returncode == 0 and "warning: phase margin 22.1 deg is below the minimum" in res.stdout, res.stdout
     assert json.loads((tmp_path / "r" / "metrics.json").read_text())["feedback_margin_warnings"][1].startswith("phase")
 
 
@@ -333,7 +333,7 @@ def test_a_runs_design_is_read_back_from_its_record_without_python_control(tmp_p
 def test_an_unsafe_design_is_refused_from_its_record_with_the_same_message():
     from rigsim.controllers.design import design_cache
 
-    sc = load_scenario("uncompensated", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=1e5"])
+    sc = load_scenario("uncompensated", ["controllers.feedback.enabled=true", "controllers.feedback.rho_effort_per_m2=2e4"])
     path = design_cache.feedback_path(sc.rig_parameters(), sc.controllers.feedback)
     path.unlink(missing_ok=True)
     messages = []
@@ -341,4 +341,4 @@ def test_an_unsafe_design_is_refused_from_its_record_with_the_same_message():
         with pytest.raises(lq_output.DesignError) as exc:
             design_cache.run_design(sc.rig_parameters(), sc.controllers.feedback)
         messages.append(str(exc.value))
-    assert path.exists() and messages[0] == messages[1] and "phase margin -1.5 deg" in messages[0]
+    assert path.exists() and messages[0] == messages[1] and "phase margin -2.4 deg" in messages[0]

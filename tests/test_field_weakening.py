@@ -170,14 +170,21 @@ def _current_peak_A(res) -> float:
     return max(float(np.hypot(s[f"ema{k}/motor/current_d_A"], s[f"ema{k}/motor/current_q_A"]).max()) for k in (1, 2))
 
 
-def test_the_rig_reaches_its_rated_rod_speed_beyond_base_speed():
+# the current loops' overshoot allowed at twice base speed: the delay-free ECU's loops (1 kHz) hold the
+# current circle to 2 %; with the computation delay their crossover (543 Hz) is below the electrical
+# frequency there (4 x 1005 rad/s: 640 Hz), and braking from the rated speed overshoots by up to 10 %
+CURRENT_OVERSHOOT = {0: 1.02, 1: 1.10}
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_the_rig_reaches_its_rated_rod_speed_beyond_base_speed(delay):
     """rod_speed_max_m_s = 0.2 needs 1005 rad/s at the motor, where the magnet's back-EMF (201 V) exceeds
     V_dc/√3 = 156 V: refused without field weakening; with it the rod moves at its rated speed inside the
     current circle |i| <= I_max and the voltage circle, I_d* < 0 only above base speed, and the voltage
     demand held at k_u·V_max while it runs at its limit."""
     with pytest.raises(ScenarioError, match="field_weakening"):
         load_scenario("uncompensated", _fast_stroke(["rig.ema.drivetrain.rod_speed_max_m_s=0.2"]))
-    res = _fast_run()
+    res = _fast_run([f"rig.cascade.computation_delay_samples={delay}"])
     s = res.signals
     rig = load_rig({"cascade": {"field_weakening": True}, "ema": {"drivetrain": {"rod_speed_max_m_s": 0.2}}})
     t = s["time_s"]
@@ -198,7 +205,7 @@ def test_the_rig_reaches_its_rated_rod_speed_beyond_base_speed():
         assert np.abs(w[saturated]).mean() == pytest.approx(rated_s, rel=0.01)
         assert rated_s < np.abs(w).max() < 1.05 * rated_s
         assert np.abs(rod_speed).max() == pytest.approx(0.2, rel=0.05)
-        assert np.hypot(i_d, i_q).max() <= rig.ema.motor.current_max_A * 1.02  # the current loops' overshoot
+        assert np.hypot(i_d, i_q).max() <= rig.ema.motor.current_max_A * CURRENT_OVERSHOOT[delay]
         assert v.max() <= rig.ema.motor.voltage_max_V * (1.0 + 1e-12)
         demand = s[f"{e}/motor/current_d_demand_A"]
         assert demand.min() < -2.0  # it weakened the field
@@ -240,7 +247,7 @@ def test_below_base_speed_the_field_weakening_changes_nothing():
 def test_a_field_weakening_slower_than_the_speed_loop_loses_the_current():
     """Why the default bandwidth is 2.5× the speed loop's: at motulator's 20 Hz, I_d* lags the speed loop's
     braking from twice base speed, the voltage demand leaves the circle and the currents run away from
-    their demands, far beyond the current limit (at the default, within 2 %)."""
+    their demands, far beyond the current limit (at the default, within the current loops' overshoot)."""
     slow = _current_peak_A(_fast_run(["rig.cascade.field_weakening_bandwidth_Hz=20.0"]))
     print(f"|i| peak at 20 Hz: {slow:.1f} A")
     assert slow > 1.5 * MOT.current_max_A

@@ -148,12 +148,13 @@ def test_large_step_saturates_without_windup():
 
 
 @pytest.mark.blocks
-@pytest.mark.parametrize("delay", [0, 1])
-def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(delay):
+@pytest.mark.parametrize("designed_for,delay", [(0, 0), (0, 1), (1, 1)])
+def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(designed_for, delay):
     """A 10 A current-demand step, rotor locked: the PMSM (exact over each step) under the ECU's PI current
     loop (``current_tick``) against the loop's z-domain step response from python-control — the plant
-    discretised exactly (ZOH), the PI as the ECU runs it, z^-1 for the computation delay. The delay
-    turns the pole-zero-cancelled first-order response (10.004 A of peak) into 14.76 A."""
+    discretised exactly (ZOH), the PI as the ECU runs it, z^-1 for the computation delay. The delay-free
+    design peaks at 10.004 A (first order); the same gains with the delay at 14.76 A; the gains designed
+    for the delay (damping 1/√2) at 10.45 A, with 60.7 deg of phase margin."""
     import control
 
     from rigsim.blocks.cascade import CASCADE_PARAMETERS, CASCADE_STATE, cascade_parameters, current_tick
@@ -161,7 +162,7 @@ def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(d
 
     rig = load_rig({"cascade": {"computation_delay_samples": delay}})
     T = 1.0 / rig.rates.ecu_rate_Hz
-    g = design_gains(rig)
+    g = design_gains(load_rig({"cascade": {"computation_delay_samples": designed_for}}))
     p = CASCADE_PARAMETERS.pack(**cascade_parameters(gains=g, ecu_period_s=T, speed_max_rad_s=1e3, current_max_A=1e3, voltage_max_V=1e6,
                                                       computation_delay_samples=rig.cascade.computation_delay_samples))[0]
     st = CASCADE_STATE.zeros()[0]
@@ -181,24 +182,37 @@ def test_current_step_with_the_ecu_computation_delay_follows_the_z_domain_loop(d
     _, y = control.step_response(10.0 * control.feedback(loop, 1), T=np.arange(n + 1) * T)
     np.testing.assert_allclose(sim, y[1:], rtol=0, atol=1e-9)
     peak = sim.max()
-    if delay:
-        assert peak > 14.5  # 14.76 A: 48 % overshoot
+    if delay and not designed_for:
+        assert round(peak, 2) == 14.76  # 48 % overshoot
+    elif delay:
+        assert round(peak, 2) == 10.45  # 4.5 %: the damping of 1/√2
+        _, pm_deg, _, w_gc = control.margin(loop)
+        assert round(pm_deg, 1) == 60.7
+        assert round(w_gc / (2 * math.pi)) == 543  # Hz: the crossover, below current_bandwidth_Hz
     else:
-        assert peak < 10.01  # 10.004 A: first order but for the discrete integrator
+        assert round(peak, 3) == 10.004  # first order but for the discrete integrator
 
 
-def test_the_rig_runs_the_ecu_computation_delay_when_switched_on():
-    """The switch reaches the compiled loop: on the current-limited step the delayed ECU overshoots its
-    30 A current demand by 10 % (33.1 A), the delay-free one stays within 2 %."""
+def test_the_rig_runs_the_ecu_computation_delay_when_switched_on(monkeypatch):
+    """The switch reaches the compiled loop: on the current-limited step the delayed ECU with the delay-free
+    design's gains overshoots its 30 A current demand by 10 % (33.1 A); the delay-free ECU, and the delayed
+    one with the gains designed for the delay, stay within 2 %."""
+    from rigsim.model import tuning
+    from rigsim.simulation import simulator
+
     peaks = {}
-    for delay in (0, 1):
+    for designed_for, delay in ((0, 0), (0, 1), (1, 1)):
+        gains = tuning.design_gains(load_rig({"cascade": {"computation_delay_samples": designed_for}}))
+        monkeypatch.setattr(simulator, "design_gains", lambda rig, g=gains: g)
         sc = _motion_scenario("duration_s=0.3", "rig.ema.motor.bus_voltage_V=190.0", "log_rate_Hz=10000.0",
                               f"rig.cascade.computation_delay_samples={delay}")
         sc = sc.model_copy(update={"position": Step(kind="step", time_s=0.05, after=0.03),
                                    "hinge_moment": Constant(value=0.0)})
-        peaks[delay] = np.max(np.abs(run(sc).signals["ema1/motor/current_q_A"]))
+        peaks[designed_for, delay] = np.max(np.abs(run(sc).signals["ema1/motor/current_q_A"]))
     limit = MOTOR.current_max_A
-    assert peaks[0] < 1.02 * limit < 1.05 * limit < peaks[1]
+    print(peaks)
+    assert peaks[0, 0] < 1.02 * limit < 1.05 * limit < peaks[0, 1]
+    assert peaks[1, 1] < 1.02 * limit
 
 
 def test_cogging_torque_is_a_ripple_at_n_periods_per_revolution():

@@ -9,7 +9,8 @@ The paper leaves the gains out of scope; here they follow from the parameter set
 motor gets consistent gains (:func:`design_gains`):
 
 - current loop, pole-zero cancellation: the PI zero K_IC/K_PC cancels the electrical pole R/L, the
-  loop becomes an integrator K_PC/(L*s) crossing at omega_c: K_PC = L*omega_c, K_IC = R*omega_c;
+  loop becomes an integrator K_PC/(L*s) crossing at omega_c: K_PC = L*omega_c, K_IC = R*omega_c (the
+  delay-free ECU; with the computation delay, on the discrete model, below);
 - speed loop on the torque-to-speed integrator 1.5*k_t/(J_eq*s), with J_eq the rotor plus the rod
   and half the surface inertia reflected through the drivetrain: K_PS = omega_s*J_eq/(1.5*k_t),
   its PI zero a factor ``speed_integral_ratio`` below the crossover (about 76 deg phase margin
@@ -17,11 +18,12 @@ motor gets consistent gains (:func:`design_gains`):
 - position loop P: closed-loop bandwidth omega_p with the speed loop ideal: K_PP = omega_p / r,
   r the rod travel per motor radian.
 
-The ECU's computation delay (``cascade.computation_delay_samples``, 0 or 1, default 0): a digital drive samples
+The ECU's computation delay (``cascade.computation_delay_samples``, 0 or 1, default 1): a digital drive samples
 the currents at tick k, computes, and updates the PWM at tick k+1, so the voltage lags its computation by
-one ECU period (100 µs at 10 kHz: 36 deg of phase at the 1 kHz current crossover). The gains are designed
-for the ideal loop (hence the default 0), as the paper's tuning is; with the delay a 10 A current step overshoots to 14.76 A
-instead of 10.004 A (a test against the loop's z-domain step response, python-control).
+one ECU period (100 µs at 10 kHz: 36 deg of phase at a 1 kHz current crossover). With it the current loop
+is designed on its discrete model (:func:`rigsim.model.tuning.delayed_current_loop_gain`: damping 1/√2, a
+10 A step peaking at 10.45 A); the delay-free gains under the delay would peak at 14.76 A (tests against
+the loop's z-domain step response, python-control).
 
 Field weakening (``cascade.field_weakening``, off by default: the paper's rig reaches its rated rod speed
 below base speed, at 144 V of the 156 V it has): above base speed the back-EMF ω_e·ψ_PM leaves the current

@@ -199,7 +199,7 @@ class Cascade(Strict):
     speed_integral_ratio: PositiveFloat = Field(description="speed crossover / PI zero frequency")
     position_bandwidth_Hz: PositiveFloat
     computation_delay_samples: int = Field(  # a strict int (Literal[0, 1] takes true for 1)
-        0, ge=0, le=1, strict=True, description="ECU periods between sampling the currents and applying the voltage computed from them")
+        1, ge=0, le=1, strict=True, description="ECU periods between sampling the currents and applying the voltage computed from them")
     field_weakening: bool = Field(False, description=(
         "I_d* < 0 above base speed (voltage feedback: the d-current demand integrates the margin of the unlimited "
         "voltage demand to voltage_utilisation·V_dc/√3); needs ema.motor.d_axis"))
