@@ -86,14 +86,20 @@ def cli_markdown() -> str:
         rec = p.get_help_record(root)
         if rec:
             out.append(f"| {_code(rec[0])} | {_cell(rec[1])} |")
-    out += ["", "Commands: " + ", ".join(f"[`{n}`](#rigsim-{n})" for n in group.commands), ""]
-    for name, cmd in group.commands.items():
+    commands, todo = [], [((n,), c) for n, c in group.commands.items()]
+    while todo:  # a command group's commands after it (rigsim examples copy)
+        path, cmd = todo.pop(0)
+        commands.append((path, cmd))
+        todo[:0] = [((*path, n), c) for n, c in getattr(cmd, "commands", {}).items()]
+    out += ["", "Commands: " + ", ".join(f"[`{' '.join(p)}`](#rigsim-{'-'.join(p)})" for p, _ in commands), ""]
+    for path, cmd in commands:
+        name = " ".join(path)
         ctx = click.Context(cmd, info_name=name, parent=root)
         args = [p for p in cmd.params if p.param_type_name == "argument"]
         opts = [p for p in cmd.params if p.param_type_name != "argument"]
         usage = " ".join(["rigsim", name, "[OPTIONS]"]
                          + [(a.name.upper() if a.required else f"[{a.name.upper()}]") + ("..." if a.nargs == -1 else "")
-                            for a in args])
+                            for a in args] + (["[COMMAND]"] if getattr(cmd, "commands", None) else []))
         out += [f"## rigsim {name}", "", "```text", usage, "```", "", _help_paragraphs(cmd.help), ""]
         if args:
             out += ["| argument | meaning |", "|---|---|"]
@@ -112,6 +118,11 @@ def cli_markdown() -> str:
             out.append(f"| {_code(_metavar(names))} | {_cell(text)} |")
         out.append("| `-h`, `--help` | show the command's help and exit |")
         out.append("")
+    # every command's --help ends with them: rigsim.base.errors.EXIT_CODES
+    from rigsim.base.errors import EXIT_CODES
+
+    out += ["## Exit codes", "", "Every command's `--help` ends with them (`rigsim.base.errors.EXIT_CODES`).", "",
+            "| code | meaning |", "|---|---|"] + [f"| {code} | {_cell(text)} |" for code, text in EXIT_CODES.items()]
     return "\n".join(out).rstrip() + "\n"
 
 

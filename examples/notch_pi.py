@@ -17,10 +17,10 @@ Two ways, one law (:func:`notch_pi_tick`):
 - ``python``: :class:`PythonNotchPI`, a plain Python class the loop calls every rig tick; it runs the
   same tick function as Python (``notch_pi_tick.py_func``), so the two give the same samples bit for bit.
 
-Scenario::
+Scenario (``rigsim examples copy notch_pi DEST``, then ``rigsim run ... --controller-path DEST``)::
 
     [[controllers.custom]]
-    object = "examples.notch_pi:factory"
+    object = "notch_pi:factory"
     settings = { notch_frequency_Hz = 150.0, notch_quality = 2.0, way = "compiled" }   # or "python"
 """
 

@@ -5,10 +5,10 @@ u = K_P·e + K_I·∫e, clamped at ±limit with conditional integration), with t
 design, in a few lines of Python that the rig loop calls every rig tick. A test shows it gives the
 built-in PI's samples bit for bit; ``bench/step_cost.py`` prints what the hand-over to Python costs.
 
-Use it from a scenario::
+Use it from a scenario (``rigsim examples copy python_pi DEST``, then ``rigsim run ... --controller-path DEST``)::
 
     [[controllers.custom]]
-    object = "examples.python_pi:factory"
+    object = "python_pi:factory"
     settings = { correction_limit_m = 5e-4 }   # optional; the design weights come from [controllers.feedback]
 """
 

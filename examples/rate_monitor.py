@@ -18,13 +18,13 @@ Two ways, one law (:func:`rate_tick`):
 - ``python``: :class:`PythonRateMonitor`, a plain Python class the loop calls every rig tick, running
   the same law as Python (``rate_tick.py_func``): the two give the same samples bit for bit.
 
-Scenario::
+Scenario (``rigsim examples copy rate_monitor DEST``, then ``rigsim run ... --controller-path DEST``)::
 
     [monitors]
     enabled = true
 
     [[monitors.custom]]
-    object = "examples.rate_monitor:factory"
+    object = "rate_monitor:factory"
     settings = { threshold_m_per_s = 2e-3, filter_s = 0.01, confirmation_s = 0.01, way = "compiled" }
 """
 

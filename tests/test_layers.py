@@ -99,14 +99,14 @@ def _names_a_heavy_module(where: str, heavy) -> bool:
 
 
 def test_every_package_of_the_tree_is_in_the_wheel():
-    """pyproject.toml lists rigsim's packages one by one (the top-level controllers/, models/ and scenarios/
-    are mapped into rigsim): a new subpackage missing from the list would be missing from the wheel."""
+    """pyproject.toml lists rigsim's packages one by one (the top-level controllers/, models/, scenarios/ and
+    examples/ are mapped into rigsim): a new subpackage missing from the list would be missing from the wheel."""
     import tomllib
 
     listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     tree = {"rigsim." + ".".join(p.parent.relative_to(REPO / "rigsim").parts) if p.parent != REPO / "rigsim" else "rigsim"
             for p in (REPO / "rigsim").rglob("__init__.py") if "__pycache__" not in p.parts}
-    for top in ("controllers", "models", "scenarios"):
+    for top in ("controllers", "models", "scenarios", "examples"):
         tree |= {".".join(("rigsim", top, *p.parent.relative_to(REPO / top).parts))
                  for p in (REPO / top).rglob("*") if p.is_dir() and "__pycache__" not in p.parts
                  and any(p.glob("*.py")) | any(p.glob("*.toml")) | any(p.glob("*.xml"))}

@@ -8,6 +8,7 @@ as a manufacturing spread or a wrong parameter estimate would.
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 import json
@@ -99,8 +100,8 @@ class DesignReport:
         lines = [
             f"force-fight PI ({'LQ output regulator' if d.designed else 'explicit gains'}; "
             f"rho1={d.weights[0]:.3g} 1/N^2, rho2={d.weights[1]:.3g} 1/(N s)^2, rho3={d.weights[2]:.3g} 1/m^2)",
-            f"  K_P = {d.kp_m_per_N:.6g} m/N    K_I = {d.ki_m_per_N_s:.6g} m/(N s)   "
-            f"(loop gain K_P*k_stat = {d.kp_m_per_N * abs(float(np.squeeze(d.plant.dcgain()))):.3g})",
+            f"  K_P = {d.kp_m_per_N:.6g} m/N    K_I = {d.ki_m_per_N_s:.6g} m/(N s)",
+            f"  loop gain K_P*k_stat = {d.kp_m_per_N * abs(float(np.squeeze(d.plant.dcgain()))):.3g}",
         ]
         if d.designed:
             lines.append(f"  cost J = {d.cost:.6g}, {d.iterations} iterations, residuals of Eq. 14: "
@@ -123,12 +124,20 @@ class DesignReport:
             lines.append(f"  {r['bus_latency_s'] * 1e3:18.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
                          f"{r['delay_margin_s'] * 1e3:8.3f} {_hz(r['bandwidth_3db_Hz'], 8)} {r['stable']}")
         lines.append("")
-        lines.append(f"  {'plant parameter (gains nominal)':>34} {'x':>4} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} "
+        lines.append("  a plant parameter x its nominal value, the gains nominal:")
+        w = max([len("plant parameter")] + [len(r["parameter"]) for r in self.variation_table])
+        lines.append(f"  {'plant parameter':>{w}} {'x':>4} {'GM [dB]':>8} {'PM [deg]':>9} {'DM [ms]':>8} "
                      f"{'BW [Hz]':>8} stable")
         for r in self.variation_table:
-            lines.append(f"  {r['parameter']:>34} {r['factor']:4.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
+            lines.append(f"  {r['parameter']:>{w}} {r['factor']:4.2f} {r['gain_margin_dB']:8.2f} {r['phase_margin_deg']:9.1f} "
                          f"{r['delay_margin_s'] * 1e3:8.3f} {_hz(r['bandwidth_3db_Hz'], 8)} {r['stable']}")
-        return "\n".join(lines)
+        # in TEXT_WIDTH columns (a terminal's, design.txt's): a long line goes on, indented, on the next
+        return "\n".join(out for line in lines for out in textwrap.wrap(
+            line, TEXT_WIDTH, subsequent_indent=" " * (len(line) - len(line.lstrip()) + 2),
+            break_on_hyphens=False, break_long_words=False) or [""])
+
+
+TEXT_WIDTH = 80  # the report's columns
 
 
 def _hz(f: float, width: int = 0) -> str:

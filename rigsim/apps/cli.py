@@ -1,13 +1,19 @@
 """The ``rigsim`` command: a thin layer over the library (rigsim.run, rigsim.load_scenario, ...).
 
-Exit codes: 0 success, 2 bad input, 3 simulation diverged, 130 interrupted.
+Exit codes: :data:`rigsim.base.errors.EXIT_CODES` (every command's ``--help`` shows them). The listing
+commands print for people in the terminal's width (80 columns when it is not a terminal and ``COLUMNS``
+is unset) and, with ``--json``, for scripts: one JSON document with the full texts, of the schema
+``rigsim/data/schemas/<command>.schema.json``.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import re
+import select
 import sys
+import textwrap
 import time
 from enum import Enum
 from pathlib import Path
@@ -16,6 +22,7 @@ import json
 import os
 
 import typer
+import typer.core
 from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -29,6 +36,7 @@ from rigsim.outputs.export import FORMATS, export
 from rigsim.outputs.figure_output import FIGURE_FORMATS, set_output
 from rigsim import __version__
 from rigsim.apps.compare import load_measured, parse_map, write
+from rigsim.apps import examples
 from rigsim.apps.sweep import LocalExecutor, RayExecutor, SweepRunner, load_sweep, shipped_sweeps
 from rigsim.blocks import beam
 from rigsim.outputs import runfolder
@@ -37,10 +45,75 @@ from rigsim.simulation.fault_metrics import fault_summary
 from rigsim.simulation.registry import summary_clauses
 from rigsim.simulation.scenario import default_scenario, load_scenario, scenario_from_dict, shipped_scenarios
 
-app = typer.Typer(add_completion=True, no_args_is_help=True, rich_markup_mode=None,  # help texts hold [[tables]], [s]
+HELP_WIDTH = 80  # the exit codes' epilog is wrapped for it (click wraps the rest of the help itself)
+
+
+def exit_codes_epilog(width: int = HELP_WIDTH) -> str:
+    """The exit codes of :data:`rigsim.base.errors.EXIT_CODES` as a ``--help`` epilog (``\\b``: click keeps
+    its lines as they are)."""
+    lines = ["\b", "Exit codes:"]
+    for code, meaning in errors.EXIT_CODES.items():
+        lines += textwrap.wrap(meaning, width - 2, initial_indent=f"  {code:<4d} ", subsequent_indent=" " * 7,
+                               break_on_hyphens=False, break_long_words=False)
+    return "\n".join(lines)
+
+
+def _output_closed() -> bool:
+    """The reader of this process's stdout (or stderr) has gone (``rigsim signals | head``): its pipe says so."""
+    try:
+        poll = select.poll()
+        for stream in (sys.stdout, sys.stderr):
+            poll.register(stream.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (AttributeError, OSError, ValueError):  # not a file (a test's runner), or no poll (Windows)
+        return False
+
+
+class Commands(typer.core.TyperGroup):
+    """rigsim's commands: the exit codes in every command's ``--help``, and a closed output pipe ends a
+    command with exit 0 (:data:`rigsim.base.errors.EXIT_OK`), not click's exit 1."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        epilog = exit_codes_epilog()
+        todo = [self]
+        while todo:  # the subcommands' subcommands too (rigsim examples copy)
+            cmd = todo.pop()
+            cmd.epilog = cmd.epilog or epilog
+            todo += list(getattr(cmd, "commands", {}).values())
+
+    def invoke(self, ctx):
+        try:
+            try:
+                return super().invoke(ctx)
+            finally:
+                sys.stdout.flush()  # what is left in the buffer meets a closed pipe here, not at the exit
+        except OSError as exc:
+            if exc.errno != errno.EPIPE or not _output_closed():
+                raise
+            devnull = os.open(os.devnull, os.O_WRONLY)  # the rest of the output, and the flush at the exit
+            for stream in (sys.stdout, sys.stderr):
+                try:
+                    os.dup2(devnull, stream.fileno())
+                except (OSError, ValueError):
+                    pass
+            raise typer.Exit(errors.EXIT_OK) from None
+
+
+class Out(Console):
+    """A rich console whose closed pipe is the command's to handle (:class:`Commands`: exit 0), not rich's
+    exit 1."""
+
+    def on_broken_pipe(self) -> None:
+        self.quiet = True
+        raise BrokenPipeError(errno.EPIPE, "the output's reader has gone")
+
+
+app = typer.Typer(cls=Commands, add_completion=True, no_args_is_help=True,
+                  rich_markup_mode=None,  # help texts hold [[tables]], [s]
                   context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command
                   help="rigsim: simulator of an EMA force-fight test rig (two EMAs on an aileron, or up to four).")
-console = Console(stderr=True)
+console = Out(stderr=True)
 DESIGN = "feedback"  # what ``rigsim design`` runs: the design registered under this name, on that controller table
 
 
@@ -51,7 +124,59 @@ class Engine(str, Enum):
     ray = "ray"
 
 
-out_console = Console()
+def out_console() -> Out:
+    """The console of a command's human output, made when it prints: its width is the terminal's, or
+    ``COLUMNS``, or 80 (rich's rules), as they are then."""
+    return Out()
+
+
+def width() -> int:
+    """The columns a command's human output fits in: :func:`out_console`'s."""
+    return out_console().width
+
+
+MIN_TEXT = 30  # a table's text column beside the others needs at least this many columns, else it goes below
+
+
+def table_lines(header: list[str], rows: list[list[str]], columns: int, right: tuple[int, ...] = ()) -> list[str]:
+    """Rows of short columns and a last column of text, in ``columns`` columns: the text beside the others,
+    wrapped, when at least :data:`MIN_TEXT` columns are left for it, else below its row, indented and
+    wrapped. The short columns are never cut (a name stays whole and greppable); ``right``: the columns
+    aligned right."""
+    n = len(header) - 1
+    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(n)]
+
+    def fixed(r):
+        return "  ".join(r[i].rjust(widths[i]) if i in right else r[i].ljust(widths[i]) for i in range(n)) + "  "
+
+    beside = columns - (sum(widths) + 2 * n)
+    out = []
+    for r in (header, *rows):
+        if beside >= MIN_TEXT:
+            text = textwrap.wrap(r[-1], beside, break_on_hyphens=False, break_long_words=False) or [""]
+            out.append((fixed(r) + text[0]).rstrip())
+            out += [" " * (columns - beside) + t for t in text[1:]]
+        else:
+            out.append(fixed(r).rstrip())
+            out += textwrap.wrap(r[-1], columns, initial_indent="    ", subsequent_indent="    ",
+                                 break_on_hyphens=False, break_long_words=False)
+    return out
+
+
+def wrapped(line: str, columns: int, indent: str = "  ", first: str = "") -> list[str]:
+    """A line of prose in ``columns`` columns, begun with ``first`` and continued with ``indent``; a word
+    longer than a line (a path) is kept whole."""
+    return textwrap.wrap(line, columns, initial_indent=first, subsequent_indent=indent,
+                         break_on_hyphens=False, break_long_words=False) or [first.rstrip()]
+
+
+def echo_json(document) -> None:
+    """A ``--json`` answer: one JSON document (the schema of the command's, rigsim/data/schemas)."""
+    typer.echo(json.dumps(document, indent=1))
+
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON document for scripts, with the full texts "
+                                                      "(its schema: rigsim/data/schemas/COMMAND.schema.json)")]
 
 
 def _version(value: bool) -> None:
@@ -224,13 +349,19 @@ def _progress(scenario, sim=None) -> Progress:
 
 
 def _summary(name: str, m: dict, n_faults: int = 0) -> str:
-    line = (f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N, "
-            f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)")
-
-    line += "".join(f"; {c}" for c in summary_clauses(m) + fault_summary(m, n_faults))
+    """A run's result in a few lines of the terminal's width: one clause a line when they do not fit in one."""
+    clauses = [f"{name}: force fight RMS {m['force_fight_rms_N']:.1f} N, peak {m['force_fight_max_abs_N']:.1f} N",
+               f"{m['duration_s']:.2f} s simulated in {m['wall_time_s']:.2f} s ({m['real_time_factor']:.1f}x real time)",
+               *summary_clauses(m), *fault_summary(m, n_faults)]
+    columns = width()
+    one = ", ".join(clauses[:2]) + "".join(f"; {c}" for c in clauses[2:])
+    lines = [one] if len(one) <= columns else wrapped(clauses[0], columns)
+    if len(one) > columns:
+        for c in clauses[1:]:
+            lines += wrapped(c, columns, "    ", first="  ")
     for w in warnings_of(m):  # an unsafe design is said where the result is
-        line += f"\n  warning: {w}"
-    return line
+        lines += wrapped(f"warning: {w}", columns, "    ", first="  ")
+    return "\n".join(lines)
 
 
 def _sinks(sim, log_path: Path, rerun: bool, rerun_addr, rerun_save, rec_name: str, bind: str = "127.0.0.1") -> list:
@@ -345,11 +476,14 @@ def sweep_cmd(
         raise typer.Exit(errors.EXIT_INTERRUPTED)
     failed = [r for r in rows if r["status"] != "completed"]
     retried = [r for r in rows if r.get("retried")]
-    typer.echo(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed"
-               + (f", {len(retried)} run again after a worker process died (column 'retried')" if retried else "")
-               + f" -> {out / 'results.csv'}")
+    columns = width()
+    for line in wrapped(f"{sw.spec.name}: {len(rows)} points, {len(failed)} failed"
+                        + (f", {len(retried)} run again after a worker process died (column 'retried')" if retried else "")
+                        + f" -> {out / 'results.csv'}", columns):
+        typer.echo(line)
     for r in failed:
-        typer.echo(f"  point {r['point']}: {r['status']}: {r['error']}")
+        for line in wrapped(f"point {r['point']}: {r['status']}: {r['error']}", columns, "    ", first="  "):
+            typer.echo(line)
 
 
 @app.command("replay")
@@ -378,7 +512,8 @@ def replay_cmd(
 
 
 @app.command("inspect")
-def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished or cut short (killed run)")]) -> None:
+def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished or cut short (killed run)")],
+                json_: JsonOpt = False) -> None:
     """Read a log.mcap (recovering a killed run's up to its last flush): status, channels, sample counts."""
     from rigsim.outputs.mcaplog import read_log  # mcap: loaded only where needed
 
@@ -388,25 +523,43 @@ def inspect_cmd(log: Annotated[Path, typer.Argument(help="a log.mcap, finished o
         d = read_log(log)
     except errors.RigsimError as exc:
         _fail(exc)
-    status = d["metadata"].get("run_status", {}).get("status", "no status record: the run did not finish")
+    run_status = d["metadata"].get("run_status", {}).get("status")
+    channels = []
+    for topic, cols in d["topics"].items():
+        t = cols["log_time_ns"] * 1e-9
+        channels.append({"topic": topic, "messages": len(t), "first_s": float(t[0]) if len(t) else None,
+                         "last_s": float(t[-1]) if len(t) else None,
+                         "fields": [c for c in cols if c != "log_time_ns"], "schema": None})
+    for topic, o in d["other_topics"].items():  # the Foxglove scene: whole messages of a well-known schema
+        t = [v * 1e-9 for v in o["log_time_ns"]]
+        channels.append({"topic": topic, "messages": len(t), "first_s": t[0] if t else None,
+                         "last_s": t[-1] if t else None, "fields": None, "schema": o["schema"]})
+    if json_:
+        echo_json({"log": str(log), "complete": bool(d["complete"]), "corrupted": d.get("corrupted") or None,
+                   "status": run_status, "metadata": d["metadata"], "channels": channels,
+                   "attachments": list(d["attachments"])})
+        if d.get("corrupted"):
+            raise typer.Exit(errors.EXIT_BAD_INPUT)
+        return
+    columns = width()
     if d.get("corrupted"):
         typer.echo(f"{log}: CORRUPTED ({d['corrupted']}); read up to the damaged chunk", err=True)
-    typer.echo(f"{log}: {'complete' if d['complete'] else 'INCOMPLETE (read up to the last flushed chunk)'}; "
-               f"status: {status}")
+    status = run_status or "no status record: the run did not finish"
+    for line in wrapped(f"{log}: {'complete' if d['complete'] else 'INCOMPLETE (read up to the last flushed chunk)'}; "
+                        f"status: {status}", columns, "  "):
+        typer.echo(line)
     meta = d["metadata"].get("rigsim", {})
     if meta:
         typer.echo(f"  rigsim {meta.get('version')} (git {meta.get('git_revision', '?')[:12]}), seed {meta.get('seed')}")
     table = Table("channel", "messages", escape("first [s]"), escape("last [s]"), "fields or schema")
-    for topic, cols in d["topics"].items():
-        t = cols["log_time_ns"] * 1e-9
-        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if len(t) else "-", f"{t[-1]:.4f}" if len(t) else "-",
-                      str(len(cols) - 1))
-    for topic, o in d["other_topics"].items():  # the Foxglove scene: whole messages of a well-known schema
-        t = [v * 1e-9 for v in o["log_time_ns"]]
-        table.add_row(topic, str(len(t)), f"{t[0]:.4f}" if t else "-", f"{t[-1]:.4f}" if t else "-", o["schema"])
-    out_console.print(table)
+    for c in channels:
+        table.add_row(c["topic"], str(c["messages"]), "-" if c["first_s"] is None else f"{c['first_s']:.4f}",
+                      "-" if c["last_s"] is None else f"{c['last_s']:.4f}",
+                      str(len(c["fields"])) if c["fields"] is not None else c["schema"])
+    out_console().print(table)
     if d["attachments"]:
-        typer.echo("  attachments: " + ", ".join(d["attachments"]))
+        for line in wrapped("attachments: " + ", ".join(d["attachments"]), columns, "    ", first="  "):
+            typer.echo(line)
     if d.get("corrupted"):  # what could be read is shown; the file itself is bad input
         raise typer.Exit(errors.EXIT_BAD_INPUT)
 
@@ -462,17 +615,21 @@ def compare_cmd(
         _fail(exc)
     except OSError as exc:
         _fail(errors.OutputError.from_os_error(exc, "the comparison folder"))
-    typer.echo(f"aligned on {res['aligned_on']}: measured lags the run by {res['lag_s'] * 1e3:.2f} ms")
+    lines = []
+    lines.append(f"aligned on {res['aligned_on']}: measured lags the run by {res['lag_s'] * 1e3:.2f} ms")
     for name, r in res["signals"].items():
-        typer.echo(f"  {name}: RMS difference {r['rms_difference']:.4g} {r['unit']} "
-                   f"({100 * r['rms_difference_relative']:.1f} % of the simulated RMS), correlation {r['correlation']:.4f}")
+        lines.append(f"  {name}: RMS difference {r['rms_difference']:.4g} {r['unit']} "
+                     f"({100 * r['rms_difference_relative']:.1f} % of the simulated RMS), correlation {r['correlation']:.4f}")
     fr = res.get("frequency_response")
     if fr:
-        typer.echo(f"  frequency response {fr['output']}/ΔF*: -3 dB bandwidth measured {fr['bandwidth_3db_measured_Hz']:.2f} Hz, "
-                   f"simulated {fr['bandwidth_3db_simulated_Hz']:.2f} Hz, model {fr['bandwidth_3db_model_Hz']:.2f} Hz; "
-                   f"max deviation from the simulated {fr['max_deviation_measured_vs_simulated_dB']:.2f} dB")
-        typer.echo(f"  the measured response implies the {fr['fit']['parameter']} × {fr['fit']['scale']:.4f} "
-                   f"({fr['fit']['stiffness_N_per_m']:.4g} N/m)")
+        lines.append(f"  frequency response {fr['output']}/ΔF*: -3 dB bandwidth measured {fr['bandwidth_3db_measured_Hz']:.2f} Hz, "
+                     f"simulated {fr['bandwidth_3db_simulated_Hz']:.2f} Hz, model {fr['bandwidth_3db_model_Hz']:.2f} Hz; "
+                     f"max deviation from the simulated {fr['max_deviation_measured_vs_simulated_dB']:.2f} dB")
+        lines.append(f"  the measured response implies the {fr['fit']['parameter']} × {fr['fit']['scale']:.4f} "
+                     f"({fr['fit']['stiffness_N_per_m']:.4g} N/m)")
+    for line in lines:
+        for part in wrapped(line, width(), " " * (len(line) - len(line.lstrip()) + 2)):
+            typer.echo(part)
     typer.echo(f"-> {dest}")
 
 
@@ -532,34 +689,58 @@ def design_cmd(
 
 
 @app.command("list")
-def list_cmd() -> None:
+def list_cmd(json_: JsonOpt = False) -> None:
     """List the shipped scenarios and sweeps (run them by name: rigsim run NAME, rigsim sweep NAME)."""
+    entries = []
+    for name in shipped_scenarios():
+        entry = {"name": name, "kind": "scenario", "simulated_s": None, "stages": None, "points": None,
+                 "description": None, "error": None}
+        try:
+            sc = load_scenario(name)
+            entry.update(kind="staged" if sc.stages else "scenario", description=sc.description)
+            if sc.stages:
+                entry.update(stages=len(sc.stages),
+                             simulated_s=sum(sc.stage_scenario(i).duration_s for i in range(len(sc.stages))))
+            else:
+                entry.update(simulated_s=sc.duration_s)
+        except errors.RigsimError as exc:
+            entry["error"] = str(exc)
+        entries.append(entry)
+    for name in shipped_sweeps():
+        entry = {"name": name, "kind": "sweep", "simulated_s": None, "stages": None, "points": None,
+                 "description": None, "error": None}
+        try:
+            sw = load_sweep(name)
+            entry.update(points=len(sw), description=sw.spec.description,
+                         simulated_s=sw.scenarios[0]["duration_s"] if len(sw) else None)
+        except errors.RigsimError as exc:
+            entry["error"] = str(exc)
+        entries.append(entry)
+    if json_:
+        echo_json({"entries": entries})
+        return
     # the name and size columns never wrap; the description takes what is left of the terminal
     table = Table("name", "kind", escape("simulated [s]"), "description", box=box.SIMPLE_HEAD, pad_edge=False)
     table.columns[0].no_wrap = table.columns[1].no_wrap = table.columns[2].no_wrap = True
-    for name in shipped_scenarios():
-        try:
-            sc = load_scenario(name)
-            dur = (f"{sum(sc.stage_scenario(i).duration_s for i in range(len(sc.stages))):g} "
-                   f"in {len(sc.stages)}") if sc.stages else f"{sc.duration_s:g}"
-            table.add_row(name, "staged" if sc.stages else "scenario", dur, escape(sc.description))
-        except errors.RigsimError as exc:
-            table.add_row(name, "scenario", "-", f"[red]invalid: {escape(str(exc))}[/]")
-    for name in shipped_sweeps():
-        try:
-            sw = load_sweep(name)
-            table.add_row(name, "sweep", f"{len(sw)} x {sw.scenarios[0]['duration_s']:g}" if len(sw) else "0",
-                          escape(sw.spec.description))
-        except errors.RigsimError as exc:
-            table.add_row(name, "sweep", "-", f"[red]invalid: {escape(str(exc))}[/]")
-    out_console.print(table)
+    for e in entries:
+        if e["error"] is not None:
+            size = "-"
+        elif e["kind"] == "sweep":  # points x the simulated time of each
+            size = f"{e['points']} x {e['simulated_s']:g}" if e["points"] else "0"
+        else:
+            size = f"{e['simulated_s']:g}" + (f" in {e['stages']}" if e["stages"] else "")
+        text = f"[red]invalid: {escape(e['error'])}[/]" if e["error"] is not None else escape(e["description"])
+        table.add_row(e["name"], e["kind"], size, text)
+    out_console().print(table)
 
 
 @app.command("signals")
 def signals_cmd(
-    scenario: Annotated[str, typer.Argument(help="the scenario whose run to describe (its EMAs and controllers)")] = "uncompensated",
+    scenario: Annotated[str, typer.Argument(help="the scenario whose run to describe (its EMAs and controllers)",
+                                            autocompletion=_complete_scenarios)] = "uncompensated",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
     controller_path: ControllerPath = None,
+    json_: JsonOpt = False,
 ) -> None:
     """The signal catalogue of a run, from the one signal table: name, unit, rate, block, description."""
     from rigsim.simulation.simulator import Simulator  # MuJoCo, numba, scipy: loaded only where needed
@@ -572,20 +753,25 @@ def signals_cmd(
         rows = Simulator(sc).signal_catalogue()
     except errors.RigsimError as exc:
         _fail(exc)
-    # one line a signal, not a wrapped table: greppable, and names are never cut
-    w = max(len(r["name"]) for r in rows)
-    wb = max(len(r["block"]) for r in rows)
-    typer.echo(f"{'signal':{w}s}  {'unit':6s}  {'rate':>8s}  {'block':{wb}s}  description")
-    for r in rows:
-        typer.echo(f"{r['name']:{w}s}  {r['unit']:6s}  {r['rate_Hz']:6g} Hz  {r['block']:{wb}s}  {r['description']}")
+    if json_:
+        echo_json({"scenario": sc.name, "signals": [{k: r[k] for k in ("name", "unit", "rate_Hz", "block",
+                                                                        "description")} for r in rows]})
+        return
+    # one line a signal (the description beside it or below it): greppable, and names are never cut
+    for line in table_lines(["signal", "unit", "rate", "block", "description"],
+                            [[r["name"], r["unit"], f"{r['rate_Hz']:g} Hz", r["block"], r["description"]]
+                             for r in rows], width(), right=(2,)):
+        typer.echo(line)
 
 
 @app.command("metrics")
 def metrics_cmd(
-    scenario: Annotated[str, typer.Argument(help="the scenario whose metrics.json to describe")] = "uncompensated",
+    scenario: Annotated[str, typer.Argument(help="the scenario whose metrics.json to describe",
+                                            autocompletion=_complete_scenarios)] = "uncompensated",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
     json_schema: Annotated[bool, typer.Option("--json-schema", help="print the JSON Schema of its metrics.json "
                                                                     "(each run folder holds it: metrics.schema.json)")] = False,
+    json_: JsonOpt = False,
 ) -> None:
     """The metrics a run of the scenario writes to metrics.json: name, unit, who computes it, description."""
     try:
@@ -598,20 +784,54 @@ def metrics_cmd(
     except errors.RigsimError as exc:
         _fail(exc)
     rows = list({m.name: m for m in rows}.values())
-    w, wb = max(len(m.name) for m in rows), max(len(m.block) for m in rows)
-    typer.echo(f"{'metric':{w}s}  {'unit':8s}  {'from':{wb}s}  description")
-    for m in rows:
-        typer.echo(f"{m.name:{w}s}  {m.unit or '-':8s}  {m.block:{wb}s}  {m.description}")
+    if json_:
+        echo_json({"scenario": sc.name, "metrics": [{"name": m.name, "unit": m.unit, "block": m.block,
+                                                      "description": m.description} for m in rows]})
+        return
+    for line in table_lines(["metric", "unit", "from", "description"],
+                            [[m.name, m.unit or "-", m.block, m.description] for m in rows], width()):
+        typer.echo(line)
+
+
+def derived_quantities(rig) -> list[dict]:
+    """What ``rigsim params`` derives from a rig: name, value, unit (SI, as written), how it is derived."""
+    from rigsim.model.tuning import design_gains  # numba, scipy: loaded only where needed
+
+    g, ema = design_gains(rig), rig.ema
+
+    def q(name, value, unit, how):
+        return {"name": name, "value": float(value), "unit": unit, "description": how}
+
+    out = [q("series_stiffness", rig.series_stiffness_N_per_m, "N/m", "series attachment stiffness "
+             "k_s*k_h/(k_s+k_h) (Eq. 10)")]
+    for side in ("structure_attachment", "surface_attachment"):
+        k = getattr(rig, side).stiffness
+        out.append(q(f"{side}.beam_depth", beam.beam_depth_for_stiffness_m(k, beam.STEEL_YOUNGS_MODULUS_PA, 0.3, 0.1),
+                     "m", f"{side}: steel beam 300 x 100 mm depth for k (Eq. 16)"))
+    out += [q("torque_constant", ema.motor.torque_constant_V_s_per_rad, "V*s/rad", "torque constant k_t = P*psi_PM"),
+            q("peak_torque", ema.motor.torque_per_amp_N_m_per_A * ema.motor.current_max_A, "N*m",
+              "peak torque 1.5*k_t*I_max"),
+            q("ratio", ema.drivetrain.ratio_m_per_rad, "m/rad", "rod travel per motor rad r"),
+            q("stall_force", ema.stall_force_N, "N", "ideal stall force"),
+            q("motor_speed_max", ema.motor_speed_max_rad_s, "rad/s", "motor speed limit"),
+            q("voltage_max", ema.motor.voltage_max_V, "V", "voltage limit V_dc/sqrt(3)"),
+            q("electrical_time_constant", ema.motor.electrical_time_constant_s, "s", "electrical time constant L/R"),
+            q("K_PC", g.current_p_V_per_A, "V/A", "current loop proportional gain K_PC"),
+            q("K_IC", g.current_i_V_per_A_s, "V/(A*s)", "current loop integral gain K_IC"),
+            q("K_PS", g.speed_p_A_s_per_rad, "A*s/rad", "speed loop proportional gain K_PS"),
+            q("K_IS", g.speed_i_A_per_rad, "A/rad", "speed loop integral gain K_IS"),
+            q("K_PP", g.position_p_rad_per_m_s, "(rad/s)/m", "position loop proportional gain K_PP")]
+    return out
 
 
 @app.command("params")
 def params_cmd(
-    scenario: Annotated[Optional[str], typer.Argument(help="resolve the rig of this scenario (default rig if omitted)")] = None,
+    scenario: Annotated[Optional[str], typer.Argument(help="resolve the rig of this scenario (default rig if omitted)",
+                                                      autocompletion=_complete_scenarios)] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a scenario field: key=value")] = None,
+    json_: JsonOpt = False,
 ) -> None:
     """Print the resolved rig parameter set with units and derived quantities."""
-    from rigsim.model.tuning import design_gains  # numba, scipy: loaded only where needed
-
     try:
         if scenario:
             rig = load_scenario(scenario, set_ or []).rig_parameters()
@@ -623,29 +843,64 @@ def params_cmd(
             rig = default_scenario(set_ or []).rig_parameters()
     except errors.RigsimError as exc:
         _fail(exc)
+    derived = derived_quantities(rig)
+    if json_:
+        echo_json({"scenario": scenario, "parameters": rig.model_dump(mode="json"), "derived": derived})
+        return
+    out = out_console()
     table = Table("parameter", "value")
     for section, values in rig.model_dump().items():
         _rows(table, section, values)
-    out_console.print(table)
+    out.print(table)
     d = Table("derived quantity", "value")
-    g = design_gains(rig)
-    ema = rig.ema
-    d.add_row("series attachment stiffness k_s*k_h/(k_s+k_h) (Eq. 10)", f"{rig.series_stiffness_N_per_m:.4g} N/m")
-    for side in ("structure_attachment", "surface_attachment"):
-        k = getattr(rig, side).stiffness
-        depth = beam.beam_depth_for_stiffness_m(k, beam.STEEL_YOUNGS_MODULUS_PA, 0.3, 0.1)
-        d.add_row(f"{side}: steel beam 300 x 100 mm depth for k (Eq. 16)", f"{depth * 1e3:.2f} mm")
-    d.add_row("torque constant k_t = P*psi_PM", f"{ema.motor.torque_constant_V_s_per_rad:.4g} V*s/rad")
-    d.add_row("peak torque 1.5*k_t*I_max", f"{ema.motor.torque_per_amp_N_m_per_A * ema.motor.current_max_A:.4g} N*m")
-    d.add_row("rod travel per motor rad r", f"{ema.drivetrain.ratio_m_per_rad:.4g} m/rad")
-    d.add_row("ideal stall force", f"{ema.stall_force_N:.4g} N")
-    d.add_row("motor speed limit", f"{ema.motor_speed_max_rad_s:.4g} rad/s")
-    d.add_row("voltage limit V_dc/sqrt(3)", f"{ema.motor.voltage_max_V:.4g} V")
-    d.add_row("electrical time constant L/R", f"{ema.motor.electrical_time_constant_s:.4g} s")
-    d.add_row("K_PC, K_IC", f"{g.current_p_V_per_A:.4g} V/A, {g.current_i_V_per_A_s:.4g} V/(A*s)")
-    d.add_row("K_PS, K_IS", f"{g.speed_p_A_s_per_rad:.4g} A*s/rad, {g.speed_i_A_per_rad:.4g} A/rad")
-    d.add_row("K_PP", f"{g.position_p_rad_per_m_s:.4g} (rad/s)/m")
-    out_console.print(d)
+    for x in derived:
+        d.add_row(x["description"], f"{x['value']:.4g} {x['unit']}")
+    out.print(d)
+
+
+examples_app = typer.Typer(help="The shipped examples of user controllers and monitors: list them, copy one into "
+                                "a folder of your own to start from (rigsim run ... --controller-path FOLDER).",
+                           invoke_without_command=True)
+app.add_typer(examples_app, name="examples")
+
+
+def _complete_examples(incomplete: str) -> list[str]:
+    return [n for n in examples.shipped() if n.startswith(incomplete)]
+
+
+@examples_app.callback()
+def examples_cmd(ctx: typer.Context, json_: JsonOpt = False) -> None:
+    """List the shipped examples (rigsim examples copy NAME [DEST] copies one)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    found = examples.shipped()
+    if json_:
+        echo_json({"folder": str(examples.folder()),
+                   "examples": [{"name": n, "description": d} for n, d in found.items()]})
+        return
+    for line in table_lines(["example", "description"], [[n, d] for n, d in found.items()], width()):
+        typer.echo(line)
+    for line in wrapped("copy one into a folder of yours: rigsim examples copy NAME [DEST]; run it with "
+                        "rigsim run SCENARIO --controller-path DEST (its docstring shows the scenario's table)",
+                        width()):
+        typer.echo(line)
+
+
+@examples_app.command("copy")
+def examples_copy_cmd(
+    name: Annotated[str, typer.Argument(help="the example (rigsim examples lists them)",
+                                        autocompletion=_complete_examples)],
+    dest: Annotated[Path, typer.Argument(help="the folder to copy it into, as NAME.py (made if missing)")] = Path("."),
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing NAME.py there")] = False,
+) -> None:
+    """Copy a shipped example into a folder of yours, to run it (--controller-path DEST) and change it."""
+    try:
+        target = examples.copy(name, dest, force)
+    except errors.RigsimError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(errors.OutputError.from_os_error(exc, f"the example {dest / (name + '.py')}"))
+    typer.echo(f"-> {target}")
 
 
 def _rows(table: Table, prefix: str, values) -> None:

@@ -1,4 +1,5 @@
-"""Errors with a meaning for the user, each mapped to a CLI exit code.
+"""Errors with a meaning for the user, each mapped to a CLI exit code; :data:`EXIT_CODES` is the one
+table of the codes (the CLI's ``--help``, the README and the command-line reference show it).
 
 - :class:`ScenarioError` (exit 2): bad input. The message names the file and the field.
 - :class:`DivergenceError` (exit 3): the simulation left physical bounds or produced NaN.
@@ -12,16 +13,31 @@ from __future__ import annotations
 import errno
 
 EXIT_OK = 0
+EXIT_BUG = 1
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_OUTPUT = 4
 EXIT_INTERRUPTED = 130
 
+# every exit code of the ``rigsim`` command and its meaning, in order
+EXIT_CODES = {
+    EXIT_OK: "success; also when the reader of the output stops early (rigsim signals | head): the rest of "
+             "the output is not written",
+    EXIT_BUG: "an unexpected error (a bug: the traceback is printed)",
+    EXIT_BAD_INPUT: "bad input: the message names the file and the field; nothing is written",
+    EXIT_DIVERGED: "the simulation diverged: the message names the simulated time and the state; the run "
+                   "folder is kept up to the divergence, its status \"diverged\"",
+    EXIT_OUTPUT: "the output could not be written (a full disk, a read-only folder); the partial output is "
+                 "removed",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C or SIGTERM): the log and the run folder are finished with status "
+                      "\"interrupted\"",
+}
+
 
 class RigsimError(Exception):
     """Base class of the errors rigsim reports to the user."""
 
-    exit_code = 1
+    exit_code = EXIT_BUG
 
 
 class ScenarioError(RigsimError, ValueError):
