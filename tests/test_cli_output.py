@@ -9,6 +9,7 @@ import json
 import os
 import re
 import select
+import shlex
 import shutil
 import subprocess
 import sys
@@ -329,8 +330,9 @@ def test_examples_lists_and_copies_without_overwriting(cli, tmp_path):
 
 @pytest.mark.slow  # a wheel build, a fresh venv and a compile of the loop with the example (about 2 min)
 def test_an_example_copied_from_an_installed_wheel_runs(tmp_path):
-    """The README's custom-controller commands for a wheel user: outside the repository, with rigsim
-    installed from its wheel (the dependencies from this environment), copy the notch PI and run it."""
+    """The README's custom-controller commands, as it writes them, for a wheel user: outside the
+    repository, with rigsim installed from its wheel (the dependencies from this environment), copy the
+    notch PI and run it."""
     wheels, outside, src = tmp_path / "wheels", tmp_path / "outside", tmp_path / "src"
     outside.mkdir()
     # built from a copy of the tree: setuptools' build/ is not left in the repository
@@ -358,15 +360,19 @@ def test_an_example_copied_from_an_installed_wheel_runs(tmp_path):
         assert res.returncode == 0, (args, res.stdout, res.stderr[-3000:])
         return res
 
+    # the README's commands, as written there (its code block that copies an example)
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    block = next(b for b in re.findall(r"```bash\n(.*?)```", readme, re.S) if "rigsim examples copy" in b)
+    commands = [shlex.split(c, comments=True) for c in block.replace("\\\n", " ").splitlines() if c.strip()]
+    assert [c[:2] for c in commands] == [["rigsim", "examples"], ["rigsim", "run"]], commands
     where = subprocess.run([str(py), "-c", "import rigsim, rigsim.examples; print(rigsim.examples.__file__)"],
                            capture_output=True, text=True, cwd=outside, env=env, check=True).stdout
     assert str(outside / "venv") in where  # the wheel's, not the repository's
     assert "notch_pi" in run("examples").stdout
-    run("examples", "copy", "notch_pi", "my_controllers")
+    run(*commands[0][1:])
     assert (outside / "my_controllers" / "notch_pi.py").is_file()
-    res = run("run", "imperfections", "--controller-path", "my_controllers", "--set",
-              'controllers.custom=[{object="notch_pi:factory"}]', "--set", "duration_s=0.05", "--no-figures",
-              "--out", str(outside / "run"))
+    assert "--controller-path" in commands[1] and "my_controllers" in commands[1]
+    res = run(*commands[1][1:], "--set", "duration_s=0.05", "--no-figures", "--out", str(outside / "run"))
     metrics = json.loads((outside / "run" / "metrics.json").read_text())
     assert metrics["status"] == "completed"
     signals = json.loads((outside / "run" / "signals.json").read_text())
