@@ -193,7 +193,7 @@ def _rrd_components(path: Path) -> dict[str, set[str]]:
 # each on its own (test_live_stream_to_a_recording_file, test_replay_to_rrd_verifies_and_matches_the_mcap)
 def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_run, tmp_path):
     """The same entities and components live and replayed (all-zero feedforward series included), each
-    series named in words with its unit and coloured per EMA."""
+    series named by its quantity and unit and coloured per EMA."""
     import rerun.chunk as rrc
 
     out, _ = logged_run
@@ -210,9 +210,10 @@ def test_the_live_stream_and_the_replay_of_a_run_hold_the_same_entities(logged_r
         batch = chunk.to_record_batch()
         if "SeriesLines:names" in batch.schema.names:
             names[chunk.entity_path] = (batch.column("SeriesLines:names")[0][0].as_py(),
-                                        batch.column("SeriesLines:colors")[0][0].as_py())
+                                        batch.column("SeriesLines:colors")[0][0].as_py()
+                                        if "SeriesLines:colors" in batch.schema.names else None)  # a weight: Rerun's
     label, colour = names["/series/ema2/rod/position_m"]
-    assert label == "EMA 2 rod position x_rod relative to the housing [m]"
+    assert label == "EMA 2 rod position [m]"  # short: the sentence is the entity's description
     assert colour != names["/series/ema1/rod/position_m"][1]  # one colour per EMA
 
 

@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from rigsim.base.files import whole  # noqa: E402
 from rigsim.model.names import ema_number  # noqa: E402
+from rigsim.outputs.palette import EMA_RGB, GROUP_RGB, ema_hex  # noqa: E402
 from rigsim.simulation.metrics import rms, unstable  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
 
@@ -69,9 +70,12 @@ def plot_line(ax, t, y, *args, **kwargs):
     return ax.plot(*envelope(np.asarray(t), np.asarray(y)), *args, **kwargs)
 
 
-# one style for every figure: an EMA keeps its colour and line style in all of them, references are black
-# dashed, the measured (sensor) view is thin and pale behind the true one
-EMA_COLOURS = ("C0", "C1", "C2", "C3")
+# one style for every figure: an EMA keeps its colour (rigsim.outputs.palette, the viewer's too) and line
+# style in all of them, references are black dashed, the measured (sensor) view is thin and pale behind the
+# true one; the force fight and the surface in their palette group's colour
+EMA_COLOURS = tuple(ema_hex(k + 1) for k in range(len(EMA_RGB)))
+FORCE_FIGHT_COLOUR = "#%02x%02x%02x" % GROUP_RGB["force_fight"]
+SURFACE_COLOUR = "#%02x%02x%02x" % GROUP_RGB["surface"]
 EMA_STYLES = ("-", (0, (5, 2)), "-.", ":")  # EMA 2 dashed: it would hide EMA 1 where they agree
 REFERENCE = dict(color="k", ls="--", lw=1.0)
 MEASURED = dict(lw=0.6, alpha=0.55, color="0.45")
@@ -114,12 +118,12 @@ def force_fight(result: RunResult, path: Path) -> Path:
     a1.legend(**LEGEND)
     two = len(result.builds) == 2
     plot_line(a2, t, meas, label="measured (load cells, through the bus)", **MEASURED)
-    plot_line(a2, t, true, color="C3", lw=1.0, label="true (in the load paths)")
+    plot_line(a2, t, true, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true (in the load paths)")
     if separate:
         a2.set_ylim(-1.25 * scale, 1.25 * scale)
         a3 = axes[2]
         plot_line(a3, t, static / 1e3, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
-        plot_line(a3, t, true / 1e3, color="C3", lw=1.0, label="true")
+        plot_line(a3, t, true / 1e3, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true")
         a3.set_ylabel("force fight [kN]")
         a3.legend(**LEGEND)
     else:
@@ -146,7 +150,7 @@ def positions(result: RunResult, path: Path) -> Path:
     # the force fight expressed as a position mismatch (Eq. 10) against the static mismatch injected:
     # where they differ, the force fight is dynamic (tracking-lag differences from parameter mismatch)
     k_s = result.rig.series_stiffness_N_per_m
-    plot_line(a2, t, s["force_fight/true_N"] / k_s * 1e6, color="C3", lw=1.0,
+    plot_line(a2, t, s["force_fight/true_N"] / k_s * 1e6, color=FORCE_FIGHT_COLOUR, lw=1.0,
           label="force fight / series stiffness (Eq. 10)")
     plot_line(a2, t, s["truth/mismatch_m"] * 1e6, **REFERENCE, label="injected static mismatch (truth)")
     a2.set_ylabel("output mismatch [µm]")
@@ -164,7 +168,7 @@ def hinge_moment(result: RunResult, path: Path) -> Path:
     s, t = result.signals, result.time_s
     fig, ax = plt.subplots(figsize=(9, 4))
     plot_line(ax, t, s["surface/hinge_moment_ref_N_m"] / 1e3, **REFERENCE, label="demanded")
-    plot_line(ax, t, s["surface/hinge_moment_N_m"] / 1e3, color="C4", lw=1.1, label="applied by the load cylinders")
+    plot_line(ax, t, s["surface/hinge_moment_N_m"] / 1e3, color=SURFACE_COLOUR, lw=1.1, label="applied by the load cylinders")
     ax.set_ylabel("hinge moment [kN·m]")
     ax.set_xlabel("time [s]")
     ax.legend(**LEGEND)
@@ -232,7 +236,7 @@ def health(result: RunResult, path: Path) -> Path | None:
     a2.step(t, 2.5 * s["monitor/compensation_on"], where="post", color="k", lw=0.9, label="compensation on (2.5)")
     a2.set_yticks([0, 1, 2, 2.5], ["driven", "open", "damping", "comp. on"])
     a2.legend(ncol=3, fontsize="x-small", loc="center left")
-    plot_line(a3, t, s["force_fight/true_N"] / 1e3, color="C3", lw=1.0, label="true")
+    plot_line(a3, t, s["force_fight/true_N"] / 1e3, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true")
     plot_line(a3, t, s["force_fight/measured_N"] / 1e3, label="measured (load cells)", **MEASURED)
     twin = result.arrays.get("healthy_twin/force_fight/true_N")
     if twin is not None:
@@ -242,11 +246,11 @@ def health(result: RunResult, path: Path) -> Path | None:
     dev = result.arrays.get("healthy_twin/surface/deflection_rad")
     if dev is not None:
         n = min(len(t), len(dev))
-        plot_line(a4, t[:n], (s["surface/deflection_rad"][:n] - dev[:n]) * 1e3, color="C0", lw=1.0,
+        plot_line(a4, t[:n], (s["surface/deflection_rad"][:n] - dev[:n]) * 1e3, color=SURFACE_COLOUR, lw=1.0,
                   label="δ − δ of the healthy twin")
         a4.set_ylabel("surface deviation [mrad]")
     else:
-        plot_line(a4, t, s["surface/deflection_rad"] * 1e3, color="C0", lw=1.0, label="δ")
+        plot_line(a4, t, s["surface/deflection_rad"] * 1e3, color=SURFACE_COLOUR, lw=1.0, label="δ")
         a4.set_ylabel("surface deflection [mrad]")
     a4.legend(**LEGEND)
     a4.set_xlabel("time [s]")

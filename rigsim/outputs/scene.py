@@ -13,6 +13,10 @@ actuator axis, ``ARROW_M_PER_N`` long per newton, red in compression, blue in te
 A run with faults or monitors also marks each EMA's health (:data:`STATUS_COLORS`): a sphere above its
 rod end, green while healthy, amber while a fault acts on it (the simulator's ground truth), grey once
 the rig computer has passivated it.
+
+Each EMA's housing and its horn on the surface are drawn in the EMA's colour
+(:data:`rigsim.outputs.palette.EMA_RGB`, the plots' and figures' colour of that EMA), whatever the MJCF's
+``rgba``; the rest keeps the MJCF's colours.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import mujoco
 import numpy as np
 
 from rigsim.model import names
+from rigsim.outputs.palette import ema_rgb
 
 HOUSING_EXAGGERATION = 1000.0
 FRAME_RATE_HZ = 30.0  # 3D poses per simulated second (video rate: the motion, not every sample)
@@ -85,20 +90,34 @@ class RigScene:
         if t >= 0:
             self._ratio = abs(float(m.wrap_prm[int(m.tendon_adr[t])]))
 
+    def ema_colour_geoms(self) -> dict[str, str]:
+        """{geom name: EMA} of the geoms drawn in their EMA's colour: its housing's own and its horn."""
+        m, out = self.model, {}
+        for e in self.emas:
+            housing = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, names.housing_body(e))
+            for g in range(m.ngeom):
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+                if name and (int(m.geom_bodyid[g]) == housing or name == f"{e}_horn"):
+                    out[name] = e
+        return out
+
     def geoms(self) -> list[Geom]:
         m = self.model
+        ema_of = self.ema_colour_geoms()
         out = []
         for g in range(m.ngeom):
             kind = _KINDS.get(int(m.geom_type[g]))
             if kind is None:  # planes, meshes: not in this rig
                 continue
             n = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}[kind]
-            out.append(Geom(body=self.bodies[int(m.geom_bodyid[g])],
-                            name=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}", kind=kind,
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+            rgba = tuple(float(v) for v in m.geom_rgba[g])
+            if name in ema_of:  # the EMA's colour, opaque
+                rgba = tuple(c / 255.0 for c in ema_rgb(names.ema_number(ema_of[name]))) + (1.0,)
+            out.append(Geom(body=self.bodies[int(m.geom_bodyid[g])], name=name, kind=kind,
                             size=tuple(float(v) for v in m.geom_size[g][:n]),
                             pos=tuple(float(v) for v in m.geom_pos[g]),
-                            quat_wxyz=tuple(float(v) for v in m.geom_quat[g]),
-                            rgba=tuple(float(v) for v in m.geom_rgba[g])))
+                            quat_wxyz=tuple(float(v) for v in m.geom_quat[g]), rgba=rgba))
         return out
 
     @staticmethod

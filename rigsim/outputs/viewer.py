@@ -3,19 +3,24 @@
 What is sent (timeline ``sim_time``, simulated seconds; everything in blocks with ``send_columns``):
 
 - ``/rig``: a 3D view built from the MJCF geometry (boxes, cylinders, capsules of every geom), each
-  body posed by MuJoCo's own kinematics from the logged joint positions at ``FRAME_RATE_HZ``. The
-  housings move micrometres on their attachment springs: their displacement is drawn multiplied by
-  ``exaggeration`` (default ``HOUSING_EXAGGERATION``); rods and surface move as simulated. The load in
-  each surface link is an arrow at the rod end along the actuator axis, ``ARROW_M_PER_N`` long per
-  newton, red in compression, blue in tension.
+  body posed by MuJoCo's own kinematics from the logged joint positions at ``FRAME_RATE_HZ``, each EMA's
+  housing and horn in its colour (:mod:`rigsim.outputs.palette`). The housings move micrometres on their
+  attachment springs: their displacement is drawn multiplied by ``exaggeration`` (default
+  ``HOUSING_EXAGGERATION``); rods and surface move as simulated. The load in each surface link is an
+  arrow at the rod end along the actuator axis, ``ARROW_M_PER_N`` long per newton, red in compression,
+  blue in tension.
 - ``/series/<signal>``: every logged signal as a time series (positions, speeds, currents, voltages,
-  load-cell and true forces, force fight, references, corrections, true mismatch).
+  load-cell and true forces, force fight, references, corrections, true mismatch), labelled by its
+  quantity and unit (:func:`short_label`), in its EMA's or group's colour and its kind's style
+  (:func:`series_style`), with its description, unit and kind beside (``AnyValues``); all of them in
+  the ``/run/signals`` table.
 - ``/series/<name>/<i>``: a controller's series (the GRNN weights: ``/series/grnn/weights_m/<i>``).
 - ``/mismatch/surface``: with a controller that learns the position mismatch
   (:class:`~rigsim.simulation.controller.MismatchMap`, the GRNN), its identified surface over (force,
-  stroke) as a line grid at each sample of its series (``identified``), beside the mismatch the
-  scenario injected (``true``, static): how well the learning finds the injected mismatch.
-- A default blueprint arranging them.
+  stroke) as a line grid at each sample of its series (``identified``, at most ``FRAME_RATE_HZ``), beside
+  the mismatch the scenario injected (``true``, static): how well the learning finds the injected mismatch.
+- A default blueprint arranging them (:func:`blueprint`), a fixed y range for a plot whose series are
+  numerically constant (:func:`constant_ranges`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import math
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -32,7 +38,9 @@ import tomllib
 
 import numpy as np
 
-from rigsim.engine.signals import EMA_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS, channel_of, signal_of
+from rigsim.engine.signals import (EMA_SIGNALS, HEALTH_EMA_SIGNALS, HEALTH_RIG_SIGNALS, RIG_SIGNALS, TRUTH_SIGNALS,
+                                   channel_of, signal_of)
+from rigsim.outputs.palette import GROUP_RGB, OTHER_RGB, ema_rgb, styled
 from rigsim.outputs.scene import HOUSING_EXAGGERATION, STATUS_COLORS, STATUS_RADIUS_M, RigScene
 
 # the health markers' colours, indexed by scene.STATUS_* (8-bit RGB)
@@ -53,52 +61,151 @@ def _quat_xyzw(q_wxyz) -> np.ndarray:
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
 
-# matplotlib's C0..C3 (tab10), the figures' EMA colours (rigsim.outputs.figures.EMA_COLOURS)
-EMA_RGB = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
-OTHER_RGB = (90, 90, 90)
+# the blocks whose signals are the simulated truth (the plant's states, the injected mismatch), not a
+# sensor's reading, a demand or an estimate
+TRUE_BLOCKS = ("MuJoCo", "drivetrain", "motor", "load control", "truth")
+CONSTANT_RELATIVE = 1e-9  # a series whose peak-to-peak is below this of its unit's largest |value| is constant
 
 
-def series_style(name: str) -> tuple[str, tuple[int, int, int]]:
-    """A series' legend in words with its unit, from the signal table (``EMA 1 rod position x_rod
-    relative to the housing [m]``), and its colour: the EMA's, or grey for rig-wide signals. A name the
-    table does not hold (a controller's signal) is its own label."""
-    head, _, rest = name.partition("/")
+def quantity_kind(name: str, block: str = "") -> str:
+    """What a signal is (:data:`rigsim.outputs.palette.KIND_STYLE`), from the words of its name and the block
+    that writes it: a ``reference`` or demand, an ``estimate`` (identified), ``measured`` (a sensor's),
+    ``true`` (the plant's state or the injected truth), else ``plain``."""
+    words = set(re.split(r"[/_]", name))
+    if words & {"ref", "reference", "demand"}:
+        return "reference"
+    if words & {"identified", "estimate", "estimated"}:
+        return "estimate"
+    if block == "sensors" or words & {"measured", "meas"}:
+        return "measured"
+    if block in TRUE_BLOCKS or words & {"true", "truth"}:
+        return "true"
+    return "plain"
+
+
+def short_label(name: str, unit: str | None) -> str:
+    """A legend's label: the quantity from the signal's name with its unit (``ema1/rod/position_m`` ->
+    ``EMA 1 rod position [m]``, ``force_fight/true_N`` -> ``force fight true [N]``)."""
+    parts = name.split("/")
+    k = ema_number(parts[0])
+    head, rest = (f"EMA {k} ", parts[1:]) if k is not None and len(parts) > 1 else ("", parts)
+    if unit and unit != "-":
+        suffix = "_" + re.sub(r"[·/]", "_", unit)
+        rest = [p[: -len(suffix)] if p.endswith(suffix) and len(p) > len(suffix) else p for p in rest]
+    words = " ".join(p.replace("_", " ") for p in rest)
+    return head + words + (f" [{unit}]" if unit and unit != "-" else "")
+
+
+def series_style(name: str, entry: dict | None = None) -> dict:
+    """A series' look in the plots: ``label`` (:func:`short_label`), ``description`` (the catalogue's
+    sentence), ``unit``, ``kind`` (:func:`quantity_kind`), ``colour`` (the EMA's, or its rig-wide group's,
+    :mod:`rigsim.outputs.palette`, styled by its kind) and line ``width``. ``entry``: the signal's row of
+    the run's catalogue (:meth:`rigsim.simulation.simulator.Simulator.signal_catalogue`); None: the static
+    signal table's, or the name alone."""
+    if entry is None:
+        entry = _table_entry(name)
+    unit, block = (entry or {}).get("unit"), (entry or {}).get("block", "")
+    head = name.split("/")[0]
     k = ema_number(head)
-    if k is not None:
-        sig = next((s for s in EMA_SIGNALS if s.name == rest), None)
-        label = f"EMA {k} {sig.description} [{sig.unit}]" if sig else name
-        return label, EMA_RGB[(k - 1) % len(EMA_RGB)]
-    sig = next((s for s in RIG_SIGNALS + TRUTH_SIGNALS if s.name == name), None)
-    return (f"{sig.description} [{sig.unit}]" if sig else name), OTHER_RGB
+    base = ema_rgb(k) if k is not None else GROUP_RGB.get(head, OTHER_RGB)
+    kind = quantity_kind(name, block)
+    colour, width = styled(base, kind)
+    return dict(label=short_label(name, unit), description=(entry or {}).get("description", ""), unit=unit or "",
+                kind=kind, colour=colour, width=width)
+
+
+def _table_entry(name: str) -> dict | None:
+    head, _, rest = name.partition("/")
+    if ema_number(head) is not None:
+        sig = next((s for s in EMA_SIGNALS + HEALTH_EMA_SIGNALS if s.name == rest), None)
+    else:
+        sig = next((s for s in RIG_SIGNALS + TRUTH_SIGNALS + HEALTH_RIG_SIGNALS if s.name == name), None)
+    return None if sig is None else dict(unit=sig.unit, description=sig.description, block=sig.block)
+
+
+def constant_ranges(views: dict[str, list[str]], stats: dict[str, tuple[float, float]],
+                    units: dict[str, str]) -> dict[str, tuple[float, float]]:
+    """A fixed y range for each view whose series are all numerically constant (``stats``: name -> (min,
+    max)): peak-to-peak below ``CONSTANT_RELATIVE`` of the largest |value| of any series of the same unit.
+    Rerun's auto-range would zoom into the last bits of such a series (1.7e-18 m drawn as a square wave);
+    the range is the values' middle ± the largest of their spread, their magnitude and a thousandth of
+    their unit's scale (1 where everything is 0)."""
+    scale: dict[str, float] = {}
+    for n, (lo, hi) in stats.items():
+        u = units.get(n, n)
+        scale[u] = max(scale.get(u, 0.0), abs(lo), abs(hi))
+    out = {}
+    for view, names in views.items():
+        have = [n for n in names if n in stats]
+        if not have:
+            continue
+        if all(stats[n][1] - stats[n][0] <= CONSTANT_RELATIVE * scale[units.get(n, n)] for n in have):
+            lo, hi = min(stats[n][0] for n in have), max(stats[n][1] for n in have)
+            s = max(scale[units.get(n, n)] for n in have)
+            mid = 0.5 * (lo + hi)
+            half = max(hi - lo, abs(mid), 1e-3 * s) or 1.0
+            out[view] = (mid - half, mid + half)
+    return out
 
 
 class RerunSink:
     """A sink of :meth:`rigsim.simulation.simulator.Simulator.run` (and of :func:`replay`) writing into a Rerun recording."""
 
     def __init__(self, rec, model_xml: str, signal_names: list[str], exaggeration: float = HOUSING_EXAGGERATION,
-                 mismatch=None, truth_fn=None):
+                 mismatch=None, truth_fn=None, catalogue: list[dict] | None = None):
         """``mismatch``: a controller's :class:`~rigsim.simulation.controller.MismatchMap`, drawn with
-        ``truth_fn(stroke_m, force_N)``, the injected mismatch [m] (both or neither)."""
+        ``truth_fn(stroke_m, force_N)``, the injected mismatch [m] (both or neither). ``catalogue``: the
+        run's signals with units and descriptions (:meth:`~rigsim.simulation.simulator.Simulator.signal_catalogue`;
+        None: the static signal table's)."""
         import rerun as rr  # rerun-sdk: loaded only where needed
 
         self.rr, self.rec = rr, rec
         self.names = list(signal_names)
+        self.catalogue = {c["name"]: c for c in catalogue or []}
         self.scene = RigScene(model_xml, exaggeration)
         self.mismatch = mismatch if truth_fn is not None else None
         self._last_frame_t = -math.inf
+        self._last_surface_t = -math.inf
         self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_series: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.stats: dict[str, tuple[float, float]] = {}  # series -> (min, max) of the values sent
+        self.units: dict[str, str] = {}
+        self.styles: dict[str, dict] = {}  # series -> series_style
+        self._layout = None  # (the blueprint's arguments, the ranges sent in it)
         rec.log("/rig", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.bodies = self.scene.bodies
         self.emas = self.scene.emas
         for g in self.scene.geoms():
             self._log_geom(g)
-        for name in self.names:  # each series named in words with its unit, coloured per EMA (as the figures)
+        for name in self.names:
             if name != "time_s":
-                label, rgb = series_style(name)
-                rec.log(f"/series/{name}", rr.SeriesLines(names=[label], colors=[rgb]), static=True)
+                self._log_style(name, name)
+        self._log_signal_table()
         if self.mismatch is not None:
             self._log_surface("/mismatch/surface/true", truth_fn, [0.6, 0.6, 0.6], static=True)
+
+    def _entry(self, name: str) -> dict | None:
+        return self.catalogue.get(name) or _table_entry(name)
+
+    def _log_style(self, entity: str, signal: str, suffix: str = "") -> None:
+        """A series' short label, colour and width (SeriesLines) and, beside them on the entity, its
+        description and unit (AnyValues: the selection panel shows them)."""
+        rr = self.rr
+        st = series_style(signal, self._entry(signal))
+        if suffix:  # one value of a controller's series (a GRNN weight): Rerun's own colour per entity
+            st = dict(st, label=short_label(f"{signal}/{suffix}", st["unit"]), colour=None)
+        self.styles[entity], self.units[entity] = st, st["unit"]
+        self.rec.log(f"/series/{entity}", rr.SeriesLines(names=[st["label"]], widths=[st["width"]],
+                                                         colors=None if st["colour"] is None else [st["colour"]]),
+                     static=True)
+        self.rec.log(f"/series/{entity}", rr.AnyValues(description=st["description"] or st["label"],
+                                                       unit=st["unit"], signal=signal, kind=st["kind"]), static=True)
+
+    def _log_signal_table(self) -> None:
+        """Every series' label, unit and description in one document (``/run/signals``)."""
+        rows = [f"| `{n}` | {st['label']} | {st['kind']} | {st['description']} |" for n, st in self.styles.items()]
+        text = "| signal | label | kind | description |\n|---|---|---|---|\n" + "\n".join(rows)
+        self.rec.log("/run/signals", self.rr.TextDocument(text, media_type=self.rr.MediaType.MARKDOWN), static=True)
 
     # ------------------------------------------------------------ geometry
     def _log_geom(self, g) -> None:
@@ -143,10 +250,12 @@ class RerunSink:
     def _send_rows(self, t: np.ndarray, rows: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("sim_time", duration=t)]
+        lo, hi = np.nanmin(rows, axis=0), np.nanmax(rows, axis=0)
         for k, name in enumerate(self.names):
             if name == "time_s":
                 continue
             rec.send_columns(f"/series/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=rows[:, k]))
+            self._add_stats(name, lo[k], hi[k])
         # 3D frames at the frame rate
         frames, self._last_frame_t = RigScene.frame_rows(t, self._last_frame_t)
         if frames:
@@ -171,15 +280,38 @@ class RerunSink:
                                                              colors=STATUS_PALETTE[P[f"status/{e}"]],
                                                              radii=np.full(len(t), STATUS_RADIUS_M)))
 
+    def _add_stats(self, name: str, lo: float, hi: float) -> None:
+        if name in self.stats:
+            lo, hi = min(lo, self.stats[name][0]), max(hi, self.stats[name][1])
+        self.stats[name] = (float(lo), float(hi))
+
     def _send_series(self, name: str, t: np.ndarray, W: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("sim_time", duration=t)]
+        lo, hi = np.nanmin(W, axis=0), np.nanmax(W, axis=0)
         for i in range(W.shape[1]):  # the series' one name, a value an entity
-            rec.send_columns(f"/series/{name}/{i:02d}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
+            entity = f"{name}/{i:02d}"
+            if entity not in self.styles:
+                self._log_style(entity, name, f"{i:02d}")
+            rec.send_columns(f"/series/{entity}", indexes=idx, columns=rr.Scalars.columns(scalars=W[:, i]))
+            self._add_stats(entity, lo[i], hi[i])
         m = self.mismatch
         if m is not None and name == m.series and W.shape[1] == m.n_parameters:
-            rec.set_time("sim_time", duration=float(t[-1]))
-            self._log_surface("/mismatch/surface/identified", lambda x, f: m.evaluate(W[-1], x, f), [40, 160, 90])
+            # the identified surface as it learns: at each sample of the weights (at most FRAME_RATE_HZ)
+            frames, self._last_surface_t = RigScene.frame_rows(t, self._last_surface_t)
+            for j in frames:
+                rec.set_time("sim_time", duration=float(t[j]))
+                self._log_surface("/mismatch/surface/identified", lambda x, f, w=W[j]: m.evaluate(w, x, f),
+                                  [40, 160, 90])
+
+    def send_layout(self, signal_names, emas) -> None:
+        """Send the default blueprint (:func:`blueprint`), with a fixed y range for each view whose series
+        are all numerically constant so far (:func:`constant_ranges`); :meth:`close` sends it again if
+        the whole run's data asks for other ranges."""
+        views = series_views(signal_names, self.mismatch, emas)
+        ranges = constant_ranges(views, self.stats, self.units)
+        self.rec.send_blueprint(blueprint(signal_names, self.mismatch, emas, y_ranges=ranges))
+        self._layout = (signal_names, emas, ranges)
 
     def _log_surface(self, path, fn, color, static=False):
         """A (force, stroke) -> mismatch surface as a line grid in a box of SURFACE_BOX_M, 100 µm full scale."""
@@ -204,6 +336,10 @@ class RerunSink:
 
     def close(self, status: str, metrics: dict | None = None) -> None:
         self._send_pending()
+        if self._layout is not None:  # a live run: the constant series are known at its end
+            signal_names, emas, ranges = self._layout
+            if constant_ranges(series_views(signal_names, self.mismatch, emas), self.stats, self.units) != ranges:
+                self.send_layout(signal_names, emas)
         text = f"status: {status}\n\n" + (json.dumps(metrics, indent=1, sort_keys=True, default=str) if metrics else "")
         self.rec.log("/run/status", self.rr.TextDocument(text), static=True)
         try:  # a viewer that went away must not hang or fail the run: the log on disk is the record
@@ -213,35 +349,61 @@ class RerunSink:
             print(f"rigsim: warning: the Rerun stream was not delivered: {exc}", file=sys.stderr)
 
 
-def blueprint(signal_names, mismatch=None, emas=("ema1", "ema2")):
-    """The default layout: the rig, the force fight, forces, positions, currents, the controllers'
-    corrections beside the true mismatch and, with a :class:`~rigsim.simulation.controller.MismatchMap`
-    ``mismatch``, its series and the identified surface against the true one."""
-    import rerun.blueprint as rrb  # rerun-sdk: loaded only where needed
+def series_views(signal_names, mismatch=None, emas=("ema1", "ema2")) -> dict[str, list[str]]:
+    """The default layout's time-series views: {view name: the series it shows}, in order."""
+    have = set(signal_names)
 
     def each(*signals):
-        return [f"/series/{e}/{s}" for s in signals for e in emas]
+        return [n for s in signals for e in emas if (n := f"{e}/{s}") in have]
 
-    series = [
-        rrb.TimeSeriesView(name="force fight", contents=["/series/force_fight/**"]),
-        rrb.TimeSeriesView(name="actuator forces", contents=each("force_N", "load_cell/force_N")),
-        rrb.TimeSeriesView(name="rod positions", contents=each("rod/position_m", "position_ref_m")),
-        rrb.TimeSeriesView(name="motor currents", contents=each("motor/current_q_A")),
-        rrb.TimeSeriesView(name="corrections vs true mismatch",
-                           contents=[f"/series/{n}" for n in signal_names
-                                     if n.endswith(("/correction_m", "/identified_mismatch_m"))]
-                           + ["/series/truth/mismatch_m"]),
-    ]
-    left = [rrb.Spatial3DView(name=f"rig (housing motion x{HOUSING_EXAGGERATION:g})", origin="/rig")]
+    views = {
+        "force fight": [n for n in signal_names if n.startswith("force_fight/")],
+        "actuator forces": each("force_N", "load_cell/force_N"),
+        "rod positions": each("rod/position_m", "position_ref_m"),
+        "motor currents": each("motor/current_q_A"),
+        "corrections vs true mismatch": [n for n in signal_names if n.endswith(("/correction_m", "/identified_mismatch_m"))]
+        + [n for n in ("truth/mismatch_m",) if n in have],
+    }
     if mismatch is not None:
-        series.append(rrb.TimeSeriesView(name=mismatch.series, origin=f"/series/{mismatch.series}"))
+        views[mismatch.series] = [f"{mismatch.series}/{i:02d}" for i in range(mismatch.n_parameters)]
+    return views
+
+
+def blueprint(signal_names, mismatch=None, emas=("ema1", "ema2"), y_ranges=None):
+    """The default layout: the rig, the force fight, forces, positions, currents, the controllers'
+    corrections beside the true mismatch and, with a :class:`~rigsim.simulation.controller.MismatchMap`
+    ``mismatch``, its series and the identified surface against the true one. ``y_ranges``: {view name:
+    (low, high)}, a fixed y range (:func:`constant_ranges`); the other views range over their data. The
+    time cursor follows the latest data (a recording opens at its end)."""
+    import rerun.blueprint as rrb  # rerun-sdk: loaded only where needed
+
+    y_ranges = y_ranges or {}
+    series = []
+    for name, names in series_views(signal_names, mismatch, emas).items():
+        kw = {}
+        if name in y_ranges:
+            kw["axis_y"] = rrb.ScalarAxis(range=y_ranges[name], zoom_lock=False)
+        if mismatch is not None and name == mismatch.series:  # one line per weight: a legend would cover them
+            kw["plot_legend"] = rrb.PlotLegend(visible=False)
+        else:
+            kw["plot_legend"] = rrb.PlotLegend(corner=rrb.components.Corner2D.LeftTop)
+        series.append(rrb.TimeSeriesView(name=name, contents=[f"/series/{n}" for n in names], **kw))
+    left = [rrb.Spatial3DView(name=f"rig (housing motion x{HOUSING_EXAGGERATION:g})", origin="/rig")]
+    shares = [3.0]
+    if mismatch is not None:
         left.append(rrb.Spatial3DView(name="mismatch surface: identified (green), true (grey)",
                                       origin="/mismatch/surface"))
-    left.append(rrb.TextDocumentView(origin="/run/status", name="run"))
+        shares.append(3.0)
+    left.append(rrb.Tabs(rrb.TextDocumentView(origin="/run/status", name="run"),
+                         rrb.TextDocumentView(origin="/run/signals", name="signals: labels, descriptions")))
+    shares.append(1.0)
     if any(n.startswith("monitor/") for n in signal_names):  # a run with faults or monitors: its events
         left.append(rrb.TextLogView(origin="/run/events", name="events: faults, alarms, passivations"))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*series), column_shares=[2, 3]),
-                         collapse_panels=False)
+        shares.append(1.5)
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left, row_shares=shares), rrb.Vertical(*series),
+                                        column_shares=[2, 3]),
+                         rrb.TimePanel(state="collapsed", play_state="following"),
+                         rrb.SelectionPanel(state="collapsed"), collapse_panels=False)
 
 
 def open_recording(name: str, save: str | None = None, addr: str | None = None, spawn: bool = False,
@@ -337,8 +499,9 @@ def sink_for_simulator(sim, rec, exaggeration: float = HOUSING_EXAGGERATION) -> 
     if mismatch is not None:
         imps = sim.imperfections
         truth_fn = lambda x, f: truth.mismatch_m(x, f, imps, sim.builds, sim.rig)  # noqa: E731
-    sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, mismatch=mismatch, truth_fn=truth_fn)
-    rec.send_blueprint(blueprint(sim.log_signals, sink.mismatch, sim.ema_names))
+    sink = RerunSink(rec, sim.spec.to_xml(), list(sim.log_signals), exaggeration, mismatch=mismatch, truth_fn=truth_fn,
+                     catalogue=sim.signal_catalogue())
+    sink.send_layout(list(sim.log_signals), sim.ema_names)
     return sink
 
 
@@ -358,12 +521,13 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     n = min(len(topics[t]["log_time_ns"]) for t in topics)
     t = topics["/ema1"]["log_time_ns"][:n] * 1e-9
     # a learnt mismatch map and the truth, from the resolved scenario stored in the log
-    mismatch, truth_fn, imps_builds = None, None, None
+    mismatch, truth_fn, imps_builds, catalogue = None, None, None, None
     meta = log["metadata"].get("rigsim", {})
     if "scenario_toml" in meta:
         try:
             sc = scenario_from_dict(tomllib.loads(meta["scenario_toml"]), source=str(log_path))
             sim = Simulator(sc)
+            catalogue = sim.signal_catalogue()  # the controllers' signals' units and descriptions
             mismatch = sim.mismatch_map()
             if mismatch is not None and mismatch.series in series.values():
                 imps_builds = (sim.imperfections, sim.builds, sim.rig)
@@ -381,8 +545,7 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
     name = str(log_path)
     rec = open_recording(name, save=save, addr=addr, spawn=spawn and not save and not addr, bind=bind)
     sink = RerunSink(rec, log["attachments"]["model.xml"].decode(), names, exaggeration, mismatch=mismatch,
-                     truth_fn=truth_fn)
-    rec.send_blueprint(blueprint(names, sink.mismatch, sink.emas))
+                     truth_fn=truth_fn, catalogue=catalogue)
     step = max(1, int(block_s / max(t[1] - t[0], 1e-9))) if n > 1 else 1
     for a in range(0, n, step):
         sink.write_block(t[a:a + step], rows[a:a + step])
@@ -398,6 +561,8 @@ def replay(log_path, save: str | None = None, addr: str | None = None, spawn: bo
         for a in range(0, len(st), 50):
             sink.write_series(sname, st[a:a + 50], V[a:a + 50])
         counts.update({f"/series/{sname}/{i:02d}": len(st) for i in range(V.shape[1])})
+    sink._send_pending()
+    sink.send_layout(names, sink.emas)  # after the data: the constant series' ranges known
     status = log["metadata"].get("run_status", {}).get("status", "incomplete (recovered)")
     sink.close(status)
     return counts
