@@ -11,10 +11,10 @@ from pathlib import Path
 
 def correction_figure(result, name: str, path: Path) -> Path:
     """Controller ``name``'s correction Δx* (coordinate 1) against minus the injected static mismatch, over
-    the force fight (demanded, measured, true)."""
+    the force fight (demanded, measured, true; its peak marked and inside the axis)."""
     import matplotlib.pyplot as plt  # matplotlib: only when a figure is drawn
 
-    from rigsim.outputs.figures import LEGEND, MEASURED, REFERENCE, plot_line, robust_max, run_title, save  # MuJoCo, matplotlib: loaded only where needed
+    from rigsim.outputs.figures import LEGEND, MEASURED, REFERENCE, mark_peak, plot_line, robust_max, run_title, save  # MuJoCo, matplotlib: loaded only where needed
 
     s, t = result.signals, result.time_s
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -26,7 +26,9 @@ def correction_figure(result, name: str, path: Path) -> Path:
     plot_line(a2, t, s["force_fight/measured_N"], label="measured (load cells)", **MEASURED)
     plot_line(a2, t, s["force_fight/true_N"], color="C3", lw=1.0, label="true")
     scale = robust_max(s["force_fight/true_N"], s["force_fight/reference_N"])
-    a2.set_ylim(-1.25 * scale, 1.25 * scale)
+    peak = mark_peak(a2, result)  # the run's force_fight_max_abs_N, where it is, inside the axis
+    lim = max(1.25 * scale, 1.08 * peak.abs_N if peak is not None else 0.0)
+    a2.set_ylim(-lim, lim)
     a2.set_ylabel("force fight [N]")
     a2.set_xlabel("time [s]")
     a2.legend(**LEGEND)

@@ -255,7 +255,7 @@ def surface_figure(result, path):
     # the colour range of both panels (a scenario without a static mismatch has a zero truth: friction_reversal)
     lim = max(np.nanmax(np.abs(tru)), np.nanmax(np.abs(ident)), 1e-9) * 1e6
     levels = _nice_levels(lim)
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.6), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.9), sharey=True, layout="constrained")  # titles, colour bars
     cf, cx = (net.centres_physical()[k] for k in (kf, kx))
     CF, CX = np.meshgrid(cf, cx)
     for ax, Z, title in ((axes[0], ident, "identified by the GRNN"), (axes[1], tru, "true (injected)")):
@@ -283,7 +283,7 @@ def surface_figure(result, path):
     fig.suptitle(f"{result.scenario.name}: identified mismatch{slice_note}, error "
                  f"{m.get('identification_error_rms_m', math.nan) * 1e6:.2f} µm RMS "
                  f"({m.get('identification_error_relative', math.nan) * 100:.1f} % of the true mismatch)")
-    return save(fig, path, tight_layout=False, bbox_inches="tight")
+    return save(fig, path, tight_layout=False)
 
 
 def transitions_figure(result, path):

@@ -4,7 +4,9 @@ words whose units are the axes', one colour and line style per EMA in every figu
 from __future__ import annotations
 
 import csv
+import json
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -16,7 +18,8 @@ import numpy as np  # noqa: E402
 from rigsim.base.files import whole  # noqa: E402
 from rigsim.model.names import ema_number  # noqa: E402
 from rigsim.outputs.palette import EMA_RGB, GROUP_RGB, ema_hex  # noqa: E402
-from rigsim.simulation.metrics import rms, unstable  # noqa: E402
+from rigsim.simulation.scenario import key_part  # noqa: E402
+from rigsim.simulation.metrics import force_fight_peak, force_fights, rms, unstable  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
 
 
@@ -36,17 +39,146 @@ plt.rcParams.update(STYLE)
 
 def save(fig, path: Path, tight_layout: bool = True, **kwargs) -> Path:
     """Write ``fig`` to ``path`` with the chosen format's suffix and the figures' dpi, and close it;
-    returns the path written."""
+    returns the path written. Before it is written, laid out so that nothing is hidden: a numerically
+    constant series gets a fixed range (:func:`_constant_range`), a title wider than its axes (or a
+    suptitle than the figure) is wrapped, and a legend that would cover data in its axes goes beside them
+    (:func:`_clear_legends`)."""
     # laid out at the output's dpi: savefig then finds every text's extent in the canvas's renderer cache
     # (laid out at one dpi and drawn at another, each text would be measured twice: a good share of the
     # figure time)
     fig.set_dpi(OUTPUT["dpi"])
+    for ax in fig.axes:
+        _constant_range(ax)
     if tight_layout:
+        # twice: the first layout can change an axis' ticks, and with them the room its labels need (a
+        # y label cut off at the figure's edge)
         fig.tight_layout()
+        fig.tight_layout()
+    elif fig.get_layout_engine() is not None:  # constrained: its layout is made as it draws
+        fig.draw_without_rendering()
+    for step in (_clear_legends,) * 3 + (_wrap_titles, _clear_legends):  # again after a new layout: it moves "best" places
+        if step(fig, fig.canvas.get_renderer()) and tight_layout:
+            fig.tight_layout()
     path = Path(path).with_suffix("." + OUTPUT["format"])
     fig.savefig(path, dpi=OUTPUT["dpi"], **kwargs)
     plt.close(fig)
     return path
+
+
+CONSTANT_SPAN = 1e-6  # data spanning less than this fraction of its magnitude: a constant (and round-off)
+
+
+def _constant_range(ax) -> bool:
+    """A y axis whose data is numerically constant (a held hinge moment: ±4e-8 kN·m of round-off on
+    2 kN·m) gets ±10 % of the value (±1 about zero) and plain tick labels, instead of an axis of round-off
+    under an offset ("1e−8+2"); True if it did."""
+    if ax.get_yscale() != "linear" or not ax.get_autoscaley_on() or not (ax.lines or ax.collections):
+        return False
+    y0, y1 = ax.dataLim.intervaly
+    if not (np.isfinite(y0) and np.isfinite(y1)) or y1 - y0 > CONSTANT_SPAN * max(abs(y0), abs(y1)):
+        return False
+    c = 0.5 * (y0 + y1)
+    half = 0.1 * abs(c) if c else 1.0
+    ax.set_ylim(c - half, c + half)
+    fmt = ax.yaxis.get_major_formatter()
+    if hasattr(fmt, "set_useOffset"):
+        fmt.set_useOffset(False)
+    return True
+
+
+def _wrap_titles(fig, renderer) -> bool:
+    """Wrap each axes' title wider than its axes, and the figure's suptitle wider than the figure, at
+    spaces (titles that would run into each other or off the figure); True if it wrapped one."""
+    done = False
+    items = [(ax.title, ax.get_window_extent(renderer).width) for ax in fig.axes if ax.get_title()]
+    if fig._suptitle is not None and fig._suptitle.get_text():
+        items.append((fig._suptitle, 0.96 * fig.bbox.width))
+    for text, room in items:
+        width = text.get_window_extent(renderer).width
+        if width <= room:
+            continue
+        lines = text.get_text().split("\n")
+        longest = max(len(line) for line in lines)
+        chars = max(12, int(longest * room / width) - 1)
+        text.set_text("\n".join(w for line in lines for w in textwrap.wrap(line, chars) or [""]))
+        done = True
+    return done
+
+
+def _hits(points: np.ndarray, box) -> bool:
+    """Whether a polyline of display points (n×2, NaN breaks it) enters ``box`` (a point inside, or a
+    segment across it: Liang–Barsky clipping of every segment)."""
+    a, b = points[:-1], points[1:]
+    if len(points) == 1:
+        a = b = points
+    keep = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+    a, d = a[keep], (b - a)[keep]
+    lo, hi = np.zeros(len(a)), np.ones(len(a))
+    inside = np.ones(len(a), bool)
+    for p, q in ((-d[:, 0], a[:, 0] - box.x0), (d[:, 0], box.x1 - a[:, 0]),
+                 (-d[:, 1], a[:, 1] - box.y0), (d[:, 1], box.y1 - a[:, 1])):
+        zero = p == 0
+        inside &= ~(zero & (q < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(zero, 0.0, q / np.where(zero, 1.0, p))
+        lo = np.where(~zero & (p < 0), np.maximum(lo, r), lo)
+        hi = np.where(~zero & (p > 0), np.minimum(hi, r), hi)
+    return bool(np.any(inside & (lo <= hi)))
+
+
+def _covers_data(ax, box) -> bool:
+    """Whether a data line or marker of ``ax`` passes through ``box`` (display coordinates)."""
+    from matplotlib.cbook import STEP_LOOKUP_MAP  # matplotlib: loaded only where needed
+
+    for line in ax.get_lines():
+        xy = np.asarray(line.get_xydata(), float)
+        if line.get_visible() and len(xy):
+            style = line.get_drawstyle()
+            if style in STEP_LOOKUP_MAP and style != "default":  # drawn as steps: through their corners
+                xy = np.column_stack(STEP_LOOKUP_MAP[style](xy[:, 0], xy[:, 1]))
+            p = line.get_transform().transform(xy)
+            if line.get_linestyle() in ("None", "none", "", " "):
+                if any(_hits(p[k:k + 1], box) for k in range(len(p))):
+                    return True
+            elif _hits(p, box):
+                return True
+    for coll in ax.collections:
+        if type(coll).__name__ == "PathCollection" and len(coll.get_offsets()):
+            p = coll.get_offset_transform().transform(np.asarray(coll.get_offsets(), float))
+            if any(_hits(p[k:k + 1], box) for k in range(len(p))):
+                return True
+    return False
+
+
+def _clear_legends(fig, renderer) -> bool:
+    """A legend inside its axes that covers a data line or marker there (or in a twin sharing its place)
+    goes beside the axes, on the right, past a twin's labels (matplotlib's "best" place can be the least
+    covered, not a free one); True if a legend moved."""
+    from matplotlib.transforms import Bbox  # matplotlib: loaded only where needed
+
+    moved = False
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is None or not leg.get_visible():
+            continue
+        ab = ax.get_window_extent(renderer)
+        twins = [o for o in fig.axes if o is not ax and np.allclose(o.get_position().bounds, ax.get_position().bounds)]
+        if getattr(leg, "_beside", False):  # moved: kept past the twins' labels as the layout changes
+            x = max([1.01] + [(o.get_tightbbox(renderer).x1 - ab.x0) / ab.width + 0.01 for o in twins])
+            if abs(x - leg._beside) > 1e-3:
+                leg.set_bbox_to_anchor((x, 1.0), transform=ax.transAxes)
+                leg._beside, moved = x, True
+            continue
+        if leg.get_bbox_to_anchor() is not ax.bbox:
+            continue
+        b = leg.get_window_extent(renderer)
+        box = Bbox([[max(b.x0, ab.x0) + 1, max(b.y0, ab.y0) + 1], [min(b.x1, ab.x1) - 1, min(b.y1, ab.y1) - 1]])
+        if any(_covers_data(o, box) for o in [ax] + twins):
+            x = max([1.01] + [(o.get_tightbbox(renderer).x1 - ab.x0) / ab.width + 0.01 for o in twins])
+            leg.set_loc("upper left")
+            leg.set_bbox_to_anchor((x, 1.0), transform=ax.transAxes)
+            leg._beside, moved = x, True
+    return moved
 
 
 def envelope(t: np.ndarray, y: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, np.ndarray]:
@@ -105,10 +237,16 @@ def robust_max(*ys) -> float:
 def force_fight(result: RunResult, path: Path) -> Path:
     """Actuator forces, and the force fight — true and as the load cells see it — scaled to itself, with
     the static prediction of the injected mismatch (Eq. 10) beside it where that is much larger (a
-    compensated run: ±4 kN of prediction would flatten a ±50 N result)."""
+    compensated run: ±4 kN of prediction would flatten a ±50 N result). With three or more EMAs, every
+    EMA's true z_k. The peak of the title (``force_fight_max_abs_N``) is marked where it is, and the axis
+    holds it."""
     s, t = result.signals, result.time_s
-    true, meas, static = s["force_fight/true_N"], s["force_fight/measured_N"], s["truth/static_force_fight_N"]
-    scale = robust_max(true, meas)
+    meas, static = s["force_fight/measured_N"], s["truth/static_force_fight_N"]
+    fights = force_fights(s)
+    two = len(result.builds) <= 2
+    trues = ({None: s["force_fight/true_N"]} if two else
+             {e: fights.per_ema[e] for e in result.builds if e in fights.per_ema})
+    scale = robust_max(meas, *trues.values())
     separate = robust_max(static) > 3.0 * scale
     fig, axes = plt.subplots(3 if separate else 2, 1, figsize=(9, 8 if separate else 6), sharex=True)
     a1, a2 = axes[0], axes[1]
@@ -116,19 +254,24 @@ def force_fight(result: RunResult, path: Path) -> Path:
         plot_line(a1, t, s[f"{e}/force_N"] / 1e3, label=_ema_label(e), **_ema_kw(k))
     a1.set_ylabel("actuator force [kN]\n(compression +)")
     a1.legend(**LEGEND)
-    two = len(result.builds) == 2
-    plot_line(a2, t, meas, label="measured (load cells, through the bus)", **MEASURED)
-    plot_line(a2, t, true, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true (in the load paths)")
+    plot_line(a2, t, meas, label="measured (load cells, through the bus)" + ("" if two else ": z_1"), **MEASURED)
+    for k, (e, z) in enumerate(trues.items()):
+        style = dict(color=FORCE_FIGHT_COLOUR, lw=1.0) if e is None else _ema_kw(list(result.builds).index(e))
+        plot_line(a2, t, z, label="true (in the load paths)" if e is None else f"{_ema_label(e)} true z_{e[3:]}",
+                  **style)
     if separate:
-        a2.set_ylim(-1.25 * scale, 1.25 * scale)
         a3 = axes[2]
         plot_line(a3, t, static / 1e3, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
-        plot_line(a3, t, true / 1e3, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true")
+        plot_line(a3, t, fights.run / 1e3, color=FORCE_FIGHT_COLOUR, lw=1.0, label="true" + ("" if two else " (worst EMA)"))
         a3.set_ylabel("force fight [kN]")
         a3.legend(**LEGEND)
     else:
         plot_line(a2, t, static, **REFERENCE, label="static prediction: Eq. 10 × injected mismatch")
-    a2.set_ylabel(("force fight F1 − F2 [N]" if two else "force fight F1 − mean of the others [N]"))
+    peak = mark_peak(a2, result)
+    if separate:  # scaled to the force fight, the peak inside
+        lim = max(1.25 * scale, 1.08 * peak.abs_N if peak is not None else 0.0)
+        a2.set_ylim(-lim, lim)
+    a2.set_ylabel(("force fight F1 − F2 [N]" if two else "force fight z_k [N]\n(F_k − mean of the others)"))
     a2.legend(**LEGEND)
     axes[-1].set_xlabel("time [s]")
     for a in axes:
@@ -137,6 +280,17 @@ def force_fight(result: RunResult, path: Path) -> Path:
     run_title(a1, result, f"actuator forces and force fight (RMS {m['force_fight_rms_N']:.1f} N, "
                        f"peak {m['force_fight_max_abs_N']:.1f} N)")
     return save(fig, path)
+
+
+def mark_peak(ax, result: RunResult):
+    """Mark the run's force-fight peak (``force_fight_max_abs_N``: :func:`rigsim.simulation.metrics.force_fight_peak`)
+    on ``ax`` (in N), labelled with its value, EMA (three or more) and time; returns it (None: no samples)."""
+    peak = force_fight_peak(result.signals)
+    if peak is not None:
+        where = "" if peak.ema is None else f"{_ema_label(peak.ema)}, "
+        ax.plot([peak.time_s], [peak.value_N], "o", mfc="none", mec="k", ms=7, mew=1.2,
+                label=f"peak {peak.abs_N:.1f} N ({where}{peak.time_s:.2f} s)")
+    return peak
 
 
 def positions(result: RunResult, path: Path) -> Path:
@@ -310,7 +464,12 @@ def quantity(key: str, values=()) -> tuple[str, float]:
     1e6); ``rig.rates.bus_latency_s`` -> ("bus latency [ms]", 1e3); ``force_fight_rms_N`` over
     kilonewtons -> ("force fight rms [kN]", 1e-3)."""
     parts = key.replace("/", ".").split(".")  # a field path or a signal name
-    if len(parts) > 1 and parts[0] in _PREFIXES:
+    if len(parts) > 1 and parts[0] in ("controllers", "monitors") and key_part(parts[1])[0] == "custom":
+        # controllers.custom[0].settings.k_i: "user controller 1 k i"; controllers.custom: "user controllers"
+        index = key_part(parts[1])[1]
+        rest = parts[3:] if len(parts) > 3 and parts[2] == "settings" else parts[2:]
+        parts = [f"user {parts[0] if index is None else parts[0][:-1] + f' {index + 1}'}"] + rest
+    elif len(parts) > 1 and parts[0] in _PREFIXES:
         parts = parts[1:]
     if len(parts) > 1 and parts[0] == "rates":  # rig.rates.bus_latency_s: "bus latency"
         parts = parts[1:]
@@ -350,15 +509,15 @@ def stages_force_fight(results, path: Path) -> Path | None:
         return None
     scenario = results[0][1].scenario.name.split("/")[0]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [2.6, 1.0]})
-    rms_N = [rms(r.signals["force_fight/true_N"]) for _, r in results]  # NaN for a stage without samples
+    rms_N = [r.metrics["force_fight_rms_N"] for _, r in results]  # the metrics' (NaN: a stage without samples)
     # over time, the stages that ran the same trajectory as the last (the comparison: playback against
     # the feedback alone); a longer learning stage would flatten them
     last = results[-1][1].scenario.duration_s
     same = [k for k, (_, r) in enumerate(results) if abs(r.scenario.duration_s - last) < 1e-9]
     for k in (same if len(same) >= 2 else range(len(results))):
         name, r = results[k]
-        plot_line(a1, r.time_s, r.signals["force_fight/true_N"], color=f"C{k % 10}", lw=0.8, alpha=0.9,
-              label=f"{name}: RMS {rms_N[k]:.0f} N")
+        plot_line(a1, r.time_s, force_fights(r.signals).run, color=f"C{k % 10}", lw=0.8, alpha=0.9,
+                  label=f"{name}: RMS {rms_N[k]:.1f} N")
     a1.set_xlabel("time in the stage [s]")
     a1.set_ylabel("true force fight ΔF [N]")
     a1.legend(**LEGEND)
@@ -380,42 +539,105 @@ def _unstable(row: dict) -> bool:
     return unstable(row)
 
 
+NOT_COMPUTED = dict(marker="v", ls="none", ms=6, mfc="none", mec="0.35", mew=1.0)  # a null metric: at the axis' foot
+NOT_COMPUTED_CELL = "0.86"  # a heat map's cell whose metric is null
+FAILED_CELL = dict(facecolor="0.86", hatch="xxx", edgecolor="r", lw=0.0)  # ... whose run failed
+
+
+def _axis_values(rows: list[dict], k: str) -> tuple[list, dict | None]:
+    """The distinct values of varied field ``k`` in the order met, and None if they are numbers (a
+    numeric axis) or else each value's position on a categorical axis (lists such as ``faults`` or
+    ``controllers.custom``)."""
+    values = list({_key(r.get(k)): r.get(k) for r in rows}.values())
+    if all(_num(v) for v in values):
+        return values, None
+    return values, {_key(v): j for j, v in enumerate(values)}
+
+
+def _key(v) -> str:
+    return json.dumps(v, sort_keys=True, default=str)
+
+
+def _value_labels(k: str, values: list) -> list[str]:
+    """Categorical values as tick labels: faults in words; user controllers by their settings when they
+    are the same objects (``k_i=2``), else by object and settings; anything else in short."""
+    def controllers(v):
+        return isinstance(v, list) and all(isinstance(c, dict) and "object" in c for c in v)
+
+    same_objects = all(controllers(v) for v in values) and len({_key([c["object"] for c in v]) for v in values}) == 1
+    out = []
+    for v in values:
+        if k == "faults" or (isinstance(v, list) and v and all(isinstance(f, dict) and "kind" in f for f in v)):
+            text = _fault_label(v)
+        elif controllers(v):
+            text = "; ".join(("" if same_objects else c["object"] + " ")
+                             + ", ".join(f"{a}={b:g}" if _num(b) else f"{a}={b}" for a, b in c.get("settings", {}).items())
+                             for c in v) or "none"
+        else:
+            text = str(v)
+        out.append(text if len(text) <= 40 else text[:39] + "…")
+    return out
+
+
 def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid: dict, folder: Path,
                   name: str = "sweep") -> list[Path]:
     """Each metric against each varied parameter — in a two-parameter grid one line per value of the
-    other parameter — with unstable designs (a ``*_stable`` metric false, as ``feedback_stable``) as red crosses and failed points as
-    red lines; and a heat map per metric when the sweep is a two-parameter grid (log colours when its
-    range spans more than 20×). Labels in words with engineering units, titles "sweep: what"."""
+    other parameter; a parameter whose values are not numbers (a list of faults or of user controllers)
+    on a categorical axis — with unstable designs (a ``*_stable`` metric false, as ``feedback_stable``) as
+    red crosses, failed points as red lines and points whose metric is not computed (null: no force-sign
+    change in the run, for one) as grey triangles at the axis' foot; and a heat map per metric when the
+    sweep is a two-parameter grid (:func:`_sweep_heatmap`). Labels in words with engineering units,
+    titles "sweep: what"."""
+    from matplotlib.transforms import blended_transform_factory  # matplotlib: loaded only where needed
+
     paths = []
     ok = [r for r in rows if r["status"] == "completed"]
     bad = [r for r in rows if r["status"] != "completed"]
     for m in metrics:
         m_label, m_scale = quantity(m, [r[m] for r in ok if _num(r.get(m))])
+        missing = [r for r in ok if not _num(r.get(m))]
         fig, axes = plt.subplots(1, len(varied), figsize=(4.8 * len(varied), 4.0), squeeze=False)
         for ax, k in zip(axes[0], varied):
-            k_label, k_scale = quantity(k, [r[k] for r in rows if _num(r.get(k))])
+            values, categories = _axis_values(rows, k)
+            if categories is None:
+                k_label, k_scale = quantity(k, values)
+                x_of = lambda r, k=k, s=k_scale: r[k] * s  # noqa: E731
+            else:
+                k_label, k_scale = quantity(k)[0], 1.0
+                x_of = lambda r, k=k, c=categories: c[_key(r.get(k))]  # noqa: E731
             others = [o for o in varied if o != k]
             groups = {}
             for r in ok:
-                if _num(r.get(k)) and _num(r.get(m)):
-                    groups.setdefault(tuple(r[o] for o in others) if len(others) == 1 else (), []).append(r)
-            for j, (g, rs) in enumerate(sorted(groups.items(), key=lambda kv: kv[0])):
-                rs = sorted(rs, key=lambda r: r[k])
-                if g:
-                    o_label, o_scale = quantity(others[0], [r[others[0]] for r in rows if _num(r.get(others[0]))])
-                    lab = f"{o_label.rsplit(' [', 1)[0]} {g[0] * o_scale:.3g}{' ' + o_label.rsplit('[', 1)[1][:-1] if '[' in o_label else ''}"
+                if _num(r.get(m)):
+                    groups.setdefault(_key(r[others[0]]) if len(others) == 1 else "", []).append(r)
+            o_values = _axis_values(rows, others[0]) if len(others) == 1 else None
+            order = (lambda kv: kv[1][0][others[0]]) if o_values is not None and o_values[1] is None else None
+            for j, (g, rs) in enumerate(sorted(groups.items(), key=order) if order else groups.items()):
+                rs = sorted(rs, key=x_of)
+                if g and o_values[1] is None:
+                    o_label, o_scale = quantity(others[0], o_values[0])
+                    v = rs[0][others[0]]
+                    lab = f"{o_label.rsplit(' [', 1)[0]} {v * o_scale:.3g}{' ' + o_label.rsplit('[', 1)[1][:-1] if '[' in o_label else ''}"
+                elif g:
+                    lab = _value_labels(others[0], o_values[0])[o_values[1][g]]
                 else:
                     lab = None
-                xs = [r[k] * k_scale for r in rs]
+                xs = [x_of(r) for r in rs]
                 ys = [r[m] * m_scale for r in rs]
                 ax.plot(xs, ys, "o-" if g else "o", ms=4, lw=0.9, color=f"C{j % 10}", label=lab)
-                bx = [r[k] * k_scale for r in rs if _unstable(r)]
+                bx = [x_of(r) for r in rs if _unstable(r)]
                 by = [r[m] * m_scale for r in rs if _unstable(r)]
                 if bx:
                     ax.plot(bx, by, "x", color="r", ms=9, mew=2, label="unstable design" if j == 0 else None)
-            for r in bad:
-                if _num(r.get(k)):
-                    ax.axvline(r[k] * k_scale, color="r", alpha=0.3, lw=0.8)
+            if missing:
+                foot = blended_transform_factory(ax.transData, ax.transAxes)
+                ax.plot([x_of(r) for r in missing], [0.04] * len(missing), transform=foot,
+                        label="not computed (null)", **NOT_COMPUTED)
+            for n_bad, r in enumerate([r for r in bad if categories is not None or _num(r.get(k))]):
+                ax.axvline(x_of(r), color="r", alpha=0.3, lw=0.8, label="failed point" if n_bad == 0 else None)
+            if categories is not None:
+                ax.set_xticks(range(len(values)), _value_labels(k, values), rotation=20, ha="right")
+                ax.set_xlim(-0.5, len(values) - 0.5)
             ax.set_xlabel(k_label)
             ax.set_ylabel(m_label)
             vals = [r[m] for r in ok if _num(r.get(m))]
@@ -424,37 +646,70 @@ def sweep_figures(rows: list[dict], varied: list[str], metrics: list[str], grid:
             ax.grid(True, which="both", alpha=0.3)
             if any(lbl for lbl in ax.get_legend_handles_labels()[1]):
                 ax.legend(**LEGEND)
-        fig.suptitle(f"{name}: {m_label.rsplit(' [', 1)[0]}" + (f" ({len(bad)} failed point(s): red lines)" if bad else ""),
+        notes = ([f"{len(missing)} of {len(ok)} completed points not computed: ▽"] if missing else []) + (
+            [f"{len(bad)} failed: red lines"] if bad else [])
+        fig.suptitle(f"{name}: {m_label.rsplit(' [', 1)[0]}" + (f" ({'; '.join(notes)})" if notes else ""),
                      fontsize=TITLE_SIZE)
         paths.append(save(fig, folder / f"summary_{m}.png"))
     if len(grid) == 2:
-        paths += [_sweep_heatmap(ok, grid, m, name, folder) for m in metrics]
+        paths += [_sweep_heatmap(rows, grid, m, name, folder) for m in metrics]
     return paths
 
 
-def _sweep_heatmap(ok: list[dict], grid: dict, m: str, name: str, folder: Path) -> Path:
-    """The heat map of metric ``m`` over a two-parameter grid (:func:`sweep_figures`)."""
+def _sweep_heatmap(rows: list[dict], grid: dict, m: str, name: str, folder: Path) -> Path:
+    """The heat map of metric ``m`` over a two-parameter grid (:func:`sweep_figures`): each cell its value
+    (in black or white, whichever reads on its colour), an unstable design framed in red, a point whose
+    metric is not computed (null) plain grey, a failed point hatched red; a legend says which is which."""
+    from matplotlib.patches import Patch, Rectangle  # matplotlib: loaded only where needed
+
     (k1, v1), (k2, v2) = grid.items()
-    l1, s1 = quantity(k1, v1)
-    l2, s2 = quantity(k2, v2)
+    cat1, cat2 = _axis_values([{k1: v} for v in v1], k1)[1], _axis_values([{k2: v} for v in v2], k2)[1]
+    l1, s1 = quantity(k1, v1) if cat1 is None else (quantity(k1)[0], 1.0)
+    l2, s2 = quantity(k2, v2) if cat2 is None else (quantity(k2)[0], 1.0)
     Z = np.full((len(v2), len(v1)), np.nan)
     U = np.zeros((len(v2), len(v1)), bool)
-    for r in ok:
+    state = np.full((len(v2), len(v1)), "", dtype=object)  # "", "not computed", "failed"
+    for r in rows:
         if r[k1] in v1 and r[k2] in v2:
-            Z[v2.index(r[k2]), v1.index(r[k1])] = r[m] if _num(r.get(m)) else np.nan
-            U[v2.index(r[k2]), v1.index(r[k1])] = _unstable(r)
+            a, b = v2.index(r[k2]), v1.index(r[k1])
+            if r["status"] != "completed":
+                state[a, b] = "failed"
+            elif _num(r.get(m)):
+                Z[a, b] = r[m]
+                U[a, b] = _unstable(r)
+            else:
+                state[a, b] = "not computed"
     m_label, m_scale = quantity(m, Z[np.isfinite(Z)].ravel())
-    fig, ax = plt.subplots(figsize=(6.8, 5))
+    fig, (ax, key) = plt.subplots(2, 1, figsize=(6.8, 5.6), gridspec_kw={"height_ratios": [1.0, 0.09]})
     norm = colour_norm((Z * m_scale).ravel())
-    im = ax.imshow(Z * m_scale, origin="lower", aspect="auto", cmap="viridis", norm=norm)
-    ax.set_xticks(range(len(v1)), [f"{v * s1:.3g}" for v in v1])
-    ax.set_yticks(range(len(v2)), [f"{v * s2:.3g}" for v in v2])
+    cmap = plt.get_cmap("viridis").with_extremes(bad=NOT_COMPUTED_CELL)
+    im = ax.imshow(Z * m_scale, origin="lower", aspect="auto", cmap=cmap, norm=norm)
+    ax.set_xticks(range(len(v1)), [f"{v * s1:.3g}" for v in v1] if cat1 is None else _value_labels(k1, v1))
+    ax.set_yticks(range(len(v2)), [f"{v * s2:.3g}" for v in v2] if cat2 is None else _value_labels(k2, v2))
     ax.set_xlabel(l1)
     ax.set_ylabel(l2)
     for (a, b), z in np.ndenumerate(Z):
-        txt = "failed" if np.isnan(z) else f"{z * m_scale:.3g}" + ("\nunstable" if U[a, b] else "")
-        ax.text(b, a, txt, ha="center", va="center", fontsize=7, color="r" if U[a, b] else "w")
+        if state[a, b] == "failed":
+            ax.add_patch(Rectangle((b - 0.5, a - 0.5), 1, 1, **FAILED_CELL))
+            ax.text(b, a, "failed", ha="center", va="center", fontsize=7, color="r", fontweight="bold",
+                    bbox=dict(facecolor="w", edgecolor="none", pad=1.5))
+        elif state[a, b] == "not computed":
+            ax.text(b, a, "not\ncomputed", ha="center", va="center", fontsize=7, color="0.2")
+        elif np.isfinite(z):
+            r, g, bl, _ = cmap(norm(z * m_scale))
+            ink = "k" if 0.299 * r + 0.587 * g + 0.114 * bl > 0.5 else "w"
+            ax.text(b, a, f"{z * m_scale:.3g}" + ("\nunstable" if U[a, b] else ""), ha="center", va="center",
+                    fontsize=7, color=ink)
+            if U[a, b]:
+                ax.add_patch(Rectangle((b - 0.45, a - 0.45), 0.9, 0.9, fill=False, edgecolor="r", lw=1.5))
     fig.colorbar(im, ax=ax, label=m_label + (" (log scale)" if type(norm).__name__ == "LogNorm" else ""))
+    marks = [(U.any(), Patch(fill=False, edgecolor="r", lw=1.5, label="unstable design")),
+             ((state == "not computed").any(), Patch(facecolor=NOT_COMPUTED_CELL, label="not computed (null metric)")),
+             ((state == "failed").any(), Patch(**{**FAILED_CELL, "lw": 0.5}, label="failed point"))]
+    key.axis("off")
+    handles = [h for present, h in marks if present]
+    if handles:
+        key.legend(handles=handles, loc="center", ncol=len(handles), frameon=False)
     ax.set_title(f"{name}: {m_label.rsplit(' [', 1)[0]} over the grid", fontsize=TITLE_SIZE)
     return save(fig, folder / f"heatmap_{m}.png")
 

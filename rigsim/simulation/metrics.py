@@ -4,13 +4,17 @@ Force-fight figures use the true force fight ΔF = F_1 - F_2 in the load paths (
 truth), over the whole run; ``*_measured_*`` use what the rig computer sees through its load cells.
 With N EMAs, EMA k's force fight is its force against the mean of the others', z_k = F_k - mean_{j≠k} F_j
 (``emaK_force_fight_rms_N``; for two EMAs z_1 = -z_2 = ΔF), ``force_fight/true_N`` is z_1 of the EMAs
-driven, and ``force_fight_rms_N`` / ``force_fight_max_abs_N`` are those of the worst EMA (for two EMAs: of
-ΔF itself). With three or more, once the monitors passivate an EMA the others' mean is over the EMAs
-still driven and the passivated one's force fight is 0 (:func:`driven_force_fights`); the run's force
-fight is then the worst EMA's sample by sample.
+driven, ``force_fight_rms_N`` and the other RMS and mean figures are those of the worst EMA by RMS (for two
+EMAs: of ΔF itself), and the peaks (``force_fight_max_abs_N``, ``force_fight_max_abs_reversals_N``) are
+the largest |z_k| over every EMA and every sample (:func:`force_fight_peak`: which EMA, when). With three
+or more, once the monitors passivate an EMA the others' mean is over the EMAs still driven and the
+passivated one's force fight is 0 (:func:`driven_force_fights`); the run's force fight is then the worst
+EMA's sample by sample.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,13 +33,13 @@ METRICS = (
     Signal("ema_count", "", "EMAs on the surface", "run"),
     Signal("seed", "", "the scenario's seed", "run"),
     Signal("force_fight_rms_N", "N", "RMS of the true force fight ΔF (N > 2: the worst EMA's z_k)", "metrics"),
-    Signal("force_fight_max_abs_N", "N", "peak |ΔF|", "metrics"),
+    Signal("force_fight_max_abs_N", "N", "peak |ΔF| (N > 2: the largest |z_k| of every EMA)", "metrics"),
     Signal("force_fight_mean_N", "N", "mean ΔF", "metrics"),
     Signal("force_fight_measured_rms_N", "N", "RMS of the force fight the load cells show", "metrics"),
     Signal("force_fight_rms_last10pct_N", "N", "RMS of ΔF over the last 10 % of the run", "metrics"),
     Signal("force_fight_rms_reversals_N", "N", "RMS of ΔF within ±50 ms of the rods' motion reversals "
            "(null without one)", "metrics"),
-    Signal("force_fight_max_abs_reversals_N", "N", "largest |ΔF| there", "metrics"),
+    Signal("force_fight_max_abs_reversals_N", "N", "largest |ΔF| there (N > 2: of every EMA's z_k)", "metrics"),
     Signal("force_fight_rms_transitions_N", "N", "RMS of ΔF during force-sign changes (null without one)",
            "metrics"),
     Signal("true_mismatch_rms_m", "m", "RMS of the injected position mismatch along the run", "truth"),
@@ -116,12 +120,36 @@ def driven_force_fights(forces: list, passivated: list, emas: list) -> dict | No
     return out
 
 
-def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_time_s: float, status: str) -> dict:
+class ForceFights(NamedTuple):
+    """The force fights of a run (:func:`force_fights`): ``per_ema`` each EMA's z_k (empty with one EMA),
+    ``run`` the run's force fight ΔF (two EMAs: F_1 − F_2; more: the worst EMA's by RMS, or with EMAs
+    passivated the worst driven one's sample by sample), ``peaked`` the series a peak is taken over (two
+    EMAs or one: ΔF itself; more: every EMA's)."""
+
+    per_ema: dict
+    run: np.ndarray
+    peaked: dict
+
+
+class Peak(NamedTuple):
+    """The largest |force fight| of a run: its value (signed), the EMA whose z_k it is (None: ΔF of two
+    EMAs), the sample's index and time."""
+
+    value_N: float
+    ema: str | None
+    index: int
+    time_s: float
+
+    @property
+    def abs_N(self) -> float:
+        return abs(self.value_N)
+
+
+def force_fights(signals: dict[str, np.ndarray]) -> ForceFights:
+    """Every EMA's force fight and the run's, as the metrics take them (the module's docstring)."""
     emas = ema_names(signals)
     n = len(emas)
     ff = signals["force_fight/true_N"]
-    ffm = signals["force_fight/measured_N"]
-    dx = signals["truth/mismatch_m"]
     forces = [signals[f"{e}/force_N"] for e in emas]
     total = sum(forces)
     # EMA k against the mean of the others
@@ -134,8 +162,38 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         ff = z[np.argmax(np.abs(z), axis=0), np.arange(z.shape[1])]
     elif n > 2:  # the worst EMA; two EMAs keep ΔF = F_1 - F_2 itself
         ff = max(per_ema.values(), key=rms)
+    return ForceFights(per_ema, ff, per_ema if n > 2 else {None: ff})
+
+
+def force_fight_peak(signals: dict[str, np.ndarray], mask: np.ndarray | None = None) -> Peak | None:
+    """The largest |force fight| over every EMA and every sample (within ``mask``, when given) — the
+    value of ``force_fight_max_abs_N`` (``force_fight_max_abs_reversals_N`` with the reversals' mask), and
+    where it is; None without samples."""
+    t = np.asarray(signals["time_s"], float)
+    best = None
+    for e, z in force_fights(signals).peaked.items():
+        a = np.abs(np.asarray(z, float))
+        if mask is not None:
+            a = np.where(mask, a, -np.inf)
+        if not a.size or not np.isfinite(a.max()):
+            continue
+        k = int(np.argmax(a))
+        if best is None or a[k] > best.abs_N:
+            best = Peak(float(z[k]), e, k, float(t[k]))
+    return best
+
+
+def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_time_s: float, status: str) -> dict:
+    emas = ema_names(signals)
+    n = len(emas)
+    ffm = signals["force_fight/measured_N"]
+    dx = signals["truth/mismatch_m"]
+    forces = [signals[f"{e}/force_N"] for e in emas]
+    total = sum(forces)
+    per_ema, ff, _ = force_fights(signals)
     duration = float(signals["time_s"][-1]) if len(signals["time_s"]) else 0.0
     rev = reversal_mask(signals["time_s"], sum(signals[f"{e}/rod/position_m"] for e in emas) / max(n, 1))
+    peak, peak_rev = force_fight_peak(signals), force_fight_peak(signals, rev) if rev.any() else None
     out = {
         "status": status,
         "duration_s": duration,
@@ -143,14 +201,14 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
         "real_time_factor": duration / wall_time_s if wall_time_s > 0 else float("nan"),
         "ema_count": n,
         "force_fight_rms_N": rms(ff),
-        "force_fight_max_abs_N": float(np.max(np.abs(ff))) if ff.size else float("nan"),
+        "force_fight_max_abs_N": peak.abs_N if peak is not None else float("nan"),
         "force_fight_mean_N": float(np.mean(ff)) if ff.size else float("nan"),
         "force_fight_measured_rms_N": rms(ffm),
         "force_fight_rms_last10pct_N": rms(ff[signals["time_s"] >= 0.9 * duration]),
         # NaN (null in metrics.json) when the run has no force-sign change
         "force_fight_rms_transitions_N": rms(ff[transition_mask(total / n)]),
         "force_fight_rms_reversals_N": rms(ff[rev]),
-        "force_fight_max_abs_reversals_N": float(np.max(np.abs(ff[rev]))) if rev.any() else float("nan"),
+        "force_fight_max_abs_reversals_N": peak_rev.abs_N if peak_rev is not None else float("nan"),
         "true_mismatch_rms_m": rms(dx),
         "true_mismatch_max_abs_m": float(np.max(np.abs(dx))) if dx.size else float("nan"),
         "seed": scenario.seed,

@@ -304,20 +304,50 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
+_INDEXED = re.compile(r"^(?P<key>[^\[\]]+)\[(?P<index>\d+)\]$")
+
+
+def key_part(part: str) -> tuple[str, int | None]:
+    """A part of a dotted key: a table's key, or an entry of a list by its index from 0
+    (``custom[0]`` in ``controllers.custom[0].settings.k_i``): (key, index or None)."""
+    m = _INDEXED.match(part)
+    return (m["key"], int(m["index"])) if m else (part, None)
+
+
 def apply_overrides(data: dict[str, Any], overrides: list) -> dict[str, Any]:
-    """Overrides: ``key=value`` strings (the CLI's --set) or (key path, value) pairs."""
+    """Overrides: ``key=value`` strings (the CLI's --set) or (key path, value) pairs. A part ``name[k]`` of
+    the key is entry k of the list ``name`` (``controllers.custom[0].settings.k_i``: one setting of the
+    first user controller, the entry itself given elsewhere)."""
     data = copy.deepcopy(data)
     for item in overrides:
         path, value = parse_override(item) if isinstance(item, str) else item
+        what = item if isinstance(item, str) else ".".join(path)
         node = data
         for part in path[:-1]:
-            nxt = node.setdefault(part, {})
+            key, index = key_part(part)
+            if index is None:
+                nxt = node.setdefault(key, {})
+            else:
+                nxt = _entry(node, key, index, what)
             if not isinstance(nxt, dict):
-                what = item if isinstance(item, str) else ".".join(path)
                 raise ScenarioError(f"override {what!r}: '{part}' is not a table")
             node = nxt
-        node[path[-1]] = value
+        key, index = key_part(path[-1])
+        if index is None:
+            node[key] = value
+        else:
+            _entry(node, key, index, what)
+            node[key][index] = value
     return data
+
+
+def _entry(node: dict, key: str, index: int, what: str):
+    """Entry ``index`` of the list ``node[key]`` (an override's ``key[index]``)."""
+    seq = node.get(key)
+    if not isinstance(seq, list) or index >= len(seq):
+        have = f"{len(seq)} entries" if isinstance(seq, list) else "no list"
+        raise ScenarioError(f"override {what!r}: '{key}' has no entry {index} ({have}; give the list first)")
+    return seq[index]
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",

@@ -17,7 +17,7 @@ from pydantic import Strict as StrictType
 
 from rigsim.base.errors import ScenarioError
 from rigsim.base.schema import Strict
-from rigsim.simulation.scenario import SCENARIO_DIR, Scenario, _format_errors, _overridden, apply_overrides, read_scenario_dict, resolve_paths, scenario_from_dict
+from rigsim.simulation.scenario import SCENARIO_DIR, Scenario, _format_errors, _overridden, apply_overrides, key_part, read_scenario_dict, resolve_paths, scenario_from_dict
 from rigsim.simulation.metrics import METRICS, registered_controller_metrics, metric_catalogue
 
 DEFAULT_METRICS = ("force_fight_rms_N", "force_fight_max_abs_N")
@@ -233,7 +233,12 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
 def _get(data: dict, dotted: str):
     node = data
     for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
+        key, index = key_part(part)
+        if not isinstance(node, dict) or key not in node:
             return None
-        node = node[part]
+        node = node[key]
+        if index is not None:
+            if not isinstance(node, list) or index >= len(node):
+                return None
+            node = node[index]
     return node
