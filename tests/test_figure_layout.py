@@ -233,6 +233,19 @@ def test_a_user_controllers_setting_is_swept_by_its_dotted_key(tmp_path):
     assert sorted(xs) == pytest.approx([100.0, 200.0, 400.0])  # in µm, a point each
     assert ax.get_xlabel() == "user controller 1 correction limit [µm]"
     real(kept[0])
+    # the same sweep given as whole controller lists: one point per list, on a categorical axis by setting
+    whole = [{"controllers.custom": [{"object": "examples.python_pi:factory", "settings": {"correction_limit_m": v}}],
+              "status": "completed", "force_fight_rms_N": 30.0 + i} for i, v in enumerate((1e-4, 2e-4))]
+    kept.clear()
+    try:
+        plt.close = lambda fig=None: kept.append(fig)
+        figures.sweep_figures(whole, ["controllers.custom"], ["force_fight_rms_N"], {}, tmp_path, name="w")
+    finally:
+        plt.close = real
+    ax = kept[0].axes[0]
+    assert sorted(np.concatenate([line.get_ydata() for line in ax.get_lines()])) == [30.0, 31.0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["correction_limit_m=0.0001", "correction_limit_m=0.0002"]
+    real(kept[0])
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\nbase = "imperfections"\n[grid]\n"controllers.custom[0].settings.k" = [1.0]\n')
     with pytest.raises(Exception, match=r"'custom' has no entry 0"):

@@ -165,13 +165,14 @@ def force_fights(signals: dict[str, np.ndarray]) -> ForceFights:
     return ForceFights(per_ema, ff, per_ema if n > 2 else {None: ff})
 
 
-def force_fight_peak(signals: dict[str, np.ndarray], mask: np.ndarray | None = None) -> Peak | None:
+def force_fight_peak(signals: dict[str, np.ndarray], mask: np.ndarray | None = None,
+                     fights: ForceFights | None = None) -> Peak | None:
     """The largest |force fight| over every EMA and every sample (within ``mask``, when given) — the
     value of ``force_fight_max_abs_N`` (``force_fight_max_abs_reversals_N`` with the reversals' mask), and
-    where it is; None without samples."""
+    where it is; None without samples. ``fights``: :func:`force_fights` of ``signals``, when at hand."""
     t = np.asarray(signals["time_s"], float)
     best = None
-    for e, z in force_fights(signals).peaked.items():
+    for e, z in (fights or force_fights(signals)).peaked.items():
         a = np.abs(np.asarray(z, float))
         if mask is not None:
             a = np.where(mask, a, -np.inf)
@@ -190,10 +191,12 @@ def compute_metrics(signals: dict[str, np.ndarray], scenario: Scenario, wall_tim
     dx = signals["truth/mismatch_m"]
     forces = [signals[f"{e}/force_N"] for e in emas]
     total = sum(forces)
-    per_ema, ff, _ = force_fights(signals)
+    fights = force_fights(signals)
+    per_ema, ff = fights.per_ema, fights.run
     duration = float(signals["time_s"][-1]) if len(signals["time_s"]) else 0.0
     rev = reversal_mask(signals["time_s"], sum(signals[f"{e}/rod/position_m"] for e in emas) / max(n, 1))
-    peak, peak_rev = force_fight_peak(signals), force_fight_peak(signals, rev) if rev.any() else None
+    peak = force_fight_peak(signals, fights=fights)
+    peak_rev = force_fight_peak(signals, rev, fights) if rev.any() else None
     out = {
         "status": status,
         "duration_s": duration,
