@@ -19,7 +19,7 @@ from rigsim.base.files import whole  # noqa: E402
 from rigsim.model.names import ema_number  # noqa: E402
 from rigsim.outputs.palette import EMA_RGB, GROUP_RGB, ema_hex  # noqa: E402
 from rigsim.simulation.scenario import key_part  # noqa: E402
-from rigsim.simulation.metrics import force_fight_peak, force_fights, rms, unstable  # noqa: E402
+from rigsim.simulation.metrics import force_fight_peak, force_fights, unstable  # noqa: E402
 from rigsim.simulation.result import RunResult  # noqa: E402
 
 
