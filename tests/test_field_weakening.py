@@ -17,9 +17,7 @@ import pytest
 
 from rigsim import load_scenario, run
 from rigsim.base.errors import ScenarioError
-from rigsim.blocks.cascade import (CASCADE_PARAMETERS, CASCADE_STATE, current_q_max_at_speed_A, current_tick,
-                                   field_weakening_step)
-from rigsim.blocks.motor import PmsmElectrical
+from rigsim.blocks.cascade import CASCADE_PARAMETERS, current_q_max_at_speed_A, field_weakening_step
 from rigsim.model.params import load_rig
 from rigsim.model.tuning import design_gains
 from rigsim.simulation.derivation import cascade_row
@@ -97,31 +95,14 @@ def test_the_law_is_motulators_voltage_feedback():
     assert current_q_max_at_speed_A(p_mtpv, 6000.0) == pytest.approx(psi_max / L)  # at the voltage circle's top
 
 
-def _motulator_machine():
-    model = pytest.importorskip("motulator.drive.model")
-    mot_utils = pytest.importorskip("motulator.drive.utils")
-    par = mot_utils.SynchronousMachinePars(n_p=MOT.pole_pairs, R_s=MOT.resistance_ohm, L_d=MOT.inductance_q_H,
-                                           L_q=MOT.inductance_q_H, psi_f=MOT.pm_flux_Wb)
-    return model.SynchronousMachine(par)
-
-
 def _held_speed_run(field_weakening: bool, speed_rad_s: float, current_q_demand_A: float, ticks: int):
     """The d,q current loops on rigsim's PMSM and on motulator's machine at a held speed."""
-    from test_motulator import _peer_step
+    pytest.importorskip("motulator.drive.model")
+    from test_motulator import current_loops_on_both
 
     p = _cascade_row() if field_weakening else _cascade_row(field_weakening=0)
-    st_rig, st_peer = CASCADE_STATE.zeros()[0], CASCADE_STATE.zeros()[0]
-    rig_m = PmsmElectrical(MOT.resistance_ohm, MOT.inductance_q_H, MOT.torque_constant_V_s_per_rad, DT,
-                           pole_pairs=MOT.pole_pairs, d_axis=True)
-    peer = _motulator_machine()
-    peer.state.psi_s = complex(MOT.pm_flux_Wb, 0.0)  # no current: the magnet's flux alone, as rigsim starts
     worst = v_peak = 0.0
-    for k in range(ticks):
-        current_tick(st_rig, p, current_q_demand_A, rig_m.current_q_A, rig_m.current_d_A)
-        rig_m.step(st_rig.voltage_q_V, speed_rad_s, voltage_d_V=st_rig.voltage_d_V)
-        i = peer.out.i_s if k else 0j
-        current_tick(st_peer, p, current_q_demand_A, i.imag, i.real)
-        _peer_step(peer, complex(st_peer.voltage_d_V, st_peer.voltage_q_V), speed_rad_s, DT)
+    for _, rig_m, st_rig, peer in current_loops_on_both(p, speed_rad_s, lambda k: current_q_demand_A, ticks):
         i = peer.out.i_s
         worst = max(worst, abs(rig_m.current_d_A - i.real), abs(rig_m.current_q_A - i.imag))
         v_peak = max(v_peak, math.hypot(st_rig.voltage_d_V, st_rig.voltage_q_V))

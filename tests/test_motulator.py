@@ -58,6 +58,27 @@ def _peer_step(machine, u_dq: complex, w_rad_s: float, dt: float, with_inertia: 
     return sol.y[2, -1].real
 
 
+def current_loops_on_both(p, speed_rad_s: float, demand_A, ticks: int, current_integral_A_s: float = 0.0):
+    """The ECU's d,q current loops (``current_tick`` with the cascade parameters ``p``) at a held speed, once on
+    rigsim's PMSM and once on motulator's machine, both from zero current (the magnet's flux alone) and the
+    q integral ``current_integral_A_s``; the q demand ``demand_A(k)`` at tick k. Yields, after each tick,
+    (k, rigsim's PMSM, rigsim's cascade state, motulator's machine)."""
+    st_rig, st_peer = CASCADE_STATE.zeros()[0], CASCADE_STATE.zeros()[0]
+    st_rig.current_integral_A_s = st_peer.current_integral_A_s = current_integral_A_s
+    rig_m = PmsmElectrical(MOT.resistance_ohm, MOT.inductance_q_H, MOT.torque_constant_V_s_per_rad, DT,
+                           pole_pairs=MOT.pole_pairs, d_axis=True)
+    peer = _peer()
+    peer.state.psi_s = complex(MOT.pm_flux_Wb, 0.0)
+    for k in range(ticks):
+        ref = demand_A(k)
+        current_tick(st_rig, p, ref, rig_m.current_q_A, rig_m.current_d_A)
+        rig_m.step(st_rig.voltage_q_V, speed_rad_s, voltage_d_V=st_rig.voltage_d_V)
+        i = peer.out.i_s if k else 0j
+        current_tick(st_peer, p, ref, i.imag, i.real)
+        _peer_step(peer, complex(st_peer.voltage_d_V, st_peer.voltage_q_V), speed_rad_s, DT)
+        yield k, rig_m, st_rig, peer
+
+
 @pytest.mark.parametrize("speed_rad_s", [0.0, 300.0])
 def test_voltage_steps_locked_and_spinning_match_motulator(speed_rad_s):
     """v_q = 20 V and v_d = −15 V steps held over 60 physics steps at a held speed (locked: 0; spinning:
@@ -110,22 +131,12 @@ def test_current_controlled_torque_step_at_speed_matches_motulator():
     assert T == DT
     p = CASCADE_PARAMETERS.pack(**cascade_parameters(gains=g, ecu_period_s=T, speed_max_rad_s=1e3, current_max_A=1e3,
                                                       voltage_max_V=MOT.voltage_max_V, d_axis=True))[0]
-    st_rig, st_peer = CASCADE_STATE.zeros()[0], CASCADE_STATE.zeros()[0]
-    rig_m = PmsmElectrical(MOT.resistance_ohm, MOT.inductance_q_H, MOT.torque_constant_V_s_per_rad, DT,
-                           pole_pairs=MOT.pole_pairs, d_axis=True)
-    peer = _peer()
     w = 400.0
     # start both at the steady state of zero current at this speed (v_q = back-EMF)
-    peer.state.psi_s = complex(MOT.pm_flux_Wb, 0.0)
-    st_rig.current_integral_A_s = st_peer.current_integral_A_s = w * MOT.torque_constant_V_s_per_rad / g.current_i_V_per_A_s
+    integral = w * MOT.torque_constant_V_s_per_rad / g.current_i_V_per_A_s
     worst, i_d_peak = 0.0, 0.0
-    for k in range(200):
-        ref = 20.0 if k >= 10 else 0.0
-        current_tick(st_rig, p, ref, rig_m.current_q_A, rig_m.current_d_A)
-        rig_m.step(st_rig.voltage_q_V, w, voltage_d_V=st_rig.voltage_d_V)
-        i = peer.out.i_s if k else 0j
-        current_tick(st_peer, p, ref, i.imag, i.real)
-        _peer_step(peer, complex(st_peer.voltage_d_V, st_peer.voltage_q_V), w, DT)
+    for k, rig_m, st_rig, peer in current_loops_on_both(p, w, lambda k: 20.0 if k >= 10 else 0.0, 200,
+                                                         current_integral_A_s=integral):
         i = peer.out.i_s
         worst = max(worst, abs(rig_m.current_d_A - i.real), abs(rig_m.current_q_A - i.imag))
         i_d_peak = max(i_d_peak, abs(i.real))
