@@ -13,12 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import run_cli, run_cli_in_process
+from mcap_order import message_order
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from rigsim import load_scenario, run
 from rigsim.engine.signals import channel_of
 from rigsim.outputs.mcaplog import McapLog, read_log
+from rigsim.simulation.scenario import shipped_scenarios
 from rigsim.simulation.simulator import FLUSH_EVERY_S
 
 REPO = Path(__file__).resolve().parent.parent
@@ -86,23 +88,43 @@ def test_mcap_values_equal_the_in_memory_signals(logged_run):
 
 
 def test_bulk_message_records_are_byte_for_byte_what_the_mcap_writer_writes(tmp_path):
-    """The bulk path (BulkMessages) against the writer's own add_message, on two blocks of two channels."""
+    """The bulk path (BulkMessages) against the writer's own add_message, on two blocks of two channels
+    with a series and events merged in by log time: one before the first sample, some between samples and
+    at a sample's time, one later than its block (written with the next) and one after the last block
+    (written at close)."""
     names = ["time_s", "ema1/rod/position_m", "ema1/force_N", "surface/deflection_rad"]
     rng = np.random.default_rng(3)
-    blocks = [(np.arange(k, k + 50) * 1e-3, rng.normal(size=(50, 4))) for k in (0, 50)]
+    blocks = [(np.arange(k, k + 50) * 1e-3, rng.normal(size=(50, 4))) for k in (10, 60)]
+    series = [np.array([0.005, 0.0105, 0.020, 0.0495, 0.0615]), np.array([0.0705, 0.109, 0.2])]
+    weights = [rng.normal(size=(len(ts), 3)) for ts in series]
+    events = [[{"time_s": 0.0302, "kind": "fault", "what": "jam"}], [{"time_s": 0.0603, "kind": "alarm", "what": "a"}]]
     files = []
     for bulk in (True, False):
-        log = McapLog(tmp_path / f"{bulk}.mcap", names, {"m": {"k": "v"}})
+        log = McapLog(tmp_path / f"{bulk}.mcap", names, {"m": {"k": "v"}}, series=("grnn/weights_m",))
         assert log._bulk is not None  # the installed mcap writer is one the bulk path knows
         if not bulk:
             log._bulk = None
-        for t, rows in blocks:
+        for (t, rows), ts, w, ev in zip(blocks, series, weights, events):
+            log.write_series("grnn/weights_m", ts, w)
+            log.write_events(ev)
             log.write_block(t, rows)
         log.close("completed")
         files.append((tmp_path / f"{bulk}.mcap").read_bytes())
+        assert message_order(tmp_path / f"{bulk}.mcap") == {"messages": 100 * 3 + 8 + 2, "chunks": 3,
+                                                          "out_of_order_in_chunk": 0, "out_of_order_in_file": 0}
     assert files[0] == files[1]
-    topics = read_log(tmp_path / "True.mcap")["topics"]
-    np.testing.assert_array_equal(topics["/ema1"]["force_N"], np.concatenate([b[1][:, 2] for b in blocks]))
+    d = read_log(tmp_path / "True.mcap")
+    np.testing.assert_array_equal(d["topics"]["/ema1"]["force_N"], np.concatenate([b[1][:, 2] for b in blocks]))
+    np.testing.assert_array_equal(d["topics"]["/grnn"]["log_time_ns"], np.round(np.concatenate(series) * 1e9))
+    assert d["other_topics"]["/events"]["sequence"] == [0, 1] and d["complete"]
+    with open(tmp_path / "True.mcap", "rb") as f:  # the summary's statistics and the message indices agree
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 310 and summary.statistics.message_start_time == 5_000_000
+        assert summary.statistics.message_end_time == 200_000_000
+        by_index = [(m.log_time, c.topic) for _, c, m in reader.iter_messages(log_time_order=False)]
+    assert [t for t, _ in by_index] == sorted(t for t, _ in by_index)
+    assert len(by_index) == 310
 
 
 def test_mcap_metadata_and_attachment(logged_run):
@@ -488,3 +510,46 @@ def test_the_installed_mcap_is_one_the_bulk_writer_was_checked_against(tmp_path)
         w.start()
         assert BulkMessages.attach(w, {}, Sequences()) is not None
         w.finish()
+
+
+def _log_channels(path: Path) -> set[str]:
+    with open(path, "rb") as f:
+        return {c.topic for c in make_reader(f).get_summary().channels.values()}
+
+
+# 0.6 s past the last fault's onset: blocks of 0.25 s on both sides of it, the 3D frames, the GRNN's
+# series samples and the events all merged in
+@pytest.mark.parametrize("name", shipped_scenarios())
+def test_every_shipped_scenarios_log_is_in_log_time_order(name, tmp_path):
+    """In file order, no message's log time is below one before it, in its chunk or in the file
+    (``mcap doctor --strict-message-order``), read with the official mcap reader, on every shipped
+    scenario's log (each stage's), short runs."""
+    duration = max([0.0] + [f.onset_s for f in load_scenario(name).faults]) + 0.6
+    out = tmp_path / name
+    res = run_cli_in_process("run", name, "--out", str(out), "--no-figures", "--set", f"duration_s={duration:g}")
+    assert res.returncode == 0, res.stderr
+    stages = load_scenario(name).stages
+    for log in [out / st.name / "log.mcap" for st in stages] if stages else [out / "log.mcap"]:
+        order = message_order(log)
+        assert order["chunks"] >= 3 and order["messages"] > 1000, order
+        assert order["out_of_order_in_chunk"] == 0 and order["out_of_order_in_file"] == 0, (log, order)
+        topics = _log_channels(log)
+        assert {"/rig/tf", "/rig/forces"} <= topics  # the 3D frames are among the merged messages
+        sc = load_scenario(log.parent / "scenario.toml")
+        if sc.faults:  # the events too
+            assert "/events" in topics, topics
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["learning_trajectory", "triplex_fault"])
+def test_full_length_logs_are_in_log_time_order(name, tmp_path):
+    """The learning trajectory's stages at full length (90 s of learning: the GRNN's series merged in) and
+    the triplex with its faults (events): no message out of log-time order, in its chunk or in the file."""
+    out = tmp_path / name
+    res = run_cli_in_process("run", name, "--out", str(out), "--no-figures")
+    assert res.returncode == 0, res.stderr
+    stages = load_scenario(name).stages
+    for log in [out / st.name / "log.mcap" for st in stages] if stages else [out / "log.mcap"]:
+        order = message_order(log)
+        assert order["messages"] > 100_000, order
+        assert order["out_of_order_in_chunk"] == 0 and order["out_of_order_in_file"] == 0, (log, order)

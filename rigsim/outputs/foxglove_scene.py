@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 from google.protobuf import descriptor_pb2
-
-from rigsim.outputs.mcap_bulk import Sequences
 
 
 def file_descriptor_set(message_class) -> bytes:
@@ -57,7 +56,9 @@ class FoxgloveScene:
       health as a sphere above its rod end (``scene.STATUS_COLORS``: healthy, a fault acting, passivated).
     """
 
-    def __init__(self, writer, model_xml: str, signal_names: list[str], sequences: Sequences):
+    def __init__(self, writer, model_xml: str, signal_names: list[str], emit: Callable[[int, int, bytes], None]):
+        """``writer`` registers the channels; ``emit(channel, log time [ns], data)`` takes each message (the
+        log's queue, merged by log time with its signals: :class:`rigsim.outputs.mcaplog.McapLog`)."""
         from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # the Foxglove schemas: loaded only where needed
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # the Foxglove schemas: loaded only where needed
 
@@ -67,7 +68,7 @@ class FoxgloveScene:
 
         self.writer, self.scene = writer, RigScene(model_xml)
         self.col = {n: k for k, n in enumerate(signal_names)}
-        self.sequences = sequences
+        self.emit = emit
         self.last_frame_t = -float("inf")
         sid_tf = writer.register_schema("foxglove.FrameTransforms", "protobuf", file_descriptor_set(FrameTransforms))
         sid_sc = writer.register_schema("foxglove.SceneUpdate", "protobuf", file_descriptor_set(SceneUpdate))
@@ -83,7 +84,7 @@ class FoxgloveScene:
             self._status.entities.add(frame_id=self.scene.bodies[0], id=f"status/{e}").spheres.add()
 
     def _add(self, channel: int, t_ns: int, message) -> None:
-        self.writer.add_message(channel, t_ns, message.SerializeToString(), t_ns, sequence=self.sequences.take(channel))
+        self.emit(channel, t_ns, message.SerializeToString())
 
     def _bodies_message(self):
         import mujoco  # MuJoCo: loaded only where needed

@@ -22,6 +22,9 @@ Metadata records ``rigsim`` (version, git revision, seed, resolved scenario and 
 ``ground_truth`` (the injected imperfections) and, last, ``run_status`` (completed / interrupted /
 diverged, the metrics). Attachment ``model.xml``: the MJCF simulated.
 
+Order: every message in log-time order, sample after sample (each sample's channels in turn), the 3D
+frames, series samples and events merged in at their log times (:class:`McapLog`).
+
 Crash safety: the writer flushes (closes a chunk and flushes the stream) after every block of
 samples the simulator sends, ``rigsim.simulation.simulator.FLUSH_EVERY_S`` (0.25 s) of simulated time; a run killed with SIGKILL loses at most the last
 block. :func:`read_log` reads finished and unfinished files alike (``rigsim inspect``).
@@ -40,7 +43,7 @@ from mcap.writer import CompressionType, Writer
 
 from rigsim.engine.signals import channel_of
 from rigsim.outputs.foxglove_scene import FoxgloveScene, file_descriptor_set
-from rigsim.outputs.mcap_bulk import BulkMessages, Sequences, encode_doubles, message_template
+from rigsim.outputs.mcap_bulk import BulkMessages, Sequences, encode_doubles, merge_order, message_template
 from rigsim import __version__
 from rigsim.base.errors import ScenarioError
 from rigsim.outputs.runfolder import to_toml
@@ -99,7 +102,14 @@ def _log_schemas(signal_names: list[str], series: tuple[str, ...]):
 
 class McapLog:
     """Writes one run's log. :meth:`write_block` (rows of the signal table), :meth:`write_series`,
-    :meth:`close` (status)."""
+    :meth:`write_events`, :meth:`close` (status).
+
+    Every message is written in log-time order: in file order, log times never decrease, within a
+    chunk and across the file (``mcap doctor --strict-message-order`` holds; a reader streaming in file
+    order needs no sort). The series samples, events and 3D frames are queued and merged into the next
+    block by log time, so a caller sends a block's series and events before its rows (as
+    :meth:`rigsim.simulation.simulator.Simulator.run` does); what is later than the block waits for the
+    next one."""
 
     def __init__(self, path: Path, signal_names: list[str], metadata: dict[str, dict[str, str]],
                  attachments: dict[str, str] | None = None, series: tuple[str, ...] = (), scene: bool = True):
@@ -134,14 +144,56 @@ class McapLog:
         self.messages = 0
         self._events_channel = None  # /events, registered with the first event
         self._sequences = Sequences()
+        self._pending: list[tuple[int, int, int, bytes]] = []  # (channel, log time [ns], sequence, data) to merge
         self._bulk = BulkMessages.attach(self.writer, self._channels, self._sequences)
-        self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names, self._sequences)
+        self._scene = (FoxgloveScene(self.writer, attachments["model.xml"], signal_names, self._queue)
                        if scene and attachments and "model.xml" in attachments
                        and "surface/deflection_rad" in signal_names else None)
+        self._n_signals = len(signal_names)
+        self._write_pending()  # the 3D scene at t = 0
         self.writer.flush()
 
+    def _queue(self, channel: int, t_ns: int, data: bytes) -> None:
+        """A message (its sequence number taken now) for the next :meth:`write_block` to merge by log time."""
+        self._pending.append((channel, t_ns, self._sequences.take(channel), data))
+
+    def _take_pending(self, upto_ns: int | None = None) -> list:
+        """The queued messages at ``upto_ns`` or earlier (all of them: None); the later ones stay queued."""
+        due = [m for m in self._pending if upto_ns is None or m[1] <= upto_ns]
+        self._pending = [m for m in self._pending if upto_ns is not None and m[1] > upto_ns]
+        return due
+
+    def _write_pending(self) -> None:
+        """Every queued message, in log-time order."""
+        self._write(np.zeros(0, np.int64), np.zeros((0, self._n_signals)), self._take_pending())
+
+    def _write(self, t_ns: np.ndarray, rows: np.ndarray, extras: list) -> None:
+        """Rows at log times ``t_ns`` on every signal channel and the queued messages ``extras``, in
+        log-time order (:func:`rigsim.outputs.mcap_bulk.merge_order`)."""
+        if self._bulk is not None:
+            self._bulk.add_block(t_ns, rows, extras)
+            return
+        extras, before = merge_order(t_ns, extras)
+        add = self.writer.add_message
+        channels = []
+        for cid, idx in self._channels:
+            body, groups = message_template(len(idx))
+            channels.append((cid, self._sequences.take(cid, len(rows)), [encode_doubles(r, body, groups) for r in rows[:, idx]]))
+        j = 0
+        for i in range(len(t_ns) + 1):
+            while j < len(extras) and before[j] == i:
+                cid, t, seq, data = extras[j]
+                add(cid, t, data, t, sequence=seq)
+                j += 1
+            if i < len(t_ns):
+                t = int(t_ns[i])
+                for cid, seq, data in channels:
+                    add(cid, t, data[i], t, sequence=seq + i)
+
     def write_block(self, time_s: np.ndarray, rows: np.ndarray) -> None:
-        """Rows of the signal table (n x n_signals, the order given at construction), then flush.
+        """Rows of the signal table (n x n_signals, the order given at construction; times non-decreasing)
+        with the 3D scene's frames and the series samples and events queued so far up to the block's last
+        time, in log-time order, then flush (the later ones wait for the next block, or :meth:`close`).
 
         The ``mcap`` writer costs a record object and five struct packs a message in Python, of the
         order of the compiled simulation of a physics step. :class:`BulkMessages` writes
@@ -151,35 +203,27 @@ class McapLog:
         if not len(rows):
             return
         t_ns = np.round(np.asarray(time_s) * 1e9).astype(np.int64)
-        if self._bulk is not None:
-            self._bulk.add_block(t_ns, rows)
-        else:
-            add = self.writer.add_message
-            for cid, idx in self._channels:
-                body, groups = message_template(len(idx))
-                seq = self._sequences.take(cid, len(rows))
-                for k, (t, row) in enumerate(zip(t_ns.tolist(), rows[:, idx])):
-                    add(cid, t, encode_doubles(row, body, groups), t, sequence=seq + k)
-        self.messages += len(rows) * len(self._channels)
         if self._scene is not None:
             self._scene.write_block(t_ns, rows)
+        self._write(t_ns, rows, self._take_pending(int(t_ns[-1])))
+        self.messages += len(rows) * len(self._channels)
         self.writer.flush()
 
     def write_series(self, name: str, time_s: np.ndarray, values: np.ndarray) -> None:
-        """Samples of a series named at construction (a few a second: the writer's own path)."""
+        """Samples of a series named at construction (a few a second), written with the next
+        :meth:`write_block` in log-time order."""
         if name not in self._series or not len(values):
             return
         cid, message, field = self._series[name]
         for t, v in zip(np.asarray(time_s), np.asarray(values)):
-            tn = int(round(float(t) * 1e9))
-            self.writer.add_message(cid, tn, message(**{field: v.tolist()}).SerializeToString(), tn,
-                                    sequence=self._sequences.take(cid))
+            self._queue(cid, int(round(float(t) * 1e9)), message(**{field: v.tolist()}).SerializeToString())
         self.messages += len(values)
 
     def write_events(self, events: list[dict]) -> None:
         """The run's events (faults applied, alarms, passivations: :mod:`rigsim.simulation.fault_metrics`) on
         ``/events`` as ``foxglove.Log`` messages at their simulated times (Foxglove's Log panel lists them;
-        ``name`` is the kind: fault, alarm, passivation)."""
+        ``name`` is the kind: fault, alarm, passivation), written with the next :meth:`write_block` in
+        log-time order."""
         from foxglove_schemas_protobuf.Log_pb2 import Log  # the Foxglove schemas: loaded only where needed
 
         if self._events_channel is None:
@@ -190,11 +234,12 @@ class McapLog:
             tn = int(round(ev["time_s"] * 1e9))
             msg = Log(level=level.get(ev["kind"], Log.INFO), message=ev["what"], name=ev["kind"])
             msg.timestamp.FromNanoseconds(tn)
-            self.writer.add_message(self._events_channel, tn, msg.SerializeToString(), tn,
-                                    sequence=self._sequences.take(self._events_channel))
+            self._queue(self._events_channel, tn, msg.SerializeToString())
         self.messages += len(events)
 
     def close(self, status: str, extra: dict | None = None) -> None:
+        """The messages still queued (later than the last block), the status, the summary."""
+        self._write_pending()
         data = {"status": status}
         if extra:
             data["metrics"] = json.dumps(extra, sort_keys=True, default=str)
@@ -203,7 +248,7 @@ class McapLog:
         self._f.close()
 
     def abort(self) -> None:
-        """Close the file without a summary (it stays readable up to the last flush)."""
+        """Close the file without a summary (it stays readable up to the last flush; what is queued is lost)."""
         try:
             self._f.close()
         except OSError:

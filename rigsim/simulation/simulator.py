@@ -608,8 +608,8 @@ class Simulator:
         ``core.CHUNK_RIG_TICKS`` rig ticks).
 
         ``sinks`` (the MCAP log, a Rerun stream) receive the logged rows in blocks of ``FLUSH_EVERY_S``
-        of simulated time while the run goes on (``write_block``; the controllers' series, ``write_series``)
-        and ``close(status)``
+        of simulated time while the run goes on (``write_block``; the controllers' series, ``write_series``,
+        and the events, ``write_events``, sent before the block's rows) and ``close(status)``
         when it ends. Ctrl-C ends the run early with status "interrupted". The wall time (and real-time
         factor) leave out loading or compiling the compiled loop, a once-per-process cost."""
         self._load_loop()
@@ -707,18 +707,12 @@ class Simulator:
                                       self.builds, self.rig)}
 
     def _emit(self, sinks) -> None:
-        """Send the rows (with their ground truth), the controllers' series samples and the events not sent
-        yet to every sink (the events to a sink with ``write_events``)."""
+        """Send the controllers' series samples and the events not sent yet, then the rows (with their
+        ground truth), to every sink (the events to a sink with ``write_events``): a block's series and
+        events before its rows, so that a sink writing in log-time order (the MCAP log) merges them in."""
         if not sinks:
             return
         loop = self._loop
-        r0, r1 = self._flushed["rows"], loop.counter("row")
-        if r1 > r0:
-            M, _, tr = self._block(r0, r1)
-            full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
-            for s in sinks:
-                s.write_block(full[:, 0], full)
-        self._flushed["rows"] = r1
         for ctl in self.controllers:
             for series in ctl.series:
                 t, v = ctl.series_samples(series.name)
@@ -734,6 +728,13 @@ class Simulator:
                 if new and hasattr(s, "write_events"):
                     s.write_events(new)
             sent.update((e["time_s"], e["what"]) for e in new)
+        r0, r1 = self._flushed["rows"], loop.counter("row")
+        if r1 > r0:
+            M, _, tr = self._block(r0, r1)
+            full = np.column_stack([M] + [tr[n] for n in TRUTH_NAMES])
+            for s in sinks:
+                s.write_block(full[:, 0], full)
+        self._flushed["rows"] = r1
 
     def series_names(self) -> list[str]:
         """The controllers' series of this run (:attr:`Controller.series`)."""
