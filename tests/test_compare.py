@@ -70,7 +70,7 @@ def test_compare_finds_a_softer_attachment_in_measured_chirp_data(cli, tmp_path)
         assert cli("export", str(run), "--format", "csv", "--out", str(tmp_path / f"{run.name}.csv")).returncode == 0
         with open(tmp_path / f"{run.name}.csv") as f:
             rows = list(csv.reader(f))
-        idx = [rows[0].index(next(h for h in rows[0] if h.startswith(name + " ["))) for name in cols]
+        idx = [rows[0].index(name) for name in cols]  # the export's headers: the names
         with open(tmp_path / f"rig_{run.name}.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(list(cols.values()))
@@ -129,7 +129,7 @@ def test_a_run_without_force_fight_excitation_aligns_on_a_varying_signal(cli, tm
 
     run = tmp_path / "u"
     assert cli("run", "uncompensated", "--set", "duration_s=0.3", "--out", str(run), "--no-figures").returncode == 0
-    (csv_path,) = export(run, "csv")
+    csv_path, _ = export(run, "csv")  # the signals, and their units beside
     measured = load_measured(csv_path, {}, known=("time_s", "force_fight/measured_N", "force_fight/reference_N"))
     assert np.ptp(measured.signals["force_fight/reference_N"]) == 0 and len(measured.time_s) > 100
     out, _ = compare(run, measured)

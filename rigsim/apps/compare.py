@@ -2,8 +2,8 @@
 
 ``rigsim compare RUN MEASURED``:
 
-1. **Reads** the measured data: a CSV (a header row; ``name [unit]`` headers as ``rigsim export`` writes
-   them are understood) or a MAT file (top-level variables, or fields of structs by dotted path:
+1. **Reads** the measured data: a CSV (a header row: ``name`` headers as ``rigsim export`` writes
+   them, or ``name [unit]``) or a MAT file (top-level variables, or fields of structs by dotted path:
    ``signals.ema1.force_N`` as ``rigsim export --format mat`` writes them), with a column map from
    rigsim's signal names to the file's columns (``--map force_fight/measured_N=dF_meas``); columns
    already named as rigsim's signals need no map. The time column is ``time_s`` unless mapped.

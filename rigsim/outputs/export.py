@@ -8,10 +8,15 @@ scenario, rig parameters and metrics:
 - ``mat`` (scipy): structs by path, ``signals.ema1.rod.position_m``, with ``units`` and
   ``descriptions`` structs of the same shape, ``series`` likewise, and ``scenario_toml``,
   ``rig_toml``, ``metrics_json`` as strings (MATLAB: ``r = load("run.mat"); plot(r.signals.time_s,
-  r.signals.force_fight.true_N)``);
+  r.signals.force_fight.true_N)``). Every string is ASCII, which MATLAB and GNU Octave read alike
+  (Octave cuts a non-ASCII string of the file short): units and descriptions transliterated by
+  :func:`ascii_text` (``N·m`` -> ``N*m``, ``δ`` -> ``delta``), the TOML and JSON texts with their
+  non-ASCII characters as ``\\u`` escapes (:func:`ascii_escaped`: a TOML or JSON parser reads the same values);
 - ``h5`` (h5py, ``pip install rigsim[export]``): a dataset per signal at its path under ``/signals`` and
   ``/series``, attributes ``unit`` and ``description``; the scenario, rig and metrics as attributes of ``/``;
-- ``csv``: the log-rate signals, one column each, headed ``name [unit]``, values to 17 digits (exact);
+- ``csv``: the log-rate signals, one column each headed by its name alone (the Python key:
+  ``pandas.read_csv`` gives the columns as named everywhere), values to 17 digits (exact); beside it
+  ``<stem>.units.csv`` (:func:`units_path`): ``name,unit,description``, a row per column;
 - ``parquet`` (pyarrow): the log-rate signals, unit and description in each field's metadata, the
   scenario, rig and metrics in the schema's.
 
@@ -21,8 +26,10 @@ then renamed).
 
 from __future__ import annotations
 
+import csv
 import json
 import re
+import unicodedata
 from pathlib import Path
 import tomllib
 
@@ -88,6 +95,70 @@ def _nest(flat: dict) -> dict:
     return out
 
 
+# ascii_text's table: the signs of the catalogue's units and descriptions by what reads the same in ASCII
+# (µ and the Greek mu as the SI prefix u, Σ as the sum it stands for); a Greek letter not here is its name
+# (δ -> delta, Δ -> Delta), a letter with an accent its letter (a mark of _MARKS over it appended),
+# anything else <U+XXXX>
+ASCII_TABLE = {
+    "·": "*", "×": "x", "−": "-", "–": "-", "—": "-", "µ": "u", "μ": "u", "°": "deg", "½": "1/2", "±": "+/-",
+    "≈": "~", "≤": "<=", "≥": ">=", "≠": "!=", "→": "->", "←": "<-", "…": "...",
+    "∫": "int", "∂": "d", "√": "sqrt", "‖": "||", "⟨": "<", "⟩": ">", "∘": "o", "Σ": "Sum", "∞": "inf",
+}
+# superscripts and subscripts: a run of them after one ^ or _ (s⁻¹ -> s^-1, ω₀ -> omega_0)
+_SCRIPTS = {**{c: ("^", v) for c, v in zip("⁰¹²³⁴⁵⁶⁷⁸⁹⁻⁺ᵀ", "0123456789-+T")},
+            **{c: ("_", v) for c, v in zip("₀₁₂₃₄₅₆₇₈₉₋₊", "0123456789-+")}}
+_MARKS = {"\u0302": "_hat", "\u0304": "_bar", "\u0307": "_dot", "\u0308": "_ddot"}  # x̂ -> x_hat
+
+
+def ascii_text(text: str) -> str:
+    """``text`` in ASCII, for files read where non-ASCII text is not (the ``.mat`` export: GNU Octave):
+    :data:`ASCII_TABLE`'s signs (``N·m`` -> ``N*m``), superscripts after ``^`` and subscripts after ``_``
+    (``s⁻¹`` -> ``s^-1``), a Greek letter by its name (``δ`` -> ``delta``),
+    an accented letter by its letter (a hat, bar or dots over it as ``_hat``, ``_bar``, ``_dot``,
+    ``_ddot``), any other character as ``<U+XXXX>``."""
+    out, script = [], None
+    for c in unicodedata.normalize("NFD", text):
+        if c in _SCRIPTS:
+            sign, v = _SCRIPTS[c]
+            out.append(v if script == sign else sign + v)
+            script = sign
+            continue
+        script = None
+        if c.isascii():
+            out.append(c)
+        elif c in ASCII_TABLE:
+            out.append(ASCII_TABLE[c])
+        elif c in _MARKS:
+            out.append(_MARKS[c])
+        elif unicodedata.combining(c):
+            continue  # an accent: the letter alone
+        elif (name := unicodedata.name(c, "")).startswith(("GREEK SMALL LETTER ", "GREEK CAPITAL LETTER ")):
+            letter = name.split(" LETTER ", 1)[1].split()[-1].lower()  # FINAL SIGMA -> sigma
+            out.append(letter if "SMALL" in name else letter.capitalize())
+        else:
+            out.append(f"<U+{ord(c):04X}>")
+    return "".join(out)
+
+
+def ascii_escaped(text: str, language: str) -> str:
+    """A TOML or JSON text (``language``) of rigsim's, whose non-ASCII characters are all inside strings,
+    in ASCII: each such character as its escape, ``\\uXXXX`` (beyond U+FFFF: TOML's ``\\UXXXXXXXX``,
+    JSON's pair of ``\\u``), so that a parser of the language reads the same values."""
+    out = []
+    for c in text:
+        o = ord(c)
+        if o < 0x80:
+            out.append(c)
+        elif o < 0x10000:
+            out.append(f"\\u{o:04x}")
+        elif language == "toml":
+            out.append(f"\\U{o:08x}")
+        else:
+            hi, lo = divmod(o - 0x10000, 0x400)
+            out.append(f"\\u{0xD800 + hi:04x}\\u{0xDC00 + lo:04x}")
+    return "".join(out)
+
+
 def _write_mat(run: dict, path: Path) -> None:
     with open(path, "wb") as f:  # a file object: savemat would append ".mat" to the temporary name
         _savemat(f, run)
@@ -100,9 +171,9 @@ def _savemat(f, run: dict) -> None:
     savemat(f, {
         "signals": _nest(run["signals"]),
         "series": _nest(run["series"]) if run["series"] else {},
-        "units": _nest({n: _unit(run, n)[0] for n in names}),
-        "descriptions": _nest({n: _unit(run, n)[1] for n in names}),
-        "scenario_toml": run["scenario_toml"], "rig_toml": run["rig_toml"], "metrics_json": run["metrics_json"],
+        "units": _nest({n: ascii_text(_unit(run, n)[0]) for n in names}),
+        "descriptions": _nest({n: ascii_text(_unit(run, n)[1]) for n in names}),
+        **{k: ascii_escaped(run[k], k.rsplit("_", 1)[1]) for k in ("scenario_toml", "rig_toml", "metrics_json")},
     }, long_field_names=True, do_compression=True, oned_as="column")
 
 
@@ -125,11 +196,23 @@ def _columns(run: dict) -> list[str]:
     return ["time_s"] + [n for n in names if n != "time_s"]
 
 
+def units_path(csv_path: Path) -> Path:
+    """The units of a CSV export, beside it: ``run.csv`` -> ``run.units.csv``."""
+    csv_path = Path(csv_path)
+    return csv_path.with_name(f"{csv_path.stem}.units{csv_path.suffix or '.csv'}")
+
+
 def _write_csv(run: dict, path: Path) -> None:
     cols = _columns(run)
-    header = ",".join(f"{n} [{_unit(run, n)[0]}]" for n in cols)
     data = np.column_stack([run["signals"][n] for n in cols])
-    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.17g")
+    np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
+
+
+def _write_csv_units(run: dict, path: Path) -> None:
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "unit", "description"])
+        w.writerows([n, *_unit(run, n)] for n in _columns(run))
 
 
 def _write_parquet(run: dict, path: Path) -> None:
@@ -144,11 +227,13 @@ def _write_parquet(run: dict, path: Path) -> None:
 
 
 _WRITERS = {"mat": _write_mat, "h5": _write_h5, "csv": _write_csv, "parquet": _write_parquet}
+_BESIDE = {"csv": ((units_path, _write_csv_units),)}  # files beside a format's file: (its path, its writer)
 
 
 def export(folder: Path, fmt: str = "mat", out: Path | None = None) -> list[Path]:
-    """Export a run folder (each stage of a staged one); returns the files written. ``out``: the file
-    (a single run) or the folder for the files (default: beside the signals, ``run.<fmt>``)."""
+    """Export a run folder (each stage of a staged one); returns the files written (a CSV, then its units
+    beside it). ``out``: the file (a single run) or the folder for the files (default: beside the
+    signals, ``run.<fmt>``)."""
     if fmt not in FORMATS:
         raise ScenarioError(f"export: format {fmt!r} is not one of {', '.join(FORMATS)}")
     folders = run_folders(Path(folder))
@@ -161,10 +246,12 @@ def export(folder: Path, fmt: str = "mat", out: Path | None = None) -> list[Path
         else:
             Path(out).mkdir(parents=True, exist_ok=True)
             path = Path(out) / f"{sub.name}.{fmt}"
-        try:
-            with whole(path) as tmp:
-                _WRITERS[fmt](load(sub), tmp)
-        except OSError as exc:
-            raise OutputError(f"export: cannot write {path}: {exc.strerror or exc}") from None
-        written.append(path)
+        run = load(sub)
+        for target, writer in ((path, _WRITERS[fmt]),) + tuple((where(path), w) for where, w in _BESIDE.get(fmt, ())):
+            try:
+                with whole(target) as tmp:
+                    writer(run, tmp)
+            except OSError as exc:
+                raise OutputError(f"export: cannot write {target}: {exc.strerror or exc}") from None
+            written.append(target)
     return written
