@@ -298,8 +298,10 @@ def test_live_stream_into_a_running_viewer_server(tmp_path):
     assert not _processes_with(f"--port {port}", timeout=5.0)  # nothing of the server left
 
 
-def _processes_with(text: str, timeout: float) -> list[int]:
-    """PIDs whose command line contains ``text``, after waiting up to ``timeout`` for them to go."""
+def _processes_with(text: str, timeout: float, env_marker: str | None = None) -> list[int]:
+    """PIDs whose command line contains ``text`` (and, with ``env_marker``, whose environment holds that
+    ``NAME=value``: the processes a test's own command started, not another test's), after waiting up to
+    ``timeout`` for them to go."""
     t0 = time.time()
     while True:
         found = []
@@ -307,6 +309,9 @@ def _processes_with(text: str, timeout: float) -> list[int]:
             if proc.name.isdigit():
                 try:
                     cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                    if env_marker is not None and text in cmd:
+                        if env_marker.encode() not in (proc / "environ").read_bytes().split(b"\0"):
+                            continue
                 except OSError:
                     continue
                 if text in cmd:
@@ -380,7 +385,8 @@ def test_the_spawned_viewer_listens_on_loopback_unless_asked():
 def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
     """A display that is set but unusable: the viewer listens for a moment, then exits; rigsim does not
     stream into it (and wait): exit 2 with the viewer's own reason, nothing left, no process."""
-    env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="")
+    marker = f"RIGSIM_TEST_MARKER={os.getpid()}-{time.time_ns()}"  # this test's viewer, not the screen test's
+    env = dict(os.environ, DISPLAY=":987", WAYLAND_DISPLAY="", **dict([marker.split("=", 1)]))
     t0 = time.time()
     res = subprocess.run([sys.executable, "-m", "rigsim.apps.cli", "run", "uncompensated", "--rerun",
                           "--set", "duration_s=0.05", "--out", str(tmp_path / "r")],
@@ -389,7 +395,7 @@ def test_a_viewer_that_cannot_open_a_window_is_refused_at_once(tmp_path):
     assert res.returncode == 2 and "the Rerun viewer exited at start" in msg and "X server" in msg, res.stderr
     assert "--rerun-save" in msg and time.time() - t0 < 60
     assert not list(tmp_path.iterdir())
-    assert not _processes_with("rerun_cli --port", timeout=5.0)
+    assert not _processes_with("rerun_cli --port", timeout=5.0, env_marker=marker)
 
 
 def test_the_log_holds_the_rig_in_3d_with_foxglove_schemas(logged_run):
