@@ -80,7 +80,10 @@ class GrnnSettings(SettingsTable):
     path_fields: ClassVar[tuple[str, ...]] = ("initial_weights",)
 
     learning: bool = Field(True, description="online learning on; off plays back the initial weights frozen")
-    learning_rate_per_s: PositiveFloat = Field(4.0, le=1000.0, description="η [1/s]")
+    learning_rate_per_s: PositiveFloat = Field(50.0, le=1000.0, description="η [1/s]")
+    learning_gain: Literal["least_squares", "normalised"] = Field(
+        "least_squares", description="recursive least squares (gain P from η·T·I, falling as each direction of the "
+                                     "weights is excited) or the constant normalised step η·T")
     learning_law: Literal["augmented", "filtered"] = Field(
         "augmented", description="augmented error (stable at any η·T < 2) or the plain error e on the filtered activations")
     inputs: list[GrnnInputSettings] = Field(default_factory=_default_grnn_inputs, min_length=1, max_length=3)

@@ -146,7 +146,7 @@ def test_learning_finds_a_constant_offset_and_takes_over_from_the_feedback():
     truth = r.signals["truth/mismatch_m"]
     assert np.allclose(truth, -2e-5)  # p_1 = x* - o_1: EMA 1's output sits 20 µm short
     ident = r.signals["feedforward/identified_mismatch_m"]
-    assert np.mean(ident[:1000]) > -1.5e-5  # the first second: still learning
+    assert np.mean(ident[:300]) > -1.5e-5  # the first 0.3 s: still learning (η = 50 /s: most of it in a second)
     assert abs(np.mean(ident[-1000:]) - (-2e-5)) < 2e-6  # the last second: found within 10 %
     assert m["handover_ratio_last10pct"] < 0.2
     # the progress against time ends where the metrics are, and says when it is learnt
@@ -221,6 +221,8 @@ def test_learning_trajectory_identifies_hands_over_and_helps():
     assert m["handover_ratio_last10pct"] < 0.2
     assert m["identified_surface_change_last10pct_relative"] < 0.05
     assert m["identified_backlash_step_m"] == pytest.approx(m["true_backlash_step_m"], rel=0.2)
+    # the least-squares gain: the final network within 1.2x the best any weights of it reach on the same points
+    assert m["identification_error_relative"] <= 1.2 * m["identification_floor_relative"]
     play, fb = results["playback"].metrics, results["feedback_only"].metrics
     assert play["force_fight_rms_N"] < fb["force_fight_rms_N"]
     assert play["force_fight_rms_transitions_N"] < fb["force_fight_rms_transitions_N"]
@@ -269,7 +271,7 @@ def test_the_augmented_error_law_stays_bounded_from_1_to_200_per_s():
     and degrading gracefully at high rates (at 200 /s within 4x of the best rate's)."""
     ratios = {}
     for eta in (1.0, 3.0, 10.0, 30.0, 100.0, 200.0):
-        r = run_benchmark(eta, "augmented", duration_s=60.0, weight_limit_m=None)
+        r = run_benchmark(eta, "augmented", duration_s=60.0, weight_limit_m=None, gain="normalised")
         assert r.bounded, eta
         assert r.theta_max_abs_m.max() < 2e-4, eta  # the mismatch is 40 µm peak to peak: no drift
         ratios[eta] = r.final_ratio
@@ -281,10 +283,43 @@ def test_the_filtered_error_law_diverges_at_high_rates_where_the_augmented_one_d
     """ε = e (the ``filtered`` law) is only right while Θ moves slowly against H: at 200 /s its error
     grows (still after 30 s, over 50x the floor at 60 s), the augmented law's stays within 10x. At 1 /s
     the two are the same law to 2 %."""
-    f = run_benchmark(200.0, "filtered", duration_s=60.0, weight_limit_m=None)
-    a = run_benchmark(200.0, "augmented", duration_s=60.0, weight_limit_m=None)
+    f = run_benchmark(200.0, "filtered", duration_s=60.0, weight_limit_m=None, gain="normalised")
+    a = run_benchmark(200.0, "augmented", duration_s=60.0, weight_limit_m=None, gain="normalised")
     assert f.final_ratio > 50.0 and f.error_rms_m[-1] > 2.0 * f.error_rms_m[59]  # still growing after 30 s
     assert a.final_ratio < 10.0
-    slow_f = run_benchmark(1.0, "filtered", duration_s=20.0).error_rms_m[-1]
-    slow_a = run_benchmark(1.0, "augmented", duration_s=20.0).error_rms_m[-1]
+    slow_f = run_benchmark(1.0, "filtered", duration_s=20.0, gain="normalised").error_rms_m[-1]
+    slow_a = run_benchmark(1.0, "augmented", duration_s=20.0, gain="normalised").error_rms_m[-1]
     assert slow_a == pytest.approx(slow_f, rel=0.02)
+
+
+def test_the_least_squares_gain_reaches_the_floor_where_the_normalised_step_tracks_the_residual():
+    """The synthetic benchmark at the same η: the constant normalised step fits each neuron to the residual
+    the network cannot represent where the operating point last was (its error grows with η), the
+    least-squares gain P falls as each direction of the weights is excited and ends at the least-squares
+    fit of all the points seen. From 10 /s on it is the closer of the two, at 100 /s within 1.5x the floor
+    where the constant step is over 3x further. (At 1 /s both are still converging, limited by the rate:
+    there the constant step, which does not slow down, is ahead.)"""
+    for eta in (10.0, 100.0):
+        ls = run_benchmark(eta, "augmented", duration_s=30.0)
+        nlms = run_benchmark(eta, "augmented", duration_s=30.0, gain="normalised")
+        assert ls.bounded and nlms.bounded, eta
+        assert ls.final_ratio < nlms.final_ratio, (eta, ls.final_ratio, nlms.final_ratio)
+    assert ls.final_ratio < 1.5, ls.final_ratio
+    assert nlms.final_ratio > 3.0 * ls.final_ratio, (nlms.final_ratio, ls.final_ratio)
+
+
+def test_the_identification_floor_is_the_least_squares_fit_of_the_network_at_the_visited_points():
+    """``identification_floor_relative``: the least-squares residual of the network at the points the metric
+    uses, below the learnt weights' (6 s visit a small patch of the (F, x) plane, which the network fits
+    almost exactly: the ratio to the floor is the slow tier's, on the full run)."""
+    from rigsim.controllers.analysis.learning import identification_floor_m, network, network_inputs
+
+    r = run(load_scenario("learning_trajectory", ["duration_s=6.0", "stages=[]"]))
+    m = r.metrics
+    q = network_inputs(r)[::10]
+    A, truth = network(r).activations(q), r.signals["truth/mismatch_m"][::10]
+    floor = np.sqrt(np.mean(identification_floor_m(A, truth) ** 2))
+    assert floor / m["true_mismatch_rms_visited_m"] == pytest.approx(m["identification_floor_relative"], rel=1e-9)
+    learnt = np.sqrt(np.mean((A @ network(r).theta - truth) ** 2))
+    assert floor < learnt and learnt == pytest.approx(m["identification_error_rms_m"], rel=1e-9)
+    assert m["identification_floor_relative"] < m["identification_error_relative"]

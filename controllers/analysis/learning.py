@@ -4,7 +4,8 @@ convergence, and the figures of Fig. 12-14.
 The network estimates the mismatch m(F, x_rod) (``feedforward/identified_mismatch_m``); the simulator
 knows the true one (``truth/mismatch_m``, :mod:`rigsim.model.truth`). Identification error: the final
 network evaluated at every operating point the run visited (the excited region, as the rig computer
-saw it: mean load-cell force, mean measured stroke), against the truth at those points.
+saw it: mean load-cell force, mean measured stroke), against the truth at those points; its floor: the
+least-squares fit of the same network's activations to the truth at the same points.
 """
 
 from __future__ import annotations
@@ -87,6 +88,13 @@ def backlash_step(result, theta: np.ndarray | None = None) -> tuple[float, float
     return ident, float(np.mean(tr)), f_s
 
 
+def identification_floor_m(activations: np.ndarray, m_true: np.ndarray) -> np.ndarray:
+    """The residual of the best any weights of the network reach at these points: the least-squares fit of
+    the activations (n, N) to the true mismatch (n,) [m]."""
+    theta, *_ = np.linalg.lstsq(activations, m_true, rcond=None)
+    return activations @ theta - m_true
+
+
 def learning_metrics(result) -> dict:
     s, t = result.signals, result.time_s
     if not len(t):
@@ -96,6 +104,7 @@ def learning_metrics(result) -> dict:
     m_true = s["truth/mismatch_m"][::every]
     m_id = network(result).output(q)
     err = m_id - m_true
+    floor = identification_floor_m(network(result).activations(q), m_true)
     last = t >= t[-1] * (1 - LAST_FRACTION)
     fb_rms = _rms(s["feedback/correction_m"][last]) if "feedback/correction_m" in s else 0.0
     ff_rms = _rms(s["feedforward/correction_m"][last])
@@ -118,6 +127,7 @@ def learning_metrics(result) -> dict:
         "identification_error_rms_m": _rms(err),
         "identification_error_relative": _rms(err) / _rms(m_true) if _rms(m_true) > 0 else math.nan,
         "true_mismatch_rms_visited_m": _rms(m_true),
+        "identification_floor_relative": _rms(floor) / _rms(m_true) if _rms(m_true) > 0 else math.nan,
         "handover_ratio_last10pct": fb_rms / ff_rms if ff_rms > 0 else math.nan,
         "feedback_correction_rms_last10pct_m": fb_rms,
         "feedforward_correction_rms_last10pct_m": ff_rms,

@@ -19,17 +19,27 @@ H(z) = C (zI - Φ + L C)⁻¹ Γ, the discrete form of Eq. 15.
 The law of Fig. 7 as drawn, Θ += η·T·e·Â, needs H strictly positive real. A ZOH-discretised
 strictly proper H never is (Re H(e^{jω}) < 0 somewhere on the unit circle: the rig's reaches
 -0.16·H(1), even a first-order lag's -0.012), so it is not offered. Learning works on the filtered
-activations ζ = H·Â (each activation through H; e = ζᵀ(Θ* - Θ) while Θ is constant), by normalised
-gradient descent, Θ += η·T·ε·ζ / (ε₀ + ζᵀζ), with ε either
+activations ζ = H·Â (each activation through H; e = ζᵀ(Θ* - Θ) while Θ is constant), with ε either
 
 - ``augmented`` (default): the augmented error ε = e + H·(ΘᵀÂ) - Θᵀζ = ζᵀ(Θ* - Θ) exactly, also while
-  Θ moves (H·(ΘᵀÂ) is one more filter state driven by the network's output). A normalised LMS on an
-  exact linear regression: stable for any η·T < 2 (η < 4000 1/s at 2 kHz), with no condition on H;
+  Θ moves (H·(ΘᵀÂ) is one more filter state driven by the network's output): an exact linear
+  regression, with no condition on H;
 - ``filtered``: ε = e, which equals ζᵀ(Θ* - Θ) only while Θ changes slowly against H: on a 20 ms
-  lag it diverges between η = 60 and 80 1/s (tested). Kept to compare.
+  lag it diverges between η = 60 and 80 1/s with the normalised step (tested). Kept to compare.
 
-η [1/s] is the rate at which a fully active neuron takes in the error. Weights stay bounded by
-projection onto |Θ_i| <= ``weight_limit_m`` and, optionally, leakage toward the initial weights.
+and the gain either
+
+- ``least_squares`` (default): recursive least squares on the normalised regression x = ζ/|ζ|,
+  ε/|ζ| = xᵀ(Θ* - Θ): Θ += P x (ε/|ζ|)/(1 + xᵀPx), P -= P x xᵀP/(1 + xᵀPx), P₀ = η·T·I. Its first step
+  is the normalised step; P then falls in each direction of the weights as that direction is excited
+  (a per-direction 1/t schedule), and Θ ends at the least-squares fit of every point seen, where the
+  constant step leaves the final weights fitted to the unrepresentable residual of the last points
+  visited (its error grows with η). It does not track a mismatch that changes within a run;
+- ``normalised``: the constant step, Θ += η·T·ε·ζ / (ε₀ + ζᵀζ), a normalised LMS: stable on the
+  augmented error for any η·T < 2 (η < 4000 1/s at 2 kHz).
+
+η [1/s] is the rate at which a fully active neuron takes in the error at the start. Weights stay bounded
+by projection onto |Θ_i| <= ``weight_limit_m`` and, optionally, leakage toward the initial weights.
 
 Observer gain L: the steady-state discrete Kalman gain (predictor form) for a white input disturbance
 of ``observer_disturbance_m`` per rig tick against the load cells' noise, solved in the scaled
@@ -137,11 +147,12 @@ FF_PARAMETERS = Record("GRNN feedforward parameters", {
     "eps": "ε of the normalised gradient [N²]",
     "static_gain_N_per_m": "H(1)",
     "augmented": "1: the augmented-error law; 0: the filtered-activation law on e",
+    "least_squares": "1: the recursive least-squares gain P (from η·T·I); 0: the constant normalised step η·T",
     "learning": "1: learning on; 0: the weights are played back frozen",
     "inv_n_ema": "1/N: the inputs are the means over the EMAs",
     "ratio_m_per_rad": "r: rod speed per motor speed (the speed input)",
     "weights_div": "rig ticks per logged weights sample",
-}, integers=("augmented", "learning", "weights_div"))
+}, integers=("augmented", "least_squares", "learning", "weights_div"))
 FF_STATE = Record("GRNN feedforward state (per force-fight coordinate)", {
     "hist_index": "the input history's ring position",
     "estimate_m": "NN: the network's mismatch estimate at the current operating point",
@@ -151,10 +162,11 @@ FF_STATE = Record("GRNN feedforward state (per force-fight coordinate)", {
 WEIGHTS_LOG = Record("GRNN weights log state", {"n": "weight samples written"}, integers=("n",))
 # the feedforward's arrays, by name (the compiled kernels take them as one ``data``)
 GrnnNet = namedtuple("GrnnNet", "input_codes ranges exponents grid inv_2sigma2 scratch q")
-GrnnObserver = namedtuple("GrnnObserver", "Phi Gamma L M work hist_u a_now hist_a")
+GrnnObserver = namedtuple("GrnnObserver", "Phi Gamma L M work hist_u a_now hist_a P Pz")
 # one force-fight coordinate's arrays of the learning law (ff_learn): its weights and their start, its
-# observer matrix M, the shared work array, Φ, Γ, L, its input history, the activations' history and now
-LearnArrays = namedtuple("LearnArrays", "theta theta0 M work Phi Gamma L hist_u hist_a a_now")
+# observer matrix M, the shared work array, Φ, Γ, L, its input history, the activations' history and now,
+# its least-squares gain matrix P (N x N) and a work vector for P·x (N)
+LearnArrays = namedtuple("LearnArrays", "theta theta0 M work Phi Gamma L hist_u hist_a a_now P Pz")
 GrnnData = namedtuple("GrnnData", "params state net observer theta theta0 S T scratch weights_time_s weights_m "
                       "weights_log")  # S, T: the rig's, live (RigContext)
 # the network's possible inputs, as the loop computes them from the rig computer's inputs
@@ -210,9 +222,29 @@ def ff_learn(y_meas_N, u_applied_m, arrays, st, p):
             err += M[cell, aug]
             for i in range(N):
                 err -= theta[i] * M[cell, M_ZETA + i]
-        g = p.eta_T * err / (p.eps + zz)
-        for i in range(N):
-            theta[i] += M[cell, M_ZETA + i] * g
+        if p.least_squares != 0:
+            # recursive least squares on the normalised regression x = ζ/|ζ|, ε/|ζ| = xᵀ(Θ* - Θ):
+            # Θ += P x ε/|ζ| / (1 + xᵀPx), P -= P x xᵀP / (1 + xᵀPx)
+            P, Pz = arrays.P, arrays.Pz
+            inv = 1.0 / math.sqrt(p.eps + zz)
+            den = 1.0
+            for r in range(N):
+                acc = 0.0
+                for c in range(N):
+                    acc += P[r, c] * M[cell, M_ZETA + c]
+                Pz[r] = acc * inv
+                den += M[cell, M_ZETA + r] * inv * Pz[r]
+            g = err * inv / den
+            for i in range(N):
+                theta[i] += Pz[i] * g
+            for r in range(N):  # v vᵀ: P stays exactly symmetric
+                pr = Pz[r] / den
+                for c in range(N):
+                    P[r, c] -= pr * Pz[c]
+        else:
+            g = p.eta_T * err / (p.eps + zz)
+            for i in range(N):
+                theta[i] += M[cell, M_ZETA + i] * g
         lim, leak = p.limit_m, p.leak_T
         for i in range(N):
             if leak != 0.0:
@@ -310,7 +342,8 @@ def grnn_update(data, inputs, ema_inputs, u, c):
         for i in range(S.shape[1]):
             applied += S[j, i] * c[i]
         arrays = LearnArrays(theta=theta[j], theta0=theta0[j], M=obs.M[j], work=obs.work, Phi=obs.Phi,
-                             Gamma=obs.Gamma, L=obs.L, hist_u=obs.hist_u[j], hist_a=obs.hist_a, a_now=obs.a_now)
+                             Gamma=obs.Gamma, L=obs.L, hist_u=obs.hist_u[j], hist_a=obs.hist_a, a_now=obs.a_now,
+                             P=obs.P[j], Pz=obs.Pz)
         ff_learn(measured_coordinate_N(S, j, ema_inputs), u[j] + applied, arrays, st[j], p)
     if inputs.tick % p.weights_div == 0 and w_st.n < w_t.shape[0]:
         w_t[w_st.n] = inputs.time_s
@@ -344,6 +377,8 @@ class GrnnFeedforward(CompiledController):
         Signal("identification_error_rms_m", "m", "final network against the true mismatch at the visited points",
                "feedforward"),
         Signal("identification_error_relative", "", "the same over the RMS of the true mismatch there", "feedforward"),
+        Signal("identification_floor_relative", "", "the best any weights of the network reach there (least "
+               "squares), over the same RMS", "feedforward"),
         Signal("true_mismatch_rms_visited_m", "m", "RMS of the true mismatch at the visited points", "feedforward"),
         Signal("identification_time_to_90pct_s", "s", "time to 90 % of the final identification (null: none)",
                "feedforward"),
@@ -387,6 +422,7 @@ class GrnnFeedforward(CompiledController):
             eta_T=settings.learning_rate_per_s * em.period_s, limit_m=settings.weight_limit_m,
             leak_T=settings.leakage_per_s * em.period_s, eps=(1e-3 * em.static_gain_N_per_m) ** 2,
             static_gain_N_per_m=em.static_gain_N_per_m, augmented=int(settings.learning_law == "augmented"),
+            least_squares=int(settings.learning_gain == "least_squares"),
             learning=int(settings.learning),
             inv_n_ema=1.0 / n_ema, ratio_m_per_rad=ratio_m_per_rad, weights_div=w_div)
         self.state = FF_STATE.zeros(n_c)
@@ -397,7 +433,8 @@ class GrnnFeedforward(CompiledController):
         # network output's (column N+1, the augmented error's) advance with Φ
         observer = GrnnObserver(Phi=em.Phi, Gamma=em.Gamma, L=em.L, M=np.zeros((n_c, nx, 2 + N)),
                                 work=np.zeros((nx, 2 + N)), hist_u=np.zeros((n_c, latency_ticks + 1)), a_now=np.zeros(N),
-                                hist_a=np.zeros((latency_ticks + 1, N)))
+                                hist_a=np.zeros((latency_ticks + 1, N)),
+                                P=initial_gain(settings.learning_rate_per_s * em.period_s, n_c, N), Pz=np.zeros(N))
         self.weights_time_s, self.weights_m = np.zeros(n_w), np.zeros((n_w, n_c, N))
         self.weights_log = WEIGHTS_LOG.zeros()
         self.data = GrnnData(params=self.params, state=self.state, net=net_arrays, observer=observer, theta=theta,
@@ -434,7 +471,9 @@ class GrnnFeedforward(CompiledController):
     def memory_estimate_bytes(cls, settings, scenario, n_ema):
         # the weight trajectory, and the result's copy of it
         n_w = scenario.duration_s * settings.weights_log_rate_Hz + 1
-        return {"GRNN weights": 2.0 * n_w * (n_ema - 1) * settings.centres_per_input ** len(settings.inputs) * 8}
+        n = settings.centres_per_input ** len(settings.inputs)
+        return {"GRNN weights": 2.0 * n_w * (n_ema - 1) * n * 8,
+                "GRNN least-squares gain": (n_ema - 1) * n * n * 8.0 if settings.learning_gain == "least_squares" else 0.0}
 
     def series_samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         if name != "grnn/weights_m":
@@ -487,6 +526,11 @@ class GrnnFeedforward(CompiledController):
 
         out = stages_figure(results, folder / "stages_identified.png")
         return [out] if out else []
+
+
+def initial_gain(eta_T: float, n_coordinates: int, n_neurons: int) -> np.ndarray:
+    """P₀ = η·T·I of every coordinate: the least-squares law's first step is the normalised step η·T."""
+    return np.repeat(eta_T * np.eye(n_neurons)[None], n_coordinates, axis=0)
 
 
 def cached_error_model(rig: RigParameters, disturbance_m: float) -> ErrorModel:

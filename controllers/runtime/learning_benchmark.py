@@ -54,7 +54,7 @@ class BenchmarkResult:
 # network, and where the activations and Θ's snapshots go
 BenchmarkPath = namedtuple("BenchmarkPath", "F x m noise")
 BenchmarkLag = namedtuple("BenchmarkLag", "a gamma")
-BenchmarkLearner = namedtuple("BenchmarkLearner", "theta theta0 M work Phi Gamma L hist_u hist_a a_now state params")
+BenchmarkLearner = namedtuple("BenchmarkLearner", "theta theta0 M work Phi Gamma L hist_u hist_a a_now P Pz state params")
 BenchmarkNet = namedtuple("BenchmarkNet", "q ranges exponents grid inv_2sigma2 scratch")
 BenchmarkOut = namedtuple("BenchmarkOut", "activations every snapshots")
 
@@ -71,7 +71,7 @@ def _run_ticks(path, lag, learner, net, out):
                                             learner.Gamma, learner.L)
     hist_u, hist_a, a_now, st, p = learner.hist_u, learner.hist_a, learner.a_now, learner.state, learner.params
     arrays = LearnArrays(theta=theta, theta0=theta0, M=M, work=work, Phi=Phi, Gamma=Gam, L=Lv, hist_u=hist_u,
-                         hist_a=hist_a, a_now=a_now)
+                         hist_a=hist_a, a_now=a_now, P=learner.P, Pz=learner.Pz)
     q, ranges, exponents, grid, inv2s2, scratch = net.q, net.ranges, net.exponents, net.grid, net.inv_2sigma2, net.scratch
     A, every, snapshots = out.activations, out.every, out.snapshots
     plant = 0.0
@@ -98,8 +98,9 @@ def _run_ticks(path, lag, learner, net, out):
 def run_benchmark(learning_rate_per_s: float, law: str = "augmented", *, duration_s: float = 10.0,
                   lag_s: float = 0.02, stiffness_N_per_m: float = 5e7, rate_Hz: float = 2000.0,
                   noise_N: float = 0.0, weight_limit_m: float | None = 5e-4, seed: int = 0,
-                  report_every_s: float = 0.5, observer_gain: float = 0.0) -> BenchmarkResult:
-    """One run of the benchmark (``weight_limit_m=None``: no projection)."""
+                  report_every_s: float = 0.5, observer_gain: float = 0.0,
+                  gain: str = "least_squares") -> BenchmarkResult:
+    """One run of the benchmark (``weight_limit_m=None``: no projection; ``gain``: ``learning_gain``)."""
     rng = np.random.default_rng(seed)
     net = Grnn([GrnnInput("force", FORCE_RANGE_N, 2.0), GrnnInput("stroke", STROKE_RANGE_M)], 7, 0.6)
     N, T = net.n_neurons, 1.0 / rate_Hz
@@ -108,7 +109,8 @@ def run_benchmark(learning_rate_per_s: float, law: str = "augmented", *, duratio
     L = observer_gain  # 0: the error transfer function is the lag itself
     p = FF_PARAMETERS.pack(eta_T=learning_rate_per_s * T, limit_m=weight_limit_m or 1e300, leak_T=0.0,
                            eps=(1e-3 * stiffness_N_per_m) ** 2, static_gain_N_per_m=stiffness_N_per_m,
-                           augmented=int(law == "augmented"), learning=1, inv_n_ema=1.0, ratio_m_per_rad=1.0,
+                           augmented=int(law == "augmented"),
+                           least_squares=int(gain == "least_squares"), learning=1, inv_n_ema=1.0, ratio_m_per_rad=1.0,
                            weights_div=1)[0]
     n = int(round(duration_s * rate_Hz))
     t = np.arange(n) * T
@@ -122,7 +124,8 @@ def run_benchmark(learning_rate_per_s: float, law: str = "augmented", *, duratio
         BenchmarkPath(F=F, x=x, m=m, noise=noise_N * rng.standard_normal(n)), BenchmarkLag(a=a, gamma=gamma),
         BenchmarkLearner(theta=theta, theta0=np.zeros(N), M=np.zeros((1, N + 2)), work=np.zeros((1, N + 2)),
                          Phi=np.array([[a - L]]), Gamma=np.array([gamma]), L=np.array([L]), hist_u=np.zeros(1),
-                         hist_a=np.zeros((1, N)), a_now=np.zeros(N), state=FF_STATE.zeros(1)[0], params=p),
+                         hist_a=np.zeros((1, N)), a_now=np.zeros(N),
+                         P=learning_rate_per_s * T * np.eye(N), Pz=np.zeros(N), state=FF_STATE.zeros(1)[0], params=p),
         BenchmarkNet(q=np.zeros(2), ranges=net.ranges, exponents=net.exponents, grid=net.grid,
                      inv_2sigma2=net.inv_2sigma2, scratch=np.zeros((2, 7))),
         BenchmarkOut(activations=A, every=every, snapshots=snaps))
