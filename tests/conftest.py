@@ -26,8 +26,8 @@ def run_cli_in_process(*args: str, cwd: Path | None = None, timeout: float | Non
     Seconds less a call than a process (Python, MuJoCo and numba start once per test worker, not per
     call): for tests of what a command does — its files, messages and exit code. What a *process* does
     (signals and kills, no traceback on the terminal, its environment, concurrent runs, user
-    controllers imported by path, sweep workers, Rerun) stays with :func:`run_cli`. An exception that
-    would have been a traceback is one here too (exit 1, the traceback on stderr); the working folder,
+    controllers imported by path, sweep workers, Rerun) stays with :func:`run_cli`. An exception past the
+    CLI's barrier (none should pass it) is a traceback here too (exit 1, the traceback on stderr); the working folder,
     the environment, ``sys.path`` and the figure format are put back after the command.
     """
     import os

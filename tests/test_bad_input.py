@@ -340,3 +340,87 @@ def test_a_diverged_run_whose_folder_cannot_be_written_says_why(tmp_path):
     assert res.returncode == 3, res.stderr
     assert "could not be written" in msg and "nothing kept" in msg and "diverged at t =" in msg
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("sets,said", [
+    (["seed=" + "9" * 5000], "digits"),  # TOML holds it, Python's int conversion refuses it
+    (["duration_s=0.05\nseed=2"], "one key=value per --set (the value sets 'seed' too)"),
+    (["name=a\nb"], "one key=value per --set (a line break in the value)"),
+])
+def test_a_set_that_python_cannot_hold_or_that_sets_two_keys_is_refused(sets, said, tmp_path):
+    res = run_cli_in_process("run", "uncompensated", *[a for s in sets for a in ("--set", s)], "--no-figures",
+                             "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and said in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert len(max(res.stderr.splitlines(), key=len)) < 300  # a 5000-digit value is not echoed whole
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "latin-1"])
+def test_a_scenario_file_not_in_utf8_is_refused_naming_the_byte(encoding, tmp_path):
+    text = 'name = "a rig für"\n'
+    path = tmp_path / "s.toml"
+    path.write_bytes(text.encode(encoding))
+    byte = 0 if encoding == "utf-16" else text.index("ü")  # the byte-order mark; the first non-ASCII byte
+    res = run_cli_in_process("run", str(path), "--no-figures", "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and "not UTF-8 text" in res.stderr and f"byte {byte} " in res.stderr, res.stderr
+    assert "s.toml" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_a_scenario_file_with_a_huge_integer_is_refused_naming_the_file(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('extends = "uncompensated"\nseed = ' + "9" * 5000 + "\n")
+    res = run_cli_in_process("run", str(path), "--no-figures", "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and "s.toml: not valid TOML" in res.stderr and "digits" in res.stderr, res.stderr
+
+
+def test_a_sweep_with_no_workers_is_a_usage_error(tmp_path):
+    res = run_cli_in_process("sweep", "tolerances", "--workers", "-1", "--out", str(tmp_path / "s"))
+    assert res.returncode == 2 and "--workers" in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_an_unforeseen_error_is_two_lines_and_its_traceback_a_file(tmp_path):
+    """The CLI's one barrier: an exception rigsim has no message for (here one planted in ``rigsim list``)
+    is exit 70 (EX_SOFTWARE), its type and text on stderr and the traceback in the file it names."""
+    import subprocess
+    import sys
+
+    code = ("import sys, rigsim.apps.cli as c\n"
+            "def boom(): raise RuntimeError('planted for the test')\n"
+            "c.shipped_sweeps = boom\n"
+            "c.app(['list'], prog_name='rigsim')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "TMPDIR": str(tmp_path)})
+    assert res.returncode == 70, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 2 and "internal error, RuntimeError: planted for the test" in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+    crash, = tmp_path.glob("rigsim-crash-*.txt")
+    assert str(crash) in lines[1]
+    text = crash.read_text()
+    assert "Traceback (most recent call last)" in text and "planted for the test" in text and "boom" in text
+
+
+@pytest.mark.parametrize("field,value", [("name", "x\x1b[2Jy"), ("description", "a\x07b"), ("name", "a\u202eb")])
+def test_a_name_with_control_characters_is_refused(field, value, tmp_path):
+    """An escape sequence in a name reaches the terminal (one cleared the screen); a bidirectional override
+    reorders what is shown. A description may span lines, nothing else."""
+    with pytest.raises(ScenarioError, match=f"field '{field}': control character"):
+        load_scenario("uncompensated", [f"{field}={json.dumps(value)}"])
+    assert load_scenario("uncompensated", ['description="two\\nlines"']).description == "two\nlines"
+
+
+def test_export_replaces_a_file_only_with_force(tmp_path):
+    run_dir = tmp_path / "r"
+    assert run_cli_in_process("run", "uncompensated", "--set", "duration_s=0.02", "--no-figures",
+                              "--out", str(run_dir)).returncode == 0
+    mine = tmp_path / "thesis.csv"
+    mine.write_text("a user's own file\n")
+    res = run_cli_in_process("export", str(run_dir), "--format", "csv", "--out", str(mine))
+    assert res.returncode == 2 and "exists (--force replaces it)" in res.stderr, res.stderr
+    assert mine.read_text() == "a user's own file\n" and not (tmp_path / "thesis.units.csv").exists()
+    # the sidecar alone in the way: nothing written either
+    (tmp_path / "other.units.csv").write_text("kept\n")
+    res = run_cli_in_process("export", str(run_dir), "--format", "csv", "--out", str(tmp_path / "other.csv"))
+    assert res.returncode == 2 and not (tmp_path / "other.csv").exists()
+    res = run_cli_in_process("export", str(run_dir), "--format", "csv", "--out", str(mine), "--force")
+    assert res.returncode == 0 and mine.read_text().startswith("time_s,")

@@ -13,16 +13,20 @@ import errno
 import re
 import select
 import sys
+import tempfile
 import textwrap
 import time
+import traceback
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 import json
 import os
 
+import click
 import typer
 import typer.core
+import typer.exceptions
 from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -70,8 +74,9 @@ def _output_closed() -> bool:
 
 
 class Commands(typer.core.TyperGroup):
-    """rigsim's commands: the exit codes in every command's ``--help``, and a closed output pipe ends a
-    command with exit 0 (:data:`rigsim.base.errors.EXIT_OK`), not click's exit 1."""
+    """rigsim's commands: the exit codes in every command's ``--help``, a closed output pipe ends a
+    command with exit 0 (:data:`rigsim.base.errors.EXIT_OK`), not click's exit 1, and an exception no
+    command has a message for is two lines and a file (:func:`_internal_error`, exit 70), not a traceback."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -90,7 +95,7 @@ class Commands(typer.core.TyperGroup):
                 sys.stdout.flush()  # what is left in the buffer meets a closed pipe here, not at the exit
         except OSError as exc:
             if exc.errno != errno.EPIPE or not _output_closed():
-                raise
+                _internal_error(exc)
             devnull = os.open(os.devnull, os.O_WRONLY)  # the rest of the output, and the flush at the exit
             for stream in (sys.stdout, sys.stderr):
                 try:
@@ -98,6 +103,34 @@ class Commands(typer.core.TyperGroup):
                 except (OSError, ValueError):
                     pass
             raise typer.Exit(errors.EXIT_OK) from None
+        except _COMMAND_LINE_EXITS:  # the command line's own: usage errors, exits, aborts
+            raise
+        except Exception as exc:  # the one barrier: what rigsim did not foresee is a bug, said in two lines
+            _internal_error(exc)
+
+
+_COMMAND_LINE_EXITS = (typer.Exit, typer.Abort, typer.exceptions.TyperException, click.exceptions.ClickException,
+                       click.exceptions.Exit, click.exceptions.Abort)
+
+
+def _internal_error(exc: BaseException):
+    """Report an exception rigsim has no message for: its type and text, and the file its traceback is
+    written to; exit :data:`rigsim.base.errors.EXIT_BUG`."""
+    where = "(the traceback could not be written)"
+    try:
+        fd, path = tempfile.mkstemp(prefix="rigsim-crash-", suffix=".txt")
+        with os.fdopen(fd, "w") as f:
+            f.write(f"rigsim {__version__}, {' '.join(sys.argv)}\n\n")
+            f.write("".join(traceback.format_exception(exc)))
+        where = f"the traceback is in {path}"
+    except OSError:
+        pass
+    text = " ".join(str(exc).split())
+    if len(text) > 300:
+        text = text[:300] + " ..."
+    console.print(escape(f"rigsim: internal error, {type(exc).__name__}: {text}\n{where} (please report it with "
+                         "that file)"), soft_wrap=True)
+    raise typer.Exit(errors.EXIT_BUG) from None
 
 
 class Out(Console):
@@ -432,7 +465,7 @@ def sweep_cmd(
     sweep: Annotated[str, typer.Argument(help="sweep file, or the name of a shipped one (scenarios/sweeps)",
                                          autocompletion=_complete_sweeps)],
     out: Annotated[Path, typer.Option("--out", help="sweep folder; re-running into it resumes")],
-    workers: Annotated[Optional[int], typer.Option("--workers", help="parallel points (default: one per core)")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=1, help="parallel points (default: one per core)")] = None,
     engine: Annotated[Engine, typer.Option("--engine", help="local (worker processes) or ray")] = Engine.local,
     address: Annotated[Optional[str], typer.Option("--address", help="Ray cluster address (default: a local Ray runtime)")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="override a field of the sweep file: key=value")] = None,
@@ -573,11 +606,12 @@ def export_cmd(
     format_: Annotated[ExportFormat, typer.Option("--format", help="mat (MATLAB), h5 (HDF5), csv or parquet")] = ExportFormat["mat"],
     out: Annotated[Optional[Path], typer.Option("--out", help="the file (one run) or a folder for the files; "
                                                               "default: run.<format> in each run folder")] = None,
+    force: Annotated[bool, typer.Option("--force", help="replace files that exist")] = False,
 ) -> None:
     """A run's signals with their units and descriptions, its series, scenario, rig and metrics, as a
     MATLAB .mat, HDF5, CSV or Parquet file."""
     try:
-        for path in export(run, format_.value, out):
+        for path in export(run, format_.value, out, force=force):
             typer.echo(f"-> {path}")
     except errors.RigsimError as exc:
         _fail(exc)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import errno
 
 EXIT_OK = 0
-EXIT_BUG = 1
+EXIT_BUG = 70  # EX_SOFTWARE of BSD's sysexits.h
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_OUTPUT = 4
@@ -23,12 +23,13 @@ EXIT_INTERRUPTED = 130
 EXIT_CODES = {
     EXIT_OK: "success; also when the reader of the output stops early (rigsim signals | head): the rest of "
              "the output is not written",
-    EXIT_BUG: "an unexpected error (a bug: the traceback is printed)",
     EXIT_BAD_INPUT: "bad input: the message names the file and the field; nothing is written",
     EXIT_DIVERGED: "the simulation diverged: the message names the simulated time and the state; the run "
                    "folder is kept up to the divergence, its status \"diverged\"",
     EXIT_OUTPUT: "the output could not be written (a full disk, a read-only folder); the partial output is "
                  "removed",
+    EXIT_BUG: "an internal error (a bug): a short message names the exception and the file its traceback "
+              "is written to",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C or SIGTERM): the log and the run folder are finished with status "
                       "\"interrupted\"",
 }

@@ -230,24 +230,33 @@ _WRITERS = {"mat": _write_mat, "h5": _write_h5, "csv": _write_csv, "parquet": _w
 _BESIDE = {"csv": ((units_path, _write_csv_units),)}  # files beside a format's file: (its path, its writer)
 
 
-def export(folder: Path, fmt: str = "mat", out: Path | None = None) -> list[Path]:
+def export(folder: Path, fmt: str = "mat", out: Path | None = None, force: bool = False) -> list[Path]:
     """Export a run folder (each stage of a staged one); returns the files written (a CSV, then its units
     beside it). ``out``: the file (a single run) or the folder for the files (default: beside the
-    signals, ``run.<fmt>``)."""
+    signals, ``run.<fmt>``). A file that exists is replaced only with ``force``; without it nothing is
+    written."""
     if fmt not in FORMATS:
         raise ScenarioError(f"export: format {fmt!r} is not one of {', '.join(FORMATS)}")
     folders = run_folders(Path(folder))
-    written = []
+    plan = []
     for sub in folders:
         if out is None:
             path = sub / f"run.{fmt}"
         elif len(folders) == 1 and Path(out).suffix:
             path = Path(out)
         else:
-            Path(out).mkdir(parents=True, exist_ok=True)
             path = Path(out) / f"{sub.name}.{fmt}"
+        targets = ((path, _WRITERS[fmt]),) + tuple((where(path), w) for where, w in _BESIDE.get(fmt, ()))
+        for target, _ in targets:
+            if not force and (target.exists() or target.is_symlink()):
+                raise ScenarioError(f"export: {target} exists (--force replaces it)")
+        plan.append((sub, targets))
+    written = []
+    for sub, targets in plan:
+        if out is not None and not (len(folders) == 1 and Path(out).suffix):
+            Path(out).mkdir(parents=True, exist_ok=True)
         run = load(sub)
-        for target, writer in ((path, _WRITERS[fmt]),) + tuple((where(path), w) for where, w in _BESIDE.get(fmt, ())):
+        for target, writer in targets:
             try:
                 with whole(target) as tmp:
                     writer(run, tmp)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+import unicodedata
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -18,7 +19,7 @@ import copy
 import difflib
 import typing
 
-from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PrivateAttr, ValidationError,
+from pydantic import (BaseModel, ConfigDict, Field, field_validator, NonNegativeInt, PositiveFloat, PrivateAttr, ValidationError,
                       model_validator)
 from pydantic_core import PydanticCustomError
 
@@ -126,6 +127,18 @@ class Scenario(Strict):
     faults: list[Fault] = Field(default_factory=list, description="faults injected while the rig runs (rigsim.model.faults)")
     monitors: Monitors = Monitors()
     stages: list[Stage] = Field(default_factory=list, description="run the scenario as a sequence of stages")
+
+    @field_validator("name", "description")
+    @classmethod
+    def _printable(cls, text: str, info) -> str:
+        # a name reaches terminals, folder names and logs: control characters (escape sequences) are refused;
+        # a description may span lines
+        allowed = "\n\t" if info.field_name == "description" else ""
+        bad = [c for c in text if unicodedata.category(c) in ("Cc", "Cf") and c not in allowed]
+        if bad:
+            raise ValueError(f"control character {bad[0]!r} (U+{ord(bad[0]):04X}): names and descriptions are "
+                             "printable text")
+        return text
 
     @model_validator(mode="after")
     def _rig_valid(self) -> "Scenario":
@@ -291,17 +304,25 @@ def _is_tag(loc: tuple, k: int) -> bool:
 
 def parse_override(item: str) -> tuple[list[str], Any]:
     """``a.b.c=value`` -> (['a','b','c'], value); value parsed as a TOML value, else a string."""
+    shown = repr(item) if len(item) <= 120 else repr(item[:100]) + f" ... ({len(item)} characters)"
     if "=" not in item:
-        raise ScenarioError(f"--set {item!r}: expected key=value")
+        raise ScenarioError(f"--set {shown}: expected key=value")
     key, raw = item.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
-        raise ScenarioError(f"--set {item!r}: malformed key")
+        raise ScenarioError(f"--set {shown}: malformed key")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        doc = tomllib.loads(f"v = {raw.strip()}")
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.split("."), value
+        if "\n" in raw or "\r" in raw:
+            raise ScenarioError(f"--set {shown}: one key=value per --set (a line break in the value)") from None
+        return key.split("."), raw.strip()
+    except ValueError as exc:  # valid TOML that Python cannot hold (an integer of over 4300 digits)
+        raise ScenarioError(f"--set {shown}: {exc}") from None
+    if list(doc) != ["v"]:
+        raise ScenarioError(f"--set {shown}: one key=value per --set (the value sets "
+                            f"{', '.join(repr(k) for k in doc if k != 'v')} too)")
+    return key.split("."), doc["v"]
 
 
 _INDEXED = re.compile(r"^(?P<key>[^\[\]]+)\[(?P<index>\d+)\]$")
@@ -397,7 +418,9 @@ def read_scenario_dict(path: str | Path, _seen: tuple = (), origins: dict[str, s
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (TOML is UTF-8): byte {exc.start} is {exc.object[exc.start:exc.start + 1]!r}") from None
+    except ValueError as exc:  # not TOML, or TOML that Python cannot hold (an integer of over 4300 digits)
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None

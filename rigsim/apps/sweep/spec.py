@@ -209,9 +209,13 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None) -> Sweep:
             raise ScenarioError(f"{path}: no such sweep file")
         path = cand
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (TOML is UTF-8): byte {exc.start} is {exc.object[exc.start:exc.start + 1]!r}") from None
+    except ValueError as exc:  # not TOML, or TOML that Python cannot hold (an integer of over 4300 digits)
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
     origins = {"": str(path)}  # each error is said with where its value came from: the file or a --set
     data = _overridden(data, overrides or [], origins)
     try:
