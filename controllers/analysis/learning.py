@@ -359,9 +359,10 @@ def progress_figure(result, path):
     a2.axhline(true_step * 1e6, color="k", ls="--", lw=0.9, label="true (injected clearance)")
     a2.set_ylabel(f"backlash step\nm(+{f_s / 1e3:.2f} kN) − m(−{f_s / 1e3:.2f} kN) [µm]")
     a2.legend(**LEGEND)
-    a3.plot(tp, p["handover_ratio"], color="C2", label="feedback / feedforward (below 1: the GRNN carries it)")
+    # one line: its meaning in the axes' title, not a legend beside the two-line y label
+    a3.plot(tp, p["handover_ratio"], color="C2")
     a3.axhline(1.0, color="0.6", lw=0.8)
-    a3.legend(**LEGEND)
+    a3.set_title("feedback / feedforward: below 1 the GRNN carries the correction", fontsize=TITLE_SIZE)
     a3.set_yscale("log")
     a3.set_ylabel(f"hand-over: RMS feedback /\nRMS feedforward ({HANDOVER_WINDOW_S:g} s)")
     a3.set_xlabel("time [s]")
