@@ -23,7 +23,6 @@ from typing import Annotated, Optional
 import json
 import os
 
-import click
 import typer
 import typer.core
 import typer.exceptions
@@ -109,8 +108,8 @@ class Commands(typer.core.TyperGroup):
             _internal_error(exc)
 
 
-_COMMAND_LINE_EXITS = (typer.Exit, typer.Abort, typer.exceptions.TyperException, click.exceptions.ClickException,
-                       click.exceptions.Exit, click.exceptions.Abort)
+# typer's own (its click is vendored): exits, aborts, usage errors and bad parameters
+_COMMAND_LINE_EXITS = (typer.Exit, typer.Abort, typer.exceptions.TyperException)
 
 
 def _internal_error(exc: BaseException):
