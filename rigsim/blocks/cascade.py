@@ -139,15 +139,16 @@ def current_tick(st, p, current_demand_A, current_meas_A, current_d_meas_A=0.0):
     computation delay the voltages computed now are applied from the next tick and those of the last tick
     from now."""
     vq_max = p.voltage_max_V
-    vd = vd_free = 0.0
+    vd = vd_free = vq_free = 0.0
+    e_q = current_demand_A - current_meas_A
     if p.d_axis:
         e_d = st.current_d_demand_A - current_d_meas_A
-        vd_free = p.current_p_V_per_A * e_d + p.current_i_V_per_A_s * st.current_d_integral_A_s
+        if p.field_weakening:  # the demand before the limit, from the integrals before this step
+            vd_free = p.current_p_V_per_A * e_d + p.current_i_V_per_A_s * st.current_d_integral_A_s
+            vq_free = p.current_p_V_per_A * e_q + p.current_i_V_per_A_s * st.current_integral_A_s
         vd, st.current_d_integral_A_s = clamped_pi_step(st.current_d_integral_A_s, p.current_p_V_per_A,
                                                         p.current_i_V_per_A_s, e_d, p.ecu_period_s, p.voltage_max_V)
         vq_max = math.sqrt(max(p.voltage_max_V * p.voltage_max_V - vd * vd, 0.0))
-    e_q = current_demand_A - current_meas_A
-    vq_free = p.current_p_V_per_A * e_q + p.current_i_V_per_A_s * st.current_integral_A_s
     v, st.current_integral_A_s = clamped_pi_step(st.current_integral_A_s, p.current_p_V_per_A, p.current_i_V_per_A_s,
                                                  e_q, p.ecu_period_s, vq_max)
     if p.field_weakening:

@@ -240,21 +240,23 @@ def export(folder: Path, fmt: str = "mat", out: Path | None = None, force: bool 
     folders = run_folders(Path(folder))
     plan = []
     for sub in folders:
+        folder_out = None  # a folder --out, made once nothing is in the way
         if out is None:
             path = sub / f"run.{fmt}"
         elif len(folders) == 1 and Path(out).suffix:
             path = Path(out)
         else:
-            path = Path(out) / f"{sub.name}.{fmt}"
+            folder_out = Path(out)
+            path = folder_out / f"{sub.name}.{fmt}"
         targets = ((path, _WRITERS[fmt]),) + tuple((where(path), w) for where, w in _BESIDE.get(fmt, ()))
         for target, _ in targets:
             if not force and (target.exists() or target.is_symlink()):
                 raise ScenarioError(f"export: {target} exists (--force replaces it)")
-        plan.append((sub, targets))
+        plan.append((sub, folder_out, targets))
     written = []
-    for sub, targets in plan:
-        if out is not None and not (len(folders) == 1 and Path(out).suffix):
-            Path(out).mkdir(parents=True, exist_ok=True)
+    for sub, folder_out, targets in plan:
+        if folder_out is not None:
+            folder_out.mkdir(parents=True, exist_ok=True)
         run = load(sub)
         for target, writer in targets:
             try:
